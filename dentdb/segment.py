@@ -1,0 +1,558 @@
+"""Tissue segmentation of a CBCT volume: a Gaussian mixture of intensities fitted by EM per scan,
+with a hidden-Markov-random-field (Potts) prior on the labels.
+
+Pipeline of :func:`segment_volume`:
+
+1. EM on the intensity *histogram* (each bin weighted by its count): the mixture of a whole scan is
+   fitted in milliseconds, independent of the number of voxels. Initialised by the exact optimal
+   1-D k-means of the histogram (dynamic programming), so small bright classes (enamel) are not
+   swallowed by the huge air class. The number of classes comes from the specimen kind, is given,
+   or is chosen by BIC; a metal class is added when the fit says so.
+2. Labels: maximum likelihood per voxel (``regularization="none"``) or HMRF-EM
+   (``"mrf"``): ICM under a Potts prior on the 26-neighbourhood, alternated with re-estimation of
+   the mixture from the MRF posteriors. Only voxels whose label *can* change (data margin below the
+   largest possible prior gain) are visited, so the cost scales with the boundary, not the volume.
+3. Partial-volume correction: a voxel whose class lies strictly between the darkest and brightest
+   class around it (e.g. a "dentine" rim on the enamel-air edge) is a mixture of those two and is
+   given the one that dominates its intensity.
+4. Naming by intensity order and topology: darkest = air, brightest tissue = enamel, next = dentine,
+   metal = extreme outlier class; tissue darker than dentine enclosed by the tooth = pulp.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from dentdb import labels as L
+from dentdb.volume import Volume
+
+__all__ = ["Segmentation", "segment_volume", "fit_histogram_mixture", "dice", "DEFAULT_PARAMS",
+           "CLASS_SETS"]
+
+# Intensity classes of each specimen kind, darkest first. Pulp is not an intensity class: it has the
+# gray value of soft tissue and is found by topology (enclosed by the tooth).
+CLASS_SETS = {
+    "teeth_on_wax": ("background", "base", "dentine", "enamel"),
+    "bone_block": ("background", "soft_tissue", "trabecular_bone", "cortical_bone", "dentine", "enamel"),
+    "jaw": ("background", "soft_tissue", "trabecular_bone", "cortical_bone", "dentine", "enamel"),
+    "mold": ("background", "stone"),
+}
+
+DEFAULT_PARAMS = {
+    "specimen_kind": None,  # picks the class set; None -> n_classes or BIC
+    "class_names": None,  # explicit intensity classes, darkest first (overrides specimen_kind)
+    "n_classes": None,  # with no kind/names: fixed count, or None for BIC over bic_range
+    "bic_range": (2, 8),
+    "metal": "auto",  # True, False or "auto" (extra class kept when BIC and the gap say so)
+    "metal_gap_ratio": 0.5,  # metal mean above the brightest tissue by this fraction of the tissue span
+    "n_bins": 2048,
+    "max_iter": 300,
+    "tol": 1e-7,  # relative change of the histogram log-likelihood
+    "regularization": "mrf",  # "mrf" (HMRF-EM, Potts prior) or "none" (plain EM, ML labels)
+    "beta": 0.6,  # Potts interaction per unit neighbour weight (log-likelihood units)
+    "neighbourhood": 26,  # 6, 18 or 26; neighbour weight 1/distance
+    "icm_max_sweeps": 10,
+    "icm_stop_fraction": 1e-3,  # stop ICM when fewer candidates than this fraction change
+    "hmrf_em_iter": 2,  # mixture re-estimations from MRF posteriors
+    "partial_volume": True,
+    "partial_volume_passes": 2,
+    "partial_volume_smoothing": "auto",  # Gaussian sigma (voxels) of the image the boundary rule reads
+    "pulp_closing_voxels": 2,  # closing radius that seals the apical foramen before hole filling
+}
+
+
+@dataclass
+class Segmentation:
+    """Result of :func:`segment_volume`.
+
+    Attributes
+    ----------
+    labels : ndarray of uint8, same shape as the volume
+        ``dentdb.labels`` codes.
+    means, variances, weights : ndarray, shape (n_classes,)
+        Fitted Gaussian mixture of intensities, classes sorted by mean.
+    class_codes : ndarray of uint8, shape (n_classes,)
+        ``dentdb.labels`` code each mixture class was named as.
+    log_likelihood : float
+        Mixture log-likelihood of all voxels (histogram bins at their centres).
+    n_iter : int
+        EM iterations of the histogram fit.
+    converged : bool
+        Whether the histogram EM reached ``tol``.
+    params : dict
+        Every parameter that shaped the result, plus fit diagnostics (BIC, ICM sweeps, ...).
+    """
+
+    labels: np.ndarray
+    means: np.ndarray
+    variances: np.ndarray
+    weights: np.ndarray
+    class_codes: np.ndarray
+    log_likelihood: float
+    n_iter: int
+    converged: bool
+    params: dict = field(default_factory=dict)
+
+
+def dice(a: np.ndarray, b: np.ndarray) -> float:
+    """Dice overlap ``2|A&B| / (|A|+|B|)`` of two boolean masks (1.0 when both are empty)."""
+    a = np.asarray(a, bool)
+    b = np.asarray(b, bool)
+    total = int(a.sum()) + int(b.sum())
+    return 1.0 if total == 0 else 2.0 * int(np.logical_and(a, b).sum()) / total
+
+
+# --------------------------------------------------------------------------------------------------
+# Histogram EM
+
+
+def _kmeans_1d_optimal(x: np.ndarray, w: np.ndarray, k: int) -> np.ndarray:
+    """Globally optimal weighted 1-D k-means of sorted points ``x`` (dynamic programming).
+
+    Returns the k cluster means. Cost O(k n^2) on n points, used on a coarse histogram.
+    """
+    n = len(x)
+    cw = np.concatenate([[0.0], np.cumsum(w)])
+    cwx = np.concatenate([[0.0], np.cumsum(w * x)])
+    cwxx = np.concatenate([[0.0], np.cumsum(w * x * x)])
+    # sse[i, j]: within-cluster sum of squares of points i..j (inclusive), i <= j
+    i_idx, j_idx = np.triu_indices(n)
+    sw = cw[j_idx + 1] - cw[i_idx]
+    swx = cwx[j_idx + 1] - cwx[i_idx]
+    swxx = cwxx[j_idx + 1] - cwxx[i_idx]
+    sse = np.full((n, n), np.inf)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sse[i_idx, j_idx] = np.where(sw > 0, swxx - swx * swx / np.maximum(sw, 1e-300), 0.0)
+    cost = sse[0].copy()  # best cost of points 0..j in one cluster
+    splits = []
+    for _ in range(1, k):
+        # new_cost[j] = min_i cost[i-1] + sse[i, j] over i >= 1
+        cand = cost[:-1, None] + sse[1:, :]
+        arg = np.argmin(cand, axis=0)
+        cost = cand[arg, np.arange(n)]
+        splits.append(arg + 1)
+    bounds = [n]
+    j = n - 1
+    for arg in reversed(splits):
+        start = int(arg[j])
+        bounds.append(start)
+        j = start - 1
+    bounds.append(0)
+    bounds = sorted(set(bounds))
+    means = []
+    for s, e in zip(bounds[:-1], bounds[1:]):
+        ws = cw[e] - cw[s]
+        means.append((cwx[e] - cwx[s]) / ws if ws > 0 else x[s:e].mean())
+    return np.asarray(means)
+
+
+def _log_gauss(x: np.ndarray, means, variances, weights) -> np.ndarray:
+    """``log(w_c N(x; mu_c, var_c))`` for every class (rows) and point (columns)."""
+    var = np.asarray(variances)[:, None]
+    return (np.log(np.asarray(weights))[:, None] - 0.5 * np.log(2 * np.pi * var)
+            - 0.5 * (x[None, :] - np.asarray(means)[:, None]) ** 2 / var)
+
+
+def fit_histogram_mixture(centres: np.ndarray, counts: np.ndarray, n_classes: int, *,
+                          init_means: np.ndarray | None = None, max_iter: int = 300,
+                          tol: float = 1e-7, min_variance: float | None = None) -> dict:
+    """EM for a 1-D Gaussian mixture on a histogram (bins weighted by their counts).
+
+    Parameters
+    ----------
+    centres, counts : ndarray, shape (n_bins,)
+        Bin centres and voxel counts.
+    n_classes : int
+        Number of Gaussians.
+    init_means : ndarray, optional
+        Starting means; default the optimal 1-D k-means of a 256-bin rebinning.
+    max_iter, tol : int, float
+        Stop after ``max_iter`` iterations or when the relative log-likelihood gain < ``tol``.
+    min_variance : float, optional
+        Variance floor (default: the squared bin width), keeps a class from collapsing on a bin.
+
+    Returns
+    -------
+    dict with means, variances, weights (sorted by mean), log_likelihood, n_iter, converged, bic.
+    """
+    centres = np.asarray(centres, float)
+    counts = np.asarray(counts, float)
+    n = counts.sum()
+    width = float(centres[1] - centres[0]) if len(centres) > 1 else 1.0
+    floor = width ** 2 if min_variance is None else float(min_variance)
+    if init_means is None:
+        coarse = max(1, len(centres) // 256)
+        m = len(centres) // coarse * coarse
+        cx = centres[:m].reshape(-1, coarse).mean(1)
+        cc = counts[:m].reshape(-1, coarse).sum(1)
+        keep = cc > 0
+        init_means = _kmeans_1d_optimal(cx[keep], cc[keep], min(n_classes, int(keep.sum())))
+    means = np.sort(np.asarray(init_means, float))
+    if len(means) != n_classes:
+        raise ValueError(f"n_classes={n_classes}: the histogram supports only {len(means)} classes")
+    # start: hard assignment to the nearest mean
+    nearest = np.argmin(np.abs(centres[None, :] - means[:, None]), axis=0)
+    resp = np.zeros((n_classes, len(centres)))
+    resp[nearest, np.arange(len(centres))] = 1.0
+    prev = -np.inf
+    converged = False
+    it = 0
+    for it in range(1, max_iter + 1):
+        nk = resp @ counts + 1e-12
+        weights = nk / n
+        means = (resp @ (counts * centres)) / nk
+        variances = np.maximum((resp @ (counts * centres ** 2)) / nk - means ** 2, floor)
+        logp = _log_gauss(centres, means, variances, weights)
+        top = logp.max(0)
+        lse = top + np.log(np.exp(logp - top).sum(0))
+        ll = float(counts @ lse)
+        resp = np.exp(logp - lse)
+        if np.isfinite(prev) and abs(ll - prev) <= tol * abs(ll):
+            converged = True
+            break
+        prev = ll
+    order = np.argsort(means)
+    k = n_classes
+    return {"means": means[order], "variances": variances[order], "weights": weights[order],
+            "log_likelihood": ll, "n_iter": it, "converged": converged,
+            "bic": -2.0 * ll + (3 * k - 1) * np.log(n)}
+
+
+# --------------------------------------------------------------------------------------------------
+# Model selection and class naming
+
+
+def _middle_names(m: int) -> list[str]:
+    """Names of classes between air and dentine when only their count is known (darkest first)."""
+    pool = ["base", "soft_tissue", "trabecular_bone", "cortical_bone"]
+    return pool[:m] if m <= len(pool) else pool + [f"extra_{i}" for i in range(m - len(pool))]
+
+
+def _names_for_count(k: int) -> list[str]:
+    if k == 2:
+        return ["background", "dentine"]
+    return ["background"] + _middle_names(k - 3) + ["dentine", "enamel"]
+
+
+def _select_mixture(centres, counts, p: dict) -> tuple[dict, list[str], dict]:
+    """Fit the mixture with the class set implied by ``p``; returns (fit, names, diagnostics)."""
+    diag: dict = {}
+    if p["class_names"] is not None:
+        names = list(p["class_names"])
+    elif p["specimen_kind"] is not None:
+        if p["specimen_kind"] not in CLASS_SETS:
+            raise ValueError(f"params['specimen_kind']={p['specimen_kind']!r}: expected one of "
+                             f"{sorted(CLASS_SETS)}")
+        names = list(CLASS_SETS[p["specimen_kind"]])
+    elif p["n_classes"] is not None:
+        names = _names_for_count(int(p["n_classes"]))
+    else:
+        lo, hi = p["bic_range"]
+        fits = {k: fit_histogram_mixture(centres, counts, k, max_iter=p["max_iter"], tol=p["tol"])
+                for k in range(int(lo), int(hi) + 1)}
+        diag["bic"] = {int(k): float(f["bic"]) for k, f in fits.items()}
+        best = min(fits, key=lambda k: fits[k]["bic"])
+        names = _names_for_count(best)
+    for name in names:
+        if name not in L.CODES and not name.startswith("extra_"):
+            raise ValueError(f"params['class_names']: unknown class {name!r}; use dentdb.labels names")
+    if "metal" in names:
+        raise ValueError("params['class_names']: leave 'metal' out; it is controlled by params['metal']")
+    k = len(names)
+    base_fit = fit_histogram_mixture(centres, counts, k, max_iter=p["max_iter"], tol=p["tol"])
+    if p["metal"] is False:
+        return base_fit, names, diag
+    metal_fit = fit_histogram_mixture(centres, counts, k + 1, max_iter=p["max_iter"], tol=p["tol"])
+    mu = metal_fit["means"]
+    gap = (mu[-1] - mu[-2]) / max(mu[-2] - mu[0], 1e-9)
+    diag["metal_gap"] = float(gap)
+    diag["metal_bic_gain"] = float(base_fit["bic"] - metal_fit["bic"])
+    has_metal = p["metal"] is True or (gap > p["metal_gap_ratio"] and metal_fit["bic"] < base_fit["bic"])
+    diag["metal_found"] = bool(has_metal)
+    if has_metal:
+        return metal_fit, names + ["metal"], diag
+    return base_fit, names, diag
+
+
+# --------------------------------------------------------------------------------------------------
+# Potts / HMRF labelling
+
+
+def _neighbour_offsets(shape_padded, neighbourhood: int):
+    """Flat index offsets and 1/distance weights of the 6-, 18- or 26-neighbourhood."""
+    if neighbourhood not in (6, 18, 26):
+        raise ValueError(f"params['neighbourhood']={neighbourhood}: expected 6, 18 or 26")
+    nk, nj, ni = shape_padded
+    offs, wts = [], []
+    for dk in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            for di in (-1, 0, 1):
+                order = abs(dk) + abs(dj) + abs(di)
+                if order == 0 or (neighbourhood == 6 and order > 1) or (neighbourhood == 18 and order > 2):
+                    continue
+                offs.append((dk * nj + dj) * ni + di)
+                wts.append(1.0 / np.sqrt(order))
+    return np.asarray(offs, np.int64), np.asarray(wts, np.float32)
+
+
+def _cost_table(centres, means, variances, weights) -> np.ndarray:
+    """Data cost ``-log(w_c N(y; mu_c, var_c))`` per class and histogram bin, float32."""
+    return (-_log_gauss(centres, means, variances, weights)).astype(np.float32)
+
+
+def _weighted_class_counts(flat: np.ndarray, voxels: np.ndarray, offs: np.ndarray, wts: np.ndarray,
+                           n_classes: int) -> np.ndarray:
+    """Neighbour-weight sum per class, shape (n_classes, len(voxels)); padding (255) is ignored."""
+    nb = flat[voxels[:, None] + offs[None, :]].astype(np.int64)
+    nb[nb == 255] = n_classes
+    rows = np.arange(voxels.size, dtype=np.int64)[:, None] * (n_classes + 1)
+    counts = np.bincount((rows + nb).reshape(-1), weights=np.broadcast_to(wts, nb.shape).reshape(-1),
+                         minlength=voxels.size * (n_classes + 1))
+    return counts.reshape(voxels.size, n_classes + 1)[:, :n_classes].T.astype(np.float32)
+
+
+def _icm(label_pad: np.ndarray, bin_pad: np.ndarray, cost: np.ndarray, candidates: np.ndarray,
+         colours: np.ndarray, offs: np.ndarray, wts: np.ndarray, beta: float, max_sweeps: int,
+         stop_fraction: float) -> int:
+    """Iterated conditional modes on the candidate voxels, in place, one colour class at a time.
+
+    Voxels of one colour (parity of k, j, i) are never neighbours, so each colour update is an
+    exact coordinate-descent step of the Potts energy and the sweeps cannot oscillate.
+    Stops when fewer than ``stop_fraction`` of the candidates change. Returns the sweeps done.
+    """
+    flat = label_pad.reshape(-1)
+    bins_flat = bin_pad.reshape(-1)
+    n_classes = cost.shape[0]
+    groups = [candidates[colours == c] for c in range(8)]
+    data = [cost[:, bins_flat[g]] for g in groups]
+    sweeps = 0
+    for sweeps in range(1, max_sweeps + 1):
+        changed = 0
+        for g, d in zip(groups, data):
+            if g.size == 0:
+                continue
+            energy = d - beta * _weighted_class_counts(flat, g, offs, wts, n_classes)
+            new = np.argmin(energy, axis=0).astype(np.uint8)
+            changed += int(np.count_nonzero(new != flat[g]))
+            flat[g] = new
+        if changed <= stop_fraction * candidates.size:
+            break
+    return sweeps
+
+
+def _mrf_posterior_histogram(label_pad, bin_pad, cost, candidates, offs, wts, beta, n_bins):
+    """Per-class soft histograms: MRF posteriors on candidate voxels, hard labels elsewhere."""
+    flat = label_pad.reshape(-1)
+    bins_flat = bin_pad.reshape(-1)
+    n_classes = cost.shape[0]
+    valid = flat < 255
+    hard = np.ones(flat.shape, bool)
+    hard[candidates] = False
+    sel = valid & hard
+    hist = np.bincount(flat[sel].astype(np.int64) * n_bins + bins_flat[sel],
+                       minlength=n_classes * n_bins).reshape(n_classes, n_bins).astype(float)
+    if candidates.size:
+        b = bins_flat[candidates]
+        logit = -cost[:, b] + beta * _weighted_class_counts(flat, candidates, offs, wts, n_classes)
+        logit -= logit.max(0)
+        post = np.exp(logit)
+        post /= post.sum(0)
+        for c in range(n_classes):
+            hist[c] += np.bincount(b, weights=post[c], minlength=n_bins)
+    return hist
+
+
+def _mixture_from_soft_histogram(hist, centres, floor):
+    nk = hist.sum(1) + 1e-12
+    means = hist @ centres / nk
+    variances = np.maximum(hist @ centres ** 2 / nk - means ** 2, floor)
+    return means, variances, nk / nk.sum()
+
+
+# --------------------------------------------------------------------------------------------------
+# Partial volume and topology
+
+
+def _boundary_by_mixing(cls: np.ndarray, y: np.ndarray, means: np.ndarray, passes: int) -> int:
+    """Re-decide every voxel on a class boundary by its mixing fraction, in place.
+
+    A voxel whose 3x3x3 neighbourhood holds classes ``lo`` (darkest) to ``hi`` (brightest) is a
+    partial-volume mix of those two: it takes ``hi`` when its intensity is past their mid-point,
+    else ``lo``. This puts two-class boundaries at the half-intensity level of the blurred edge
+    (not where unequal class variances would put them) and removes the rim of intermediate classes
+    on high-contrast edges (a "dentine" skin on enamel-air). ``cls`` holds class indices sorted by
+    mean. Returns the number of voxels whose class changed.
+    """
+    total = 0
+    for _ in range(passes):
+        lo = ndimage.minimum_filter(cls, size=3, mode="nearest")
+        hi = ndimage.maximum_filter(cls, size=3, mode="nearest")
+        rim = np.nonzero(lo < hi)
+        if rim[0].size == 0:
+            break
+        lo_r, hi_r = lo[rim], hi[rim]
+        mid = 0.5 * (means[lo_r] + means[hi_r])
+        new = np.where(y[rim] >= mid, hi_r, lo_r)
+        changed = new != cls[rim]
+        total += int(changed.sum())
+        cls[rim] = new
+        if not changed.any():
+            break
+    return total
+
+
+def _ball(radius: int) -> np.ndarray:
+    r = int(radius)
+    g = np.mgrid[-r:r + 1, -r:r + 1, -r:r + 1]
+    return (g ** 2).sum(0) <= r * r
+
+
+def _name_pulp(codes: np.ndarray, closing_voxels: int) -> int:
+    """Tissue darker than dentine that is enclosed by the tooth (after sealing the apical foramen
+    with a small closing) becomes pulp, in place. Returns the number of pulp voxels."""
+    tooth = np.isin(codes, (L.DENTINE, L.ENAMEL))
+    if not tooth.any():
+        return 0
+    idx = np.nonzero(tooth)
+    pad = closing_voxels + 2
+    lo = [max(0, int(a.min()) - pad) for a in idx]
+    hi = [min(s, int(a.max()) + pad + 1) for a, s in zip(idx, codes.shape)]
+    box = tuple(slice(a, b) for a, b in zip(lo, hi))
+    sub_tooth = tooth[box]
+    sub_codes = codes[box]
+    dark = np.isin(sub_codes, (L.BACKGROUND, L.BASE, L.SOFT_TISSUE))
+    sealed = sub_tooth
+    if closing_voxels > 0:
+        # pad so the closing does not stick to the crop border
+        sealed = ndimage.binary_closing(np.pad(sub_tooth, closing_voxels + 1),
+                                        structure=_ball(closing_voxels))
+        sealed = sealed[(slice(closing_voxels + 1, -closing_voxels - 1),) * 3] | sub_tooth
+    inside = ndimage.binary_fill_holes(sealed)
+    core = inside & ~sealed & dark
+    # the sealed foramen itself: dark voxels inside the hull connected to the enclosed core
+    pulp = ndimage.binary_propagation(core, mask=inside & dark) if core.any() else core
+    sub_codes[pulp] = L.PULP
+    return int(pulp.sum())
+
+
+# --------------------------------------------------------------------------------------------------
+
+
+def _volume_array(volume) -> np.ndarray:
+    arr = volume.array if isinstance(volume, Volume) else np.asarray(volume)
+    if arr.ndim != 3:
+        raise ValueError(f"segment_volume: volume must be 3-D, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError("segment_volume: volume contains NaN or infinite values")
+    return arr
+
+
+def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
+    """Label every voxel with a tissue class by EM on a Gaussian mixture of intensities.
+
+    Parameters
+    ----------
+    volume : Volume
+        The scan (gray values in any calibration: the mixture is fitted per scan).
+    params : dict, optional
+        Overrides of :data:`DEFAULT_PARAMS`; unknown keys are an error.
+
+    Returns
+    -------
+    Segmentation
+        Labels in ``dentdb.labels`` codes and the fitted mixture, with all parameters.
+    """
+    p = dict(DEFAULT_PARAMS)
+    if params:
+        unknown = set(params) - set(DEFAULT_PARAMS)
+        if unknown:
+            raise ValueError(f"segment_volume: unknown params {sorted(unknown)}")
+        p.update(params)
+    if p["regularization"] not in ("mrf", "none"):
+        raise ValueError(f"params['regularization']={p['regularization']!r}: expected 'mrf' or 'none'")
+    y = _volume_array(volume).astype(np.float32, copy=False)
+
+    # histogram of the whole scan; bin index per voxel is reused by every later step
+    n_bins = int(p["n_bins"])
+    lo, hi = float(y.min()), float(y.max())
+    if hi <= lo:
+        raise ValueError("segment_volume: the volume is constant, nothing to segment")
+    width = (hi - lo) / n_bins
+    bin_idx = np.minimum(((y - lo) / width).astype(np.int32), n_bins - 1).astype(np.uint16)
+    counts = np.bincount(bin_idx.reshape(-1), minlength=n_bins).astype(float)
+    centres = lo + (np.arange(n_bins) + 0.5) * width
+
+    fit, names, diag = _select_mixture(centres, counts, p)
+    means, variances, weights = fit["means"], fit["variances"], fit["weights"]
+    n_classes = len(names)
+    cost = _cost_table(centres, means, variances, weights)
+    cls = np.argmin(cost, axis=0).astype(np.uint8)[bin_idx]
+
+    if p["regularization"] == "mrf":
+        beta = float(p["beta"])
+        label_pad = np.pad(cls, 1, constant_values=255)
+        bin_pad = np.pad(bin_idx, 1)
+        offs, wts = _neighbour_offsets(label_pad.shape, int(p["neighbourhood"]))
+        kk, jj, ii = np.indices(label_pad.shape, dtype=np.int8)
+        colour_pad = ((kk & 1) * 4 + (jj & 1) * 2 + (ii & 1)).astype(np.uint8)
+        del kk, jj, ii
+        inner = np.zeros(label_pad.shape, bool)
+        inner[1:-1, 1:-1, 1:-1] = True
+        inner_flat = inner.reshape(-1)
+        sweeps_done = []
+        max_gain = beta * float(wts.sum())
+        for em_round in range(int(p["hmrf_em_iter"]) + 1):
+            # a voxel whose best class beats the second by more than any prior gain cannot change
+            srt = np.sort(cost, axis=0)
+            margin = srt[1] - srt[0]
+            flat_bins = bin_pad.reshape(-1)
+            free = inner_flat & (margin[flat_bins] < max_gain)
+            candidates = np.nonzero(free)[0]
+            # fixed voxels take their maximum-likelihood class; candidates start from the last ICM
+            fixed = inner_flat & ~free
+            label_pad.reshape(-1)[fixed] = np.argmin(cost, axis=0).astype(np.uint8)[flat_bins[fixed]]
+            sweeps_done.append(_icm(label_pad, bin_pad, cost, candidates,
+                                    colour_pad.reshape(-1)[candidates], offs, wts, beta,
+                                    int(p["icm_max_sweeps"]), float(p["icm_stop_fraction"])))
+            if em_round == int(p["hmrf_em_iter"]):
+                break
+            hist = _mrf_posterior_histogram(label_pad, bin_pad, cost, candidates, offs, wts, beta,
+                                            n_bins)
+            means, variances, weights = _mixture_from_soft_histogram(hist, centres, width ** 2)
+            order = np.argsort(means)
+            if np.any(order != np.arange(n_classes)):
+                raise RuntimeError("HMRF-EM reordered the classes; lower params['beta']")
+            cost = _cost_table(centres, means, variances, weights)
+        cls = label_pad[1:-1, 1:-1, 1:-1].copy()
+        diag["icm_sweeps"] = sweeps_done
+        diag["mrf_candidates_last"] = int(candidates.size)
+
+    if p["partial_volume"]:
+        # decide boundary voxels on a lightly denoised image when noise rivals the contrast
+        sigma = p["partial_volume_smoothing"]
+        if sigma == "auto":
+            noise = float(np.sqrt(np.min(variances)))
+            contrast = float(np.min(np.diff(means)))
+            sigma = 0.0 if contrast > 8.0 * noise else 0.7
+        y_pv = ndimage.gaussian_filter(y, float(sigma)) if sigma else y
+        diag["partial_volume_smoothing_used"] = float(sigma)
+        diag["partial_volume_changed"] = _boundary_by_mixing(
+            cls, y_pv, np.asarray(means, np.float32), int(p["partial_volume_passes"]))
+
+    class_codes = np.array([L.CODES.get(n, L.SOFT_TISSUE) for n in names], np.uint8)
+    codes = class_codes[cls]
+    diag["pulp_voxels"] = _name_pulp(codes, int(p["pulp_closing_voxels"]))
+
+    # mixture log-likelihood under the final parameters
+    logp = _log_gauss(centres, means, variances, weights)
+    top = logp.max(0)
+    ll = float(counts @ (top + np.log(np.exp(logp - top).sum(0))))
+    p_out = dict(p)
+    p_out.update({"class_names": names, "bic_range": list(p["bic_range"]),
+                  "histogram_range": [lo, hi], "diagnostics": diag})
+    return Segmentation(labels=codes, means=np.asarray(means, float),
+                        variances=np.asarray(variances, float), weights=np.asarray(weights, float),
+                        class_codes=class_codes, log_likelihood=ll, n_iter=int(fit["n_iter"]),
+                        converged=bool(fit["converged"]), params=p_out)
