@@ -1,0 +1,734 @@
+"""Find DICOM CT series in folders and read each into a :class:`~dentdb.volume.Volume`.
+
+Series assembly follows what careful readers (dcm2niix, ITK's GDCM series helper) do:
+
+* files are recognised by content (a Part 10 preamble ``DICM`` or a parseable raw dataset), never
+  by file name, and only their headers are read while discovering;
+* files are grouped by SeriesInstanceUID and geometry; localizer/scout images (ImageType
+  ``LOCALIZER``, or one or two images in an orientation of their own) are dropped;
+* slices are sorted by their position projected on the slice normal (row x column direction),
+  never by InstanceNumber, and the slice spacing comes from the positions, never SliceThickness;
+* gaps, duplicates, non-uniform spacing, sheared stacks and inconsistent orientation or pixel size
+  reject the series with a one-line reason (:class:`SeriesRejected`) naming it;
+* the voxel count is checked from the headers before any pixel data is read.
+
+Classic single-frame files, Enhanced CT multi-frame files (per-frame functional groups) and classic
+multi-frame files (one position plus a frame spacing) are read; compressed pixel data is decoded
+by pydicom's plugins (see :func:`supported_transfer_syntaxes`).
+"""
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, NamedTuple
+
+import numpy as np
+import pydicom
+from pydicom.dataset import Dataset
+from pydicom.multival import MultiValue
+from pydicom.pixels import get_decoder
+from pydicom.uid import AllTransferSyntaxes, UID
+
+from .volume import Volume
+
+__all__ = [
+    "FrameGeometry",
+    "FileInfo",
+    "SeriesRef",
+    "SeriesRejected",
+    "discover_series",
+    "read_series",
+    "supported_transfer_syntaxes",
+    "DEFAULT_MAX_VOXELS",
+]
+
+log = logging.getLogger(__name__)
+
+DEFAULT_MAX_VOXELS = 512 ** 3
+
+#: Cosines closer than this are the same orientation (scanners write 6 to 16 digits).
+ORIENTATION_ATOL = 1e-4
+#: Orientation differences below this angle inside one series are a defect, not a second stack.
+INCONSISTENT_ORIENTATION_DEG = 5.0
+#: Pixel spacings within this relative difference are the same.
+PIXEL_SPACING_RTOL = 1e-4
+#: A same-series cluster of at most this many images in an orientation of its own is a localizer.
+MAX_LOCALIZER_IMAGES = 2
+#: Default allowed relative deviation of a slice step from the median step.
+DEFAULT_SPACING_TOLERANCE = 0.01
+#: Allowed in-plane drift of slice positions, as a fraction of the smaller pixel spacing.
+IN_PLANE_DRIFT_FRACTION = 0.05
+
+# Tags read while discovering: enough to group, sort and size a series without pixel data.
+_DISCOVERY_TAGS = [
+    "SOPClassUID", "Modality", "SeriesInstanceUID", "StudyInstanceUID", "SeriesDescription",
+    "ImageType", "Rows", "Columns", "NumberOfFrames", "SamplesPerPixel", "ImagePositionPatient",
+    "ImageOrientationPatient", "PixelSpacing", "SliceThickness", "SpacingBetweenSlices",
+    "GridFrameOffsetVector", "RescaleSlope", "RescaleIntercept",
+    "SharedFunctionalGroupsSequence", "PerFrameFunctionalGroupsSequence",
+]
+
+# Facts about the acquisition that identify no one; copied into Volume.header.
+_HEADER_KEYWORDS = [
+    "Modality", "SOPClassUID", "Manufacturer", "ManufacturerModelName", "SoftwareVersions",
+    "KVP", "XRayTubeCurrent", "ExposureTime", "Exposure", "ConvolutionKernel", "FilterType",
+    "SeriesDescription", "BodyPartExamined", "ImageType", "SliceThickness", "BitsStored",
+    "PixelRepresentation", "PhotometricInterpretation", "RescaleType", "SeriesInstanceUID",
+    "StudyInstanceUID", "FrameOfReferenceUID", "PatientPosition",
+]
+
+# Identifying or demographic tags outside the Patient module (group 0x0010, copied whole), handed
+# to the metadata stage under header["dicom_subject"] to be pseudonymised or dropped there.
+_SUBJECT_KEYWORDS = [
+    "InstitutionName", "InstitutionAddress", "InstitutionalDepartmentName", "StationName",
+    "ReferringPhysicianName", "PerformingPhysicianName", "OperatorsName",
+    "PhysiciansOfRecord", "NameOfPhysiciansReadingStudy", "RequestingPhysician",
+    "DeviceSerialNumber", "AccessionNumber", "StudyID", "StudyDescription",
+    "StudyDate", "StudyTime", "SeriesDate", "SeriesTime", "AcquisitionDate", "AcquisitionTime",
+    "ContentDate", "ContentTime", "AcquisitionDateTime", "SOPInstanceUID",
+]
+
+_PATIENT_GROUP = 0x0010
+
+
+class FrameGeometry(NamedTuple):
+    """Where one 2-D frame lies and how its stored values map to gray values."""
+
+    position: tuple[float, float, float]
+    orientation: tuple[float, ...]  # row direction (3) then column direction (3)
+    pixel_spacing: tuple[float, float]  # DICOM order: between rows, between columns
+    slope: float
+    intercept: float
+
+
+@dataclass(frozen=True)
+class FileInfo:
+    """Header facts of one image file, gathered while discovering.
+
+    Attributes
+    ----------
+    path : Path
+    transfer_syntax : str
+        Transfer syntax UID.
+    rows, columns : int
+    n_frames : int
+        NumberOfFrames as declared (1 for single-frame files); used for the size check.
+    frames : tuple of FrameGeometry
+        One entry per frame whose position is known.
+    localizer : bool
+        ImageType contains LOCALIZER.
+    spacing_source : str
+        ``"positions"`` or, for classic multi-frame files, the header element the frame
+        offsets came from.
+    """
+
+    path: Path
+    transfer_syntax: str
+    rows: int
+    columns: int
+    n_frames: int
+    frames: tuple[FrameGeometry, ...]
+    localizer: bool = False
+    spacing_source: str = "positions"
+
+
+@dataclass
+class SeriesRef:
+    """One series found by :func:`discover_series`, ready for :func:`read_series`.
+
+    Attributes
+    ----------
+    series_uid : str or None
+        SeriesInstanceUID; ``None`` for a file whose series could not be determined.
+    part : int
+        0 for a whole series; 1, 2, ... when one SeriesInstanceUID holds stacks in several
+        orientations, each returned as its own part (use :attr:`key` as the identity).
+    study_uid, description, modality : str
+    folder : Path
+        Deepest folder holding all the files.
+    files : list of FileInfo
+        Image files of the series (localizers excluded), in path order.
+    problems : list of str
+        Defects found while discovering (unreadable files, inconsistent geometry, ...); a series
+        with problems is rejected by :func:`read_series`.
+    dropped : list of str
+        Localizer images left out, as ``"path: why"``.
+    """
+
+    series_uid: str | None
+    study_uid: str = ""
+    description: str = ""
+    modality: str = ""
+    folder: Path = Path(".")
+    files: list[FileInfo] = field(default_factory=list)
+    problems: list[str] = field(default_factory=list)
+    dropped: list[str] = field(default_factory=list)
+    part: int = 0
+
+    @property
+    def key(self) -> str:
+        """Stable identity: the SeriesInstanceUID, plus ``#part`` for a multi-orientation part."""
+        base = self.series_uid or f"file:{self.folder}"
+        return f"{base}#{self.part}" if self.part else base
+
+    @property
+    def paths(self) -> list[Path]:
+        return [f.path for f in self.files]
+
+    @property
+    def n_frames(self) -> int:
+        return sum(f.n_frames for f in self.files)
+
+    @property
+    def label(self) -> str:
+        """Short human name for messages: description, shortened UID and folder."""
+        if self.series_uid is None:
+            return f"unidentified DICOM in {self.folder}"
+        uid = self.series_uid if len(self.series_uid) <= 16 else "..." + self.series_uid[-12:]
+        part = f" part {self.part}" if self.part else ""
+        description = f"'{self.description}' " if self.description else ""
+        return f"series {description}({uid}){part} in {self.folder}"
+
+
+class SeriesRejected(Exception):
+    """A series that cannot become a volume; ``str(exc)`` is one line naming series and problem.
+
+    Parameters
+    ----------
+    series : SeriesRef or str
+        The series (or a label for it).
+    reason : str
+        What is wrong, one line.
+    """
+
+    def __init__(self, series: SeriesRef | str, reason: str):
+        self.series = series
+        self.reason = reason
+        label = series.label if isinstance(series, SeriesRef) else str(series)
+        super().__init__(f"{label}: {reason}")
+
+
+def supported_transfer_syntaxes() -> dict[str, tuple[str, ...]]:
+    """Transfer syntaxes whose pixel data this installation can decode.
+
+    Returns
+    -------
+    dict
+        Transfer syntax name -> decoding plugins available (empty tuple: pydicom's native decoder).
+    """
+    available = {}
+    for uid in AllTransferSyntaxes:
+        try:
+            decoder = get_decoder(uid)
+        except NotImplementedError:
+            continue
+        if decoder.is_available:
+            available[uid.name] = tuple(decoder.available_plugins)
+    return available
+
+
+# --------------------------------------------------------------------------------------------
+# Discovery
+# --------------------------------------------------------------------------------------------
+
+def _iter_files(paths: str | os.PathLike | Iterable[str | os.PathLike]) -> list[Path]:
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]
+    found: dict[Path, None] = {}  # ordered set: overlapping arguments list a file once
+    for p in paths:
+        p = Path(p)
+        if p.is_dir():
+            for root, dirs, names in os.walk(p):
+                dirs.sort()
+                for name in sorted(names):
+                    found[(Path(root) / name).resolve()] = None
+        elif p.is_file():
+            found[p.resolve()] = None
+        else:
+            raise FileNotFoundError(f"{p}: no such file or folder")
+    return list(found)
+
+
+def _looks_like_dicom(path: Path) -> bool:
+    """Part 10 preamble, or a raw dataset starting with a group 0x0002/0x0008 element."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(132)
+    except OSError:
+        return False
+    if len(head) >= 132 and head[128:132] == b"DICM":
+        return True
+    if len(head) < 8:
+        return False
+    group = int.from_bytes(head[0:2], "little")
+    element = int.from_bytes(head[2:4], "little")
+    return group in (0x0002, 0x0008) and element < 0x0100
+
+
+def _floats(value, n: int, what: str) -> tuple[float, ...]:
+    if value is None:
+        raise ValueError(f"lacks {what}")
+    try:
+        values = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"has a malformed {what} {value!r}") from None
+    if len(values) != n or not all(np.isfinite(values)):
+        raise ValueError(f"has a malformed {what} {value!r}")
+    return values
+
+
+def _first_item(ds: Dataset | None, keyword: str) -> Dataset | None:
+    seq = getattr(ds, keyword, None) if ds is not None else None
+    return seq[0] if seq else None
+
+
+def _rescale(source: Dataset | None) -> tuple[float, float] | None:
+    if source is None or "RescaleSlope" not in source and "RescaleIntercept" not in source:
+        return None
+    slope = float(source.get("RescaleSlope", 1.0) or 1.0)
+    intercept = float(source.get("RescaleIntercept", 0.0) or 0.0)
+    return slope, intercept
+
+
+def _functional_group_value(frame: Dataset | None, shared: Dataset | None, sequence: str,
+                            keyword: str):
+    """A value from a per-frame functional group, falling back to the shared one."""
+    for group in (frame, shared):
+        item = _first_item(group, sequence)
+        if item is not None and keyword in item:
+            return item[keyword].value
+    return None
+
+
+def _enhanced_frames(ds: Dataset) -> tuple[FrameGeometry, ...]:
+    shared = _first_item(ds, "SharedFunctionalGroupsSequence")
+    per_frame = ds.PerFrameFunctionalGroupsSequence
+    frames = []
+    for index, frame in enumerate(per_frame):
+        where = f"frame {index + 1}"
+        position = _floats(_functional_group_value(frame, None, "PlanePositionSequence",
+                                                   "ImagePositionPatient"), 3,
+                           f"ImagePositionPatient in {where}")
+        orientation = _floats(_functional_group_value(frame, shared, "PlaneOrientationSequence",
+                                                      "ImageOrientationPatient")
+                              or ds.get("ImageOrientationPatient"), 6,
+                              f"ImageOrientationPatient in {where}")
+        spacing = _floats(_functional_group_value(frame, shared, "PixelMeasuresSequence",
+                                                  "PixelSpacing")
+                          or ds.get("PixelSpacing"), 2, f"PixelSpacing in {where}")
+        rescale = None
+        for group in (frame, shared):
+            rescale = _rescale(_first_item(group, "PixelValueTransformationSequence"))
+            if rescale:
+                break
+        slope, intercept = rescale or _rescale(ds) or (1.0, 0.0)
+        frames.append(FrameGeometry(position, orientation, spacing, slope, intercept))
+    return tuple(frames)
+
+
+def _classic_multiframe_offsets(ds: Dataset, n_frames: int) -> tuple[np.ndarray, str]:
+    """Frame offsets along the normal for a multi-frame file without per-frame positions."""
+    grid = ds.get("GridFrameOffsetVector")
+    if grid is not None and len(grid) == n_frames:
+        offsets = np.array([float(v) for v in grid])
+        return offsets - offsets[0], "GridFrameOffsetVector"
+    for keyword in ("SpacingBetweenSlices", "SliceThickness"):
+        value = ds.get(keyword)
+        if value not in (None, "") and float(value) > 0:
+            return np.arange(n_frames) * float(value), keyword
+    raise ValueError("is a multi-frame file with no per-frame positions, GridFrameOffsetVector, "
+                     "SpacingBetweenSlices or SliceThickness")
+
+
+def _file_info(path: Path, ds: Dataset) -> FileInfo:
+    """Geometry of every frame of one image file (raises ValueError on a defect)."""
+    rows, columns = int(ds.Rows), int(ds.Columns)
+    n_frames = int(ds.get("NumberOfFrames", 1) or 1)
+    if rows < 1 or columns < 1 or n_frames < 1:
+        raise ValueError(f"has an empty image ({rows}x{columns}, {n_frames} frames)")
+    if int(ds.get("SamplesPerPixel", 1) or 1) != 1:
+        raise ValueError("is not a grayscale image (SamplesPerPixel != 1)")
+    image_type = [str(v).upper() for v in (ds.get("ImageType") or [])]
+    localizer = "LOCALIZER" in image_type
+    syntax = str(ds.file_meta.get("TransferSyntaxUID", "")) if hasattr(ds, "file_meta") else ""
+    source = "positions"
+    if "PerFrameFunctionalGroupsSequence" in ds:
+        frames = _enhanced_frames(ds)  # a frame count mismatch is reported by the caller
+    else:
+        position = _floats(ds.get("ImagePositionPatient"), 3, "ImagePositionPatient")
+        orientation = _floats(ds.get("ImageOrientationPatient"), 6, "ImageOrientationPatient")
+        spacing = _floats(ds.get("PixelSpacing"), 2, "PixelSpacing")
+        slope, intercept = _rescale(ds) or (1.0, 0.0)
+        if n_frames == 1:
+            frames = (FrameGeometry(position, orientation, spacing, slope, intercept),)
+        else:
+            offsets, source = _classic_multiframe_offsets(ds, n_frames)
+            normal = np.cross(orientation[:3], orientation[3:])
+            frames = tuple(
+                FrameGeometry(tuple(float(v) for v in np.asarray(position) + o * normal),
+                              orientation, spacing, slope, intercept)
+                for o in offsets)
+    return FileInfo(path, syntax, rows, columns, n_frames, frames, localizer, source)
+
+
+def _probe(path: Path) -> tuple[Dataset | None, str | None]:
+    """Read a file's header: (dataset, None), (None, problem) or (None, None) if not DICOM."""
+    if not _looks_like_dicom(path):
+        return None, None
+    try:
+        ds = pydicom.dcmread(path, stop_before_pixels=True, force=True,
+                             specific_tags=_DISCOVERY_TAGS)
+    except Exception as exc:  # pydicom raises many kinds of errors on malformed files
+        return None, f"{path}: unreadable DICOM header ({type(exc).__name__}: {exc})"
+    return ds, None
+
+
+def _orientation_angle_deg(a: tuple[float, ...], b: tuple[float, ...]) -> float:
+    """Largest angle between the row directions or between the column directions."""
+    angles = []
+    for u, v in ((a[:3], b[:3]), (a[3:], b[3:])):
+        u, v = np.asarray(u), np.asarray(v)
+        cos = np.dot(u, v) / (np.linalg.norm(u) * np.linalg.norm(v))
+        angles.append(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    return float(max(angles))
+
+
+def _same_orientation(a: tuple[float, ...], b: tuple[float, ...]) -> bool:
+    return bool(np.max(np.abs(np.subtract(a, b))) <= ORIENTATION_ATOL)
+
+
+def _same_size(a: FileInfo, b: FileInfo) -> bool:
+    return (a.rows, a.columns) == (b.rows, b.columns) and np.allclose(
+        a.frames[0].pixel_spacing, b.frames[0].pixel_spacing, rtol=PIXEL_SPACING_RTOL, atol=1e-9)
+
+
+def _describe_size(info: FileInfo) -> str:
+    dr, dc = info.frames[0].pixel_spacing
+    return f"{info.rows}x{info.columns} pixels of {dr:g}x{dc:g} mm"
+
+
+def _split_series(infos: list[FileInfo]) -> tuple[list[tuple[list[FileInfo], list[str]]], list[str]]:
+    """Split one SeriesInstanceUID's files into stacks by orientation, flagging inconsistencies.
+
+    Returns ``([(files, problems), ...], dropped)``: one entry per stack (the largest first) and
+    the localizer images left out.
+    """
+    dropped = [f"{i.path}: ImageType LOCALIZER" for i in infos if i.localizer]
+    infos = [i for i in infos if not i.localizer]
+    if not infos:
+        return [], dropped
+    clusters: list[list[FileInfo]] = []
+    for info in infos:
+        for cluster in clusters:
+            if _same_orientation(info.frames[0].orientation, cluster[0].frames[0].orientation):
+                cluster.append(info)
+                break
+        else:
+            clusters.append([info])
+    clusters.sort(key=lambda c: -sum(i.n_frames for i in c))
+    main, problems = clusters[0], []
+    stacks = [(main, problems)]
+    for cluster in clusters[1:]:
+        angle = _orientation_angle_deg(cluster[0].frames[0].orientation, main[0].frames[0].orientation)
+        n_images = sum(i.n_frames for i in cluster)
+        if angle < INCONSISTENT_ORIENTATION_DEG:
+            names = ", ".join(i.path.name for i in cluster[:3])
+            problems.append(f"inconsistent orientation: {len(cluster)} file(s) ({names}) tilted "
+                            f"{angle:.2f} deg from the other {len(main)}")
+            main.extend(cluster)
+        elif n_images <= MAX_LOCALIZER_IMAGES:
+            dropped.extend(f"{i.path}: orientation outlier ({angle:.0f} deg from the stack)"
+                           for i in cluster)
+        else:
+            stacks.append((cluster, []))
+    for files, stack_problems in stacks:
+        odd = [i for i in files if not _same_size(i, files[0])]
+        if odd:
+            stack_problems.append(
+                f"inconsistent pixel size: {_describe_size(files[0])} in {len(files) - len(odd)} "
+                f"file(s) but {_describe_size(odd[0])} in {len(odd)} ({odd[0].path.name})")
+    return stacks, dropped
+
+
+def discover_series(paths, progress: Callable[[int, int], None] | None = None) -> list[SeriesRef]:
+    """Find every DICOM image series under the given files and folders.
+
+    Folders are walked recursively; files are recognised by content, whatever their names.
+    Only headers are read (no pixel data).
+
+    Parameters
+    ----------
+    paths : path or iterable of paths
+        Files and/or folders.
+    progress : callable(done, total), optional
+        Called after each file examined.
+
+    Returns
+    -------
+    list of SeriesRef
+        Sorted by folder, description and UID. Series made only of localizer images are left out
+        (logged). A DICOM file whose series cannot be determined (unreadable header, no
+        SeriesInstanceUID, no geometry) becomes a SeriesRef with ``series_uid=None`` carrying the
+        problem, so that :func:`read_series` rejects it and the caller counts it. Files of a known
+        series with a defect are listed in that series' ``problems``. Non-image DICOM objects
+        (DICOMDIR, structured reports, ...) and non-DICOM files are ignored.
+    """
+    files = _iter_files(paths)
+    by_series: dict[str, list[FileInfo]] = {}
+    meta: dict[str, dict] = {}
+    problems_by_series: dict[str, list[str]] = {}
+    orphans: list[SeriesRef] = []
+    for done, path in enumerate(files, 1):
+        ds, problem = _probe(path)
+        if ds is not None:
+            uid = str(ds.get("SeriesInstanceUID", "") or "")
+            if "Rows" not in ds and "Columns" not in ds and "PixelSpacing" not in ds:
+                ds = None  # not an image object: nothing to read
+            elif not uid:
+                problem = f"{path}: image without SeriesInstanceUID"
+            else:
+                meta.setdefault(uid, {
+                    "study_uid": str(ds.get("StudyInstanceUID", "") or ""),
+                    "description": str(ds.get("SeriesDescription", "") or ""),
+                    "modality": str(ds.get("Modality", "") or ""),
+                })
+                series_problems = problems_by_series.setdefault(uid, [])
+                series_files = by_series.setdefault(uid, [])
+                try:
+                    info = _file_info(path, ds)
+                except Exception as exc:  # malformed values surface as assorted errors
+                    series_problems.append(f"{path.name} {exc}")
+                else:
+                    series_files.append(info)
+                    if len(info.frames) != info.n_frames:
+                        series_problems.append(f"{path.name} declares {info.n_frames} frames but "
+                                               f"has geometry for {len(info.frames)}")
+        if problem:
+            orphans.append(SeriesRef(series_uid=None, folder=path.parent, problems=[problem]))
+        if progress is not None:
+            progress(done, len(files))
+
+    refs = []
+    for uid, infos in by_series.items():
+        stacks, dropped = _split_series(infos)
+        file_problems = problems_by_series.get(uid, [])
+        if not stacks:
+            if file_problems:  # every image file was defective: report it, do not drop it
+                stacks = [([], [])]
+            else:
+                log.info("series %s holds only localizer images; skipped", uid)
+                continue
+        for part, (stack, stack_problems) in enumerate(stacks):
+            ref = SeriesRef(series_uid=uid, part=part + 1 if len(stacks) > 1 else 0,
+                            files=sorted(stack, key=lambda i: str(i.path)),
+                            problems=(file_problems if part == 0 else []) + stack_problems,
+                            dropped=dropped if part == 0 else [], **meta[uid])
+            member_paths = ref.paths or [Path(p.split(": ")[0]) for p in dropped]
+            ref.folder = Path(os.path.commonpath([str(p.parent) for p in member_paths])) \
+                if member_paths else Path(".")
+            refs.append(ref)
+    refs.sort(key=lambda r: (str(r.folder), r.description, r.series_uid or "", r.part))
+    return refs + orphans
+
+
+# --------------------------------------------------------------------------------------------
+# Reading
+# --------------------------------------------------------------------------------------------
+
+def _stack_geometry(ref: SeriesRef, frames: list[FrameGeometry], spacing_tolerance: float):
+    """Sort frames along the slice normal and check the stack is a regular grid.
+
+    Returns ``(order, origin, spacing, direction, details)``.
+    """
+    first = frames[0]
+    for frame in frames[1:]:
+        if not _same_orientation(frame.orientation, first.orientation):
+            angle = _orientation_angle_deg(frame.orientation, first.orientation)
+            raise SeriesRejected(ref, f"inconsistent orientation: frames differ by {angle:.3f} deg")
+        if not np.allclose(frame.pixel_spacing, first.pixel_spacing, rtol=PIXEL_SPACING_RTOL, atol=1e-9):
+            raise SeriesRejected(ref, f"inconsistent pixel size: {first.pixel_spacing} mm and "
+                                      f"{frame.pixel_spacing} mm")
+    row_dir = np.asarray(first.orientation[:3], dtype=float)
+    col_dir = np.asarray(first.orientation[3:], dtype=float)
+    if abs(np.linalg.norm(row_dir) - 1) > 1e-3 or abs(np.linalg.norm(col_dir) - 1) > 1e-3 \
+            or abs(np.dot(row_dir, col_dir)) > 1e-3:
+        raise SeriesRejected(ref, f"ImageOrientationPatient {first.orientation} is not two "
+                                  "orthogonal unit vectors")
+    row_dir /= np.linalg.norm(row_dir)
+    col_dir -= np.dot(col_dir, row_dir) * row_dir
+    col_dir /= np.linalg.norm(col_dir)
+    normal = np.cross(row_dir, col_dir)
+    positions = np.array([f.position for f in frames])
+    along = positions @ normal
+    order = np.argsort(along, kind="stable")
+    along = along[order]
+    row_spacing, col_spacing = first.pixel_spacing
+    if len(frames) < 2:
+        raise SeriesRejected(ref, "only one slice; a volume needs at least two")
+    steps = np.diff(along)
+    median = float(np.median(steps))
+    duplicate_tol = 1e-3 * max(median, 1e-3)
+    if np.any(steps <= duplicate_tol):
+        k = int(np.argmax(steps <= duplicate_tol))
+        raise SeriesRejected(ref, f"duplicate slices: two images at {along[k]:.4f} mm along the "
+                                  "slice normal")
+    if np.any(steps > 1.5 * median):
+        k = int(np.argmax(steps > 1.5 * median))
+        missing = int(round(steps[k] / median)) - 1
+        raise SeriesRejected(ref, f"missing slices: gap of {steps[k]:.4g} mm after {along[k]:.4f} mm "
+                                  f"along the normal (step {median:.4g} mm, about {missing} slice(s) "
+                                  "missing)")
+    deviation = float(np.max(np.abs(steps - median)) / median)
+    if deviation > spacing_tolerance:
+        raise SeriesRejected(ref, f"non-uniform slice spacing: steps {steps.min():.4g}..{steps.max():.4g} "
+                                  f"mm (over {spacing_tolerance:.0%} from {median:.4g} mm)")
+    in_plane = (positions[order] - positions[order[0]]) @ np.stack([row_dir, col_dir], axis=1)
+    drift = float(np.max(np.abs(in_plane)))
+    if drift > IN_PLANE_DRIFT_FRACTION * min(row_spacing, col_spacing):
+        raise SeriesRejected(ref, f"slice positions drift {drift:.4g} mm in-plane (gantry tilt or "
+                                  "sheared stack), not a regular grid")
+    slice_spacing = (along[-1] - along[0]) / (len(frames) - 1)
+    direction = np.stack([row_dir, col_dir, normal], axis=1)
+    details = {"max_step_deviation": deviation, "max_in_plane_drift_mm": drift}
+    return order, positions[order[0]], (col_spacing, row_spacing, slice_spacing), direction, details
+
+
+def _plain(value):
+    """A DICOM element value as JSON-friendly Python (str, int, float or list)."""
+    if isinstance(value, (list, tuple, MultiValue)):
+        return [_plain(v) for v in value]
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return int(value) if isinstance(value, int) else float(value)
+    if isinstance(value, bytes):
+        return value.decode("latin-1", errors="replace")
+    return str(value)
+
+
+def _header_facts(ds: Dataset) -> tuple[dict, dict]:
+    header, subject = {}, {}
+    for keyword in _HEADER_KEYWORDS:
+        value = ds.get(keyword)
+        if value not in (None, ""):
+            header[keyword] = _plain(value)
+    for element in ds:
+        if element.tag.group == _PATIENT_GROUP and element.VR != "SQ" and element.keyword:
+            if element.value not in (None, ""):
+                subject[element.keyword] = _plain(element.value)
+    for keyword in _SUBJECT_KEYWORDS:
+        value = ds.get(keyword)
+        if value not in (None, ""):
+            subject[keyword] = _plain(value)
+    return header, subject
+
+
+def _decoder_problem(ref: SeriesRef) -> str | None:
+    for syntax in sorted({f.transfer_syntax for f in ref.files}):
+        if not syntax:
+            continue
+        uid = UID(syntax)
+        try:
+            available = get_decoder(uid).is_available
+        except NotImplementedError:
+            available = False
+        if not available:
+            return f"no installed decoder for transfer syntax {uid.name} ({uid})"
+    return None
+
+
+def read_series(ref: SeriesRef, max_voxels: int = DEFAULT_MAX_VOXELS, *,
+                spacing_tolerance: float = DEFAULT_SPACING_TOLERANCE) -> Volume:
+    """Read one discovered series into a volume of gray values (float32, rescaled).
+
+    Parameters
+    ----------
+    ref : SeriesRef
+        From :func:`discover_series`.
+    max_voxels : int
+        Largest accepted volume; checked from the headers before any pixel data is read.
+    spacing_tolerance : float
+        Largest accepted relative deviation of a slice step from the median step.
+
+    Returns
+    -------
+    Volume
+        ``array[k, j, i]`` sorted along the slice normal; spacing ``(column, row, slice)`` with the
+        slice spacing derived from the positions; origin = position of the first slice; direction
+        columns = row direction, column direction, slice normal. ``header`` holds non-identifying
+        facts (Modality, Manufacturer, KVP, SeriesDescription, TransferSyntax, n_files,
+        SeriesInstanceUID, StudyInstanceUID, ImageType, ...), ``header["params"]`` the reading
+        parameters and ``header["dicom_subject"]`` the raw demographic/identifying tags for the
+        metadata stage (which must pseudonymise and drop them).
+
+    Raises
+    ------
+    SeriesRejected
+        Non-CT modality, too large, unreadable/truncated file, missing or duplicate slices,
+        non-uniform spacing, inconsistent orientation or pixel size, no decoder installed.
+    """
+    if ref.series_uid is None or not ref.files:
+        raise SeriesRejected(ref, "; ".join(ref.problems) or "no image files")
+    if ref.modality.upper() != "CT":
+        raise SeriesRejected(ref, f"modality {ref.modality or 'missing'} is not CT")
+    rows, columns = ref.files[0].rows, ref.files[0].columns
+    declared = sum(f.rows * f.columns * f.n_frames for f in ref.files)
+    if declared > max_voxels:
+        raise SeriesRejected(ref, f"too large: headers declare {declared:,} voxels "
+                                  f"(limit {max_voxels:,})")
+    if ref.problems:
+        more = f" (+{len(ref.problems) - 1} more)" if len(ref.problems) > 1 else ""
+        raise SeriesRejected(ref, ref.problems[0] + more)
+    problem = _decoder_problem(ref)
+    if problem:
+        raise SeriesRejected(ref, problem)
+
+    frames = [(file_index, frame_index, geometry)
+              for file_index, info in enumerate(ref.files)
+              for frame_index, geometry in enumerate(info.frames)]
+    order, origin, spacing, direction, details = _stack_geometry(
+        ref, [g for _, _, g in frames], spacing_tolerance)
+    slot = {(frames[n][0], frames[n][1]): k for k, n in enumerate(order)}
+    array = np.empty((len(frames), rows, columns), dtype=np.float32)
+    header, subject = {}, {}
+    # Files in slice order, so the first file read is the first slice (its header is reported).
+    file_order = list(dict.fromkeys(frames[n][0] for n in order))
+    for file_index in file_order:
+        info = ref.files[file_index]
+        try:
+            ds = pydicom.dcmread(info.path)
+            pixels = ds.pixel_array
+        except Exception as exc:  # any decoder or parser failure means the file is broken
+            raise SeriesRejected(ref, f"truncated or unreadable file {info.path.name} "
+                                      f"({type(exc).__name__}: {exc})") from None
+        pixels = pixels.reshape(-1, info.rows, info.columns) if pixels.size == \
+            info.n_frames * info.rows * info.columns else None
+        if pixels is None or (int(ds.Rows), int(ds.Columns)) != (info.rows, info.columns):
+            raise SeriesRejected(ref, f"truncated or unreadable file {info.path.name} (pixel data "
+                                      f"does not match its {info.rows}x{info.columns}x{info.n_frames} header)")
+        for frame_index, geometry in enumerate(info.frames):
+            out = array[slot[(file_index, frame_index)]]
+            np.multiply(pixels[frame_index], geometry.slope, out=out, casting="unsafe")
+            out += geometry.intercept
+        if not header:
+            header, subject = _header_facts(ds)
+    syntaxes = sorted({UID(f.transfer_syntax).name for f in ref.files if f.transfer_syntax})
+    header.update({
+        "TransferSyntax": syntaxes[0] if len(syntaxes) == 1 else syntaxes,
+        "n_files": len(ref.files),
+        "n_slices": len(frames),
+        "multiframe": any(f.n_frames > 1 for f in ref.files),
+        "series_key": ref.key,
+        "n_localizers_dropped": len(ref.dropped),
+        "geometry_checks": details,
+        "params": {
+            "max_voxels": int(max_voxels),
+            "spacing_tolerance": float(spacing_tolerance),
+            "slice_order": "position on slice normal",
+            "slice_spacing_from": sorted({f.spacing_source for f in ref.files}),
+            "orientation_atol": ORIENTATION_ATOL,
+            "pixel_spacing_rtol": PIXEL_SPACING_RTOL,
+        },
+        "dicom_subject": subject,
+    })
+    return Volume(array, spacing, tuple(origin), direction, header)
