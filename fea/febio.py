@@ -1,0 +1,366 @@
+"""FEBio 4.0 `.feb` writer and reader for `fea.model.FEModel`, logfile reader, VTU export.
+
+The writer produces `<febio_spec version="4.0">` with the sections in the order FEBio Studio
+writes them: Module (solid), Control (static, `<solver type="solid"/>`), Material, Mesh (Nodes,
+one Elements block per part, NodeSet, ElementSet, Surface), MeshDomains (one SolidDomain per
+part, `mat=` the material's name), Boundary (`zero displacement`), Loads (`surface_load`
+traction / pressure, `nodal_load` nodal_force, all scaled by load controller 1), LoadData (a
+linear ramp 0 -> 1 over the step), Output (plotfile + logfiles). The FEBio 4 reader is strict
+(an unknown tag or attribute is an error) and checks no connectivity, so `write_feb` calls
+`fea.model.validate` first and refuses an inconsistent model.
+
+Units are mm, N, MPa (written into the header comment). Lists are comma-separated (FEBio
+silently drops space-separated set members). The parameters that produced the model are kept in
+a second comment (`dentdb-params: {json}`), which FEBio ignores and `read_feb` restores.
+
+`read_feb` reads back what `write_feb` writes (and refuses tags it does not know), so tests can
+check the structure of a deck without FEBio.
+"""
+from __future__ import annotations
+
+import json
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+
+from .model import (
+    ELEMENT_NODES,
+    FACET_FOR_ELEMENT,
+    FEModel,
+    FixedBC,
+    LogEntry,
+    Material,
+    NodalLoad,
+    Part,
+    SurfaceLoad,
+    validate,
+)
+
+UNITS_COMMENT = "units: length mm, force N, stress and modulus MPa, time s (static: pseudo-time 0..1)"
+_PARAMS_PREFIX = "dentdb-params: "
+
+
+def _num(x: float) -> str:
+    # float() first: a numpy scalar's repr ("np.float64(1.0)") is rejected by FEBio.
+    return format(float(x), ".10g")
+
+
+def _vec(v) -> str:
+    return ",".join(_num(x) for x in v)
+
+
+def _ids(idx) -> str:
+    return ",".join(str(int(i) + 1) for i in idx)
+
+
+def default_logs(model: FEModel, stem: str, pdl_set: str | None = None) -> list[LogEntry]:
+    """Logfiles of node displacement, element stress and von Mises stress (all elements), plus
+    the same two stresses for the element set `pdl_set` when given. Files land beside the .feb."""
+    logs = [
+        LogEntry("node", "ux;uy;uz", f"{stem}_displacement.csv"),
+        LogEntry("element", "sx;sy;sz;sxy;syz;sxz", f"{stem}_stress.csv"),
+        LogEntry("element", "effective stress", f"{stem}_von_mises.csv"),
+    ]
+    if pdl_set is not None:
+        logs += [
+            LogEntry("element", "sx;sy;sz;sxy;syz;sxz", f"{stem}_{pdl_set}_stress.csv", pdl_set),
+            LogEntry("element", "effective stress", f"{stem}_{pdl_set}_von_mises.csv", pdl_set),
+        ]
+    return logs
+
+
+def feb_text(model: FEModel) -> str:
+    """The .feb document for a validated model (see `write_feb`)."""
+    validate(model)
+    from dentdb import __version__
+
+    params = json.dumps(model.params, sort_keys=True, default=str).replace("--", "\\u002d\\u002d")
+    out = ['<?xml version="1.0" encoding="ISO-8859-1"?>',
+           f"<!-- {model.title.replace('--', '-')}: written by dentdb {__version__} (fea.febio); {UNITS_COMMENT} -->",
+           f"<!-- {_PARAMS_PREFIX}{params} -->",
+           '<febio_spec version="4.0">',
+           '\t<Module type="solid"/>',
+           "\t<Control>",
+           "\t\t<analysis>STATIC</analysis>",
+           f"\t\t<time_steps>{int(model.time_steps)}</time_steps>",
+           f"\t\t<step_size>{_num(1.0 / int(model.time_steps))}</step_size>",
+           '\t\t<solver type="solid"/>',
+           "\t</Control>",
+           "\t<Material>"]
+    for i, m in enumerate(model.materials, start=1):
+        out.append(f'\t\t<material id="{i}" name="{m.name}" type="{m.type}">')
+        out.append(f"\t\t\t<density>{_num(m.density)}</density>")
+        out.append(f"\t\t\t<E>{_num(m.E)}</E>")
+        out.append(f"\t\t\t<v>{_num(m.v)}</v>")
+        out.append("\t\t</material>")
+    out += ["\t</Material>", "\t<Mesh>", '\t\t<Nodes name="nodes">']
+    out += [f'\t\t\t<node id="{i + 1}">{_vec(p)}</node>' for i, p in enumerate(np.asarray(model.nodes, float))]
+    out.append("\t\t</Nodes>")
+    offsets = model.part_offsets()
+    for p, start in zip(model.parts, offsets):
+        out.append(f'\t\t<Elements type="{p.element_type}" name="{p.name}">')
+        out += [f'\t\t\t<elem id="{start + j + 1}">{_ids(e)}</elem>' for j, e in enumerate(np.asarray(p.elements))]
+        out.append("\t\t</Elements>")
+    for name, idx in model.node_sets.items():
+        out.append(f'\t\t<NodeSet name="{name}">{_ids(idx)}</NodeSet>')
+    for name, idx in model.element_sets.items():
+        out.append(f'\t\t<ElementSet name="{name}">{_ids(idx)}</ElementSet>')
+    ftype = FACET_FOR_ELEMENT[model.element_type]
+    for name, fac in model.surfaces.items():
+        out.append(f'\t\t<Surface name="{name}">')
+        out += [f'\t\t\t<{ftype} id="{j + 1}">{_ids(f)}</{ftype}>' for j, f in enumerate(np.asarray(fac))]
+        out.append("\t\t</Surface>")
+    out += ["\t</Mesh>", "\t<MeshDomains>"]
+    out += [f'\t\t<SolidDomain name="{p.name}" mat="{p.material}"/>' for p in model.parts]
+    out += ["\t</MeshDomains>", "\t<Boundary>"]
+    for bc in model.fixed:
+        out.append(f'\t\t<bc name="{bc.name}" type="zero displacement" node_set="{bc.node_set}">')
+        out.append("\t\t\t" + "".join(f"<{d}_dof>{int(d in bc.dofs)}</{d}_dof>" for d in "xyz"))
+        out.append("\t\t</bc>")
+    out += ["\t</Boundary>", "\t<Loads>"]
+    for load in model.surface_loads:
+        out.append(f'\t\t<surface_load name="{load.name}" type="{load.kind}" surface="{load.surface}">')
+        if load.kind == "traction":
+            out.append(f'\t\t\t<scale lc="{load.load_controller}">1</scale>')
+            out.append(f"\t\t\t<traction>{_vec(load.value)}</traction>")
+        else:
+            out.append(f'\t\t\t<pressure lc="{load.load_controller}">{_num(load.value)}</pressure>')
+        out.append("\t\t</surface_load>")
+    for load in model.nodal_loads:
+        out.append(f'\t\t<nodal_load name="{load.name}" type="nodal_force" node_set="{load.node_set}">')
+        out.append(f'\t\t\t<value lc="{load.load_controller}">{_vec(load.value)}</value>')
+        out.append("\t\t</nodal_load>")
+    out += ["\t</Loads>",
+            "\t<LoadData>",
+            '\t\t<load_controller id="1" name="ramp" type="loadcurve">',
+            "\t\t\t<interpolate>LINEAR</interpolate>",
+            "\t\t\t<extend>CONSTANT</extend>",
+            "\t\t\t<points><pt>0,0</pt><pt>1,1</pt></points>",
+            "\t\t</load_controller>",
+            "\t</LoadData>",
+            "\t<Output>",
+            '\t\t<plotfile type="febio">',
+            '\t\t\t<var type="displacement"/>',
+            '\t\t\t<var type="stress"/>',
+            "\t\t</plotfile>"]
+    if model.logs:
+        out.append("\t\t<logfile>")
+        for log in model.logs:
+            where = f' elem_set="{log.element_set}"' if log.element_set else ""
+            out.append(f'\t\t\t<{log.kind}_data data="{log.data}" delim="," file="{log.file}"{where}/>')
+        out.append("\t\t</logfile>")
+    out += ["\t</Output>", "</febio_spec>", ""]
+    return "\n".join(out)
+
+
+def write_feb(model: FEModel, path: str | Path) -> Path:
+    """Validate `model` and write it as an FEBio 4.0 deck; returns the path.
+
+    Raises `fea.model.InvalidModel` (naming the offending set, element or facet) and writes
+    nothing when the model is inconsistent.
+    """
+    path = Path(path)
+    text = feb_text(model)
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_text(text, encoding="ISO-8859-1")
+    tmp.replace(path)
+    return path
+
+
+class FebFormatError(ValueError):
+    """A .feb file that `read_feb` does not understand (not written by `write_feb`)."""
+
+
+def _ints(text: str | None, where: str) -> np.ndarray:
+    try:
+        return np.array([int(x) for x in (text or "").split(",") if x.strip()], dtype=np.int64)
+    except ValueError as exc:
+        raise FebFormatError(f"{where}: non-integer list entry ({exc})") from None
+
+
+def _floats(text: str | None, where: str) -> np.ndarray:
+    try:
+        return np.array([float(x) for x in (text or "").split(",")], dtype=float)
+    except ValueError as exc:
+        raise FebFormatError(f"{where}: non-numeric value ({exc})") from None
+
+
+def _expect(el: ET.Element, allowed: set[str], where: str) -> None:
+    for child in el:
+        if not isinstance(child.tag, str):
+            continue  # comment
+        if child.tag not in allowed:
+            raise FebFormatError(f"{where}: unknown tag <{child.tag}>")
+
+
+def read_feb(path: str | Path) -> FEModel:
+    """Read a `.feb` written by `write_feb` back into an `FEModel` (0-based indices).
+
+    Strict like FEBio: unknown sections or tags raise `FebFormatError` naming the tag.
+    """
+    path = Path(path)
+    parser = ET.XMLParser(target=ET.TreeBuilder(insert_comments=True))
+    try:
+        root = ET.parse(path, parser=parser).getroot()
+    except ET.ParseError as exc:
+        raise FebFormatError(f"{path}: not well-formed XML ({exc})") from None
+    if root.tag != "febio_spec" or root.get("version") != "4.0":
+        raise FebFormatError(f"{path}: root is <{root.tag} version={root.get('version')!r}>, expected febio_spec version 4.0")
+    params, title = {}, ""
+    with open(path, encoding="ISO-8859-1") as fh:
+        head = fh.read(200000)
+    for chunk in head.split("<!--")[1:3]:
+        body = chunk.split("-->", 1)[0].strip()
+        if body.startswith(_PARAMS_PREFIX):
+            params = json.loads(body[len(_PARAMS_PREFIX):])
+        elif ": written by dentdb" in body:
+            title = body.split(": written by dentdb", 1)[0]
+    _expect(root, {"Module", "Control", "Material", "Mesh", "MeshDomains", "Boundary", "Loads", "LoadData", "Output"}, str(path))
+    module = root.find("Module")
+    if module is None or module.get("type") != "solid":
+        raise FebFormatError(f"{path}: Module type must be 'solid'")
+    control = root.find("Control")
+    if control is None or control.find("solver") is None or control.find("solver").get("type") != "solid":
+        raise FebFormatError(f"{path}: Control needs <solver type=\"solid\"/>")
+    _expect(control, {"analysis", "time_steps", "step_size", "solver"}, "Control")
+    time_steps = int(control.findtext("time_steps"))
+
+    materials = []
+    mat_section = root.find("Material")
+    _expect(mat_section, {"material"}, "Material")
+    for i, m in enumerate(mat_section.findall("material"), start=1):
+        if int(m.get("id")) != i:
+            raise FebFormatError(f"Material: ids must run 1..N, got {m.get('id')} at position {i}")
+        _expect(m, {"density", "E", "v"}, f"material {m.get('name')}")
+        materials.append(Material(m.get("name"), float(m.findtext("E")), float(m.findtext("v")),
+                                  m.get("type"), float(m.findtext("density", "1"))))
+
+    mesh = root.find("Mesh")
+    _expect(mesh, {"Nodes", "Elements", "NodeSet", "ElementSet", "Surface"}, "Mesh")
+    node_blocks = mesh.findall("Nodes")
+    if len(node_blocks) != 1:
+        raise FebFormatError(f"Mesh: expected one <Nodes> block, got {len(node_blocks)}")
+    node_els = node_blocks[0].findall("node")
+    ids = np.array([int(n.get("id")) for n in node_els])
+    if not np.array_equal(ids, np.arange(1, len(ids) + 1)):
+        raise FebFormatError("Nodes: ids must run 1..n in increasing order")
+    nodes = np.array([_floats(n.text, f"node {n.get('id')}") for n in node_els])
+    parts, next_id = [], 1
+    for block in mesh.findall("Elements"):
+        etype = block.get("type")
+        if etype not in ELEMENT_NODES:
+            raise FebFormatError(f"Elements {block.get('name')}: type {etype!r} not supported")
+        els = block.findall("elem")
+        eids = np.array([int(e.get("id")) for e in els])
+        if not np.array_equal(eids, np.arange(next_id, next_id + len(eids))):
+            raise FebFormatError(f"Elements {block.get('name')}: element ids must continue consecutively from {next_id}")
+        next_id += len(eids)
+        conn = np.array([_ints(e.text, f"elem {e.get('id')}") for e in els]) - 1
+        parts.append(Part(block.get("name"), "", etype, conn))
+    node_sets = {s.get("name"): _ints(s.text, f"NodeSet {s.get('name')}") - 1 for s in mesh.findall("NodeSet")}
+    element_sets = {s.get("name"): _ints(s.text, f"ElementSet {s.get('name')}") - 1 for s in mesh.findall("ElementSet")}
+    surfaces = {}
+    for s in mesh.findall("Surface"):
+        facets = [f for f in s if isinstance(f.tag, str)]
+        if any(f.tag not in ("tri3", "tri6") for f in facets):
+            raise FebFormatError(f"Surface {s.get('name')}: only tri3/tri6 facets are supported")
+        surfaces[s.get("name")] = np.array([_ints(f.text, f"Surface {s.get('name')}") for f in facets]) - 1
+
+    domains = root.find("MeshDomains")
+    _expect(domains, {"SolidDomain"}, "MeshDomains")
+    by_name = {p.name: p for p in parts}
+    for d in domains.findall("SolidDomain"):
+        if d.get("name") not in by_name:
+            raise FebFormatError(f"SolidDomain {d.get('name')!r} names no Elements block")
+        by_name[d.get("name")].material = d.get("mat")
+
+    fixed = []
+    boundary = root.find("Boundary")
+    if boundary is not None:
+        _expect(boundary, {"bc"}, "Boundary")
+        for bc in boundary.findall("bc"):
+            if bc.get("type") != "zero displacement":
+                raise FebFormatError(f"bc {bc.get('name')}: type {bc.get('type')!r} not supported")
+            _expect(bc, {"x_dof", "y_dof", "z_dof"}, f"bc {bc.get('name')}")
+            dofs = tuple(d for d in "xyz" if bc.findtext(f"{d}_dof", "0").strip() == "1")
+            fixed.append(FixedBC(bc.get("name"), bc.get("node_set"), dofs))
+    surface_loads, nodal_loads = [], []
+    loads = root.find("Loads")
+    if loads is not None:
+        _expect(loads, {"surface_load", "nodal_load"}, "Loads")
+        for sl in loads.findall("surface_load"):
+            kind = sl.get("type")
+            if kind == "traction":
+                _expect(sl, {"scale", "traction"}, f"surface_load {sl.get('name')}")
+                scale = float(sl.findtext("scale"))
+                value = scale * _floats(sl.findtext("traction"), f"surface_load {sl.get('name')}")
+                lc = int(sl.find("scale").get("lc", "1"))
+            elif kind == "pressure":
+                _expect(sl, {"pressure"}, f"surface_load {sl.get('name')}")
+                value = float(sl.findtext("pressure"))
+                lc = int(sl.find("pressure").get("lc", "1"))
+            else:
+                raise FebFormatError(f"surface_load {sl.get('name')}: type {kind!r} not supported")
+            surface_loads.append(SurfaceLoad(sl.get("name"), sl.get("surface"), kind, value, lc))
+        for nl in loads.findall("nodal_load"):
+            if nl.get("type") != "nodal_force":
+                raise FebFormatError(f"nodal_load {nl.get('name')}: type {nl.get('type')!r} not supported")
+            _expect(nl, {"value"}, f"nodal_load {nl.get('name')}")
+            nodal_loads.append(NodalLoad(nl.get("name"), nl.get("node_set"),
+                                         _floats(nl.findtext("value"), f"nodal_load {nl.get('name')}"),
+                                         int(nl.find("value").get("lc", "1"))))
+    logs = []
+    output = root.find("Output")
+    if output is not None:
+        _expect(output, {"plotfile", "logfile"}, "Output")
+        logfile = output.find("logfile")
+        if logfile is not None:
+            _expect(logfile, {"node_data", "element_data"}, "logfile")
+            for entry in logfile:
+                if isinstance(entry.tag, str):
+                    logs.append(LogEntry(entry.tag.split("_")[0], entry.get("data"), entry.get("file"), entry.get("elem_set")))
+    model = FEModel(nodes=nodes, materials=materials, parts=parts, node_sets=node_sets, surfaces=surfaces,
+                    element_sets=element_sets, fixed=fixed, surface_loads=surface_loads,
+                    nodal_loads=nodal_loads, logs=logs, time_steps=time_steps, title=title, params=params)
+    validate(model)
+    return model
+
+
+def read_logfile(path: str | Path) -> list[tuple[float, np.ndarray]]:
+    """Parse an FEBio logfile (`*Step`/`*Time`/`*Data` blocks of `id,v1,v2,...` rows).
+
+    Returns [(time, array (rows, 1 + n_values))] in file order; the first column is the 1-based
+    node or element id.
+    """
+    blocks, time, rows = [], None, []
+    for line in Path(path).read_text().splitlines():
+        line = line.strip()
+        if line.startswith("*Time"):
+            if time is not None:
+                blocks.append((time, np.array(rows, float)))
+            time, rows = float(line.split("=")[1]), []
+        elif line and not line.startswith("*"):
+            rows.append([float(x) for x in line.replace(",", " ").split()])
+    if time is not None:
+        blocks.append((time, np.array(rows, float)))
+    return blocks
+
+
+def write_vtu(model: FEModel, path: str | Path, point_data: dict | None = None, cell_data: dict | None = None) -> Path:
+    """Write the mesh as VTU (ParaView) with `region` (part index + 1) and `material` ids per
+    cell, plus any solved fields (point arrays (n, ...) and cell arrays (M, ...))."""
+    import meshio
+
+    elems, part_of = model.all_elements()
+    cell_type = "tetra" if model.element_type == "tet4" else "tetra10"
+    mat_index = {m.name: i + 1 for i, m in enumerate(model.materials)}
+    cells = {"region": [part_of + 1],
+             "material": [np.array([mat_index[model.parts[i].material] for i in part_of])]}
+    for k, v in (cell_data or {}).items():
+        cells[k] = [np.asarray(v)]
+    mesh = meshio.Mesh(np.asarray(model.nodes, float), [(cell_type, elems)],
+                       point_data={k: np.asarray(v) for k, v in (point_data or {}).items()},
+                       cell_data=cells)
+    mesh.write(str(path))
+    return Path(path)

@@ -1,0 +1,355 @@
+"""The finite-element model object shared by the FEBio writer, the reader and our own solver.
+
+One `FEModel` holds everything a static linear or hyperelastic analysis needs: nodes (mm),
+element blocks ("parts", one material each), named node sets, surfaces and element sets,
+materials (MPa), fixed-displacement boundary conditions and loads (N, MPa). The `.feb` file is
+written from this object and read back into it, so the FEBio deck and the independent check
+(`fea.solve`) always see the same model.
+
+Indices inside the object are 0-based (numpy); the FEBio writer turns them into FEBio's 1-based
+ids. Element blocks are numbered consecutively: part 0 holds elements 0..m0-1, part 1 the next
+m1, and so on; element sets use these global 0-based element indices.
+
+Node ordering of the element types (FEBio's convention, also used by `fea.solve`):
+tet4 corners 0..3 with positive volume ((x1-x0) x (x2-x0)) . (x3-x0) > 0; tet10 adds the
+edge midpoints (0,1), (1,2), (2,0), (0,3), (1,3), (2,3). Surface tri3 facets wind
+counter-clockwise seen from outside the body; tri6 adds midpoints of (0,1), (1,2), (2,0).
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+
+ELEMENT_NODES = {"tet4": 4, "tet10": 10}
+FACET_NODES = {"tri3": 3, "tri6": 6}
+FACET_FOR_ELEMENT = {"tet4": "tri3", "tet10": "tri6"}
+MATERIAL_TYPES = ("isotropic elastic", "neo-Hookean")
+# Edges of a tet10 in node order 4..9 and of a tri6 in node order 3..5 (local corner indices).
+TET10_EDGES = ((0, 1), (1, 2), (2, 0), (0, 3), (1, 3), (2, 3))
+TRI6_EDGES = ((0, 1), (1, 2), (2, 0))
+# The four faces of a tet, each wound counter-clockwise seen from outside (outward normal)
+# for a positively oriented tet (corners 0..3).
+TET_FACES = ((0, 2, 1), (0, 1, 3), (1, 2, 3), (0, 3, 2))
+_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_.\-]*$")
+
+
+@dataclass
+class Material:
+    """One material: `type` is "isotropic elastic" (St Venant-Kirchhoff in FEBio) or
+    "neo-Hookean"; E in MPa, v (Poisson's ratio) dimensionless, density in FEBio's units (it does
+    not enter a static analysis)."""
+
+    name: str
+    E: float
+    v: float
+    type: str = "isotropic elastic"
+    density: float = 1.0
+    source: str = ""
+
+
+@dataclass
+class Part:
+    """A block of elements of one type and one material; `elements` (m, 4|10) 0-based node ids."""
+
+    name: str
+    material: str
+    element_type: str
+    elements: np.ndarray
+
+
+@dataclass
+class FixedBC:
+    """Zero displacement of the listed dofs ("x", "y", "z") on a node set."""
+
+    name: str
+    node_set: str
+    dofs: tuple = ("x", "y", "z")
+
+
+@dataclass
+class SurfaceLoad:
+    """A load on a named surface. kind "traction": `value` is the traction vector (MPa, fixed
+    direction); kind "pressure": `value` is a scalar pressure (MPa, positive pushes inward)."""
+
+    name: str
+    surface: str
+    kind: str
+    value: np.ndarray | float
+    load_controller: int = 1
+
+
+@dataclass
+class NodalLoad:
+    """The force `value` (N, vector) applied to EACH node of a node set."""
+
+    name: str
+    node_set: str
+    value: np.ndarray
+    load_controller: int = 1
+
+
+@dataclass
+class LogEntry:
+    """A logfile request: kind "node" or "element", FEBio variable string, file name, and an
+    optional element set name (element entries) restricting the output."""
+
+    kind: str
+    data: str
+    file: str
+    element_set: str | None = None
+
+
+@dataclass
+class FEModel:
+    """A complete static model; see the module docstring for conventions."""
+
+    nodes: np.ndarray
+    materials: list[Material]
+    parts: list[Part]
+    node_sets: dict[str, np.ndarray] = field(default_factory=dict)
+    surfaces: dict[str, np.ndarray] = field(default_factory=dict)
+    element_sets: dict[str, np.ndarray] = field(default_factory=dict)
+    fixed: list[FixedBC] = field(default_factory=list)
+    surface_loads: list[SurfaceLoad] = field(default_factory=list)
+    nodal_loads: list[NodalLoad] = field(default_factory=list)
+    logs: list[LogEntry] = field(default_factory=list)
+    time_steps: int = 10
+    title: str = "dentdb model"
+    params: dict = field(default_factory=dict)
+
+    @property
+    def element_type(self) -> str:
+        types = {p.element_type for p in self.parts}
+        if len(types) != 1:
+            raise ValueError(f"model mixes element types {sorted(types)}; expected one")
+        return types.pop()
+
+    def part_offsets(self) -> np.ndarray:
+        """Global 0-based index of the first element of each part (plus the total at the end)."""
+        return np.concatenate([[0], np.cumsum([len(p.elements) for p in self.parts])]).astype(int)
+
+    def all_elements(self) -> tuple[np.ndarray, np.ndarray]:
+        """(elements (M, k) stacked over parts, part index per element)."""
+        elems = np.concatenate([np.asarray(p.elements, dtype=np.int64) for p in self.parts])
+        part_of = np.concatenate([np.full(len(p.elements), i) for i, p in enumerate(self.parts)])
+        return elems, part_of
+
+    def material(self, name: str) -> Material:
+        for m in self.materials:
+            if m.name == name:
+                return m
+        raise KeyError(f"material {name!r} not in model (have {[m.name for m in self.materials]})")
+
+    def part(self, name: str) -> Part:
+        for p in self.parts:
+            if p.name == name:
+                return p
+        raise KeyError(f"part {name!r} not in model (have {[p.name for p in self.parts]})")
+
+
+class InvalidModel(ValueError):
+    """The model would give FEBio (or any solver) an inconsistent deck."""
+
+
+def tet_signed_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """Signed volumes (mm^3) of the corner tets; positive for FEBio's orientation."""
+    p = nodes[tets[:, :4]]
+    return np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p[:, 3] - p[:, 0]) / 6.0
+
+
+def boundary_facets(tets: np.ndarray) -> np.ndarray:
+    """Corner facets (f, 3) that belong to exactly one tet, wound outward (CCW from outside)."""
+    faces = np.concatenate([tets[:, list(f)] for f in TET_FACES])
+    key = np.sort(faces, axis=1)
+    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return faces[counts[inverse.ravel()] == 1]
+
+
+def _check_name(kind: str, name: str) -> None:
+    if not isinstance(name, str) or not _NAME.match(name):
+        raise InvalidModel(f"{kind} name {name!r} must start with a letter and use only letters, digits, '_', '-', '.'")
+
+
+def _check_indices(kind: str, name: str, idx: np.ndarray, n: int) -> None:
+    idx = np.asarray(idx)
+    if idx.size == 0:
+        raise InvalidModel(f"{kind} {name!r} is empty")
+    if not np.issubdtype(idx.dtype, np.integer):
+        raise InvalidModel(f"{kind} {name!r} holds non-integer indices ({idx.dtype})")
+    if idx.min() < 0 or idx.max() >= n:
+        raise InvalidModel(f"{kind} {name!r} refers to index {int(idx.max()) if idx.max() >= n else int(idx.min())}, outside 0..{n - 1}")
+
+
+def validate(model: FEModel, volume_tol: float = 0.0) -> None:
+    """Check every invariant FEBio relies on but does not check itself; raise `InvalidModel`.
+
+    Checked: finite nodes; unique valid names; materials with E > 0 and -1 < v < 0.5 of a known
+    type; every part's material exists; element connectivity in range, no repeated node, one
+    element type, every corner tet of positive volume (> `volume_tol`), tet10 edge nodes at
+    their edge and positive Jacobian at corners and centroid; every node used by an element;
+    node sets, element sets and surfaces in range and non-empty; every surface facet is a
+    boundary facet of the mesh wound counter-clockwise seen from outside (tri6: with the
+    matching edge nodes); every BC, load and log references an existing set.
+    """
+    nodes = np.asarray(model.nodes, dtype=float)
+    if nodes.ndim != 2 or nodes.shape[1] != 3 or len(nodes) == 0:
+        raise InvalidModel(f"nodes must be an (n, 3) array, got shape {nodes.shape}")
+    if not np.isfinite(nodes).all():
+        raise InvalidModel("nodes contain NaN or infinite coordinates")
+    n = len(nodes)
+    names = set()
+    for m in model.materials:
+        _check_name("material", m.name)
+        if m.name in names:
+            raise InvalidModel(f"material name {m.name!r} used twice")
+        names.add(m.name)
+        if m.type not in MATERIAL_TYPES:
+            raise InvalidModel(f"material {m.name!r}: type {m.type!r} not one of {MATERIAL_TYPES}")
+        if not (np.isfinite(m.E) and m.E > 0):
+            raise InvalidModel(f"material {m.name!r}: Young's modulus E={m.E} must be > 0 (MPa)")
+        if not (-1.0 < m.v < 0.5):
+            raise InvalidModel(f"material {m.name!r}: Poisson's ratio v={m.v} must be in (-1, 0.5)")
+    if not model.parts:
+        raise InvalidModel("model has no element parts")
+    part_names = set()
+    for p in model.parts:
+        _check_name("part", p.name)
+        if p.name in part_names or p.name in names:
+            raise InvalidModel(f"part name {p.name!r} used twice (parts and materials need distinct names)")
+        part_names.add(p.name)
+        if p.material not in names:
+            raise InvalidModel(f"part {p.name!r} uses material {p.material!r}, which is not defined")
+        if p.element_type not in ELEMENT_NODES:
+            raise InvalidModel(f"part {p.name!r}: element type {p.element_type!r} not one of {list(ELEMENT_NODES)}")
+        el = np.asarray(p.elements)
+        k = ELEMENT_NODES[p.element_type]
+        if el.ndim != 2 or el.shape[1] != k:
+            raise InvalidModel(f"part {p.name!r}: {p.element_type} elements need {k} nodes, got shape {el.shape}")
+        _check_indices("part", p.name, el, n)
+        srt = np.sort(el, axis=1)
+        if (srt[:, 1:] == srt[:, :-1]).any():
+            raise InvalidModel(f"part {p.name!r}: an element repeats a node")
+        vol = tet_signed_volumes(nodes, el)
+        bad = np.flatnonzero(vol <= volume_tol)
+        if bad.size:
+            raise InvalidModel(f"part {p.name!r}: {bad.size} elements with non-positive volume (first: element {bad[0]}, volume {vol[bad[0]]:.3g} mm^3)")
+        if p.element_type == "tet10":
+            _check_tet10(p.name, nodes, el)
+    etype = model.element_type
+    elems, _ = model.all_elements()
+    used = np.zeros(n, bool)
+    used[elems.ravel()] = True
+    if not used.all():
+        raise InvalidModel(f"{int((~used).sum())} nodes belong to no element (first: node {int(np.flatnonzero(~used)[0])}); FEBio would get a singular stiffness")
+    for name, idx in model.node_sets.items():
+        _check_name("node set", name)
+        _check_indices("node set", name, idx, n)
+        if len(np.unique(idx)) != len(idx):
+            raise InvalidModel(f"node set {name!r} repeats nodes")
+    for name, idx in model.element_sets.items():
+        _check_name("element set", name)
+        _check_indices("element set", name, idx, len(elems))
+        if len(np.unique(idx)) != len(idx):
+            raise InvalidModel(f"element set {name!r} repeats elements")
+    if model.surfaces:
+        _check_surfaces(model, nodes, elems, etype)
+    for bc in model.fixed:
+        _check_name("boundary condition", bc.name)
+        if bc.node_set not in model.node_sets:
+            raise InvalidModel(f"boundary condition {bc.name!r} uses node set {bc.node_set!r}, which is not defined")
+        if not bc.dofs or set(bc.dofs) - {"x", "y", "z"}:
+            raise InvalidModel(f"boundary condition {bc.name!r}: dofs {bc.dofs} must be a non-empty subset of x, y, z")
+    for load in model.surface_loads:
+        _check_name("load", load.name)
+        if load.surface not in model.surfaces:
+            raise InvalidModel(f"load {load.name!r} uses surface {load.surface!r}, which is not defined")
+        if load.kind == "traction":
+            if np.shape(load.value) != (3,) or not np.isfinite(load.value).all():
+                raise InvalidModel(f"traction load {load.name!r} needs a finite 3-vector (MPa)")
+        elif load.kind == "pressure":
+            if np.ndim(load.value) != 0 or not np.isfinite(load.value):
+                raise InvalidModel(f"pressure load {load.name!r} needs a finite scalar (MPa)")
+        else:
+            raise InvalidModel(f"load {load.name!r}: kind {load.kind!r} not 'traction' or 'pressure'")
+        if load.load_controller != 1:
+            raise InvalidModel(f"load {load.name!r} uses load controller {load.load_controller}; only 1 (linear ramp) is written")
+    for load in model.nodal_loads:
+        _check_name("load", load.name)
+        if load.node_set not in model.node_sets:
+            raise InvalidModel(f"nodal load {load.name!r} uses node set {load.node_set!r}, which is not defined")
+        if np.shape(load.value) != (3,) or not np.isfinite(load.value).all():
+            raise InvalidModel(f"nodal load {load.name!r} needs a finite 3-vector (N)")
+        if load.load_controller != 1:
+            raise InvalidModel(f"load {load.name!r} uses load controller {load.load_controller}; only 1 (linear ramp) is written")
+    for log in model.logs:
+        if log.kind not in ("node", "element"):
+            raise InvalidModel(f"log entry {log.file!r}: kind {log.kind!r} not 'node' or 'element'")
+        if log.element_set is not None and log.element_set not in model.element_sets:
+            raise InvalidModel(f"log entry {log.file!r} uses element set {log.element_set!r}, which is not defined")
+    if int(model.time_steps) < 1:
+        raise InvalidModel(f"time_steps={model.time_steps} must be >= 1")
+
+
+def _tet10_jacobians(nodes: np.ndarray, el: np.ndarray, xi: np.ndarray) -> np.ndarray:
+    """det J of the quadratic tet map at reference point xi (barycentric r, s, t)."""
+    r, s, t = xi
+    u = 1 - r - s - t
+    # dN/d(r, s, t) for N = [u(2u-1), r(2r-1), s(2s-1), t(2t-1), 4ur, 4rs, 4su, 4ut, 4rt, 4st]
+    d = np.array([
+        [1 - 4 * u, 4 * r - 1, 0, 0, 4 * (u - r), 4 * s, -4 * s, -4 * t, 4 * t, 0],
+        [1 - 4 * u, 0, 4 * s - 1, 0, -4 * r, 4 * r, 4 * (u - s), -4 * t, 0, 4 * t],
+        [1 - 4 * u, 0, 0, 4 * t - 1, -4 * r, 0, -4 * s, 4 * (u - t), 4 * r, 4 * s],
+    ])
+    jac = np.einsum("ak,mkc->mac", d, nodes[el])
+    return np.linalg.det(jac)
+
+
+def _check_tet10(name: str, nodes: np.ndarray, el: np.ndarray) -> None:
+    for j, (a, b) in enumerate(TET10_EDGES):
+        edge = nodes[el[:, b]] - nodes[el[:, a]]
+        mid = nodes[el[:, 4 + j]] - 0.5 * (nodes[el[:, a]] + nodes[el[:, b]])
+        off = np.linalg.norm(mid, axis=1) / np.linalg.norm(edge, axis=1)
+        if (off > 0.25).any():
+            raise InvalidModel(f"part {name!r}: tet10 node {4 + j} of element {int(np.argmax(off))} is not near the middle of edge {a}-{b}")
+    for xi in ((0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1), (0.25, 0.25, 0.25)):
+        det = _tet10_jacobians(nodes, el, np.array(xi, float))
+        if (det <= 0).any():
+            raise InvalidModel(f"part {name!r}: tet10 element {int(np.argmin(det))} has a non-positive Jacobian at {xi}")
+
+
+def _check_surfaces(model: FEModel, nodes: np.ndarray, elems: np.ndarray, etype: str) -> None:
+    ftype = FACET_FOR_ELEMENT[etype]
+    # Every outward-wound boundary facet, keyed by its sorted corners.
+    faces = np.concatenate([elems[:, list(f)] for f in TET_FACES])
+    owner = np.tile(np.arange(len(elems)), len(TET_FACES))
+    key = np.sort(faces, axis=1)
+    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    boundary = counts[inverse.ravel()] == 1
+    lookup = {tuple(k): i for i, k in enumerate(key[boundary].tolist())}
+    b_faces, b_owner = faces[boundary], owner[boundary]
+    for name, fac in model.surfaces.items():
+        _check_name("surface", name)
+        fac = np.asarray(fac)
+        k = FACET_NODES[ftype]
+        if fac.ndim != 2 or fac.shape[1] != k:
+            raise InvalidModel(f"surface {name!r}: a {etype} mesh needs {ftype} facets with {k} nodes, got shape {fac.shape}")
+        _check_indices("surface", name, fac, len(nodes))
+        for i, f in enumerate(fac):
+            j = lookup.get(tuple(sorted(f[:3])))
+            if j is None:
+                raise InvalidModel(f"surface {name!r}: facet {i} {tuple(int(x) for x in f[:3])} is not a boundary facet of the mesh")
+            ref = b_faces[j]
+            # Same cyclic order as the outward facet means counter-clockwise seen from outside.
+            shift = int(np.flatnonzero(ref == f[0])[0])
+            if not np.array_equal(np.roll(ref, -shift), f[:3]):
+                raise InvalidModel(f"surface {name!r}: facet {i} winds clockwise seen from outside (reverse it)")
+            if ftype == "tri6":
+                el = elems[b_owner[j]]
+                edge_node = {frozenset((el[a], el[b])): el[4 + m] for m, (a, b) in enumerate(TET10_EDGES)}
+                for m, (a, b) in enumerate(TRI6_EDGES):
+                    if edge_node[frozenset((f[a], f[b]))] != f[3 + m]:
+                        raise InvalidModel(f"surface {name!r}: tri6 facet {i} node {3 + m} is not the element's edge node")
+        if len(np.unique(np.sort(fac[:, :3], axis=1), axis=0)) != len(fac):
+            raise InvalidModel(f"surface {name!r} repeats a facet")
