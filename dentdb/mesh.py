@@ -1,0 +1,255 @@
+"""Watertight surface meshes of the segmented structures and teeth, in patient LPS mm.
+
+Sub-voxel surfaces: a binary mask only knows on which side of a voxel centre the surface passes
+(staircase error up to half a voxel). Near the mask boundary the gray value itself says where the
+edge is: a voxel between an inside tissue of mean ``mu_in`` and an outside tissue of mean
+``mu_out`` holds the fraction ``(y - mu_out) / (mu_in - mu_out)`` of the inside tissue (partial
+volume). Marching cubes runs at level 0.5 on that fraction field (the mask far from the boundary,
+the mask itself where the two sides have the same gray value, e.g. two teeth in contact), which puts
+the surface at the half-intensity point of the blurred edge. Then the mesh is cleaned (small
+components dropped, holes closed, winding made consistent and outward), smoothed with Taubin's
+volume-preserving filter, optionally decimated (open3d quadric), and checked.
+"""
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import trimesh
+from scipy import ndimage
+from skimage.measure import marching_cubes
+
+from dentdb import labels as L
+from dentdb.volume import Volume
+
+__all__ = ["build_meshes", "mesh_report", "fraction_field", "class_means_from_labels",
+           "DEFAULT_PARAMS"]
+
+DEFAULT_PARAMS = {
+    "subvoxel": True,  # fraction field from gray values (False: lightly smoothed binary mask)
+    "band_voxels": 2,  # half-width of the boundary band where gray values set the surface
+    "min_contrast_sigma": 4.0,  # sides closer than this many noise sigmas: use the mask there
+    "field_smoothing_voxels": 0.5,  # Gaussian sigma applied to the field before marching cubes
+    "min_component_mm3": 0.2,  # smaller closed pieces are debris
+    "keep_fraction": 0.01,  # ... as are pieces below this fraction of the largest one
+    "taubin_iterations": 10,  # trimesh counts each shrink or inflate half-step
+    "taubin_lambda": 0.5,
+    "taubin_nu": 0.52,
+    "target_faces": None,  # decimate each mesh to about this many faces (None: keep all)
+    "structures": ("enamel", "dentine", "pulp", "bone"),
+    "per_tooth": True,
+}
+
+STRUCTURE_CODES = {
+    "enamel": (L.ENAMEL,),
+    "dentine": (L.DENTINE,),
+    "pulp": (L.PULP,),
+    "bone": L.BONE_CLASSES,
+    "tooth": L.TOOTH_CLASSES,
+}
+
+
+def class_means_from_labels(labels: np.ndarray, array: np.ndarray) -> tuple[np.ndarray, float]:
+    """Median gray value of each label's interior voxels (3x3x3 all that label), and noise sigma.
+
+    Returns an array indexed by label code (NaN for absent codes) and the median absolute
+    deviation based noise sigma of the interiors (robust to partial volume at edges).
+    """
+    lo = ndimage.minimum_filter(labels, size=3)
+    hi = ndimage.maximum_filter(labels, size=3)
+    interior = lo == hi
+    means = np.full(256, np.nan)
+    sigmas = []
+    for code in np.unique(labels[interior]):
+        vals = array[interior & (labels == code)]
+        med = float(np.median(vals))
+        means[code] = med
+        sigmas.append(1.4826 * float(np.median(np.abs(vals - med))))
+    if not sigmas:  # everything is a boundary: fall back to all voxels
+        for code in np.unique(labels):
+            means[code] = float(np.median(array[labels == code]))
+        sigmas = [float(np.std(array))]
+    return means, float(np.median(sigmas))
+
+
+def fraction_field(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, means: np.ndarray,
+                   noise_sigma: float, band_voxels: int = 2, min_contrast_sigma: float = 4.0
+                   ) -> np.ndarray:
+    """Partial-volume fraction of ``mask`` per voxel, float32 in [0, 1] (see module docstring).
+
+    ``labels`` and ``array`` are the label codes and gray values on the same (cropped) grid;
+    ``means`` the gray value per label code.
+    """
+    field = mask.astype(np.float32)
+    inner = ndimage.binary_erosion(mask)
+    outer = ndimage.binary_erosion(~mask)
+    band = ~inner & ~outer
+    band = ndimage.binary_dilation(band, iterations=max(0, band_voxels - 1)) if band_voxels > 1 else band
+    if not band.any() or not inner.any() or not outer.any():
+        return field
+    # tissue on each side: that of the nearest voxel well inside / well outside the mask
+    _, near_in = ndimage.distance_transform_edt(~inner, return_indices=True)
+    _, near_out = ndimage.distance_transform_edt(~outer, return_indices=True)
+    b = np.nonzero(band)
+    mu_in = means[labels[tuple(ix[b] for ix in near_in)]]
+    mu_out = means[labels[tuple(ix[b] for ix in near_out)]]
+    contrast = mu_in - mu_out
+    usable = np.isfinite(contrast) & (np.abs(contrast) > min_contrast_sigma * noise_sigma)
+    frac = np.where(usable, (array[b] - mu_out) / np.where(usable, contrast, 1.0), field[b])
+    field[b] = np.clip(frac, 0.0, 1.0)
+    return field
+
+
+def mesh_report(mesh: trimesh.Trimesh) -> dict:
+    """Checked (not assumed) topology and size of a mesh.
+
+    Returns watertight, winding_consistent, edge_manifold, vertex_manifold, euler_number,
+    n_components, volume (mm^3), area (mm^2), n_vertices, n_faces.
+    """
+    o3 = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(mesh.vertices)),
+                                   o3d.utility.Vector3iVector(np.asarray(mesh.faces)))
+    n_faces = len(mesh.faces)
+    return {
+        "watertight": bool(mesh.is_watertight) if n_faces else False,
+        "winding_consistent": bool(mesh.is_winding_consistent) if n_faces else False,
+        "edge_manifold": bool(o3.is_edge_manifold(allow_boundary_edges=False)) if n_faces else False,
+        "vertex_manifold": bool(o3.is_vertex_manifold()) if n_faces else False,
+        "euler_number": int(mesh.euler_number) if n_faces else 0,
+        "n_components": int(len(mesh.split(only_watertight=False))) if n_faces else 0,
+        "volume": float(mesh.volume) if n_faces else 0.0,
+        "area": float(mesh.area) if n_faces else 0.0,
+        "n_vertices": int(len(mesh.vertices)),
+        "n_faces": int(n_faces),
+    }
+
+
+def _clean(mesh: trimesh.Trimesh, p: dict) -> trimesh.Trimesh:
+    """Drop debris, close holes, make winding consistent and outward."""
+    mesh.update_faces(mesh.nondegenerate_faces())
+    mesh.remove_unreferenced_vertices()
+    parts = mesh.split(only_watertight=False)
+    if len(parts) > 1:
+        sizes = np.array([abs(part.volume) for part in parts])
+        keep = sizes >= max(float(p["min_component_mm3"]), float(p["keep_fraction"]) * sizes.max())
+        mesh = trimesh.util.concatenate([part for part, k in zip(parts, keep) if k])
+    if not mesh.is_watertight:
+        trimesh.repair.fill_holes(mesh)
+    # marching cubes winds every shell (outer surfaces and cavities) the same way round already;
+    # repair only if that failed, then make the total enclosed volume positive (normals outward)
+    if not mesh.is_winding_consistent:
+        trimesh.repair.fix_winding(mesh)
+    if mesh.volume < 0:
+        mesh.invert()
+    return mesh
+
+
+def _decimate(mesh: trimesh.Trimesh, target_faces: int) -> trimesh.Trimesh:
+    o3 = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(mesh.vertices)),
+                                   o3d.utility.Vector3iVector(np.asarray(mesh.faces)))
+    o3 = o3.simplify_quadric_decimation(target_number_of_triangles=int(target_faces))
+    return trimesh.Trimesh(np.asarray(o3.vertices), np.asarray(o3.triangles), process=True)
+
+
+def _surface(mask: np.ndarray, offset_kji: np.ndarray, crop_labels, crop_array, means, sigma,
+             volume: Volume, p: dict) -> trimesh.Trimesh | None:
+    """Mesh of one mask given on a crop whose voxel [0,0,0] is ``offset_kji`` of the volume."""
+    if p["subvoxel"]:
+        field = fraction_field(mask, crop_labels, crop_array, means, sigma,
+                               int(p["band_voxels"]), float(p["min_contrast_sigma"]))
+    else:
+        field = mask.astype(np.float32)
+    if p["field_smoothing_voxels"]:
+        field = ndimage.gaussian_filter(field, float(p["field_smoothing_voxels"]))
+    # zero padding closes surfaces cut by the crop or volume border
+    field = np.pad(field, 1)
+    if field.max() <= 0.5:
+        return None
+    verts, faces, _, _ = marching_cubes(field, level=0.5, allow_degenerate=False)
+    kji = verts - 1.0 + offset_kji
+    lps = volume.index_to_lps(kji[:, ::-1])
+    mesh = trimesh.Trimesh(lps, faces, process=True)
+    mesh = _clean(mesh, p)
+    if p["taubin_iterations"]:
+        trimesh.smoothing.filter_taubin(mesh, lamb=float(p["taubin_lambda"]), nu=float(p["taubin_nu"]),
+                                        iterations=int(p["taubin_iterations"]))
+    if p["target_faces"] and len(mesh.faces) > int(p["target_faces"]):
+        mesh = _clean(_decimate(mesh, int(p["target_faces"])), p)
+    return mesh
+
+
+def _crop(mask: np.ndarray, margin: int):
+    idx = np.nonzero(mask)
+    if idx[0].size == 0:
+        return None
+    lo = np.array([max(0, int(a.min()) - margin) for a in idx])
+    hi = np.array([min(s, int(a.max()) + margin + 1) for a, s in zip(idx, mask.shape)])
+    return tuple(slice(a, b) for a, b in zip(lo, hi)), lo
+
+
+def build_meshes(labels: np.ndarray, instances: np.ndarray, volume: Volume, params: dict | None = None):
+    """Surface meshes of every structure and every tooth.
+
+    Parameters
+    ----------
+    labels : ndarray of uint8
+        ``dentdb.labels`` codes on the grid of ``volume``.
+    instances : ndarray of uint16 or None
+        Tooth instances from :func:`dentdb.teeth.split_teeth` (0 = none).
+    volume : Volume
+        Gray values (for sub-voxel surfaces) and geometry (meshes are in its LPS mm).
+    params : dict, optional
+        Overrides of :data:`DEFAULT_PARAMS`.
+
+    Returns
+    -------
+    meshes : dict of str to trimesh.Trimesh
+        ``"structure/<enamel|dentine|pulp|bone>"`` and ``"tooth/<k>/<outer|enamel|dentine|pulp>"``
+        for the structures present.
+    params : dict
+        Parameters used, plus ``reports``: :func:`mesh_report` of every mesh.
+    """
+    p = dict(DEFAULT_PARAMS)
+    if params:
+        unknown = set(params) - set(DEFAULT_PARAMS)
+        if unknown:
+            raise ValueError(f"build_meshes: unknown params {sorted(unknown)}")
+        p.update(params)
+    labels = np.asarray(labels)
+    if labels.shape != volume.shape:
+        raise ValueError(f"build_meshes: labels shape {labels.shape} != volume shape {volume.shape}")
+    if instances is not None and np.asarray(instances).shape != volume.shape:
+        raise ValueError(f"build_meshes: instances shape {np.asarray(instances).shape} != volume "
+                         f"shape {volume.shape}")
+    for s in p["structures"]:
+        if s not in STRUCTURE_CODES:
+            raise ValueError(f"params['structures']: unknown structure {s!r}; "
+                             f"expected some of {sorted(STRUCTURE_CODES)}")
+    array = np.asarray(volume.array, np.float32)
+    means, sigma = class_means_from_labels(labels, array)
+    margin = int(p["band_voxels"]) + 3
+
+    jobs = [(f"structure/{s}", np.isin(labels, STRUCTURE_CODES[s])) for s in p["structures"]]
+    if p["per_tooth"] and instances is not None:
+        instances = np.asarray(instances)
+        for k, sl in enumerate(ndimage.find_objects(instances), start=1):
+            if sl is None:
+                continue
+            grown = tuple(slice(max(0, s.start - margin), s.stop + margin) for s in sl)
+            mine = np.zeros(labels.shape, bool)
+            mine[grown] = instances[grown] == k
+            jobs.append((f"tooth/{k}/outer", mine))
+            for part in ("enamel", "dentine", "pulp"):
+                jobs.append((f"tooth/{k}/{part}", mine & np.isin(labels, STRUCTURE_CODES[part])))
+
+    meshes, reports = {}, {}
+    for name, mask in jobs:
+        crop = _crop(mask, margin)
+        if crop is None:
+            continue
+        box, lo = crop
+        mesh = _surface(mask[box], lo.astype(float), labels[box], array[box], means, sigma, volume, p)
+        if mesh is None or len(mesh.faces) == 0:
+            continue
+        meshes[name] = mesh
+        reports[name] = mesh_report(mesh)
+    p_out = dict(p, structures=list(p["structures"]), reports=reports, noise_sigma=sigma)
+    return meshes, p_out

@@ -1,0 +1,143 @@
+"""Separate the teeth of a label volume into instances and describe each one.
+
+Teeth are the connected components of enamel + dentine + pulp. Teeth that touch (an approximal
+contact, or two crowns fused by partial volume) form one component; such a component is split by a
+marker-controlled watershed on its distance transform: every tooth body is a distance maximum, and
+the contact is a narrow neck whose distance is far lower, so maxima that stand at least
+``h_maximum_mm`` above the saddle between them are separate teeth.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+from skimage.morphology import h_maxima
+from skimage.segmentation import watershed
+
+from dentdb import labels as L
+from dentdb.volume import Volume
+
+__all__ = ["split_teeth", "DEFAULT_PARAMS"]
+
+DEFAULT_PARAMS = {
+    "min_tooth_mm3": 5.0,  # components smaller than this are debris, not teeth
+    "h_maximum_mm": 1.0,  # depth of the distance saddle that separates two touching teeth
+    "smooth_distance_voxels": 1.0,  # Gaussian sigma on the distance map before finding maxima
+    "tooth_types": None,  # list of tooth types (manifest), assigned in the instance order
+    "order_axis": None,  # LPS axis index (0, 1, 2) to order instances by; None -> largest spread
+}
+
+
+def _check_inputs(labels: np.ndarray, volume: Volume) -> None:
+    if labels.shape != volume.shape:
+        raise ValueError(f"split_teeth: labels shape {labels.shape} != volume shape {volume.shape}")
+
+
+def _split_component(mask: np.ndarray, spacing_kji: np.ndarray, h_mm: float, sigma: float):
+    """Watershed split of one connected component (a cropped boolean mask). Returns int labels."""
+    dist = ndimage.distance_transform_edt(mask, sampling=spacing_kji)
+    if sigma > 0:
+        dist = ndimage.gaussian_filter(dist, sigma) * mask
+    markers, n = ndimage.label(h_maxima(dist, h_mm))
+    if n <= 1:
+        return mask.astype(np.int32), 1
+    return watershed(-dist, markers, mask=mask), n
+
+
+def _long_axis(points_lps: np.ndarray, crown_lps: np.ndarray | None) -> np.ndarray:
+    """Unit principal axis of the points, pointing from the roots to the crown (enamel side)."""
+    centred = points_lps - points_lps.mean(0)
+    _, _, vt = np.linalg.svd(centred[:: max(1, len(centred) // 200000)], full_matrices=False)
+    axis = vt[0]
+    if crown_lps is not None and len(crown_lps):
+        if (crown_lps.mean(0) - points_lps.mean(0)) @ axis < 0:
+            axis = -axis
+    return axis / np.linalg.norm(axis)
+
+
+def split_teeth(labels: np.ndarray, volume: Volume, params: dict | None = None):
+    """Split the tooth tissue of a label volume into one instance per tooth.
+
+    Parameters
+    ----------
+    labels : ndarray of uint8
+        ``dentdb.labels`` codes on the grid of ``volume``.
+    volume : Volume
+        Gives the geometry (spacing, origin, direction).
+    params : dict, optional
+        Overrides of :data:`DEFAULT_PARAMS`.
+
+    Returns
+    -------
+    instances : ndarray of uint16
+        0 = not tooth, k >= 1 = tooth k.
+    teeth : list of dict
+        Per tooth: ``index`` (k), ``bbox`` (half-open array-index ranges ``[[k0, k1], [j0, j1],
+        [i0, i1]]``), ``volume_mm3``, ``centroid`` (LPS mm), ``long_axis`` (unit LPS vector from the
+        roots to the crown, first principal axis), ``n_voxels``, ``tooth_type`` (from
+        ``params["tooth_types"]`` when given and its length matches the teeth found, else None)
+        and ``params`` (the parameters used, plus ``tooth_count_matches_types``).
+    """
+    p = dict(DEFAULT_PARAMS)
+    if params:
+        unknown = set(params) - set(DEFAULT_PARAMS)
+        if unknown:
+            raise ValueError(f"split_teeth: unknown params {sorted(unknown)}")
+        p.update(params)
+    labels = np.asarray(labels)
+    _check_inputs(labels, volume)
+    spacing_kji = np.asarray(volume.spacing[::-1])
+    vox_mm3 = volume.voxel_volume
+    tooth = np.isin(labels, L.TOOTH_CLASSES)
+    comp, n_comp = ndimage.label(tooth, structure=np.ones((3, 3, 3)))
+    instances = np.zeros(labels.shape, np.uint16)
+    next_id = 1
+    for ci, sl in enumerate(ndimage.find_objects(comp), start=1):
+        if sl is None:
+            continue
+        mask = comp[sl] == ci
+        if mask.sum() * vox_mm3 < p["min_tooth_mm3"]:
+            continue
+        pad = 2
+        padded = np.pad(mask, pad)
+        parts, n = _split_component(padded, spacing_kji, float(p["h_maximum_mm"]),
+                                    float(p["smooth_distance_voxels"]))
+        parts = parts[pad:-pad, pad:-pad, pad:-pad]
+        view = instances[sl]
+        for part in range(1, n + 1):
+            sel = (parts == part) & mask
+            if sel.sum() * vox_mm3 < p["min_tooth_mm3"]:
+                continue
+            view[sel] = next_id
+            next_id += 1
+
+    # describe, then order the instances along the arch (largest centroid spread) for stable ids
+    info = []
+    for k, sl in enumerate(ndimage.find_objects(instances), start=1):
+        if sl is None:
+            continue
+        kji = np.argwhere(instances[sl] == k) + np.array([s.start for s in sl])
+        pts = volume.index_to_lps(kji[:, ::-1].astype(float))
+        crown = kji[labels[tuple(kji.T)] == L.ENAMEL]
+        crown_pts = volume.index_to_lps(crown[:, ::-1].astype(float)) if len(crown) else None
+        info.append({"old": k, "bbox": [[int(s.start), int(s.stop)] for s in sl],
+                     "n_voxels": int(len(kji)), "volume_mm3": float(len(kji) * vox_mm3),
+                     "centroid": pts.mean(0), "long_axis": _long_axis(pts, crown_pts)})
+    if len(info) > 1:
+        cents = np.array([t["centroid"] for t in info])
+        axis = int(np.argmax(cents.std(0))) if p["order_axis"] is None else int(p["order_axis"])
+        info.sort(key=lambda t: t["centroid"][axis])
+    types = p["tooth_types"]
+    # a count that disagrees with the manifest is recorded, not guessed around
+    types_match = types is not None and len(types) == len(info)
+    remap = np.zeros(next_id, np.uint16)
+    teeth = []
+    p_out = dict(p, tooth_types=list(types) if types is not None else None,
+                 tooth_count_matches_types=types_match if types is not None else None)
+    for new, t in enumerate(info, start=1):
+        remap[t["old"]] = new
+        teeth.append({"index": new, "bbox": t["bbox"], "n_voxels": t["n_voxels"],
+                      "volume_mm3": t["volume_mm3"], "centroid": [float(v) for v in t["centroid"]],
+                      "long_axis": [float(v) for v in t["long_axis"]],
+                      "tooth_type": types[new - 1] if types_match else None,
+                      "params": p_out})
+    return remap[instances], teeth
