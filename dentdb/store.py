@@ -23,6 +23,7 @@ import builtins
 import contextlib
 import errno
 import fcntl
+import functools
 import json
 import os
 import re
@@ -361,7 +362,9 @@ class Record:
                              "origin": tuple(float(o) for o in g["origin"]),
                              "direction": np.asarray(g["direction"], dtype=float),
                              "shape": tuple(int(s) for s in g["shape"])}
-            self.meta = {k: _from_attr(v) for k, v in f["meta"].attrs.items()}
+            order = _subject_field_order()
+            self.meta = {k: _from_attr(v) for k, v in
+                         sorted(f["meta"].attrs.items(), key=lambda kv: order.get(kv[0], len(order)))}
             self.provenance = {}
             for k, v in f["provenance"].attrs.items():
                 v = _from_attr(v)
@@ -432,10 +435,18 @@ class Record:
 # catalog
 
 
+@functools.lru_cache(maxsize=1)
+def _subject_field_order() -> dict[str, int]:
+    """Catalog column order: that of the fields in schemas/subject.json."""
+    from .schemas import load
+
+    return {name: i for i, name in enumerate(load("subject").get("properties", {}))}
+
+
 def catalog_row(record: Record) -> dict:
     """The catalog's row for one record: its id, subject fields and a few grid facts."""
     row: dict[str, Any] = {"record_id": record.record_id}
-    row.update(record.meta)  # subject and series fields of schemas/subject.json
+    row.update(record.meta)  # subject and series fields of schemas/subject.json, in schema order
     if record.segmentation is not None:
         row["n_teeth"] = len(record.teeth)
     row["has_volume"] = record.has_volume
