@@ -1,0 +1,58 @@
+"""Coarse-to-fine sampling of an implicit function on a regular grid."""
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+__all__ = ["sample_grid"]
+
+
+def sample_grid(func, lo, shape, step: float, coarse: int = 4) -> np.ndarray:
+    """Values of a 1-Lipschitz implicit function on a grid, exact only near its zero level.
+
+    The function is evaluated on a grid ``coarse`` times coarser; fine points are evaluated exactly
+    in coarse cells that the surface can reach (a corner closer than the cell diagonal) and filled by
+    trilinear interpolation elsewhere, where only the sign matters.
+
+    Parameters
+    ----------
+    func : callable
+        ``func(points (N, 3)) -> (N,)``, negative inside, at most 1 mm change per mm.
+    lo : array_like, shape (3,)
+        Coordinates (x, y, z) of grid point ``[0, 0, 0]``.
+    shape : tuple of 3 ints
+        Number of points along x, y, z.
+    step : float
+        Grid step in mm.
+    coarse : int
+        Coarsening factor.
+
+    Returns
+    -------
+    ndarray, shape ``shape``, float32
+        Indexed ``[ix, iy, iz]``.
+    """
+    lo = np.asarray(lo, dtype=float)
+    shape = tuple(int(n) for n in shape)
+    nc = [(n - 1) // coarse + 2 for n in shape]
+    axes_c = [lo[a] + step * coarse * np.arange(nc[a]) for a in range(3)]
+    pts_c = np.stack(np.meshgrid(*axes_c, indexing="ij"), axis=-1).reshape(-1, 3)
+    vals_c = func(pts_c).reshape(nc).astype(np.float32)
+    fine_coords = np.meshgrid(*[np.arange(n) / coarse for n in shape], indexing="ij", sparse=True)
+    fine_coords = np.broadcast_arrays(*fine_coords)
+    out = ndimage.map_coordinates(vals_c, fine_coords, order=1, mode="nearest").astype(np.float32)
+    # A coarse cell needs exact values when any corner is within one cell diagonal of the surface.
+    near_c = np.abs(vals_c) < step * coarse * np.sqrt(3.0) * 1.05
+    near_cell = np.zeros([n - 1 for n in nc], dtype=bool)
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                near_cell |= near_c[dx:dx + nc[0] - 1, dy:dy + nc[1] - 1, dz:dz + nc[2] - 1]
+    cells = np.argwhere(near_cell)
+    if len(cells) == 0:
+        return out
+    offsets = np.stack(np.meshgrid(*[np.arange(coarse)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
+    idx = (cells[:, None, :] * coarse + offsets[None]).reshape(-1, 3)
+    idx = idx[np.all(idx < np.asarray(shape), axis=1)]
+    out[idx[:, 0], idx[:, 1], idx[:, 2]] = func(lo + step * idx)
+    return out
