@@ -29,7 +29,7 @@ import pydicom
 from pydicom.dataset import Dataset
 from pydicom.multival import MultiValue
 from pydicom.pixels import get_decoder
-from pydicom.uid import AllTransferSyntaxes, UID
+from pydicom.uid import AllTransferSyntaxes, UID, MediaStorageDirectoryStorage as MEDIA_STORAGE_DIRECTORY
 
 from .volume import Volume
 
@@ -385,6 +385,11 @@ def _probe(path: Path) -> tuple[Dataset | None, str | None]:
     return ds, None
 
 
+def _is_dicomdir(ds: Dataset) -> bool:
+    meta = getattr(ds, "file_meta", None)
+    return meta is not None and meta.get("MediaStorageSOPClassUID", "") == MEDIA_STORAGE_DIRECTORY
+
+
 def _orientation_angle_deg(a: tuple[float, ...], b: tuple[float, ...]) -> float:
     """Largest angle between the row directions or between the column directions."""
     angles = []
@@ -484,8 +489,10 @@ def discover_series(paths, progress: Callable[[int, int], None] | None = None) -
         ds, problem = _probe(path)
         if ds is not None:
             uid = str(ds.get("SeriesInstanceUID", "") or "")
-            if "Rows" not in ds and "Columns" not in ds and "PixelSpacing" not in ds:
-                ds = None  # not an image object: nothing to read
+            if "SOPClassUID" not in ds and not uid and not _is_dicomdir(ds):
+                problem = f"{path}: unreadable DICOM header (no SOP Class or Series Instance UID)"
+            elif "Rows" not in ds and "Columns" not in ds and "PixelSpacing" not in ds:
+                pass  # not an image object (DICOMDIR, report, ...): nothing to read
             elif not uid:
                 problem = f"{path}: image without SeriesInstanceUID"
             else:

@@ -254,7 +254,8 @@ def write_ct_series(
 
     if enhanced:
         ds = _enhanced_dataset(base, positions, orientation, pixel_spacing, dk)
-        ds.SOPInstanceUID = generate_uid(entropy_srcs=[series_uid, "enhanced"])
+        ds.SOPInstanceUID = generate_uid(entropy_srcs=[series_uid, "enhanced", *orientation,
+                                                       *(_ds(v) for v in positions[0])])
         _apply_keywords(ds, study, "study")
         _apply_keywords(ds, patient, "patient")
         _encode(ds, stored, syntax_uid)
@@ -266,7 +267,10 @@ def write_ct_series(
     for k in range(n_slices):
         ds = copy.deepcopy(base)
         ds.ImageType = ["ORIGINAL", "PRIMARY", "AXIAL"]
-        ds.SOPInstanceUID = generate_uid(entropy_srcs=[series_uid, str(k)])
+        # Derived from the geometry too, so slices written into one series by separate calls
+        # (e.g. a scout added to a stack) still get distinct instance UIDs.
+        ds.SOPInstanceUID = generate_uid(entropy_srcs=[series_uid, str(k), *orientation,
+                                                       *(_ds(v) for v in positions[k])])
         ds.InstanceNumber = k + 1
         ds.ImagePositionPatient = [_ds(v) for v in positions[k]]
         ds.ImageOrientationPatient = orientation
