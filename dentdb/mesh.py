@@ -21,7 +21,7 @@ from skimage.measure import marching_cubes
 from dentdb import labels as L
 from dentdb.volume import Volume
 
-__all__ = ["build_meshes", "mesh_report", "fraction_field", "class_means_from_labels",
+__all__ = ["build_meshes", "mesh_report", "decimate_mesh", "fraction_field", "class_means_from_labels",
            "DEFAULT_PARAMS"]
 
 DEFAULT_PARAMS = {
@@ -142,7 +142,8 @@ def _clean(mesh: trimesh.Trimesh, p: dict) -> trimesh.Trimesh:
     return mesh
 
 
-def _decimate(mesh: trimesh.Trimesh, target_faces: int) -> trimesh.Trimesh:
+def decimate_mesh(mesh: trimesh.Trimesh, target_faces: int) -> trimesh.Trimesh:
+    """Quadric-error decimation (open3d) to about ``target_faces`` faces."""
     o3 = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(mesh.vertices)),
                                    o3d.utility.Vector3iVector(np.asarray(mesh.faces)))
     o3 = o3.simplify_quadric_decimation(target_number_of_triangles=int(target_faces))
@@ -172,7 +173,7 @@ def _surface(mask: np.ndarray, offset_kji: np.ndarray, crop_labels, crop_array, 
         trimesh.smoothing.filter_taubin(mesh, lamb=float(p["taubin_lambda"]), nu=float(p["taubin_nu"]),
                                         iterations=int(p["taubin_iterations"]))
     if p["target_faces"] and len(mesh.faces) > int(p["target_faces"]):
-        mesh = _clean(_decimate(mesh, int(p["target_faces"])), p)
+        mesh = _clean(decimate_mesh(mesh, int(p["target_faces"])), p)
     return mesh
 
 
