@@ -12,8 +12,10 @@ dentdb prior HDF5 (documented in ``schemas/prior.json``; one file per model)::
     /mask                   uint8 feature_shape, 1 where the model is defined
     /training_coefficients  float64 (M, k), training shapes in SD units
     /record_ids             variable-length UTF-8 strings (M,), the group's member records
-    /grid/<key>             height maps: pixel_size (2,) mm, origin (3,) LPS mm, axis (3,) (and any
-                            other geometry the height-map builder recorded)
+    /grid/<key>             height maps (as shapemodel.monge.HeightMap): pixel_size () mm, origin (2,)
+                            in-plane (u, v) mm of pixel [0, 0]'s centre, axis (3,) height direction,
+                            frame (3, 3) columns u, v, axis; pixel [r, c] is at
+                            frame @ (origin + pixel_size * (c, r), height)
     /faces                  int32 (F, 3), point models: the shared triangulation
     /model/<key>            model-specific: 2D-PCA column_basis (m, K), column_eigenvalues (m,),
                             feature_components (k, rows, K); (2D)^2PCA also row_basis (n, K_rows)
@@ -45,6 +47,7 @@ import numpy as np
 
 PRIOR_FORMAT = "dentdb-prior"
 PRIOR_FORMAT_VERSION = "1.0"
+GRID_KEYS = ("pixel_size", "origin", "axis", "frame")
 STATISMO_VERSION = (0, 9)
 
 
@@ -93,14 +96,14 @@ def _json_default(value):
 
 
 def _grid_arrays(grid) -> dict:
-    """Grid geometry from a dict or a HeightMap-like object (pixel_size, origin, axis attributes)."""
+    """Grid geometry from a dict or a ``shapemodel.monge.HeightMap`` (pixel_size, origin, axis, frame)."""
     if grid is None:
         return {}
     if not isinstance(grid, dict):
-        grid = {key: getattr(grid, key) for key in ("pixel_size", "origin", "axis") if hasattr(grid, key)}
-    arrays = {key: np.atleast_1d(np.asarray(value, dtype=np.float64)) for key, value in grid.items()}
-    if "pixel_size" in arrays and arrays["pixel_size"].size == 1:
-        arrays["pixel_size"] = np.repeat(arrays["pixel_size"], 2)
+        grid = {key: getattr(grid, key) for key in GRID_KEYS if hasattr(grid, key)}
+    arrays = {key: np.asarray(value, dtype=np.float64) for key, value in grid.items()}
+    if "pixel_size" in arrays and arrays["pixel_size"].ndim != 0:
+        raise ValueError(f"grid: pixel_size must be one number (square pixels), got {grid['pixel_size']!r}")
     return arrays
 
 
@@ -121,7 +124,8 @@ def write_prior(path, model, *, grid=None, faces=None, record_ids=None, group_qu
     Parameters
     ----------
     path : output file. model : a fitted :class:`shapemodel.pca.LinearShapeModel`.
-    grid : dict or HeightMap-like, height-map geometry (pixel_size, origin, axis), optional.
+    grid : dict or ``shapemodel.monge.HeightMap``, height-map geometry (pixel_size, origin, axis,
+        frame), optional.
     faces : (F, 3) int array, triangulation shared by point models, optional.
     record_ids : member record ids of the group (one per training shape), optional.
     group_query : the query text that selected the group. source : e.g. "heightmaps:molars".

@@ -1,0 +1,152 @@
+"""PCA shape model: subspace recovery on a population with known generating fields, Styner metrics,
+SD-unit coefficients, masks, point sets."""
+import numpy as np
+import pytest
+from sklearn.decomposition import PCA
+
+from shapemodel.metrics import (compactness, crown_population, generalisation, principal_angles,
+                                shape_distances, specificity)
+from shapemodel.pca import PCAShapeModel, prepare_training_data
+from shapemodel.plots import plot_mode_curves, plot_prior_figures
+
+NOISE_SD = 0.01  # mm, iid pixel noise of the generated population
+
+
+@pytest.fixture(scope="module")
+def population():
+    return crown_population(n_shapes=40, shape=(48, 48), n_fields=4, noise_sd=NOISE_SD, rng=1)
+
+
+@pytest.fixture(scope="module")
+def model(population):
+    return PCAShapeModel().fit(population.heights, population.masks)
+
+
+def test_leading_modes_recover_the_generating_subspace(population, model):
+    inside = model.mask_.ravel()
+    fields = population.basis_fields.reshape(4, -1)[:, inside]
+    angles = principal_angles(model.components_[:4, inside], fields)
+    print("principal angles PCA (deg):", np.round(angles, 3))
+    assert angles[:3].max() < 1.5 and angles[3] < 4.0
+    # beyond the generating fields only noise is left: 4 modes explain all but the noise variance
+    noise_fraction = NOISE_SD**2 * inside.sum() / model.total_variance_
+    assert model.explained_variance_ratio_[:4].sum() == pytest.approx(1 - noise_fraction, abs=2e-3)
+    # the sample covariance of the noise (trace D sigma^2) spreads over the M - 1 data directions;
+    # the 4 signal modes take their share of it
+    n_free = len(population.heights) - 1
+    assert model.explained_variance_[4:].sum() == pytest.approx(
+        NOISE_SD**2 * inside.sum() * (n_free - 4) / n_free, rel=0.05)
+
+
+def test_matches_an_independent_pca(population, model):
+    data = population.heights[:, model.mask_]
+    reference = PCA(svd_solver="full").fit(data)
+    k = model.n_components_
+    np.testing.assert_allclose(model.explained_variance_, reference.explained_variance_[:k], rtol=1e-8)
+    overlap = np.abs(np.sum(model.components_[:, model.mask_.ravel()] * reference.components_[:k], axis=1))
+    np.testing.assert_allclose(overlap[:4], 1.0, atol=1e-8)
+    assert k == len(population.heights) - 1  # rank of centred data
+
+
+def test_coefficients_are_in_standard_deviations(population, model):
+    coefficients = model.training_coefficients_
+    np.testing.assert_allclose(coefficients.mean(axis=0), 0.0, atol=1e-10)
+    np.testing.assert_allclose(coefficients.std(axis=0, ddof=1), 1.0, rtol=1e-8)
+    # full model reconstructs the training shapes exactly
+    np.testing.assert_allclose(model.inverse_transform(coefficients), population.heights, atol=1e-9)
+    # random samples have the model's variances along the modes
+    samples = model.sample(4000, rng=3, n_modes=4)
+    sample_coefficients = model.transform(samples, n_modes=4)
+    np.testing.assert_allclose(sample_coefficients.std(axis=0), 1.0, atol=0.05)
+    deviations = (samples[:, model.mask_] - model.mean_shape_[model.mask_]) @ model.components_[:4, model.mask_.ravel()].T
+    np.testing.assert_allclose(deviations.var(axis=0), model.explained_variance_[:4], rtol=0.08)
+    limited = model.sample_coefficients(2000, rng=4, n_modes=3, sd_limit=2.0)
+    assert np.abs(limited).max() <= 2.0 and limited.std() > 0.7
+
+
+def test_n_components_by_count_and_variance_fraction(population):
+    assert PCAShapeModel(n_components=3).fit(population.heights).n_components_ == 3
+    by_fraction = PCAShapeModel(n_components=0.99).fit(population.heights)
+    ratio = np.cumsum(by_fraction.explained_variance_ratio_)
+    assert ratio[-1] >= 0.99 and (by_fraction.n_components_ == 1 or ratio[-2] < 0.99)
+    with pytest.raises(ValueError, match="n_components"):
+        PCAShapeModel(n_components=1.5).fit(population.heights)
+    with pytest.raises(ValueError, match="masks"):
+        PCAShapeModel().fit(population.heights, population.masks[:, :10])
+
+
+def test_generalisation_falls_and_specificity_follows_theory(population, model):
+    """Styner et al. 2003: G(k) falls to the noise floor at the true dimension (4); S(k) rises."""
+    heights, masks = population.heights[:30], population.masks[:30]
+    small = PCAShapeModel().fit(heights, masks)
+    general = generalisation(PCAShapeModel(), heights, masks, max_modes=6)
+    specific = specificity(small, heights, masks, n_samples=300, max_modes=6, rng=2)
+    print("generalisation (mm):", np.round(general.value, 4))
+    print("specificity (mm):", np.round(specific.value, 4))
+    assert np.all(np.diff(general.value[:4]) < 0)
+    # at k = 4 only noise is left: mean |residual| of Gaussian noise is sqrt(2/pi) sigma
+    assert general.value[3] == pytest.approx(np.sqrt(2 / np.pi) * NOISE_SD, rel=0.2)
+    assert general.value[0] > 10 * general.value[3]
+    assert np.all(np.diff(specific.value[:4]) > 0)
+    # the 4-mode model estimates the generating distribution: its specificity equals that of noise-free
+    # samples drawn with the known fields and the training coefficients' mean and covariance
+    coefficients = population.coefficients[:30]
+    drawn = np.random.default_rng(5).multivariate_normal(coefficients.mean(0), np.cov(coefficients.T), 300)
+    exact = population.mean_field + np.einsum("ij,jnm->inm", drawn, population.basis_fields)
+    exact_specificity = np.mean(np.min([shape_distances(exact, h) for h in heights], axis=0))
+    assert specific.value[3] == pytest.approx(exact_specificity, rel=0.1)
+    curve = compactness(model)
+    np.testing.assert_allclose(curve.value[-1], model.total_variance_, rtol=1e-10)
+
+
+def test_masks_intersection_and_partial_observations():
+    population = crown_population(n_shapes=30, shape=(40, 40), n_fields=3, noise_sd=NOISE_SD,
+                                  outline_sd=0.08, rng=2)
+    masks = population.masks
+    model = PCAShapeModel(n_components=3).fit(population.heights, masks)
+    np.testing.assert_array_equal(model.mask_, masks.all(axis=0))
+    assert np.isnan(model.mean_shape_[~model.mask_]).all() and np.isfinite(model.mean_shape_[model.mask_]).all()
+    reconstruction = model.reconstruct(population.heights)
+    assert np.isnan(reconstruction[:, ~model.mask_]).all()
+    fields = population.basis_fields.reshape(3, -1)[:, model.mask_.ravel()]
+    assert principal_angles(model.components_[:, model.mask_.ravel()], fields).max() < 2.0
+
+    # a shape seen only on its left half still gets the coefficients of the whole shape
+    full = model.transform(population.heights[0])
+    half = population.heights[0].copy()
+    half[:, 20:] = np.nan
+    np.testing.assert_allclose(model.transform(half), full, atol=0.05)
+    visible = np.ones_like(masks[0])
+    visible[:20] = False
+    np.testing.assert_allclose(model.transform(population.heights[0], masks=visible), full, atol=0.05)
+
+    # union: pixels valid in any shape are modelled, missing ones filled from their nearest valid pixel
+    union = PCAShapeModel(n_components=3, min_valid_fraction=1 / 30, fill="nearest").fit(population.heights, masks)
+    np.testing.assert_array_equal(union.mask_, masks.any(axis=0))
+    filled, _ = prepare_training_data(population.heights, masks, min_valid_fraction=1 / 30, fill="mean")
+    np.testing.assert_allclose(filled[:, union.mask_].mean(axis=0),
+                               np.nanmean(population.heights[:, union.mask_], axis=0), atol=1e-12)
+    with pytest.raises(ValueError, match="fill"):
+        prepare_training_data(population.heights, masks, fill="zero")
+
+
+def test_point_sets_of_a_deforming_sphere():
+    rng = np.random.default_rng(0)
+    theta, phi = np.meshgrid(np.linspace(0.2, np.pi - 0.2, 12), np.linspace(0, 2 * np.pi, 16, endpoint=False))
+    sphere = np.column_stack([np.sin(theta.ravel()) * np.cos(phi.ravel()),
+                              np.sin(theta.ravel()) * np.sin(phi.ravel()), np.cos(theta.ravel())])
+    scales = 5.0 + rng.standard_normal((25, 3)) * (0.8, 0.4, 0.2)  # anisotropic scaling: 3 modes
+    points = scales[:, None, :] * sphere[None] + 0.001 * rng.standard_normal((25, len(sphere), 3))
+    model = PCAShapeModel(n_components=0.999).fit(points)
+    assert model.n_components_ == 3 and model.feature_shape_ == (len(sphere), 3)
+    truth = np.stack([sphere * np.eye(3)[axis] for axis in range(3)])  # d points / d scale_axis
+    assert principal_angles(model.components_, truth).max() < 0.5
+    assert shape_distances(model.reconstruct(points), points).max() < 0.003  # mean point distance, mm
+
+
+def test_prior_figures(tmp_path, model, population):
+    paths = plot_prior_figures(model, tmp_path, n_modes=2, pixel_size=population.pixel_size)
+    curve = generalisation(PCAShapeModel(), population.heights[:8], max_modes=3)
+    paths.append(plot_mode_curves({"PCA": curve}, tmp_path / "generalisation.png", title="G(k)"))
+    for path in paths:
+        assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and path.stat().st_size > 5000
