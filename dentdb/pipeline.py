@@ -239,7 +239,7 @@ def _discover(paths) -> list[tuple[object, Path]]:
 
 def ingest(paths, db, manifest=None, jobs: int = 1, force: bool = False,
            store_volume: bool = True, segment: bool = True, params: dict | None = None,
-           progress: bool = True, lock_timeout: float = 2.0) -> IngestSummary:
+           progress: bool = True, lock_timeout: float = 2.0, on_outcome=None) -> IngestSummary:
     """Ingest every DICOM series under ``paths`` into the database ``db``.
 
     Parameters
@@ -265,6 +265,9 @@ def ingest(paths, db, manifest=None, jobs: int = 1, force: bool = False,
         tqdm progress bar on stderr.
     lock_timeout : float
         Seconds to wait for another writer before raising DatabaseBusy.
+    on_outcome : callable(status, series, detail), optional
+        Called as each series finishes: ("stored", series, record_id) once its record is on disk,
+        or ("rejected", series, reason).
 
     Returns
     -------
@@ -302,7 +305,7 @@ def ingest(paths, db, manifest=None, jobs: int = 1, force: bool = False,
             rows = ", ".join(str(n) for n in manifest_obj.unmatched_rows())
             summary.warnings.append((str(manifest), f"rows {rows} matched no series"))
         try:
-            _run_all(tasks, jobs, summary, database, progress)
+            _run_all(tasks, jobs, summary, database, progress, on_outcome)
         finally:
             database.refresh_catalog(write=True)
     summary.stored.sort(key=lambda s: s[0])
@@ -321,8 +324,10 @@ def _reject_duplicates(tasks: list[_Task], summary: IngestSummary) -> None:
             seen[task.record_id] = task.series
 
 
-def _record_outcome(outcome: tuple, summary: IngestSummary, bar) -> None:
+def _record_outcome(outcome: tuple, summary: IngestSummary, bar, on_outcome) -> None:
     status, series, detail, warnings = outcome
+    if on_outcome is not None:
+        on_outcome(status, series, detail)
     summary.warnings.extend((series, w) for w in warnings)
     if status == "stored":
         summary.stored.append((series, detail))
@@ -334,7 +339,8 @@ def _record_outcome(outcome: tuple, summary: IngestSummary, bar) -> None:
         bar.update(1)
 
 
-def _run_all(tasks: list[_Task], jobs: int, summary: IngestSummary, database, progress: bool):
+def _run_all(tasks: list[_Task], jobs: int, summary: IngestSummary, database, progress: bool,
+             on_outcome):
     from tqdm import tqdm
 
     bar = tqdm(total=len(tasks), unit="series", desc="ingest", file=sys.stderr,
@@ -343,7 +349,7 @@ def _run_all(tasks: list[_Task], jobs: int, summary: IngestSummary, database, pr
     try:
         if jobs == 1 or len(tasks) <= 1:
             for task in tasks:
-                _record_outcome(_run_task(task), summary, bar)
+                _record_outcome(_run_task(task), summary, bar, on_outcome)
                 if time.monotonic() - last_refresh > CATALOG_REFRESH_SECONDS:
                     database.refresh_catalog(write=True)
                     last_refresh = time.monotonic()
@@ -359,7 +365,7 @@ def _run_all(tasks: list[_Task], jobs: int, summary: IngestSummary, database, pr
                         outcome = future.result()
                     except Exception as exc:  # noqa: BLE001 - a worker died (killed, OOM)
                         outcome = ("rejected", task.series, f"worker process failed: {exc}", [])
-                    _record_outcome(outcome, summary, bar)
+                    _record_outcome(outcome, summary, bar, on_outcome)
                 if time.monotonic() - last_refresh > CATALOG_REFRESH_SECONDS:
                     database.refresh_catalog(write=True)
                     last_refresh = time.monotonic()

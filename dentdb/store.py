@@ -60,6 +60,9 @@ _MARKER = {"format": "dentdb-database", "version": 1}
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
 # Catalog columns every record has, whatever its metadata; subject fields come after these.
 _BASE_COLUMNS = ("record_id",)
+# Catalog columns beyond schemas/subject.json (filter kinds for dentdb.query).
+CATALOG_EXTRA_FIELDS = {"has_volume": "boolean", "has_labels": "boolean", "n_meshes": "integer",
+                        "ingested": "string"}
 
 
 class DatabaseBusy(RuntimeError):
@@ -570,7 +573,9 @@ class Database:
         if not marker.exists():
             if not create:
                 raise FileNotFoundError(f"{self.root}: no dentdb database here (no dentdb.json)")
-            if self.root.exists() and any(p.name != "lock" for p in self.root.iterdir()):
+            # A folder holding only a salt file is a database to be made with that salt (so two
+            # databases can share pseudonyms); anything else must not be taken over.
+            if self.root.exists() and any(p.name not in ("lock", "salt") for p in self.root.iterdir()):
                 raise ValueError(f"{self.root}: folder is not empty and is not a dentdb database; "
                                  "choose an empty or new folder")
             self.root.mkdir(parents=True, exist_ok=True)
@@ -777,13 +782,11 @@ class Database:
         dentdb.query.FilterError
             For a malformed filter, an unknown field or a value outside a field's vocabulary.
         """
-        frame = self.catalog()
-        if not filter_text or not filter_text.strip():
-            return frame
-        from .query import compile_filter
+        from .query import compile_filter, schema_fields
 
-        mask = compile_filter(filter_text)(frame)
-        return frame[np.asarray(mask, dtype=bool)].reset_index(drop=True)
+        compiled = compile_filter(filter_text, schema_fields(extra=CATALOG_EXTRA_FIELDS))
+        frame = self.catalog()
+        return frame[compiled.mask(frame)].reset_index(drop=True)
 
     # -- group results ------------------------------------------------------------------------
     def _result_path(self, kind: str, name: str) -> Path:

@@ -1,0 +1,305 @@
+"""Ingest through the pipeline and the CLI: geometry, idempotency, --force, --jobs, rejections,
+manifest, lock, query/info/export, and the segmentation stage stored with its parameters."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import h5py
+import numpy as np
+import pytest
+import SimpleITK as sitk
+from click.testing import CliRunner
+
+import dentdb.store as store
+from dentdb.cli import cli
+from dentdb.dicom_write import write_ct_series
+from dentdb.pipeline import ingest
+from dentdb.segment import segment_volume
+from dentdb.volume import Volume
+
+PHI = {"PatientName": "Quixotehaven^Zebulon", "PatientID": "PID-73519-XQ",
+       "PatientBirthDate": "19790315", "PatientAge": "031Y", "PatientSex": "F",
+       "EthnicGroup": "white", "InstitutionName": "Springfieldia Dental Clinic",
+       "OperatorsName": "Operatorovich^Boris", "ReferringPhysicianName": "Referrerson^Ada"}
+
+
+def rotation(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def small_volume(seed=0, shape=(10, 12, 14), spacing=(0.3, 0.25, 0.4), angle=0.3,
+                 origin=(-4.5, 7.25, 30.0)) -> Volume:
+    """Integer CT gray values on an oblique, anisotropic grid."""
+    rng = np.random.default_rng(seed)
+    array = rng.integers(-1000, 2500, size=shape).astype(np.float32)
+    return Volume(array, spacing, origin, rotation(angle))
+
+
+def tooth_volume(n=32, seed=0, spacing=(0.25, 0.25, 0.25), origin=(5.0, -3.0, 12.0)) -> Volume:
+    """Two enamel-capped dentine spheres above a wax slab, with noise: a segmentable specimen."""
+    rng = np.random.default_rng(seed)
+    k, j, i = np.mgrid[:n, :n, :n]
+    array = np.full((n, n, n), -1000.0)
+    array[: n // 4] = 0.0
+    for centre in ((n * 0.55, n * 0.5, n * 0.3), (n * 0.55, n * 0.5, n * 0.72)):
+        r = np.sqrt((k - centre[0]) ** 2 + (j - centre[1]) ** 2 + (i - centre[2]) ** 2)
+        array[r < n * 0.2] = 2400.0
+        array[r < n * 0.16] = 1500.0
+    array += rng.normal(0, 40, array.shape)
+    return Volume(array.round().astype(np.float32), spacing, origin)
+
+
+def write_specimens(root, n=3, patient=PHI, **kwargs) -> dict[str, Volume]:
+    """n small series in nested folders (one without file extensions, one RLE); name -> truth."""
+    truths = {}
+    for s in range(n):
+        name = f"specimen_{s:03d}"
+        truths[name] = small_volume(seed=s, angle=0.2 * s)
+        write_ct_series(truths[name], root / name / "ct", patient=dict(patient, PatientID=f"P{s}"),
+                        file_naming="noext" if s == 1 else "numbered",
+                        transfer_syntax="rle" if s == 2 else "explicit_le",
+                        series_description=f"specimen {s}", **kwargs)
+    return truths
+
+
+def assert_same_grid(rec: store.Record, truth: Volume):
+    vol = rec.volume()
+    np.testing.assert_array_equal(vol.array, truth.array)
+    np.testing.assert_allclose(vol.spacing, truth.spacing, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(vol.origin, truth.origin, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(vol.direction, truth.direction, rtol=0, atol=1e-9)
+
+
+def record_content(path) -> dict:
+    """Every dataset and attribute of a record file, except the ingest time."""
+    out = {}
+    with h5py.File(path, "r") as f:
+        def visit(name, obj):
+            for key, value in obj.attrs.items():
+                if not (name == "provenance" and key == "time"):
+                    out[f"{name}@{key}"] = value.tolist() if isinstance(value, np.ndarray) else value
+            if isinstance(obj, h5py.Dataset):
+                out[name] = obj[()].tobytes()
+        f.visititems(visit)
+    return out
+
+
+def test_ingest_stores_exact_geometry_and_is_idempotent(tmp_path):
+    truths = write_specimens(tmp_path / "scans")
+    runner = CliRunner()
+    db_path = tmp_path / "db"
+    result = runner.invoke(cli, ["ingest", str(tmp_path / "scans"), "--db", str(db_path),
+                                 "--no-segment", "--json"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    assert (summary["stored"], summary["skipped"], summary["rejected"]) == (3, 0, 0)
+    assert [r["series"] for r in summary["records"]["stored"]] == [f"{n}/ct" for n in truths]
+
+    db = store.open(db_path)
+    ids = {r["series"].split("/")[0]: r["record_id"] for r in summary["records"]["stored"]}
+    for name, truth in truths.items():
+        rec = db.record(ids[name])
+        store.check_record_file(rec.path)
+        assert_same_grid(rec, truth)
+        assert rec.meta["age"] == 31.0 and rec.meta["gender"] == "F" and rec.meta["race"] == "white"
+        assert rec.meta["shape"] == list(truth.shape)
+        assert rec.labels() is None and rec.mesh_names() == []
+        assert rec.provenance["deidentification"]["profile"] == \
+            "Basic Application Level Confidentiality Profile"
+        assert rec.provenance["parameters"]["read"]["max_voxels"] > 0
+    assert len({db.record(i).meta["subject"] for i in ids.values()}) == 3
+    # The same series again: all skipped, files untouched.
+    before = {p.name: p.stat().st_mtime_ns for p in db.records_dir.iterdir()}
+    result = runner.invoke(cli, ["ingest", str(tmp_path / "scans"), "--db", str(db_path),
+                                 "--no-segment", "--quiet"])
+    assert result.exit_code == 0 and result.stdout.strip() == "0 stored, 3 skipped, 0 rejected"
+    assert {p.name: p.stat().st_mtime_ns for p in db.records_dir.iterdir()} == before
+    # --force re-ingests: new files, same content except the time.
+    old = {i: record_content(db.record_path(i)) for i in ids.values()}
+    inodes = {i: db.record_path(i).stat().st_ino for i in ids.values()}
+    result = runner.invoke(cli, ["ingest", str(tmp_path / "scans"), "--db", str(db_path),
+                                 "--no-segment", "--force", "--quiet"])
+    assert result.exit_code == 0 and result.stdout.strip() == "3 stored, 0 skipped, 0 rejected"
+    for i in ids.values():
+        assert db.record_path(i).stat().st_ino != inodes[i]
+        assert record_content(db.record_path(i)) == old[i]
+    assert sorted(db.catalog()["record_id"]) == sorted(ids.values())
+
+
+def test_parallel_ingest_identical_to_serial(tmp_path):
+    write_specimens(tmp_path / "scans", n=3)
+    serial = store.open(tmp_path / "serial")
+    (tmp_path / "parallel").mkdir()
+    shutil.copy(serial.root / "salt", tmp_path / "parallel" / "salt")  # same salt -> same ids
+    s1 = ingest(tmp_path / "scans", serial, jobs=1, segment=False, progress=False)
+    s2 = ingest(tmp_path / "scans", tmp_path / "parallel", jobs=2, segment=False, progress=False)
+    assert s1.stored == s2.stored and len(s1.stored) == 3
+    parallel = store.open(tmp_path / "parallel")
+    assert serial.record_ids() == parallel.record_ids()
+    for rid in serial.record_ids():
+        assert record_content(serial.record_path(rid)) == record_content(parallel.record_path(rid))
+    drop = ["ingested"]
+    assert serial.catalog().drop(columns=drop).equals(parallel.catalog().drop(columns=drop))
+
+
+def test_rejections_are_reported_and_the_rest_is_stored(tmp_path):
+    scans = tmp_path / "scans"
+    truth = small_volume(seed=5)
+    write_ct_series(truth, scans / "good", patient=PHI)
+    write_ct_series(truth, scans / "mr", patient=PHI, study={"Modality": "MR"})
+    write_ct_series(truth, scans / "missing", patient=PHI)[4].unlink()
+    path = write_ct_series(truth, scans / "truncated", patient=PHI)[3]
+    path.write_bytes(path.read_bytes()[:-200])
+    write_ct_series(small_volume(seed=6, shape=(30, 40, 40)), scans / "big", patient=PHI)
+    (scans / "broken").mkdir()
+    (scans / "broken" / "x").write_bytes(b"\0" * 128 + b"DICM" + b"\xff" * 64)
+
+    result = CliRunner().invoke(cli, ["ingest", str(scans), "--db", str(tmp_path / "db"),
+                                      "--no-segment", "--max-voxels", "20000", "--json"])
+    assert result.exit_code == 1, result.output
+    summary = json.loads(result.stdout)
+    assert (summary["stored"], summary["rejected"]) == (1, 5)
+    assert [r["series"] for r in summary["records"]["stored"]] == ["good"]
+    reasons = {r["series"]: r["reason"] for r in summary["records"]["rejected"]}
+    assert "modality MR is not CT" in reasons["mr"]
+    assert "missing slices" in reasons["missing"]
+    assert "truncated or unreadable file" in reasons["truncated"]
+    assert "too large" in reasons["big"] and "limit 20,000" in reasons["big"]
+    assert "unreadable DICOM header" in next(v for k, v in reasons.items() if k.endswith("broken/x"))
+    assert all("\n" not in r for r in reasons.values())
+    db = store.open(tmp_path / "db")
+    assert len(db) == 1 and len(db.catalog()) == 1
+    assert_same_grid(next(iter(db)), truth)
+    # The human-readable form names each rejected series on stderr, the summary on stdout.
+    result = CliRunner().invoke(cli, ["ingest", str(scans), "--db", str(tmp_path / "db"),
+                                      "--no-segment", "--max-voxels", "20000", "--quiet"])
+    assert result.exit_code == 1
+    assert result.stdout.strip() == "0 stored, 1 skipped, 5 rejected"
+
+
+def test_manifest_fields_win_and_bad_rows_are_named(tmp_path):
+    write_specimens(tmp_path / "scans", n=2)
+    manifest = tmp_path / "manifest.csv"
+    manifest.write_text("folder,subject,age,jaw,specimen_kind,repair,tooth_types\n"
+                        "specimen_000,S017,40,lower,teeth_on_wax,pre,mandibular_molar;mandibular_premolar\n"
+                        "specimen_001,S018,,upper,jaw,post,maxillary_molar\n")
+    runner = CliRunner()
+    result = runner.invoke(cli, ["ingest", str(tmp_path / "scans"), "--db", str(tmp_path / "db"),
+                                 "--manifest", str(manifest), "--no-segment", "--quiet"])
+    assert result.exit_code == 0, result.output
+    db = store.open(tmp_path / "db")
+    frame = db.query('jaw == "lower"')
+    assert len(frame) == 1 and frame["age"].iloc[0] == 40.0  # manifest beats PatientAge 031Y
+    assert frame["tooth_types"].iloc[0] == ("mandibular_molar", "mandibular_premolar")
+    upper = db.query('tooth_type == "maxillary_molar" and repair == "post"')
+    assert list(upper["specimen_kind"]) == ["jaw"] and list(upper["age"]) == [31.0]
+    assert db.query('specimen_kind == "jaw" and age > 35').empty
+
+    bad = tmp_path / "bad.csv"
+    bad.write_text("folder,gender\nspecimen_000,F\nspecimen_001,X\n")
+    result = runner.invoke(cli, ["ingest", str(tmp_path / "scans"), "--db", str(tmp_path / "db2"),
+                                 "--manifest", str(bad), "--no-segment"])
+    assert result.exit_code == 2
+    assert "bad.csv row 3, field 'gender'" in result.stderr and "Traceback" not in result.output
+    assert len(store.open(tmp_path / "db2")) == 0
+
+
+def test_query_info_and_errors_through_the_cli(tmp_path):
+    write_specimens(tmp_path / "scans", n=3)
+    db_path = str(tmp_path / "db")
+    runner = CliRunner()
+    assert runner.invoke(cli, ["ingest", str(tmp_path / "scans"), "--db", db_path,
+                               "--no-segment", "--quiet"]).exit_code == 0
+    result = runner.invoke(cli, ["query", "--db", db_path, 'gender == "F" and 30 <= age <= 32',
+                                 "--format", "json"])
+    assert result.exit_code == 0
+    rows = json.loads(result.stdout)
+    assert len(rows) == 3 and all(r["age"] == 31.0 and len(r["spacing_mm"]) == 3 for r in rows)
+    result = runner.invoke(cli, ["query", "--db", db_path, "--format", "csv",
+                                 "--columns", "record_id,gender"])
+    assert result.stdout.splitlines()[0] == "record_id,gender" and len(result.stdout.splitlines()) == 4
+    for bad, message in [('gendr == "F"', "unknown field 'gendr'"),
+                         ('gender == "X"', "not a valid gender value"),
+                         ('age >= ', "filter")]:
+        result = runner.invoke(cli, ["query", "--db", db_path, bad])
+        assert result.exit_code == 2 and message in result.stderr, result.output
+        assert "Traceback" not in result.output and len(result.stderr.strip().splitlines()) == 1
+    result = runner.invoke(cli, ["query", "--db", db_path, "__import__('os').system('true')"])
+    assert result.exit_code == 2 and "Traceback" not in result.output
+    result = runner.invoke(cli, ["info", "--db", db_path])
+    assert result.exit_code == 0 and "3 records" in result.stdout and "gender: F 3" in result.stdout
+    rid = store.open(db_path).record_ids()[0]
+    result = runner.invoke(cli, ["info", "--db", db_path, rid[:6]])
+    assert result.exit_code == 0 and f"record {rid}" in result.stdout
+    assert "Basic Application Level Confidentiality Profile" in result.stdout
+    result = runner.invoke(cli, ["info", "--db", db_path, "zzz"])
+    assert result.exit_code != 0 and "no record 'zzz'" in result.output
+    result = runner.invoke(cli, ["query", "--db", str(tmp_path / "nowhere")])
+    assert result.exit_code != 0 and "no dentdb database" in result.output
+
+
+def test_second_writer_fails_clearly(tmp_path):
+    write_specimens(tmp_path / "scans", n=1)
+    db = store.open(tmp_path / "db")
+    with db.lock():
+        result = CliRunner().invoke(cli, ["ingest", str(tmp_path / "scans"), "--db",
+                                          str(tmp_path / "db"), "--no-segment", "--wait", "0"])
+    assert result.exit_code == 3
+    assert "another process" in result.stderr and "is writing to this database" in result.stderr
+    assert len(db) == 0
+
+
+def test_segmented_ingest_stores_labels_meshes_and_parameters(tmp_path):
+    truth = tooth_volume()
+    write_ct_series(truth, tmp_path / "scans" / "teeth", patient=PHI)
+    manifest = tmp_path / "m.json"
+    manifest.write_text(json.dumps([{"folder": "teeth", "specimen_kind": "teeth_on_wax",
+                                     "tooth_types": ["mandibular_molar", "mandibular_premolar"]}]))
+    summary = ingest(tmp_path / "scans", tmp_path / "db", manifest=manifest, progress=False,
+                     params={"segment": {"beta": 0.5}})
+    assert summary.ok and len(summary.stored) == 1
+    db = store.open(tmp_path / "db")
+    rec = db.record(summary.stored[0][1])
+    store.check_record_file(rec.path)
+    # The stored labels are exactly what the segmentation stage gives for this volume.
+    expected = segment_volume(truth, {"specimen_kind": "teeth_on_wax", "beta": 0.5})
+    np.testing.assert_array_equal(rec.labels(), expected.labels)
+    np.testing.assert_allclose(rec.segmentation["means"], expected.means)
+    assert rec.segmentation["params"]["beta"] == 0.5
+    assert rec.provenance["parameters"]["segment"]["specimen_kind"] == "teeth_on_wax"
+    assert len(rec.teeth) == 2 and rec.meta["n_teeth"] == 2
+    assert set(np.unique(rec.instances())) == {0, 1, 2}
+    assert {"structure/enamel", "tooth/1/outer", "tooth/2/outer"} <= set(rec.mesh_names())
+    outer = rec.mesh("tooth/1/outer")
+    # A sphere of radius 0.2 n voxels: its surface lies 1.6 mm from the centroid.
+    radius = np.linalg.norm(outer.vertices - np.asarray(rec.teeth[0]["centroid"]), axis=1)
+    assert abs(np.median(radius) - 0.2 * 32 * 0.25) < 0.15
+    assert db.query("n_teeth == 2 and has_labels")["record_id"].tolist() == [rec.record_id]
+
+    out = tmp_path / "export"
+    result = CliRunner().invoke(cli, ["export", "--db", str(tmp_path / "db"), rec.record_id,
+                                      "--out", str(out), "--meshes", "ply"])
+    assert result.exit_code == 0, result.output
+    image = sitk.ReadImage(str(out / "volume.nrrd"))
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(image), truth.array)
+    assert np.allclose(image.GetOrigin(), truth.origin) and np.allclose(image.GetSpacing(), truth.spacing)
+    labels = sitk.ReadImage(str(out / "labels.nrrd"))
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(labels), expected.labels)
+    # Voxel (i, j, k) of the exported image is where the record says it is in LPS.
+    ijk = (3, 5, 7)
+    assert np.allclose(labels.TransformIndexToPhysicalPoint(ijk), rec.volume().index_to_lps(ijk))
+    import trimesh
+    ply = trimesh.load(out / "meshes" / "tooth_1_outer.ply", process=False)
+    np.testing.assert_allclose(ply.vertices, outer.vertices, atol=1e-5)
+
+
+def test_no_volume_keeps_geometry_and_labels(tmp_path):
+    write_ct_series(tooth_volume(n=24), tmp_path / "scans" / "t", patient=PHI)
+    result = CliRunner().invoke(cli, ["ingest", str(tmp_path / "scans"), "--db", str(tmp_path / "db"),
+                                      "--no-volume", "--quiet"])
+    assert result.exit_code == 0, result.output
+    rec = next(iter(store.open(tmp_path / "db")))
+    assert not rec.has_volume and rec.labels() is not None and rec.mesh_names()
+    assert rec.geometry["spacing"] == pytest.approx((0.25, 0.25, 0.25))
