@@ -28,7 +28,7 @@ import numpy as np
 import pydicom
 from pydicom.dataset import Dataset
 from pydicom.multival import MultiValue
-from pydicom.pixels import get_decoder
+from pydicom.pixels import get_decoder, iter_pixels
 from pydicom.uid import AllTransferSyntaxes, UID, MediaStorageDirectoryStorage as MEDIA_STORAGE_DIRECTORY
 
 from .volume import Volume
@@ -644,6 +644,28 @@ def _decoder_problem(ref: SeriesRef) -> str | None:
     return None
 
 
+def _fill_frames(ref: SeriesRef, file_index: int, array: np.ndarray, slot: dict) -> None:
+    """Decode one file frame by frame (one frame in memory) into its slots of ``array``."""
+    info = ref.files[file_index]
+    n_decoded = 0
+    try:
+        for frame_index, pixels in enumerate(iter_pixels(info.path)):
+            if frame_index >= len(info.frames) or pixels.shape != (info.rows, info.columns):
+                raise ValueError(f"pixel data do not match the {info.rows}x{info.columns}x"
+                                 f"{len(info.frames)} header read while discovering")
+            geometry = info.frames[frame_index]
+            out = array[slot[(file_index, frame_index)]]
+            np.multiply(pixels, geometry.slope, out=out, casting="unsafe")
+            out += geometry.intercept
+            n_decoded += 1
+    except Exception as exc:  # any parser or decoder failure means the file is broken
+        raise SeriesRejected(ref, f"truncated or unreadable file {info.path.name} "
+                                  f"({type(exc).__name__}: {exc})") from None
+    if n_decoded != len(info.frames):
+        raise SeriesRejected(ref, f"truncated or unreadable file {info.path.name} ({n_decoded} of "
+                                  f"{len(info.frames)} frames decoded)")
+
+
 def read_series(ref: SeriesRef, max_voxels: int = DEFAULT_MAX_VOXELS, *,
                 spacing_tolerance: float = DEFAULT_SPACING_TOLERANCE) -> Volume:
     """Read one discovered series into a volume of gray values (float32, rescaled).
@@ -697,28 +719,13 @@ def read_series(ref: SeriesRef, max_voxels: int = DEFAULT_MAX_VOXELS, *,
         ref, [g for _, _, g in frames], spacing_tolerance)
     slot = {(frames[n][0], frames[n][1]): k for k, n in enumerate(order)}
     array = np.empty((len(frames), rows, columns), dtype=np.float32)
-    header, subject = {}, {}
-    # Files in slice order, so the first file read is the first slice (its header is reported).
-    file_order = list(dict.fromkeys(frames[n][0] for n in order))
-    for file_index in file_order:
-        info = ref.files[file_index]
-        try:
-            ds = pydicom.dcmread(info.path)
-            pixels = ds.pixel_array
-        except Exception as exc:  # any decoder or parser failure means the file is broken
-            raise SeriesRejected(ref, f"truncated or unreadable file {info.path.name} "
-                                      f"({type(exc).__name__}: {exc})") from None
-        pixels = pixels.reshape(-1, info.rows, info.columns) if pixels.size == \
-            info.n_frames * info.rows * info.columns else None
-        if pixels is None or (int(ds.Rows), int(ds.Columns)) != (info.rows, info.columns):
-            raise SeriesRejected(ref, f"truncated or unreadable file {info.path.name} (pixel data "
-                                      f"does not match its {info.rows}x{info.columns}x{info.n_frames} header)")
-        for frame_index, geometry in enumerate(info.frames):
-            out = array[slot[(file_index, frame_index)]]
-            np.multiply(pixels[frame_index], geometry.slope, out=out, casting="unsafe")
-            out += geometry.intercept
-        if not header:
-            header, subject = _header_facts(ds)
+    for file_index in dict.fromkeys(frames[n][0] for n in order):
+        _fill_frames(ref, file_index, array, slot)
+    first_file = ref.files[frames[order[0]][0]].path
+    try:
+        header, subject = _header_facts(pydicom.dcmread(first_file, stop_before_pixels=True))
+    except Exception as exc:
+        raise SeriesRejected(ref, f"unreadable file {first_file.name} ({type(exc).__name__}: {exc})") from None
     syntaxes = sorted({UID(f.transfer_syntax).name for f in ref.files if f.transfer_syntax})
     header.update({
         "TransferSyntax": syntaxes[0] if len(syntaxes) == 1 else syntaxes,

@@ -299,22 +299,23 @@ def test_each_rejection_names_its_series_and_the_others_still_read(tmp_path, mon
     with pytest.raises(SeriesRejected, match="unreadable DICOM header"):
         read_series(orphans[0])
 
-    read_calls = []
-    real_dcmread = pydicom.dcmread
+    pixel_reads = []
+    real_iter_pixels = dicom_reader.iter_pixels
 
-    def counting_dcmread(path, *args, **kwargs):
-        read_calls.append(str(path))
-        return real_dcmread(path, *args, **kwargs)
+    def recording_iter_pixels(path, *args, **kwargs):
+        pixel_reads.append(str(path))
+        return real_iter_pixels(path, *args, **kwargs)
 
-    monkeypatch.setattr(dicom_reader.pydicom, "dcmread", counting_dcmread)
+    monkeypatch.setattr(dicom_reader, "iter_pixels", recording_iter_pixels)
     for name, reason in expected.items():
         with pytest.raises(SeriesRejected) as excinfo:
             read_series(by_name[name])
         message = str(excinfo.value)
         assert f"'{name}'" in message and reason in message and "\n" not in message, message
         if name == "huge":  # rejected from the headers, before any pixel data is read
-            assert not [c for c in read_calls if "huge" in c]
+            assert not [c for c in pixel_reads if "huge" in c]
     volume = read_series(by_name["good"])
+    assert len([c for c in pixel_reads if "good" in c]) == SHAPE[0]
     assert_same_grid(volume, truth)
     np.testing.assert_array_equal(volume.array, truth.array)
 
