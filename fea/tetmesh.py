@@ -39,3 +39,44 @@ def structured_box(size=(1.0, 1.0, 1.0), shape=(2, 2, 2), origin=(0.0, 0.0, 0.0)
     corners = np.stack([index(i + (c & 1), j + ((c >> 1) & 1), k + ((c >> 2) & 1)) for c in range(8)], axis=1)
     tets = np.concatenate([corners[:, list(t)] for t in _KUHN])
     return nodes, orient_positive(nodes, tets)
+
+
+def elevate_to_tet10(model):
+    """A copy of a tet4 `FEModel` as tet10 with straight-edge midpoint nodes.
+
+    Surfaces become tri6 (corner winding kept); a node set gains the midpoint of every edge
+    whose two ends are in the set (so a fixed face stays fully fixed); element sets, loads,
+    BCs and materials are kept.
+    """
+    from dataclasses import replace
+
+    from .model import TET10_EDGES, TRI6_EDGES
+
+    if model.element_type != "tet4":
+        raise ValueError(f"elevate_to_tet10: model is already {model.element_type}")
+    elems, _ = model.all_elements()
+    edges = np.concatenate([elems[:, [a, b]] for a, b in TET10_EDGES])
+    key = np.sort(edges, axis=1)
+    uniq, inverse = np.unique(key, axis=0, return_inverse=True)
+    n0 = len(model.nodes)
+    mid_of_edge = n0 + np.arange(len(uniq))
+    nodes = np.vstack([model.nodes, 0.5 * (model.nodes[uniq[:, 0]] + model.nodes[uniq[:, 1]])])
+    mids = mid_of_edge[inverse.ravel()].reshape(len(TET10_EDGES), len(elems)).T
+    tet10 = np.hstack([elems, mids])
+    lookup = {tuple(e): m for e, m in zip(uniq.tolist(), mid_of_edge.tolist())}
+    parts, start = [], 0
+    for p in model.parts:
+        parts.append(replace(p, element_type="tet10", elements=tet10[start:start + len(p.elements)]))
+        start += len(p.elements)
+    surfaces = {}
+    for name, fac in model.surfaces.items():
+        extra = [[lookup[tuple(sorted((f[a], f[b])))] for a, b in TRI6_EDGES] for f in np.asarray(fac).tolist()]
+        surfaces[name] = np.hstack([fac, np.array(extra, dtype=np.int64).reshape(len(fac), 3)])
+    node_sets = {}
+    for name, idx in model.node_sets.items():
+        inside = np.zeros(len(nodes), bool)
+        inside[idx] = True
+        both = inside[uniq[:, 0]] & inside[uniq[:, 1]]
+        node_sets[name] = np.concatenate([np.asarray(idx), mid_of_edge[both]])
+    return replace(model, nodes=nodes, parts=parts, surfaces=surfaces, node_sets=node_sets,
+                   params={**model.params, "element_type": "tet10"})
