@@ -74,6 +74,9 @@ def _first_error(instance: dict, name: str) -> tuple[str | None, str] | None:
 
     def described(err) -> tuple[str | None, str]:
         if err.absolute_path:
+            if err.validator in ("pattern", "not"):  # the regex itself would not help the reader
+                rule = err.schema.get("description", "see schemas/")
+                return str(err.absolute_path[0]), f"{err.instance!r} is not valid: {rule}"
             return str(err.absolute_path[0]), err.message
         if err.validator == "additionalProperties":
             extra = sorted(set(instance) - set(properties), key=lambda k: order.get(k, 0))[0]
