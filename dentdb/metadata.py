@@ -599,7 +599,7 @@ DEIDENTIFICATION = {
         "every keyword containing " + ", ".join(_IDENTIFYING_WORDS),
         "private attributes (odd group) and tags that are not known DICOM keywords",
         "the raw demographic block dicom_subject (consumed by subject_metadata)",
-        "free text values still containing the patient's name or ID",
+        "values still containing the patient's name or ID, or a raw instance UID under another key",
     ],
     "hashed_attributes": "every keyword ending in UID except class/syntax UIDs: replaced by "
                          "HMAC-SHA256 with the database salt (16 hex digits), removed without salt",
@@ -670,6 +670,23 @@ def _phi_strings(dicom_subject) -> list[str]:
     return sorted(set(found), key=len, reverse=True)
 
 
+def _instance_uids(value) -> set[str]:
+    """Every instance UID value anywhere in a (nested) header, to catch copies under other names."""
+    found = set()
+    if isinstance(value, dict):
+        for key, item in value.items():
+            keyword = _keyword(key)
+            if keyword is not None and _is_instance_uid(_norm(keyword)):
+                found.update(str(u).strip() for u in (item if isinstance(item, (list, tuple)) else [item])
+                             if _text(u))
+            else:
+                found |= _instance_uids(item)
+    elif isinstance(value, (list, tuple)):
+        for item in value:
+            found |= _instance_uids(item)
+    return found
+
+
 def _scrub(value, salt: bytes | None, phi: list[str]):
     """Scrub one value: dicts and sequences recursively; a value holding PHI text -> _DROP."""
     if isinstance(value, dict):
@@ -725,10 +742,12 @@ def scrub_header(header: dict, salt: bytes | None = None) -> dict:
         PS3.15 Table E.1-1 dentdb knows, all dates and times of day, Patient* attributes except the
         retained characteristics (age, sex, size, weight, ethnic group, ...), anything naming a
         physician, operator, institution, address or telephone, private tags, and any remaining
-        string that contains the patient's name or ID from ``dicom_subject``.
+        string that contains the patient's name or ID from ``dicom_subject`` or an instance UID
+        (e.g. a raw SeriesInstanceUID copied under a non-DICOM key).
     """
     if not isinstance(header, dict):
         raise MetadataError(f"scrub_header: expected a dict, got {type(header).__name__}")
     if salt is not None:
         _check_salt(salt)
-    return _scrub_dict(header, salt, _phi_strings(header.get("dicom_subject")))
+    phi = _phi_strings(header.get("dicom_subject")) + sorted(_instance_uids(header), key=len, reverse=True)
+    return _scrub_dict(header, salt, phi)

@@ -252,6 +252,7 @@ def identifying_header():
         "AnatomicRegionSequence": [{"CodeValue": "T-D0100", "CodeMeaning": "Jaw region",
                                     "PerformingPhysicianName": "House^Greg"}],
         "ContrastBolusAgent": "none (Doe)",  # a value still holding the patient's name
+        "series_key": SERIES_UID, "notes": [f"from {STUDY_UID}"],  # raw UIDs under other names
         "dicom_subject": dicom_subject(),
         **PHI,
     }
@@ -270,7 +271,7 @@ def test_scrub_header_removes_phi_and_keeps_characteristics():
     assert scrubbed["AnatomicRegionSequence"] == [{"CodeValue": "T-D0100", "CodeMeaning": "Jaw region"}]
     for key in ("dicom_subject", "(0009,1010)", "(0010,0020)", "patient_name", "StudyDate",
                 "SeriesTime", "AcquisitionDateTime", "SeriesDescription", "ProtocolName", "StudyID",
-                "ContrastBolusAgent", "ReferencedImageSequence", *PHI):
+                "ContrastBolusAgent", "ReferencedImageSequence", "series_key", *PHI):
         assert key not in scrubbed, key
 
 
@@ -293,3 +294,32 @@ def test_deidentification_record_for_provenance():
     assert {"PatientName", "PatientID", "PatientBirthDate", "PatientAddress", "InstitutionName",
             "OperatorsName", "ReferringPhysicianName", "DeviceSerialNumber"} <= removed
     assert not removed & set(record["retained_patient_characteristics"])
+
+
+def test_real_dicom_header_scrubbed_end_to_end(tmp_path):
+    """A series written with fake PHI and read back: the subject fields and the scrubbed header
+    (what the store keeps) hold none of it, in any field, under any name."""
+    import numpy as np
+
+    from dentdb import Volume
+    from dentdb.dicom import discover_series, read_series
+    from dentdb.dicom_write import write_ct_series
+
+    patient = {k: PHI[k] for k in ("PatientName", "PatientID", "PatientBirthDate", "PatientAddress",
+                                   "InstitutionName", "OperatorsName", "ReferringPhysicianName",
+                                   "DeviceSerialNumber", "StationName")}
+    patient.update(PatientAge="034Y", PatientSex="F", EthnicGroup="Hispanic")
+    volume = Volume(np.zeros((3, 6, 6), np.float32), (0.3, 0.3, 0.4))
+    write_ct_series(volume, tmp_path / "scan", patient=patient)
+    header = read_series(discover_series([tmp_path])[0]).header
+    uids = sorted({v for k, v in header.items() if k.endswith("UID") and k != "SOPClassUID"}
+                  | {v for k, v in header["dicom_subject"].items() if k.endswith("UID")})
+    assert len(uids) >= 3  # study, series, frame of reference (+ SOP instance)
+    tags = {**{k: header[k] for k in ("StudyInstanceUID", "SeriesInstanceUID")}, **header["dicom_subject"]}
+    fields, warnings = subject_metadata(tags, None, SALT)
+    assert (fields["age"], fields["gender"], fields["race"], warnings) == (34.0, "F", "hispanic", [])
+    kept = json.dumps([fields, scrub_header(header, salt=SALT)], default=str)
+    for value in [*patient.values(), "Doe", "Jane", *uids]:
+        if value not in ("034Y", "F", "Hispanic"):  # retained patient characteristics
+            assert value not in kept, value
+    assert hash_uid(header["SeriesInstanceUID"], SALT) in kept
