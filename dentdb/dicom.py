@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import os
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, NamedTuple
@@ -373,16 +374,45 @@ def _file_info(path: Path, ds: Dataset) -> FileInfo:
     return FileInfo(path, syntax, rows, columns, n_frames, frames, localizer, source)
 
 
-def _probe(path: Path) -> tuple[Dataset | None, str | None]:
-    """Read a file's header: (dataset, None), (None, problem) or (None, None) if not DICOM."""
+def _examine(path: Path) -> tuple[str | None, dict, str | None]:
+    """Classify one file from its header.
+
+    Returns ``(series_uid, info, problem)``: ``(None, {}, None)`` for a file to ignore (not DICOM,
+    or not an image), ``(None, {}, problem)`` for DICOM whose series is unknown, and otherwise the
+    series UID with ``info = {"meta": series facts, "file": FileInfo or None}`` and the file's
+    defect, if any.
+    """
     if not _looks_like_dicom(path):
-        return None, None
+        return None, {}, None
+    with warnings.catch_warnings(record=True) as caught:  # pydicom warns on damaged files
+        warnings.simplefilter("always")
+        try:
+            ds = pydicom.dcmread(path, stop_before_pixels=True, force=True,
+                                 specific_tags=_DISCOVERY_TAGS)
+        except Exception as exc:  # pydicom raises many kinds of errors on malformed files
+            return None, {}, f"{path}: unreadable DICOM header ({type(exc).__name__}: {exc})"
+    uid = str(ds.get("SeriesInstanceUID", "") or "")
+    if not uid:
+        if "SOPClassUID" not in ds and not _is_dicomdir(ds):
+            why = f": {caught[0].message}" if caught else " (no SOP Class or Series Instance UID)"
+            return None, {}, f"{path}: unreadable DICOM header{why}"
+        if "Rows" in ds or "Columns" in ds:
+            return None, {}, f"{path}: image without SeriesInstanceUID"
+        return None, {}, None
+    if "Rows" not in ds and "Columns" not in ds and "PixelSpacing" not in ds:
+        return None, {}, None  # not an image object (report, presentation state, ...)
+    info = {"meta": {"study_uid": str(ds.get("StudyInstanceUID", "") or ""),
+                     "description": str(ds.get("SeriesDescription", "") or ""),
+                     "modality": str(ds.get("Modality", "") or "")},
+            "file": None}
     try:
-        ds = pydicom.dcmread(path, stop_before_pixels=True, force=True,
-                             specific_tags=_DISCOVERY_TAGS)
-    except Exception as exc:  # pydicom raises many kinds of errors on malformed files
-        return None, f"{path}: unreadable DICOM header ({type(exc).__name__}: {exc})"
-    return ds, None
+        info["file"] = _file_info(path, ds)
+    except Exception as exc:  # malformed values surface as assorted errors
+        return uid, info, f"{path.name} {exc}"
+    declared, found = info["file"].n_frames, len(info["file"].frames)
+    if declared != found:
+        return uid, info, f"{path.name} declares {declared} frames but has geometry for {found}"
+    return uid, info, None
 
 
 def _is_dicomdir(ds: Dataset) -> bool:
@@ -482,60 +512,42 @@ def discover_series(paths, progress: Callable[[int, int], None] | None = None) -
     """
     files = _iter_files(paths)
     by_series: dict[str, list[FileInfo]] = {}
+    members: dict[str, list[Path]] = {}  # every file naming the series, defective ones too
     meta: dict[str, dict] = {}
     problems_by_series: dict[str, list[str]] = {}
     orphans: list[SeriesRef] = []
     for done, path in enumerate(files, 1):
-        ds, problem = _probe(path)
-        if ds is not None:
-            uid = str(ds.get("SeriesInstanceUID", "") or "")
-            if "SOPClassUID" not in ds and not uid and not _is_dicomdir(ds):
-                problem = f"{path}: unreadable DICOM header (no SOP Class or Series Instance UID)"
-            elif "Rows" not in ds and "Columns" not in ds and "PixelSpacing" not in ds:
-                pass  # not an image object (DICOMDIR, report, ...): nothing to read
-            elif not uid:
-                problem = f"{path}: image without SeriesInstanceUID"
-            else:
-                meta.setdefault(uid, {
-                    "study_uid": str(ds.get("StudyInstanceUID", "") or ""),
-                    "description": str(ds.get("SeriesDescription", "") or ""),
-                    "modality": str(ds.get("Modality", "") or ""),
-                })
-                series_problems = problems_by_series.setdefault(uid, [])
-                series_files = by_series.setdefault(uid, [])
-                try:
-                    info = _file_info(path, ds)
-                except Exception as exc:  # malformed values surface as assorted errors
-                    series_problems.append(f"{path.name} {exc}")
-                else:
-                    series_files.append(info)
-                    if len(info.frames) != info.n_frames:
-                        series_problems.append(f"{path.name} declares {info.n_frames} frames but "
-                                               f"has geometry for {len(info.frames)}")
-        if problem:
+        uid, info, problem = _examine(path)
+        if uid is None and problem:
             orphans.append(SeriesRef(series_uid=None, folder=path.parent, problems=[problem]))
+        elif uid is not None:
+            members.setdefault(uid, []).append(path)
+            meta.setdefault(uid, info.pop("meta"))
+            by_series.setdefault(uid, [])
+            series_problems = problems_by_series.setdefault(uid, [])
+            if problem:
+                series_problems.append(problem)
+            if info.get("file") is not None:
+                by_series[uid].append(info["file"])
         if progress is not None:
             progress(done, len(files))
 
     refs = []
     for uid, infos in by_series.items():
         stacks, dropped = _split_series(infos)
-        file_problems = problems_by_series.get(uid, [])
+        file_problems = problems_by_series[uid]
         if not stacks:
-            if file_problems:  # every image file was defective: report it, do not drop it
-                stacks = [([], [])]
-            else:
+            if not file_problems:
                 log.info("series %s holds only localizer images; skipped", uid)
                 continue
+            stacks = [([], [])]  # every image file was defective: report it, do not drop it
+        folder = Path(os.path.commonpath([str(p.parent) for p in members[uid]]))
         for part, (stack, stack_problems) in enumerate(stacks):
-            ref = SeriesRef(series_uid=uid, part=part + 1 if len(stacks) > 1 else 0,
-                            files=sorted(stack, key=lambda i: str(i.path)),
-                            problems=(file_problems if part == 0 else []) + stack_problems,
-                            dropped=dropped if part == 0 else [], **meta[uid])
-            member_paths = ref.paths or [Path(p.split(": ")[0]) for p in dropped]
-            ref.folder = Path(os.path.commonpath([str(p.parent) for p in member_paths])) \
-                if member_paths else Path(".")
-            refs.append(ref)
+            refs.append(SeriesRef(
+                series_uid=uid, part=part + 1 if len(stacks) > 1 else 0, folder=folder,
+                files=sorted(stack, key=lambda i: str(i.path)),
+                problems=(file_problems if part == 0 else []) + stack_problems,
+                dropped=dropped if part == 0 else [], **meta[uid]))
     refs.sort(key=lambda r: (str(r.folder), r.description, r.series_uid or "", r.part))
     return refs + orphans
 

@@ -86,13 +86,17 @@ def test_round_trip_exact_geometry_and_values(tmp_path, enhanced, syntax):
     assert volume.header["TransferSyntax"] == pydicom.uid.UID(ds.file_meta.TransferSyntaxUID).name
 
 
-@pytest.mark.parametrize("syntax", ["explicit_le", "rle"])
-def test_simpleitk_reads_the_same_grid(tmp_path, syntax):
+@pytest.mark.parametrize("enhanced", [False, True], ids=["classic", "enhanced"])
+@pytest.mark.parametrize("syntax", ["explicit_le", "jpeg2000"])
+def test_simpleitk_reads_the_same_grid(tmp_path, enhanced, syntax):
     truth = make_volume(seed=2)
-    write_ct_series(truth, tmp_path, transfer_syntax=syntax)
-    reader = sitk.ImageSeriesReader()
-    reader.SetFileNames(reader.GetGDCMSeriesFileNames(str(tmp_path)))
-    image = reader.Execute()
+    paths = write_ct_series(truth, tmp_path, transfer_syntax=syntax, enhanced=enhanced)
+    if enhanced:
+        image = sitk.ReadImage(str(paths[0]))
+    else:
+        reader = sitk.ImageSeriesReader()
+        reader.SetFileNames(reader.GetGDCMSeriesFileNames(str(tmp_path)))
+        image = reader.Execute()
     ours = read_series(only_series(tmp_path))
     np.testing.assert_allclose(image.GetOrigin(), ours.origin, rtol=0, atol=1e-9)
     np.testing.assert_allclose(image.GetSpacing(), ours.spacing, rtol=0, atol=1e-9)
@@ -318,6 +322,38 @@ def test_each_rejection_names_its_series_and_the_others_still_read(tmp_path, mon
     assert len([c for c in pixel_reads if "good" in c]) == SHAPE[0]
     assert_same_grid(volume, truth)
     np.testing.assert_array_equal(volume.array, truth.array)
+
+
+def test_stacks_in_two_orientations_under_one_uid_become_two_parts(tmp_path):
+    axial = make_volume(seed=14)
+    coronal = make_volume(seed=15, shape=(5, 32, 36), direction=rotation(np.pi / 2, 0, 0))
+    uid = generate_uid()
+    write_ct_series(axial, tmp_path / "a", series_uid=uid, series_description="mpr")
+    write_ct_series(coronal, tmp_path / "c", series_uid=uid, series_description="mpr")
+    refs = discover_series(tmp_path)
+    assert [(r.part, len(r.files)) for r in refs] == [(1, SHAPE[0]), (2, 5)]
+    assert len({r.key for r in refs}) == 2
+    for ref, truth in zip(refs, (axial, coronal)):
+        volume = read_series(ref)
+        assert_same_grid(volume, truth)
+        np.testing.assert_array_equal(volume.array, truth.array)
+        assert volume.header["series_key"] == ref.key
+
+
+def test_transfer_syntax_without_decoder_is_rejected_before_decoding(tmp_path):
+    for path in write_ct_series(make_volume(seed=16), tmp_path, series_description="jpegls"):
+        ds = pydicom.dcmread(path)
+        ds.PixelData = pydicom.encaps.encapsulate([b"\xff\xd8\xff\xf7" + b"\0" * 64])
+        ds["PixelData"].VR = "OB"
+        ds.file_meta.TransferSyntaxUID = pydicom.uid.JPEGLSLossless
+        ds.save_as(path)
+    ref = only_series(tmp_path)
+    if pydicom.pixels.get_decoder(pydicom.uid.JPEGLSLossless).is_available:
+        reason = "truncated or unreadable file"
+    else:
+        reason = "no installed decoder for transfer syntax JPEG-LS Lossless"
+    with pytest.raises(SeriesRejected, match=reason):
+        read_series(ref)
 
 
 def test_size_limit_is_configurable(tmp_path):
