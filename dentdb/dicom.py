@@ -30,7 +30,14 @@ import pydicom
 from pydicom.dataset import Dataset
 from pydicom.multival import MultiValue
 from pydicom.pixels import get_decoder, iter_pixels
-from pydicom.uid import AllTransferSyntaxes, UID, MediaStorageDirectoryStorage as MEDIA_STORAGE_DIRECTORY
+from pydicom.uid import (
+    UID,
+    AllTransferSyntaxes,
+    ExplicitVRBigEndian,
+    ExplicitVRLittleEndian,
+    ImplicitVRLittleEndian,
+)
+from pydicom.uid import MediaStorageDirectoryStorage as MEDIA_STORAGE_DIRECTORY
 
 from .volume import Volume
 
@@ -167,6 +174,10 @@ class SeriesRef:
     problems: list[str] = field(default_factory=list)
     dropped: list[str] = field(default_factory=list)
     part: int = 0
+
+    def __repr__(self) -> str:
+        return (f"SeriesRef({self.label!r}, {len(self.files)} files, {len(self.problems)} problems, "
+                f"{len(self.dropped)} dropped)")
 
     @property
     def key(self) -> str:
@@ -343,6 +354,17 @@ def _classic_multiframe_offsets(ds: Dataset, n_frames: int) -> tuple[np.ndarray,
                      "SpacingBetweenSlices or SliceThickness")
 
 
+def _transfer_syntax(ds: Dataset) -> str:
+    """The file meta's transfer syntax, or for a raw dataset the encoding pydicom detected."""
+    meta = getattr(ds, "file_meta", None)
+    if meta is not None and meta.get("TransferSyntaxUID"):
+        return str(meta.TransferSyntaxUID)
+    implicit, little = ds.original_encoding
+    if implicit:
+        return ImplicitVRLittleEndian
+    return ExplicitVRLittleEndian if little else ExplicitVRBigEndian
+
+
 def _file_info(path: Path, ds: Dataset) -> FileInfo:
     """Geometry of every frame of one image file (raises ValueError on a defect)."""
     rows, columns = int(ds.Rows), int(ds.Columns)
@@ -353,7 +375,7 @@ def _file_info(path: Path, ds: Dataset) -> FileInfo:
         raise ValueError("is not a grayscale image (SamplesPerPixel != 1)")
     image_type = [str(v).upper() for v in (ds.get("ImageType") or [])]
     localizer = "LOCALIZER" in image_type
-    syntax = str(ds.file_meta.get("TransferSyntaxUID", "")) if hasattr(ds, "file_meta") else ""
+    syntax = _transfer_syntax(ds)
     source = "positions"
     if "PerFrameFunctionalGroupsSequence" in ds:
         frames = _enhanced_frames(ds)  # a frame count mismatch is reported by the caller
@@ -644,8 +666,6 @@ def _header_facts(ds: Dataset) -> tuple[dict, dict]:
 
 def _decoder_problem(ref: SeriesRef) -> str | None:
     for syntax in sorted({f.transfer_syntax for f in ref.files}):
-        if not syntax:
-            continue
         uid = UID(syntax)
         try:
             available = get_decoder(uid).is_available
@@ -661,7 +681,7 @@ def _fill_frames(ref: SeriesRef, file_index: int, array: np.ndarray, slot: dict)
     info = ref.files[file_index]
     n_decoded = 0
     try:
-        for frame_index, pixels in enumerate(iter_pixels(info.path)):
+        for frame_index, pixels in enumerate(iter_pixels(info.path, transfer_syntax_uid=info.transfer_syntax)):
             if frame_index >= len(info.frames) or pixels.shape != (info.rows, info.columns):
                 raise ValueError(f"pixel data do not match the {info.rows}x{info.columns}x"
                                  f"{len(info.frames)} header read while discovering")
@@ -735,10 +755,10 @@ def read_series(ref: SeriesRef, max_voxels: int = DEFAULT_MAX_VOXELS, *,
         _fill_frames(ref, file_index, array, slot)
     first_file = ref.files[frames[order[0]][0]].path
     try:
-        header, subject = _header_facts(pydicom.dcmread(first_file, stop_before_pixels=True))
+        header, subject = _header_facts(pydicom.dcmread(first_file, stop_before_pixels=True, force=True))
     except Exception as exc:
         raise SeriesRejected(ref, f"unreadable file {first_file.name} ({type(exc).__name__}: {exc})") from None
-    syntaxes = sorted({UID(f.transfer_syntax).name for f in ref.files if f.transfer_syntax})
+    syntaxes = sorted({UID(f.transfer_syntax).name for f in ref.files})
     header.update({
         "TransferSyntax": syntaxes[0] if len(syntaxes) == 1 else syntaxes,
         "n_files": len(ref.files),

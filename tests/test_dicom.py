@@ -222,6 +222,20 @@ def test_messy_folder_shuffled_nested_noext_with_scouts(tmp_path):
     assert volume.header["n_localizers_dropped"] == 1
 
 
+def test_raw_dataset_without_preamble_is_found_by_content(tmp_path):
+    truth = make_volume(seed=17)
+    for path in write_ct_series(truth, tmp_path, file_naming="noext"):
+        ds = pydicom.dcmread(path)
+        del ds.file_meta
+        ds.preamble = None
+        pydicom.dcmwrite(path, ds, implicit_vr=True, little_endian=True)  # no 'DICM', no meta
+    assert path.read_bytes()[128:132] != b"DICM"
+    volume = read_series(only_series(tmp_path))
+    assert_same_grid(volume, truth)
+    np.testing.assert_array_equal(volume.array, truth.array)
+    assert volume.header["TransferSyntax"] == "Implicit VR Little Endian"
+
+
 def test_demographics_go_to_dicom_subject_only(tmp_path):
     phi = {"PatientName": "Fakename^Alice", "PatientID": "PID-778899", "PatientBirthDate": "19800102",
            "PatientAge": "045Y", "PatientSex": "F", "EthnicGroup": "asian",
