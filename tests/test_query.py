@@ -131,20 +131,22 @@ def test_bad_filters_are_clear_filter_errors(text, message):
 
 
 @pytest.mark.parametrize("text", [
-    "__import__('os').system('touch /tmp/dentdb_pwned')",
-    "__import__('pathlib').Path('/tmp/dentdb_pwned').touch()",
-    "gender == \"F\" or __import__('os').system('x') == 0",
+    "__import__('os').system('touch {marker}')",
+    "__import__('pathlib').Path('{marker}').touch()",
+    "gender == \"F\" or __import__('os').system('touch {marker}') == 0",
+    "open('{marker}', 'w').write('x') > 0",
     "().__class__.__bases__[0].__subclasses__()",
     "age < (lambda: 3)()",
-    "open('/etc/passwd').read() == ''",
     "age < 1; import os",
     "age < 1e999999 or exec('x')",
-    "{'a': 1}",
+    "{{'a': 1}}",
     "age.__class__ == 'x'",
 ])
 def test_filters_never_run_code(text, tmp_path):
+    marker = tmp_path / "pwned"
     with pytest.raises(FilterError):
-        compile_filter(text).mask(DF)
+        compile_filter(text.format(marker=marker)).mask(DF)
+    assert not marker.exists()
 
 
 def test_schema_fields_follow_the_schema():
