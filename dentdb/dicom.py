@@ -297,10 +297,14 @@ def _first_item(ds: Dataset | None, keyword: str) -> Dataset | None:
 
 
 def _rescale(source: Dataset | None) -> tuple[float, float] | None:
+    """(RescaleSlope, RescaleIntercept) of a dataset or functional group item, None if absent."""
     if source is None or "RescaleSlope" not in source and "RescaleIntercept" not in source:
         return None
-    slope = float(source.get("RescaleSlope", 1.0) or 1.0)
-    intercept = float(source.get("RescaleIntercept", 0.0) or 0.0)
+    slope, intercept = source.get("RescaleSlope"), source.get("RescaleIntercept")
+    slope = 1.0 if slope in (None, "") else float(slope)  # empty type-2 values mean identity
+    intercept = 0.0 if intercept in (None, "") else float(intercept)
+    if slope == 0 or not np.isfinite(slope) or not np.isfinite(intercept):
+        raise ValueError(f"has an invalid rescale (slope {slope}, intercept {intercept})")
     return slope, intercept
 
 
@@ -728,6 +732,9 @@ def read_series(ref: SeriesRef, max_voxels: int = DEFAULT_MAX_VOXELS, *,
         Non-CT modality, too large, unreadable/truncated file, missing or duplicate slices,
         non-uniform spacing, inconsistent orientation or pixel size, no decoder installed.
     """
+    if max_voxels < 1 or not 0 < spacing_tolerance < 0.5:
+        raise ValueError(f"read_series needs max_voxels >= 1 and 0 < spacing_tolerance < 0.5, got "
+                         f"{max_voxels} and {spacing_tolerance}")
     if ref.series_uid is None or not ref.files:
         raise SeriesRejected(ref, "; ".join(ref.problems) or "no image files")
     if ref.modality.upper() != "CT":
