@@ -7,7 +7,8 @@ dentdb prior HDF5 (documented in ``schemas/prior.json``; one file per model)::
                             n_training, total_variance, noise_variance, group_query, source,
                             dentdb_version, created (ISO 8601 UTC), params (JSON), model_params (JSON)
     /mean                   float64 feature_shape, NaN outside the mask (height maps: mm)
-    /modes                  float64 (k, *feature_shape), orthonormal as flattened vectors, 0 off-mask
+    /modes                  float64 (k, *feature_shape), orthonormal as flattened vectors (PCA modes
+                            are 0 off-mask; 2D-PCA modes need not be, the mean is NaN there)
     /variances              float64 (k,), mm^2; shape = mean + sum_l w_l sqrt(variances_l) modes_l
     /mask                   uint8 feature_shape, 1 where the model is defined
     /training_coefficients  float64 (M, k), training shapes in SD units
@@ -189,8 +190,8 @@ def model_from_prior(prior: dict):
         raise ValueError(f"model_type: unknown prior model type {prior['model_type']!r}")
     model = classes[prior["model_type"]](**prior["model_params"])
     mask = prior["mask"]
-    modes = prior["modes"].reshape(len(prior["variances"]), -1)
-    model._set_fitted(mean=prior["mean"][mask], components=modes[:, mask.ravel()],
+    modes = prior["modes"]
+    model._set_fitted(mean=prior["mean"], components=modes,
                       variances=prior["variances"], total_variance=prior["total_variance"], mask=mask,
                       feature_shape=prior["mean"].shape, n_samples=prior["n_training"])
     model.params_ = prior["params"]

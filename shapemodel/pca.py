@@ -141,7 +141,8 @@ class LinearShapeModel:
     Fitted attributes
     -----------------
     mean_ : ndarray (D,), the mean shape flattened, NaN outside ``mask_``.
-    components_ : ndarray (k, D), orthonormal modes (rows), zero outside ``mask_``.
+    components_ : ndarray (k, D), orthonormal modes (rows); PCA modes are zero outside ``mask_``,
+        2D-PCA modes D_l B^T may not be (shapes are NaN there whatever the modes hold).
     explained_variance_ : ndarray (k,), variance of each mode (mm^2 for data in mm).
     explained_variance_ratio_ : ndarray (k,), variance over the total variance of the training data.
     total_variance_ : float, total variance of the (filled) training data inside the mask.
@@ -165,12 +166,12 @@ class LinearShapeModel:
 
     def _set_fitted(self, *, mean, components, variances, total_variance, mask, feature_shape,
                     n_samples, extra_params=None):
-        """Store a fitted model given over the masked features (mean (Dv,), components (k, Dv))."""
+        """Store a fitted model: mean (D,) (ignored outside ``mask``), orthonormal components (k, D)."""
         self.feature_shape_ = tuple(int(s) for s in feature_shape)
         self.mask_ = np.asarray(mask, dtype=bool).reshape(self.feature_shape_)
-        self._valid_index = np.flatnonzero(self.mask_.ravel())
-        self._mean_valid = np.asarray(mean, dtype=np.float64)
-        self._components_valid = np.asarray(components, dtype=np.float64)
+        self._in_mask = self.mask_.ravel()
+        self._mean = np.where(self._in_mask, np.asarray(mean, dtype=np.float64).ravel(), 0.0)
+        self._components = np.asarray(components, dtype=np.float64).reshape(len(variances), -1)
         self.explained_variance_ = np.asarray(variances, dtype=np.float64)
         self.total_variance_ = float(total_variance)
         self.noise_variance_ = 0.0
@@ -180,7 +181,7 @@ class LinearShapeModel:
         return self
 
     def _check_fitted(self):
-        if not hasattr(self, "_mean_valid"):
+        if not hasattr(self, "_mean"):
             raise RuntimeError(f"{type(self).__name__}: call fit() before using the model")
 
     # ---- fitted views -------------------------------------------------------------------------
@@ -197,16 +198,12 @@ class LinearShapeModel:
     @property
     def mean_(self) -> np.ndarray:
         self._check_fitted()
-        mean = np.full(self.mask_.size, np.nan)
-        mean[self._valid_index] = self._mean_valid
-        return mean
+        return np.where(self._in_mask, self._mean, np.nan)
 
     @property
     def components_(self) -> np.ndarray:
         self._check_fitted()
-        components = np.zeros((self.n_components_, self.mask_.size))
-        components[:, self._valid_index] = self._components_valid
-        return components
+        return self._components.copy()
 
     @property
     def mean_shape_(self) -> np.ndarray:
@@ -247,16 +244,17 @@ class LinearShapeModel:
         self._check_fitted()
         X, single = self._as_batch(X)
         k = self._coefficients(n_modes)
-        values = X.reshape(len(X), -1)[:, self._valid_index]
-        observed = np.isfinite(values)
+        values = X.reshape(len(X), -1)
+        observed = np.isfinite(values) & self._in_mask
         if masks is not None:
             masks, _ = self._as_batch(masks, name="masks", dtype=bool)
-            observed &= masks.reshape(len(X), -1)[:, self._valid_index]
+            observed &= masks.reshape(len(X), -1)
         scale = np.sqrt(self.explained_variance_[:k])
-        weighted = self._components_valid[:k].T * scale  # (Dv, k): coefficient -> displacement
-        deviation = np.where(observed, values - self._mean_valid, 0.0)
-        coefficients = deviation @ self._components_valid[:k].T / scale
-        for i in np.flatnonzero(~observed.all(axis=1)):
+        weighted = self._components[:k].T * scale  # (D, k): coefficient -> displacement
+        # outside the model mask there are no data: the offset from the mean counts as zero there
+        deviation = np.where(observed, values - self._mean, 0.0)
+        coefficients = deviation @ self._components[:k].T / scale
+        for i in np.flatnonzero((~observed & self._in_mask).any(axis=1)):
             rows = observed[i]
             if rows.sum() < k:
                 raise ValueError(f"X: shape {i} has {rows.sum()} observed values, fewer than {k} modes")
@@ -276,9 +274,8 @@ class LinearShapeModel:
         if coefficients.ndim != 2 or not 1 <= k <= self.n_components_:
             raise ValueError(f"coefficients: expected (M, k<= {self.n_components_}) or (k,), "
                              f"got shape {coefficients.shape}")
-        displacement = (coefficients * np.sqrt(self.explained_variance_[:k])) @ self._components_valid[:k]
-        shapes = np.full((len(coefficients), self.mask_.size), np.nan)
-        shapes[:, self._valid_index] = self._mean_valid + displacement
+        displacement = (coefficients * np.sqrt(self.explained_variance_[:k])) @ self._components[:k]
+        shapes = np.where(self._in_mask, self._mean + displacement, np.nan)
         shapes = shapes.reshape((len(coefficients),) + self.feature_shape_)
         return shapes[0] if single else shapes
 
@@ -353,7 +350,11 @@ class PCAShapeModel(LinearShapeModel):
         mean = data.mean(axis=0)
         modes, variances, total_variance = principal_modes(data - mean)
         k = choose_n_components(variances, total_variance, self.n_components)
-        self._set_fitted(mean=mean, components=modes[:k], variances=variances[:k],
+        full_mean = np.full(model_mask.size, np.nan)
+        full_mean[model_mask.ravel()] = mean
+        components = np.zeros((k, model_mask.size))  # a PCA mode does not move features without data
+        components[:, model_mask.ravel()] = modes[:k]
+        self._set_fitted(mean=full_mean, components=components, variances=variances[:k],
                          total_variance=total_variance, mask=model_mask, feature_shape=filled.shape[1:],
                          n_samples=len(filled))
         self.training_coefficients_ = self.transform(filled)

@@ -19,7 +19,8 @@ u = Ubar + sum_l alpha_l sqrt(lambda_l) D_l B^T, with the interface of :class:`P
 eigenvectors A (n x K_rows): features C_i = A^T Uhat_i B (K_rows x K), maps back as A C B^T.
 
 Pixels outside the model mask carry no data: their mean offset is set to zero before G is formed
-(they add nothing to G) and the model returns NaN there.
+(they add nothing to G) and when a map is projected, and the model returns NaN there. The modes
+D_l B^T are orthonormal over the whole grid and may be non-zero outside the mask.
 """
 from __future__ import annotations
 
@@ -109,7 +110,7 @@ class TwoDPCAShapeModel(LinearShapeModel):
         self.column_eigenvalues_ = column_eigenvalues
         self.row_basis_ = row_basis
         self.feature_components_ = feature_components[:n_modes]
-        self._set_fitted(mean=mean[model_mask], components=modes[:n_modes][:, model_mask],
+        self._set_fitted(mean=mean, components=modes[:n_modes],
                          variances=variances[:n_modes], total_variance=total_variance, mask=model_mask,
                          feature_shape=filled.shape[1:], n_samples=n_shapes,
                          extra_params={"k_used": int(column_basis.shape[1]),
