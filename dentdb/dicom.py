@@ -150,6 +150,8 @@ class SeriesRef:
     ----------
     series_uid : str or None
         SeriesInstanceUID; ``None`` for a file whose series could not be determined.
+    unidentified_file : Path or None
+        For a ``series_uid=None`` entry: the DICOM file whose series could not be determined.
     part : int
         0 for a whole series; 1, 2, ... when one SeriesInstanceUID holds stacks in several
         orientations, each returned as its own part (use :attr:`key` as the identity).
@@ -174,6 +176,7 @@ class SeriesRef:
     problems: list[str] = field(default_factory=list)
     dropped: list[str] = field(default_factory=list)
     part: int = 0
+    unidentified_file: Path | None = None
 
     def __repr__(self) -> str:
         return (f"SeriesRef({self.label!r}, {len(self.files)} files, {len(self.problems)} problems, "
@@ -182,7 +185,7 @@ class SeriesRef:
     @property
     def key(self) -> str:
         """Stable identity: the SeriesInstanceUID, plus ``#part`` for a multi-orientation part."""
-        base = self.series_uid or f"file:{self.folder}"
+        base = self.series_uid or f"file:{self.unidentified_file or self.folder}"
         return f"{base}#{self.part}" if self.part else base
 
     @property
@@ -197,7 +200,7 @@ class SeriesRef:
     def label(self) -> str:
         """Short human name for messages: description, shortened UID and folder."""
         if self.series_uid is None:
-            return f"unidentified DICOM in {self.folder}"
+            return f"unidentified DICOM file {self.unidentified_file or self.folder}"
         uid = self.series_uid if len(self.series_uid) <= 16 else "..." + self.series_uid[-12:]
         part = f" part {self.part}" if self.part else ""
         description = f"'{self.description}' " if self.description else ""
@@ -416,14 +419,14 @@ def _examine(path: Path) -> tuple[str | None, dict, str | None]:
             ds = pydicom.dcmread(path, stop_before_pixels=True, force=True,
                                  specific_tags=_DISCOVERY_TAGS)
         except Exception as exc:  # pydicom raises many kinds of errors on malformed files
-            return None, {}, f"{path}: unreadable DICOM header ({type(exc).__name__}: {exc})"
+            return None, {}, f"unreadable DICOM header ({type(exc).__name__}: {exc})"
     uid = str(ds.get("SeriesInstanceUID", "") or "")
     if not uid:
         if "SOPClassUID" not in ds and not _is_dicomdir(ds):
             why = f": {caught[0].message}" if caught else " (no SOP Class or Series Instance UID)"
-            return None, {}, f"{path}: unreadable DICOM header{why}"
+            return None, {}, f"unreadable DICOM header{why}"
         if "Rows" in ds or "Columns" in ds:
-            return None, {}, f"{path}: image without SeriesInstanceUID"
+            return None, {}, "image without SeriesInstanceUID"
         return None, {}, None
     if "Rows" not in ds and "Columns" not in ds and "PixelSpacing" not in ds:
         return None, {}, None  # not an image object (report, presentation state, ...)
@@ -545,7 +548,8 @@ def discover_series(paths, progress: Callable[[int, int], None] | None = None) -
     for done, path in enumerate(files, 1):
         uid, info, problem = _examine(path)
         if uid is None and problem:
-            orphans.append(SeriesRef(series_uid=None, folder=path.parent, problems=[problem]))
+            orphans.append(SeriesRef(series_uid=None, folder=path.parent, problems=[problem],
+                                     unidentified_file=path))
         elif uid is not None:
             members.setdefault(uid, []).append(path)
             meta.setdefault(uid, info.pop("meta"))
