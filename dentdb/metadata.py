@@ -630,11 +630,13 @@ _IDENTIFYING_NORM = tuple(_norm(w) for w in _IDENTIFYING_WORDS)
 def _keyword(key) -> str | None:
     """The DICOM keyword of a header key (keywords pass; '(0010,0010)' or '0x00100010' looked up);
     None for private or unknown tags."""
-    text = str(key)
-    match = _TAG_RE.match(text)
-    if not match:
-        return text
-    group, element = int(match.group(1), 16), int(match.group(2), 16)
+    if isinstance(key, int):  # a pydicom Tag or a plain 0xGGGGEEEE number
+        group, element = key >> 16, key & 0xFFFF
+    else:
+        match = _TAG_RE.match(str(key))
+        if not match:
+            return str(key)
+        group, element = int(match.group(1), 16), int(match.group(2), 16)
     if group % 2 == 1:
         return None  # private attribute
     from pydicom.datadict import keyword_for_tag
@@ -687,6 +689,9 @@ def _instance_uids(value) -> set[str]:
     return found
 
 
+_DROP = object()  # marks a value to leave out
+
+
 def _scrub(value, salt: bytes | None, phi: list[str]):
     """Scrub one value: dicts and sequences recursively; a value holding PHI text -> _DROP."""
     if isinstance(value, dict):
@@ -701,9 +706,6 @@ def _scrub(value, salt: bytes | None, phi: list[str]):
     return value
 
 
-_DROP = object()
-
-
 def _scrub_dict(header: dict, salt: bytes | None, phi: list[str]) -> dict:
     out = {}
     for key, value in header.items():
@@ -713,7 +715,7 @@ def _scrub_dict(header: dict, salt: bytes | None, phi: list[str]) -> dict:
             continue
         if _is_instance_uid(norm):
             if salt is not None and _text(value):
-                out[key] = ([hash_uid(v, salt) for v in value] if isinstance(value, (list, tuple))
+                out[key] = ([hash_uid(v, salt) for v in value if _text(v)] if isinstance(value, (list, tuple))
                             else hash_uid(value, salt))
             continue
         value = _scrub(value, salt, phi)

@@ -247,6 +247,7 @@ def identifying_header():
         "SeriesDescription": "Doe jaw scan", "StudyID": "ST-4411", "ProtocolName": "Jane dental",
         "patient_name": "Doe^Jane^Q",  # non-keyword spelling
         "(0010,0020)": PHI["PatientID"], "0x00081090": "Model X",  # tag forms (PatientID; ManufacturerModelName)
+        0x00100030: PHI["PatientBirthDate"], 0x00180060: 90.0,  # int tags (PatientBirthDate; KVP)
         "(0009,1010)": "private vendor data MRN-884213",
         "ReferencedImageSequence": [{"ReferencedSOPInstanceUID": SERIES_UID + ".1"}],
         "AnatomicRegionSequence": [{"CodeValue": "T-D0100", "CodeMeaning": "Jaw region",
@@ -263,7 +264,7 @@ def test_scrub_header_removes_phi_and_keeps_characteristics():
     assert_no_phi(scrubbed)
     for key in ("Modality", "Manufacturer", "ManufacturerModelName", "KVP", "ExposureTime",
                 "PatientPosition", "BodyPartExamined", "ImageType", "SOPClassUID",
-                "PatientAge", "PatientSex", "PatientWeight", "0x00081090"):
+                "PatientAge", "PatientSex", "PatientWeight", "0x00081090", 0x00180060):
         assert key in scrubbed, key
     assert scrubbed["SOPClassUID"] == "1.2.840.10008.5.1.4.1.1.2"  # a class UID identifies no one
     assert scrubbed["SeriesInstanceUID"] == hash_uid(SERIES_UID, SALT)
@@ -278,7 +279,7 @@ def test_scrub_header_removes_phi_and_keeps_characteristics():
 def test_scrub_header_without_salt_drops_uids_and_leaves_input_intact():
     header = identifying_header()
     scrubbed = scrub_header(header)
-    assert not any(k.endswith("InstanceUID") or k == "FrameOfReferenceUID" for k in scrubbed)
+    assert not any(str(k).endswith("InstanceUID") or k == "FrameOfReferenceUID" for k in scrubbed)
     assert "SOPClassUID" in scrubbed
     assert header["PatientName"] == PHI["PatientName"]  # a copy, not in place
     with pytest.raises(MetadataError, match="scrub_header: expected a dict"):
