@@ -180,7 +180,6 @@ def _run_task(task: _Task) -> tuple:
         stage = "metadata"
         header = dict(volume.header)
         read_params = header.pop("params", read_params)
-        header.pop("series_key", None)  # the raw SeriesInstanceUID under a non-DICOM name
         # The instance UIDs sit among the header facts; the subject stage hashes the study's.
         tags = {k: header[k] for k in ("StudyInstanceUID", "SeriesInstanceUID") if k in header}
         tags.update(header.get("dicom_subject") or {})
