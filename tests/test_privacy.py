@@ -89,23 +89,23 @@ def test_no_phi_anywhere_in_the_database(tmp_path):
     study_uid = generate_uid()
     dirs = []
     for s, volume in enumerate([small_volume(seed=1), small_volume(seed=2), tooth_volume(n=24)]):
-        folder = scans / f"case{s}" / "ct"
+        folder = scans / f"{PHI['PatientID']}_case{s}" / "ct"  # folders named after the patient
         write_ct_series(volume, folder, patient=PHI, study=STUDY, study_uid=study_uid,
                         series_uid=generate_uid(), series_description=f"Quixotehaven {s}",
                         enhanced=s == 1)
         dirs.append(folder)
     manifest = tmp_path / "manifest.csv"
-    manifest.write_text(f"folder,subject,jaw,specimen_kind\ncase2,{MANIFEST_SUBJECT},lower,"
+    manifest.write_text(f"folder,subject,jaw,specimen_kind\n{PHI['PatientID']}_case2,{MANIFEST_SUBJECT},lower,"
                         "teeth_on_wax\n")
     db = store.open(tmp_path / "db")
     summary = ingest(scans, db, manifest=manifest, segment=False, progress=False)
     assert summary.ok and len(summary.stored) == 3
     # The segmented record adds labels, meshes, teeth and every stage's parameters to scan.
-    # (the manifest's folder keys are relative to the ingest root, here case2/)
+    # (the manifest's folder keys are relative to the ingest root, here the case2 folder)
     manifest2 = tmp_path / "manifest2.json"
     manifest2.write_text(json.dumps([{"folder": "ct", "subject": MANIFEST_SUBJECT, "jaw": "lower",
                                       "specimen_kind": "teeth_on_wax"}]))
-    assert ingest(scans / "case2", db, manifest=manifest2, force=True, progress=False).ok
+    assert ingest(dirs[2].parent, db, manifest=manifest2, force=True, progress=False).ok
     segmented = [r for r in db if r.segmentation is not None]
     assert len(segmented) == 1 and segmented[0].mesh_names() and segmented[0].meta["jaw"] == "lower"
     db.refresh_catalog()
