@@ -103,9 +103,14 @@ def generalisation(model, X, masks=None, max_modes=None, distance="auto") -> Mod
         keep = np.arange(n_shapes) != left_out
         fitted = model.clone().fit(X[keep], None if masks is None else masks[keep])
         target = np.where(observed[left_out], X[left_out], np.nan)
-        for j, k in enumerate(n_modes[n_modes <= fitted.n_components_]):
-            reconstruction = fitted.reconstruct(target, n_modes=int(k))
-            errors[j, left_out] = shape_distances(reconstruction[None], target, distance)[0]
+        usable = n_modes[n_modes <= fitted.n_components_]
+        if np.isfinite(target[fitted.mask_]).all():
+            # fully observed: the k-mode coefficients are the first k of one orthogonal projection
+            coefficients = fitted.transform(target, n_modes=int(usable[-1]))
+            reconstructions = [fitted.inverse_transform(coefficients[:k]) for k in usable]
+        else:
+            reconstructions = [fitted.reconstruct(target, n_modes=int(k)) for k in usable]
+        errors[:len(usable), left_out] = shape_distances(np.stack(reconstructions), target, distance)
     complete = ~np.isnan(errors).any(axis=1)
     return _curve(n_modes[complete], errors[complete],
                   {"measure": "generalisation", "distance": distance, "model": model.get_params(),

@@ -1,0 +1,234 @@
+"""``dentdb prior``: build shape priors from a database group, inspect and export them.
+
+Group results read from the store (``db.get_result(kind, name)``):
+
+- ``heightmaps`` results: arrays ``heights`` (M, n, m) mm, ``masks`` (M, n, m) bool (else NaN marks
+  missing pixels), ``record_ids`` (M,), grid geometry ``pixel_size``/``origin``/``axis``/``frame``
+  as arrays (optionally under ``grid/``) or attrs;
+- ``correspondence`` results: arrays ``points`` (or ``vertices``) (M, N, 3) mm, ``faces`` (F, 3),
+  ``record_ids`` (M,).
+
+The group's members are the result's records that match the ``--group`` query.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+import numpy as np
+
+from .io import GRID_KEYS, load_prior, model_from_prior, write_prior, export_npz, read_statismo, \
+    write_statismo_model
+from .pca import FILL_METHODS, PCAShapeModel
+from .pca2d import TwoDPCAShapeModel, TwoSidedTwoDPCAShapeModel
+
+SOURCE_KINDS = {"heightmaps": "heightmaps", "points": "correspondence"}
+METHODS = ("pca", "2dpca", "2d2pca")
+
+
+def _first(arrays: dict, names, what: str, source: str):
+    for name in names:
+        if name in arrays:
+            return arrays[name]
+    raise ValueError(f"{source}: no {what} array (looked for {', '.join(names)}; has {', '.join(sorted(arrays))})")
+
+
+def _grid(arrays: dict, attrs: dict) -> dict:
+    grid = {}
+    for key in GRID_KEYS:
+        for container, name in ((arrays, key), (arrays, f"grid/{key}"), (attrs, key), (attrs.get("grid", {}), key)):
+            if isinstance(container, dict) and name in container:
+                grid[key] = np.asarray(container[name], dtype=np.float64)
+                break
+    if "pixel_size" in grid and grid["pixel_size"].size == 1:
+        grid["pixel_size"] = grid["pixel_size"].reshape(())
+    return grid
+
+
+def parse_n_components(text):
+    """None, an int count or a float variance fraction from a command-line string."""
+    if text is None or str(text).lower() in ("", "all", "none"):
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(f"--n-components: expected an int, a fraction or 'all', got {text!r}") from None
+
+
+def make_model(method, n_components=None, k=10, k_rows=10, min_valid_fraction=1.0, fill="mean"):
+    """An unfitted model for ``method`` in pca | 2dpca | 2d2pca."""
+    common = {"n_components": n_components, "min_valid_fraction": min_valid_fraction, "fill": fill}
+    if method == "pca":
+        return PCAShapeModel(**common)
+    if method == "2dpca":
+        return TwoDPCAShapeModel(k=k, **common)
+    if method == "2d2pca":
+        return TwoSidedTwoDPCAShapeModel(k=k, k_rows=k_rows, **common)
+    raise ValueError(f"method: must be one of {METHODS}, got {method!r}")
+
+
+def resolve_source(db, source):
+    """(kind, name) of the group result to build from; default: the database's only height-map result."""
+    if source is None:
+        names = db.list_results("heightmaps")
+        if len(names) != 1:
+            raise ValueError(f"--source: give heightmaps:NAME or points:NAME (height-map results: {names or 'none'})")
+        return "heightmaps", names[0]
+    prefix, _, name = str(source).partition(":")
+    if prefix not in SOURCE_KINDS or not name:
+        raise ValueError(f"--source: expected heightmaps:NAME or points:NAME, got {source!r}")
+    return SOURCE_KINDS[prefix], name
+
+
+def build_prior(db, out, *, group="", method="pca", source=None, n_components=None, k=10, k_rows=10,
+                min_valid_fraction=1.0, fill="mean"):
+    """Fit a prior on the members of a database group and write it to ``out``; returns (model, path).
+
+    Parameters
+    ----------
+    db : dentdb.store.Database. out : output prior file (HDF5).
+    group : query filter selecting the member records (empty: every record of the source result).
+    method : pca | 2dpca | 2d2pca. source : heightmaps:NAME or points:NAME (see :func:`resolve_source`).
+    n_components, k, k_rows, min_valid_fraction, fill : model parameters.
+    """
+    kind, name = resolve_source(db, source)
+    label = f"{kind}:{name}"
+    arrays, attrs = db.get_result(kind, name)
+    record_ids = np.asarray(_first(arrays, ("record_ids",), "record_ids", label)).astype(str)
+    members = set(db.query(group)["record_id"].astype(str)) if group else set(record_ids)
+    selected = np.flatnonzero(np.isin(record_ids, sorted(members)))
+    if len(selected) < 3:
+        raise ValueError(f"--group: {len(selected)} of the {len(record_ids)} records in {label} match "
+                         f"{group!r}; a prior needs at least 3")
+    model = make_model(method, n_components, k, k_rows, min_valid_fraction, fill)
+    grid = faces = None
+    if kind == "heightmaps":
+        heights = np.asarray(_first(arrays, ("heights", "height_maps"), "heights", label), dtype=np.float64)
+        masks = arrays.get("masks", arrays.get("mask"))
+        model.fit(heights[selected], None if masks is None else np.asarray(masks, dtype=bool)[selected])
+        grid = _grid(arrays, attrs) or None
+    else:
+        if method != "pca":
+            raise ValueError(f"--method: {method} works on height maps only; use pca for {label}")
+        points = np.asarray(_first(arrays, ("points", "vertices"), "points", label), dtype=np.float64)
+        faces = np.asarray(_first(arrays, ("faces",), "faces", label))
+        model.fit(points[selected])
+    params = {"source": label, "group": group, "method": method, "source_params": attrs.get("params", {}),
+              "source_dentdb_version": attrs.get("dentdb_version", "")}
+    path = write_prior(out, model, grid=grid, faces=faces, record_ids=record_ids[selected], group_query=group,
+                       source=label, params=params)
+    return model, path
+
+
+def describe(path) -> str:
+    """A short human-readable summary of a prior or statismo file."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        is_statismo = "version" in f and "representer" in f
+    if is_statismo:
+        model = read_statismo(path)
+        ratio = model.variance / model.variance.sum()
+        return "\n".join([
+            f"{path}: statismo {model.version[0]}.{model.version[1]} mesh model",
+            f"points {len(model.mean)}, cells {len(model.cells)}, modes {model.n_components}, "
+            f"noise variance {model.noise_variance:g}",
+            f"builder {model.model_info.get('builder_name', '?')}, "
+            f"{len(model.model_info.get('data_uris', []))} data sets",
+            "variance share of the first modes: " + ", ".join(f"{100 * r:.1f}%" for r in ratio[:5])])
+    prior = load_prior(path)
+    ratio = prior["variances"] / prior["total_variance"]
+    lines = [f"{path}: dentdb prior {prior['model_type']} on {prior['data_kind']} "
+             f"{tuple(prior['mean'].shape)}",
+             f"modes {prior['n_components']}, training shapes {prior['n_training']}, "
+             f"explained {100 * ratio.sum():.1f}% (first: " + ", ".join(f"{100 * r:.1f}%" for r in ratio[:5]) + ")",
+             f"mask: {int(prior['mask'].sum())} of {prior['mask'].size} values",
+             f"group {prior['group_query']!r} from {prior['source'] or '-'}, {len(prior['record_ids'])} records",
+             f"created {prior['created']} with dentdb {prior['dentdb_version']}"]
+    grid = {key.split("/", 1)[1]: np.round(value, 4).tolist() for key, value in prior.items() if key.startswith("grid/")}
+    if grid:
+        lines.append(f"grid {json.dumps(grid)}")
+    return "\n".join(lines)
+
+
+def export_prior(path, fmt, out) -> Path:
+    """Export a prior file as npz, or as statismo (point models with faces only)."""
+    if fmt == "npz":
+        return export_npz(path, out)
+    if fmt == "statismo":
+        prior = load_prior(path)
+        if prior["data_kind"] != "points" or "faces" not in prior:
+            raise ValueError(f"{path}: statismo export needs a point model with faces, this is a "
+                             f"{prior['data_kind']} {prior['model_type']} prior")
+        uris = list(prior["record_ids"]) or None
+        return write_statismo_model(out, model_from_prior(prior), prior["faces"], data_uris=uris)
+    raise ValueError(f"--format: must be npz or statismo, got {fmt!r}")
+
+
+def _run(action):
+    """Bad input becomes a one-line click error instead of a traceback."""
+    try:
+        return action()
+    except (ValueError, KeyError, OSError) as error:
+        raise click.ClickException(str(error).strip("'\"")) from error
+
+
+@click.group("prior")
+def prior():
+    """Statistical shape priors (PCA, 2D-PCA) for shape-from-shading."""
+
+
+@prior.command("build")
+@click.option("--db", "db_path", required=True, type=click.Path(exists=True, file_okay=False),
+              help="database folder")
+@click.option("--group", default="", help="query filter selecting the member records (default: all)")
+@click.option("--method", type=click.Choice(METHODS), default="pca", show_default=True)
+@click.option("--source", default=None, help="heightmaps:NAME or points:NAME (default: the only height-map result)")
+@click.option("--n-components", default=None, help="modes: a count, a variance fraction (e.g. 0.98) or 'all'")
+@click.option("--k", default=10, show_default=True, help="2D-PCA: eigenvectors of G kept (columns)")
+@click.option("--k-rows", default=10, show_default=True, help="(2D)^2PCA: row eigenvectors kept")
+@click.option("--min-valid-fraction", default=1.0, show_default=True,
+              help="a pixel is modelled if valid in this fraction of the maps (1 = intersection)")
+@click.option("--fill", type=click.Choice(FILL_METHODS), default="mean", show_default=True,
+              help="filling of a map's missing pixels inside the model mask")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="prior HDF5 file to write")
+@click.option("--figures", default=None, type=click.Path(file_okay=False),
+              help="also write PNG figures (height maps) into this folder")
+def build_command(db_path, group, method, source, n_components, k, k_rows, min_valid_fraction, fill, out, figures):
+    """Build a prior from the group's height maps or corresponded points."""
+    from dentdb.store import open as open_database
+
+    def action():
+        model, path = build_prior(open_database(db_path, create=False), out, group=group, method=method,
+                                  source=source, n_components=parse_n_components(n_components), k=k,
+                                  k_rows=k_rows, min_valid_fraction=min_valid_fraction, fill=fill)
+        click.echo(f"{path}: {model.model_type} prior, {model.n_components_} modes from {model.n_samples_} "
+                   f"shapes, {100 * model.explained_variance_ratio_.sum():.1f}% of the variance")
+        if figures and len(model.feature_shape_) == 2 and model.feature_shape_[1] != 3:
+            from .plots import plot_prior_figures
+
+            for figure in plot_prior_figures(model, figures):
+                click.echo(str(figure))
+
+    _run(action)
+
+
+@prior.command("info")
+@click.argument("path", type=click.Path(exists=True, dir_okay=False))
+def info_command(path):
+    """Summarise a prior (or statismo) file."""
+    click.echo(_run(lambda: describe(path)))
+
+
+@prior.command("export")
+@click.argument("path", type=click.Path(exists=True, dir_okay=False))
+@click.option("--format", "fmt", type=click.Choice(["npz", "statismo"]), required=True)
+@click.option("--out", required=True, type=click.Path(dir_okay=False))
+def export_command(path, fmt, out):
+    """Export a prior as NPZ (numpy only) or statismo HDF5 (mesh point models)."""
+    click.echo(str(_run(lambda: export_prior(path, fmt, out))))
