@@ -28,7 +28,7 @@ DEFAULT_PARAMS = {
     "subvoxel": True,  # fraction field from gray values (False: lightly smoothed binary mask)
     "band_voxels": 2,  # half-width of the boundary band where gray values set the surface
     "min_contrast_sigma": 4.0,  # sides closer than this many noise sigmas: use the mask there
-    "field_smoothing_voxels": 0.5,  # Gaussian sigma applied to the field before marching cubes
+    "field_smoothing_voxels": "auto",  # Gaussian sigma on the field: auto = 0 sub-voxel, 0.5 binary
     "min_component_mm3": 0.2,  # smaller closed pieces are debris
     "keep_fraction": 0.01,  # ... as are pieces below this fraction of the largest one
     "taubin_iterations": 10,  # trimesh counts each shrink or inflate half-step
@@ -77,25 +77,30 @@ def fraction_field(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, mean
     """Partial-volume fraction of ``mask`` per voxel, float32 in [0, 1] (see module docstring).
 
     ``labels`` and ``array`` are the label codes and gray values on the same (cropped) grid;
-    ``means`` the gray value per label code.
+    ``means`` the gray value per label code. Within ``band_voxels`` of the mask boundary a voxel
+    takes the fraction its gray value implies between the tissue just inside and just outside;
+    elsewhere, where the two sides have no usable contrast, or where the gray value is no mix of
+    the two (beyond either mean by 3 noise sigmas), it keeps the mask value.
     """
     field = mask.astype(np.float32)
-    inner = ndimage.binary_erosion(mask)
-    outer = ndimage.binary_erosion(~mask)
-    band = ~inner & ~outer
-    band = ndimage.binary_dilation(band, iterations=max(0, band_voxels - 1)) if band_voxels > 1 else band
-    if not band.any() or not inner.any() or not outer.any():
+    if mask.all() or not mask.any():
         return field
-    # tissue on each side: that of the nearest voxel well inside / well outside the mask
-    _, near_in = ndimage.distance_transform_edt(~inner, return_indices=True)
-    _, near_out = ndimage.distance_transform_edt(~outer, return_indices=True)
+    dist_in, near_out = ndimage.distance_transform_edt(mask, return_indices=True)
+    dist_out, near_in = ndimage.distance_transform_edt(~mask, return_indices=True)
+    band = np.maximum(dist_in, dist_out) <= band_voxels
+    # the tissue on each side: that of the voxel one step beyond the nearest boundary voxel
     b = np.nonzero(band)
-    mu_in = means[labels[tuple(ix[b] for ix in near_in)]]
-    mu_out = means[labels[tuple(ix[b] for ix in near_out)]]
+    nin = np.where(mask[b], np.array(b), near_in[(slice(None),) + b])
+    nout = np.where(mask[b], near_out[(slice(None),) + b], np.array(b))
+    mu_in = means[labels[tuple(nin)]]
+    mu_out = means[labels[tuple(nout)]]
+    y = array[b]
     contrast = mu_in - mu_out
-    usable = np.isfinite(contrast) & (np.abs(contrast) > min_contrast_sigma * noise_sigma)
-    frac = np.where(usable, (array[b] - mu_out) / np.where(usable, contrast, 1.0), field[b])
-    field[b] = np.clip(frac, 0.0, 1.0)
+    tol = 3.0 * noise_sigma
+    usable = (np.isfinite(contrast) & (np.abs(contrast) > min_contrast_sigma * noise_sigma)
+              & (y >= np.minimum(mu_in, mu_out) - tol) & (y <= np.maximum(mu_in, mu_out) + tol))
+    frac = (y - mu_out) / np.where(usable, contrast, 1.0)
+    field[b] = np.where(usable, np.clip(frac, 0.0, 1.0), field[b])
     return field
 
 
@@ -158,8 +163,11 @@ def _surface(mask: np.ndarray, offset_kji: np.ndarray, crop_labels, crop_array, 
                                int(p["band_voxels"]), float(p["min_contrast_sigma"]))
     else:
         field = mask.astype(np.float32)
-    if p["field_smoothing_voxels"]:
-        field = ndimage.gaussian_filter(field, float(p["field_smoothing_voxels"]))
+    sigma_field = p["field_smoothing_voxels"]
+    if sigma_field == "auto":
+        sigma_field = 0.0 if p["subvoxel"] else 0.5
+    if sigma_field:
+        field = ndimage.gaussian_filter(field, float(sigma_field))
     # zero padding closes surfaces cut by the crop or volume border
     field = np.pad(field, 1)
     if field.max() <= 0.5:

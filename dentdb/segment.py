@@ -23,7 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import ndimage
+from scipy import ndimage, special
 
 from dentdb import labels as L
 from dentdb.volume import Volume
@@ -155,19 +155,40 @@ def _log_gauss(x: np.ndarray, means, variances, weights) -> np.ndarray:
             - 0.5 * (x[None, :] - np.asarray(means)[:, None]) ** 2 / var)
 
 
+def _log_pv(x: np.ndarray, means, variances, pairs) -> np.ndarray:
+    """Log density of partial-volume mixes: a uniform fraction of class a in class b, i.e.
+    ``U(mu_a, mu_b)`` convolved with a Gaussian of the pair's mean variance (rows = pairs)."""
+    out = np.empty((len(pairs), len(x)))
+    for row, (a, b) in enumerate(pairs):
+        s = np.sqrt(0.5 * (variances[a] + variances[b]))
+        lo, hi = sorted((means[a], means[b]))
+        mass = special.ndtr((x - lo) / s) - special.ndtr((x - hi) / s)
+        out[row] = np.log(np.maximum(mass, 1e-300)) - np.log(max(hi - lo, 1e-9))
+    return out
+
+
 def fit_histogram_mixture(centres: np.ndarray, counts: np.ndarray, n_classes: int, *,
-                          init_means: np.ndarray | None = None, max_iter: int = 300,
-                          tol: float = 1e-7, min_variance: float | None = None) -> dict:
+                          init_means: np.ndarray | None = None, partial_volume: bool = True,
+                          max_iter: int = 300, tol: float = 1e-7,
+                          min_variance: float | None = None) -> dict:
     """EM for a 1-D Gaussian mixture on a histogram (bins weighted by their counts).
+
+    With ``partial_volume`` every pair of classes also has a mixel component (a voxel holding a
+    uniform fraction of each, Santago & Gage style), so the many boundary voxels of small objects
+    such as teeth do not drag the class means and inflate the variances. The pure-class means and
+    variances are updated from the pure responsibilities (generalised EM).
 
     Parameters
     ----------
     centres, counts : ndarray, shape (n_bins,)
         Bin centres and voxel counts.
     n_classes : int
-        Number of Gaussians.
+        Number of Gaussians (pure classes).
     init_means : ndarray, optional
-        Starting means; default the optimal 1-D k-means of a 256-bin rebinning.
+        Starting means; default: the best of three starts, the optimal 1-D k-means of a 256-bin
+        rebinning weighted by the counts, their square roots and their logarithms.
+    partial_volume : bool
+        Model the mixels between every pair of classes.
     max_iter, tol : int, float
         Stop after ``max_iter`` iterations or when the relative log-likelihood gain < ``tol``.
     min_variance : float, optional
@@ -175,7 +196,9 @@ def fit_histogram_mixture(centres: np.ndarray, counts: np.ndarray, n_classes: in
 
     Returns
     -------
-    dict with means, variances, weights (sorted by mean), log_likelihood, n_iter, converged, bic.
+    dict with means, variances, weights (pure classes, sorted by mean; weights sum to 1 over the
+    pure classes), pv_fraction (share of voxels that are mixels), log_likelihood, n_iter,
+    converged, bic.
     """
     centres = np.asarray(centres, float)
     counts = np.asarray(counts, float)
@@ -183,41 +206,62 @@ def fit_histogram_mixture(centres: np.ndarray, counts: np.ndarray, n_classes: in
     width = float(centres[1] - centres[0]) if len(centres) > 1 else 1.0
     floor = width ** 2 if min_variance is None else float(min_variance)
     if init_means is None:
+        # multi-start: k-means on counts favours splitting the huge air class; on damped counts
+        # (sqrt, log) small classes such as enamel or pulp get their own centre. Keep the best fit.
         coarse = max(1, len(centres) // 256)
         m = len(centres) // coarse * coarse
         cx = centres[:m].reshape(-1, coarse).mean(1)
         cc = counts[:m].reshape(-1, coarse).sum(1)
         keep = cc > 0
-        init_means = _kmeans_1d_optimal(cx[keep], cc[keep], min(n_classes, int(keep.sum())))
+        kk = min(n_classes, int(keep.sum()))
+        fits = [fit_histogram_mixture(centres, counts, n_classes, partial_volume=partial_volume,
+                                      init_means=_kmeans_1d_optimal(cx[keep], damp(cc[keep]), kk),
+                                      max_iter=max_iter, tol=tol, min_variance=min_variance)
+                for damp in (lambda c: c, np.sqrt, np.log1p)]
+        return max(fits, key=lambda f: f["log_likelihood"])
     means = np.sort(np.asarray(init_means, float))
     if len(means) != n_classes:
         raise ValueError(f"n_classes={n_classes}: the histogram supports only {len(means)} classes")
-    # start: hard assignment to the nearest mean
+    k = n_classes
+    pairs = [(a, b) for a in range(k) for b in range(a + 1, k)] if partial_volume else []
+    # start: hard assignment to the nearest mean gives the pure classes' first moments
     nearest = np.argmin(np.abs(centres[None, :] - means[:, None]), axis=0)
-    resp = np.zeros((n_classes, len(centres)))
-    resp[nearest, np.arange(len(centres))] = 1.0
+    resp_pure = np.zeros((k, len(centres)))
+    resp_pure[nearest, np.arange(len(centres))] = 1.0
+    gaps = np.diff(means) if k > 1 else np.array([np.ptp(centres)])
+    variances = np.full(k, max((gaps.min() / 6.0) ** 2, floor))
+    weights_all = np.concatenate([np.full(k, 0.9 / k), np.full(len(pairs), 0.1 / max(len(pairs), 1))])
+    if not pairs:
+        weights_all = np.full(k, 1.0 / k)
     prev = -np.inf
     converged = False
     it = 0
+    ll = -np.inf
     for it in range(1, max_iter + 1):
-        nk = resp @ counts + 1e-12
-        weights = nk / n
-        means = (resp @ (counts * centres)) / nk
-        variances = np.maximum((resp @ (counts * centres ** 2)) / nk - means ** 2, floor)
-        logp = _log_gauss(centres, means, variances, weights)
+        if it > 1:
+            nk = resp_pure @ counts + 1e-12
+            means = (resp_pure @ (counts * centres)) / nk
+            variances = np.maximum((resp_pure @ (counts * centres ** 2)) / nk - means ** 2, floor)
+        logp = _log_gauss(centres, means, variances, weights_all[:k])
+        if pairs:
+            logp = np.vstack([logp, np.log(np.maximum(weights_all[k:], 1e-300))[:, None]
+                              + _log_pv(centres, means, variances, pairs)])
         top = logp.max(0)
         lse = top + np.log(np.exp(logp - top).sum(0))
         ll = float(counts @ lse)
         resp = np.exp(logp - lse)
+        weights_all = (resp @ counts) / n
+        resp_pure = resp[:k]
         if np.isfinite(prev) and abs(ll - prev) <= tol * abs(ll):
             converged = True
             break
         prev = ll
     order = np.argsort(means)
-    k = n_classes
-    return {"means": means[order], "variances": variances[order], "weights": weights[order],
-            "log_likelihood": ll, "n_iter": it, "converged": converged,
-            "bic": -2.0 * ll + (3 * k - 1) * np.log(n)}
+    pure_w = weights_all[:k] / weights_all[:k].sum()
+    n_free = 3 * k - 1 + len(pairs)
+    return {"means": means[order], "variances": variances[order], "weights": pure_w[order],
+            "pv_fraction": float(weights_all[k:].sum()), "log_likelihood": ll, "n_iter": it,
+            "converged": converged, "bic": -2.0 * ll + n_free * np.log(n)}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -250,7 +294,8 @@ def _select_mixture(centres, counts, p: dict) -> tuple[dict, list[str], dict]:
         names = _names_for_count(int(p["n_classes"]))
     else:
         lo, hi = p["bic_range"]
-        fits = {k: fit_histogram_mixture(centres, counts, k, max_iter=p["max_iter"], tol=p["tol"])
+        fits = {k: fit_histogram_mixture(centres, counts, k, partial_volume=p["partial_volume"],
+                                      max_iter=p["max_iter"], tol=p["tol"])
                 for k in range(int(lo), int(hi) + 1)}
         diag["bic"] = {int(k): float(f["bic"]) for k, f in fits.items()}
         best = min(fits, key=lambda k: fits[k]["bic"])
@@ -261,10 +306,12 @@ def _select_mixture(centres, counts, p: dict) -> tuple[dict, list[str], dict]:
     if "metal" in names:
         raise ValueError("params['class_names']: leave 'metal' out; it is controlled by params['metal']")
     k = len(names)
-    base_fit = fit_histogram_mixture(centres, counts, k, max_iter=p["max_iter"], tol=p["tol"])
+    base_fit = fit_histogram_mixture(centres, counts, k, partial_volume=p["partial_volume"],
+                                     max_iter=p["max_iter"], tol=p["tol"])
     if p["metal"] is False:
         return base_fit, names, diag
-    metal_fit = fit_histogram_mixture(centres, counts, k + 1, max_iter=p["max_iter"], tol=p["tol"])
+    metal_fit = fit_histogram_mixture(centres, counts, k + 1, partial_volume=p["partial_volume"],
+                                      max_iter=p["max_iter"], tol=p["tol"])
     mu = metal_fit["means"]
     gap = (mu[-1] - mu[-2]) / max(mu[-2] - mu[0], 1e-9)
     diag["metal_gap"] = float(gap)
@@ -295,6 +342,13 @@ def _neighbour_offsets(shape_padded, neighbourhood: int):
                 offs.append((dk * nj + dj) * ni + di)
                 wts.append(1.0 / np.sqrt(order))
     return np.asarray(offs, np.int64), np.asarray(wts, np.float32)
+
+
+def _parity_colour(flat_index: np.ndarray, shape) -> np.ndarray:
+    """Colour 0..7 = parities of (k, j, i); voxels of one colour are never 26-neighbours."""
+    k, rem = np.divmod(flat_index, shape[1] * shape[2])
+    j, i = np.divmod(rem, shape[2])
+    return ((k & 1) * 4 + (j & 1) * 2 + (i & 1)).astype(np.uint8)
 
 
 def _cost_table(centres, means, variances, weights) -> np.ndarray:
@@ -342,64 +396,74 @@ def _icm(label_pad: np.ndarray, bin_pad: np.ndarray, cost: np.ndarray, candidate
     return sweeps
 
 
-def _mrf_posterior_histogram(label_pad, bin_pad, cost, candidates, offs, wts, beta, n_bins):
-    """Per-class soft histograms: MRF posteriors on candidate voxels, hard labels elsewhere."""
-    flat = label_pad.reshape(-1)
-    bins_flat = bin_pad.reshape(-1)
-    n_classes = cost.shape[0]
-    valid = flat < 255
-    hard = np.ones(flat.shape, bool)
-    hard[candidates] = False
-    sel = valid & hard
-    hist = np.bincount(flat[sel].astype(np.int64) * n_bins + bins_flat[sel],
+def _interior_mixture(label_pad: np.ndarray, bin_pad: np.ndarray, n_classes: int, centres, floor):
+    """Class means, variances and weights from the MRF labels, statistics over interior voxels only.
+
+    Boundary voxels are partial-volume mixes and would inflate the variances; inside a region the
+    MRF has already absorbed the noisy voxels, so interior statistics are not truncated.
+    """
+    inner = label_pad[1:-1, 1:-1, 1:-1]
+    interior = np.ones(inner.shape, bool)
+    interior.reshape(-1)[_face_boundary(inner)] = False
+    n_bins = len(centres)
+    hist = np.bincount(inner[interior].astype(np.int64) * n_bins + bin_pad[1:-1, 1:-1, 1:-1][interior],
                        minlength=n_classes * n_bins).reshape(n_classes, n_bins).astype(float)
-    if candidates.size:
-        b = bins_flat[candidates]
-        logit = -cost[:, b] + beta * _weighted_class_counts(flat, candidates, offs, wts, n_classes)
-        logit -= logit.max(0)
-        post = np.exp(logit)
-        post /= post.sum(0)
-        for c in range(n_classes):
-            hist[c] += np.bincount(b, weights=post[c], minlength=n_bins)
-    return hist
-
-
-def _mixture_from_soft_histogram(hist, centres, floor):
     nk = hist.sum(1) + 1e-12
     means = hist @ centres / nk
     variances = np.maximum(hist @ centres ** 2 / nk - means ** 2, floor)
-    return means, variances, nk / nk.sum()
+    weights = np.bincount(inner.reshape(-1), minlength=n_classes)[:n_classes].astype(float)
+    return means, variances, np.maximum(weights, 1.0) / max(weights.sum(), 1.0)
 
 
 # --------------------------------------------------------------------------------------------------
 # Partial volume and topology
 
 
+def _face_boundary(cls: np.ndarray) -> np.ndarray:
+    """Flat indices of voxels with a face neighbour of another class (cheaper than 3x3x3 filters)."""
+    edge = np.zeros(cls.shape, bool)
+    for axis in range(3):
+        head = [slice(None)] * 3
+        tail = [slice(None)] * 3
+        head[axis], tail[axis] = slice(1, None), slice(None, -1)
+        diff = cls[tuple(head)] != cls[tuple(tail)]
+        edge[tuple(head)] |= diff
+        edge[tuple(tail)] |= diff
+    return np.flatnonzero(edge)
+
+
 def _boundary_by_mixing(cls: np.ndarray, y: np.ndarray, means: np.ndarray, passes: int) -> int:
     """Re-decide every voxel on a class boundary by its mixing fraction, in place.
 
-    A voxel whose 3x3x3 neighbourhood holds classes ``lo`` (darkest) to ``hi`` (brightest) is a
-    partial-volume mix of those two: it takes ``hi`` when its intensity is past their mid-point,
-    else ``lo``. This puts two-class boundaries at the half-intensity level of the blurred edge
-    (not where unequal class variances would put them) and removes the rim of intermediate classes
-    on high-contrast edges (a "dentine" skin on enamel-air). ``cls`` holds class indices sorted by
-    mean. Returns the number of voxels whose class changed.
+    A boundary voxel whose 3x3x3 neighbourhood holds classes ``lo`` (darkest) to ``hi``
+    (brightest) is a partial-volume mix of those two: it takes ``hi`` when its intensity is past
+    their mid-point, else ``lo``. This puts two-class boundaries at the half-intensity level of the
+    blurred edge (not where unequal class variances would put them) and removes the rim of
+    intermediate classes on high-contrast edges (a "dentine" skin on enamel-air). ``cls`` holds
+    class indices sorted by mean (index order is intensity order). Returns the voxels changed.
     """
+    pad = np.pad(cls, 1, mode="edge")
+    flat = pad.reshape(-1)
+    offs, _ = _neighbour_offsets(pad.shape, 26)
+    nk, nj, ni = cls.shape
+    rim = _face_boundary(cls)
+    k, rem = np.divmod(rim, nj * ni)
+    j, i = np.divmod(rem, ni)
+    rim_pad = ((k + 1) * (nj + 2) + (j + 1)) * (ni + 2) + (i + 1)
+    y_rim = y.reshape(-1)[rim]
+    mid_table = 0.5 * (means[:, None] + means[None, :])
     total = 0
     for _ in range(passes):
-        lo = ndimage.minimum_filter(cls, size=3, mode="nearest")
-        hi = ndimage.maximum_filter(cls, size=3, mode="nearest")
-        rim = np.nonzero(lo < hi)
-        if rim[0].size == 0:
-            break
-        lo_r, hi_r = lo[rim], hi[rim]
-        mid = 0.5 * (means[lo_r] + means[hi_r])
-        new = np.where(y[rim] >= mid, hi_r, lo_r)
-        changed = new != cls[rim]
+        nb = flat[rim_pad[:, None] + offs[None, :]]
+        lo = np.minimum(nb.min(1), flat[rim_pad])
+        hi = np.maximum(nb.max(1), flat[rim_pad])
+        new = np.where(y_rim >= mid_table[lo, hi], hi, lo).astype(cls.dtype)
+        changed = new != flat[rim_pad]
         total += int(changed.sum())
-        cls[rim] = new
+        flat[rim_pad] = new
         if not changed.any():
             break
+    cls[...] = pad[1:-1, 1:-1, 1:-1]
     return total
 
 
@@ -495,9 +559,6 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
         label_pad = np.pad(cls, 1, constant_values=255)
         bin_pad = np.pad(bin_idx, 1)
         offs, wts = _neighbour_offsets(label_pad.shape, int(p["neighbourhood"]))
-        kk, jj, ii = np.indices(label_pad.shape, dtype=np.int8)
-        colour_pad = ((kk & 1) * 4 + (jj & 1) * 2 + (ii & 1)).astype(np.uint8)
-        del kk, jj, ii
         inner = np.zeros(label_pad.shape, bool)
         inner[1:-1, 1:-1, 1:-1] = True
         inner_flat = inner.reshape(-1)
@@ -514,13 +575,12 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
             fixed = inner_flat & ~free
             label_pad.reshape(-1)[fixed] = np.argmin(cost, axis=0).astype(np.uint8)[flat_bins[fixed]]
             sweeps_done.append(_icm(label_pad, bin_pad, cost, candidates,
-                                    colour_pad.reshape(-1)[candidates], offs, wts, beta,
+                                    _parity_colour(candidates, label_pad.shape), offs, wts, beta,
                                     int(p["icm_max_sweeps"]), float(p["icm_stop_fraction"])))
             if em_round == int(p["hmrf_em_iter"]):
                 break
-            hist = _mrf_posterior_histogram(label_pad, bin_pad, cost, candidates, offs, wts, beta,
-                                            n_bins)
-            means, variances, weights = _mixture_from_soft_histogram(hist, centres, width ** 2)
+            means, variances, weights = _interior_mixture(label_pad, bin_pad, n_classes, centres,
+                                                          width ** 2)
             order = np.argsort(means)
             if np.any(order != np.arange(n_classes)):
                 raise RuntimeError("HMRF-EM reordered the classes; lower params['beta']")
