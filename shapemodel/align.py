@@ -1,0 +1,531 @@
+"""Rigid (optionally similarity) alignment of tooth and jaw surfaces.
+
+The pipeline for one pair is: moment initialisation (centroids and principal axes matched, every
+sign-consistent axis flip tried), then open3d ICP over a coarse-to-fine schedule of maximum
+correspondence distances, then - only when ``scaling=True`` - an explicit Umeyama step that adds
+a uniform scale on closest-point correspondences. Among the initial candidates the one with the
+smallest mean surface distance after refinement wins, so the choice does not depend on luck.
+
+A group is aligned to its first member, or to a mean shape re-estimated a few times (generalised
+Procrustes with ICP correspondences).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+import trimesh
+
+from .distances import MeshQuery, as_trimesh, sample_surface, surface_distances
+
+#: Sign patterns applied to the principal axes that keep a right-handed frame (proper rotations).
+AXIS_FLIPS = ((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1))
+#: Default coarse-to-fine correspondence distances as fractions of the target's RMS radius.
+SCHEDULE_FRACTIONS = (0.5, 0.25, 0.1, 0.05)
+#: Initial candidates whose mean distance after the screening ICP (coarsest stage) exceeds this multiple of the
+#: best one are dropped.
+CANDIDATE_KEEP_RATIO = 1.5
+#: Source samples used to screen the initial candidates (the samples are in random order).
+SCREEN_POINTS = 500
+
+
+# ----------------------------------------------------------------------------------------------
+# Moments
+@dataclass
+class MomentFrame:
+    """Centroid and principal axes of a surface (area-weighted) or point set.
+
+    ``axes`` holds unit column vectors ordered by decreasing variance and forms a right-handed
+    frame. Each axis points towards the positive third moment (the long tail of the shape along
+    it); when the three signs would make a left-handed frame, the axis whose skewness is least
+    significant is flipped. ``skewness`` is the standardised third moment along each final axis.
+    """
+
+    centroid: np.ndarray
+    axes: np.ndarray
+    variances: np.ndarray
+    skewness: np.ndarray
+    weight: float
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """4x4 map from frame coordinates to world coordinates."""
+        frame = np.eye(4)
+        frame[:3, :3] = self.axes
+        frame[:3, 3] = self.centroid
+        return frame
+
+    @property
+    def rms_radius(self) -> float:
+        """Root-mean-square distance of the surface from its centroid (mm)."""
+        return float(np.sqrt(self.variances.sum()))
+
+
+def _surface_moments(mesh: trimesh.Trimesh):
+    """Exact area-weighted moments of a triangle surface about its centroid.
+
+    Over a triangle with vertices v_i, E[x] = mean(v_i) and E[x x^T] = (sum v_i v_i^T + s s^T)/12
+    with s = sum v_i; for a linear function with vertex values p_i, E[p^3] = h3(p)/10 where h3 is
+    the complete homogeneous symmetric polynomial of degree 3.
+    """
+    tri = np.asarray(mesh.vertices, dtype=np.float64)[np.asarray(mesh.faces)]
+    areas = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    total = areas.sum()
+    if not total > 0:
+        raise ValueError("mesh: total surface area is zero")
+    centroid = (areas[:, None] * tri.mean(axis=1)).sum(axis=0) / total
+    tri = tri - centroid
+    s = tri.sum(axis=1)
+    second = (np.einsum("f,fvi,fvj->ij", areas, tri, tri) + np.einsum("f,fi,fj->ij", areas, s, s))
+    second /= 12.0 * total
+
+    def third_moments(directions):
+        p = tri @ directions  # (faces, 3 vertices, directions)
+        p1, p2, p3 = p.sum(axis=1), (p ** 2).sum(axis=1), (p ** 3).sum(axis=1)
+        h3 = (p1 ** 3 + 3.0 * p1 * p2 + 2.0 * p3) / 6.0
+        return areas @ h3 / (10.0 * total)
+
+    return centroid, second, third_moments, float(total)
+
+
+def _point_moments(points: np.ndarray):
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3 or len(points) < 4:
+        raise ValueError(f"points: expected an (N>=4, 3) array, got shape {points.shape}")
+    centroid = points.mean(axis=0)
+    centred = points - centroid
+    second = centred.T @ centred / len(points)
+    return centroid, second, lambda d: np.mean((centred @ d) ** 3, axis=0), float(len(points))
+
+
+def moment_frame(points_or_mesh) -> MomentFrame:
+    """Centroid and sign-resolved principal axes of a mesh surface or an (N, 3) point array.
+
+    Parameters
+    ----------
+    points_or_mesh : trimesh.Trimesh or ndarray (N, 3)
+        A mesh is weighted by triangle area (exact integrals, independent of tessellation);
+        points are weighted equally.
+
+    Returns
+    -------
+    MomentFrame
+    """
+    if isinstance(points_or_mesh, trimesh.Trimesh):
+        centroid, second, third_moments, weight = _surface_moments(as_trimesh(points_or_mesh))
+    else:
+        centroid, second, third_moments, weight = _point_moments(points_or_mesh)
+    variances, vectors = np.linalg.eigh(second)
+    order = np.argsort(variances)[::-1]
+    variances, vectors = np.clip(variances[order], 0.0, None), vectors[:, order]
+    skew = np.asarray(third_moments(vectors), dtype=np.float64)
+    skew /= np.maximum(variances, 1e-300) ** 1.5
+    signs = np.where(skew < 0, -1.0, 1.0)
+    if np.linalg.det(vectors * signs) < 0:
+        weakest = int(np.argmin(np.abs(skew)))
+        signs[weakest] *= -1.0
+    axes = vectors * signs
+    return MomentFrame(centroid=centroid, axes=axes, variances=variances, skewness=skew * signs,
+                       weight=weight)
+
+
+# ----------------------------------------------------------------------------------------------
+# Transforms
+def similarity_from_points(source_points, target_points, scaling: bool = False) -> np.ndarray:
+    """Least-squares rigid or similarity transform mapping paired points (Umeyama 1991).
+
+    Returns the 4x4 matrix T with T @ [source; 1] ~ [target; 1]; with ``scaling`` the upper 3x3 is
+    s R with the closed-form optimal uniform scale s, otherwise a pure rotation.
+    """
+    src = np.asarray(source_points, dtype=np.float64)
+    dst = np.asarray(target_points, dtype=np.float64)
+    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3 or len(src) < 3:
+        raise ValueError(f"source_points/target_points: need two (N>=3, 3) arrays of equal shape, "
+                         f"got {src.shape} and {dst.shape}")
+    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
+    xs, xd = src - mu_s, dst - mu_d
+    u, sigma, vt = np.linalg.svd(xd.T @ xs / len(src))
+    d = np.ones(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        d[2] = -1.0
+    rotation = u @ np.diag(d) @ vt
+    scale = float((sigma * d).sum() / np.mean((xs ** 2).sum(axis=1))) if scaling else 1.0
+    transform = np.eye(4)
+    transform[:3, :3] = scale * rotation
+    transform[:3, 3] = mu_d - scale * rotation @ mu_s
+    return transform
+
+
+def apply_transform(transform: np.ndarray, points) -> np.ndarray:
+    """Apply a 4x4 transform to (N, 3) points."""
+    points = np.asarray(points, dtype=np.float64)
+    return points @ transform[:3, :3].T + transform[:3, 3]
+
+
+def transform_mesh(mesh: trimesh.Trimesh, transform: np.ndarray) -> trimesh.Trimesh:
+    """A transformed copy of `mesh` (faces and vertex order kept; winding fixed for reflections)."""
+    faces = np.asarray(mesh.faces)
+    if np.linalg.det(transform[:3, :3]) < 0:
+        faces = faces[:, ::-1]
+    return trimesh.Trimesh(apply_transform(transform, mesh.vertices), faces, process=False)
+
+
+def transform_scale(transform: np.ndarray) -> float:
+    """Uniform scale of a similarity transform."""
+    return float(np.cbrt(abs(np.linalg.det(transform[:3, :3]))))
+
+
+def rotation_angle_deg(rotation: np.ndarray) -> float:
+    """Angle (degrees) of a 3x3 rotation matrix, robust near 0 and 180 degrees."""
+    cos = np.clip((np.trace(rotation) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.degrees(np.arccos(cos)))
+
+
+# ----------------------------------------------------------------------------------------------
+# Pairwise registration
+@dataclass
+class Registration:
+    """Result of `rigid_register`.
+
+    Attributes
+    ----------
+    transform : (4, 4) ndarray
+        Maps source coordinates onto the target (upper 3x3 = scale * rotation).
+    scale : float
+        Uniform scale (1.0 unless ``scaling=True``).
+    fitness : float
+        Fraction of source sample points with a target point within the final correspondence
+        distance.
+    inlier_rmse : float
+        RMS distance (mm) of those inlier pairs as measured by ICP.
+    mean_distance : float
+        Mean distance (mm) from the transformed source samples to the target triangles; the score
+        used to pick the best initial candidate.
+    iterations : int
+        Counted ICP (and Umeyama) iterations of the winning candidate over the whole schedule,
+        after the candidate screening.
+    init_transform : (4, 4) ndarray
+        The winning initial transform.
+    init_candidate : str
+        Which initial candidate won (e.g. ``"moments+1+1+1"``, ``"identity"``).
+    params : dict
+        Every parameter that shaped the result.
+    """
+
+    transform: np.ndarray
+    scale: float
+    fitness: float
+    inlier_rmse: float
+    mean_distance: float
+    iterations: int
+    init_transform: np.ndarray
+    init_candidate: str
+    params: dict = field(default_factory=dict)
+
+    def apply(self, mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+        """The mesh moved by this registration."""
+        return transform_mesh(mesh, self.transform)
+
+
+def _point_cloud(points, normals=None) -> o3d.geometry.PointCloud:
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points)))
+    if normals is not None:
+        cloud.normals = o3d.utility.Vector3dVector(np.ascontiguousarray(normals))
+    return cloud
+
+
+def _sample_with_normals(mesh: trimesh.Trimesh, n_points: int, seed: int):
+    points = sample_surface(mesh, n_points, seed)
+    _, faces = MeshQuery(mesh).closest_points(points)
+    return points, np.asarray(mesh.face_normals)[faces]
+
+
+def _initial_candidates(init, frame_s: MomentFrame, frame_t: MomentFrame,
+                        scaling: bool) -> list[tuple[str, np.ndarray]]:
+    """Initial transforms to refine: user matrix, identity, or moment matches (+ centroid shift)."""
+    if isinstance(init, np.ndarray) or (isinstance(init, (list, tuple)) and len(init) == 4):
+        matrix = np.asarray(init, dtype=np.float64)
+        if matrix.shape != (4, 4):
+            raise ValueError(f"init: a matrix must be 4x4, got shape {matrix.shape}")
+        return [("given", matrix)]
+    if init == "identity":
+        return [("identity", np.eye(4))]
+    if init != "moments":
+        raise ValueError(f"init: expected 'moments', 'identity' or a 4x4 matrix, got {init!r}")
+    scale = frame_t.rms_radius / frame_s.rms_radius if scaling else 1.0
+    to_source_frame = np.linalg.inv(frame_s.matrix)
+    candidates = []
+    for flip in AXIS_FLIPS:
+        linear = np.eye(4)
+        linear[:3, :3] = scale * np.diag(flip)
+        name = "moments" + "".join("+1" if f > 0 else "-1" for f in flip)
+        candidates.append((name, frame_t.matrix @ linear @ to_source_frame))
+    # Shapes already in a common orientation (e.g. tooth frames) only need their centroids matched;
+    # near-equal principal variances make the moment axes unreliable there.
+    shift = np.eye(4)
+    shift[:3, :3] *= scale
+    shift[:3, 3] = frame_t.centroid - scale * frame_s.centroid
+    candidates.append(("centroids", shift))
+    return candidates
+
+
+def _icp_schedule(source_cloud, target_cloud, init, schedule, estimation, max_iterations,
+                  tolerance, probe_points):
+    """One ICP iteration per call, so convergence is judged on the transform increment itself.
+
+    A stage ends when an iteration moves every probe point (the source's bounding-box corners) by
+    less than ``tolerance`` times the stage's correspondence distance, or when it returns to the
+    pose of two iterations before (a correspondence set flipping back and forth).
+    """
+    criteria = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=1)
+    transform, iterations = np.array(init, dtype=np.float64), 0
+    for distance in schedule:
+        before = apply_transform(transform, probe_points)
+        previous = before
+        for _ in range(max_iterations):
+            result = o3d.pipelines.registration.registration_icp(
+                source_cloud, target_cloud, float(distance), transform, estimation, criteria)
+            iterations += 1
+            transform = np.array(result.transformation)
+            now = apply_transform(transform, probe_points)
+            limit = tolerance * distance
+            if (len(result.correspondence_set) < 3 or np.abs(now - before).max() < limit
+                    or np.abs(now - previous).max() < limit):
+                break
+            previous, before = before, now
+    return transform, iterations
+
+
+def _umeyama_refine(source_points, target_query, transform, max_distance, max_iterations,
+                    tolerance):
+    """Similarity ICP: closest points on the target triangles, then a closed-form Umeyama step."""
+    iterations = 0
+    for _ in range(max_iterations):
+        moved = apply_transform(transform, source_points)
+        closest, _ = target_query.closest_points(moved)
+        inliers = np.linalg.norm(closest - moved, axis=1) < max_distance
+        if inliers.sum() < 3:
+            break
+        updated = similarity_from_points(source_points[inliers], closest[inliers], scaling=True)
+        iterations += 1
+        change = np.abs(apply_transform(updated, source_points) - moved).max()
+        transform = updated
+        if change < tolerance * max_distance:
+            break
+    return transform, iterations
+
+
+def correspondence_schedule(target_frame: MomentFrame, max_correspondence_mm=None) -> tuple[float, ...]:
+    """The coarse-to-fine ICP distances (mm): given ones, or fractions of the target's RMS radius."""
+    if max_correspondence_mm is None:
+        radius = target_frame.rms_radius
+        return tuple(float(f * radius) for f in SCHEDULE_FRACTIONS)
+    schedule = tuple(float(d) for d in np.atleast_1d(max_correspondence_mm))
+    if not schedule or min(schedule) <= 0:
+        raise ValueError(f"max_correspondence_mm: need positive distances, got {max_correspondence_mm}")
+    return schedule
+
+
+def rigid_register(source: trimesh.Trimesh, target: trimesh.Trimesh, init="moments",
+                   method: str = "point_to_plane", scaling: bool = False,
+                   max_correspondence_mm=None, n_points: int = 3000, max_iterations: int = 40,
+                   tolerance: float = 1e-3, seed: int = 0) -> Registration:
+    """Register `source` onto `target` by ICP with a moment-based start.
+
+    Parameters
+    ----------
+    source, target : trimesh.Trimesh
+        Surfaces in mm (any common frame, e.g. LPS).
+    init : {"moments", "identity"} or (4, 4) array
+        ``"moments"`` tries the four proper sign patterns of the matched principal axes plus a
+        centroid-only shift and keeps the candidate with the smallest mean surface distance after
+        refinement. ``"identity"`` is plain ICP from the current pose.
+    method : {"point_to_plane", "point_to_point"}
+        open3d transformation estimation.
+    scaling : bool
+        Add a uniform scale: the moment start matches RMS radii, and after the rigid ICP schedule
+        an explicit similarity step (Umeyama's closed form on closest points of the target
+        triangles) is iterated to convergence.
+    max_correspondence_mm : float or sequence of float, optional
+        Coarse-to-fine maximum correspondence distances; default `SCHEDULE_FRACTIONS` times the
+        target's RMS radius.
+    n_points : int
+        Area-uniform samples of the source (the target gets three times as many, with normals).
+    max_iterations : int
+        ICP iterations per schedule stage.
+    tolerance : float
+        A stage stops when one iteration moves the points by less than ``tolerance`` times the
+        stage's correspondence distance.
+    seed : int
+        Seed of the surface sampling.
+
+    Returns
+    -------
+    Registration
+    """
+    source, target = as_trimesh(source, "source"), as_trimesh(target, "target")
+    estimations = {
+        "point_to_plane": o3d.pipelines.registration.TransformationEstimationPointToPlane,
+        "point_to_point": o3d.pipelines.registration.TransformationEstimationPointToPoint}
+    if method not in estimations:
+        raise ValueError(f"method: expected one of {sorted(estimations)}, got {method!r}")
+    if n_points < 10:
+        raise ValueError(f"n_points: need at least 10 samples, got {n_points}")
+    use_moments = isinstance(init, str) and init == "moments"
+    frame_t = moment_frame(target) if use_moments or max_correspondence_mm is None else None
+    frame_s = moment_frame(source) if use_moments else None
+    schedule = correspondence_schedule(frame_t, max_correspondence_mm)
+    source_points = sample_surface(source, n_points, seed)
+    target_points, target_normals = _sample_with_normals(target, 3 * n_points, seed + 1)
+    source_cloud = _point_cloud(source_points)
+    target_cloud = _point_cloud(target_points, target_normals)
+    target_query = MeshQuery(target)
+    estimation = estimations[method]()
+    probe_points = trimesh.bounds.corners(source.bounds)
+
+    def score(transform):
+        return float(target_query.distance(apply_transform(transform, source_points)).mean())
+
+    # Screening: every candidate gets the coarsest stage on a subsample of the source in open3d's
+    # own (fast, uncounted) loop;
+    # only candidates close to the best go on (a wrong flip is obvious there and would cost the
+    # most iterations later).
+    screen_criteria = o3d.pipelines.registration.ICPConvergenceCriteria(
+        relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=max_iterations)
+    screen_cloud = _point_cloud(source_points[:SCREEN_POINTS])
+    screened = []
+    for name, start in _initial_candidates(init, frame_s, frame_t, scaling):
+        result = o3d.pipelines.registration.registration_icp(
+            screen_cloud, target_cloud, schedule[0], start, estimation, screen_criteria)
+        transform = np.array(result.transformation)
+        screened.append((score(transform), name, start, transform))
+    screened.sort(key=lambda c: c[0])
+    survivors = []
+    for candidate in screened:
+        # Candidates that screened into the same pose are one candidate.
+        pose = apply_transform(candidate[3], probe_points)
+        if candidate[0] <= CANDIDATE_KEEP_RATIO * screened[0][0] + 1e-9 and all(
+                np.abs(pose - apply_transform(s[3], probe_points)).max() > 0.1 * schedule[0]
+                for s in survivors):
+            survivors.append(candidate)
+    best = None
+    for _, name, start, transform in survivors:
+        transform, iterations = _icp_schedule(source_cloud, target_cloud, transform, schedule,
+                                              estimation, max_iterations, tolerance, probe_points)
+        if scaling:
+            transform, more = _umeyama_refine(source_points, target_query, transform, schedule[-1],
+                                              max_iterations, tolerance)
+            iterations += more
+        distance = score(transform)
+        if best is None or distance < best[0]:
+            best = (distance, name, start, transform, iterations)
+    distance, name, start, transform, iterations = best
+    final = o3d.pipelines.registration.evaluate_registration(
+        source_cloud, target_cloud, schedule[-1], transform)
+    params = {"init": name if isinstance(init, str) else "given", "method": method,
+              "scaling": bool(scaling), "max_correspondence_mm": list(schedule),
+              "n_points": int(n_points), "max_iterations": int(max_iterations),
+              "tolerance": float(tolerance), "seed": int(seed)}
+    return Registration(transform=transform, scale=transform_scale(transform),
+                        fitness=float(final.fitness), inlier_rmse=float(final.inlier_rmse),
+                        mean_distance=distance, iterations=int(iterations), init_transform=start,
+                        init_candidate=name, params=params)
+
+
+# ----------------------------------------------------------------------------------------------
+# Groups
+@dataclass
+class GroupAlignment:
+    """Result of `align_group`.
+
+    Attributes
+    ----------
+    transforms : (n, 4, 4) ndarray
+        Mesh i's coordinates -> the reference frame (the first mesh's frame).
+    reference : trimesh.Trimesh
+        The first mesh, or the re-estimated mean shape (with the first mesh's triangulation).
+    residuals : dict of (n,) ndarrays
+        Per mesh after alignment: ``fitness``, ``inlier_rmse_mm``, and the symmetric surface
+        distances to the reference ``mean_mm``, ``rms_mm``, ``hausdorff_mm``.
+    iterations : int
+        Mean re-estimation rounds (0 with ``reference="first"``).
+    registrations : list of Registration
+    params : dict
+    """
+
+    transforms: np.ndarray
+    reference: trimesh.Trimesh
+    residuals: dict
+    iterations: int
+    registrations: list
+    params: dict = field(default_factory=dict)
+
+    def aligned(self, meshes) -> list[trimesh.Trimesh]:
+        """The input meshes moved into the reference frame."""
+        return [transform_mesh(m, t) for m, t in zip(meshes, self.transforms)]
+
+
+def _mean_shape(reference: trimesh.Trimesh, aligned: list[trimesh.Trimesh]) -> trimesh.Trimesh:
+    """Reference triangulation with each vertex at the mean of its closest points on every shape."""
+    vertices = np.asarray(reference.vertices, dtype=np.float64)
+    projected = [MeshQuery(mesh).closest_points(vertices)[0] for mesh in aligned]
+    return trimesh.Trimesh(np.mean(projected, axis=0), np.asarray(reference.faces), process=False)
+
+
+def align_group(meshes, reference: str = "first", max_mean_iterations: int = 5,
+                mean_tolerance_mm: float = 0.01, distance_samples: int = 5000,
+                **register_kwargs) -> GroupAlignment:
+    """Align every mesh of a group to the first one or to an iteratively re-estimated mean.
+
+    Parameters
+    ----------
+    meshes : sequence of trimesh.Trimesh
+    reference : {"first", "mean"}
+        ``"mean"``: after aligning to the first mesh, the mean shape (first mesh's triangulation,
+        vertices averaged over closest points on the aligned shapes) replaces the reference and
+        every mesh is re-registered from its previous transform, until the mean moves less than
+        `mean_tolerance_mm` (max vertex displacement) or `max_mean_iterations` rounds.
+    distance_samples : int
+        Surface samples per mesh for the residual distances.
+    **register_kwargs
+        Passed to `rigid_register` (init, method, scaling, max_correspondence_mm, ...).
+
+    Returns
+    -------
+    GroupAlignment
+    """
+    meshes = [as_trimesh(m, f"meshes[{i}]") for i, m in enumerate(meshes)]
+    if len(meshes) < 1:
+        raise ValueError("meshes: the group is empty")
+    if reference not in ("first", "mean"):
+        raise ValueError(f"reference: expected 'first' or 'mean', got {reference!r}")
+    ref_mesh = meshes[0]
+    registrations = [rigid_register(m, ref_mesh, **register_kwargs) for m in meshes]
+    register_params = registrations[0].params if registrations else {}
+    rounds = 0
+    if reference == "mean" and len(meshes) > 1:
+        for rounds in range(1, max_mean_iterations + 1):
+            new_ref = _mean_shape(ref_mesh, [r.apply(m) for r, m in zip(registrations, meshes)])
+            shift = np.linalg.norm(new_ref.vertices - ref_mesh.vertices, axis=1).max()
+            ref_mesh = new_ref
+            kwargs = {k: v for k, v in register_kwargs.items() if k != "init"}
+            registrations = [rigid_register(m, ref_mesh, init=r.transform, **kwargs)
+                             for m, r in zip(meshes, registrations)]
+            if shift < mean_tolerance_mm:
+                break
+    distances = [surface_distances(r.apply(m), ref_mesh, n_samples=distance_samples)
+                 for r, m in zip(registrations, meshes)]
+    residuals = {
+        "fitness": np.array([r.fitness for r in registrations]),
+        "inlier_rmse_mm": np.array([r.inlier_rmse for r in registrations]),
+        "mean_mm": np.array([d.mean for d in distances]),
+        "rms_mm": np.array([d.rms for d in distances]),
+        "hausdorff_mm": np.array([d.hausdorff for d in distances])}
+    params = {"reference": reference, "max_mean_iterations": int(max_mean_iterations),
+              "mean_tolerance_mm": float(mean_tolerance_mm),
+              "distance_samples": int(distance_samples),
+              "register": register_params}
+    return GroupAlignment(transforms=np.stack([r.transform for r in registrations]),
+                          reference=ref_mesh, residuals=residuals, iterations=rounds,
+                          registrations=registrations, params=params)

@@ -1,0 +1,170 @@
+"""Rigid / similarity ICP with moment start, group alignment and surface distances."""
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from dentdb.phantom import sample_tooth_params, tooth_mesh
+from shapemodel.align import (align_group, moment_frame, rigid_register, rotation_angle_deg,
+                              similarity_from_points, transform_mesh)
+from shapemodel.distances import surface_distances
+
+TOOTH = "mandibular_molar"
+
+
+@pytest.fixture(scope="module")
+def molar():
+    """One phantom molar meshed twice: the source (0.25 mm grid) and the target (0.2 mm grid)."""
+    params = sample_tooth_params(TOOTH, np.random.default_rng(0))
+    return tooth_mesh(TOOTH, params, voxel_mm=0.25), tooth_mesh(TOOTH, params, voxel_mm=0.2)
+
+
+def rigid(rotation, translation):
+    transform = np.eye(4)
+    transform[:3, :3] = rotation
+    transform[:3, 3] = translation
+    return transform
+
+
+def pose_errors(estimate, truth, at):
+    """Rotation error (deg) and displacement error (mm) at the point `at` of the source."""
+    rotation = lambda t: t[:3, :3] / np.cbrt(np.linalg.det(t[:3, :3]))
+    rotation_error = rotation_angle_deg(rotation(estimate) @ rotation(truth).T)
+    moved = lambda t: t[:3, :3] @ at + t[:3, 3]
+    return rotation_error, float(np.linalg.norm(moved(estimate) - moved(truth)))
+
+
+def test_box_surface_moments_are_exact_and_tessellation_free():
+    a, b, c = 6.0, 4.0, 2.0
+    coarse = trimesh.creation.box(extents=(a, b, c))
+    fine = coarse.subdivide().subdivide()
+    area = 2 * (a * b + b * c + c * a)
+    # faces normal to x sit at +-a/2; the other four faces spread x uniformly (variance a^2/12)
+    var_x = (2 * b * c * a ** 2 / 4 + 2 * (a * b + a * c) * a ** 2 / 12) / area
+    for mesh in (coarse, fine):
+        frame = moment_frame(mesh)
+        assert frame.variances[0] == pytest.approx(var_x, rel=1e-12)
+        assert abs(frame.axes[0, 0]) == pytest.approx(1.0, abs=1e-12)
+        assert frame.weight == pytest.approx(area)
+        assert np.allclose(frame.centroid, 0.0, atol=1e-12)
+
+
+def test_moment_frame_follows_the_shape(molar):
+    source, target = molar
+    frame = moment_frame(source)
+    assert np.linalg.det(frame.axes) == pytest.approx(1.0)
+    # a tooth is skewed along its long axis (crown vs roots): the first sign is well determined
+    assert abs(frame.skewness[0]) > 0.2
+    # tessellation-independent: the two gridings agree
+    other = moment_frame(target)
+    assert np.allclose(other.centroid, frame.centroid, atol=0.02)
+    assert np.degrees(np.arccos(abs(other.axes[:, 0] @ frame.axes[:, 0]))) < 0.5
+    # covariant under rigid motion, signs included (deterministic sign resolution)
+    rotation = Rotation.from_euler("zyx", [50, -35, 120], degrees=True).as_matrix()
+    moved = moment_frame(transform_mesh(source, rigid(rotation, [10.0, -4.0, 7.0])))
+    assert np.allclose(moved.axes, rotation @ frame.axes, atol=1e-9)
+    assert np.allclose(moved.centroid, rotation @ frame.centroid + [10.0, -4.0, 7.0], atol=1e-9)
+
+
+@pytest.mark.parametrize("angle", [20.0, 40.0, 60.0])
+def test_icp_recovers_known_rigid_transforms(molar, angle):
+    source, target = molar
+    rng = np.random.default_rng(int(angle))
+    axis = rng.normal(size=3)
+    truth = rigid(Rotation.from_rotvec(np.radians(angle) * axis / np.linalg.norm(axis)).as_matrix(),
+                  rng.uniform(-5.0, 5.0, 3))
+    moved_target = transform_mesh(target, truth)
+    centroid = moment_frame(source).centroid
+    for method in ("point_to_plane", "point_to_point"):
+        registration = rigid_register(source, moved_target, method=method)
+        rotation_error, translation_error = pose_errors(registration.transform, truth, centroid)
+        assert rotation_error < 0.2, (method, rotation_error)
+        assert translation_error < 0.02, (method, translation_error)
+        assert registration.scale == pytest.approx(1.0, abs=1e-9)
+        assert registration.fitness > 0.99 and registration.mean_distance < 0.02
+        assert registration.params["method"] == method
+
+
+def test_moment_start_is_what_makes_large_angles_work(molar):
+    source, target = molar
+    truth = rigid(Rotation.from_euler("y", 60.0, degrees=True).as_matrix(), [3.0, -2.0, 1.0])
+    moved_target = transform_mesh(target, truth)
+    centroid = moment_frame(source).centroid
+    plain = rigid_register(source, moved_target, init="identity")
+    assert pose_errors(plain.transform, truth, centroid)[0] > 10.0  # stuck in a local minimum
+    assert plain.mean_distance > 0.5
+    started = rigid_register(source, moved_target, init="moments")
+    rotation_error, translation_error = pose_errors(started.transform, truth, centroid)
+    assert rotation_error < 0.2 and translation_error < 0.02
+    assert started.init_candidate.startswith("moments")
+
+
+def test_similarity_is_an_explicit_choice(molar):
+    source, target = molar
+    scale = 1.12
+    truth = rigid(Rotation.from_euler("xz", [45.0, -30.0], degrees=True).as_matrix(), [1.0, 2.0, 3.0])
+    truth[:3, :3] *= scale
+    moved_target = transform_mesh(target, truth)
+    similarity = rigid_register(source, moved_target, scaling=True)
+    assert similarity.scale == pytest.approx(scale, rel=1e-3)
+    rotation_error, translation_error = pose_errors(similarity.transform, truth,
+                                                    moment_frame(source).centroid)
+    assert rotation_error < 0.2 and translation_error < 0.02
+    rigid_only = rigid_register(source, moved_target)
+    assert rigid_only.scale == pytest.approx(1.0, abs=1e-9)
+    assert rigid_only.mean_distance > 10 * similarity.mean_distance
+
+
+def test_umeyama_closed_form():
+    rng = np.random.default_rng(5)
+    points = rng.normal(size=(20, 3))
+    truth = rigid(Rotation.random(random_state=3).as_matrix(), [1.0, -2.0, 0.5])
+    truth[:3, :3] *= 0.7
+    moved = points @ truth[:3, :3].T + truth[:3, 3]
+    assert np.allclose(similarity_from_points(points, moved, scaling=True), truth, atol=1e-12)
+    with pytest.raises(ValueError, match="source_points"):
+        similarity_from_points(points[:2], moved[:2])
+
+
+def test_surface_distances_on_spheres():
+    inner = trimesh.creation.icosphere(subdivisions=4, radius=5.0)
+    outer = trimesh.creation.icosphere(subdivisions=4, radius=5.3)
+    d = surface_distances(inner, outer)
+    # flat triangles sit inside the sphere by at most the sagitta (~0.003 mm here)
+    assert d.mean == pytest.approx(0.3, abs=0.005) and d.hausdorff == pytest.approx(0.3, abs=0.01)
+    shifted = inner.copy()
+    shifted.apply_translation([0.4, 0.0, 0.0])
+    d = surface_distances(inner, shifted)
+    assert d.hausdorff == pytest.approx(0.4, abs=0.01)  # at the two poles on the x axis
+    # the mean distance of two unit-offset spheres is d/2 in each direction (|cos| averaged)
+    assert d.mean == pytest.approx(0.2, abs=0.01)
+    assert d.rms > d.mean
+
+
+def test_align_group_to_first_and_to_mean():
+    rng = np.random.default_rng(11)
+    poses, meshes = [], []
+    for k in range(3):
+        mesh = tooth_mesh(TOOTH, sample_tooth_params(TOOTH, rng), voxel_mm=0.3)
+        axis = rng.normal(size=3)
+        pose = rigid(Rotation.from_rotvec(np.radians(50.0) * axis / np.linalg.norm(axis)).as_matrix(),
+                     rng.uniform(-20, 20, 3))
+        poses.append(pose)
+        meshes.append(transform_mesh(mesh, pose))
+    kwargs = {"n_points": 1500}
+    first = align_group(meshes, reference="first", **kwargs)
+    mean = align_group(meshes, reference="mean", max_mean_iterations=3, **kwargs)
+    assert first.iterations == 0 and mean.iterations >= 1
+    for group in (first, mean):
+        assert group.transforms.shape == (3, 4, 4)
+        # The tooth frames of the (different) teeth end up within a few degrees of each other
+        # (the best surface fit of teeth with other root splay is not exactly frame-to-frame; a
+        # wrong axis flip or a local minimum would be tens of degrees off).
+        for k in range(3):
+            relative = group.transforms[k] @ poses[k] @ np.linalg.inv(poses[0])
+            assert rotation_angle_deg(relative[:3, :3]) < 8.0
+        assert (group.residuals["mean_mm"] < 0.5).all()
+    assert first.residuals["mean_mm"][0] < 1e-3  # the reference itself
+    # the mean shape is closer to the group on average than any single member
+    assert mean.residuals["mean_mm"].mean() < first.residuals["mean_mm"].mean()
+    assert mean.params["reference"] == "mean" and "register" in mean.params
