@@ -268,11 +268,8 @@ def _iter_files(paths: str | os.PathLike | Iterable[str | os.PathLike]) -> list[
 
 def _looks_like_dicom(path: Path) -> bool:
     """Part 10 preamble, or a raw dataset starting with a group 0x0002/0x0008 element."""
-    try:
-        with open(path, "rb") as fh:
-            head = fh.read(132)
-    except OSError:
-        return False
+    with open(path, "rb") as fh:
+        head = fh.read(132)
     if len(head) >= 132 and head[128:132] == b"DICM":
         return True
     if len(head) < 8:
@@ -411,18 +408,22 @@ def _examine(path: Path) -> tuple[str | None, dict, str | None]:
     series UID with ``info = {"meta": series facts, "file": FileInfo or None}`` and the file's
     defect, if any.
     """
-    if not _looks_like_dicom(path):
-        return None, {}, None
+    try:
+        if not _looks_like_dicom(path):
+            return None, {}, None
+    except OSError as exc:  # unknown content: say so rather than skip it silently
+        return None, {}, f"cannot read file ({exc.strerror or exc})"
     with warnings.catch_warnings(record=True) as caught:  # pydicom warns on damaged files
         warnings.simplefilter("always")
         try:
             ds = pydicom.dcmread(path, stop_before_pixels=True, force=True,
                                  specific_tags=_DISCOVERY_TAGS)
+            uid = str(ds.get("SeriesInstanceUID", "") or "")
+            is_dicomdir = _is_dicomdir(ds)
         except Exception as exc:  # pydicom raises many kinds of errors on malformed files
             return None, {}, f"unreadable DICOM header ({type(exc).__name__}: {exc})"
-    uid = str(ds.get("SeriesInstanceUID", "") or "")
     if not uid:
-        if "SOPClassUID" not in ds and not _is_dicomdir(ds):
+        if "SOPClassUID" not in ds and not is_dicomdir:
             why = f": {caught[0].message}" if caught else " (no SOP Class or Series Instance UID)"
             return None, {}, f"unreadable DICOM header{why}"
         if "Rows" in ds or "Columns" in ds:
@@ -430,11 +431,11 @@ def _examine(path: Path) -> tuple[str | None, dict, str | None]:
         return None, {}, None
     if "Rows" not in ds and "Columns" not in ds and "PixelSpacing" not in ds:
         return None, {}, None  # not an image object (report, presentation state, ...)
-    info = {"meta": {"study_uid": str(ds.get("StudyInstanceUID", "") or ""),
-                     "description": str(ds.get("SeriesDescription", "") or ""),
-                     "modality": str(ds.get("Modality", "") or "")},
-            "file": None}
+    info = {"meta": {}, "file": None}
     try:
+        info["meta"] = {"study_uid": str(ds.get("StudyInstanceUID", "") or ""),
+                        "description": str(ds.get("SeriesDescription", "") or ""),
+                        "modality": str(ds.get("Modality", "") or "")}
         info["file"] = _file_info(path, ds)
     except Exception as exc:  # malformed values surface as assorted errors
         return uid, info, f"{path.name} {exc}"
@@ -552,12 +553,13 @@ def discover_series(paths, progress: Callable[[int, int], None] | None = None) -
                                      unidentified_file=path))
         elif uid is not None:
             members.setdefault(uid, []).append(path)
-            meta.setdefault(uid, info.pop("meta"))
+            if info["meta"]:
+                meta.setdefault(uid, info["meta"])
             by_series.setdefault(uid, [])
             series_problems = problems_by_series.setdefault(uid, [])
             if problem:
                 series_problems.append(problem)
-            if info.get("file") is not None:
+            if info.get("file") is not None and info["file"].frames:  # geometry to group by
                 by_series[uid].append(info["file"])
         if progress is not None:
             progress(done, len(files))
@@ -577,7 +579,7 @@ def discover_series(paths, progress: Callable[[int, int], None] | None = None) -
                 series_uid=uid, part=part + 1 if len(stacks) > 1 else 0, folder=folder,
                 files=sorted(stack, key=lambda i: str(i.path)),
                 problems=(file_problems if part == 0 else []) + stack_problems,
-                dropped=dropped if part == 0 else [], **meta[uid]))
+                dropped=dropped if part == 0 else [], **meta.get(uid, {})))
     refs.sort(key=lambda r: (str(r.folder), r.description, r.series_uid or "", r.part))
     return refs + orphans
 

@@ -396,6 +396,34 @@ def test_header_truncated_file_is_reported_not_skipped(tmp_path, cut):
     assert any(paths[2].name in v or "cut" in v for v in outcomes.values())
 
 
+@pytest.mark.parametrize("enhanced", [False, True], ids=["classic", "enhanced"])
+def test_damaged_headers_give_a_volume_or_a_rejection_never_a_crash(tmp_path, enhanced):
+    truth = make_volume(seed=18, shape=(4, 32, 36))
+    source = write_ct_series(truth, tmp_path / "source", enhanced=enhanced)
+    outcomes = {"read": 0, "rejected": 0}
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        folder = tmp_path / f"damaged{seed}"
+        shutil.copytree(tmp_path / "source", folder)
+        victim = folder / source[rng.integers(len(source))].name
+        data = bytearray(victim.read_bytes())
+        header_end = 2000 if not enhanced else 6000
+        for _ in range(rng.integers(1, 6)):
+            data[rng.integers(0, header_end)] = rng.integers(0, 256)
+        if rng.random() < 0.3:
+            data = data[: rng.integers(0, len(data))]
+        victim.write_bytes(bytes(data))
+        for ref in discover_series(folder):
+            try:
+                read_series(ref)
+                outcomes["read"] += 1
+            except SeriesRejected as exc:
+                assert "\n" not in str(exc)
+                outcomes["rejected"] += 1
+        shutil.rmtree(folder)
+    assert outcomes["rejected"] >= 10, outcomes
+
+
 # ---------------------------------------------------------------------------------------------
 # Writer input checks
 # ---------------------------------------------------------------------------------------------
