@@ -80,24 +80,22 @@ class _Task:
     params: dict
 
 
-def _relative_folder(ref, root: Path) -> str:
-    """The series folder relative to its ingest root, '/'-separated ('' for the root itself)."""
-    folder = Path(ref.folder)
+def _relative(path: Path, root: Path) -> str:
+    """``path`` relative to the ingest root, '/'-separated ('' for the root itself)."""
     try:
-        rel = folder.resolve().relative_to(root.resolve()).as_posix()
+        rel = Path(path).resolve().relative_to(root.resolve()).as_posix()
     except ValueError:
-        return folder.as_posix()
+        return Path(path).as_posix()
     return "" if rel == "." else rel
 
 
 def _series_name(ref, root: Path) -> str:
-    """A series named for messages by its folder (never by a UID or a patient name)."""
-    label = _relative_folder(ref, root) or root.resolve().name
-    if ref.part:
-        label += f" part {ref.part}"
-    if ref.series_uid is None and ref.problems:  # an orphan file: name the file itself
-        label = ref.problems[0].split(": ")[0]
-    return label
+    """A series named for messages by its folder, or an unidentified file by its path (never by a
+    UID or a patient name)."""
+    if ref.series_uid is None and getattr(ref, "unidentified_file", None):
+        return _relative(ref.unidentified_file, root)
+    label = _relative(ref.folder, root) or root.resolve().name
+    return f"{label} part {ref.part}" if ref.part else label
 
 
 def input_hash(volume) -> str:
@@ -293,7 +291,7 @@ def ingest(paths, db, manifest=None, jobs: int = 1, force: bool = False,
             if record_id in database and not force:
                 summary.skipped.append((series, record_id))
                 continue
-            row = (manifest_obj.match(ref.series_uid, _relative_folder(ref, root))
+            row = (manifest_obj.match(ref.series_uid, _relative(ref.folder, root))
                    if manifest_obj else None)
             tasks.append(_Task(ref=ref, series=series,
                                record_path=str(database.record_path(record_id)),

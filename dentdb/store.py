@@ -216,6 +216,19 @@ def _volume_chunks(shape: tuple) -> tuple:
     return (min(shape[0], 8), min(shape[1], 128), min(shape[2], 128))
 
 
+def _volume_on_disk(array: np.ndarray) -> np.ndarray:
+    """The gray values as stored: int16 when every value is an integer in its range (CT with
+    slope 1: fewer bytes to compress, read back exactly as float32), else float32."""
+    if array.dtype.kind in "fiu" and array.size:
+        info = np.iinfo(np.int16)
+        low, high = array.min(), array.max()  # NaN propagates and fails the range test
+        if info.min <= low and high <= info.max:
+            packed = array.astype(np.int16)
+            if np.array_equal(packed, array):
+                return packed
+    return np.asarray(array, dtype=np.float32)
+
+
 def write_record_file(path: Path, content: RecordContent) -> Path:
     """Write one record atomically to ``path`` (temp file, fsync, rename).
 
@@ -249,17 +262,19 @@ def write_record_file(path: Path, content: RecordContent) -> Path:
             elif value is not None:
                 prov.attrs[key] = value
 
-        for name, array, dtype, level in (
-            ("volume", content.volume, np.float32, 1),
-            ("labels", content.labels, np.uint8, 4),
-            ("instances", content.instances, np.uint16, 4),
+        for name, array, level in (
+            ("volume", content.volume, 1),
+            ("labels", content.labels, 4),
+            ("instances", content.instances, 4),
         ):
             if array is None:
                 continue
             if tuple(array.shape) != shape:
                 raise ValueError(f"record {content.record_id}: {name} has shape {array.shape}, "
                                  f"the grid is {shape}")
-            f.create_dataset(name, data=np.asarray(array, dtype=dtype), chunks=_volume_chunks(shape),
+            data = (_volume_on_disk(array) if name == "volume" else
+                    np.asarray(array, dtype=np.uint8 if name == "labels" else np.uint16))
+            f.create_dataset(name, data=data, chunks=_volume_chunks(shape),
                              compression="gzip", compression_opts=level, shuffle=True)
 
         if content.segmentation is not None:
@@ -406,6 +421,7 @@ class Record:
         array = self._read("volume")
         if array is None:
             raise LookupError(f"record {self.record_id} was stored without its volume (--no-volume)")
+        array = array.astype(np.float32, copy=False)  # int16 on disk when the values are integers
         g = self.geometry
         header = dict(self.provenance.get("source", {}) or {})
         return Volume(array, g["spacing"], g["origin"], g["direction"], header)

@@ -296,7 +296,7 @@ def test_segmented_ingest_stores_labels_meshes_and_parameters(tmp_path):
 
 
 def test_no_volume_keeps_geometry_and_labels(tmp_path):
-    write_ct_series(tooth_volume(n=24), tmp_path / "scans" / "t", patient=PHI)
+    write_ct_series(tooth_volume(), tmp_path / "scans" / "t", patient=PHI)
     result = CliRunner().invoke(cli, ["ingest", str(tmp_path / "scans"), "--db", str(tmp_path / "db"),
                                       "--no-volume", "--quiet"])
     assert result.exit_code == 0, result.output
