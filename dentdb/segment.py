@@ -60,6 +60,7 @@ DEFAULT_PARAMS = {
     "partial_volume_passes": 2,
     "partial_volume_smoothing": "auto",  # Gaussian sigma (voxels) of the image the boundary rule reads
     "pulp_closing_voxels": 2,  # closing radius that seals the apical foramen before hole filling
+    "pulp_threshold_fraction": 0.4,  # canal voxels: darker than dentine by this share of the contrast
 }
 
 
@@ -397,7 +398,8 @@ def _icm(label_pad: np.ndarray, bin_pad: np.ndarray, cost: np.ndarray, candidate
 
 
 def _interior_mixture(label_pad: np.ndarray, bin_pad: np.ndarray, n_classes: int, centres, floor):
-    """Class means, variances and weights from the MRF labels, statistics over interior voxels only.
+    """Class means, variances and weights from the MRF labels: robust statistics (median, MAD) over
+    interior voxels only.
 
     Boundary voxels are partial-volume mixes and would inflate the variances; inside a region the
     MRF has already absorbed the noisy voxels, so interior statistics are not truncated.
@@ -408,9 +410,18 @@ def _interior_mixture(label_pad: np.ndarray, bin_pad: np.ndarray, n_classes: int
     n_bins = len(centres)
     hist = np.bincount(inner[interior].astype(np.int64) * n_bins + bin_pad[1:-1, 1:-1, 1:-1][interior],
                        minlength=n_classes * n_bins).reshape(n_classes, n_bins).astype(float)
-    nk = hist.sum(1) + 1e-12
-    means = hist @ centres / nk
-    variances = np.maximum(hist @ centres ** 2 / nk - means ** 2, floor)
+    # median and MAD: unresolved thin structures (a canal labelled dentine) must not widen a class
+    cdf = np.cumsum(hist, axis=1)
+    total = np.maximum(cdf[:, -1:], 1e-12)
+    median_bin = np.argmax(cdf >= 0.5 * total, axis=1)
+    means = centres[median_bin]
+    variances = np.empty(n_classes)
+    for c in range(n_classes):
+        dev = np.abs(centres - means[c])
+        order = np.argsort(dev)
+        mad = dev[order][np.searchsorted(np.cumsum(hist[c][order]), 0.5 * total[c, 0])
+                         .clip(0, n_bins - 1)]
+        variances[c] = max((1.4826 * mad) ** 2, floor)
     weights = np.bincount(inner.reshape(-1), minlength=n_classes)[:n_classes].astype(float)
     return means, variances, np.maximum(weights, 1.0) / max(weights.sum(), 1.0)
 
@@ -473,9 +484,16 @@ def _ball(radius: int) -> np.ndarray:
     return (g ** 2).sum(0) <= r * r
 
 
-def _name_pulp(codes: np.ndarray, closing_voxels: int) -> int:
+def _name_pulp(codes: np.ndarray, y: np.ndarray, dentine_mean: float | None, closing_voxels: int,
+               threshold_fraction: float) -> int:
     """Tissue darker than dentine that is enclosed by the tooth (after sealing the apical foramen
-    with a small closing) becomes pulp, in place. Returns the number of pulp voxels."""
+    with a small closing) becomes pulp, in place. Returns the number of pulp voxels.
+
+    Root canals are often only 1-2 voxels wide: blurred by the scanner, their centre never gets
+    down to the dentine-pulp mid-point. So the canal is then grown from the enclosed pulp through
+    the voxels of the tooth hull darker than ``dentine - threshold_fraction * (dentine - pulp)``,
+    the pulp gray value measured in the chamber (voxels at least two voxels deep).
+    """
     tooth = np.isin(codes, (L.DENTINE, L.ENAMEL))
     if not tooth.any():
         return 0
@@ -494,9 +512,19 @@ def _name_pulp(codes: np.ndarray, closing_voxels: int) -> int:
                                         structure=_ball(closing_voxels))
         sealed = sealed[(slice(closing_voxels + 1, -closing_voxels - 1),) * 3] | sub_tooth
     inside = ndimage.binary_fill_holes(sealed)
-    core = inside & ~sealed & dark
+    # a closed pulp needs no sealing (and a narrow one would be closed away by it)
+    core = (ndimage.binary_fill_holes(sub_tooth) & ~sub_tooth & dark) | (inside & ~sealed & dark)
     # the sealed foramen itself: dark voxels inside the hull connected to the enclosed core
-    pulp = ndimage.binary_propagation(core, mask=inside & dark) if core.any() else core
+    if not core.any():
+        return 0
+    pulp = ndimage.binary_propagation(core, mask=inside & dark)
+    sub_y = y[box]
+    deep = ndimage.distance_transform_edt(pulp) >= 2
+    if dentine_mean is not None and deep.sum() >= 20:
+        pulp_mean = float(np.median(sub_y[deep]))
+        level = dentine_mean - threshold_fraction * (dentine_mean - pulp_mean)
+        canal = inside & (sub_y < level) & (sub_codes != L.ENAMEL)
+        pulp = ndimage.binary_propagation(pulp, mask=canal | pulp)
     sub_codes[pulp] = L.PULP
     return int(pulp.sum())
 
@@ -603,7 +631,9 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
 
     class_codes = np.array([L.CODES.get(n, L.SOFT_TISSUE) for n in names], np.uint8)
     codes = class_codes[cls]
-    diag["pulp_voxels"] = _name_pulp(codes, int(p["pulp_closing_voxels"]))
+    dentine = [m for m, n in zip(means, names) if n == "dentine"]
+    diag["pulp_voxels"] = _name_pulp(codes, y, float(dentine[0]) if dentine else None,
+                                     int(p["pulp_closing_voxels"]), float(p["pulp_threshold_fraction"]))
 
     # mixture log-likelihood under the final parameters
     logp = _log_gauss(centres, means, variances, weights)
