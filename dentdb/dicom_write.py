@@ -52,7 +52,6 @@ TRANSFER_SYNTAXES = {
 }
 FILE_NAMINGS = ("numbered", "uid", "noext")
 
-_INT16_MIN, _INT16_MAX = -32768, 32767
 _J2K_MIN_SIZE = 32
 
 
@@ -72,7 +71,7 @@ def _check_direction(direction: np.ndarray) -> np.ndarray:
 
 
 def _stored_values(array: np.ndarray, slope: float, intercept: float) -> np.ndarray:
-    """Gray values -> int16 stored values, ``round((value - intercept) / slope)``."""
+    """Gray values -> stored values ``round((value - intercept) / slope)``: int16, else uint16."""
     if slope == 0 or not np.isfinite(slope) or not np.isfinite(intercept):
         raise ValueError(f"rescale must be finite (slope, intercept) with slope != 0, got {(slope, intercept)}")
     values = np.asarray(array, dtype=np.float64)
@@ -80,12 +79,14 @@ def _stored_values(array: np.ndarray, slope: float, intercept: float) -> np.ndar
         raise ValueError("volume.array holds NaN or infinite values; DICOM CT pixels must be finite")
     stored = np.rint((values - intercept) / slope)
     lo, hi = stored.min(), stored.max()
-    if lo < _INT16_MIN or hi > _INT16_MAX:
-        raise ValueError(
-            f"gray values {values.min():g}..{values.max():g} with rescale (slope {slope:g}, intercept "
-            f"{intercept:g}) need stored values {lo:g}..{hi:g}, outside int16; choose another rescale"
-        )
-    return stored.astype(np.int16)
+    for dtype in (np.int16, np.uint16):
+        info = np.iinfo(dtype)
+        if info.min <= lo and hi <= info.max:
+            return stored.astype(dtype)
+    raise ValueError(
+        f"gray values {values.min():g}..{values.max():g} with rescale (slope {slope:g}, intercept "
+        f"{intercept:g}) need stored values {lo:g}..{hi:g}, outside int16 and uint16; choose "
+        "another rescale")
 
 
 def _apply_keywords(ds: Dataset, values: dict | None, argument: str) -> None:
@@ -97,7 +98,7 @@ def _apply_keywords(ds: Dataset, values: dict | None, argument: str) -> None:
 
 
 def _common_dataset(sop_class: UID, study_uid: str, series_uid: str, frame_of_reference_uid: str,
-                    series_description: str, rows: int, columns: int, rescale: tuple[float, float],
+                    series_description: str, stored: np.ndarray, rescale: tuple[float, float],
                     now: _dt.datetime) -> Dataset:
     """Patient, study, series, equipment and image-pixel attributes shared by every file."""
     ds = Dataset()
@@ -125,12 +126,11 @@ def _common_dataset(sop_class: UID, study_uid: str, series_uid: str, frame_of_re
     ds.AcquisitionNumber = 1
     ds.SamplesPerPixel = 1
     ds.PhotometricInterpretation = "MONOCHROME2"
-    ds.Rows = rows
-    ds.Columns = columns
+    ds.Rows, ds.Columns = stored.shape[1:]
     ds.BitsAllocated = 16
     ds.BitsStored = 16
     ds.HighBit = 15
-    ds.PixelRepresentation = 1  # signed: int16 stored values
+    ds.PixelRepresentation = 1 if stored.dtype == np.int16 else 0
     slope, intercept = rescale
     ds.RescaleIntercept = _ds(intercept)
     ds.RescaleSlope = _ds(slope)
@@ -148,9 +148,9 @@ def _file_meta(ds: Dataset, transfer_syntax: UID) -> FileMetaDataset:
 
 
 def _encode(ds: Dataset, pixels: np.ndarray, transfer_syntax: UID) -> None:
-    """Attach ``pixels`` (int16, (rows, cols) or (frames, rows, cols)) in ``transfer_syntax``."""
+    """Attach ``pixels`` ((rows, cols) or (frames, rows, cols), int16/uint16) in ``transfer_syntax``."""
     ds.file_meta = _file_meta(ds, ExplicitVRLittleEndian)
-    ds.PixelData = np.ascontiguousarray(pixels, dtype="<i2").tobytes()
+    ds.PixelData = np.ascontiguousarray(pixels, dtype=pixels.dtype.newbyteorder("<")).tobytes()
     if transfer_syntax != ExplicitVRLittleEndian:
         ds.compress(transfer_syntax, generate_instance_uid=False)
     ds.file_meta.TransferSyntaxUID = transfer_syntax
@@ -210,7 +210,7 @@ def write_ct_series(
         frame of reference UID are derived from them, so the same arguments give the same files.
     rescale : (slope, intercept)
         RescaleSlope and RescaleIntercept; stored value = ``round((gray - intercept) / slope)``
-        must fit int16.
+        must fit int16 (written signed) or else uint16 (written unsigned).
 
     Returns
     -------
@@ -221,7 +221,7 @@ def write_ct_series(
     ------
     ValueError
         Unknown transfer syntax or naming, non-orthonormal direction, non-finite values, values
-        that do not fit int16 with ``rescale``, or an unknown DICOM keyword in ``patient``/``study``.
+        that fit neither int16 nor uint16 with ``rescale``, or an unknown DICOM keyword in ``patient``/``study``.
     """
     if transfer_syntax not in TRANSFER_SYNTAXES:
         raise ValueError(f"transfer_syntax must be one of {sorted(TRANSFER_SYNTAXES)}, got {transfer_syntax!r}")
@@ -250,7 +250,7 @@ def write_ct_series(
     now = _dt.datetime.now()
     sop_class = ENHANCED_CT_IMAGE_STORAGE if enhanced else CT_IMAGE_STORAGE
     base = _common_dataset(sop_class, study_uid, series_uid, frame_of_reference_uid,
-                           series_description, rows, columns, (slope, intercept), now)
+                           series_description, stored, (slope, intercept), now)
 
     if enhanced:
         ds = _enhanced_dataset(base, positions, orientation, pixel_spacing, dk)

@@ -131,6 +131,15 @@ def test_rescale_is_applied_per_slice(tmp_path):
     assert np.abs(volume.array - gray).max() <= 0.25 + 1e-3  # rounding to the 0.5 step
 
 
+@pytest.mark.parametrize("syntax", ["explicit_le", "rle", "jpeg2000"])
+def test_values_beyond_int16_are_stored_unsigned(tmp_path, syntax):
+    gray = np.random.default_rng(19).integers(0, 65536, SHAPE).astype(np.float32)
+    truth = make_volume().with_array(gray)
+    paths = write_ct_series(truth, tmp_path, transfer_syntax=syntax, rescale=(1.0, 0.0))
+    assert pydicom.dcmread(paths[0], stop_before_pixels=True).PixelRepresentation == 0
+    np.testing.assert_array_equal(read_series(only_series(tmp_path)).array, gray)
+
+
 def test_spacing_comes_from_positions_not_slice_thickness(tmp_path):
     truth = make_volume(seed=4)
     write_ct_series(truth, tmp_path, study={"SliceThickness": "2.5", "SpacingBetweenSlices": "2.5"})
@@ -430,7 +439,7 @@ def test_damaged_headers_give_a_volume_or_a_rejection_never_a_crash(tmp_path, en
 
 def test_writer_rejects_bad_input(tmp_path):
     volume = make_volume()
-    with pytest.raises(ValueError, match="outside int16"):
+    with pytest.raises(ValueError, match="outside int16 and uint16"):
         write_ct_series(volume.with_array(volume.array * 100), tmp_path)
     with pytest.raises(ValueError, match="orthonormal"):
         write_ct_series(Volume(volume.array, SPACING, (0, 0, 0), np.diag([1.0, 2.0, 1.0])), tmp_path)
