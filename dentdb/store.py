@@ -511,12 +511,21 @@ def _encode_column(values: list) -> tuple[str, np.ndarray]:
 
 def _decode_column(kind: str, values: np.ndarray):
     """A stored catalog column as DataFrame cells: None for missing text, tuples for lists."""
-    if kind == "str":
-        return [None if v in (b"", "") else (v.decode("utf-8") if isinstance(v, bytes) else v)
-                for v in values]
-    if kind == "json":
-        return [_from_json_cell(v.decode("utf-8") if isinstance(v, bytes) else v) for v in values]
-    return values
+    if kind not in ("str", "json"):
+        return values
+    # Catalog text repeats a lot (vocabularies, spacings, tooth lists): decode each value once.
+    decoded: dict = {b"": None, "": None} if kind == "str" else {}
+    out = []
+    for v in values:
+        cell = decoded.get(v, _MISSING)
+        if cell is _MISSING:
+            text = v.decode("utf-8") if isinstance(v, bytes) else v
+            cell = decoded[v] = text if kind == "str" else _from_json_cell(text)
+        out.append(cell)
+    return out
+
+
+_MISSING = object()
 
 
 def _frame_from_rows(rows: list[dict]) -> pd.DataFrame:
@@ -545,8 +554,8 @@ def _write_catalog(path: Path, rows: list[dict], fingerprints: dict[str, tuple])
         f.create_dataset("fingerprints", data=fp)
 
 
-def _read_catalog(path: Path) -> tuple[list[str], pd.DataFrame, dict[str, tuple]] | None:
-    """(record ids, catalog frame, fingerprints), or None when missing or unreadable."""
+def _read_catalog(path: Path) -> tuple[list[str], pd.DataFrame, np.ndarray] | None:
+    """(record ids, catalog frame, fingerprints (n, 3)), or None when missing or unreadable."""
     try:
         with h5py.File(path, "r") as f:
             if f.attrs.get("format_version") != CATALOG_FORMAT_VERSION:
@@ -558,8 +567,13 @@ def _read_catalog(path: Path) -> tuple[list[str], pd.DataFrame, dict[str, tuple]
     except (OSError, KeyError, ValueError):
         return None
     frame = pd.DataFrame(data, columns=columns)
-    ids = list(frame["record_id"])
-    return ids, frame, {i: tuple(int(x) for x in row) for i, row in zip(ids, fp)}
+    return list(frame["record_id"]), frame, fp
+
+
+def _fingerprints_match(ids: list[str], stored: np.ndarray, current: dict[str, tuple]) -> np.ndarray:
+    """Per catalog row: does the record file still have the fingerprint the catalog saw?"""
+    now = np.array([current.get(i, (-1, -1, -1)) for i in ids], dtype=np.int64).reshape(-1, 3)
+    return np.all(now == stored.reshape(-1, 3), axis=1)
 
 
 def _from_json_cell(text: str):
@@ -760,15 +774,17 @@ class Database:
         """
         current = {p.stem: _fingerprint(p) for p in self.records_dir.glob("[!.]*.h5")}
         cached = _read_catalog(self.catalog_path)
-        if cached is not None and cached[2] == current:
+        unchanged = _fingerprints_match(cached[0], cached[2], current) if cached else np.zeros(0, bool)
+        if cached is not None and len(cached[0]) == len(current) and unchanged.all():
             frame = cached[1]
         else:
             kept_rows: dict[str, dict] = {}
             if cached is not None:
-                ids, old_frame, old_fp = cached
-                for rid, row in zip(ids, old_frame.to_dict("records")):
-                    if old_fp.get(rid) == current.get(rid):
-                        kept_rows[rid] = {k: (None if _is_missing(v) else v) for k, v in row.items()}
+                ids, old_frame, _ = cached
+                old_rows = old_frame.to_dict("records")
+                for index in np.flatnonzero(unchanged):
+                    kept_rows[ids[index]] = {k: (None if _is_missing(v) else v)
+                                             for k, v in old_rows[index].items()}
             rows = []
             for rid in sorted(current):
                 if rid in kept_rows:
