@@ -19,12 +19,15 @@ from pathlib import Path
 import numpy as np
 from scipy import linalg, ndimage
 
-FILL_METHODS = ("mean", "nearest")
+FILL_METHODS = ("mean", "nearest", "pca")
+# Iterative (EM-PCA) fill: stop when no filled value moves more than this fraction of the data's sd.
+FILL_TOLERANCE = 1e-4
+FILL_MAX_ITERATIONS = 500
 # Modes whose variance is below this fraction of the largest are numerically zero (rank deficiency).
 RELATIVE_VARIANCE_TOLERANCE = 1e-10
 
 
-def prepare_training_data(X, masks=None, *, min_valid_fraction=1.0, fill="mean"):
+def prepare_training_data(X, masks=None, *, min_valid_fraction=1.0, fill="mean", fill_modes=3):
     """Validate training shapes, choose the model mask and fill missing values inside it.
 
     Parameters
@@ -36,11 +39,16 @@ def prepare_training_data(X, masks=None, *, min_valid_fraction=1.0, fill="mean")
     min_valid_fraction : float in (0, 1]
         A feature enters the model mask if valid in at least this fraction of the shapes:
         1.0 is the intersection of the masks, any value <= 1/M their union.
-    fill : {"mean", "nearest"}
+    fill : {"mean", "nearest", "pca"}
         How a shape's missing values inside the model mask are filled before the decomposition:
-        "mean" uses the mean of the valid values of the other shapes at that feature (a single
-        imputation step; it slightly under-estimates variance where data are missing), "nearest"
-        uses the shape's own nearest valid pixel (Euclidean distance transform; 2-D height maps only).
+        "mean" uses the mean of the valid values of the other shapes at that feature (one
+        imputation step; it under-estimates variance where data are missing and can add spurious
+        modes), "nearest" the shape's own nearest valid pixel (Euclidean distance transform; 2-D
+        height maps only), "pca" iterates a rank-``fill_modes`` PCA fit of all shapes and replaces
+        the missing values by their reconstruction until they settle (EM-PCA / hard impute; the
+        choice when masks differ a lot). With the default intersection mask nothing is filled.
+    fill_modes : int
+        Rank of the "pca" fill: the number of modes that are trusted to predict missing values.
 
     Returns
     -------
@@ -68,9 +76,11 @@ def prepare_training_data(X, masks=None, *, min_valid_fraction=1.0, fill="mean")
     filled = np.where(valid, X, np.nan)
     missing = ~valid & model_mask
     if missing.any():
-        if fill == "mean":
+        if fill in ("mean", "pca"):
             feature_mean = np.nanmean(np.where(model_mask, filled, 0.0), axis=0)
             filled = np.where(missing, feature_mean, filled)
+            if fill == "pca":
+                filled[:, model_mask] = _low_rank_fill(filled[:, model_mask], missing[:, model_mask], fill_modes)
         else:
             if X.ndim != 3:
                 raise ValueError(f"fill='nearest' needs 2-D height maps (M, n, m), got shape {X.shape}")
@@ -81,6 +91,23 @@ def prepare_training_data(X, masks=None, *, min_valid_fraction=1.0, fill="mean")
                 filled[i] = np.where(missing[i], filled[i][rows, cols], filled[i])
     filled[:, ~model_mask] = np.nan
     return filled, model_mask
+
+
+def _low_rank_fill(data, missing, n_modes):
+    """Iteratively replace ``missing`` entries of ``data`` (M, D) by their rank-n PCA reconstruction."""
+    if not isinstance(n_modes, (int, np.integer)) or not 1 <= n_modes <= len(data) - 2:
+        raise ValueError(f"fill_modes: must be an int in 1..{len(data) - 2} (M - 2), got {n_modes!r}")
+    data = data.copy()
+    tolerance = FILL_TOLERANCE * max(float(np.std(data[~missing])), np.finfo(float).tiny)
+    for _ in range(FILL_MAX_ITERATIONS):
+        mean = data.mean(axis=0)
+        left, singular_values, right = linalg.svd(data - mean, full_matrices=False)
+        low_rank = mean + (left[:, :n_modes] * singular_values[:n_modes]) @ right[:n_modes]
+        change = np.abs(low_rank[missing] - data[missing]).max()
+        data[missing] = low_rank[missing]
+        if change < tolerance:
+            break
+    return data
 
 
 def choose_n_components(variances, total_variance, n_components, parameter="n_components"):
@@ -327,25 +354,26 @@ class PCAShapeModel(LinearShapeModel):
     n_components : None, int or float
         None keeps every non-zero mode (at most M - 1), an int that many, a float in (0, 1] the
         fewest modes explaining that fraction of the total variance.
-    min_valid_fraction, fill :
+    min_valid_fraction, fill, fill_modes :
         Missing-data handling, see :func:`prepare_training_data`.
     """
 
     model_type = "pca"
 
-    def __init__(self, n_components=None, *, min_valid_fraction=1.0, fill="mean"):
+    def __init__(self, n_components=None, *, min_valid_fraction=1.0, fill="mean", fill_modes=3):
         self.n_components = n_components
         self.min_valid_fraction = min_valid_fraction
         self.fill = fill
+        self.fill_modes = fill_modes
 
     def get_params(self) -> dict:
         return {"n_components": self.n_components, "min_valid_fraction": self.min_valid_fraction,
-                "fill": self.fill}
+                "fill": self.fill, "fill_modes": self.fill_modes}
 
     def fit(self, X, masks=None):
         """Fit on training shapes ``X`` (M, *feature_shape); returns self."""
         filled, model_mask = prepare_training_data(X, masks, min_valid_fraction=self.min_valid_fraction,
-                                                   fill=self.fill)
+                                                   fill=self.fill, fill_modes=self.fill_modes)
         data = filled.reshape(len(filled), -1)[:, model_mask.ravel()]
         mean = data.mean(axis=0)
         modes, variances, total_variance = principal_modes(data - mean)

@@ -48,7 +48,7 @@ class TwoDPCAShapeModel(LinearShapeModel):
     n_components : None, int or float
         Final modes L: None all non-zero, an int that many, a float the fewest modes explaining
         that fraction of the total variance of the training height maps.
-    min_valid_fraction, fill :
+    min_valid_fraction, fill, fill_modes :
         Missing-data handling, see :func:`shapemodel.pca.prepare_training_data`.
 
     Fitted attributes (besides those of :class:`LinearShapeModel`)
@@ -61,15 +61,16 @@ class TwoDPCAShapeModel(LinearShapeModel):
 
     model_type = "2dpca"
 
-    def __init__(self, k=10, n_components=None, *, min_valid_fraction=1.0, fill="mean"):
+    def __init__(self, k=10, n_components=None, *, min_valid_fraction=1.0, fill="mean", fill_modes=3):
         self.k = k
         self.n_components = n_components
         self.min_valid_fraction = min_valid_fraction
         self.fill = fill
+        self.fill_modes = fill_modes
 
     def get_params(self) -> dict:
-        return {"k": self.k, "n_components": self.n_components,
-                "min_valid_fraction": self.min_valid_fraction, "fill": self.fill}
+        return {"k": self.k, "n_components": self.n_components, "min_valid_fraction": self.min_valid_fraction,
+                "fill": self.fill, "fill_modes": self.fill_modes}
 
     def _row_basis(self, offsets):
         """Row-side projection A (n x K_rows), or None for one-sided 2D-PCA."""
@@ -83,7 +84,7 @@ class TwoDPCAShapeModel(LinearShapeModel):
         if not isinstance(self.k, (int, np.integer)) or self.k < 1:
             raise ValueError(f"k: must be an int >= 1, got {self.k!r}")
         filled, model_mask = prepare_training_data(X, masks, min_valid_fraction=self.min_valid_fraction,
-                                                   fill=self.fill)
+                                                   fill=self.fill, fill_modes=self.fill_modes)
         n_shapes = len(filled)
         mean = np.where(model_mask, np.nanmean(np.where(model_mask, filled, 0.0), axis=0), np.nan)
         offsets = np.where(model_mask, filled - mean, 0.0)  # Uhat_i, zero where there is no data
@@ -150,8 +151,9 @@ class TwoSidedTwoDPCAShapeModel(TwoDPCAShapeModel):
 
     model_type = "2d2pca"
 
-    def __init__(self, k=10, k_rows=10, n_components=None, *, min_valid_fraction=1.0, fill="mean"):
-        super().__init__(k=k, n_components=n_components, min_valid_fraction=min_valid_fraction, fill=fill)
+    def __init__(self, k=10, k_rows=10, n_components=None, *, min_valid_fraction=1.0, fill="mean", fill_modes=3):
+        super().__init__(k=k, n_components=n_components, min_valid_fraction=min_valid_fraction, fill=fill,
+                         fill_modes=fill_modes)
         self.k_rows = k_rows
 
     def get_params(self) -> dict:

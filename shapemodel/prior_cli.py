@@ -60,9 +60,10 @@ def parse_n_components(text):
         raise ValueError(f"--n-components: expected an int, a fraction or 'all', got {text!r}") from None
 
 
-def make_model(method, n_components=None, k=10, k_rows=10, min_valid_fraction=1.0, fill="mean"):
+def make_model(method, n_components=None, k=10, k_rows=10, min_valid_fraction=1.0, fill="mean", fill_modes=3):
     """An unfitted model for ``method`` in pca | 2dpca | 2d2pca."""
-    common = {"n_components": n_components, "min_valid_fraction": min_valid_fraction, "fill": fill}
+    common = {"n_components": n_components, "min_valid_fraction": min_valid_fraction, "fill": fill,
+              "fill_modes": fill_modes}
     if method == "pca":
         return PCAShapeModel(**common)
     if method == "2dpca":
@@ -86,7 +87,7 @@ def resolve_source(db, source):
 
 
 def build_prior(db, out, *, group="", method="pca", source=None, n_components=None, k=10, k_rows=10,
-                min_valid_fraction=1.0, fill="mean"):
+                min_valid_fraction=1.0, fill="mean", fill_modes=3):
     """Fit a prior on the members of a database group and write it to ``out``; returns (model, path).
 
     Parameters
@@ -94,7 +95,7 @@ def build_prior(db, out, *, group="", method="pca", source=None, n_components=No
     db : dentdb.store.Database. out : output prior file (HDF5).
     group : query filter selecting the member records (empty: every record of the source result).
     method : pca | 2dpca | 2d2pca. source : heightmaps:NAME or points:NAME (see :func:`resolve_source`).
-    n_components, k, k_rows, min_valid_fraction, fill : model parameters.
+    n_components, k, k_rows, min_valid_fraction, fill, fill_modes : model parameters.
     """
     kind, name = resolve_source(db, source)
     label = f"{kind}:{name}"
@@ -105,7 +106,7 @@ def build_prior(db, out, *, group="", method="pca", source=None, n_components=No
     if len(selected) < 3:
         raise ValueError(f"--group: {len(selected)} of the {len(record_ids)} records in {label} match "
                          f"{group!r}; a prior needs at least 3")
-    model = make_model(method, n_components, k, k_rows, min_valid_fraction, fill)
+    model = make_model(method, n_components, k, k_rows, min_valid_fraction, fill, fill_modes)
     grid = faces = None
     if kind == "heightmaps":
         heights = np.asarray(_first(arrays, ("heights", "height_maps"), "heights", label), dtype=np.float64)
@@ -195,18 +196,21 @@ def prior():
 @click.option("--min-valid-fraction", default=1.0, show_default=True,
               help="a pixel is modelled if valid in this fraction of the maps (1 = intersection)")
 @click.option("--fill", type=click.Choice(FILL_METHODS), default="mean", show_default=True,
-              help="filling of a map's missing pixels inside the model mask")
+              help="filling of a map's missing pixels inside the model mask (pca: iterative, best for union masks)")
+@click.option("--fill-modes", default=3, show_default=True, help="rank of the iterative pca fill")
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="prior HDF5 file to write")
 @click.option("--figures", default=None, type=click.Path(file_okay=False),
               help="also write PNG figures (height maps) into this folder")
-def build_command(db_path, group, method, source, n_components, k, k_rows, min_valid_fraction, fill, out, figures):
+def build_command(db_path, group, method, source, n_components, k, k_rows, min_valid_fraction, fill, fill_modes,
+                  out, figures):
     """Build a prior from the group's height maps or corresponded points."""
     from dentdb.store import open as open_database
 
     def action():
         model, path = build_prior(open_database(db_path, create=False), out, group=group, method=method,
                                   source=source, n_components=parse_n_components(n_components), k=k,
-                                  k_rows=k_rows, min_valid_fraction=min_valid_fraction, fill=fill)
+                                  k_rows=k_rows, min_valid_fraction=min_valid_fraction, fill=fill,
+                                  fill_modes=fill_modes)
         click.echo(f"{path}: {model.model_type} prior, {model.n_components_} modes from {model.n_samples_} "
                    f"shapes, {100 * model.explained_variance_ratio_.sum():.1f}% of the variance")
         if figures and len(model.feature_shape_) == 2 and model.feature_shape_[1] != 3:

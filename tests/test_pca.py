@@ -128,9 +128,20 @@ def test_masks_intersection_and_partial_observations():
     visible[:20] = False
     np.testing.assert_allclose(model.transform(population.heights[0], masks=visible), full, atol=0.05)
 
-    # union: pixels valid in any shape are modelled, missing ones filled from their nearest valid pixel
-    union = PCAShapeModel(n_components=3, min_valid_fraction=1 / 30, fill="nearest").fit(population.heights, masks)
-    np.testing.assert_array_equal(union.mask_, masks.any(axis=0))
+    # union: every pixel valid in any shape is modelled; the iterative PCA fill recovers the generating
+    # subspace and predicts the pixels a shape never saw, the one-step mean fill distorts both
+    clean = population.mean_field + np.einsum("ij,jnm->inm", population.coefficients, population.basis_fields)
+    union_fields = population.basis_fields.reshape(3, -1)[:, masks.any(axis=0).ravel()]
+    errors = {}
+    for fill in ("pca", "mean", "nearest"):
+        union = PCAShapeModel(n_components=3, min_valid_fraction=1 / 30, fill=fill).fit(population.heights, masks)
+        np.testing.assert_array_equal(union.mask_, masks.any(axis=0))
+        angles = principal_angles(union.components_[:, union.mask_.ravel()], union_fields)
+        errors[fill] = np.mean(np.abs(union.reconstruct(population.heights) - clean)[:, union.mask_])
+        print(f"union mask, fill={fill}: angles {np.round(angles, 2)} deg, error vs truth {errors[fill]:.4f} mm")
+        if fill == "pca":
+            assert angles.max() < 2.0
+    assert errors["pca"] < 0.5 * NOISE_SD and errors["mean"] > 5 * errors["pca"]
     filled, _ = prepare_training_data(population.heights, masks, min_valid_fraction=1 / 30, fill="mean")
     np.testing.assert_allclose(filled[:, union.mask_].mean(axis=0),
                                np.nanmean(population.heights[:, union.mask_], axis=0), atol=1e-12)
