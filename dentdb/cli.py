@@ -25,7 +25,45 @@ def _open_existing(db_path: str):
         raise click.ClickException(str(exc)) from None
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+# Commands owned by other modules, imported only when used (matplotlib, open3d, gmsh are slow to
+# import): name -> "module:click object". A module not present in this installation is left out.
+LAZY_COMMANDS = {
+    "phantom": "dentdb.phantom.cli:phantom",
+    "render": "dentdb.render:render_command",
+    "prior": "shapemodel.prior_cli:prior",
+    "fea": "fea.cli:fea",
+}
+
+
+class _LazyGroup(click.Group):
+    """A click group that imports the LAZY_COMMANDS on demand."""
+
+    def list_commands(self, ctx):
+        lazy = [name for name, target in LAZY_COMMANDS.items() if _module_exists(target)]
+        return sorted(set(super().list_commands(ctx)) | set(lazy))
+
+    def get_command(self, ctx, name):
+        command = super().get_command(ctx, name)
+        if command is None and name in LAZY_COMMANDS and _module_exists(LAZY_COMMANDS[name]):
+            import importlib
+
+            module_name, attr = LAZY_COMMANDS[name].split(":")
+            command = getattr(importlib.import_module(module_name), attr)
+        return command
+
+
+def _module_exists(target: str) -> bool:
+    import importlib.util
+
+    module_name = target.split(":")[0]
+    try:
+        return importlib.util.find_spec(module_name) is not None
+    except ModuleNotFoundError:  # the parent package is missing
+        return False
+
+
+@click.group(cls=_LazyGroup,
+             context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
 @click.version_option(__version__, prog_name="dentdb")
 def cli():
     """dentdb: CBCT scans of teeth and jaws into a research database, shape priors and FE models.

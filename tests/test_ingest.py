@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 
+import click
 import h5py
 import numpy as np
 import pytest
@@ -303,3 +304,17 @@ def test_no_volume_keeps_geometry_and_labels(tmp_path):
     rec = next(iter(store.open(tmp_path / "db")))
     assert not rec.has_volume and rec.labels() is not None and rec.mesh_names()
     assert rec.geometry["spacing"] == pytest.approx((0.25, 0.25, 0.25))
+
+
+def test_every_option_is_explained():
+    runner = CliRunner()
+    result = runner.invoke(cli, ["--help"])
+    assert result.exit_code == 0
+    for name in ("ingest", "query", "info", "export"):
+        assert name in result.stdout
+        command = cli.get_command(None, name)
+        assert command.help and len(command.help) > 40
+        for param in command.params:
+            if isinstance(param, click.Option) and param.name != "help":
+                assert param.help, f"dentdb {name} {param.opts[0]} has no help text"
+        assert runner.invoke(cli, [name, "--help"]).exit_code == 0
