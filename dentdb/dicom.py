@@ -517,7 +517,8 @@ def _split_series(infos: list[FileInfo]) -> tuple[list[tuple[list[FileInfo], lis
     return stacks, dropped
 
 
-def discover_series(paths, progress: Callable[[int, int], None] | None = None) -> list[SeriesRef]:
+def discover_series(paths: str | os.PathLike | Iterable[str | os.PathLike],
+                    progress: Callable[[int, int], None] | None = None) -> list[SeriesRef]:
     """Find every DICOM image series under the given files and folders.
 
     Folders are walked recursively; files are recognised by content, whatever their names.
@@ -547,7 +548,9 @@ def discover_series(paths, progress: Callable[[int, int], None] | None = None) -
     problems_by_series: dict[str, list[str]] = {}
     orphans: list[SeriesRef] = []
     for done, path in enumerate(files, 1):
-        uid, info, problem = _examine(path)
+        with warnings.catch_warnings():  # damaged values in a header are judged, not echoed
+            warnings.simplefilter("ignore")
+            uid, info, problem = _examine(path)
         if uid is None and problem:
             orphans.append(SeriesRef(series_uid=None, folder=path.parent, problems=[problem],
                                      unidentified_file=path))

@@ -32,6 +32,7 @@ from pydicom.uid import (
 )
 from pydicom.valuerep import format_number_as_ds
 
+from . import __version__
 from .volume import Volume
 
 __all__ = [
@@ -53,6 +54,10 @@ TRANSFER_SYNTAXES = {
 FILE_NAMINGS = ("numbered", "uid", "noext")
 
 _J2K_MIN_SIZE = 32
+# Enhanced CT Image module / CT Image Frame Type macro values for an original axial volume.
+_ENHANCED_FRAME_TYPE = {"FrameType": ("ORIGINAL", "PRIMARY", "AXIAL", "NONE"),
+                        "PixelPresentation": "MONOCHROME", "VolumetricProperties": "VOLUME",
+                        "VolumeBasedCalculationTechnique": "NONE"}
 
 
 def _ds(value: float) -> str:
@@ -122,6 +127,7 @@ def _common_dataset(sop_class: UID, study_uid: str, series_uid: str, frame_of_re
     ds.PatientSex = ""
     ds.Manufacturer = "dentdb"
     ds.ManufacturerModelName = "dentdb.dicom_write"
+    ds.SoftwareVersions = __version__
     ds.KVP = ""
     ds.AcquisitionNumber = 1
     ds.SamplesPerPixel = 1
@@ -302,7 +308,10 @@ def _enhanced_dataset(base: Dataset, positions: np.ndarray, orientation: list[st
     """
     ds = copy.deepcopy(base)
     n_frames = len(positions)
-    ds.ImageType = ["ORIGINAL", "PRIMARY", "AXIAL", "NONE"]
+    ds.ImageType = list(_ENHANCED_FRAME_TYPE["FrameType"])
+    for keyword in ("PixelPresentation", "VolumetricProperties", "VolumeBasedCalculationTechnique"):
+        setattr(ds, keyword, _ENHANCED_FRAME_TYPE[keyword])
+    ds.AcquisitionDateTime = ds.AcquisitionDate + ds.AcquisitionTime
     ds.NumberOfFrames = n_frames
     ds.InstanceNumber = 1
     ds.ContentQualification = "PRODUCT"
@@ -326,7 +335,7 @@ def _enhanced_dataset(base: Dataset, positions: np.ndarray, orientation: list[st
                                               SpacingBetweenSlices=_ds(slice_spacing))]),
         PixelValueTransformationSequence=Sequence([_item(
             RescaleIntercept=base.RescaleIntercept, RescaleSlope=base.RescaleSlope, RescaleType="HU")]),
-        CTImageFrameTypeSequence=Sequence([_item(FrameType=["ORIGINAL", "PRIMARY", "AXIAL", "NONE"])]),
+        CTImageFrameTypeSequence=Sequence([_item(**_ENHANCED_FRAME_TYPE)]),
     )
     ds.SharedFunctionalGroupsSequence = Sequence([shared])
     ds.PerFrameFunctionalGroupsSequence = Sequence([
