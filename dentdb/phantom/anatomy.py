@@ -34,7 +34,7 @@ tooth minus core and ``"dentine"`` = core minus pulp.
 
 Distances. The primitives are exact signed distances; their smooth unions are exact away from the
 blend zones. :func:`tooth_signed_distance` with ``method="mesh"`` (default) returns true Euclidean
-distances to a marching-cubes reference surface of the implicit shape (0.1 mm grid, closest point on
+distances to a marching-cubes reference surface of the implicit shape (0.15 mm grid, closest point on
 triangles; error well below 0.01 mm), signed by the implicit inside test; ``method="implicit"`` is the
 fast implicit value, first-order corrected near the surface.
 """
@@ -45,6 +45,7 @@ from functools import lru_cache
 
 import numpy as np
 import trimesh
+from scipy import ndimage
 from skimage import measure
 
 from .grid import sample_grid
@@ -86,6 +87,9 @@ _FAMILY = {
 }
 # Blend widths (mm) of the smooth unions.
 _K_CUSP, _K_NECK, _K_ROOT, _K_PULP = 0.8, 2.0, 1.5, 0.5
+# Grid step of the reference surfaces behind exact distances (marching-cubes vertices of a smooth
+# distance function sampled at 0.15 mm lie within about 0.005 mm of the implicit surface).
+REFERENCE_STEP_MM = 0.15
 
 
 def _check_type(tooth_type: str) -> None:
@@ -143,21 +147,28 @@ class ToothShape:
     chamber: tuple = ()
     horns: list = field(default_factory=list)
     canals: list = field(default_factory=list)
+    _fields: dict = field(default_factory=dict, repr=False, compare=False)
 
     # ---- implicit functions (points (N, 3) in the tooth frame) ----
     def outer(self, p: np.ndarray) -> np.ndarray:
         """Implicit outer surface (negative inside)."""
         f = rounded_box(p, *self.body)
+        return _union_culled(f, p, self._outer_parts)
+
+    @property
+    def _outer_parts(self) -> list:
+        parts = []
         if self.blade is not None:
-            f = smooth_min(f, rounded_box(p, *self.blade), _K_NECK)
+            parts.append((rounded_box, self.blade, _box_sphere(self.blade), _K_NECK))
         for _, c, r in self.cusps:
-            f = smooth_min(f, sphere(p, c, r), _K_CUSP)
-        for a, b, ra, rb in self.ridges:
-            f = smooth_min(f, round_cone(p, a, b, ra, rb), _K_CUSP)
-        f = smooth_min(f, rounded_box(p, *self.neck), _K_NECK)
+            parts.append((sphere, (c, r), (c, r), _K_CUSP))
+        for cone in self.ridges:
+            parts.append((round_cone, cone, _cone_sphere(*cone), _K_CUSP))
+        parts.append((rounded_box, self.neck, _box_sphere(self.neck), _K_NECK))
         for root in self.roots:
-            f = smooth_min(f, self._root(p, root), _K_ROOT)
-        return f
+            c, r = _cone_sphere(root.start, root.apex, root.r_start, root.r_apex)
+            parts.append((self._root, (root,), (c, r + root.split), _K_ROOT))
+        return parts
 
     @staticmethod
     def _root(p: np.ndarray, root: _Root) -> np.ndarray:
@@ -181,9 +192,8 @@ class ToothShape:
     def pulp(self, p: np.ndarray) -> np.ndarray:
         """Implicit pulp chamber, horns and root canals."""
         f = rounded_box(p, *self.chamber)
-        for a, b, ra, rb in self.horns + self.canals:
-            f = smooth_min(f, round_cone(p, a, b, ra, rb), _K_PULP)
-        return f
+        parts = [(round_cone, cone, _cone_sphere(*cone), _K_PULP) for cone in self.horns + self.canals]
+        return _union_culled(f, p, parts)
 
     def implicit(self, structure: str, p: np.ndarray) -> np.ndarray:
         """Implicit function of a structure (see module docstring for the names)."""
@@ -199,14 +209,34 @@ class ToothShape:
             return np.maximum(self.dentine_core(p), -self.pulp(p))
         raise ValueError(f"structure {structure!r} is not one of {', '.join(STRUCTURES)}")
 
-    def outer_distance(self, p: np.ndarray, band: float = 1.0) -> np.ndarray:
-        """Outer implicit value, first-order redistanced where ``|f| < band`` (PDL accuracy)."""
+    def outer_distance(self, p: np.ndarray, band: tuple = (-0.05, 1.0)) -> np.ndarray:
+        """Outer implicit value, first-order redistanced where ``band[0] < f < band[1]``.
+
+        Used where a thickness measured from the outer surface matters (PDL, lamina dura, gaps).
+        """
         f = self.outer(p)
-        near = np.abs(f) < band
+        near = (f > band[0]) & (f < band[1])
         if near.any():
-            f = f.copy()
             f[near] = redistance(self.outer, p[near], f[near])
         return f
+
+    def field(self, step: float = 0.1) -> "ToothField":
+        """The outer and pulp functions sampled on a ``step`` mm grid (cached per step)."""
+        step = float(step)
+        if step not in self._fields:
+            self._fields[step] = ToothField.build(self, step)
+        return self._fields[step]
+
+    def pulp_bounds(self, margin: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Bounding box of the pulp in the tooth frame."""
+        c, h, _ = self.chamber
+        lo, hi = [c - h], [c + h]
+        for a, b, ra, rb in self.horns + self.canals:
+            r = max(ra, rb)
+            lo += [np.minimum(a, b) - r]
+            hi += [np.maximum(a, b) + r]
+        pad = margin + _K_PULP / 4 + 0.1
+        return np.min(lo, axis=0) - pad, np.max(hi, axis=0) + pad
 
     def bounds(self, margin: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """Axis-aligned bounding box ``(lo, hi)`` of the tooth in its frame."""
@@ -227,6 +257,92 @@ class ToothShape:
         # smooth unions swell surfaces by at most k / 4
         pad = margin + _K_NECK / 4 + 0.1
         return np.min(lo, axis=0) - pad, np.max(hi, axis=0) + pad
+
+
+def _lookup(grid: np.ndarray, lo: np.ndarray, step: float, q: np.ndarray, cval: float) -> np.ndarray:
+    coords = ((q - lo) / step).T
+    return ndimage.map_coordinates(grid, coords, order=1, mode="constant", cval=cval, prefilter=False)
+
+
+@dataclass
+class ToothField:
+    """A tooth's outer and pulp functions on regular tooth-frame grids, read by trilinear lookup.
+
+    The outer grid is a true distance near the surface (first-order redistanced from grid
+    gradients for ``-0.3 < f < 0.65`` mm, the PDL and lamina-dura band); lookups away from the
+    grids return ``margin`` (a lower bound of the distance there).
+    """
+
+    shape: "ToothShape"
+    step: float
+    lo: np.ndarray
+    outer_grid: np.ndarray
+    pulp_lo: np.ndarray
+    pulp_grid: np.ndarray
+    margin: float = 2.0
+
+    @classmethod
+    def build(cls, shape: "ToothShape", step: float, margin: float = 2.0) -> "ToothField":
+        lo, hi = shape.bounds(margin)
+        n = np.ceil((hi - lo) / step).astype(int) + 1
+        outer = sample_grid(shape.outer, lo, n, step, coarse=3)
+        band = (outer > -0.3) & (outer < 0.65)
+        grad_sq = sum(g[band] ** 2 for g in np.gradient(outer, step))
+        outer[band] /= np.sqrt(np.maximum(grad_sq, 1e-6)).astype(np.float32)
+        plo, phi = shape.pulp_bounds(0.5)
+        pn = np.ceil((phi - plo) / step).astype(int) + 1
+        pulp = sample_grid(shape.pulp, plo, pn, step, coarse=3)
+        return cls(shape, step, lo, outer, plo, pulp, margin)
+
+    def outer(self, q: np.ndarray) -> np.ndarray:
+        return _lookup(self.outer_grid, self.lo, self.step, q, self.margin)
+
+    def pulp(self, q: np.ndarray) -> np.ndarray:
+        return _lookup(self.pulp_grid, self.pulp_lo, self.step, q, 0.5)
+
+    def grid_points_z(self) -> np.ndarray:
+        return self.lo[2] + self.step * np.arange(self.outer_grid.shape[2])
+
+    def structure_grid(self, structure: str) -> tuple[np.ndarray, np.ndarray]:
+        """``(values, lo)`` of a structure's implicit function on the field grid."""
+        if structure == "pulp":
+            return self.pulp_grid, self.pulp_lo
+        core = self.outer_grid + self.shape.enamel_offset(self.grid_points_z())[None, None, :].astype(np.float32)
+        if structure == "tooth":
+            return self.outer_grid, self.lo
+        if structure == "dentine_core":
+            return core, self.lo
+        if structure == "enamel":
+            return np.maximum(self.outer_grid, -core), self.lo
+        if structure == "dentine":
+            pts = _grid_points(self.lo, self.outer_grid.shape, self.step)
+            pulp = self.pulp(pts).reshape(self.outer_grid.shape)
+            return np.maximum(core, -pulp), self.lo
+        raise ValueError(f"structure {structure!r} is not one of {', '.join(STRUCTURES)}")
+
+
+def _box_sphere(box) -> tuple:
+    centre, half, _ = box
+    return centre, float(np.linalg.norm(half))
+
+
+def _cone_sphere(a, b, ra, rb) -> tuple:
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    return 0.5 * (a + b), 0.5 * float(np.linalg.norm(b - a)) + max(ra, rb)
+
+
+def _union_culled(f: np.ndarray, p: np.ndarray, parts) -> np.ndarray:
+    """Smooth union of ``f`` with each part, evaluating a part only where it can change ``f``.
+
+    ``smooth_min(a, b, k) == a`` when ``b >= a + k``, and a part's distance is at least the
+    distance to its bounding sphere, so points whose sphere bound exceeds ``f + k`` are skipped.
+    """
+    for func, args, (centre, radius), k in parts:
+        bound = np.sqrt(np.einsum("ij,ij->i", p - centre, p - centre)) - radius
+        idx = np.nonzero(bound < f + k)[0]
+        if len(idx):
+            f[idx] = smooth_min(f[idx], func(p[idx], *args), k)
+    return f
 
 
 def _box_from_z(half_x: float, half_y: float, z0: float, z1: float, radius: float, x0=0.0, y0=0.0):
@@ -349,13 +465,7 @@ def tooth_shape(tooth_type: str, params: dict) -> ToothShape:
 @lru_cache(maxsize=64)
 def _mesh_cached(tooth_type: str, items: tuple, structure: str, voxel_mm: float) -> trimesh.Trimesh:
     shape = tooth_shape(tooth_type, dict(items))
-    lo, hi = shape.bounds(margin=2 * voxel_mm)
-    n = np.ceil((hi - lo) / voxel_mm).astype(int) + 1
-    if structure in ("tooth", "dentine_core", "pulp"):
-        func = {"tooth": shape.outer, "dentine_core": shape.dentine_core, "pulp": shape.pulp}[structure]
-        values = sample_grid(func, lo, n, voxel_mm)
-    else:
-        values = shape.implicit(structure, _grid_points(lo, n, voxel_mm)).reshape(n)
+    values, lo = shape.field(voxel_mm).structure_grid(structure)
     # grid values exactly on the level give zero-area, non-manifold triangles
     values = np.where(np.abs(values) < 1e-4, np.float32(1e-4), values)
     verts, faces, _, _ = measure.marching_cubes(values, level=0.0, spacing=(voxel_mm,) * 3)
@@ -399,7 +509,7 @@ def tooth_mesh(tooth_type: str, params: dict, structure: str = "tooth", voxel_mm
 @lru_cache(maxsize=64)
 def _mesh_distance(tooth_type: str, items: tuple, structure: str) -> MeshDistance:
     shape = tooth_shape(tooth_type, dict(items))
-    mesh = _mesh_cached(tooth_type, items, structure, 0.1)
+    mesh = _mesh_cached(tooth_type, items, structure, REFERENCE_STEP_MM)
     return MeshDistance(mesh.vertices, mesh.faces, inside=lambda q: shape.implicit(structure, q) < 0)
 
 
@@ -415,7 +525,7 @@ def tooth_signed_distance(tooth_type: str, params: dict, structure: str, points_
         One of :data:`STRUCTURES`.
     points_tooth_frame : ndarray, shape (..., 3)
     method : {"mesh", "implicit"}
-        ``"mesh"``: exact Euclidean distance to the 0.1 mm marching-cubes reference surface (built
+        ``"mesh"``: exact Euclidean distance to the 0.15 mm marching-cubes reference surface (built
         once per tooth and structure, then cached). ``"implicit"``: the implicit function itself, a
         true distance away from smooth-union blends and a bound inside them.
 

@@ -20,7 +20,8 @@ __all__ = [
 
 def sphere(p: np.ndarray, centre, radius: float) -> np.ndarray:
     """Exact signed distance to a sphere."""
-    return np.linalg.norm(p - np.asarray(centre, dtype=float), axis=-1) - radius
+    q = p - np.asarray(centre, dtype=float)
+    return np.sqrt(np.einsum("ij,ij->i", q, q)) - radius
 
 
 def round_cone(p: np.ndarray, a, b, ra: float, rb: float) -> np.ndarray:
@@ -49,7 +50,8 @@ def round_cone(p: np.ndarray, a, b, ra: float, rb: float) -> np.ndarray:
 def rounded_box(p: np.ndarray, centre, half_extent, radius: float) -> np.ndarray:
     """Exact signed distance to an axis-aligned box with edges rounded by ``radius``."""
     q = np.abs(p - np.asarray(centre, dtype=float)) - (np.asarray(half_extent, dtype=float) - radius)
-    outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
+    qp = np.maximum(q, 0.0)
+    outside = np.sqrt(np.einsum("ij,ij->i", qp, qp))
     inside = np.minimum(q.max(axis=-1), 0.0)
     return outside + inside - radius
 
