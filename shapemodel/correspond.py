@@ -78,16 +78,22 @@ def project_onto_surface(points, normals, target_query: MeshQuery):
     return closest, len(wrong)
 
 
-def _control_subset(n_vertices: int, n_controls: int, vertices: np.ndarray) -> np.ndarray:
-    """Farthest-point sample of vertex indices: even coverage for the refinement spline."""
-    n_controls = min(n_controls, n_vertices)
+def _control_subset(vertices: np.ndarray, n_controls: int, n_candidates: int = 4000) -> np.ndarray:
+    """Farthest-point sample of vertex indices (even coverage for the refinement spline).
+
+    The sample is drawn from a fixed pseudo-random subset of candidates, which keeps it
+    deterministic and cheap on large meshes.
+    """
+    candidates = np.random.default_rng(0).permutation(len(vertices))[:n_candidates]
+    points = vertices[candidates]
+    n_controls = min(n_controls, len(points))
     chosen = np.empty(n_controls, dtype=np.int64)
     chosen[0] = 0
-    distance = np.linalg.norm(vertices - vertices[0], axis=1)
+    distance = ((points - points[0]) ** 2).sum(axis=1)
     for k in range(1, n_controls):
         chosen[k] = int(np.argmax(distance))
-        distance = np.minimum(distance, np.linalg.norm(vertices - vertices[chosen[k]], axis=1))
-    return chosen
+        np.minimum(distance, ((points - points[chosen[k]]) ** 2).sum(axis=1), out=distance)
+    return candidates[chosen]
 
 
 def correspond(reference_mesh: trimesh.Trimesh, reference_landmarks, target_mesh: trimesh.Trimesh,
@@ -127,7 +133,7 @@ def correspond(reference_mesh: trimesh.Trimesh, reference_landmarks, target_mesh
     target_query = MeshQuery(target_mesh)
 
     warped = thin_plate_spline(ref_points, tgt_points, smoothing)(vertices)
-    controls = _control_subset(len(vertices), refine_controls, vertices) if n_refine else None
+    controls = _control_subset(vertices, refine_controls) if n_refine else None
     for round_ in range(n_refine + 1):
         normals = np.asarray(trimesh.Trimesh(warped, faces, process=False).vertex_normals)
         projected, wrong_side = project_onto_surface(warped, normals, target_query)

@@ -137,7 +137,8 @@ def write_fcsv(path, landmarks: dict, coordinate_system: str = "LPS") -> Path:
     writer = csv.writer(buffer, lineterminator="\n")
     for i, (label, xyz) in enumerate(landmarks.items()):
         x, y, z = np.asarray(xyz, dtype=float) * flip
-        writer.writerow([i, repr(x), repr(y), repr(z), 0, 0, 0, 1, 1, 1, 0, label, "", ""])
+        writer.writerow([i, repr(float(x)), repr(float(y)), repr(float(z)), 0, 0, 0, 1, 1, 1, 0,
+                         label, "", ""])
     path.write_text(buffer.getvalue(), encoding="utf-8")
     return path
 
