@@ -199,3 +199,32 @@ def crown_population(n_shapes=40, shape=(64, 64), pixel_size=0.15, n_fields=4,
                 "coefficient_sd": list(coefficient_sd[:n_fields]), "noise_sd": noise_sd,
                 "outline_sd": outline_sd})
 
+
+
+def compare_models(models: dict, X, masks=None, max_modes=10, n_samples=200, rng=0, distance="auto") -> dict:
+    """Compactness, generalisation and specificity of several models on the same shapes, side by side.
+
+    Parameters
+    ----------
+    models : {label: unfitted model}, e.g. {"PCA": PCAShapeModel(), "2D-PCA": TwoDPCAShapeModel()}.
+    X, masks : training shapes (M, *feature_shape) and optional validity masks.
+
+    Returns
+    -------
+    {label: {"compactness": ModeCurve (explained variance ratio), "generalisation": ModeCurve (mm),
+    "specificity": ModeCurve (mm)}}
+    """
+    results = {}
+    for label, model in models.items():
+        fitted = model.clone().fit(X, masks)
+        variance = compactness(fitted)
+        keep = variance.n_modes <= max_modes
+        total = fitted.total_variance_
+        results[label] = {
+            "compactness": ModeCurve(variance.n_modes[keep], variance.value[keep] / total,
+                                     variance.std_error[keep] / total, {**variance.params, "normalised": True}),
+            "generalisation": generalisation(model, X, masks, max_modes=max_modes, distance=distance),
+            "specificity": specificity(fitted, X, masks, n_samples=n_samples, max_modes=max_modes, rng=rng,
+                                       distance=distance),
+        }
+    return results

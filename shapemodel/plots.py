@@ -98,3 +98,16 @@ def plot_prior_figures(model, out_dir, n_modes=3, sd=3.0, pixel_size=1.0) -> lis
     return [plot_explained_variance(model, out_dir / "explained_variance.png"),
             plot_mean_shape(model, out_dir / "mean_shape.png", pixel_size=pixel_size),
             plot_modes(model, out_dir / "modes.png", n_modes=n_modes, sd=sd)]
+
+
+MEASURE_LABELS = {"compactness": "explained variance (fraction)", "generalisation": "generalisation (mm)",
+                  "specificity": "specificity (mm)"}
+
+
+def plot_model_comparison(results: dict, out_dir) -> list[Path]:
+    """One PNG per measure of :func:`shapemodel.metrics.compare_models` results, models side by side."""
+    out_dir = Path(out_dir)
+    measures = next(iter(results.values())).keys()
+    return [plot_mode_curves({label: curves[measure] for label, curves in results.items()},
+                             out_dir / f"{measure}.png", ylabel=MEASURE_LABELS.get(measure, measure), title=measure)
+            for measure in measures]

@@ -86,6 +86,35 @@ def resolve_source(db, source):
     return SOURCE_KINDS[prefix], name
 
 
+def load_group(db, group="", source=None) -> dict:
+    """The training data of a group: the source result's records that match the ``group`` query.
+
+    Returns a dict: kind ("heightmaps" | "correspondence"), label ("kind:name"), data (M, ...) mm,
+    masks (M, n, m) bool or None, record_ids (M,), grid (dict or None), faces ((F, 3) or None),
+    attrs (the source result's attrs).
+    """
+    kind, name = resolve_source(db, source)
+    label = f"{kind}:{name}"
+    arrays, attrs = db.get_result(kind, name)
+    record_ids = np.asarray(_first(arrays, ("record_ids",), "record_ids", label)).astype(str)
+    members = set(db.query(group)["record_id"].astype(str)) if group else set(record_ids)
+    selected = np.flatnonzero(np.isin(record_ids, sorted(members)))
+    if len(selected) < 3:
+        raise ValueError(f"--group: {len(selected)} of the {len(record_ids)} records in {label} match "
+                         f"{group!r}; a prior needs at least 3")
+    group_data = {"kind": kind, "label": label, "record_ids": record_ids[selected], "attrs": attrs,
+                  "masks": None, "grid": None, "faces": None}
+    if kind == "heightmaps":
+        heights = np.asarray(_first(arrays, ("heights", "height_maps"), "heights", label), dtype=np.float64)
+        masks = arrays.get("masks", arrays.get("mask"))
+        group_data.update(data=heights[selected], grid=_grid(arrays, attrs) or None,
+                          masks=None if masks is None else np.asarray(masks, dtype=bool)[selected])
+    else:
+        points = np.asarray(_first(arrays, ("points", "vertices"), "points", label), dtype=np.float64)
+        group_data.update(data=points[selected], faces=np.asarray(_first(arrays, ("faces",), "faces", label)))
+    return group_data
+
+
 def build_prior(db, out, *, group="", method="pca", source=None, n_components=None, k=10, k_rows=10,
                 min_valid_fraction=1.0, fill="mean", fill_modes=3):
     """Fit a prior on the members of a database group and write it to ``out``; returns (model, path).
@@ -97,33 +126,38 @@ def build_prior(db, out, *, group="", method="pca", source=None, n_components=No
     method : pca | 2dpca | 2d2pca. source : heightmaps:NAME or points:NAME (see :func:`resolve_source`).
     n_components, k, k_rows, min_valid_fraction, fill, fill_modes : model parameters.
     """
-    kind, name = resolve_source(db, source)
-    label = f"{kind}:{name}"
-    arrays, attrs = db.get_result(kind, name)
-    record_ids = np.asarray(_first(arrays, ("record_ids",), "record_ids", label)).astype(str)
-    members = set(db.query(group)["record_id"].astype(str)) if group else set(record_ids)
-    selected = np.flatnonzero(np.isin(record_ids, sorted(members)))
-    if len(selected) < 3:
-        raise ValueError(f"--group: {len(selected)} of the {len(record_ids)} records in {label} match "
-                         f"{group!r}; a prior needs at least 3")
+    training = load_group(db, group, source)
+    if training["kind"] != "heightmaps" and method != "pca":
+        raise ValueError(f"--method: {method} works on height maps only; use pca for {training['label']}")
     model = make_model(method, n_components, k, k_rows, min_valid_fraction, fill, fill_modes)
-    grid = faces = None
-    if kind == "heightmaps":
-        heights = np.asarray(_first(arrays, ("heights", "height_maps"), "heights", label), dtype=np.float64)
-        masks = arrays.get("masks", arrays.get("mask"))
-        model.fit(heights[selected], None if masks is None else np.asarray(masks, dtype=bool)[selected])
-        grid = _grid(arrays, attrs) or None
-    else:
-        if method != "pca":
-            raise ValueError(f"--method: {method} works on height maps only; use pca for {label}")
-        points = np.asarray(_first(arrays, ("points", "vertices"), "points", label), dtype=np.float64)
-        faces = np.asarray(_first(arrays, ("faces",), "faces", label))
-        model.fit(points[selected])
-    params = {"source": label, "group": group, "method": method, "source_params": attrs.get("params", {}),
-              "source_dentdb_version": attrs.get("dentdb_version", "")}
-    path = write_prior(out, model, grid=grid, faces=faces, record_ids=record_ids[selected], group_query=group,
-                       source=label, params=params)
+    model.fit(training["data"], training["masks"])
+    attrs = training["attrs"]
+    params = {"source": training["label"], "group": group, "method": method,
+              "source_params": attrs.get("params", {}), "source_dentdb_version": attrs.get("dentdb_version", "")}
+    path = write_prior(out, model, grid=training["grid"], faces=training["faces"], record_ids=training["record_ids"],
+                       group_query=group, source=training["label"], params=params)
     return model, path
+
+
+def evaluate_group(db, out_dir, *, group="", source=None, methods=("pca", "2dpca"), max_modes=10, n_samples=200,
+                   k=10, k_rows=10, min_valid_fraction=1.0, fill="mean", fill_modes=3) -> dict:
+    """Compactness, generalisation and specificity of several methods on a group; PNGs + metrics.json."""
+    from .metrics import compare_models
+    from .plots import plot_model_comparison
+
+    training = load_group(db, group, source)
+    models = {method: make_model(method, None, k, k_rows, min_valid_fraction, fill, fill_modes) for method in methods}
+    results = compare_models(models, training["data"], training["masks"], max_modes=max_modes, n_samples=n_samples)
+    out_dir = Path(out_dir)
+    paths = plot_model_comparison(results, out_dir)
+    summary = {"source": training["label"], "group": group, "n_training": len(training["record_ids"]),
+               "record_ids": training["record_ids"].tolist(),
+               "measures": {method: {measure: {"n_modes": curve.n_modes.tolist(), "value": curve.value.tolist(),
+                                               "std_error": curve.std_error.tolist()}
+                                     for measure, curve in curves.items()}
+                            for method, curves in results.items()}}
+    (out_dir / "metrics.json").write_text(json.dumps(summary, indent=1))
+    return {"results": results, "figures": paths, "metrics": out_dir / "metrics.json"}
 
 
 def describe(path) -> str:
@@ -236,3 +270,33 @@ def info_command(path):
 def export_command(path, fmt, out):
     """Export a prior as NPZ (numpy only) or statismo HDF5 (mesh point models)."""
     click.echo(str(_run(lambda: export_prior(path, fmt, out))))
+
+
+@prior.command("evaluate")
+@click.option("--db", "db_path", required=True, type=click.Path(exists=True, file_okay=False),
+              help="database folder")
+@click.option("--group", default="", help="query filter selecting the member records (default: all)")
+@click.option("--source", default=None, help="heightmaps:NAME or points:NAME")
+@click.option("--methods", default="pca,2dpca", show_default=True, help="comma-separated methods to compare")
+@click.option("--max-modes", default=10, show_default=True)
+@click.option("--samples", "n_samples", default=200, show_default=True, help="random shapes for specificity")
+@click.option("--k", default=10, show_default=True)
+@click.option("--k-rows", default=10, show_default=True)
+@click.option("--out-dir", required=True, type=click.Path(file_okay=False))
+def evaluate_command(db_path, group, source, methods, max_modes, n_samples, k, k_rows, out_dir):
+    """Compactness, generalisation and specificity (Styner 2003) of methods side by side."""
+    from dentdb.store import open as open_database
+
+    def action():
+        chosen = tuple(method.strip() for method in methods.split(",") if method.strip())
+        unknown = [method for method in chosen if method not in METHODS]
+        if unknown or not chosen:
+            raise ValueError(f"--methods: choose from {', '.join(METHODS)}, got {methods!r}")
+        report = evaluate_group(open_database(db_path, create=False), out_dir, group=group, source=source,
+                                methods=chosen, max_modes=max_modes, n_samples=n_samples, k=k, k_rows=k_rows)
+        for method, curves in report["results"].items():
+            click.echo(f"{method}: generalisation (mm) " + " ".join(f"{v:.3f}" for v in curves["generalisation"].value)
+                       + " | specificity (mm) " + " ".join(f"{v:.3f}" for v in curves["specificity"].value))
+        click.echo(str(report["metrics"]))
+
+    _run(action)

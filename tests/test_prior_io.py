@@ -112,7 +112,10 @@ def test_bad_prior_input(tmp_path, population):
 
 def _record(record_id, jaw):
     return RecordContent(record_id=record_id, meta={"jaw": jaw, "tooth_types": ["mandibular_molar"]},
-                         provenance={"dentdb_version": "test"}, spacing=(0.2, 0.2, 0.2), origin=(0, 0, 0),
+                         provenance={"dentdb_version": "0.1.0", "input_hash": "ab" * 32, "parameters": {},
+                                     "time": "2026-01-01T00:00:00+00:00", "series_uid_hash": record_id,
+                                     "deidentification": {"profile": "PS3.15 Basic"}, "source": {"Modality": "CT"}},
+                         spacing=(0.2, 0.2, 0.2), origin=(0, 0, 0),
                          direction=np.eye(3), shape=(4, 4, 4))
 
 
@@ -142,6 +145,17 @@ def test_prior_commands_on_a_store(tmp_path):
     expected = TwoDPCAShapeModel(k=8).fit(population.heights[:7], population.masks[:7])
     np.testing.assert_allclose(built["variances"], expected.explained_variance_, rtol=1e-12)
     assert (tmp_path / "fig" / "modes.png").stat().st_size > 5000
+
+    evaluated = runner.invoke(prior, ["evaluate", "--db", str(tmp_path / "db"), "--source", "heightmaps:molars",
+                                      "--methods", "pca,2dpca", "--max-modes", "3", "--samples", "40",
+                                      "--k", "8", "--out-dir", str(tmp_path / "eval")])
+    assert evaluated.exit_code == 0, evaluated.output
+    metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
+    assert metrics["n_training"] == 10 and set(metrics["measures"]) == {"pca", "2dpca"}
+    for method in ("pca", "2dpca"):
+        assert np.all(np.diff(metrics["measures"][method]["generalisation"]["value"]) < 0)
+        assert np.all(np.diff(metrics["measures"][method]["compactness"]["value"]) > 0)
+    assert (tmp_path / "eval" / "specificity.png").stat().st_size > 5000
 
     info = runner.invoke(prior, ["info", str(out)])
     assert info.exit_code == 0 and "2dpca" in info.output and "7 records" in info.output
