@@ -296,6 +296,25 @@ class StatismoModel:
         projection = self.basis.astype(np.float64).T @ (points - self.mean).ravel()
         return np.sqrt(variance) * projection / (variance + float(self.noise_variance))
 
+    def to_shape_model(self):
+        """This model as a fitted :class:`shapemodel.pca.PCAShapeModel` on points (N, 3), in float64.
+
+        Transform, reconstruction, sampling, metrics and the prior file then work on it. The total
+        variance of the original training data is unknown: the sum of pcaVariance stands in for it.
+        """
+        from .pca import PCAShapeModel
+
+        n_training = self.scores.shape[1] if self.scores is not None else self.n_components + 1
+        model = PCAShapeModel()
+        model._set_fitted(mean=self.mean.astype(np.float64).ravel(), components=self.basis.T.astype(np.float64),
+                          variances=self.variance.astype(np.float64), total_variance=float(self.variance.sum()),
+                          mask=np.ones(self.mean.shape, bool), feature_shape=self.mean.shape, n_samples=n_training,
+                          extra_params={"imported_from": "statismo", "statismo_model_info": self.model_info})
+        model.noise_variance_ = float(self.noise_variance)
+        model.training_coefficients_ = (self.scores.T.astype(np.float64) if self.scores is not None
+                                        else np.zeros((0, self.n_components)))
+        return model
+
     def save(self, path) -> Path:
         """Write this model as a statismo 0.9 HDF5 file."""
         info = self.model_info

@@ -66,6 +66,19 @@ def test_samples_from_the_mandible_model(mandibles):
     np.testing.assert_allclose(m.coefficients(first), m.scores[:, 0], atol=1e-3)
 
 
+def test_mandibles_as_a_dentdb_shape_model(tmp_path, mandibles):
+    model = mandibles.to_shape_model()
+    alpha = np.array([1.0, -2.0, 0.5, 0.0, 3.0])
+    np.testing.assert_allclose(model.inverse_transform(alpha), mandibles.instance(alpha), atol=1e-9)
+    np.testing.assert_allclose(model.transform(mandibles.instance(alpha))[:5], alpha, atol=1e-3)
+    # a dentdb prior file of it exports back to statismo with the same numbers
+    faces = mandibles.cells.astype(np.int64)
+    back = read_statismo(write_statismo_model(tmp_path / "again.h5", model, faces,
+                                              data_uris=mandibles.model_info["data_uris"]))
+    for name in ("mean", "basis", "variance", "cells", "scores"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(mandibles, name))
+
+
 def test_rewritten_mandibles_are_identical(tmp_path, mandibles):
     copy = read_statismo(mandibles.save(tmp_path / "copy.h5"))
     for name in ("mean", "basis", "variance", "points", "cells", "scores"):
