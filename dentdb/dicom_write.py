@@ -335,7 +335,8 @@ def _enhanced_dataset(base: Dataset, positions: np.ndarray, orientation: list[st
                                               SpacingBetweenSlices=_ds(slice_spacing))]),
         PixelValueTransformationSequence=Sequence([_item(
             RescaleIntercept=base.RescaleIntercept, RescaleSlope=base.RescaleSlope, RescaleType="HU")]),
-        CTImageFrameTypeSequence=Sequence([_item(**_ENHANCED_FRAME_TYPE)]),
+        CTImageFrameTypeSequence=Sequence([_item(**{**_ENHANCED_FRAME_TYPE,
+                                                    "FrameType": list(_ENHANCED_FRAME_TYPE["FrameType"])})]),
     )
     ds.SharedFunctionalGroupsSequence = Sequence([shared])
     ds.PerFrameFunctionalGroupsSequence = Sequence([
