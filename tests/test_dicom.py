@@ -245,6 +245,23 @@ def test_raw_dataset_without_preamble_is_found_by_content(tmp_path):
     assert volume.header["TransferSyntax"] == "Implicit VR Little Endian"
 
 
+def test_discovery_reads_headers_only(tmp_path, monkeypatch):
+    write_ct_series(make_volume(seed=20), tmp_path / "c")
+    write_ct_series(make_volume(seed=20), tmp_path / "e", enhanced=True)
+    calls = []
+    real_dcmread = pydicom.dcmread
+
+    def header_only_dcmread(path, *args, **kwargs):
+        calls.append(kwargs)
+        assert kwargs.get("stop_before_pixels") and kwargs.get("specific_tags")
+        return real_dcmread(path, *args, **kwargs)
+
+    monkeypatch.setattr(dicom_reader.pydicom, "dcmread", header_only_dcmread)
+    monkeypatch.setattr(dicom_reader, "iter_pixels", None)  # any pixel access would fail
+    refs = discover_series(tmp_path)
+    assert [r.n_frames for r in refs] == [SHAPE[0], SHAPE[0]] and len(calls) == SHAPE[0] + 1
+
+
 def test_demographics_go_to_dicom_subject_only(tmp_path):
     phi = {"PatientName": "Fakename^Alice", "PatientID": "PID-778899", "PatientBirthDate": "19800102",
            "PatientAge": "045Y", "PatientSex": "F", "EthnicGroup": "asian",
