@@ -2,7 +2,6 @@
 SD-unit coefficients, masks, point sets."""
 import numpy as np
 import pytest
-from threadpoolctl import threadpool_limits
 from sklearn.decomposition import PCA
 
 from shapemodel.metrics import (compactness, crown_population, generalisation, principal_angles,
@@ -13,12 +12,6 @@ from shapemodel.plots import plot_mode_curves, plot_prior_figures
 NOISE_SD = 0.01  # mm, iid pixel noise of the generated population
 
 
-
-@pytest.fixture(autouse=True, scope="module")
-def single_blas_thread():
-    """The matrices here are small: BLAS threads only contend on a shared 2-core machine."""
-    with threadpool_limits(limits=1, user_api="blas"):
-        yield
 
 @pytest.fixture(scope="module")
 def population():

@@ -2,19 +2,12 @@
 subspace recovery and metrics side by side with PCA."""
 import numpy as np
 import pytest
-from threadpoolctl import threadpool_limits
 
 from shapemodel.metrics import crown_population, generalisation, principal_angles, specificity
 from shapemodel.pca import PCAShapeModel
 from shapemodel.pca2d import TwoDPCAShapeModel, TwoSidedTwoDPCAShapeModel
 
 
-
-@pytest.fixture(autouse=True, scope="module")
-def single_blas_thread():
-    """The matrices here are small: BLAS threads only contend on a shared 2-core machine."""
-    with threadpool_limits(limits=1, user_api="blas"):
-        yield
 
 @pytest.fixture(scope="module")
 def population():

@@ -8,7 +8,6 @@ import jsonschema
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from threadpoolctl import threadpool_limits
 
 from dentdb.schemas import load as load_schema
 from dentdb.store import RecordContent
@@ -21,12 +20,6 @@ from shapemodel.pca import PCAShapeModel
 from shapemodel.pca2d import TwoDPCAShapeModel, TwoSidedTwoDPCAShapeModel
 from shapemodel.prior_cli import prior
 
-
-@pytest.fixture(autouse=True, scope="module")
-def single_blas_thread():
-    """The matrices here are small: BLAS threads only contend on a shared 2-core machine."""
-    with threadpool_limits(limits=1, user_api="blas"):
-        yield
 
 
 @pytest.fixture(scope="module")

@@ -6,19 +6,12 @@ import h5py
 import numpy as np
 import pytest
 import trimesh
-from threadpoolctl import threadpool_limits
 
 from shapemodel.io import read_statismo, write_statismo, write_statismo_model
 from shapemodel.pca import PCAShapeModel
 
 MANDIBLES = Path(__file__).resolve().parents[2] / "shared/data/statismo/mandibles.h5"
 
-
-@pytest.fixture(autouse=True, scope="module")
-def single_blas_thread():
-    """The matrices here are small: BLAS threads only contend on a shared 2-core machine."""
-    with threadpool_limits(limits=1, user_api="blas"):
-        yield
 
 
 @pytest.fixture(scope="module")
