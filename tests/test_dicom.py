@@ -211,7 +211,7 @@ def test_messy_folder_shuffled_nested_noext_with_scouts(tmp_path):
     rng = np.random.default_rng(1)
     scan = tmp_path / "scan"
     for n, index in enumerate(rng.permutation(len(paths))):
-        target = scan / f"d{n % 3}" / f"e{n % 2}" / f"{rng.integers(1e9):x}"
+        target = scan / f"d{n % 3}" / f"e{n % 2}" / f"{rng.integers(1e9):x}{n}"
         target.parent.mkdir(parents=True, exist_ok=True)
         shutil.move(paths[index], target)
     (scan / "notes.txt").write_text("not DICOM")
