@@ -12,7 +12,6 @@ from shapemodel.plots import plot_mode_curves, plot_prior_figures
 NOISE_SD = 0.01  # mm, iid pixel noise of the generated population
 
 
-
 @pytest.fixture(scope="module")
 def population():
     return crown_population(n_shapes=40, shape=(48, 48), n_fields=4, noise_sd=NOISE_SD, rng=1)

@@ -8,7 +8,6 @@ from shapemodel.pca import PCAShapeModel
 from shapemodel.pca2d import TwoDPCAShapeModel, TwoSidedTwoDPCAShapeModel
 
 
-
 @pytest.fixture(scope="module")
 def population():
     return crown_population(n_shapes=30, shape=(36, 44), n_fields=4, noise_sd=0.01, rng=3)

@@ -21,7 +21,6 @@ from shapemodel.pca2d import TwoDPCAShapeModel, TwoSidedTwoDPCAShapeModel
 from shapemodel.prior_cli import prior
 
 
-
 @pytest.fixture(scope="module")
 def population():
     return crown_population(n_shapes=16, shape=(24, 28), n_fields=3, outline_sd=0.05, rng=7)

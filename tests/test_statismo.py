@@ -13,7 +13,6 @@ from shapemodel.pca import PCAShapeModel
 MANDIBLES = Path(__file__).resolve().parents[2] / "shared/data/statismo/mandibles.h5"
 
 
-
 @pytest.fixture(scope="module")
 def mandibles():
     return read_statismo(MANDIBLES)
