@@ -91,13 +91,17 @@ def cli():
               help="Skip segmentation, tooth separation and meshing.")
 @click.option("--max-voxels", type=click.IntRange(min=1), default=None,
               help="Reject series with more voxels than this (default 512^3), before reading pixels.")
+@click.option("--param", "-p", "param_items", multiple=True, metavar="STAGE.NAME=VALUE",
+              help="A stage parameter, e.g. segment.beta=0.8 or mesh.target_faces=20000 (stages: "
+                   "read, segment, teeth, mesh; VALUE is JSON or text). Repeatable; all parameters "
+                   "are saved in each record's provenance.")
 @click.option("--wait", "wait_seconds", type=click.FloatRange(min=0), default=2.0, show_default=True,
               help="Seconds to wait for another ingest into the same database before giving up.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no per-series messages.")
 @click.option("--json", "as_json", is_flag=True,
               help="Print a machine-readable JSON summary on stdout instead of the summary line.")
-def ingest(paths, db_path, manifest, jobs, force, no_volume, no_segment, max_voxels, wait_seconds,
-           quiet, as_json):
+def ingest(paths, db_path, manifest, jobs, force, no_volume, no_segment, max_voxels, param_items,
+           wait_seconds, quiet, as_json):
     """Ingest every DICOM series found under PATHS (folders are walked recursively, files are
     recognised by content) as one record each.
 
@@ -108,7 +112,9 @@ def ingest(paths, db_path, manifest, jobs, force, no_volume, no_segment, max_vox
     from .pipeline import ingest as run_ingest
     from .store import DatabaseBusy
 
-    params = {"read": {"max_voxels": max_voxels}} if max_voxels else None
+    params = _stage_params(param_items)
+    if max_voxels:
+        params.setdefault("read", {})["max_voxels"] = max_voxels
     try:
         summary = run_ingest(list(paths), db_path, manifest=manifest, jobs=jobs, force=force,
                              store_volume=not no_volume, segment=not no_segment, params=params,
@@ -132,6 +138,28 @@ def ingest(paths, db_path, manifest, jobs, force, no_volume, no_segment, max_vox
                 click.echo(f"rejected: {series}: {reason}", err=True)
         click.echo(summary.line())
     sys.exit(0 if summary.ok else 1)
+
+
+STAGES = ("read", "segment", "teeth", "mesh")
+
+
+def _stage_params(items) -> dict:
+    """``("segment.beta=0.8", ...)`` -> ``{"segment": {"beta": 0.8}}``; a bad item is a usage error."""
+    params: dict = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        stage, dot, name = key.strip().partition(".")
+        if not sep or not dot or not name:
+            raise click.BadParameter(f"{item!r}: expected STAGE.NAME=VALUE", param_hint="--param")
+        if stage not in STAGES:
+            raise click.BadParameter(f"{item!r}: unknown stage {stage!r} (one of {', '.join(STAGES)})",
+                                     param_hint="--param")
+        try:
+            value = json.loads(text)
+        except ValueError:
+            value = text
+        params.setdefault(stage, {})[name] = value
+    return params
 
 
 # ------------------------------------------------------------------------------------------------

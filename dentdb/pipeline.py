@@ -193,7 +193,7 @@ def _run_task(task: _Task) -> tuple:
             meta["n_teeth"] = len(parts["teeth"])
         meta = validate(meta, "subject", where=f"series {task.series}")
         parameters = {"read": read_params, "store_volume": task.store_volume,
-                      "segment": task.segment, **parts["params"]}
+                      "segmented": task.segment, **parts["params"]}
         provenance = {"dentdb_version": __version__, "input_hash": input_hash(volume),
                       "parameters": parameters, "time": _store._now(),
                       "deidentification": DEIDENTIFICATION,
@@ -220,8 +220,10 @@ def _run_task(task: _Task) -> tuple:
     return ("stored", task.series, task.record_id, warnings)
 
 
-def _discover(paths) -> list[tuple[object, Path]]:
+def _discover(paths, progress: bool) -> list[tuple[object, Path]]:
     """(SeriesRef, ingest root) for every series under ``paths``."""
+    from tqdm import tqdm
+
     from .dicom import discover_series
 
     found = []
@@ -229,7 +231,13 @@ def _discover(paths) -> list[tuple[object, Path]]:
         root = Path(p)
         if not root.exists():
             raise FileNotFoundError(f"ingest: {root} does not exist")
-        refs = discover_series([root])
+        with tqdm(desc=f"scan {root.name or root}", unit="file", file=sys.stderr,
+                  disable=not progress, leave=False) as bar:
+            def advance(done, total):
+                bar.total = total
+                bar.update(done - bar.n)
+
+            refs = discover_series([root], progress=advance)
         found.extend((ref, root if root.is_dir() else root.parent) for ref in refs)
     return found
 
@@ -284,7 +292,7 @@ def ingest(paths, db, manifest=None, jobs: int = 1, force: bool = False,
 
     with database.lock(timeout=lock_timeout):
         tasks: list[_Task] = []
-        for ref, root in _discover(paths):
+        for ref, root in _discover(paths, progress):
             series = _series_name(ref, root)
             # ref.key is the SeriesInstanceUID (plus #part when one UID holds several stacks).
             record_id = hash_uid(ref.key, database.salt)

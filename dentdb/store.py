@@ -86,13 +86,16 @@ def _temp_name(final: Path) -> Path:
 
 
 @contextlib.contextmanager
-def _atomic_h5(final: Path) -> Iterator[h5py.File]:
-    """Yield an HDF5 file that appears at ``final`` only once it is complete and on disk."""
+def _atomic_h5(final: Path, validate=None) -> Iterator[h5py.File]:
+    """Yield an HDF5 file that appears at ``final`` only once it is complete and on disk
+    (and, with ``validate(temp_path)``, only if it passes that check)."""
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = _temp_name(final)
     try:
         with h5py.File(tmp, "w", libver="latest") as f:
             yield f
+        if validate is not None:
+            validate(tmp)
         fd = os.open(tmp, os.O_RDONLY)
         try:
             os.fsync(fd)
@@ -230,7 +233,7 @@ def _volume_on_disk(array: np.ndarray) -> np.ndarray:
 
 
 def write_record_file(path: Path, content: RecordContent) -> Path:
-    """Write one record atomically to ``path`` (temp file, fsync, rename).
+    """Write one record atomically to ``path`` (temp file, layout check, fsync, rename).
 
     Returns
     -------
@@ -239,7 +242,8 @@ def write_record_file(path: Path, content: RecordContent) -> Path:
     """
     path = Path(path)
     shape = tuple(int(s) for s in content.shape)
-    with _atomic_h5(path) as f:
+    # A file that breaks the documented layout never becomes a record.
+    with _atomic_h5(path, validate=check_record_file) as f:
         f.attrs["format"] = "dentdb-record"
         f.attrs["format_version"] = RECORD_FORMAT_VERSION
         f.attrs["record_id"] = content.record_id
@@ -333,7 +337,8 @@ def describe_h5(path: Path) -> dict:
 
 
 def check_record_file(path: Path) -> None:
-    """Validate a record file against ``schemas/record.json``; raise ValueError naming the problem."""
+    """Validate a record file against ``schemas/record.json`` (layout) and its /meta against
+    ``schemas/subject.json`` (fields and vocabularies); raise ValueError naming the problem."""
     import jsonschema
 
     from .schemas import load
@@ -345,6 +350,9 @@ def check_record_file(path: Path) -> None:
         e = errors[0]
         where = "/".join(str(p) for p in e.absolute_path) or "file"
         raise ValueError(f"{path}: record layout: at {where}: {e.message}")
+    from .metadata import validate
+
+    validate(description["/meta"]["attrs"], "subject", where=f"{path}: /meta")
     shape = description["/geometry"]["attrs"]["shape"]
     for name in ("volume", "labels", "instances"):
         if f"/{name}" in description and description[f"/{name}"]["shape"] != shape:
@@ -745,7 +753,7 @@ class Database:
         src = self.record_path(record_id)
         if not src.exists():
             raise KeyError(f"{self.root}: no record {record_id!r}")
-        with _atomic_h5(src) as dst, h5py.File(src, "r") as old:
+        with _atomic_h5(src, validate=check_record_file) as dst, h5py.File(src, "r") as old:
             for key, value in old.attrs.items():
                 dst.attrs[key] = value
             for name in old:

@@ -199,3 +199,38 @@ def test_salt_and_folder_checks(tmp_path):
     (tmp_path / "busy" / "notes.txt").write_text("x")
     with pytest.raises(ValueError, match="not empty and is not a dentdb database"):
         store.open(tmp_path / "busy")
+
+
+def test_a_record_breaking_the_layout_is_never_renamed_into_place(tmp_path):
+    db = store.open(tmp_path / "db")
+    content = make_content()
+    del content.provenance["input_hash"]
+    with pytest.raises(ValueError, match="'input_hash' is a required property"):
+        db.write_record(content)
+    assert list(db.records_dir.iterdir()) == [] and len(db.catalog()) == 0
+
+
+def test_set_landmarks_rewrites_the_record_atomically(tmp_path):
+    db = store.open(tmp_path / "db")
+    content = make_content()
+    db.write_record(content)
+    inode = db.record_path(content.record_id).stat().st_ino
+    db.set_landmarks(content.record_id, {"apex": (0.5, -1.0, 2.0), "cusp_db": [1, 1, 1]})
+    rec = db.record(content.record_id)
+    assert db.record_path(content.record_id).stat().st_ino != inode
+    assert sorted(rec.landmarks) == ["apex", "cusp_db"]
+    np.testing.assert_array_equal(rec.landmarks["apex"], [0.5, -1.0, 2.0])
+    np.testing.assert_array_equal(rec.labels(), content.labels)
+    assert rec.mesh_names() == ["structure/enamel", "tooth/1/outer"]
+    assert rec.segmentation["n_iter"] == 7 and rec.meta["age"] == 23.0
+    with pytest.raises(KeyError, match="no record"):
+        db.set_landmarks("fedcba9876543210", {})
+
+
+def test_metadata_outside_the_vocabulary_is_refused(tmp_path):
+    db = store.open(tmp_path / "db")
+    content = make_content()
+    content.meta["jaw"] = "middle"
+    with pytest.raises(ValueError, match="jaw"):
+        db.write_record(content)
+    assert len(db) == 0
