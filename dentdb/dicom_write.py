@@ -76,22 +76,28 @@ def _check_direction(direction: np.ndarray) -> np.ndarray:
 
 
 def _stored_values(array: np.ndarray, slope: float, intercept: float) -> np.ndarray:
-    """Gray values -> stored values ``round((value - intercept) / slope)``: int16, else uint16."""
+    """Gray values -> stored values ``round((value - intercept) / slope)``: int16, else uint16.
+
+    Converted slice by slice, so a large volume needs no float64 copy.
+    """
     if slope == 0 or not np.isfinite(slope) or not np.isfinite(intercept):
         raise ValueError(f"rescale must be finite (slope, intercept) with slope != 0, got {(slope, intercept)}")
-    values = np.asarray(array, dtype=np.float64)
-    if not np.all(np.isfinite(values)):
+    values = np.asarray(array)
+    low, high = float(values.min()), float(values.max())  # NaN propagates into both
+    if not (np.isfinite(low) and np.isfinite(high)):
         raise ValueError("volume.array holds NaN or infinite values; DICOM CT pixels must be finite")
-    stored = np.rint((values - intercept) / slope)
-    lo, hi = stored.min(), stored.max()
+    # Rounding is monotone, so the extreme gray values give the extreme stored values.
+    lo, hi = sorted(np.rint((np.array([low, high]) - intercept) / slope))
     for dtype in (np.int16, np.uint16):
-        info = np.iinfo(dtype)
-        if info.min <= lo and hi <= info.max:
-            return stored.astype(dtype)
+        limits = np.iinfo(dtype)
+        if limits.min <= lo and hi <= limits.max:
+            stored = np.empty(values.shape, dtype)
+            for k, plane in enumerate(values):
+                stored[k] = np.rint((plane.astype(np.float64) - intercept) / slope)
+            return stored
     raise ValueError(
-        f"gray values {values.min():g}..{values.max():g} with rescale (slope {slope:g}, intercept "
-        f"{intercept:g}) need stored values {lo:g}..{hi:g}, outside int16 and uint16; choose "
-        "another rescale")
+        f"gray values {low:g}..{high:g} with rescale (slope {slope:g}, intercept {intercept:g}) "
+        f"need stored values {lo:g}..{hi:g}, outside int16 and uint16; choose another rescale")
 
 
 def _apply_keywords(ds: Dataset, values: dict | None, argument: str) -> None:

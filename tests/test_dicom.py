@@ -458,6 +458,10 @@ def test_writer_rejects_bad_input(tmp_path):
     volume = make_volume()
     with pytest.raises(ValueError, match="outside int16 and uint16"):
         write_ct_series(volume.with_array(volume.array * 100), tmp_path)
+    with_nan = volume.array.copy()
+    with_nan[3, 4, 5] = np.nan
+    with pytest.raises(ValueError, match="NaN or infinite"):
+        write_ct_series(volume.with_array(with_nan), tmp_path)
     with pytest.raises(ValueError, match="orthonormal"):
         write_ct_series(Volume(volume.array, SPACING, (0, 0, 0), np.diag([1.0, 2.0, 1.0])), tmp_path)
     with pytest.raises(ValueError, match="not a DICOM keyword"):
