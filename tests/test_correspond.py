@@ -199,3 +199,68 @@ def test_image_pixels_warp_onto_a_surface():
     projected = tps_image_to_surface(to_image(control_xy), exact(control_xy), to_image(query_xy),
                                      surface=surface)
     assert np.linalg.norm(projected - exact(query_xy), axis=1).max() < 0.05
+
+
+# ------------------------------------------------------------------------------------------------
+# Commands on a database
+def test_commands_store_group_results(tmp_path):
+    from click.testing import CliRunner
+
+    from dentdb.store import RecordContent, open as open_database
+    from shapemodel.cli import align_command, correspond_command, heightmaps_command
+
+    db = open_database(tmp_path / "db")
+    rng = np.random.default_rng(21)
+    ids, params, poses = [], [], []
+    for k in range(3):
+        record_id = f"{k + 1:016x}"
+        p = sample_tooth_params(MOLAR, rng)
+        pose = np.eye(4)
+        pose[:3, :3] = Rotation.from_rotvec(rng.normal(size=3) * 0.6).as_matrix()
+        pose[:3, 3] = rng.uniform(-30, 30, 3)
+        mesh = transform_mesh(tooth_mesh(MOLAR, p, voxel_mm=0.3), pose)
+        db.write_record(RecordContent(
+            record_id=record_id, meta={"subject": f"a1b2c3d4e5f6071{k}", "jaw": "lower",
+                                       "tooth_types": [MOLAR]},
+            provenance={"dentdb_version": "0.1.0", "input_hash": "ab" * 32, "parameters": {},
+                        "time": "2026-01-01T00:00:00+00:00", "series_uid_hash": record_id,
+                        "deidentification": {"profile": "PS3.15 Basic"}, "source": {"Modality": "CT"}},
+            spacing=(0.2, 0.2, 0.2), origin=(0, 0, 0), direction=np.eye(3), shape=(4, 4, 4),
+            meshes={"tooth/1/outer": mesh}))
+        ids.append(record_id), params.append(p), poses.append(pose)
+    db.refresh_catalog()
+    common = ["--db", str(tmp_path / "db"), "--group", 'jaw == "lower"', "--n-points", "1500"]
+    runner = CliRunner()
+    result = runner.invoke(align_command, common + ["--name", "molars"])
+    assert result.exit_code == 0, result.output
+    arrays, attrs = db.get_result("alignment", "molars")
+    assert list(arrays["record_ids"]) == ids and arrays["transforms"].shape == (3, 4, 4)
+    assert attrs["params"]["register"]["method"] == "point_to_plane" and attrs["frame"] == "principal"
+    # principal frame: z is occlusal; each record's tooth-frame +z lands close to it
+    for transform, pose in zip(arrays["transforms"], poses):
+        occlusal = (transform @ pose)[:3, 2]
+        assert occlusal[2] > np.cos(np.radians(8.0))
+
+    result = runner.invoke(correspond_command, common + ["--name", "molars", "--alignment", "molars"])
+    assert result.exit_code == 0, result.output
+    arrays, attrs = db.get_result("correspondence", "molars")
+    assert arrays["points"].shape[0] == 3 and arrays["faces"].shape[1] == 3
+    assert len(arrays["landmark_names"]) == 10 and attrs["alignment"] == "molars"
+    transforms = db.get_result("alignment", "molars")[0]["transforms"]
+    for k in range(3):
+        # back in the tooth frame, the corresponded points lie on the true surface
+        to_tooth = np.linalg.inv(transforms[k] @ poses[k])
+        distance = tooth_shape(MOLAR, params[k]).outer_distance(apply_transform(to_tooth, arrays["points"][k]))
+        assert np.abs(distance).max() < 0.15  # 0.3 mm meshes in this quick run
+
+    result = runner.invoke(heightmaps_command, common + ["--name", "crowns", "--alignment", "molars",
+                                                         "--shape", "40x50"])
+    assert result.exit_code == 0, result.output
+    arrays, attrs = db.get_result("heightmaps", "crowns")
+    assert arrays["heights"].shape == (3, 40, 50) and arrays["masks"].dtype == bool
+    assert np.isfinite(arrays["heights"][arrays["masks"]]).all()
+    assert np.isnan(arrays["heights"][~arrays["masks"]]).all()
+    assert 0.3 < arrays["masks"].mean() < 1.0 and attrs["params"]["shape"] == [40, 50]
+
+    bad = runner.invoke(heightmaps_command, common + ["--name", "x", "--alignment", "nope"])
+    assert bad.exit_code != 0 and "nope" in bad.output
