@@ -19,14 +19,15 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from shapemodel.metrics import crown_population
-from shapemodel.pca import PCAShapeModel
-from shapemodel.pca2d import TwoDPCAShapeModel, TwoSidedTwoDPCAShapeModel
+from shapemodel.pca import PCAShapeModel, principal_modes
+from shapemodel.pca2d import TwoDPCAShapeModel, TwoSidedTwoDPCAShapeModel, leading_eigenvectors
 
 COEFFICIENT_COUNTS = (1, 2, 3, 5, 10, 20, 50)
 
 
 def time_and_memory(fit, repeats):
-    """Median wall time (s) over ``repeats`` fits and the peak traced allocation (MB) of one fit."""
+    """Best wall time (s) of ``repeats`` fits (the least disturbed by other load) and the peak traced
+    allocation (MB) of one fit (numpy buffers; BLAS-internal buffers are not traced)."""
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
@@ -36,7 +37,7 @@ def time_and_memory(fit, repeats):
     fit()
     peak = tracemalloc.get_traced_memory()[1] / 2**20
     tracemalloc.stop()
-    return model, float(np.median(times)), peak
+    return model, float(np.min(times)), peak
 
 
 def reconstruction_errors(model, heights):
@@ -47,6 +48,20 @@ def reconstruction_errors(model, heights):
             reconstruction = model.reconstruct(heights, n_modes=count)
             errors[count] = float(np.nanmean(np.abs(reconstruction - heights)))
     return errors
+
+
+def decomposition_only(offsets, mask, k=10):
+    """The eigen-problems alone on prepared mean-offset maps: PCA's thin SVD vs 2D-PCA's G + feature PCA."""
+    pixels = offsets.reshape(len(offsets), -1)[:, mask.ravel()]
+
+    def two_d_pca():
+        stacked = offsets.reshape(-1, offsets.shape[2])
+        _, basis = leading_eigenvectors(stacked.T @ stacked / len(offsets), k)
+        features = (offsets @ basis).reshape(len(offsets), -1)
+        return principal_modes(features - features.mean(axis=0))
+
+    return {"PCA thin SVD (M x D)": lambda: principal_modes(pixels),
+            f"2D-PCA G (m x m) + PCA of M x n{k}": two_d_pca}
 
 
 def naive_covariance_pca_seconds(heights):
@@ -61,7 +76,7 @@ def naive_covariance_pca_seconds(heights):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--threads", type=int, default=1, help="BLAS threads (1: reproducible on shared machines)")
     parser.add_argument("--naive", action="store_true", help="also time a D x D covariance PCA on 50 x 50 maps")
     args = parser.parse_args()
@@ -82,13 +97,23 @@ def main():
         for name, fit in candidates.items():
             model, seconds, peak = time_and_memory(fit, args.repeats)
             results[name] = (model, seconds, peak, reconstruction_errors(model, train), reconstruction_errors(model, test))
+        mean = train.mean(axis=0)
+        offsets = np.where(masks[0], train - mean, 0.0)
+        cores = {name: time_and_memory(run, args.repeats)[1:] for name, run in
+                 decomposition_only(offsets, masks[0]).items()}
         naive = naive_covariance_pca_seconds(train[:, ::2, ::2]) if args.naive else None
 
     reference_seconds, reference_peak = results["PCA (thin SVD)"][1:3]
-    print(f"\n{'model':18s} {'fit s':>8s} {'peak MB':>8s} {'time/PCA':>9s} {'mem/PCA':>8s} {'modes':>6s}")
+    print(f"\nbest of {args.repeats} fits (fit includes mask handling and the training coefficients)")
+    print(f"{'model':18s} {'fit s':>8s} {'peak MB':>8s} {'time/PCA':>9s} {'mem/PCA':>8s} {'modes':>6s}")
     for name, (model, seconds, peak, _, _) in results.items():
         print(f"{name:18s} {seconds:8.3f} {peak:8.1f} {seconds / reference_seconds:9.2f} "
               f"{peak / reference_peak:8.2f} {model.n_components_:6d}")
+    core_reference = next(iter(cores.values()))
+    print("\ndecomposition only (data already prepared):")
+    for name, (seconds, peak) in cores.items():
+        print(f"  {name:36s} {seconds:8.3f} s {peak:8.1f} MB   time ratio {seconds / core_reference[0]:.2f}, "
+              f"memory ratio {peak / core_reference[1]:.2f}")
     d = train.shape[1] * train.shape[2]
     print(f"\ncovariance sizes: PCA data {train.shape[0]} x {d} (Gram {train.shape[0]}^2), 2D-PCA G "
           f"{train.shape[2]} x {train.shape[2]}, textbook PCA covariance {d} x {d} = {d * d * 8 / 2**20:.0f} MB")
