@@ -122,7 +122,8 @@ class TwoDPCAShapeModel(LinearShapeModel):
     def features(self, X) -> np.ndarray:
         """Feature matrices of height maps: Y = (U - Ubar) B (one-sided) or A^T (U - Ubar) B (two-sided).
 
-        Pixels outside the model mask count as zero offset, as in the fit.
+        Pixels outside the model mask count as zero offset, as in the fit; inside it the maps must be
+        complete (use :meth:`transform` for partial maps).
         """
         X, single = self._as_batch(X)
         offsets = np.where(self.mask_, X - self.mean_shape_, 0.0)
