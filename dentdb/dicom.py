@@ -18,6 +18,7 @@ by pydicom's plugins (see :func:`supported_transfer_syntaxes`).
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import warnings
@@ -517,6 +518,25 @@ def _split_series(infos: list[FileInfo]) -> tuple[list[tuple[list[FileInfo], lis
     return stacks, dropped
 
 
+@contextlib.contextmanager
+def _quiet_header_reading():
+    """Skip pydicom's per-value validation and warnings while discovering.
+
+    Discovery judges the values it needs itself (a damaged one becomes a series problem), and
+    pydicom's validation costs about a third of the header-reading time. The setting is global
+    in pydicom, so it is restored at once.
+    """
+    settings = pydicom.config.settings
+    saved = settings.reading_validation_mode
+    settings.reading_validation_mode = pydicom.config.IGNORE
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        settings.reading_validation_mode = saved
+
+
 def discover_series(paths: str | os.PathLike | Iterable[str | os.PathLike],
                     progress: Callable[[int, int], None] | None = None) -> list[SeriesRef]:
     """Find every DICOM image series under the given files and folders.
@@ -548,8 +568,7 @@ def discover_series(paths: str | os.PathLike | Iterable[str | os.PathLike],
     problems_by_series: dict[str, list[str]] = {}
     orphans: list[SeriesRef] = []
     for done, path in enumerate(files, 1):
-        with warnings.catch_warnings():  # damaged values in a header are judged, not echoed
-            warnings.simplefilter("ignore")
+        with _quiet_header_reading():
             uid, info, problem = _examine(path)
         if uid is None and problem:
             orphans.append(SeriesRef(series_uid=None, folder=path.parent, problems=[problem],
