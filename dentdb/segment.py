@@ -15,8 +15,10 @@ Pipeline of :func:`segment_volume`:
 3. Partial-volume correction: a voxel whose class lies strictly between the darkest and brightest
    class around it (e.g. a "dentine" rim on the enamel-air edge) is a mixture of those two and is
    given the one that dominates its intensity.
-4. Naming by intensity order and topology: darkest = air, brightest tissue = enamel, next = dentine,
-   metal = extreme outlier class; tissue darker than dentine enclosed by the tooth = pulp.
+4. Naming by intensity order and context: darkest = air, brightest tissue = enamel, next = dentine,
+   metal = extreme outlier class; dentine vs cortical bone (overlapping gray values) by a watershed
+   from the enamel and from the trabecular bone that stops at the dark PDL gap; tissue darker than
+   dentine enclosed by the tooth = pulp.
 """
 from __future__ import annotations
 
@@ -24,18 +26,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage, special
+from skimage.segmentation import watershed
 
 from dentdb import labels as L
 from dentdb.volume import Volume
 
-__all__ = ["Segmentation", "segment_volume", "fit_histogram_mixture", "dice", "DEFAULT_PARAMS",
+__all__ = ["Segmentation", "segment_volume", "fit_histogram_mixture", "labels_from_classes", "dice", "DEFAULT_PARAMS",
            "CLASS_SETS"]
 
 # Intensity classes of each specimen kind, darkest first. Pulp is not an intensity class: it has the
 # gray value of soft tissue and is found by topology (enclosed by the tooth).
 CLASS_SETS = {
     "teeth_on_wax": ("background", "base", "dentine", "enamel"),
-    "bone_block": ("background", "soft_tissue", "trabecular_bone", "cortical_bone", "dentine", "enamel"),
+    # the PDL (0.2-0.3 mm) is too thin to be a histogram class; it shows as a dark gap at the root
+    "bone_block": ("background", "base", "trabecular_bone", "cortical_bone", "dentine", "enamel"),
     "jaw": ("background", "soft_tissue", "trabecular_bone", "cortical_bone", "dentine", "enamel"),
     "mold": ("background", "stone"),
 }
@@ -478,6 +482,44 @@ def _boundary_by_mixing(cls: np.ndarray, y: np.ndarray, means: np.ndarray, passe
     return total
 
 
+def _split_hard_tissue(codes: np.ndarray, y: np.ndarray) -> int:
+    """Give dentine and cortical bone by context, in place; returns the voxels that changed.
+
+    Their gray values overlap from scanner to scanner, so intensity order alone cannot tell them
+    apart. Every bright (dentine- or cortical-class) voxel is flooded by a marker-controlled
+    watershed on the inverted, lightly smoothed image from the enamel (tooth) and from the deep
+    trabecular bone: each region fills at its own gray level before the flood can cross the dark
+    PDL gap between a root and its socket, so the gap becomes the boundary.
+    """
+    hard = np.isin(codes, (L.DENTINE, L.CORTICAL_BONE))
+    enamel = codes == L.ENAMEL
+    trabecular = codes == L.TRABECULAR_BONE
+    if not (hard.any() and enamel.any() and trabecular.any()):
+        return 0
+    region = hard | enamel | trabecular
+    idx = np.nonzero(region)
+    box = tuple(slice(max(0, int(a.min()) - 1), int(a.max()) + 2) for a in idx)
+    sub_codes = codes[box]
+    sub_hard = hard[box]
+    markers = np.zeros(sub_codes.shape, np.int32)
+    markers[ndimage.binary_erosion(enamel[box])] = 1
+    # thin "trabecular" rims (partial volume in the PDL, around the pulp) are no bone markers
+    # nor are pulp chambers labelled trabecular: keep only the big pieces of bone core
+    core, n_core = ndimage.label(ndimage.binary_erosion(trabecular[box], iterations=2))
+    if n_core:
+        sizes = np.bincount(core.reshape(-1))[1:]
+        big = np.nonzero(sizes >= 0.2 * sizes.max())[0] + 1
+        markers[np.isin(core, big)] = 2
+    if not ((markers == 1).any() and (markers == 2).any()):
+        return 0
+    elevation = -ndimage.gaussian_filter(y[box].astype(np.float32), 0.5)
+    flood = watershed(elevation, markers, mask=region[box])
+    new = np.where(flood == 1, L.DENTINE, np.where(flood == 2, L.CORTICAL_BONE, sub_codes))
+    changed = sub_hard & (new != sub_codes)
+    sub_codes[changed] = new[changed]
+    return int(changed.sum())
+
+
 def _ball(radius: int) -> np.ndarray:
     r = int(radius)
     g = np.mgrid[-r:r + 1, -r:r + 1, -r:r + 1]
@@ -504,7 +546,8 @@ def _name_pulp(codes: np.ndarray, y: np.ndarray, dentine_mean: float | None, clo
     box = tuple(slice(a, b) for a, b in zip(lo, hi))
     sub_tooth = tooth[box]
     sub_codes = codes[box]
-    dark = np.isin(sub_codes, (L.BACKGROUND, L.BASE, L.SOFT_TISSUE))
+    # pulp has the gray value of soft tissue; whatever class it fell into, nothing else lies inside
+    dark = np.isin(sub_codes, (L.BACKGROUND, L.BASE, L.SOFT_TISSUE, L.TRABECULAR_BONE))
     sealed = sub_tooth
     if closing_voxels > 0:
         # pad so the closing does not stick to the crop border
@@ -530,6 +573,38 @@ def _name_pulp(codes: np.ndarray, y: np.ndarray, dentine_mean: float | None, clo
 
 
 # --------------------------------------------------------------------------------------------------
+
+
+def labels_from_classes(classes: np.ndarray, y: np.ndarray, means, names: list[str],
+                        params: dict | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+    """Name mixture classes: ``dentdb.labels`` codes per voxel, with pulp found by topology.
+
+    Parameters
+    ----------
+    classes : ndarray of int
+        Mixture class per voxel, classes sorted by mean.
+    y : ndarray
+        Gray values (for the pulp canals).
+    means : sequence of float
+        Class means (sorted).
+    names : list of str
+        Class names (``dentdb.labels`` names), darkest first.
+    params : dict, optional
+        ``pulp_closing_voxels`` and ``pulp_threshold_fraction`` (defaults from DEFAULT_PARAMS).
+
+    Returns
+    -------
+    codes (uint8, same shape), class_codes (uint8 per class), number of pulp voxels.
+    """
+    p = dict(DEFAULT_PARAMS, **(params or {}))
+    class_codes = np.array([L.CODES.get(n, L.SOFT_TISSUE) for n in names], np.uint8)
+    codes = class_codes[classes]
+    if "cortical_bone" in names and "dentine" in names:
+        _split_hard_tissue(codes, y)
+    dentine = [m for m, n in zip(means, names) if n == "dentine"]
+    n_pulp = _name_pulp(codes, y, float(dentine[0]) if dentine else None,
+                        int(p["pulp_closing_voxels"]), float(p["pulp_threshold_fraction"]))
+    return codes, class_codes, n_pulp
 
 
 def _volume_array(volume) -> np.ndarray:
@@ -629,11 +704,7 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
         diag["partial_volume_changed"] = _boundary_by_mixing(
             cls, y_pv, np.asarray(means, np.float32), int(p["partial_volume_passes"]))
 
-    class_codes = np.array([L.CODES.get(n, L.SOFT_TISSUE) for n in names], np.uint8)
-    codes = class_codes[cls]
-    dentine = [m for m, n in zip(means, names) if n == "dentine"]
-    diag["pulp_voxels"] = _name_pulp(codes, y, float(dentine[0]) if dentine else None,
-                                     int(p["pulp_closing_voxels"]), float(p["pulp_threshold_fraction"]))
+    codes, class_codes, diag["pulp_voxels"] = labels_from_classes(cls, y, means, names, p)
 
     # mixture log-likelihood under the final parameters
     logp = _log_gauss(centres, means, variances, weights)

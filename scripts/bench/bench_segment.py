@@ -1,0 +1,92 @@
+"""Benchmark: dentdb segmentation (histogram EM + HMRF) and meshing on a 256^3 specimen against
+scikit-learn's GaussianMixture fitted on all voxels with the same classes.
+
+Both label maps are named the same way (class order -> dentdb codes, pulp by topology) and scored
+with Dice against the phantom truth; both are meshed with the same ``build_meshes``.
+
+    /work/venv/bin/python scripts/bench/bench_segment.py [--size 256] [--seed 0]
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+from sklearn.mixture import GaussianMixture
+
+from dentdb import labels as L
+from dentdb.mesh import build_meshes
+from dentdb.phantom import make_specimen
+from dentdb.segment import dice, labels_from_classes, segment_volume
+from dentdb.teeth import split_teeth
+
+STRUCTURES = {"enamel": (L.ENAMEL,), "dentine": (L.DENTINE,), "pulp": (L.PULP,), "base": (L.BASE,)}
+
+
+def cubic_specimen(size: int, seed: int):
+    """A one-molar teeth-on-wax specimen resampled finer and cropped to ``size``^3 voxels."""
+    probe = make_specimen("teeth_on_wax", seed=seed, spacing=(0.4, 0.4, 0.4))
+    extent = np.asarray(probe.volume.shape) * 0.4  # mm along k, j, i
+    step = float(extent.max()) / size * 0.98
+    spec = make_specimen("teeth_on_wax", seed=seed, spacing=(step, step, step),
+                         margin_mm=1.5 + 0.5 * float(size * step - extent.min()))
+    shape = np.asarray(spec.volume.shape)
+    if np.any(shape < size):
+        raise RuntimeError(f"specimen {tuple(shape)} smaller than {size}^3; raise the margin")
+    start = (shape - size) // 2
+    box = tuple(slice(int(a), int(a) + size) for a in start)
+    vol = spec.volume
+    origin = vol.index_to_lps(np.asarray(start[::-1], float))
+    cropped = type(vol)(np.ascontiguousarray(vol.array[box]), vol.spacing, origin, vol.direction,
+                        dict(vol.header))
+    return cropped, np.ascontiguousarray(spec.labels[box]), step
+
+
+def scores(labels, truth) -> dict:
+    return {name: dice(np.isin(labels, codes), np.isin(truth, codes))
+            for name, codes in STRUCTURES.items()}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+
+    vol, truth, step = cubic_specimen(args.size, args.seed)
+    print(f"specimen {vol.shape} voxels of {step:.3f} mm ({vol.array.size / 1e6:.1f} M voxels)")
+
+    t0 = time.perf_counter()
+    seg = segment_volume(vol, {"specimen_kind": "teeth_on_wax"})
+    t_ours = time.perf_counter() - t0
+    names = seg.params["class_names"]
+
+    t0 = time.perf_counter()
+    gmm = GaussianMixture(n_components=len(names), random_state=0)
+    x = vol.array.reshape(-1, 1).astype(np.float64)
+    gmm.fit(x)
+    order = np.argsort(gmm.means_.ravel())
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    classes = rank[gmm.predict(x)].reshape(vol.shape).astype(np.uint8)
+    sk_labels, _, _ = labels_from_classes(classes, vol.array, np.sort(gmm.means_.ravel()), names)
+    t_sk = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    inst, _ = split_teeth(seg.labels, vol)
+    meshes, _ = build_meshes(seg.labels, inst, vol)
+    t_mesh = time.perf_counter() - t0
+
+    ours, theirs = scores(seg.labels, truth), scores(sk_labels, truth)
+    print(f"{'':12s}{'time s':>9s}" + "".join(f"{n:>10s}" for n in STRUCTURES))
+    print(f"{'dentdb':12s}{t_ours:9.2f}" + "".join(f"{ours[n]:10.4f}" for n in STRUCTURES))
+    print(f"{'sklearn GMM':12s}{t_sk:9.2f}" + "".join(f"{theirs[n]:10.4f}" for n in STRUCTURES))
+    print(f"meshing (split_teeth + build_meshes, {len(meshes)} meshes): {t_mesh:.2f} s")
+    print(f"speed-up, segmentation only:       {t_sk / t_ours:6.1f} x")
+    print(f"speed-up, segmentation + meshing:  {(t_sk + t_mesh) / (t_ours + t_mesh):6.1f} x")
+    print("Dice difference (dentdb - sklearn): "
+          + ", ".join(f"{n} {ours[n] - theirs[n]:+.4f}" for n in STRUCTURES))
+
+
+if __name__ == "__main__":
+    main()
