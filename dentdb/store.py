@@ -29,6 +29,8 @@ import os
 import re
 import secrets
 import time
+import zlib
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -232,6 +234,40 @@ def _volume_on_disk(array: np.ndarray) -> np.ndarray:
     return np.asarray(array, dtype=np.float32)
 
 
+def _shuffled_deflate(chunk: np.ndarray, level: int) -> bytes:
+    """One chunk as HDF5's shuffle + deflate filters would store it."""
+    raw = np.ascontiguousarray(chunk).view(np.uint8).reshape(-1, chunk.dtype.itemsize)
+    return zlib.compress(np.ascontiguousarray(raw.T).tobytes(), level)
+
+
+def _write_grid_dataset(f: h5py.File, name: str, data: np.ndarray, level: int) -> None:
+    """A chunked, shuffled, gzip-compressed 3-D dataset; chunks compressed on all cores.
+
+    HDF5 compresses chunk by chunk in one thread. zlib releases the GIL, so compressing the chunks
+    in a thread pool and handing them to HDF5 already filtered (direct chunk write) gives the same
+    file, readable by any HDF5 reader, in a fraction of the time.
+    """
+    chunks = _volume_chunks(data.shape)
+    ds = f.create_dataset(name, shape=data.shape, dtype=data.dtype, chunks=chunks,
+                          compression="gzip", compression_opts=level, shuffle=True)
+    origins = [(k, j, i) for k in range(0, data.shape[0], chunks[0])
+               for j in range(0, data.shape[1], chunks[1])
+               for i in range(0, data.shape[2], chunks[2])]
+
+    def compress(origin):
+        block = data[tuple(slice(o, o + c) for o, c in zip(origin, chunks))]
+        if block.shape != chunks:  # edge chunks are stored full size
+            full = np.zeros(chunks, dtype=data.dtype)
+            full[tuple(slice(0, n) for n in block.shape)] = block
+            block = full
+        return origin, _shuffled_deflate(block, level)
+
+    workers = min(4, os.cpu_count() or 1)
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        for origin, payload in pool.map(compress, origins):
+            ds.id.write_direct_chunk(origin, payload)
+
+
 def write_record_file(path: Path, content: RecordContent) -> Path:
     """Write one record atomically to ``path`` (temp file, layout check, fsync, rename).
 
@@ -278,8 +314,7 @@ def write_record_file(path: Path, content: RecordContent) -> Path:
                                  f"the grid is {shape}")
             data = (_volume_on_disk(array) if name == "volume" else
                     np.asarray(array, dtype=np.uint8 if name == "labels" else np.uint16))
-            f.create_dataset(name, data=data, chunks=_volume_chunks(shape),
-                             compression="gzip", compression_opts=level, shuffle=True)
+            _write_grid_dataset(f, name, data, level)
 
         if content.segmentation is not None:
             seg = f.create_group("segmentation")

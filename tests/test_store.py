@@ -234,3 +234,23 @@ def test_metadata_outside_the_vocabulary_is_refused(tmp_path):
     with pytest.raises(ValueError, match="jaw"):
         db.write_record(content)
     assert len(db) == 0
+
+
+@pytest.mark.parametrize("values", ["integers", "fractions"])
+def test_volume_roundtrip_with_partial_edge_chunks(tmp_path, values):
+    db = store.open(tmp_path / "db")
+    shape = (11, 130, 20)  # chunks (8, 128, 128): partial chunks along k and j
+    content = make_content(shape=shape)
+    rng = np.random.default_rng(3)
+    volume = rng.integers(-1024, 3000, size=shape).astype(np.float32)
+    if values == "fractions":
+        volume += 0.25
+    content.volume = volume
+    db.write_record(content)
+    with h5py.File(db.record_path(content.record_id)) as f:
+        assert f["volume"].dtype == (np.int16 if values == "integers" else np.float32)
+        assert f["volume"].chunks == (8, 128, 20) and f["volume"].compression == "gzip"
+    back = db.record(content.record_id).volume().array
+    assert back.dtype == np.float32
+    np.testing.assert_array_equal(back, volume)
+    np.testing.assert_array_equal(db.record(content.record_id).labels(), content.labels)
