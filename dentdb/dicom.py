@@ -713,7 +713,8 @@ def _fill_frames(ref: SeriesRef, file_index: int, array: np.ndarray, slot: dict)
     info = ref.files[file_index]
     n_decoded = 0
     try:
-        for frame_index, pixels in enumerate(iter_pixels(info.path, transfer_syntax_uid=info.transfer_syntax)):
+        frames = iter_pixels(info.path, transfer_syntax_uid=info.transfer_syntax)
+        for frame_index, pixels in enumerate(frames):
             if frame_index >= len(info.frames) or pixels.shape != (info.rows, info.columns):
                 raise ValueError(f"pixel data do not match the {info.rows}x{info.columns}x"
                                  f"{len(info.frames)} header read while discovering")
@@ -792,7 +793,8 @@ def read_series(ref: SeriesRef, max_voxels: int = DEFAULT_MAX_VOXELS, *,
     try:
         header, subject = _header_facts(pydicom.dcmread(first_file, stop_before_pixels=True, force=True))
     except Exception as exc:
-        raise SeriesRejected(ref, f"unreadable file {first_file.name} ({type(exc).__name__}: {exc})") from None
+        raise SeriesRejected(ref, f"unreadable file {first_file.name} "
+                                  f"({type(exc).__name__}: {exc})") from None
     syntaxes = sorted({UID(f.transfer_syntax).name for f in ref.files})
     header.update({
         "TransferSyntax": syntaxes[0] if len(syntaxes) == 1 else syntaxes,

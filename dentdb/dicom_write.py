@@ -81,7 +81,8 @@ def _stored_values(array: np.ndarray, slope: float, intercept: float) -> np.ndar
     Converted slice by slice, so a large volume needs no float64 copy.
     """
     if slope == 0 or not np.isfinite(slope) or not np.isfinite(intercept):
-        raise ValueError(f"rescale must be finite (slope, intercept) with slope != 0, got {(slope, intercept)}")
+        raise ValueError(f"rescale must be finite (slope, intercept) with slope != 0, "
+                         f"got {(slope, intercept)}")
     values = np.asarray(array)
     low, high = float(values.min()), float(values.max())  # NaN propagates into both
     if not (np.isfinite(low) and np.isfinite(high)):
@@ -233,10 +234,12 @@ def write_ct_series(
     ------
     ValueError
         Unknown transfer syntax or naming, non-orthonormal direction, non-finite values, values
-        that fit neither int16 nor uint16 with ``rescale``, or an unknown DICOM keyword in ``patient``/``study``.
+        that fit neither int16 nor uint16 with ``rescale``, or an unknown DICOM keyword in
+        ``patient``/``study``.
     """
     if transfer_syntax not in TRANSFER_SYNTAXES:
-        raise ValueError(f"transfer_syntax must be one of {sorted(TRANSFER_SYNTAXES)}, got {transfer_syntax!r}")
+        raise ValueError(f"transfer_syntax must be one of {sorted(TRANSFER_SYNTAXES)}, "
+                         f"got {transfer_syntax!r}")
     if file_naming not in FILE_NAMINGS:
         raise ValueError(f"file_naming must be one of {FILE_NAMINGS}, got {file_naming!r}")
     syntax_uid = TRANSFER_SYNTAXES[transfer_syntax]
@@ -332,7 +335,8 @@ def _enhanced_dataset(base: Dataset, positions: np.ndarray, orientation: list[st
     ds.DimensionIndexSequence = Sequence([
         _item(DimensionOrganizationUID=dimension_uid, DimensionIndexPointer=0x00209056,  # StackID
               FunctionalGroupPointer=0x00209111, DimensionDescriptionLabel="Stack ID"),
-        _item(DimensionOrganizationUID=dimension_uid, DimensionIndexPointer=0x00209057,  # InStackPositionNumber
+        _item(DimensionOrganizationUID=dimension_uid,
+              DimensionIndexPointer=0x00209057,  # InStackPositionNumber
               FunctionalGroupPointer=0x00209111, DimensionDescriptionLabel="In-Stack Position Number"),
     ])
     shared = _item(
