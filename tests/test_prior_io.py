@@ -103,7 +103,8 @@ def test_bad_prior_input(tmp_path, population):
 
 
 def _record(record_id, jaw):
-    return RecordContent(record_id=record_id, meta={"jaw": jaw, "tooth_types": ["mandibular_molar"]},
+    return RecordContent(record_id=record_id, meta={"subject": record_id[::-1], "jaw": jaw,
+                                                    "tooth_types": ["mandibular_molar"]},
                          provenance={"dentdb_version": "0.1.0", "input_hash": "ab" * 32, "parameters": {},
                                      "time": "2026-01-01T00:00:00+00:00", "series_uid_hash": record_id,
                                      "deidentification": {"profile": "PS3.15 Basic"}, "source": {"Modality": "CT"}},
