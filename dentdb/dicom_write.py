@@ -101,11 +101,15 @@ def _stored_values(array: np.ndarray, slope: float, intercept: float) -> np.ndar
         f"need stored values {lo:g}..{hi:g}, outside int16 and uint16; choose another rescale")
 
 
-def _apply_keywords(ds: Dataset, values: dict | None, argument: str) -> None:
-    """Set DICOM keywords from a dict, with a clear error for a keyword DICOM does not know."""
-    for keyword, value in (values or {}).items():
+def _check_keywords(values: dict | None, argument: str) -> None:
+    """A clear error for a key that is not a DICOM keyword, before any file is written."""
+    for keyword in values or {}:
         if tag_for_keyword(keyword) is None:
             raise ValueError(f"{argument}: {keyword!r} is not a DICOM keyword")
+
+
+def _apply_keywords(ds: Dataset, values: dict | None) -> None:
+    for keyword, value in (values or {}).items():
         setattr(ds, keyword, value)
 
 
@@ -242,6 +246,8 @@ def write_ct_series(
                          f"got {transfer_syntax!r}")
     if file_naming not in FILE_NAMINGS:
         raise ValueError(f"file_naming must be one of {FILE_NAMINGS}, got {file_naming!r}")
+    _check_keywords(study, "study")
+    _check_keywords(patient, "patient")
     syntax_uid = TRANSFER_SYNTAXES[transfer_syntax]
     direction = _check_direction(volume.direction)
     slope, intercept = (float(r) for r in rescale)
@@ -271,8 +277,8 @@ def write_ct_series(
         ds = _enhanced_dataset(base, positions, orientation, pixel_spacing, dk)
         ds.SOPInstanceUID = generate_uid(entropy_srcs=[series_uid, "enhanced", *orientation,
                                                        *(_ds(v) for v in positions[0])])
-        _apply_keywords(ds, study, "study")
-        _apply_keywords(ds, patient, "patient")
+        _apply_keywords(ds, study)
+        _apply_keywords(ds, patient)
         _encode(ds, stored, syntax_uid)
         path = _file_name(out_dir, file_naming, 1, ds.SOPInstanceUID)
         ds.save_as(path, enforce_file_format=True)
@@ -292,8 +298,8 @@ def write_ct_series(
         ds.PixelSpacing = pixel_spacing
         ds.SliceThickness = _ds(dk)
         ds.SpacingBetweenSlices = _ds(dk)
-        _apply_keywords(ds, study, "study")
-        _apply_keywords(ds, patient, "patient")
+        _apply_keywords(ds, study)
+        _apply_keywords(ds, patient)
         _encode(ds, stored[k], syntax_uid)
         path = _file_name(out_dir, file_naming, k + 1, ds.SOPInstanceUID)
         ds.save_as(path, enforce_file_format=True)

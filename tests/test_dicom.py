@@ -470,6 +470,7 @@ def test_writer_rejects_bad_input(tmp_path):
         write_ct_series(make_volume(shape=(4, 20, 24)), tmp_path, transfer_syntax="jpeg2000")
     with pytest.raises(ValueError, match="transfer_syntax"):
         write_ct_series(volume, tmp_path, transfer_syntax="jpegls")
+    assert not list(tmp_path.iterdir())  # every check runs before the first file is written
 
 
 def test_supported_transfer_syntaxes_include_rle_and_jpeg2000():
