@@ -83,9 +83,11 @@ class Arch:
         q = self.to_arch(points_lps)
         px, py = q[:, 0], q[:, 1]
         c = self.curvature
-        # nearest curve point: root of 2c^2 x^3 + (1 - 2 c py) x - px = 0, Newton from x = px
-        x = px.copy()
-        for _ in range(8):
+        # nearest curve point: the outer root of 2c^2 x^3 + (1 - 2 c py) x - px = 0 (the one of the
+        # sign of px). Newton started beyond it, where the cubic is convex, converges monotonically.
+        side = np.where(px >= 0, 1.0, -1.0)
+        x = px + side * np.sqrt(np.maximum(py, 0.0) / c) + side
+        for _ in range(30):
             f = 2 * c * c * x ** 3 + (1 - 2 * c * py) * x - px
             df = 6 * c * c * x ** 2 + (1 - 2 * c * py)
             x = x - f / np.where(np.abs(df) < 1e-9, 1e-9, df)
@@ -205,7 +207,7 @@ class Scene:
         if has_bone:
             if self.gingiva_mm > 0:
                 lab[(bone_env < self.gingiva_mm) & (arch_coords[2] < 0.5)] = L.SOFT_TISSUE
-                np.minimum(clear, np.maximum(np.abs(bone_env - self.gingiva_mm), np.abs(arch_coords[2] - 0.5)), out=clear)
+                np.minimum(clear, np.minimum(np.abs(bone_env - self.gingiva_mm), np.abs(arch_coords[2] - 0.5)), out=clear)
             inside = bone_env < 0
             lab[inside] = L.TRABECULAR_BONE
             lab[inside & (bone_env > -self.cortical_mm)] = L.CORTICAL_BONE

@@ -99,6 +99,12 @@ class Specimen:
     params: dict
     scene: Scene = field(repr=False, default=None)
 
+    def truth_labels(self, points_lps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Label codes and tooth instances at any LPS points ``(..., 3)`` (e.g. a finer grid)."""
+        pts = np.asarray(points_lps, dtype=float)
+        lab, inst = self.scene.classify(pts.reshape(-1, 3))
+        return lab.reshape(pts.shape[:-1]), inst.reshape(pts.shape[:-1])
+
     def signed_distance(self, structure: str, points_lps: np.ndarray) -> np.ndarray:
         """Signed distance (mm, negative inside) from LPS points ``(..., 3)`` to a structure.
 
@@ -293,7 +299,7 @@ def _build_scene(kind, shapes, subject_rng, layout_rng, jaw, repair, contact, me
             scene = Scene(teeth, bone_box=((b_lo + b_hi) / 2, (b_hi - b_lo) / 2, 1.0),
                           wax=((w_lo + w_hi) / 2, (w_hi - w_lo) / 2, 1.0))
     else:
-        curvature = subject_rng.normal(0.048 if jaw == "lower" else 0.042, 0.003)
+        curvature = subject_rng.normal(0.064 if jaw == "lower" else 0.056, 0.004)
         rotation = np.eye(3) if jaw == "lower" else _rotation((0, 1, 0), np.pi)
         arch = Arch(curvature, np.zeros(3), rotation)
         teeth = _arch_teeth(shapes, subject_rng, arch, repair, contact)
@@ -447,6 +453,15 @@ def make_specimen(kind: str = "teeth_on_wax", tooth_types=None, seed: int = 0,
         centres), ``instances`` (uint16, tooth k = k), ``teeth`` (:class:`ToothTruth`),
         ``intensities``, ``subject`` (demographics + fake PHI) and ``params`` (every argument).
     """
+    arguments = {
+        "kind": kind, "tooth_types": None if tooth_types is None else list(tooth_types), "seed": int(seed),
+        "spacing": [float(v) for v in spacing], "noise_sigma": float(noise_sigma), "metal": metal,
+        "subject_seed": subject_seed, "repair": repair, "jaw": jaw, "contact": bool(contact),
+        "spread": float(spread), "tooth_params": tooth_params, "supersample": int(supersample),
+        "psf_fwhm_mm": float(psf_fwhm_mm), "cupping": cupping, "ring": bool(ring),
+        "direction": None if direction is None else np.asarray(direction, dtype=float).tolist(),
+        "margin_mm": float(margin_mm),
+    }
     if kind not in SPECIMEN_KINDS:
         raise ValueError(f"kind {kind!r} is not one of {', '.join(SPECIMEN_KINDS)}")
     if repair not in ("pre", "post"):
@@ -500,6 +515,7 @@ def make_specimen(kind: str = "teeth_on_wax", tooth_types=None, seed: int = 0,
                           trabecular_fraction=trab, trabecular_value=intensities["trabecular_bone"],
                           metal_mask=(labels == L.METAL) if scene.metal else None)
     params = {
+        "arguments": arguments,  # make_specimen(**arguments) regenerates this specimen
         "kind": kind, "tooth_types": list(tooth_types), "seed": int(seed), "subject_seed": subject_seed,
         "spacing": list(spacing), "noise_sigma": float(noise_sigma), "metal": metal, "repair": repair,
         "jaw": jaw, "contact": bool(contact), "spread": float(spread), "supersample": int(supersample),
