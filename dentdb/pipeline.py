@@ -141,15 +141,17 @@ def _analyse(volume, meta: dict, params: dict) -> dict:
     if "specimen_kind" in meta:
         seg_params.setdefault("specimen_kind", meta["specimen_kind"])
     seg = segment_volume(volume, seg_params)
-    instances, teeth = split_teeth(seg.labels, volume, params.get("teeth"))
+    teeth_params = dict(params.get("teeth") or {})
+    if meta.get("tooth_types"):  # names the instances when the count matches
+        teeth_params.setdefault("tooth_types", list(meta["tooth_types"]))
+    instances, teeth = split_teeth(seg.labels, volume, teeth_params)
     meshes = build_meshes(seg.labels, instances, volume, params.get("mesh"))
     mesh_params = {}
     if isinstance(meshes, tuple):  # (meshes, params)
         meshes, mesh_params = meshes
     meshes = dict(meshes)
     mesh_params = meshes.pop("params", mesh_params) if "params" in meshes else mesh_params
-    teeth_params = {}
-    if teeth and isinstance(teeth[0], dict) and "params" in teeth[0]:
+    if teeth and "params" in teeth[0]:
         teeth_params = teeth[0]["params"]
     segmentation = {"means": np.asarray(seg.means, float).tolist(),
                     "variances": np.asarray(seg.variances, float).tolist(),

@@ -2,6 +2,7 @@
 manifest, lock, query/info/export, and the segmentation stage stored with its parameters."""
 from __future__ import annotations
 
+import functools
 import json
 import shutil
 
@@ -10,13 +11,15 @@ import h5py
 import numpy as np
 import pytest
 import SimpleITK as sitk
+import trimesh
 from click.testing import CliRunner
 
 import dentdb.store as store
 from dentdb.cli import cli
 from dentdb.dicom_write import write_ct_series
 from dentdb.pipeline import ingest
-from dentdb.segment import segment_volume
+from dentdb.phantom.specimen import make_specimen
+from dentdb.segment import dice
 from dentdb.volume import Volume
 
 PHI = {"PatientName": "Quixotehaven^Zebulon", "PatientID": "PID-73519-XQ",
@@ -38,18 +41,13 @@ def small_volume(seed=0, shape=(10, 12, 14), spacing=(0.3, 0.25, 0.4), angle=0.3
     return Volume(array, spacing, origin, rotation(angle))
 
 
-def tooth_volume(n=32, seed=0, spacing=(0.25, 0.25, 0.25), origin=(5.0, -3.0, 12.0)) -> Volume:
-    """Two enamel-capped dentine spheres above a wax slab, with noise: a segmentable specimen."""
-    rng = np.random.default_rng(seed)
-    k, j, i = np.mgrid[:n, :n, :n]
-    array = np.full((n, n, n), -1000.0)
-    array[: n // 4] = 0.0
-    for centre in ((n * 0.55, n * 0.5, n * 0.3), (n * 0.55, n * 0.5, n * 0.72)):
-        r = np.sqrt((k - centre[0]) ** 2 + (j - centre[1]) ** 2 + (i - centre[2]) ** 2)
-        array[r < n * 0.2] = 2400.0
-        array[r < n * 0.16] = 1500.0
-    array += rng.normal(0, 40, array.shape)
-    return Volume(array.round().astype(np.float32), spacing, origin)
+@functools.lru_cache(maxsize=None)
+def tooth_specimen():
+    """A phantom molar and premolar on wax (0.5 mm voxels) with its ground truth labels."""
+    return make_specimen("teeth_on_wax", tooth_types=TOOTH_TYPES, seed=1, spacing=(0.5, 0.5, 0.5))
+
+
+TOOTH_TYPES = ("mandibular_molar", "mandibular_premolar")
 
 
 def write_specimens(root, n=3, patient=PHI, **kwargs) -> dict[str, Volume]:
@@ -253,30 +251,35 @@ def test_second_writer_fails_clearly(tmp_path):
 
 
 def test_segmented_ingest_stores_labels_meshes_and_parameters(tmp_path):
-    truth = tooth_volume()
+    specimen = tooth_specimen()
+    truth = specimen.volume
     write_ct_series(truth, tmp_path / "scans" / "teeth", patient=PHI)
     manifest = tmp_path / "m.json"
     manifest.write_text(json.dumps([{"folder": "teeth", "specimen_kind": "teeth_on_wax",
-                                     "tooth_types": ["mandibular_molar", "mandibular_premolar"]}]))
+                                     "tooth_types": list(TOOTH_TYPES)}]))
     summary = ingest(tmp_path / "scans", tmp_path / "db", manifest=manifest, progress=False,
-                     params={"segment": {"beta": 0.5}})
-    assert summary.ok and len(summary.stored) == 1
+                     params={"mesh": {"taubin_iterations": 6}})
+    assert summary.ok and len(summary.stored) == 1, summary.rejected
     db = store.open(tmp_path / "db")
     rec = db.record(summary.stored[0][1])
     store.check_record_file(rec.path)
-    # The stored labels are exactly what the segmentation stage gives for this volume.
-    expected = segment_volume(truth, {"specimen_kind": "teeth_on_wax", "beta": 0.5})
-    np.testing.assert_array_equal(rec.labels(), expected.labels)
-    np.testing.assert_allclose(rec.segmentation["means"], expected.means)
-    assert rec.segmentation["params"]["beta"] == 0.5
-    assert rec.provenance["parameters"]["segment"]["specimen_kind"] == "teeth_on_wax"
+    # Stored labels match the phantom's truth; the stage parameters are in the record.
+    labels = rec.labels()
+    for code in (6, 7):  # dentine, enamel
+        assert dice(labels == code, specimen.labels == code) > 0.85
+    assert rec.segmentation["params"]["specimen_kind"] == "teeth_on_wax"
+    assert rec.segmentation["converged"] and len(rec.segmentation["means"]) >= 4
+    parameters = rec.provenance["parameters"]
+    assert parameters["segmented"] and parameters["mesh"]["taubin_iterations"] == 6
+    assert parameters["teeth"]["tooth_types"] == list(TOOTH_TYPES)
     assert len(rec.teeth) == 2 and rec.meta["n_teeth"] == 2
+    assert sorted(t["tooth_type"] for t in rec.teeth) == sorted(TOOTH_TYPES)
     assert set(np.unique(rec.instances())) == {0, 1, 2}
     assert {"structure/enamel", "tooth/1/outer", "tooth/2/outer"} <= set(rec.mesh_names())
+    # Meshes come back in LPS mm on the phantom's true tooth surface.
     outer = rec.mesh("tooth/1/outer")
-    # A sphere of radius 0.2 n voxels: its surface lies 1.6 mm from the centroid.
-    radius = np.linalg.norm(outer.vertices - np.asarray(rec.teeth[0]["centroid"]), axis=1)
-    assert abs(np.median(radius) - 0.2 * 32 * 0.25) < 0.15
+    distance = np.abs(specimen.signed_distance("tooth", outer.vertices))
+    assert np.median(distance) < 0.25
     assert db.query("n_teeth == 2 and has_labels")["record_id"].tolist() == [rec.record_id]
 
     out = tmp_path / "export"
@@ -284,26 +287,30 @@ def test_segmented_ingest_stores_labels_meshes_and_parameters(tmp_path):
                                       "--out", str(out), "--meshes", "ply"])
     assert result.exit_code == 0, result.output
     image = sitk.ReadImage(str(out / "volume.nrrd"))
-    np.testing.assert_array_equal(sitk.GetArrayFromImage(image), truth.array)
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(image), rec.volume().array)
     assert np.allclose(image.GetOrigin(), truth.origin) and np.allclose(image.GetSpacing(), truth.spacing)
-    labels = sitk.ReadImage(str(out / "labels.nrrd"))
-    np.testing.assert_array_equal(sitk.GetArrayFromImage(labels), expected.labels)
+    exported = sitk.ReadImage(str(out / "labels.nrrd"))
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(exported), labels)
     # Voxel (i, j, k) of the exported image is where the record says it is in LPS.
     ijk = (3, 5, 7)
-    assert np.allclose(labels.TransformIndexToPhysicalPoint(ijk), rec.volume().index_to_lps(ijk))
-    import trimesh
+    assert np.allclose(exported.TransformIndexToPhysicalPoint(ijk), rec.volume().index_to_lps(ijk))
     ply = trimesh.load(out / "meshes" / "tooth_1_outer.ply", process=False)
     np.testing.assert_allclose(ply.vertices, outer.vertices, atol=1e-5)
 
 
 def test_no_volume_keeps_geometry_and_labels(tmp_path):
-    write_ct_series(tooth_volume(), tmp_path / "scans" / "t", patient=PHI)
+    truth = tooth_specimen().volume
+    write_ct_series(truth, tmp_path / "scans" / "t", patient=PHI)
+    manifest = tmp_path / "m.csv"
+    manifest.write_text("folder,specimen_kind\nt,teeth_on_wax\n")
     result = CliRunner().invoke(cli, ["ingest", str(tmp_path / "scans"), "--db", str(tmp_path / "db"),
-                                      "--no-volume", "--quiet"])
+                                      "--manifest", str(manifest), "--no-volume", "--quiet"])
     assert result.exit_code == 0, result.output
     rec = next(iter(store.open(tmp_path / "db")))
     assert not rec.has_volume and rec.labels() is not None and rec.mesh_names()
-    assert rec.geometry["spacing"] == pytest.approx((0.25, 0.25, 0.25))
+    assert rec.geometry["shape"] == truth.shape
+    np.testing.assert_allclose(rec.geometry["spacing"], truth.spacing, atol=1e-9)
+    np.testing.assert_allclose(rec.geometry["origin"], truth.origin, atol=1e-9)
 
 
 def test_every_option_is_explained():

@@ -12,7 +12,7 @@ from pydicom.uid import generate_uid
 import dentdb.store as store
 from dentdb.dicom_write import write_ct_series
 from dentdb.pipeline import ingest
-from test_ingest import small_volume, tooth_volume
+from test_ingest import small_volume, tooth_specimen
 
 PHI = {
     "PatientName": "Quixotehaven^Zebulon^Marmaduke",
@@ -88,7 +88,7 @@ def test_no_phi_anywhere_in_the_database(tmp_path):
     scans = tmp_path / "scans"
     study_uid = generate_uid()
     dirs = []
-    for s, volume in enumerate([small_volume(seed=1), small_volume(seed=2), tooth_volume(n=24)]):
+    for s, volume in enumerate([small_volume(seed=1), small_volume(seed=2), tooth_specimen().volume]):
         folder = scans / f"{PHI['PatientID']}_case{s}" / "ct"  # folders named after the patient
         write_ct_series(volume, folder, patient=PHI, study=STUDY, study_uid=study_uid,
                         series_uid=generate_uid(), series_description=f"Quixotehaven {s}",
