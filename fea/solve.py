@@ -182,7 +182,7 @@ def solve_linear(model: FEModel, tol: float = 1e-10, maxiter: int = 2000) -> Sol
         coords[node_dofs[:, c]] = nodes
     t_asm = time.perf_counter() - t0
     ml = pyamg.smoothed_aggregation_solver(A, B=_rigid_body_modes(coords[free], comp[free]), symmetry="symmetric",
-                                           strength=("symmetric", {"theta": 0.0}), max_coarse=500)
+                                           strength="symmetric", max_coarse=500, coarse_solver="splu")
     iterations = []
     x, info = cg(A, b, rtol=tol, maxiter=maxiter, M=ml.aspreconditioner(), callback=lambda xk: iterations.append(1))
     residual = float(np.linalg.norm(A @ x - b) / np.linalg.norm(b))

@@ -1,0 +1,240 @@
+"""Load cases and boundary conditions for tooth models, and the `FEModel` built from them.
+
+All loads are spread over small surface patches as uniform tractions (a point load gives a
+stress singularity); the patch traction is F / (patch area) so the resultant is exactly F.
+
+- ``tipping:<F>N``: horizontal force (0.5-3 N in orthodontics) perpendicular to the long axis
+  (+z), default towards -y (buccal -> lingual in the phantom's tooth frame), on a patch of the
+  crown side it pushes, centred at 55 % of the crown height.
+- ``occlusal:<F>N``: vertical force -z (biting, e.g. 200 N) split equally over up to 4 cusp
+  regions; cusps are the height maxima of the crown surface (local maxima of z over the crown
+  top, at least `cusp_separation` apart).
+- ``contact:<F>N``: two teeth; the first is pushed by F towards the second (patch on its far
+  side) and touches it at the facing crown points. The contact force R is found from linear
+  compatibility (the patch-averaged normal displacements of the two contact patches are equal,
+  i.e. a closed, frictionless contact that stays closed) by superposing two solutions of
+  `fea.solve.solve_linear`; R is then written as equal and opposite tractions on the two
+  contact patches, so FEBio and our solver see the same statically equivalent model. When the
+  teeth would separate (R < 0) the contact is dropped (R = 0).
+
+The bone block's base nodes are fixed (zero displacement, all dofs).
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+from .febio import default_logs
+from .model import FEModel, FixedBC, Material, Part, SurfaceLoad, boundary_facets
+from .tetmesh import REGIONS, ToothMesh, elevate_to_tet10
+
+PDL_SET = "PDL"
+
+
+@dataclass
+class LoadCase:
+    kind: str  # "tipping", "occlusal" or "contact"
+    force_N: float
+    direction: tuple = (0.0, -1.0, 0.0)  # tipping direction (model frame), normalised in use
+    patch_radius_mm: float = 1.0
+    n_cusps: int = 4
+    cusp_separation_mm: float | None = None  # default: 0.3 x the crown's larger horizontal extent
+
+
+def parse_load(text: str) -> LoadCase:
+    """'tipping:2N', 'occlusal:200N', 'contact:3N' (the unit N is optional)."""
+    m = re.fullmatch(r"\s*(tipping|occlusal|contact)\s*:\s*([0-9]*\.?[0-9]+(?:[eE][-+]?\d+)?)\s*(N)?\s*", text or "")
+    if not m:
+        raise ValueError(f"--load {text!r}: expected tipping:<F>N, occlusal:<F>N or contact:<F>N (e.g. tipping:2N)")
+    force = float(m.group(2))
+    if force <= 0:
+        raise ValueError(f"--load {text!r}: force must be positive")
+    return LoadCase(m.group(1), force)
+
+
+def crown_facets(tm: ToothMesh, tooth: int) -> np.ndarray:
+    """Outward boundary facets of the mesh on the free crown surface of tooth `tooth`."""
+    facets = boundary_facets(tm.tets)
+    on_crown = np.zeros(len(tm.nodes), bool)
+    on_crown[tm.crown_nodes[tooth]] = True
+    return facets[on_crown[facets].all(axis=1)]
+
+
+def _areas_normals(nodes, facets):
+    n = np.cross(nodes[facets[:, 1]] - nodes[facets[:, 0]], nodes[facets[:, 2]] - nodes[facets[:, 0]])
+    area = 0.5 * np.linalg.norm(n, axis=1)
+    return area, n / (2 * area[:, None])
+
+
+def patch(nodes, facets, centre, radius) -> np.ndarray:
+    """Facets whose centroid lies within `radius` (mm) of `centre` (at least the nearest one)."""
+    d = np.linalg.norm(nodes[facets].mean(axis=1) - centre, axis=1)
+    sel = d <= radius
+    if not sel.any():
+        sel[np.argmin(d)] = True
+    return facets[sel]
+
+
+def detect_cusps(nodes: np.ndarray, facets: np.ndarray, n_max: int = 4, separation: float | None = None) -> np.ndarray:
+    """Cusp tips (k, 3): height maxima of the upward-facing crown surface, highest first, at
+    least `separation` mm apart horizontally and in the upper half of the crown.
+
+    A tip is a point with nothing higher within a horizontal radius of max(1 mm, 12 % of the
+    crown extent) (a smaller radius than `separation`, so that a lower cusp next to the slope of
+    a higher one still counts)."""
+    _, normals = _areas_normals(nodes, facets)
+    top = np.unique(facets[normals[:, 2] > 0.3])
+    pts = nodes[top]
+    extent = np.ptp(nodes[np.unique(facets)][:, :2], axis=0).max()
+    separation = 0.3 * extent if separation is None else separation
+    local = max(1.0, 0.12 * extent)
+    z_lo = nodes[np.unique(facets)][:, 2].min()
+    pts = pts[pts[:, 2] > 0.5 * (z_lo + pts[:, 2].max())]
+    order = np.argsort(-pts[:, 2])
+    tips = []
+    for i in order:
+        p = pts[i]
+        # a local maximum: nothing higher within the separation radius
+        near = np.linalg.norm(pts[:, :2] - p[:2], axis=1) < local
+        if pts[near, 2].max() > p[2]:
+            continue
+        if all(np.linalg.norm(p[:2] - t[:2]) >= separation for t in tips):
+            tips.append(p)
+        if len(tips) == n_max:
+            break
+    return np.array(tips)
+
+
+def _tooth_parts(tm: ToothMesh, materials: dict[str, Material]):
+    parts, used = [], []
+    order = np.argsort(tm.region, kind="stable")
+    region_sorted = tm.region[order]
+    for code in np.unique(region_sorted):
+        name = REGIONS[code]
+        if name not in materials:
+            raise ValueError(f"materials have no entry for region {name!r} (have {sorted(materials)})")
+        parts.append(Part(f"{name}_part", name, "tet4", tm.tets[order][region_sorted == code]))
+        used.append(name)
+    return parts, [Material(**{**vars(materials[n]), "name": n}) for n in used], order
+
+
+def build_model(tm: ToothMesh, materials: dict[str, Material], load: LoadCase | str, order: int = 1,
+                stem: str = "model", time_steps: int = 10) -> FEModel:
+    """The FEBio-ready model of a tooth mesh with materials, a load case and the fixed base.
+
+    Elements are grouped per region into parts (`<region>_part`, material `<region>`); the PDL
+    elements also form the element set "PDL" used by the logfiles. `order=2` gives tet10.
+    """
+    load = parse_load(load) if isinstance(load, str) else load
+    if order not in (1, 2):
+        raise ValueError(f"order={order}: expected 1 (tet4) or 2 (tet10)")
+    parts, mats, perm = _tooth_parts(tm, materials)
+    offsets = np.concatenate([[0], np.cumsum([len(p.elements) for p in parts])])
+    pdl_part = [i for i, p in enumerate(parts) if p.material == "pdl"]
+    model = FEModel(nodes=tm.nodes, materials=mats, parts=parts,
+                    node_sets={"bone_base": tm.base_nodes}, fixed=[FixedBC("fixed_base", "bone_base")],
+                    time_steps=time_steps, title=f"dentdb tooth model ({load.kind} {load.force_N:g} N)")
+    if pdl_part:
+        i = pdl_part[0]
+        model.element_sets[PDL_SET] = np.arange(offsets[i], offsets[i + 1])
+    info = _apply_load(model, tm, load)
+    model.logs = default_logs(model, stem, PDL_SET if pdl_part else None)
+    model.params = {"mesh": tm.params, "quality": tm.quality, "frame_to_lps": np.asarray(tm.frame).tolist(),
+                    "materials": {m.name: {"E_MPa": m.E, "v": m.v, "type": m.type, "source": m.source} for m in mats},
+                    "load": {"kind": load.kind, "force_N": load.force_N, **info},
+                    "element_type": "tet4" if order == 1 else "tet10", "units": "mm, N, MPa",
+                    "bc": "bone block base fixed (zero displacement x, y, z)"}
+    if order == 2:
+        model = elevate_to_tet10(model)
+    return model
+
+
+def _traction_patch(model: FEModel, name: str, facets: np.ndarray, force: np.ndarray) -> dict:
+    area, _ = _areas_normals(model.nodes, facets)
+    model.surfaces[name] = facets
+    model.surface_loads.append(SurfaceLoad(name, name, "traction", force / area.sum()))
+    return {"area_mm2": float(area.sum()), "force_N": force.tolist(),
+            "centre_mm": model.nodes[facets].mean(axis=(0, 1)).tolist()}
+
+
+def _side_patch(tm: ToothMesh, tooth: int, towards: np.ndarray, radius: float):
+    """Crown facets on the side of tooth `tooth` facing `towards` (unit, horizontal), around the
+    extreme crown point in that direction at 40-70 % of the crown height."""
+    facets = crown_facets(tm, tooth)
+    pts = tm.nodes[np.unique(facets)]
+    z0, z1 = tm.params["crest_z_mm"] + tm.params["crest_depth_mm"], pts[:, 2].max()
+    band = pts[(pts[:, 2] > z0 + 0.4 * (z1 - z0)) & (pts[:, 2] < z0 + 0.7 * (z1 - z0))]
+    centre = band[np.argmax(band @ towards)]
+    return patch(tm.nodes, facets, centre, radius), centre
+
+
+def _apply_load(model: FEModel, tm: ToothMesh, load: LoadCase) -> dict:
+    if load.kind == "tipping":
+        d = np.asarray(load.direction, float)
+        d[2] = 0.0
+        d /= np.linalg.norm(d)
+        facets, centre = _side_patch(tm, 0, -d, load.patch_radius_mm)
+        return {"patches": {"tipping": _traction_patch(model, "tipping_patch", facets, load.force_N * d)},
+                "load_point_mm": centre.tolist(), "direction": d.tolist()}
+    if load.kind == "occlusal":
+        facets = crown_facets(tm, 0)
+        tips = detect_cusps(tm.nodes, facets, load.n_cusps, load.cusp_separation_mm)
+        if len(tips) == 0:
+            raise ValueError("occlusal load: no cusp found on the crown surface")
+        _, normals = _areas_normals(tm.nodes, facets)
+        top = facets[normals[:, 2] > 0.3]
+        info = {}
+        for k, tip in enumerate(tips):
+            info[f"cusp{k + 1}"] = _traction_patch(model, f"cusp{k + 1}_patch", patch(tm.nodes, top, tip, load.patch_radius_mm),
+                                                   np.array([0.0, 0.0, -load.force_N / len(tips)]))
+        return {"patches": info, "cusp_tips_mm": tips.tolist(), "n_cusps": len(tips)}
+    if load.kind == "contact":
+        return _apply_contact(model, tm, load)
+    raise ValueError(f"load kind {load.kind!r} not tipping, occlusal or contact")
+
+
+def _apply_contact(model: FEModel, tm: ToothMesh, load: LoadCase) -> dict:
+    from .solve import solve_linear
+
+    if len(tm.crown_nodes) < 2:
+        raise ValueError("contact load needs a model with two teeth (the pushed tooth first)")
+    c0 = tm.nodes[tm.crown_nodes[0]].mean(axis=0)
+    c1 = tm.nodes[tm.crown_nodes[1]].mean(axis=0)
+    d = c1 - c0
+    d[2] = 0.0
+    d /= np.linalg.norm(d)
+    push_f, push_c = _side_patch(tm, 0, -d, load.patch_radius_mm)
+    a_f, a_c = _side_patch(tm, 0, d, load.patch_radius_mm)
+    b_f, b_c = _side_patch(tm, 1, -d, load.patch_radius_mm)
+
+    def mean_normal_displacement(sol, facets):
+        return float((sol.displacement[np.unique(facets)] @ d).mean())
+
+    # Unit solutions: push alone; unit contact pair (-d on tooth 0, +d on tooth 1).
+    push = _with_loads(model, {"push": (push_f, load.force_N * d)})
+    pair = _with_loads(model, {"contact_a": (a_f, -d), "contact_b": (b_f, d)})
+    s_push, s_pair = solve_linear(push), solve_linear(pair)
+    gap_push = mean_normal_displacement(s_push, a_f) - mean_normal_displacement(s_push, b_f)
+    gap_pair = mean_normal_displacement(s_pair, a_f) - mean_normal_displacement(s_pair, b_f)
+    # closing (a moves towards b more than b moves) must vanish: gap_push + R gap_pair = 0
+    contact = max(0.0, -gap_push / gap_pair)
+    info = {"patches": {"push": _traction_patch(model, "push_patch", push_f, load.force_N * d)},
+            "direction": d.tolist(), "contact_force_N": contact,
+            "contact_points_mm": [a_c.tolist(), b_c.tolist()],
+            "contact_model": "closed frictionless contact by linear compatibility of patch-averaged normal displacement"}
+    if contact > 0:
+        info["patches"]["contact_a"] = _traction_patch(model, "contact_a_patch", a_f, -contact * d)
+        info["patches"]["contact_b"] = _traction_patch(model, "contact_b_patch", b_f, contact * d)
+    return info
+
+
+def _with_loads(base: FEModel, loads: dict) -> FEModel:
+    """A copy of `base` carrying only the given traction patches {name: (facets, force N)}."""
+    from dataclasses import replace
+
+    m = replace(base, surfaces={}, surface_loads=[], logs=[])
+    for name, (facets, force) in loads.items():
+        _traction_patch(m, name, facets, np.asarray(force, float))
+    return m

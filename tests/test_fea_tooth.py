@@ -1,0 +1,133 @@
+"""Tooth models from the phantom: mesh invariants, loads, .feb export and the solved response."""
+import numpy as np
+import pytest
+
+from dentdb.phantom import tooth_landmarks
+from fea.febio import read_feb, write_feb
+from fea.loads import build_model, crown_facets, detect_cusps, parse_load
+from fea.materials import load_materials
+from fea.model import boundary_facets
+from fea.quality import check_valid
+from fea.solve import solve_linear, summarize
+from fea.tetmesh import REGIONS, phantom_surfaces, tooth_model_mesh
+
+TOOTH = "mandibular_premolar"
+
+
+@pytest.fixture(scope="module")
+def tooth():
+    return tooth_model_mesh(phantom_surfaces(TOOTH, voxel_mm=0.3), size=1.0, pdl_thickness=0.25, pdl_layers=2)
+
+
+@pytest.fixture(scope="module")
+def tipping(tooth):
+    solutions = {}
+    for preset in ("dissertation-2014", "literature"):
+        model = build_model(tooth, load_materials(preset), "tipping:2N")
+        solutions[preset] = (model, solve_linear(model))
+    return solutions
+
+
+def test_mesh_quality_invariants(tooth):
+    q = tooth.quality
+    assert q["inverted"] == 0 and q["zero_volume"] == 0
+    assert q["min_dihedral_deg"] > 3.0
+    assert q["layers_pdl"] >= 2
+    assert set(q["regions"]) == {"enamel", "dentine", "pdl", "bone"}
+    check_valid(q, min_dihedral_deg=3.0, min_layers=2)
+    with pytest.raises(ValueError, match="layers"):
+        check_valid(q, min_layers=3)
+
+
+def test_pdl_is_a_conforming_shell_of_the_given_thickness(tooth):
+    nodes, tets = tooth.nodes, tooth.tets
+    pdl = tooth.region == REGIONS.index("pdl")
+    inner, outer = tooth.root_nodes[0], tooth.pdl_outer_nodes[0]
+    # thickness: every bone-side node is 0.25 mm from the root surface (offset along normals)
+    from scipy.spatial import cKDTree
+
+    gap = cKDTree(nodes[inner]).query(nodes[outer])[0]
+    assert np.median(gap) == pytest.approx(0.25, abs=0.01) and gap.min() > 0.2
+    # volume = thickness x root area (to first order in thickness / curvature)
+    root_faces = boundary_facets(tets[pdl])
+    on_root = np.isin(root_faces, inner).all(axis=1)
+    tri = nodes[root_faces[on_root]]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
+    assert tooth.quality["regions"]["pdl"]["volume_mm3"] == pytest.approx(0.25 * area, rel=0.08)
+    # conforming: the only mesh boundary facets on the PDL lie in the crest plane (its free rim)
+    outer_faces = boundary_facets(tets)
+    on_pdl_sides = np.isin(outer_faces, np.concatenate([inner, outer])).all(axis=1)
+    in_crest = np.isclose(nodes[outer_faces][:, :, 2], tooth.params["crest_z_mm"]).all(axis=1)
+    assert not (on_pdl_sides & ~in_crest).any()
+
+
+def test_cusp_detection_matches_phantom_landmarks(tooth):
+    tips = detect_cusps(tooth.nodes, crown_facets(tooth, 0))
+    truth = np.array([v for k, v in tooth_landmarks(TOOTH, {}).items() if k.startswith("cusp_")])
+    assert len(tips) == len(truth) == 2
+    dist = np.linalg.norm(tips[:, None, :] - truth[None], axis=2).min(axis=1)
+    assert dist.max() < 0.6  # mm, at 1 mm elements
+
+
+def test_occlusal_load_split_over_cusps_and_feb_round_trip(tooth, tmp_path):
+    model = build_model(tooth, load_materials("dissertation-2014"), parse_load("occlusal:200N"))
+    patches = model.params["load"]["patches"]
+    assert len(patches) == 2
+    total = sum(np.array(p["force_N"]) for p in patches.values())
+    assert np.allclose(total, [0, 0, -200.0])
+    back = read_feb(write_feb(model, tmp_path / "occlusal.feb"))
+    assert [p.name for p in back.parts] == [p.name for p in model.parts]
+    assert back.element_sets["PDL"].size == tooth.quality["regions"]["pdl"]["elements"]
+    for load in back.surface_loads:
+        facets = back.surfaces[load.surface]
+        tri = back.nodes[facets]
+        area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
+        assert np.allclose(load.value * area, [0, 0, -100.0])
+
+
+def test_tipping_response(tipping, tooth):
+    model, sol = tipping["dissertation-2014"]
+    assert np.allclose(sol.params["load_resultant_N"], [0, -2.0, 0], atol=1e-9)
+    u = sol.displacement
+    assert np.isfinite(u).all()
+    crown = tooth.crown_nodes[0]
+    tip = crown[np.argmax(tooth.nodes[crown, 2])]
+    # the crown moves with the force (-y), the apex much less: tipping about a point in the root
+    assert u[tip, 1] < 0
+    apex = tooth.root_nodes[0][np.argmin(tooth.nodes[tooth.root_nodes[0], 2])]
+    assert abs(u[apex, 1]) < 0.5 * abs(u[tip, 1])
+    summary = summarize(model, sol)
+    crown_um = 1e3 * np.linalg.norm(u[crown], axis=1).max()
+    assert 0.1 < crown_um < 50  # micrometres for 2 N with a 68.9 MPa PDL
+    pdl = summary["parts"]["pdl_part"]
+    assert 1e-4 < pdl["max_von_mises_MPa"] < 5.0
+    # pressure side (lingual, -y) of the cervical PDL is compressed, the buccal side in tension
+    start = model.part_offsets()[[p.name for p in model.parts].index("pdl_part")]
+    elems = model.part("pdl_part").elements
+    centre = model.nodes[elems].mean(axis=1)
+    cervical = centre[:, 2] > tooth.params["crest_z_mm"] - 2.0
+    hydro = sol.stress[start:start + len(elems), :3].mean(axis=1)
+    assert hydro[cervical & (centre[:, 1] < 0)].mean() < 0 < hydro[cervical & (centre[:, 1] > 0)].mean()
+
+
+def test_softer_literature_pdl_moves_tooth_more(tipping, tooth):
+    crown = tooth.crown_nodes[0]
+    u_diss = np.linalg.norm(tipping["dissertation-2014"][1].displacement[crown], axis=1).max()
+    u_lit = np.linalg.norm(tipping["literature"][1].displacement[crown], axis=1).max()
+    # 100x softer PDL (68.9 -> 0.67 MPa): the crown moves several times more (not 100x: the bone
+    # and the tooth carry part of the compliance with the stiff PDL, and tet4 stiffens the thin
+    # v = 0.45 layer)
+    assert u_lit / u_diss > 5
+
+
+@pytest.mark.slow
+def test_tet10_is_more_compliant_than_tet4(tooth, tipping):
+    """tet4 locks in the near-incompressible PDL (v = 0.45) and in bending: the quadratic model
+    of the same mesh moves more, by a bounded amount."""
+    model4, sol4 = tipping["literature"]
+    model10 = build_model(tooth, load_materials("literature"), "tipping:2N", order=2)
+    sol10 = solve_linear(model10)
+    crown = tooth.crown_nodes[0]
+    u4 = np.linalg.norm(sol4.displacement[crown], axis=1).max()
+    u10 = np.linalg.norm(sol10.displacement[crown], axis=1).max()
+    assert 1.0 < u10 / u4 < 3.0
