@@ -174,19 +174,42 @@ def test_enhanced_frames_out_of_order_are_sorted_by_position(tmp_path):
     np.testing.assert_array_equal(volume.array, truth.array)
 
 
-def test_classic_multiframe_file(tmp_path):
+@pytest.mark.parametrize("spacing_element", ["SpacingBetweenSlices", "GridFrameOffsetVector"])
+def test_classic_multiframe_file(tmp_path, spacing_element):
     truth = make_volume(seed=7)
     paths = write_ct_series(truth, tmp_path / "slices")
     ds = pydicom.dcmread(paths[0])
     ds.NumberOfFrames = SHAPE[0]
     ds.PixelData = np.stack([pydicom.dcmread(p).pixel_array for p in paths]).astype("<i2").tobytes()
-    ds.SpacingBetweenSlices = str(SPACING[2])
+    del ds.SpacingBetweenSlices
+    if spacing_element == "SpacingBetweenSlices":
+        ds.SpacingBetweenSlices = str(SPACING[2])
+    else:
+        ds.SliceThickness = "9.9"  # must not be used when frame offsets are given
+        ds.GridFrameOffsetVector = [f"{k * SPACING[2]:.4f}" for k in range(SHAPE[0])]
     (tmp_path / "multiframe").mkdir()
     ds.save_as(tmp_path / "multiframe" / "volume.dcm")
     volume = read_series(only_series(tmp_path / "multiframe"))
     assert_same_grid(volume, truth, atol=1e-9)
     np.testing.assert_array_equal(volume.array, truth.array)
-    assert volume.header["params"]["slice_spacing_from"] == ["SpacingBetweenSlices"]
+    assert volume.header["params"]["slice_spacing_from"] == [spacing_element]
+
+
+def test_enhanced_per_frame_rescale(tmp_path):
+    path = write_ct_series(make_volume(seed=21), tmp_path, enhanced=True)[0]
+    ds = pydicom.dcmread(path)
+    stored = ds.pixel_array.astype(np.int32)
+    stored -= stored % 2  # even values, so that odd frames can hold them halved with slope 2
+    expected = (stored - 1024).astype(np.float32)
+    for k, frame in enumerate(ds.PerFrameFunctionalGroupsSequence):
+        slope = 2 if k % 2 else 1
+        stored[k] //= slope
+        item = pydicom.Dataset()
+        item.RescaleSlope, item.RescaleIntercept, item.RescaleType = str(slope), "-1024", "HU"
+        frame.PixelValueTransformationSequence = pydicom.Sequence([item])
+    ds.PixelData = stored.astype("<i2").tobytes()
+    ds.save_as(path)
+    np.testing.assert_array_equal(read_series(only_series(tmp_path)).array, expected)
 
 
 # ---------------------------------------------------------------------------------------------
