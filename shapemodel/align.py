@@ -235,10 +235,10 @@ def _point_cloud(points, normals=None) -> o3d.geometry.PointCloud:
     return cloud
 
 
-def _sample_with_normals(mesh: trimesh.Trimesh, n_points: int, seed: int):
+def _sample_with_normals(mesh: trimesh.Trimesh, query: MeshQuery, n_points: int, seed: int):
     points = sample_surface(mesh, n_points, seed)
-    _, faces = MeshQuery(mesh).closest_points(points)
-    return points, np.asarray(mesh.face_normals)[faces]
+    _, faces = query.closest_points(points)
+    return points, query.face_normals[faces]
 
 
 def _initial_candidates(init, frame_s: MomentFrame, frame_t: MomentFrame,
@@ -377,10 +377,11 @@ def rigid_register(source: trimesh.Trimesh, target: trimesh.Trimesh, init="momen
     frame_s = moment_frame(source) if use_moments else None
     schedule = correspondence_schedule(frame_t, max_correspondence_mm)
     source_points = sample_surface(source, n_points, seed)
-    target_points, target_normals = _sample_with_normals(target, 3 * n_points, seed + 1)
+    target_query = MeshQuery(target)
+    target_points, target_normals = _sample_with_normals(target, target_query, 3 * n_points,
+                                                         seed + 1)
     source_cloud = _point_cloud(source_points)
     target_cloud = _point_cloud(target_points, target_normals)
-    target_query = MeshQuery(target)
     estimation = estimations[method]()
     probe_points = trimesh.bounds.corners(source.bounds)
 
@@ -388,9 +389,8 @@ def rigid_register(source: trimesh.Trimesh, target: trimesh.Trimesh, init="momen
         return float(target_query.distance(apply_transform(transform, source_points)).mean())
 
     # Screening: every candidate gets the coarsest stage on a subsample of the source in open3d's
-    # own (fast, uncounted) loop;
-    # only candidates close to the best go on (a wrong flip is obvious there and would cost the
-    # most iterations later).
+    # own (fast, uncounted) loop; only candidates close to the best go on (a wrong flip is obvious
+    # there and would cost the most iterations later).
     screen_criteria = o3d.pipelines.registration.ICPConvergenceCriteria(
         relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=max_iterations)
     screen_cloud = _point_cloud(source_points[:SCREEN_POINTS])
@@ -423,7 +423,7 @@ def rigid_register(source: trimesh.Trimesh, target: trimesh.Trimesh, init="momen
     distance, name, start, transform, iterations = best
     final = o3d.pipelines.registration.evaluate_registration(
         source_cloud, target_cloud, schedule[-1], transform)
-    params = {"init": name if isinstance(init, str) else "given", "method": method,
+    params = {"init": init if isinstance(init, str) else "given", "method": method,
               "scaling": bool(scaling), "max_correspondence_mm": list(schedule),
               "n_points": int(n_points), "max_iterations": int(max_iterations),
               "tolerance": float(tolerance), "seed": int(seed)}

@@ -56,25 +56,46 @@ def thin_plate_spline(source_points, target_points, smoothing=0.0) -> RBFInterpo
                            smoothing=smoothing)
 
 
-def project_onto_surface(points, normals, target_query: MeshQuery):
+def project_onto_surface(points, normals, target_query: MeshQuery, max_layers: int = 4):
     """Closest points on the target, with a ray-cast fallback where the closest point faces away.
 
     In thin parts (roots, cusps) the closest point of a warped vertex can lie on the far side; where
-    the target face normal disagrees with the warped vertex normal, the nearest hit of rays cast
-    both ways along the warped normal onto an agreeing face is used instead (if there is one).
+    the target face normal disagrees with the warped vertex normal, rays are cast both ways along
+    the warped normal, passing through up to `max_layers` disagreeing surface layers, and the
+    nearest hit on an agreeing face is used instead (if there is one).
+
+    Returns
+    -------
+    (projected (N, 3), number of points that took the fallback)
     """
+    points = np.asarray(points, dtype=np.float64)
+    normals = np.asarray(normals, dtype=np.float64)
     closest, faces = target_query.closest_points(points)
     agree = np.einsum("ij,ij->i", target_query.face_normals[faces], normals)
     wrong = np.flatnonzero(agree < WRONG_SIDE_COS)
     if len(wrong):
         best = np.full(len(wrong), np.inf)
         for sign in (1.0, -1.0):
-            t_hit, hit_faces = target_query.cast_rays(points[wrong], sign * normals[wrong])
-            ok = (hit_faces >= 0) & (t_hit < best)
-            ok[ok] = np.einsum("ij,ij->i", target_query.face_normals[hit_faces[ok]],
-                               normals[wrong][ok]) > WRONG_SIDE_COS
-            closest[wrong[ok]] = points[wrong[ok]] + sign * t_hit[ok, None] * normals[wrong][ok]
-            best[ok] = t_hit[ok]
+            direction = sign * normals[wrong]
+            travelled = np.zeros(len(wrong))
+            active = np.ones(len(wrong), dtype=bool)
+            for _ in range(max_layers):
+                idx = np.flatnonzero(active)
+                if not len(idx):
+                    break
+                origins = points[wrong[idx]] + (travelled[idx] + 1e-4)[:, None] * direction[idx]
+                t_hit, hit_faces = target_query.cast_rays(origins, direction[idx])
+                hit = hit_faces >= 0
+                total = travelled[idx] + 1e-4 + np.where(hit, t_hit, 0.0)
+                good = hit & (np.einsum("ij,ij->i", target_query.face_normals[np.maximum(hit_faces, 0)],
+                                        normals[wrong[idx]]) > WRONG_SIDE_COS)
+                better = good & (total < best[idx])
+                chosen = idx[better]
+                best[chosen] = total[better]
+                closest[wrong[chosen]] = points[wrong[chosen]] + total[better, None] * direction[chosen]
+                # keep going through disagreeing layers only
+                active[idx[~hit | good]] = False
+                travelled[idx] = total
     return closest, len(wrong)
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from .distances import as_trimesh
+from .distances import MeshQuery, as_trimesh
 
 MARKUPS_SCHEMA = ("https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/"
                   "Markups/Resources/Schema/markups-schema-v1.0.3.json#")
@@ -279,11 +279,8 @@ def detect_landmarks(mesh: trimesh.Trimesh, tooth_type: str, occlusal_axis=(0.0,
     Returns
     -------
     dict
-        Name -> (3,) ndarray in the mesh's coordinates; the params are not part of the dict, they
-        are the arguments of this call.
+        Name -> (3,) ndarray in the mesh's coordinates (the call's arguments are its parameters).
     """
-    from .distances import MeshQuery
-
     mesh = as_trimesh(mesh)
     family = _family(tooth_type)
     z = np.asarray(occlusal_axis, dtype=float)
@@ -303,7 +300,8 @@ def detect_landmarks(mesh: trimesh.Trimesh, tooth_type: str, occlusal_axis=(0.0,
     marks: dict[str, np.ndarray] = {}
 
     # Cusp tips / incisal edge
-    width = np.ptp(local[height > cervical_height, 0]) if (height > cervical_height).any() else np.ptp(local[:, 0])
+    crown = height > cervical_height
+    width = np.ptp(local[crown, 0]) if crown.any() else np.ptp(local[:, 0])
     n_cusps = CUSP_COUNT[family]
     if n_cusps:
         tips = _local_maxima(mesh, height, 0.25 * width)[:n_cusps]

@@ -264,3 +264,18 @@ def test_commands_store_group_results(tmp_path):
 
     bad = runner.invoke(heightmaps_command, common + ["--name", "x", "--alignment", "nope"])
     assert bad.exit_code != 0 and "nope" in bad.output
+
+
+def test_projection_keeps_points_on_their_side_of_a_thin_plate():
+    from shapemodel.correspond import project_onto_surface
+    from shapemodel.distances import MeshQuery
+
+    plate = trimesh.creation.box(extents=(10.0, 10.0, 0.3)).subdivide().subdivide()
+    top = plate.vertices[:, 2] > 0.1
+    # top-face points pushed 0.35 mm down: just below the bottom face, whose closest point faces -z
+    points = plate.vertices[top] - [0.0, 0.0, 0.35]
+    points = points[np.abs(points[:, :2]).max(axis=1) < 4.5]
+    normals = np.tile([0.0, 0.0, 1.0], (len(points), 1))
+    projected, fixes = project_onto_surface(points, normals, MeshQuery(plate))
+    assert fixes == len(points)
+    assert np.allclose(projected[:, 2], 0.15, atol=1e-5) and np.allclose(projected[:, :2], points[:, :2])
