@@ -225,6 +225,9 @@ class SeriesRejected(Exception):
         label = series.label if isinstance(series, SeriesRef) else str(series)
         super().__init__(f"{label}: {reason}")
 
+    def __reduce__(self):  # picklable across worker processes despite the two-argument init
+        return type(self), (self.series, self.reason)
+
 
 def supported_transfer_syntaxes() -> dict[str, tuple[str, ...]]:
     """Transfer syntaxes whose pixel data this installation can decode.

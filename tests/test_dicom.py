@@ -5,6 +5,7 @@ anisotropic and obliquely oriented, so any axis swap or PixelSpacing order slip 
 """
 from __future__ import annotations
 
+import pickle
 import shutil
 
 import numpy as np
@@ -422,8 +423,10 @@ def test_transfer_syntax_without_decoder_is_rejected_before_decoding(tmp_path):
 def test_size_limit_is_configurable(tmp_path):
     write_ct_series(make_volume(seed=12), tmp_path, series_description="small")
     ref = only_series(tmp_path)
-    with pytest.raises(SeriesRejected, match="too large: headers declare 13,824 voxels"):
+    with pytest.raises(SeriesRejected, match="too large: headers declare 13,824 voxels") as excinfo:
         read_series(ref, max_voxels=10_000)
+    copy = pickle.loads(pickle.dumps(excinfo.value))  # crosses process pools intact
+    assert str(copy) == str(excinfo.value) and copy.reason == excinfo.value.reason
     assert read_series(ref, max_voxels=12 * 32 * 36).shape == SHAPE
 
 
