@@ -77,3 +77,33 @@ def test_bad_parameters_are_named():
         height_map(mesh, shape=(1, 10))
     with pytest.raises(ValueError, match="pixel_size"):
         height_map(mesh, pixel_size=-1.0)
+
+
+def test_phantom_crown_heights_match_the_implicit_surface():
+    from dentdb.phantom import sample_tooth_params, tooth_mesh
+    from dentdb.phantom.anatomy import tooth_shape
+
+    params = sample_tooth_params("mandibular_molar", np.random.default_rng(3))
+    shape = tooth_shape("mandibular_molar", params)
+    mesh = tooth_mesh("mandibular_molar", params, voxel_mm=0.25)
+    hm = height_map(mesh, shape=(60, 60))
+    # Exact heights: first sign change of the implicit surface marching down each pixel's ray
+    # (0.05 mm steps), then bisection.
+    uv = hm.pixel_uv().reshape(-1, 2)
+    at = lambda z: shape.outer(np.column_stack([uv, np.broadcast_to(z, len(uv))]))
+    steps = np.arange(mesh.bounds[1, 2] + 0.5, 0.0, -0.05)
+    inside = np.stack([at(z) < 0 for z in steps])
+    hit = inside.any(axis=0)
+    first = np.argmax(inside, axis=0)
+    above, below = steps[np.maximum(first - 1, 0)], steps[first]
+    for _ in range(30):
+        middle = 0.5 * (above + below)
+        outside = at(middle) > 0
+        above, below = np.where(outside, middle, above), np.where(outside, below, middle)
+    exact = (0.5 * (above + below)).reshape(hm.heights.shape)
+    hit = hit.reshape(hm.heights.shape)
+    assert (hm.mask != hit).sum() <= 3  # at most a few rim pixels disagree on coverage
+    both = hm.mask & hit
+    error = hm.heights[both] - exact[both]
+    rms = np.sqrt(np.mean(error ** 2))
+    assert rms < 0.05, rms
