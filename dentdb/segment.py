@@ -55,8 +55,8 @@ DEFAULT_PARAMS = {
     "max_iter": 300,
     "tol": 1e-7,  # relative change of the histogram log-likelihood
     "regularization": "mrf",  # "mrf" (HMRF-EM, Potts prior) or "none" (plain EM, ML labels)
-    "beta": 0.6,  # Potts interaction per unit neighbour weight (log-likelihood units)
-    "neighbourhood": 26,  # 6, 18 or 26; neighbour weight 1/distance
+    "beta": 1.5,  # Potts interaction per unit neighbour weight (log-likelihood units)
+    "neighbourhood": 6,  # 6, 18 or 26 (neighbour weight 1/distance); 6 is as good here and faster
     "icm_max_sweeps": 10,
     "icm_stop_fraction": 1e-3,  # stop ICM when fewer candidates than this fraction change
     "hmrf_em_iter": 2,  # mixture re-estimations from MRF posteriors
@@ -536,7 +536,7 @@ def _name_pulp(codes: np.ndarray, y: np.ndarray, dentine_mean: float | None, clo
     the voxels of the tooth hull darker than ``dentine - threshold_fraction * (dentine - pulp)``,
     the pulp gray value measured in the chamber (voxels at least two voxels deep).
     """
-    tooth = np.isin(codes, (L.DENTINE, L.ENAMEL))
+    tooth = np.isin(codes, (L.DENTINE, L.ENAMEL, L.METAL))  # a filling is part of the crown
     if not tooth.any():
         return 0
     idx = np.nonzero(tooth)

@@ -1,6 +1,6 @@
 """Separate the teeth of a label volume into instances and describe each one.
 
-Teeth are the connected components of enamel + dentine + pulp. Teeth that touch (an approximal
+Teeth are the connected components of enamel + dentine + pulp (+ metal: fillings, brackets). Teeth that touch (an approximal
 contact, or two crowns fused by partial volume) form one component; such a component is split by a
 marker-controlled watershed on its distance transform: every tooth body is a distance maximum, and
 the contact is a narrow neck whose distance is far lower, so maxima that stand at least
@@ -87,7 +87,7 @@ def split_teeth(labels: np.ndarray, volume: Volume, params: dict | None = None):
     _check_inputs(labels, volume)
     spacing_kji = np.asarray(volume.spacing[::-1])
     vox_mm3 = volume.voxel_volume
-    tooth = np.isin(labels, L.TOOTH_CLASSES)
+    tooth = np.isin(labels, L.TOOTH_CLASSES + (L.METAL,))  # a filling or bracket belongs to its tooth
     comp, n_comp = ndimage.label(tooth, structure=np.ones((3, 3, 3)))
     instances = np.zeros(labels.shape, np.uint16)
     next_id = 1

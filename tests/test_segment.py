@@ -1,0 +1,146 @@
+"""Segmentation and tooth separation against the phantom's exact ground truth."""
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+
+from dentdb import labels as L
+from dentdb.phantom.specimen import make_specimen
+from dentdb.segment import dice, fit_histogram_mixture, segment_volume
+from dentdb.teeth import split_teeth
+from dentdb.volume import Volume
+
+GROUPS = {"enamel": (L.ENAMEL,), "dentine": (L.DENTINE,), "pulp": (L.PULP,), "bone": L.BONE_CLASSES,
+          "base": (L.BASE,), "metal": (L.METAL,)}
+
+
+@functools.lru_cache(maxsize=None)
+def specimen(kind="teeth_on_wax", seed=0, **kw):
+    """Phantom specimens, generated once per test session (shared with test_mesh)."""
+    return make_specimen(kind, seed=seed, **kw)
+
+
+@functools.lru_cache(maxsize=None)
+def segmented(kind="teeth_on_wax", seed=0, regularization="mrf", **kw):
+    sp = specimen(kind, seed, **kw)
+    return segment_volume(sp.volume, {"specimen_kind": kind, "regularization": regularization})
+
+
+def scores(labels, truth) -> dict:
+    return {name: dice(np.isin(labels, codes), np.isin(truth, codes))
+            for name, codes in GROUPS.items() if np.isin(truth, codes).any()}
+
+
+def test_histogram_em_recovers_a_known_mixture():
+    rng = np.random.default_rng(1)
+    means, sigmas, weights = [-1000.0, -100.0, 1600.0, 2800.0], [60.0, 50.0, 70.0, 65.0], [0.7, 0.2, 0.07, 0.03]
+    x = np.concatenate([rng.normal(m, s, int(w * 400_000)) for m, s, w in zip(means, sigmas, weights)])
+    counts, edges = np.histogram(x, bins=2048)
+    fit = fit_histogram_mixture(0.5 * (edges[1:] + edges[:-1]), counts, 4)
+    assert fit["converged"]
+    np.testing.assert_allclose(fit["means"], means, atol=4.0)
+    np.testing.assert_allclose(np.sqrt(fit["variances"]), sigmas, rtol=0.04)
+    np.testing.assert_allclose(fit["weights"], weights, atol=0.005)
+    assert fit["pv_fraction"] < 0.005  # no mixels in this sample
+    # BIC picks the four classes when nothing says how many there are
+    seg = segment_volume(Volume(rng.permutation(x)[: 64 ** 3].reshape(64, 64, 64).astype(np.float32),
+                                (0.2, 0.2, 0.2)), {"regularization": "none", "metal": False})
+    assert len(seg.params["class_names"]) == 4
+    assert min(seg.params["diagnostics"]["bic"], key=seg.params["diagnostics"]["bic"].get) == 4
+
+
+@pytest.mark.parametrize("seed", [0, 2])
+def test_dice_on_default_specimens(seed):
+    sp = specimen(seed=seed)
+    seg = segmented(seed=seed)
+    got = scores(seg.labels, sp.labels)
+    assert got["enamel"] >= 0.97, got
+    assert got["dentine"] >= 0.97, got
+    assert got["pulp"] >= 0.86, got  # thin canals: see test_mesh for the surface error
+    assert got["base"] >= 0.98, got
+    assert not seg.params["diagnostics"]["metal_found"]
+    assert seg.converged and list(seg.class_codes) == [L.BACKGROUND, L.BASE, L.DENTINE, L.ENAMEL]
+    # class means are fitted per scan: they land on the specimen's drawn intensities
+    for name in ("background", "base", "dentine", "enamel"):
+        k = seg.params["class_names"].index(name)
+        assert abs(seg.means[k] - sp.intensities[name]) < 0.1 * abs(sp.intensities[name]) + 60, name
+
+
+def test_labels_do_not_depend_on_the_scanner_calibration():
+    sp = specimen(seed=0)
+    ref = segmented(seed=0).labels
+    other = segment_volume(sp.volume.with_array(0.55 * sp.volume.array + 2300.0),
+                           {"specimen_kind": "teeth_on_wax"}).labels
+    assert np.mean(ref == other) > 0.999
+
+
+def crop_to_teeth(sp, margin: int = 8):
+    """The specimen's volume and truth labels cut to the teeth plus ``margin`` voxels."""
+    idx = np.nonzero(sp.instances)
+    box = tuple(slice(max(0, int(a.min()) - margin), int(a.max()) + margin + 1) for a in idx)
+    start = np.array([b.start for b in box], float)
+    vol = sp.volume
+    cut = Volume(np.ascontiguousarray(vol.array[box]), vol.spacing, vol.index_to_lps(start[::-1]),
+                 vol.direction)
+    return cut, sp.labels[box]
+
+
+def test_regularised_em_beats_plain_em_at_high_noise():
+    vol, truth = crop_to_teeth(specimen(seed=0, noise_sigma=250.0))
+    got = {reg: scores(segment_volume(vol, {"specimen_kind": "teeth_on_wax", "regularization": reg}).labels,
+                       truth) for reg in ("none", "mrf")}
+    for name in ("enamel", "dentine", "base"):
+        assert got["mrf"][name] > got["none"][name], (name, got)
+    gain = np.mean([got["mrf"][n] - got["none"][n] for n in ("enamel", "dentine")])
+    assert gain > 0.007, got
+    assert got["mrf"]["enamel"] >= 0.96 and got["mrf"]["dentine"] >= 0.955, got
+
+
+def test_metal_restoration_is_its_own_class():
+    kw = {"metal": True, "tooth_types": ("mandibular_premolar",)}
+    sp = specimen(seed=0, **kw)
+    seg = segmented(seed=0, **kw)
+    assert seg.params["diagnostics"]["metal_found"] and seg.class_codes[-1] == L.METAL
+    got = scores(seg.labels, sp.labels)
+    assert got["metal"] >= 0.9, got
+    assert got["enamel"] >= 0.9 and got["dentine"] >= 0.93, got
+
+
+def test_bone_block_with_two_teeth_in_contact():
+    kw = {"contact": True, "tooth_types": ("mandibular_premolar", "mandibular_premolar")}
+    sp = specimen("bone_block", 0, **kw)
+    seg = segmented("bone_block", 0, **kw)
+    got = scores(seg.labels, sp.labels)
+    assert got["bone"] >= 0.95, got
+    assert got["enamel"] >= 0.96 and got["dentine"] >= 0.95 and got["pulp"] >= 0.8, got
+    # the crowns touch: one connected component, split into exactly two teeth
+    instances, teeth = split_teeth(seg.labels, sp.volume, {"tooth_types": list(kw["tooth_types"])})
+    assert len(teeth) == 2 and instances.max() == 2
+    assert [t["tooth_type"] for t in teeth] == list(kw["tooth_types"])
+    for t in teeth:
+        truth_ids, overlap = np.unique(sp.instances[instances == t["index"]], return_counts=True)
+        match = truth_ids[np.argmax(overlap)]
+        assert match > 0
+        d = dice(instances == t["index"], sp.instances == match)
+        assert d >= 0.95, (t["index"], d)
+        truth = sp.teeth[match - 1]
+        assert t["volume_mm3"] == pytest.approx(np.sum(sp.instances == match) * sp.volume.voxel_volume,
+                                                rel=0.06)
+        # long axis: roots -> crown, along the tooth's occlusal axis
+        occlusal = np.asarray(truth.pose)[:3, 2]
+        assert np.degrees(np.arccos(np.clip(np.dot(t["long_axis"], occlusal), -1, 1))) < 12.0
+
+
+def test_bad_parameters_are_named():
+    vol = Volume(np.zeros((4, 4, 4), np.float32), (1, 1, 1))
+    with pytest.raises(ValueError, match="constant"):
+        segment_volume(vol)
+    with pytest.raises(ValueError, match="unknown params"):
+        segment_volume(vol, {"betta": 1.0})
+    with pytest.raises(ValueError, match="regularization"):
+        segment_volume(vol, {"regularization": "crf"})
+    with pytest.raises(ValueError, match="specimen_kind"):
+        segment_volume(vol.with_array(np.arange(64, dtype=np.float32).reshape(4, 4, 4)),
+                       {"specimen_kind": "skull"})
