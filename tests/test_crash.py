@@ -33,10 +33,10 @@ print("done", flush=True)
 """
 
 
-@pytest.fixture(scope="module")
-def scans(tmp_path_factory):
+@pytest.fixture()
+def scans(tmp_path):
     """Series large enough (random voxels, ~1.5 MB each) that a record write takes a while."""
-    root = tmp_path_factory.mktemp("crash") / "scans"
+    root = tmp_path / "scans"
     hashes = {}
     for s in range(N_SERIES):
         rng = np.random.default_rng(s)
@@ -78,6 +78,7 @@ class Child:
             if condition():
                 self.proc.send_signal(signal.SIGKILL)
                 break
+            time.sleep(0.001)  # poll often enough to land inside a file write, leave the CPU to it
         self.proc.wait()
         self.reader.join(timeout=10)
         return self.proc.returncode == -signal.SIGKILL
@@ -104,6 +105,8 @@ def check_invariants(db_dir, reported: list[str], hashes: dict) -> list[str]:
 
 
 def test_kill_at_several_points_then_resume(tmp_path, scans):
+    """Kill points: after reported records, mid record write, mid catalog write, mid forced
+    re-ingest; after each the invariants hold, and a run to the end completes the database."""
     scans_dir, hashes = scans
     db_dir = tmp_path / "db"
     store.open(db_dir)
@@ -142,13 +145,8 @@ def test_kill_at_several_points_then_resume(tmp_path, scans):
     assert not temp_files(records_dir) and not temp_files(db_dir)
 
 
-def test_kill_during_forced_reingest_keeps_old_records(tmp_path, scans):
-    scans_dir, hashes = scans
-    db_dir = tmp_path / "db"
-    child = Child(tmp_path, scans_dir, db_dir)
-    assert not child.kill_when(lambda: False) and len(child.stored()) == N_SERIES
-    before = check_invariants(db_dir, child.stored(), hashes)
+    # Killed during a forced re-ingest: every record is still there, each either its old or its
+    # new (identical) version, never a mix.
     child = Child(tmp_path, scans_dir, db_dir, force=True)
-    assert child.kill_when(lambda: len(child.stored()) >= 2 and bool(temp_files(db_dir / "records")))
-    # Every record is there, each either its old or its new (identical) version, never a mix.
-    assert check_invariants(db_dir, child.stored(), hashes) == before
+    assert child.kill_when(lambda: len(child.stored()) >= 2 and bool(temp_files(records_dir)))
+    assert check_invariants(db_dir, child.stored(), hashes) == ids
