@@ -667,3 +667,14 @@ def _gmsh_version() -> str:
     import gmsh
 
     return gmsh.__version__
+
+
+def phantom_pair(tooth_type: str = "mandibular_premolar", neighbour_type: str = "mandibular_molar",
+                 gap: float = 0.3, voxel_mm: float = 0.25) -> list[ToothSurfaces]:
+    """Two phantom teeth side by side along +x (mesial of the first -> distal of the second),
+    crowns `gap` mm apart at their closest horizontal extent; CEJ planes at z = 0."""
+    first = phantom_surfaces(tooth_type, voxel_mm=voxel_mm, name="tooth1")
+    probe = phantom_surfaces(neighbour_type, voxel_mm=voxel_mm, name="tooth2")
+    shift = first.outer.vertices[:, 0].max() - probe.outer.vertices[:, 0].min() + gap
+    second = phantom_surfaces(neighbour_type, voxel_mm=voxel_mm, offset=(shift, 0.0, 0.0), name="tooth2")
+    return [first, second]

@@ -1,0 +1,152 @@
+"""`fea` click group: export tooth models to FEBio 4.0 and solve or check them.
+
+    fea export --db DB RECORD [--tooth K] --load tipping:2N --out model.feb [--vtu]
+    fea export --phantom mandibular_molar --load occlusal:200N --out model.feb
+    fea solve model.feb [--check]
+
+The lead wires `fea` into the main `dentdb` CLI (`dentdb fea ...`).
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+import numpy as np
+
+from .febio import read_feb, write_feb, write_vtu
+from .loads import build_model, parse_load
+from .materials import load_materials
+from .quality import check_valid
+from .solve import FEBioNotInstalled, SolverFailed, run_febio, solve_linear, summarize
+from .tetmesh import MeshingError, REGIONS, phantom_pair, phantom_surfaces, record_surfaces, tooth_model_mesh
+
+
+def _fail(message: str) -> None:
+    click.echo(f"error: {message}", err=True)
+    sys.exit(1)
+
+
+@click.group("fea")
+def fea():
+    """Finite-element tooth models (FEBio 4.0 export, independent linear-elastic check)."""
+
+
+@fea.command("export")
+@click.argument("record", required=False)
+@click.option("--db", type=click.Path(file_okay=False), help="Database folder holding RECORD.")
+@click.option("--tooth", type=int, default=1, show_default=True, help="Tooth index k of the record (meshes tooth/<k>/...).")
+@click.option("--neighbour", type=int, default=None, help="Second tooth index for the contact case (default k + 1).")
+@click.option("--phantom", "phantom_type", default=None, help="Use a phantom tooth of this type instead of a record.")
+@click.option("--load", "load_text", required=True, help="tipping:<F>N | occlusal:<F>N | contact:<F>N")
+@click.option("--materials", default="dissertation-2014", show_default=True, help="Preset name or JSON/TOML file.")
+@click.option("--override", type=click.Path(exists=True, dir_okay=False), default=None, help="JSON/TOML file overriding material values.")
+@click.option("--order", type=click.Choice(["1", "2"]), default="1", show_default=True, help="1 = tet4, 2 = tet10 (tet4 locks in the near-incompressible PDL).")
+@click.option("--size", type=float, default=0.6, show_default=True, help="Element size on the tooth surface (mm).")
+@click.option("--pdl-thickness", type=float, default=0.25, show_default=True, help="PDL thickness (mm).")
+@click.option("--pdl-layers", type=int, default=2, show_default=True, help="Element layers across the PDL (>= 2).")
+@click.option("--pulp", type=click.Choice(["void", "region", "dentine"]), default="void", show_default=True)
+@click.option("--cortical", type=float, default=None, help="Cortical shell thickness (mm); default one bone material.")
+@click.option("--min-dihedral", type=float, default=1.0, show_default=True, help="Refuse meshes with a smaller dihedral angle (degrees).")
+@click.option("--out", required=True, type=click.Path(dir_okay=False), help="Output .feb file.")
+@click.option("--vtu", is_flag=True, help="Also write <out>.vtu with region ids for ParaView.")
+def export(record, db, tooth, neighbour, phantom_type, load_text, materials, override, order, size, pdl_thickness,
+           pdl_layers, pulp, cortical, min_dihedral, out, vtu):
+    """Mesh a tooth (or two for contact) with PDL and bone, apply a load, write an FEBio 4.0 deck."""
+    try:
+        load = parse_load(load_text)
+        mats = load_materials(materials, override)
+    except ValueError as exc:
+        _fail(str(exc))
+    if pdl_layers < 2:
+        _fail(f"--pdl-layers {pdl_layers}: at least two element layers across the PDL are required")
+    frame = None
+    if phantom_type:
+        try:
+            teeth = phantom_pair(phantom_type, phantom_type) if load.kind == "contact" else [phantom_surfaces(phantom_type)]
+        except (ValueError, KeyError) as exc:
+            _fail(f"--phantom {phantom_type}: {exc}")
+        source = {"phantom": phantom_type}
+    else:
+        if not (db and record):
+            _fail("give --db DB RECORD (or --phantom TOOTH_TYPE)")
+        from dentdb import store
+
+        try:
+            rec = store.open(db, create=False).record(record)
+            first, frame = record_surfaces(rec, tooth)
+            teeth = [first]
+            if load.kind == "contact":
+                teeth.append(record_surfaces(rec, neighbour or tooth + 1, frame=frame)[0])
+        except (KeyError, ValueError, FileNotFoundError) as exc:
+            _fail(f"record {record}: {exc}")
+        source = {"db": str(db), "record": record, "tooth": tooth}
+    try:
+        tm = tooth_model_mesh(teeth, size=size, pdl_thickness=pdl_thickness, pdl_layers=pdl_layers, pulp=pulp,
+                              cortical_thickness=cortical, frame=frame)
+        check_valid(tm.quality, min_dihedral_deg=min_dihedral, min_layers=2)
+    except (MeshingError, ValueError) as exc:
+        _fail(str(exc))
+    out = Path(out)
+    model = build_model(tm, mats, load, order=int(order), stem=out.stem)
+    model.params["source"] = source
+    write_feb(model, out)
+    q = tm.quality
+    counts = ", ".join(f"{k} {v['elements']}" for k, v in q["regions"].items())
+    click.echo(f"wrote {out}: {len(model.nodes)} nodes, {q['elements']} {'tet4' if order == '1' else 'tet10'} elements "
+               f"({counts}); min dihedral "
+               f"{q['min_dihedral_deg']:.1f} deg, min radius ratio {q['min_radius_ratio']:.3f}, "
+               f"{q['layers_pdl']} layers across the PDL, 0 inverted; units mm, N, MPa")
+    if vtu:
+        click.echo(f"wrote {write_vtu(model, out.with_suffix('.vtu'))}")
+    if db and record:
+        from dentdb import store
+
+        name = f"{record}_tooth{tooth}_{load.kind}{load.force_N:g}N"
+        store.open(db, create=False).put_result("fe_model", name, {
+            "nodes": tm.nodes.astype(np.float64), "tets": tm.tets.astype(np.int64), "region": tm.region.astype(np.int16)},
+            {"feb": str(out.resolve()), "regions": list(REGIONS), "params": json.loads(json.dumps(model.params, default=str))})
+
+
+@fea.command("solve")
+@click.argument("feb", type=click.Path(exists=True, dir_okay=False))
+@click.option("--check", is_flag=True, help="Run the built-in scikit-fem linear-elastic check and write a VTU.")
+def solve(feb, check):
+    """Run FEBio on a deck (when febio4 is installed); --check solves it with our own solver."""
+    try:
+        log = run_febio(feb)
+        click.echo(f"FEBio finished normally: {log}")
+    except FEBioNotInstalled as exc:
+        click.echo(str(exc), err=True)
+        if not check:
+            sys.exit(2)
+    except SolverFailed as exc:
+        _fail(str(exc))
+    if not check:
+        return
+    model = read_feb(feb)
+    try:
+        sol = solve_linear(model)
+    except SolverFailed as exc:
+        _fail(str(exc))
+    summary = summarize(model, sol)
+    summary["solver"] = sol.params
+    vtu = Path(feb).with_name(Path(feb).stem + "_check.vtu")
+    write_vtu(model, vtu, point_data={"displacement": sol.displacement},
+              cell_data={"stress": sol.stress, "von_mises": sol.von_mises})
+    click.echo(json.dumps(summary, indent=1))
+    pdl = summary["parts"].get("pdl_part")
+    if pdl:
+        click.echo(f"max displacement {1e3 * summary['max_displacement_mm']:.2f} um; PDL von Mises max "
+                   f"{1e3 * pdl['max_von_mises_MPa']:.2f} kPa, hydrostatic {1e3 * pdl['min_hydrostatic_MPa']:.2f}"
+                   f"..{1e3 * pdl['max_hydrostatic_MPa']:.2f} kPa")
+    click.echo(f"wrote {vtu}")
+
+
+def main() -> None:  # pragma: no cover - `python -m fea.cli`
+    fea()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
