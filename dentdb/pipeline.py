@@ -131,28 +131,27 @@ def _json_safe(obj):
     return json.loads(json.dumps(obj, default=_store._json_default))
 
 
-def _analyse(volume, meta: dict, params: dict) -> dict:
-    """Segmentation, tooth separation and meshes; the parts of a record they produce."""
+def _analyse(volume, meta: dict, params: dict, stage: list) -> dict:
+    """Segmentation, tooth separation and meshes: the parts of a record they produce.
+    ``stage[0]`` names the step running, for the rejection message if one fails."""
     from .mesh import build_meshes
     from .segment import segment_volume
     from .teeth import split_teeth
 
+    stage[0] = "segmentation"
     seg_params = dict(params.get("segment") or {})
-    if "specimen_kind" in meta:
+    if "specimen_kind" in meta:  # picks the tissue classes to fit
         seg_params.setdefault("specimen_kind", meta["specimen_kind"])
     seg = segment_volume(volume, seg_params)
+    stage[0] = "tooth separation"
     teeth_params = dict(params.get("teeth") or {})
     if meta.get("tooth_types"):  # names the instances when the count matches
         teeth_params.setdefault("tooth_types", list(meta["tooth_types"]))
     instances, teeth = split_teeth(seg.labels, volume, teeth_params)
-    meshes = build_meshes(seg.labels, instances, volume, params.get("mesh"))
-    mesh_params = {}
-    if isinstance(meshes, tuple):  # (meshes, params)
-        meshes, mesh_params = meshes
-    meshes = dict(meshes)
-    mesh_params = meshes.pop("params", mesh_params) if "params" in meshes else mesh_params
-    if teeth and "params" in teeth[0]:
-        teeth_params = teeth[0]["params"]
+    if teeth:
+        teeth_params = teeth[0]["params"]  # the parameters used, defaults included
+    stage[0] = "meshing"
+    meshes, mesh_params = build_meshes(seg.labels, instances, volume, params.get("mesh"))
     segmentation = {"means": np.asarray(seg.means, float).tolist(),
                     "variances": np.asarray(seg.variances, float).tolist(),
                     "weights": np.asarray(seg.weights, float).tolist(),
@@ -172,12 +171,12 @@ def _run_task(task: _Task) -> tuple:
     from .dicom import SeriesRejected, read_series
     from .metadata import DEIDENTIFICATION, scrub_header, subject_metadata, validate
 
-    stage = "read"
+    stage = ["read"]  # the step running, named in a rejection
     warnings: list[str] = []
     try:
         read_params = dict(task.params.get("read") or {})
         volume = read_series(task.ref, **read_params)
-        stage = "metadata"
+        stage[0] = "metadata"
         header = dict(volume.header)
         read_params = header.pop("params", read_params)
         # The instance UIDs sit among the header facts; the subject stage hashes the study's.
@@ -190,8 +189,7 @@ def _run_task(task: _Task) -> tuple:
         parts: dict = {"labels": None, "instances": None, "segmentation": None, "meshes": {},
                        "teeth": [], "params": {}}
         if task.segment:
-            stage = "segmentation"
-            parts = _analyse(volume, meta, task.params)
+            parts = _analyse(volume, meta, task.params, stage)
             meta["n_teeth"] = len(parts["teeth"])
         meta = validate(meta, "subject", where=f"series {task.series}")
         parameters = {"read": read_params, "store_volume": task.store_volume,
@@ -204,7 +202,7 @@ def _run_task(task: _Task) -> tuple:
             provenance["study_uid_hash"] = meta["study"]
         if task.ref.files:
             provenance["n_files"] = len(task.ref.files)
-        stage = "store"
+        stage[0] = "store"
         content = _store.RecordContent(
             record_id=task.record_id, meta=meta, provenance=provenance,
             spacing=volume.spacing, origin=volume.origin, direction=volume.direction,
@@ -215,10 +213,10 @@ def _run_task(task: _Task) -> tuple:
     except SeriesRejected as exc:
         return ("rejected", task.series, str(getattr(exc, "reason", exc)), warnings)
     except MemoryError:
-        return ("rejected", task.series, f"{stage}: out of memory", warnings)
+        return ("rejected", task.series, f"{stage[0]}: out of memory", warnings)
     except Exception as exc:  # noqa: BLE001 - one bad series must not stop the batch
         message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        return ("rejected", task.series, f"{stage} failed: {message}", warnings)
+        return ("rejected", task.series, f"{stage[0]} failed: {message}", warnings)
     return ("stored", task.series, task.record_id, warnings)
 
 
