@@ -15,7 +15,8 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 import trimesh
-from scipy import ndimage
+from scipy import ndimage, sparse
+from scipy.sparse import csgraph
 from skimage.measure import marching_cubes
 
 from dentdb import labels as L
@@ -104,24 +105,54 @@ def fraction_field(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, mean
     return field
 
 
+def _fans_per_vertex(mesh: trimesh.Trimesh) -> np.ndarray:
+    """Number of separate face fans around each vertex (1 everywhere on a manifold surface)."""
+    faces = np.asarray(mesh.faces)
+    n_faces = len(faces)
+    adj = np.asarray(mesh.face_adjacency)
+    shared = np.asarray(mesh.face_adjacency_edges)
+    rows, cols = [], []
+    for side in (0, 1):  # each shared-edge vertex links the two faces' corners at that vertex
+        v = shared[:, side]
+        corner_f = np.argmax(faces[adj[:, 0]] == v[:, None], axis=1)
+        corner_g = np.argmax(faces[adj[:, 1]] == v[:, None], axis=1)
+        rows.append(adj[:, 0] * 3 + corner_f)
+        cols.append(adj[:, 1] * 3 + corner_g)
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    graph = sparse.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(3 * n_faces, 3 * n_faces))
+    _, comp = csgraph.connected_components(graph, directed=False)
+    pairs = np.unique(np.stack([faces.reshape(-1), comp]), axis=1)
+    return np.bincount(pairs[0], minlength=len(mesh.vertices))
+
+
 def mesh_report(mesh: trimesh.Trimesh) -> dict:
     """Checked (not assumed) topology and size of a mesh.
 
-    Returns watertight, winding_consistent, edge_manifold, vertex_manifold, euler_number,
-    n_components, volume (mm^3), area (mm^2), n_vertices, n_faces.
+    Returns watertight (every edge in exactly two faces, winding consistent), winding_consistent,
+    edge_manifold (no edge in more than two faces), vertex_manifold (the faces round every
+    vertex form one fan), euler_number, n_components, volume (mm^3), area (mm^2), n_vertices,
+    n_faces.
     """
-    o3 = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(mesh.vertices)),
-                                   o3d.utility.Vector3iVector(np.asarray(mesh.faces)))
     n_faces = len(mesh.faces)
+    if n_faces == 0:
+        return {"watertight": False, "winding_consistent": False, "edge_manifold": False,
+                "vertex_manifold": False, "euler_number": 0, "n_components": 0, "volume": 0.0,
+                "area": 0.0, "n_vertices": int(len(mesh.vertices)), "n_faces": 0}
+    edge_use = np.unique(np.sort(np.asarray(mesh.edges), axis=1), axis=0, return_counts=True)[1]
+    fans = _fans_per_vertex(mesh)
+    used = np.zeros(len(mesh.vertices), bool)
+    used[np.asarray(mesh.faces).reshape(-1)] = True
     return {
-        "watertight": bool(mesh.is_watertight) if n_faces else False,
-        "winding_consistent": bool(mesh.is_winding_consistent) if n_faces else False,
-        "edge_manifold": bool(o3.is_edge_manifold(allow_boundary_edges=False)) if n_faces else False,
-        "vertex_manifold": bool(o3.is_vertex_manifold()) if n_faces else False,
-        "euler_number": int(mesh.euler_number) if n_faces else 0,
-        "n_components": int(len(mesh.split(only_watertight=False))) if n_faces else 0,
-        "volume": float(mesh.volume) if n_faces else 0.0,
-        "area": float(mesh.area) if n_faces else 0.0,
+        "watertight": bool(mesh.is_watertight),
+        "winding_consistent": bool(mesh.is_winding_consistent),
+        "edge_manifold": bool(np.all(edge_use <= 2)),
+        "vertex_manifold": bool(np.all(fans[used] == 1)),
+        "euler_number": int(mesh.euler_number),
+        "n_components": int(csgraph.connected_components(
+            sparse.coo_matrix((np.ones(len(mesh.face_adjacency)), tuple(np.asarray(mesh.face_adjacency).T)),
+                              shape=(n_faces, n_faces)), directed=False)[0]),
+        "volume": float(mesh.volume),
+        "area": float(mesh.area),
         "n_vertices": int(len(mesh.vertices)),
         "n_faces": int(n_faces),
     }
@@ -249,16 +280,23 @@ def build_meshes(labels: np.ndarray, instances: np.ndarray, volume: Volume, para
             for part in ("enamel", "dentine", "pulp"):
                 jobs.append((f"tooth/{k}/{part}", mine & np.isin(labels, STRUCTURE_CODES[part])))
 
-    meshes, reports = {}, {}
+    meshes, reports, done = {}, {}, {}
     for name, mask in jobs:
         crop = _crop(mask, margin)
         if crop is None:
             continue
         box, lo = crop
+        # a structure of a one-tooth specimen is that tooth's part: mesh each distinct mask once
+        key = (tuple(lo), hash(np.packbits(mask[box]).tobytes()))
+        if key in done:
+            meshes[name] = meshes[done[key]].copy()
+            reports[name] = dict(reports[done[key]])
+            continue
         mesh = _surface(mask[box], lo.astype(float), labels[box], array[box], means, sigma, volume, p)
         if mesh is None or len(mesh.faces) == 0:
             continue
         meshes[name] = mesh
         reports[name] = mesh_report(mesh)
+        done[key] = name
     p_out = dict(p, structures=list(p["structures"]), reports=reports, noise_sigma=sigma)
     return meshes, p_out

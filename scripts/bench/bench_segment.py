@@ -29,7 +29,7 @@ def cubic_specimen(size: int, seed: int):
     extent = np.asarray(probe.volume.shape) * 0.4  # mm along k, j, i
     step = float(extent.max()) / size * 0.98
     spec = make_specimen("teeth_on_wax", seed=seed, spacing=(step, step, step),
-                         margin_mm=1.5 + 0.5 * float(size * step - extent.min()))
+                         margin_mm=1.5 + 0.5 * float(size * step - extent.min()) + 4 * step)
     shape = np.asarray(spec.volume.shape)
     if np.any(shape < size):
         raise RuntimeError(f"specimen {tuple(shape)} smaller than {size}^3; raise the margin")
