@@ -775,20 +775,24 @@ class Database:
         return Record(path)
 
     def write_record(self, content: RecordContent, force: bool = False) -> bool:
-        """Store a record atomically; returns False (and writes nothing) if it exists and not force."""
+        """Store a record atomically under the write lock; returns False (and writes nothing) if it
+        exists and not ``force``."""
         path = self.record_path(content.record_id)
-        if path.exists() and not force:
-            return False
-        write_record_file(path, content)
+        with self.lock(timeout=10.0):
+            if path.exists() and not force:
+                return False
+            write_record_file(path, content)
         self._catalog = None
         return True
 
     def set_landmarks(self, record_id: str, landmarks: dict) -> None:
-        """Replace a record's landmarks (name -> LPS xyz mm), rewriting the record atomically."""
+        """Replace a record's landmarks (name -> LPS xyz mm), rewriting the record atomically
+        under the write lock."""
         src = self.record_path(record_id)
         if not src.exists():
             raise KeyError(f"{self.root}: no record {record_id!r}")
-        with _atomic_h5(src, validate=check_record_file) as dst, h5py.File(src, "r") as old:
+        with self.lock(timeout=10.0), _atomic_h5(src, validate=check_record_file) as dst, \
+                h5py.File(src, "r") as old:
             for key, value in old.attrs.items():
                 dst.attrs[key] = value
             for name in old:
