@@ -9,7 +9,6 @@ import shutil
 import click
 import h5py
 import numpy as np
-import pytest
 import SimpleITK as sitk
 import trimesh
 from click.testing import CliRunner
