@@ -86,7 +86,7 @@ _FAMILY = {
     "maxillary_incisor": "incisor", "mandibular_incisor": "incisor",
 }
 # Blend widths (mm) of the smooth unions.
-_K_CUSP, _K_NECK, _K_ROOT, _K_PULP = 0.8, 2.0, 1.5, 0.5
+_K_CUSP, _K_NECK, _K_ROOT, _K_PULP, _K_BLADE = 0.8, 2.0, 1.5, 0.5, 1.0
 # Grid step of the reference surfaces behind exact distances (marching-cubes vertices of a smooth
 # distance function sampled at 0.15 mm lie within about 0.005 mm of the implicit surface).
 REFERENCE_STEP_MM = 0.15
@@ -159,7 +159,7 @@ class ToothShape:
     def _outer_parts(self) -> list:
         parts = []
         if self.blade is not None:
-            parts.append((rounded_box, self.blade, _box_sphere(self.blade), _K_NECK))
+            parts.append((rounded_box, self.blade, _box_sphere(self.blade), _K_BLADE))
         for _, c, r in self.cusps:
             parts.append((sphere, (c, r), (c, r), _K_CUSP))
         for cone in self.ridges:
@@ -277,6 +277,7 @@ class ToothField:
     step: float
     lo: np.ndarray
     outer_grid: np.ndarray
+    core_grid: np.ndarray
     pulp_lo: np.ndarray
     pulp_grid: np.ndarray
     margin: float = 2.0
@@ -289,25 +290,27 @@ class ToothField:
         band = (outer > -0.3) & (outer < 0.65)
         grad_sq = sum(g[band] ** 2 for g in np.gradient(outer, step))
         outer[band] /= np.sqrt(np.maximum(grad_sq, 1e-6)).astype(np.float32)
+        # the dentine-enamel junction lies up to 2.5 mm inside: sampled in its own right
+        core = sample_grid(shape.dentine_core, lo, n, step, coarse=3, lipschitz=3.0)
         plo, phi = shape.pulp_bounds(0.5)
         pn = np.ceil((phi - plo) / step).astype(int) + 1
         pulp = sample_grid(shape.pulp, plo, pn, step, coarse=3)
-        return cls(shape, step, lo, outer, plo, pulp, margin)
+        return cls(shape, step, lo, outer, core, plo, pulp, margin)
 
     def outer(self, q: np.ndarray) -> np.ndarray:
         return _lookup(self.outer_grid, self.lo, self.step, q, self.margin)
 
+    def core(self, q: np.ndarray) -> np.ndarray:
+        return _lookup(self.core_grid, self.lo, self.step, q, self.margin)
+
     def pulp(self, q: np.ndarray) -> np.ndarray:
         return _lookup(self.pulp_grid, self.pulp_lo, self.step, q, 0.5)
-
-    def grid_points_z(self) -> np.ndarray:
-        return self.lo[2] + self.step * np.arange(self.outer_grid.shape[2])
 
     def structure_grid(self, structure: str) -> tuple[np.ndarray, np.ndarray]:
         """``(values, lo)`` of a structure's implicit function on the field grid."""
         if structure == "pulp":
             return self.pulp_grid, self.pulp_lo
-        core = self.outer_grid + self.shape.enamel_offset(self.grid_points_z())[None, None, :].astype(np.float32)
+        core = self.core_grid
         if structure == "tooth":
             return self.outer_grid, self.lo
         if structure == "dentine_core":
@@ -427,7 +430,9 @@ def _tooth_shape_cached(tooth_type: str, items: tuple) -> ToothShape:
     else:  # incisor
         half_blade = 0.16 * d
         y_blade = 0.08 * d
-        s.blade = _box_from_z(w / 2, half_blade, table_top - 1.5, h, half_blade, y0=y_blade)
+        # the blade stays 0.5 mm inside the body's mesial and distal walls so that the smooth
+        # union does not swell the crown beyond crown_width
+        s.blade = _box_from_z(w / 2 - 0.5, half_blade, table_top - 1.5, h, half_blade, y0=y_blade)
         s.roots = [_root_towards((0.0, 0.0), (-1, 0), z_root, length, div, 0.3 * w, 0.45, 0.15 * d, "apex")]
     # pulp: chamber in the cervical third of the crown, horns under the cusps, a canal per root
     s.chamber = _box_from_z(ps * 0.22 * w, ps * 0.22 * d, 0.22 * h - ps * 0.1 * h,

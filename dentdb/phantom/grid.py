@@ -7,7 +7,7 @@ from scipy import ndimage
 __all__ = ["sample_grid"]
 
 
-def sample_grid(func, lo, shape, step: float, coarse: int = 4) -> np.ndarray:
+def sample_grid(func, lo, shape, step: float, coarse: int = 4, lipschitz: float = 1.0) -> np.ndarray:
     """Values of a 1-Lipschitz implicit function on a grid, exact only near its zero level.
 
     The function is evaluated on a grid ``coarse`` times coarser; fine points are evaluated exactly
@@ -17,7 +17,7 @@ def sample_grid(func, lo, shape, step: float, coarse: int = 4) -> np.ndarray:
     Parameters
     ----------
     func : callable
-        ``func(points (N, 3)) -> (N,)``, negative inside, at most 1 mm change per mm.
+        ``func(points (N, 3)) -> (N,)``, negative inside, changing at most ``lipschitz`` per mm.
     lo : array_like, shape (3,)
         Coordinates (x, y, z) of grid point ``[0, 0, 0]``.
     shape : tuple of 3 ints
@@ -26,6 +26,8 @@ def sample_grid(func, lo, shape, step: float, coarse: int = 4) -> np.ndarray:
         Grid step in mm.
     coarse : int
         Coarsening factor.
+    lipschitz : float
+        Bound on the gradient magnitude of ``func``.
 
     Returns
     -------
@@ -42,7 +44,7 @@ def sample_grid(func, lo, shape, step: float, coarse: int = 4) -> np.ndarray:
     fine_coords = np.broadcast_arrays(*fine_coords)
     out = ndimage.map_coordinates(vals_c, fine_coords, order=1, mode="nearest").astype(np.float32)
     # A coarse cell needs exact values when any corner is within one cell diagonal of the surface.
-    near_c = np.abs(vals_c) < step * coarse * np.sqrt(3.0) * 1.05
+    near_c = np.abs(vals_c) < lipschitz * step * coarse * np.sqrt(3.0) * 1.05
     near_cell = np.zeros([n - 1 for n in nc], dtype=bool)
     for dx in (0, 1):
         for dy in (0, 1):

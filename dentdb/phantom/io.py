@@ -162,7 +162,7 @@ def _population_teeth(kind: str, jaw: str, rng: np.random.Generator) -> tuple:
 
 def generate_population(out_dir, n: int, seed: int = 0, kinds=SPECIMEN_KINDS, spacing=None,
                         enhanced: bool = False, transfer_syntax: str = "explicit_le", pairs: bool = True,
-                        progress: bool = True, **specimen_kwargs) -> Path:
+                        progress: bool = True, tooth_types=None, **specimen_kwargs) -> Path:
     """Write a population of specimens and its ``manifest.csv``.
 
     Parameters
@@ -184,6 +184,8 @@ def generate_population(out_dir, n: int, seed: int = 0, kinds=SPECIMEN_KINDS, sp
         Jaws and casts are written as a pre- and a post-repair series of the same subject.
     progress : bool
         Show a tqdm progress bar.
+    tooth_types : sequence of str, optional
+        The same teeth for every specimen instead of kind-dependent random ones.
     **specimen_kwargs
         Passed to :func:`~dentdb.phantom.specimen.make_specimen` (noise_sigma, metal, ...).
 
@@ -207,6 +209,9 @@ def generate_population(out_dir, n: int, seed: int = 0, kinds=SPECIMEN_KINDS, sp
         kind = kinds[s % len(kinds)]
         jaw = str(rng.choice(["lower", "upper"]))
         teeth = _population_teeth(kind, jaw, rng)
+        if tooth_types is not None:
+            teeth = tuple(tooth_types)
+            jaw = "upper" if any(t.startswith("maxillary") for t in teeth) else "lower"
         subject_seed = seed * 100003 + s
         repairs = ("pre", "post") if pairs and kind in ("jaw", "mold") else (str(rng.choice(["pre", "post"])),)
         for r, repair in enumerate(repairs):

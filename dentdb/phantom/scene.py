@@ -247,7 +247,7 @@ class Scene:
                 idx = sel[mine]
                 qm = q[mine]
                 tissue = np.full(len(idx), L.ENAMEL, dtype=np.uint8)
-                core = d[mine] + tooth.shape.enamel_offset(qm[:, 2])
+                core = tf.core(qm)
                 tissue[core < 0] = L.DENTINE
                 pulp = np.full(len(idx), np.inf)
                 pulp[core < 0] = tf.pulp(qm[core < 0])

@@ -41,6 +41,8 @@ _DEFAULT_TEETH = {
     "teeth_on_wax": ("mandibular_molar",),
     "bone_block": ("mandibular_premolar", "mandibular_premolar", "mandibular_molar"),
 }
+# Touching crowns overlap this much, giving a contact patch of a few mm^2 as between real teeth.
+_CONTACT_OVERLAP_MM = 0.15
 _SURNAMES = ("Doe", "Roe", "Smith", "Moreau", "Tanaka", "Okafor", "Garcia", "Novak", "Khan", "Silva")
 _GIVEN = {"M": ("John", "Ahmed", "Kenji", "Luis", "Piotr"), "F": ("Jane", "Amara", "Yuki", "Sofia", "Ewa"),
           "O": ("Alex", "Sam", "Robin", "Kim", "Noor")}
@@ -193,7 +195,7 @@ def _row_teeth(shapes, rng, kind: str, contact: bool) -> list:
         t = np.array([x, rng.normal(0, 0.5), rng.normal(0, 0.3)])
         teeth.append(PosedTooth(s, _pose(r, t), k + 1))
     if contact:
-        gaps = [-0.05] * (len(teeth) - 1)
+        gaps = [-_CONTACT_OVERLAP_MM] * (len(teeth) - 1)
     else:
         lo = 1.0 if kind == "teeth_on_wax" else 0.3
         gaps = list(rng.uniform(lo, lo + 0.8, len(teeth) - 1))
@@ -208,7 +210,7 @@ def _root_lateral_extent(shape) -> float:
 
 def _arch_teeth(shapes, subject_rng, arch: Arch, repair: str, contact: bool) -> list:
     widths = np.array([s.params["crown_width"] for s in shapes])
-    gap = -0.05 if contact else 0.2
+    gap = -_CONTACT_OVERLAP_MM if contact else 0.2
     centres = np.concatenate([[0.0], np.cumsum(0.5 * (widths[:-1] + widths[1:]) + gap)])
     centres -= 0.5 * (centres[0] + centres[-1])
     # malalignment of the pre-repair arch; the post-repair arch keeps 20 % of it
@@ -428,7 +430,8 @@ def make_specimen(kind: str = "teeth_on_wax", tooth_types=None, seed: int = 0,
     jaw : {"lower", "upper"}, optional
         Inferred from the tooth types (maxillary -> upper); upper arches face occlusal -z (inferior).
     contact : bool
-        Neighbouring crowns touch (0.05 mm overlap) instead of leaving a gap.
+        Neighbouring crowns touch (0.15 mm overlap, a contact patch of a few mm^2) instead of
+        leaving a gap.
     spread : float
         Scale of the shape-parameter standard deviations (0: mean teeth).
     tooth_params : list of dict, optional
@@ -499,7 +502,7 @@ def make_specimen(kind: str = "teeth_on_wax", tooth_types=None, seed: int = 0,
         tooth_params = [sample_tooth_params(t, subject_rng, spread) for t in tooth_types]
     shapes = [tooth_shape(t, p) for t, p in zip(tooth_types, tooth_params)]
     scene = _build_scene(kind, shapes, subject_rng, layout_rng, jaw, repair, contact, metal)
-    scene.field_step = float(np.clip(0.75 * min(spacing), 0.05, 0.15))
+    scene.field_step = float(np.clip(0.75 * min(spacing), 0.05, 0.2))
 
     origin, n = _grid(scene, spacing, direction, margin_mm)
     # geometry only: a read-only broadcast array stands in for the voxels

@@ -1,0 +1,229 @@
+"""Checks of the synthetic CBCT generator against its own exact geometry (dentdb.phantom)."""
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from dentdb import labels as L
+from dentdb.phantom import (PARAM_NAMES, PARAM_TABLE, generate_population, load_truth, make_specimen,
+                            sample_tooth_params, tooth_landmarks, tooth_mesh, tooth_signed_distance,
+                            write_specimen)
+from dentdb.phantom.anatomy import tooth_shape
+
+FINE = 0.05  # mm, truth grid for thickness measurements
+
+
+def _frame_grid(tooth, lo, hi, step=FINE):
+    """LPS points of a regular grid laid out in a tooth's frame, shape (nx, ny, nz, 3)."""
+    axes = [np.arange(a, b + step / 2, step) for a, b in zip(lo, hi)]
+    q = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+    return q @ tooth.pose[:3, :3].T + tooth.pose[:3, 3]
+
+
+@pytest.fixture(scope="module")
+def bone_block():
+    # coarse voxels: the imaging is not under test here, the truth geometry is
+    return make_specimen("bone_block", ("mandibular_premolar",), seed=1, spacing=(0.5, 0.5, 0.5))
+
+
+@pytest.fixture(scope="module")
+def molar_on_wax():
+    return make_specimen("teeth_on_wax", ("mandibular_molar",), seed=2, spacing=(0.4, 0.4, 0.4))
+
+
+def test_pdl_is_quarter_millimetre_in_fine_truth_labels(bone_block):
+    tooth = bone_block.teeth[0]
+    # a 2 mm slab across the root, well below the alveolar crest
+    lab, _ = bone_block.truth_labels(_frame_grid(tooth, (-4.0, -5.5, -8.0), (4.0, 5.5, -6.0)))
+    pdl = lab == L.SOFT_TISSUE
+    to_tooth = ndimage.distance_transform_edt(~np.isin(lab, L.TOOTH_CLASSES), sampling=FINE)
+    to_bone = ndimage.distance_transform_edt(~np.isin(lab, L.BONE_CLASSES), sampling=FINE)
+    # across a layer of thickness t, distance to one side plus distance to the other is t; each
+    # distance to the nearest voxel centre of the other phase overshoots by half a voxel on average
+    thickness = (to_tooth + to_bone)[pdl] - FINE
+    assert pdl.sum() > 1000
+    assert np.median(thickness) == pytest.approx(0.25, abs=0.02)
+    assert np.percentile(thickness, 10) > 0.2 and np.percentile(thickness, 90) < 0.3
+    # bone surrounds the PDL: no PDL voxel is farther from bone than the layer plus a voxel
+    assert to_bone[pdl].max() <= 0.25 + FINE + 1e-9
+
+
+def _enamel_thickness_at(specimen, tooth, point_frame, half=1.2, depth=3.2):
+    """Local enamel thickness (mm) at an outer-surface point, from fine truth labels."""
+    x, y, z = point_frame
+    lo, hi = (x - half, y - half, z - depth), (x + half, y + half, z + 0.3)
+    grid = _frame_grid(tooth, lo, hi)
+    lab, _ = specimen.truth_labels(grid)
+    to_dentine = ndimage.distance_transform_edt(~np.isin(lab, (L.DENTINE, L.PULP)), sampling=FINE)
+    enamel = lab == L.ENAMEL
+    q = np.stack(np.meshgrid(*[np.arange(a, b + FINE / 2, FINE) for a, b in zip(lo, hi)], indexing="ij"), -1)
+    near = enamel & (np.linalg.norm(q - np.asarray(point_frame), axis=-1) < 0.15)
+    assert near.any(), "no enamel at the surface point"
+    return float(to_dentine[near].max())
+
+
+def test_enamel_thick_at_cusps_thin_at_cervical_line(molar_on_wax):
+    tooth = molar_on_wax.teeth[0]
+    marks = tooth_landmarks(tooth.tooth_type, tooth.params)
+    cusps = [_enamel_thickness_at(molar_on_wax, tooth, marks[n]) for n in marks if n.startswith("cusp_")]
+    assert len(cusps) == 4
+    assert all(1.5 <= t <= 2.5 for t in cusps), cusps
+    # the highest cusp carries the nominal enamel thickness
+    assert max(cusps) == pytest.approx(tooth.params["enamel_thickness"], abs=0.1)
+    shape = tooth_shape(tooth.tooth_type, tooth.params)
+    from dentdb.phantom.anatomy import _surface_along
+    cervical = _surface_along(shape.outer, np.array([0.0, 0.0, 0.4]), (0, 1, 0))
+    assert _enamel_thickness_at(molar_on_wax, tooth, cervical, depth=1.0) < 0.6
+
+
+def test_population_parameters_have_the_requested_spread():
+    rng = np.random.default_rng(11)
+    for tooth_type, spread in (("mandibular_molar", 1.0), ("maxillary_incisor", 0.5)):
+        draws = [sample_tooth_params(tooth_type, rng, spread) for _ in range(4000)]
+        for name in PARAM_NAMES:
+            values = np.array([d[name] for d in draws])
+            mean, sd = PARAM_TABLE[tooth_type][name]
+            assert values.mean() == pytest.approx(mean, abs=4 * spread * sd / np.sqrt(len(values)))
+            assert values.std() == pytest.approx(spread * sd, rel=0.06)
+
+
+def test_named_parameters_are_the_measured_geometry():
+    rng = np.random.default_rng(5)
+    for tooth_type in ("mandibular_molar", "maxillary_premolar", "mandibular_incisor"):
+        params = sample_tooth_params(tooth_type, rng)
+        mesh = tooth_mesh(tooth_type, params, voxel_mm=0.15)
+        assert mesh.is_watertight
+        # above the cervical third, where neck and root no longer widen the outline
+        crown = mesh.vertices[mesh.vertices[:, 2] > 0.35 * params["crown_height"]]
+        width, depth = np.ptp(crown[:, 0]), np.ptp(crown[:, 1])
+        assert width == pytest.approx(params["crown_width"], abs=0.3)
+        assert depth == pytest.approx(params["crown_depth"], abs=0.3)
+        assert mesh.vertices[:, 2].max() == pytest.approx(params["crown_height"], abs=0.05)
+        marks = tooth_landmarks(tooth_type, params)
+        apices = [v for n, v in marks.items() if n.startswith("apex")]
+        assert min(a[2] for a in apices) == pytest.approx(-params["root_length"], abs=0.1)
+        # landmarks lie on the surface
+        d = tooth_signed_distance(tooth_type, params, "tooth", np.array(list(marks.values())))
+        assert np.abs(d).max() < 0.02
+
+
+def test_mesh_distance_is_euclidean_where_the_implicit_is_exact():
+    params = sample_tooth_params("mandibular_molar", np.random.default_rng(3), spread=0.0)
+    tip = tooth_landmarks("mandibular_molar", params)["cusp_mesiolingual"]
+    # straight above a cusp tip the nearest surface point is the tip itself
+    pts = tip + np.array([[0, 0, 0.3], [0, 0, 1.0], [0, 0, 2.5]])
+    d = tooth_signed_distance("mandibular_molar", params, "tooth", pts)
+    np.testing.assert_allclose(d, [0.3, 1.0, 2.5], atol=0.01)
+    # and below it, inside the enamel, the dentine core is enamel_thickness down
+    d = tooth_signed_distance("mandibular_molar", params, "dentine_core", tip[None])
+    assert d[0] == pytest.approx(params["enamel_thickness"], abs=0.02)
+
+
+def test_same_seed_same_bytes_other_seed_other_intensities():
+    kw = dict(spacing=(0.5, 0.5, 0.5))
+    a = make_specimen(seed=4, **kw)
+    b = make_specimen(seed=4, **kw)
+    c = make_specimen(seed=5, subject_seed=4, **kw)
+    assert a.volume.array.tobytes() == b.volume.array.tobytes()
+    assert a.labels.tobytes() == b.labels.tobytes()
+    # same subject (teeth), other specimen seed: other class intensities and noise
+    assert a.teeth[0].params == c.teeth[0].params
+    assert all(a.intensities[k] != c.intensities[k] for k in ("enamel", "dentine", "base"))
+    assert not np.array_equal(a.volume.array, c.volume.array)
+
+
+def test_imaging_levels_and_noise(molar_on_wax):
+    v, lab = molar_on_wax.volume.array, molar_on_wax.labels
+    inner = ndimage.binary_erosion(lab == L.DENTINE, iterations=2)
+    air = ndimage.binary_erosion(lab == L.BACKGROUND, iterations=3)
+    assert inner.sum() > 500
+    # cupping shifts levels by a few percent; the noise SD stays close to the requested 60
+    assert np.median(v[inner]) == pytest.approx(molar_on_wax.intensities["dentine"], rel=0.1)
+    assert 45 < np.std(v[air] - ndimage.uniform_filter(v, 5)[air]) < 75
+    assert v[lab == L.ENAMEL].mean() > v[inner].mean() > v[lab == L.BASE].mean() > v[air].mean()
+
+
+def test_dicom_round_trip_geometry(tmp_path):
+    import pydicom
+    import SimpleITK as sitk
+
+    rot = np.array([[0.8, -0.6, 0.0], [0.6, 0.8, 0.0], [0.0, 0.0, 1.0]])
+    sp = make_specimen(seed=6, spacing=(0.5, 0.4, 0.6), direction=rot, noise_sigma=40.0)
+    written = write_specimen(sp, tmp_path)
+    reader = sitk.ImageSeriesReader()
+    reader.SetFileNames(reader.GetGDCMSeriesFileNames(str(written["series_dir"])))
+    img = reader.Execute()
+    np.testing.assert_allclose(img.GetOrigin(), sp.volume.origin, atol=1e-6)
+    np.testing.assert_allclose(img.GetSpacing(), sp.volume.spacing, atol=1e-6)
+    np.testing.assert_allclose(np.reshape(img.GetDirection(), (3, 3)), rot, atol=1e-6)
+    assert np.abs(sitk.GetArrayFromImage(img) - sp.volume.array).max() <= 0.5 + 1e-3
+    ds = pydicom.dcmread(written["files"][0])
+    assert ds.SOPClassUID == "1.2.840.10008.5.1.4.1.1.2"
+    assert str(ds.PatientName) == sp.subject["PatientName"] and ds.PatientID == sp.subject["PatientID"]
+    assert ds.PatientSex == sp.subject["gender"] and ds.SeriesInstanceUID == written["series_uid"]
+    truth = load_truth(written["truth_dir"])
+    assert truth["labels"].shape == sp.volume.shape
+    np.testing.assert_allclose(truth["affine"], sp.volume.affine)
+    lm = np.array(truth["teeth"][0]["landmarks"]["cusp_mesiolingual"])
+    np.testing.assert_allclose(lm, sp.teeth[0].landmarks["cusp_mesiolingual"])
+    # no truth file inside the series folder
+    assert all(p.parent == written["series_dir"] for p in written["files"])
+    assert sorted(p.name for p in written["series_dir"].iterdir()) == sorted(p.name for p in written["files"])
+
+
+def test_population_manifest(tmp_path):
+    manifest = generate_population(tmp_path, 2, seed=3, kinds=("teeth_on_wax", "mold"),
+                                   tooth_types=("mandibular_premolar", "mandibular_molar"),
+                                   spacing=(0.6, 0.6, 0.6), progress=False, noise_sigma=50.0)
+    rows = list(csv.DictReader(open(manifest)))
+    assert [r["specimen_kind"] for r in rows] == ["teeth_on_wax", "mold", "mold"]
+    assert rows[1]["subject"] == rows[2]["subject"] and {rows[1]["repair"], rows[2]["repair"]} == {"pre", "post"}
+    for r in rows:
+        assert (tmp_path / r["folder"]).is_dir() and len(r["series_uid"]) > 10
+        assert all(t for t in r["tooth_types"].split(";"))
+    pre, post = (load_truth(tmp_path / "truth" / r["folder"]) for r in rows[1:])
+    assert pre["teeth"][0]["params"] == post["teeth"][0]["params"]
+
+
+def test_mold_pre_post_alignment_and_stone_only():
+    kw = dict(tooth_types=("mandibular_premolar", "mandibular_molar", "mandibular_molar"), subject_seed=9,
+              spacing=(0.6, 0.6, 0.6))
+    pre = make_specimen("mold", seed=1, repair="pre", **kw)
+    post = make_specimen("mold", seed=2, repair="post", **kw)
+    assert set(np.unique(pre.labels)) == {L.BACKGROUND, L.STONE}
+    assert set(np.unique(pre.instances)) == {0, 1, 2, 3}
+    # post-repair teeth keep a fifth of the pre-repair offsets from the ideal arch curve
+    def offsets(sp):
+        return sp.scene.arch.coordinates(np.array([t.pose[:3, 3] for t in sp.teeth]))[0]
+    assert np.abs(offsets(pre)).max() > 0.2
+    np.testing.assert_allclose(offsets(post), 0.2 * offsets(pre), atol=0.01)
+    assert abs(pre.intensities["enamel"] - pre.intensities["stone"]) < 400
+
+
+def test_contact_and_metal():
+    sp = make_specimen("bone_block", ("mandibular_molar", "mandibular_molar"), seed=3, contact=True,
+                       metal="bracket", spacing=(0.4, 0.4, 0.4))
+    a = sp.instances == 1
+    b = sp.instances == 2
+    # touching crowns: instance 1 has face neighbours in instance 2
+    assert (ndimage.binary_dilation(a) & b).sum() >= 10
+    metal = sp.labels == L.METAL
+    assert metal.sum() > 100
+    assert sp.volume.array[metal].mean() > 5000
+    # gap between the two surfaces from exact distances: the crowns overlap by 0.15 mm
+    verts = sp.teeth[1].mesh("tooth", voxel_mm=0.3).vertices
+    assert sp.teeth[0].signed_distance("tooth", verts).min() == pytest.approx(-0.15, abs=0.04)
+
+
+def test_bad_input_messages():
+    with pytest.raises(ValueError, match="kind"):
+        make_specimen("skull")
+    with pytest.raises(ValueError, match="tooth type"):
+        make_specimen(tooth_types=("wisdom",))
+    with pytest.raises(ValueError, match="spacing"):
+        make_specimen(spacing=(0.2, 0, 0.2))
+    with pytest.raises(ValueError, match="crown_wdth"):
+        tooth_mesh("mandibular_molar", {"crown_wdth": 3.0})
