@@ -181,8 +181,6 @@ def record_surfaces(record, tooth: int = 1, frame: np.ndarray | None = None) -> 
     enamel, and z = 0 at the cervical line (the lowest enamel vertex). Returns
     (surfaces, frame 4x4 mapping frame -> LPS). A given `frame` (4x4) is reused (two teeth).
     """
-    import trimesh
-
     names = record.mesh_names()
     need = [f"tooth/{tooth}/outer", f"tooth/{tooth}/enamel"]
     missing = [n for n in need if n not in names]
@@ -215,15 +213,27 @@ def record_surfaces(record, tooth: int = 1, frame: np.ndarray | None = None) -> 
     for m, n in ((outer_f, need[0]), (enamel_f, need[1])):
         if not m.is_watertight:
             raise ValueError(f"record mesh {n} is not watertight; cannot build a solid model from it")
-    enamel_inside = trimesh.proximity.ProximityQuery(enamel_f)
-
-    def inside(p):
-        return enamel_inside.signed_distance(np.asarray(p)) > 0  # trimesh: positive inside
+    inside = _inside_test(enamel_f)
 
     cej = float(enamel_f.vertices[:, 2].min())
     surf = ToothSurfaces(outer_f, inside, to_frame(pulp) if pulp is not None and pulp.is_watertight else None,
                          cej_z=cej, name=f"tooth{tooth}", source={"record_tooth": tooth})
     return surf, frame
+
+
+def _inside_test(mesh) -> Callable[[np.ndarray], np.ndarray]:
+    """Fast point-in-closed-mesh test (open3d ray casting)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+
+    def inside(points):
+        pts = o3d.core.Tensor(np.asarray(points, np.float32).reshape(-1, 3))
+        return scene.compute_occupancy(pts).numpy() > 0.5
+
+    return inside
 
 
 def _gmsh_session():

@@ -131,3 +131,20 @@ def test_tet10_is_more_compliant_than_tet4(tooth, tipping):
     u4 = np.linalg.norm(sol4.displacement[crown], axis=1).max()
     u10 = np.linalg.norm(sol10.displacement[crown], axis=1).max()
     assert 1.0 < u10 / u4 < 3.0
+
+
+def test_two_identical_teeth_share_a_contact_push_equally():
+    """The pushed tooth and an identical neighbour: by symmetry the contact carries half the push,
+    and the two contact patches then move together (compatibility)."""
+    from fea.tetmesh import phantom_pair
+
+    pair = tooth_model_mesh(phantom_pair(TOOTH, TOOTH, gap=0.3, voxel_mm=0.3), size=1.0)
+    assert pair.quality["inverted"] == 0 and pair.quality["layers_pdl"] >= 2
+    model = build_model(pair, load_materials("literature"), "contact:3N")
+    info = model.params["load"]
+    assert info["contact_force_N"] == pytest.approx(1.5, rel=0.05)
+    sol = solve_linear(model)
+    d = np.array(info["direction"])
+    move_a = (sol.displacement[np.unique(model.surfaces["contact_a_patch"])] @ d).mean()
+    move_b = (sol.displacement[np.unique(model.surfaces["contact_b_patch"])] @ d).mean()
+    assert move_a > 0 and move_b == pytest.approx(move_a, rel=1e-6)

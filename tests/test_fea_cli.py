@@ -1,0 +1,74 @@
+"""`fea export` from a stored record (rotated into LPS) and `fea solve --check`."""
+import json
+
+import meshio
+import numpy as np
+import trimesh
+from click.testing import CliRunner
+from scipy.spatial.transform import Rotation
+
+from dentdb import store
+from dentdb.phantom import tooth_mesh
+from dentdb.store import RecordContent
+from fea.cli import fea
+from fea.febio import read_feb
+
+RECORD = "0123456789abcdef"
+
+
+def _record_db(path, rotation, shift):
+    meshes = {}
+    for structure, name in (("tooth", "outer"), ("enamel", "enamel"), ("pulp", "pulp")):
+        m = tooth_mesh("mandibular_incisor", {}, structure, voxel_mm=0.3)
+        meshes[f"tooth/1/{name}"] = (m.vertices @ rotation.T + shift, m.faces)
+    db = store.open(path)
+    db.write_record(RecordContent(
+        record_id=RECORD,
+        meta={"subject": "a1b2c3d4e5f60718", "age": 30.0, "gender": "F", "jaw": "lower", "tooth_types": ["mandibular_incisor"]},
+        provenance={"dentdb_version": "0.1.0", "input_hash": "ab" * 32, "parameters": {}, "time": "2026-01-01T00:00:00+00:00",
+                    "deidentification": {"profile": "PS3.15 Basic"}, "series_uid_hash": RECORD},
+        spacing=(0.2, 0.2, 0.2), origin=(0, 0, 0), direction=np.eye(3), shape=(1, 1, 1), meshes=meshes,
+        teeth=[{"index": 1, "long_axis": (rotation @ [0, 0, 1.0]).tolist(), "centroid": shift.tolist()}]))
+    return meshes
+
+
+def test_export_record_and_check(tmp_path):
+    rotation = Rotation.from_euler("xyz", [20, -30, 50], degrees=True).as_matrix()
+    shift = np.array([10.0, -20.0, 35.0])
+    meshes = _record_db(tmp_path / "db", rotation, shift)
+    out = tmp_path / "inc.feb"
+    runner = CliRunner()
+    res = runner.invoke(fea, ["export", "--db", str(tmp_path / "db"), RECORD, "--load", "tipping:1N", "--size", "1.0",
+                              "--materials", "literature", "--out", str(out), "--vtu"])
+    assert res.exit_code == 0, res.output
+    assert "2 layers across the PDL, 0 inverted" in res.output
+    model = read_feb(out)
+    assert {m.name for m in model.materials} == {"enamel", "dentine", "pdl", "bone"}
+    assert model.params["materials"]["pdl"]["E_MPa"] == 0.67
+    # the model frame maps the crown back onto the record's LPS surface
+    frame = np.array(model.params["frame_to_lps"])
+    crown = model.nodes[np.unique(model.surfaces["tipping_patch"])]
+    lps = crown @ frame[:3, :3].T + frame[:3, 3]
+    outer = trimesh.Trimesh(*meshes["tooth/1/outer"])
+    assert np.abs(trimesh.proximity.closest_point(outer, lps)[1]).max() < 0.15
+    vtu = meshio.read(out.with_suffix(".vtu"))
+    assert set(np.unique(vtu.cell_data["region"][0])) == {1, 2, 3, 4}
+    assert store.open(tmp_path / "db").list_results("fe_model") == [f"{RECORD}_tooth1_tipping1N"]
+
+    res = runner.invoke(fea, ["solve", str(out)])
+    assert res.exit_code == 2 and "febio.org" in res.output
+    res = runner.invoke(fea, ["solve", str(out), "--check"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.output[res.output.index("{"):res.output.rindex("}") + 1])
+    assert summary["units"] == {"displacement": "mm", "stress": "MPa"}
+    assert 1e-4 < summary["max_displacement_mm"] < 0.5
+    assert (tmp_path / "inc_check.vtu").exists()
+
+
+def test_export_refuses_bad_arguments(tmp_path):
+    runner = CliRunner()
+    res = runner.invoke(fea, ["export", "--phantom", "mandibular_incisor", "--load", "twist:2N", "--out", str(tmp_path / "x.feb")])
+    assert res.exit_code == 1 and "tipping:<F>N" in res.output
+    res = runner.invoke(fea, ["export", "--load", "tipping:2N", "--out", str(tmp_path / "x.feb")])
+    assert res.exit_code == 1 and "--db DB RECORD" in res.output
+    assert not (tmp_path / "x.feb").exists()
