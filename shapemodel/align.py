@@ -26,6 +26,10 @@ SCHEDULE_FRACTIONS = (0.5, 0.25, 0.1, 0.05)
 #: Initial candidates whose mean distance after the screening ICP (coarsest stage) exceeds this multiple of the
 #: best one are dropped.
 CANDIDATE_KEEP_RATIO = 1.5
+#: Candidates that keep the skewness-resolved axis signs; a flipped candidate replaces the best of
+#: them only when its mean surface distance is lower by more than FLIP_MARGIN (relative).
+UNFLIPPED = ("moments+1+1+1", "centroids", "identity", "given")
+FLIP_MARGIN = 0.1
 #: Source samples used to screen the initial candidates (the samples are in random order).
 SCREEN_POINTS = 500
 
@@ -340,7 +344,8 @@ def rigid_register(source: trimesh.Trimesh, target: trimesh.Trimesh, init="momen
     init : {"moments", "identity"} or (4, 4) array
         ``"moments"`` tries the four proper sign patterns of the matched principal axes plus a
         centroid-only shift and keeps the candidate with the smallest mean surface distance after
-        refinement. ``"identity"`` is plain ICP from the current pose.
+        refinement; a candidate with flipped axis signs must beat the skewness-resolved ones by
+        `FLIP_MARGIN` (near-symmetric shapes). ``"identity"`` is plain ICP from the current pose.
     method : {"point_to_plane", "point_to_point"}
         open3d transformation estimation.
     scaling : bool
@@ -400,16 +405,19 @@ def rigid_register(source: trimesh.Trimesh, target: trimesh.Trimesh, init="momen
             screen_cloud, target_cloud, schedule[0], start, estimation, screen_criteria)
         transform = np.array(result.transformation)
         screened.append((score(transform), name, start, transform))
-    screened.sort(key=lambda c: c[0])
+    # Unflipped candidates first, so that a flipped one screening into the same pose is dropped.
+    screened.sort(key=lambda c: (c[1] not in UNFLIPPED, c[0]))
+    best_screened = min(c[0] for c in screened)
     survivors = []
     for candidate in screened:
         # Candidates that screened into the same pose are one candidate.
         pose = apply_transform(candidate[3], probe_points)
-        if candidate[0] <= CANDIDATE_KEEP_RATIO * screened[0][0] + 1e-9 and all(
+        close = candidate[0] <= CANDIDATE_KEEP_RATIO * best_screened + 1e-9
+        if (close or candidate[1] in UNFLIPPED) and all(
                 np.abs(pose - apply_transform(s[3], probe_points)).max() > 0.1 * schedule[0]
                 for s in survivors):
             survivors.append(candidate)
-    best = None
+    refined = []
     for _, name, start, transform in survivors:
         transform, iterations = _icp_schedule(source_cloud, target_cloud, transform, schedule,
                                               estimation, max_iterations, tolerance, probe_points)
@@ -417,9 +425,15 @@ def rigid_register(source: trimesh.Trimesh, target: trimesh.Trimesh, init="momen
             transform, more = _umeyama_refine(source_points, target_query, transform, schedule[-1],
                                               max_iterations, tolerance)
             iterations += more
-        distance = score(transform)
-        if best is None or distance < best[0]:
-            best = (distance, name, start, transform, iterations)
+        refined.append((score(transform), name, start, transform, iterations))
+    # Near-symmetric shapes (a molar turned 180 degrees about its long axis) fit almost equally
+    # well flipped; the skewness-resolved axes decide unless a flip fits clearly better.
+    best = min(refined, key=lambda c: c[0])
+    unflipped = [c for c in refined if c[1] in UNFLIPPED]
+    if unflipped and best[1] not in UNFLIPPED:
+        best_unflipped = min(unflipped, key=lambda c: c[0])
+        if best[0] > (1.0 - FLIP_MARGIN) * best_unflipped[0]:
+            best = best_unflipped
     distance, name, start, transform, iterations = best
     final = o3d.pipelines.registration.evaluate_registration(
         source_cloud, target_cloud, schedule[-1], transform)

@@ -168,3 +168,18 @@ def test_align_group_to_first_and_to_mean():
     # the mean shape is closer to the group on average than any single member
     assert mean.residuals["mean_mm"].mean() < first.residuals["mean_mm"].mean()
     assert mean.params["reference"] == "mean" and "register" in mean.params
+
+
+def test_near_symmetric_tooth_keeps_its_skewness_resolved_axes():
+    # A population molar that fits the mean molar about 4% better turned 180 degrees about its long
+    # axis (mesial/distal and buccal/lingual swapped) than in its own tooth frame.
+    params = {"crown_width": 10.6589, "crown_depth": 9.7851, "crown_height": 6.9785,
+              "cusp_height": 2.0805, "root_length": 14.3228, "root_divergence": 17.2898,
+              "enamel_thickness": 1.9979, "pulp_scale": 1.1042}
+    mean = tooth_mesh(TOOTH, {}, voxel_mm=0.25)
+    pose = rigid(Rotation.from_euler("xyz", [25.0, -30.0, 40.0], degrees=True).as_matrix(),
+                 [5.0, -3.0, 8.0])
+    member = transform_mesh(tooth_mesh(TOOTH, params, voxel_mm=0.25), pose)
+    registration = rigid_register(member, mean)
+    tooth_frame_error = rotation_angle_deg((registration.transform @ pose)[:3, :3])
+    assert tooth_frame_error < 8.0, (tooth_frame_error, registration.init_candidate)
