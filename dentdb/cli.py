@@ -30,6 +30,9 @@ def _open_existing(db_path: str):
 LAZY_COMMANDS = {
     "phantom": "dentdb.phantom.cli:phantom",
     "render": "dentdb.render:render_command",
+    "align": "shapemodel.cli:align_command",
+    "correspond": "shapemodel.cli:correspond_command",
+    "heightmaps": "shapemodel.cli:heightmaps_command",
     "prior": "shapemodel.prior_cli:prior",
     "fea": "fea.cli:fea",
 }
