@@ -286,12 +286,14 @@ class ToothField:
     def build(cls, shape: "ToothShape", step: float, margin: float = 2.0) -> "ToothField":
         lo, hi = shape.bounds(margin)
         n = np.ceil((hi - lo) / step).astype(int) + 1
-        outer = sample_grid(shape.outer, lo, n, step, coarse=3)
+        # exact down to the dentine-enamel junction, enamel_thickness inside
+        outer = sample_grid(shape.outer, lo, n, step, coarse=3,
+                            levels=(-shape.params["enamel_thickness"] - 0.1, 0.0))
+        z = (lo[2] + step * np.arange(n[2])).astype(np.float32)
+        core = outer + shape.enamel_offset(z)[None, None, :].astype(np.float32)
         band = (outer > -0.3) & (outer < 0.65)
         grad_sq = sum(g[band] ** 2 for g in np.gradient(outer, step))
         outer[band] /= np.sqrt(np.maximum(grad_sq, 1e-6)).astype(np.float32)
-        # the dentine-enamel junction lies up to 2.5 mm inside: sampled in its own right
-        core = sample_grid(shape.dentine_core, lo, n, step, coarse=3, lipschitz=3.0)
         plo, phi = shape.pulp_bounds(0.5)
         pn = np.ceil((phi - plo) / step).astype(int) + 1
         pulp = sample_grid(shape.pulp, plo, pn, step, coarse=3)

@@ -7,17 +7,17 @@ from scipy import ndimage
 __all__ = ["sample_grid"]
 
 
-def sample_grid(func, lo, shape, step: float, coarse: int = 4, lipschitz: float = 1.0) -> np.ndarray:
-    """Values of a 1-Lipschitz implicit function on a grid, exact only near its zero level.
+def sample_grid(func, lo, shape, step: float, coarse: int = 4, levels=(0.0, 0.0)) -> np.ndarray:
+    """Values of a 1-Lipschitz implicit function on a grid, exact only near the levels of interest.
 
     The function is evaluated on a grid ``coarse`` times coarser; fine points are evaluated exactly
-    in coarse cells that the surface can reach (a corner closer than the cell diagonal) and filled by
-    trilinear interpolation elsewhere, where only the sign matters.
+    in coarse cells that a level set in ``levels`` can reach (a corner value within one cell diagonal
+    of the range) and filled by trilinear interpolation elsewhere.
 
     Parameters
     ----------
     func : callable
-        ``func(points (N, 3)) -> (N,)``, negative inside, changing at most ``lipschitz`` per mm.
+        ``func(points (N, 3)) -> (N,)``, negative inside, changing at most 1 per mm.
     lo : array_like, shape (3,)
         Coordinates (x, y, z) of grid point ``[0, 0, 0]``.
     shape : tuple of 3 ints
@@ -26,8 +26,9 @@ def sample_grid(func, lo, shape, step: float, coarse: int = 4, lipschitz: float 
         Grid step in mm.
     coarse : int
         Coarsening factor.
-    lipschitz : float
-        Bound on the gradient magnitude of ``func``.
+    levels : (float, float)
+        Range of function values whose level sets must be exact (e.g. ``(-t, 0)`` for the surface
+        and an offset surface ``t`` inside).
 
     Returns
     -------
@@ -44,7 +45,8 @@ def sample_grid(func, lo, shape, step: float, coarse: int = 4, lipschitz: float 
     fine_coords = np.broadcast_arrays(*fine_coords)
     out = ndimage.map_coordinates(vals_c, fine_coords, order=1, mode="nearest").astype(np.float32)
     # A coarse cell needs exact values when any corner is within one cell diagonal of the surface.
-    near_c = np.abs(vals_c) < lipschitz * step * coarse * np.sqrt(3.0) * 1.05
+    reach = step * coarse * np.sqrt(3.0) * 1.05
+    near_c = (vals_c > levels[0] - reach) & (vals_c < levels[1] + reach)
     near_cell = np.zeros([n - 1 for n in nc], dtype=bool)
     for dx in (0, 1):
         for dy in (0, 1):

@@ -217,12 +217,16 @@ class Scene:
         margin = top_level + 1.0 + 3.0 * bool(self.metal)
         for tooth in self.teeth:
             lo, hi = tooth.aabb(margin)
-            outside = np.maximum(np.maximum(lo - p, p - hi), 0.0)
-            box_gap = np.sqrt(np.einsum("ij,ij->i", outside, outside))
-            sel = np.nonzero(box_gap == 0)[0]
-            # surfaces of this tooth lie at least `margin - top_level` inside its box
-            far = box_gap > 0
-            clear[far] = np.minimum(clear[far], box_gap[far] + (margin - top_level - 3.0 * bool(self.metal)))
+            if clearance:
+                outside = np.maximum(np.maximum(lo - p, p - hi), 0.0)
+                box_gap = np.sqrt(np.einsum("ij,ij->i", outside, outside))
+                sel = np.nonzero(box_gap == 0)[0]
+                # surfaces of this tooth lie at least `margin - top_level` inside its box
+                far = box_gap > 0
+                clear[far] = np.minimum(clear[far], box_gap[far] + (margin - top_level - 3.0 * bool(self.metal)))
+            else:
+                sel = np.nonzero((p[:, 0] >= lo[0]) & (p[:, 0] <= hi[0]) & (p[:, 1] >= lo[1])
+                                 & (p[:, 1] <= hi[1]) & (p[:, 2] >= lo[2]) & (p[:, 2] <= hi[2]))[0]
             if len(sel) == 0:
                 continue
             q = tooth.to_frame(p[sel])
