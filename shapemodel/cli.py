@@ -141,7 +141,8 @@ def _tooth_type(record, mesh_name: str, given: str | None) -> str:
                                f"{mesh_name!r} (tooth_types {types}); give --tooth-type")
 
 
-def _landmarks(source: str, records, aligned, transforms, mesh_name, tooth_type):
+def _landmarks(source: str, records, aligned, transforms, mesh_name, tooth_type,
+               cervical_height):
     """One landmark dict per aligned mesh (aligned-frame coordinates)."""
     from .landmarks import detect_landmarks, read_landmarks
     from .align import apply_transform
@@ -151,7 +152,7 @@ def _landmarks(source: str, records, aligned, transforms, mesh_name, tooth_type)
         if source == "auto":
             kind = _tooth_type(record, mesh_name, tooth_type)
             try:
-                result.append(detect_landmarks(mesh, kind))
+                result.append(detect_landmarks(mesh, kind, cervical_height=cervical_height))
             except ValueError as exc:
                 raise click.ClickException(f"record {record.record_id}: {exc}") from None
             continue
@@ -227,19 +228,23 @@ def align_command(db_path, group, mesh_name, name, **align_options):
                  help="'auto' (detected on the aligned meshes), 'record' (stored with each record) "
                       "or a folder of <record_id>.mrk.json / .fcsv files."),
     click.option("--tooth-type", default=None, help="Tooth type for auto landmarks (default: the record's)."),
+    click.option("--cervical-height", type=float, default=0.0, show_default=True,
+                 help="Auto landmarks: height (mm, along z of the aligned frame) of the cervical "
+                      "points; 0 is the frame origin (the reference centroid in the principal frame)."),
     click.option("--n-refine", type=click.IntRange(min=0), default=2, show_default=True),
     click.option("--smoothing", type=click.FloatRange(min=0), default=0.0, show_default=True,
                  help="Landmark spline smoothing (0 = landmarks exact)."),
 ] + ALIGN_OPTIONS)
 def correspond_command(db_path, group, mesh_name, name, alignment, landmark_source, tooth_type,
-                       n_refine, smoothing, **align_options):
+                       cervical_height, n_refine, smoothing, **align_options):
     """Dense correspondence of a group (landmark TPS + projection); stores correspondence/NAME."""
     from .correspond import correspond_group
 
     db = _open(db_path)
     ids, aligned, records, transforms, reference, source = _aligned_group(
         db, group, mesh_name, alignment, name, align_options)
-    landmarks = _landmarks(landmark_source, records, aligned, transforms, mesh_name, tooth_type)
+    landmarks = _landmarks(landmark_source, records, aligned, transforms, mesh_name, tooth_type,
+                           cervical_height)
     from .landmarks import shared_names
 
     names = shared_names(*landmarks)
@@ -260,7 +265,9 @@ def correspond_command(db_path, group, mesh_name, name, alignment, landmark_sour
               "projection_mean_mm": result.projection_mean_mm,
               "projection_max_mm": result.projection_max_mm}
     attrs = {"group": group, "mesh": mesh_name, "alignment": source,
-             "landmark_source": landmark_source, "params": result.params}
+             "landmark_source": landmark_source, "params": result.params,
+             "landmark_params": {"tooth_type": tooth_type, "cervical_height_mm": cervical_height}
+             if landmark_source == "auto" else {}}
     db.put_result("correspondence", name, arrays, attrs)
     click.echo(f"corresponded {len(ids)} meshes with {len(names)} landmarks, "
                f"{result.vertices.shape[1]} points each -> correspondence/{name}")
