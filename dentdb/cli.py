@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import click
+import numpy as np
 
 from . import __version__
 
@@ -170,10 +171,14 @@ def _stage_params(items) -> dict:
 
 
 def _cell_text(value) -> str:
-    if isinstance(value, (list, tuple)):
-        return ";".join(str(v) for v in value)
+    """A catalog cell as text: lists ';'-joined (as in manifests), missing as '', floats to 10
+    significant digits (spacings derived from positions carry float noise in the last digit)."""
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return ";".join(_cell_text(v) for v in value)
     if value is None or (isinstance(value, float) and value != value):
         return ""
+    if isinstance(value, (float, np.floating)):
+        return f"{value:.10g}"
     return str(value)
 
 
@@ -276,9 +281,9 @@ def _print_record(rec) -> None:
     g = rec.geometry
     click.echo("  geometry:")
     click.echo(f"    shape (k, j, i): {g['shape']}")
-    click.echo(f"    spacing (mm): {g['spacing']}")
-    click.echo(f"    origin (LPS mm): {g['origin']}")
-    click.echo(f"    direction: {g['direction'].round(6).tolist()}")
+    click.echo(f"    spacing (mm): {_cell_text(g['spacing'])}")
+    click.echo(f"    origin (LPS mm): {_cell_text(g['origin'])}")
+    click.echo(f"    direction (columns i, j, k): {_cell_text(g['direction'].T.ravel())}")
     click.echo(f"  volume stored: {'yes' if rec.has_volume else 'no'}; labels: "
                f"{'yes' if rec.segmentation is not None else 'no'}")
     p = rec.provenance
@@ -288,16 +293,27 @@ def _print_record(rec) -> None:
     deid = p.get("deidentification") or {}
     click.echo(f"    de-identification: {deid.get('profile', '')} "
                f"({', '.join(deid.get('options', []))})")
-    click.echo("    parameters: " + json.dumps(p.get("parameters", {}), sort_keys=True))
+    parameters = dict(p.get("parameters", {}))
+    reports = (parameters.get("mesh") or {}).get("reports", {})
+    click.echo("    parameters:")
+    for stage, value in parameters.items():
+        if isinstance(value, dict):
+            value = {k: v for k, v in value.items() if k != "reports"}  # shown with the meshes
+        click.echo(f"      {stage}: {json.dumps(value, sort_keys=True)}")
     if rec.segmentation is not None:
         s = rec.segmentation
-        click.echo(f"  segmentation: {len(s['means'])} classes, log-likelihood "
-                   f"{s['log_likelihood']:.6g}, {s['n_iter']} iterations, converged {s['converged']}")
+        classes = ", ".join(f"{code}:{mean:.0f}" for code, mean in zip(s["class_codes"], s["means"]))
+        click.echo(f"  segmentation: {len(s['means'])} classes (label:mean {classes}), "
+                   f"log-likelihood {s['log_likelihood']:.6g}, {s['n_iter']} iterations, "
+                   f"converged {s['converged']}")
     names = rec.mesh_names()
     click.echo(f"  meshes: {len(names)}")
     for name in names:
         mesh = rec.mesh(name)
-        click.echo(f"    {name}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces")
+        report = reports.get(name, {})
+        extra = (f", watertight {report['watertight']}, {report['volume']:.1f} mm^3"
+                 if "watertight" in report and "volume" in report else "")
+        click.echo(f"    {name}: {len(mesh.vertices)} vertices, {len(mesh.faces)} faces{extra}")
     click.echo(f"  teeth: {len(rec.teeth)}")
     for tooth in rec.teeth:
         click.echo("    " + json.dumps(tooth, sort_keys=True))
