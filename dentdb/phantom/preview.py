@@ -60,7 +60,9 @@ def render_preview(volume: Volume, labels: np.ndarray | None, out_png, point_lps
         (f"sagittal i={i}", arr[:, :, i], None if labels is None else labels[:, :, i], dj, dk, False,
          "j (mm)", "k (mm)"),
     ]
+    # window up to the enamel: metal would flatten everything else
     lo, hi = np.percentile(arr, [1, 99.9])
+    hi = min(hi, 3500.0)
     fig, axes = plt.subplots(1, 2, figsize=(12, 6))
     for ax, (name, img, lab, px, py, down, xl, yl) in zip(axes, views):
         w, h = img.shape[1] * px, img.shape[0] * py
