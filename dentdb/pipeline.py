@@ -350,17 +350,22 @@ def _run_all(tasks: list[_Task], jobs: int, summary: IngestSummary, database, pr
 
     bar = tqdm(total=len(tasks), unit="series", desc="ingest", file=sys.stderr,
                disable=not progress or not tasks)
-    last_refresh = time.monotonic()
+    last_refresh = [time.monotonic()]
+
+    def keep_catalog_current():
+        if time.monotonic() - last_refresh[0] > CATALOG_REFRESH_SECONDS:
+            database.refresh_catalog(write=True)
+            last_refresh[0] = time.monotonic()
+
     try:
         if jobs == 1 or len(tasks) <= 1:
             for task in tasks:
                 _record_outcome(_run_task(task), summary, bar, on_outcome)
-                if time.monotonic() - last_refresh > CATALOG_REFRESH_SECONDS:
-                    database.refresh_catalog(write=True)
-                    last_refresh = time.monotonic()
+                keep_catalog_current()
             return
         context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=context) as pool:
+        pool = ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=context)
+        try:
             pending = {pool.submit(_run_task, task): task for task in tasks}
             while pending:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -371,9 +376,13 @@ def _run_all(tasks: list[_Task], jobs: int, summary: IngestSummary, database, pr
                     except Exception as exc:  # noqa: BLE001 - a worker died (killed, OOM)
                         outcome = ("rejected", task.series, f"worker process failed: {exc}", [])
                     _record_outcome(outcome, summary, bar, on_outcome)
-                if time.monotonic() - last_refresh > CATALOG_REFRESH_SECONDS:
-                    database.refresh_catalog(write=True)
-                    last_refresh = time.monotonic()
+                keep_catalog_current()
+        except BaseException:
+            # Interrupted (Ctrl-C): drop the queued series instead of waiting for all of them;
+            # records already renamed into place are complete and stay.
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
+        pool.shutdown()
     finally:
         bar.close()
 
