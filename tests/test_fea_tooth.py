@@ -138,9 +138,9 @@ def test_two_identical_teeth_share_a_contact_push_equally():
     and the two contact patches then move together (compatibility)."""
     from fea.tetmesh import phantom_pair
 
-    pair = tooth_model_mesh(phantom_pair(TOOTH, TOOTH, gap=0.3, voxel_mm=0.3), size=1.0)
+    pair = tooth_model_mesh(phantom_pair(TOOTH, TOOTH, gap=0.3, voxel_mm=0.3), size=1.2)
     assert pair.quality["inverted"] == 0 and pair.quality["layers_pdl"] >= 2
-    model = build_model(pair, load_materials("literature"), "contact:3N")
+    model = build_model(pair, load_materials("dissertation-2014"), "contact:3N")
     info = model.params["load"]
     assert info["contact_force_N"] == pytest.approx(1.5, rel=0.05)
     sol = solve_linear(model)
