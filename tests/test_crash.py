@@ -23,13 +23,18 @@ N_SERIES = 6
 CHILD = """
 import sys
 from dentdb.pipeline import ingest
+from dentdb.store import DatabaseBusy
 
 def report(status, series, detail):
     print(status, detail, flush=True)
 
-ingest(sys.argv[1], sys.argv[2], segment=False, progress=False, on_outcome=report,
-       force=sys.argv[3] == "force")
-print("done", flush=True)
+try:
+    ingest(sys.argv[1], sys.argv[2], segment=False, progress=False, on_outcome=report,
+           force=sys.argv[3] == "force")
+except DatabaseBusy:
+    print("busy", flush=True)
+else:
+    print("done", flush=True)
 """
 
 
@@ -150,3 +155,22 @@ def test_kill_at_several_points_then_resume(tmp_path, scans):
     child = Child(tmp_path, scans_dir, db_dir, force=True)
     assert child.kill_when(lambda: len(child.stored()) >= 2 and bool(temp_files(records_dir)))
     assert check_invariants(db_dir, child.stored(), hashes) == ids
+
+
+def test_two_concurrent_ingests_serialise_or_one_fails(tmp_path, scans):
+    scans_dir, hashes = scans
+    db_dir = tmp_path / "db"
+    store.open(db_dir)
+    first = Child(tmp_path, scans_dir, db_dir)
+    while not first.lines and first.proc.poll() is None:  # the first holds the lock
+        time.sleep(0.01)
+    second = Child(tmp_path, scans_dir, db_dir)
+    for child in (first, second):
+        child.proc.wait()
+        child.reader.join(timeout=10)
+    assert first.lines[-1] == ["done"]
+    # The second either waited for the first (and found everything stored) or gave up cleanly.
+    assert second.lines[-1] in (["done"], ["busy"])
+    assert second.stored() == []
+    assert len(first.stored()) == N_SERIES
+    assert len(check_invariants(db_dir, first.stored(), hashes)) == N_SERIES
