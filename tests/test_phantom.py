@@ -36,19 +36,30 @@ def molar_on_wax():
 
 def test_pdl_is_quarter_millimetre_in_fine_truth_labels(bone_block):
     tooth = bone_block.teeth[0]
-    # a 2 mm slab across the root, well below the alveolar crest
-    lab, _ = bone_block.truth_labels(_frame_grid(tooth, (-4.0, -5.5, -8.0), (4.0, 5.5, -6.0)))
-    pdl = lab == L.SOFT_TISSUE
-    to_tooth = ndimage.distance_transform_edt(~np.isin(lab, L.TOOTH_CLASSES), sampling=FINE)
-    to_bone = ndimage.distance_transform_edt(~np.isin(lab, L.BONE_CLASSES), sampling=FINE)
-    # across a layer of thickness t, distance to one side plus distance to the other is t; each
-    # distance to the nearest voxel centre of the other phase overshoots by half a voxel on average
-    thickness = (to_tooth + to_bone)[pdl] - FINE
+    # a 2 mm slab across the root, well below the alveolar crest, labelled on a 0.05 mm grid
+    grid = _frame_grid(tooth, (-4.0, -5.5, -8.0), (4.0, 5.5, -6.0))
+    lab, _ = bone_block.truth_labels(grid)
+    pdl, bone = lab == L.SOFT_TISSUE, np.isin(lab, L.BONE_CLASSES)
     assert pdl.sum() > 1000
-    assert np.median(thickness) == pytest.approx(0.25, abs=0.02)
-    assert np.percentile(thickness, 10) > 0.2 and np.percentile(thickness, 90) < 0.3
-    # bone surrounds the PDL: no PDL voxel is farther from bone than the layer plus a voxel
-    assert to_bone[pdl].max() <= 0.25 + FINE + 1e-9
+    # the PDL/bone interface lies between face-neighbour voxel pairs; its exact distance from the
+    # root surface is the PDL thickness
+    inner, outer = [], []
+    for axis in range(3):
+        a = [slice(None)] * 3
+        b = [slice(None)] * 3
+        a[axis], b[axis] = slice(0, -1), slice(1, None)
+        for p_sl, b_sl in ((a, b), (b, a)):
+            hit = pdl[tuple(p_sl)] & bone[tuple(b_sl)]
+            inner.append(grid[tuple(p_sl)][hit])
+            outer.append(grid[tuple(b_sl)][hit])
+    inner, outer = np.concatenate(inner), np.concatenate(outer)
+    thickness = 0.5 * (tooth.signed_distance("tooth", inner) + tooth.signed_distance("tooth", outer))
+    assert len(thickness) > 1000
+    assert np.median(thickness) == pytest.approx(0.25, abs=0.01)
+    assert np.percentile(thickness, 5) > 0.22 and np.percentile(thickness, 95) < 0.28
+    # every PDL voxel lies between the root surface and 0.25 mm (+ half a voxel) from it
+    d = tooth.signed_distance("tooth", grid[pdl])
+    assert d.min() > -FINE and d.max() < 0.25 + FINE
 
 
 def _enamel_thickness_at(specimen, tooth, point_frame, half=1.2, depth=3.2):

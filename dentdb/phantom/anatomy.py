@@ -386,7 +386,7 @@ def _tooth_shape_cached(tooth_type: str, items: tuple) -> ToothShape:
     s.neck = _box_from_z(0.4 * w, 0.42 * d, -trunk, 1.5, 1.2)
     z_root = 1.0
     if family == "molar":
-        rc = 0.27 * min(w, d)
+        rc = max(0.27 * min(w, d), te + 1.0)
         cx, cy = w / 2 - rc - 0.25, d / 2 - rc - 0.25
         # lowering of each cusp tip below the highest (functional cusps are the taller ones)
         if tooth_type == "maxillary_molar":
@@ -412,7 +412,9 @@ def _tooth_shape_cached(tooth_type: str, items: tuple) -> ToothShape:
                 _root_towards((-0.22 * w, 0.0), (-1, 0), z_root, length - 0.5, div, r0, r_apex, split, "apex_distal"),
             ]
     elif family == "premolar":
-        rb_, rl_ = 0.3 * w, 0.26 * w
+        # cusp spheres at least 1 mm wider than the enamel is thick, or the inward enamel offset
+        # would swallow the dentine under the cusp
+        rb_, rl_ = max(0.3 * w, te + 1.0), max(0.26 * w, te + 0.9)
         drop = 0.25 if tooth_type == "maxillary_premolar" else 0.5
         s.cusps = [
             ("cusp_buccal", np.array([0.0, d / 2 - rb_ - 0.3, h - rb_]), rb_),
@@ -420,7 +422,7 @@ def _tooth_shape_cached(tooth_type: str, items: tuple) -> ToothShape:
         ]
         s.roots = [_root_towards((0.0, 0.0), (-1, 0), z_root, length, div, 0.28 * w, 0.5, 0.22 * d, "apex")]
     elif family == "canine":
-        rc = 0.25 * w
+        rc = max(0.25 * w, te + 1.0)
         tip = np.array([0.0, 0.1 * d, h - rc])
         s.cusps = [("cusp_tip", tip, rc)]
         # ridge cones start thinner than the cusp sphere so the blend leaves the tip where it is
