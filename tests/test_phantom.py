@@ -76,18 +76,24 @@ def _enamel_thickness_at(specimen, tooth, point_frame, half=1.2, depth=3.2):
     return float(to_dentine[near].max())
 
 
-def test_enamel_thick_at_cusps_thin_at_cervical_line(molar_on_wax):
-    tooth = molar_on_wax.teeth[0]
+@pytest.mark.parametrize("tooth_type,n_cusps", [("mandibular_molar", 4), ("maxillary_premolar", 2),
+                                                 ("mandibular_canine", 1)])
+def test_enamel_thick_at_cusps_thin_at_cervical_line(molar_on_wax, tooth_type, n_cusps):
+    if tooth_type == "mandibular_molar":
+        specimen = molar_on_wax
+    else:
+        specimen = make_specimen("teeth_on_wax", (tooth_type,), seed=7, spacing=(0.6, 0.6, 0.6))
+    tooth = specimen.teeth[0]
     marks = tooth_landmarks(tooth.tooth_type, tooth.params)
-    cusps = [_enamel_thickness_at(molar_on_wax, tooth, marks[n]) for n in marks if n.startswith("cusp_")]
-    assert len(cusps) == 4
+    cusps = [_enamel_thickness_at(specimen, tooth, marks[n]) for n in marks if n.startswith("cusp_")]
+    assert len(cusps) == n_cusps
     assert all(1.5 <= t <= 2.5 for t in cusps), cusps
     # the highest cusp carries the nominal enamel thickness
     assert max(cusps) == pytest.approx(tooth.params["enamel_thickness"], abs=0.1)
     shape = tooth_shape(tooth.tooth_type, tooth.params)
     from dentdb.phantom.anatomy import _surface_along
     cervical = _surface_along(shape.outer, np.array([0.0, 0.0, 0.4]), (0, 1, 0))
-    assert _enamel_thickness_at(molar_on_wax, tooth, cervical, depth=1.0) < 0.6
+    assert _enamel_thickness_at(specimen, tooth, cervical, depth=1.0) < 0.6
 
 
 def test_population_parameters_have_the_requested_spread():
