@@ -37,7 +37,8 @@ def round_cone(p: np.ndarray, a, b, ra: float, rb: float) -> np.ndarray:
     pa = p - a
     y = pa @ ba
     z = y - l2
-    x2 = np.sum((pa * l2 - y[:, None] * ba) ** 2, axis=1)
+    v = pa * l2 - y[:, None] * ba
+    x2 = np.einsum("ij,ij->i", v, v)
     y2 = y * y * l2
     z2 = z * z * l2
     k = np.sign(rr) * rr * rr * x2
@@ -52,7 +53,8 @@ def rounded_box(p: np.ndarray, centre, half_extent, radius: float) -> np.ndarray
     q = np.abs(p - np.asarray(centre, dtype=float)) - (np.asarray(half_extent, dtype=float) - radius)
     qp = np.maximum(q, 0.0)
     outside = np.sqrt(np.einsum("ij,ij->i", qp, qp))
-    inside = np.minimum(q.max(axis=-1), 0.0)
+    # column-wise maxima: a reduction along a length-3 axis is slow in numpy
+    inside = np.minimum(np.maximum(np.maximum(q[:, 0], q[:, 1]), q[:, 2]), 0.0)
     return outside + inside - radius
 
 
