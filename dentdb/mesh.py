@@ -29,6 +29,7 @@ DEFAULT_PARAMS = {
     "subvoxel": True,  # fraction field from gray values (False: lightly smoothed binary mask)
     "band_voxels": 2,  # half-width of the boundary band where gray values set the surface
     "min_contrast_sigma": 4.0,  # sides closer than this many noise sigmas: use the mask there
+    "label_margin": 0.05,  # fractions stay this far on the labels' side of 0.5
     "field_smoothing_voxels": "auto",  # Gaussian sigma on the field: auto = 0 sub-voxel, 0.5 binary
     "min_component_mm3": 0.2,  # smaller closed pieces are debris
     "keep_fraction": 0.01,  # ... as are pieces below this fraction of the largest one
@@ -73,15 +74,16 @@ def class_means_from_labels(labels: np.ndarray, array: np.ndarray) -> tuple[np.n
 
 
 def fraction_field(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, means: np.ndarray,
-                   noise_sigma: float, band_voxels: int = 2, min_contrast_sigma: float = 4.0
-                   ) -> np.ndarray:
+                   noise_sigma: float, band_voxels: int = 2, min_contrast_sigma: float = 4.0,
+                   label_margin: float = 0.05) -> np.ndarray:
     """Partial-volume fraction of ``mask`` per voxel, float32 in [0, 1] (see module docstring).
 
     ``labels`` and ``array`` are the label codes and gray values on the same (cropped) grid;
     ``means`` the gray value per label code. Within ``band_voxels`` of the mask boundary a voxel
     takes the fraction its gray value implies between the tissue just inside and just outside;
     elsewhere, where the two sides have no usable contrast, or where the gray value is no mix of
-    the two (beyond either mean by 3 noise sigmas), it keeps the mask value.
+    the two (beyond either mean by 3 noise sigmas), it keeps the mask value. Fractions are kept
+    ``label_margin`` on the mask's side of 0.5, so the surface never cuts off a labelled voxel.
     """
     field = mask.astype(np.float32)
     if mask.all() or not mask.any():
@@ -89,19 +91,31 @@ def fraction_field(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, mean
     dist_in, near_out = ndimage.distance_transform_edt(mask, return_indices=True)
     dist_out, near_in = ndimage.distance_transform_edt(~mask, return_indices=True)
     band = np.maximum(dist_in, dist_out) <= band_voxels
-    # the tissue on each side: that of the voxel one step beyond the nearest boundary voxel
-    b = np.nonzero(band)
-    nin = np.where(mask[b], np.array(b), near_in[(slice(None),) + b])
-    nout = np.where(mask[b], near_out[(slice(None),) + b], np.array(b))
-    mu_in = means[labels[tuple(nin)]]
-    mu_out = means[labels[tuple(nout)]]
-    y = array[b]
+    # the two tissues of the mix: the voxel's own, and that across the nearest boundary. A voxel
+    # is a two-tissue mix only if its own tissue is also the one that borders the mask there
+    # (pulp | thin dentine | air: the air voxel is no pulp-air mix).
+    b = np.array(np.nonzero(band))
+    inside = mask[tuple(b)]
+    across = np.where(inside, near_out[(slice(None),) + tuple(b)], near_in[(slice(None),) + tuple(b)])
+    back = np.where(inside, near_in[(slice(None),) + tuple(across)],
+                    near_out[(slice(None),) + tuple(across)])
+    own_label = labels[tuple(b)]
+    consistent = own_label == labels[tuple(back)]
+    mu_own, mu_across = means[own_label], means[labels[tuple(across)]]
+    mu_in = np.where(inside, mu_own, mu_across)
+    mu_out = np.where(inside, mu_across, mu_own)
+    y = array[tuple(b)]
     contrast = mu_in - mu_out
     tol = 3.0 * noise_sigma
-    usable = (np.isfinite(contrast) & (np.abs(contrast) > min_contrast_sigma * noise_sigma)
+    usable = (consistent & np.isfinite(contrast) & (np.abs(contrast) > min_contrast_sigma * noise_sigma)
               & (y >= np.minimum(mu_in, mu_out) - tol) & (y <= np.maximum(mu_in, mu_out) + tol))
+    b = tuple(b)
     frac = (y - mu_out) / np.where(usable, contrast, 1.0)
-    field[b] = np.where(usable, np.clip(frac, 0.0, 1.0), field[b])
+    # keep the surface on the labels' side of every voxel centre: a canal thinner than the blur
+    # never reaches half intensity, yet the segmentation found it
+    inside_b = mask[b]
+    frac = np.where(inside_b, np.clip(frac, 0.5 + label_margin, 1.0), np.clip(frac, 0.0, 0.5 - label_margin))
+    field[b] = np.where(usable, frac, field[b])
     return field
 
 
@@ -191,7 +205,8 @@ def _surface(mask: np.ndarray, offset_kji: np.ndarray, crop_labels, crop_array, 
     """Mesh of one mask given on a crop whose voxel [0,0,0] is ``offset_kji`` of the volume."""
     if p["subvoxel"]:
         field = fraction_field(mask, crop_labels, crop_array, means, sigma,
-                               int(p["band_voxels"]), float(p["min_contrast_sigma"]))
+                               int(p["band_voxels"]), float(p["min_contrast_sigma"]),
+                               float(p["label_margin"]))
     else:
         field = mask.astype(np.float32)
     sigma_field = p["field_smoothing_voxels"]

@@ -547,7 +547,8 @@ def _name_pulp(codes: np.ndarray, y: np.ndarray, dentine_mean: float | None, clo
     sub_tooth = tooth[box]
     sub_codes = codes[box]
     # pulp has the gray value of soft tissue; whatever class it fell into, nothing else lies inside
-    dark = np.isin(sub_codes, (L.BACKGROUND, L.BASE, L.SOFT_TISSUE, L.TRABECULAR_BONE))
+    # (air is not: crown concavities closed by the sealing would let the pulp leak out)
+    dark = np.isin(sub_codes, (L.BASE, L.SOFT_TISSUE, L.TRABECULAR_BONE))
     sealed = sub_tooth
     if closing_voxels > 0:
         # pad so the closing does not stick to the crop border
@@ -566,7 +567,10 @@ def _name_pulp(codes: np.ndarray, y: np.ndarray, dentine_mean: float | None, clo
     if dentine_mean is not None and deep.sum() >= 20:
         pulp_mean = float(np.median(sub_y[deep]))
         level = dentine_mean - threshold_fraction * (dentine_mean - pulp_mean)
-        canal = inside & (sub_y < level) & (sub_codes != L.ENAMEL)
+        # not within two voxels of the outside: the partial-volume skin of a root is dark too
+        outside = ~ndimage.binary_fill_holes(sub_tooth | pulp)
+        deep_inside = ~ndimage.binary_dilation(outside, iterations=2)
+        canal = deep_inside & (sub_y < level) & (dark | (sub_codes == L.DENTINE))
         pulp = ndimage.binary_propagation(pulp, mask=canal | pulp)
     sub_codes[pulp] = L.PULP
     return int(pulp.sum())
