@@ -127,6 +127,9 @@ def build_model(tm: ToothMesh, materials: dict[str, Material], load: LoadCase | 
     Elements are grouped per region into parts (`<region>_part`, material `<region>`); the PDL
     elements also form the element set "PDL" used by the logfiles. `order=2` gives tet10.
     """
+    from .quality import check_valid
+
+    check_valid(tm.quality, min_dihedral_deg=0.0)  # never export inverted or zero-volume elements
     load = parse_load(load) if isinstance(load, str) else load
     if order not in (1, 2):
         raise ValueError(f"order={order}: expected 1 (tet4) or 2 (tet10)")

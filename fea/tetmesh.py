@@ -22,6 +22,11 @@ Tooth models (`tooth_model_mesh`) are built in six steps:
    and it is not a boundary of the gmsh volumes); the cortical shell likewise by distance to
    the bone block's outer faces.
 
+Element order: tet4 by default; `elevate_to_tet10` (``--order 2``) adds straight-edge midpoint
+nodes. Linear tets lock in the near-incompressible PDL (v = 0.45) and in bending: they are
+too stiff, so compare with tet10 before trusting PDL stresses (measured in
+scripts/bench/bench_fea.py and tests/test_fea_tooth.py).
+
 Why this route: TetGen wrappers left slivers and fTetWild has no region labels (DESIGN.md);
 gmsh meshes discrete volumes from shared triangulations robustly and quickly, and building the
 thin PDL as prism layers gives the required layers at a fraction of the element count.

@@ -148,3 +148,14 @@ def test_two_identical_teeth_share_a_contact_push_equally():
     move_a = (sol.displacement[np.unique(model.surfaces["contact_a_patch"])] @ d).mean()
     move_b = (sol.displacement[np.unique(model.surfaces["contact_b_patch"])] @ d).mean()
     assert move_a > 0 and move_b == pytest.approx(move_a, rel=1e-6)
+
+
+def test_region_volumes_match_the_phantom(tooth):
+    """Enamel by element centroids and the remeshed tooth keep the true volumes within a few %."""
+    from dentdb.phantom import tooth_mesh
+
+    truth = {s: tooth_mesh(TOOTH, {}, s, voxel_mm=0.2).volume for s in ("enamel", "dentine")}
+    got = {k: v["volume_mm3"] for k, v in tooth.quality["regions"].items()}
+    assert got["enamel"] == pytest.approx(truth["enamel"], rel=0.08)
+    # dentine (pulp is a void) plus enamel: the tooth minus its pulp, within the chordal error
+    assert got["enamel"] + got["dentine"] == pytest.approx(truth["enamel"] + truth["dentine"], rel=0.06)
