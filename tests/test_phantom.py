@@ -60,6 +60,12 @@ def test_pdl_is_quarter_millimetre_in_fine_truth_labels(bone_block):
     # every PDL voxel lies between the root surface and 0.25 mm (+ half a voxel) from it
     d = tooth.signed_distance("tooth", grid[pdl])
     assert d.min() > -FINE and d.max() < 0.25 + FINE
+    # the specimen's bone distance agrees with the bone labels (sockets cut 0.25 mm around roots)
+    rng = np.random.default_rng(0)
+    bone_pts = grid[bone][rng.choice(bone.sum(), 2000)]
+    assert bone_block.signed_distance("bone", bone_pts).max() < FINE
+    d_bone = bone_block.signed_distance("bone", grid[pdl][::20])
+    assert d_bone.min() > -FINE and d_bone.max() < 0.25 + FINE
 
 
 def _enamel_thickness_at(specimen, tooth, point_frame, half=1.2, depth=3.2):

@@ -87,10 +87,10 @@ class Arch:
         # sign of px). Newton started beyond it, where the cubic is convex, converges monotonically.
         side = np.where(px >= 0, 1.0, -1.0)
         x = px + side * np.sqrt(np.maximum(py, 0.0) / c) + side
-        for _ in range(30):
-            f = 2 * c * c * x ** 3 + (1 - 2 * c * py) * x - px
-            df = 6 * c * c * x ** 2 + (1 - 2 * c * py)
-            x = x - f / np.where(np.abs(df) < 1e-9, 1e-9, df)
+        a, b = 2 * c * c, 1 - 2 * c * py
+        for _ in range(7):
+            x2 = x * x
+            x -= ((a * x2 + b) * x - px) / np.maximum(3 * a * x2 + b, 1e-9)
         dist = np.hypot(px - x, py - c * x * x)
         s = np.where(py < c * px * px, dist, -dist)
         return s, self.arc_length(x), q[:, 2]
