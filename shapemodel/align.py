@@ -23,8 +23,8 @@ from .distances import MeshQuery, as_trimesh, sample_surface, surface_distances
 AXIS_FLIPS = ((1, 1, 1), (1, -1, -1), (-1, 1, -1), (-1, -1, 1))
 #: Default coarse-to-fine correspondence distances as fractions of the target's RMS radius.
 SCHEDULE_FRACTIONS = (0.5, 0.25, 0.1, 0.05)
-#: Initial candidates whose mean distance after the screening ICP (coarsest stage) exceeds this multiple of the
-#: best one are dropped.
+#: Initial candidates whose mean distance after the screening ICP (coarsest stage) exceeds this
+#: multiple of the best one are dropped.
 CANDIDATE_KEEP_RATIO = 1.5
 #: Candidates that keep the skewness-resolved axis signs; a flipped candidate replaces the best of
 #: them only when its mean surface distance is lower by more than FLIP_MARGIN (relative).

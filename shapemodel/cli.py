@@ -193,7 +193,8 @@ ALIGN_OPTIONS = [
 GROUP_OPTIONS = [
     click.option("--db", "db_path", required=True, type=click.Path(file_okay=False),
                  help="Database folder."),
-    click.option("--group", required=True, help='Records to use, e.g. \'tooth_types == "mandibular_molar"\'.'),
+    click.option("--group", required=True,
+                 help='Records to use (dentdb query filter), e.g. \'jaw == "lower"\'.'),
     click.option("--mesh", "mesh_name", default="tooth/1/outer", show_default=True,
                  help="Mesh of each record to use."),
     click.option("--name", required=True, help="Name of the stored result."),

@@ -64,11 +64,11 @@ def main() -> None:
     n_vertices = np.mean([len(m.vertices) for m in meshes])
     print(f"{args.n} {TOOTH} meshes at {args.voxel} mm: {n_vertices:.0f} vertices on average")
 
-    def reference_queries():
-        for mesh in meshes[1:]:
-            MeshQuery(meshes[0]).closest_points(mesh.vertices)
-    _, t_reference = timed(reference_queries)
-    t_reference /= args.n - 1
+    def reference_query():
+        """Per-mesh time of the reference operation (best of the group: least disturbed)."""
+        return min(timed(lambda: MeshQuery(meshes[0]).closest_points(m.vertices))[1]
+                   for m in meshes[1:])
+    t_before = reference_query()
 
     group, t_align = timed(lambda: align_group(meshes, reference="first"))
     aligned = group.aligned(meshes)
@@ -78,7 +78,11 @@ def main() -> None:
     per_shape = {"align": t_align / args.n, "landmarks": t_landmarks / args.n,
                  "correspond": t_correspond / (args.n - 1)}
     per_shape["total"] = sum(per_shape.values())
-    print(f"reference: one closest-point query of a mesh's vertices: {1e3 * t_reference:.1f} ms")
+    # measured before and after the stages: a busy machine shows as a difference between the two
+    t_after = reference_query()
+    t_reference = 0.5 * (t_before + t_after)
+    print(f"reference: one closest-point query of a mesh's vertices: {1e3 * t_reference:.1f} ms "
+          f"(before {1e3 * t_before:.1f}, after {1e3 * t_after:.1f})")
     for stage, seconds in per_shape.items():
         print(f"  {stage:<11s} {1e3 * seconds:8.1f} ms per shape  = {seconds / t_reference:6.1f} x reference")
 
@@ -97,12 +101,15 @@ def main() -> None:
         truth = tooth_landmarks(TOOTH, params[k])
         errors = np.linalg.norm(apply_transform(to_tooth, carried)
                                 - np.array([truth[n] for n in names]), axis=1)
-        transfer.append(errors.max())
+        transfer.append(errors)
     print(f"tooth-frame rotation after alignment: median {np.median(rotation_errors):.2f} deg, "
           f"max {np.max(rotation_errors):.2f} deg")
     print(f"corresponded points to the true surface: max over shapes {np.max(surface):.3f} mm")
-    print(f"true landmarks carried by the correspondence: worst {np.max(transfer):.3f} mm, "
-          f"median of per-shape worst {np.median(transfer):.3f} mm")
+    transfer = np.array(transfer)
+    print("true landmarks carried by the correspondence (auto landmarks detected in the aligned "
+          "frame), median / max over shapes (mm):")
+    for name, column in zip(names, transfer.T):
+        print(f"  {name:<20s} {np.median(column):.3f} / {column.max():.3f}")
 
 
 if __name__ == "__main__":
