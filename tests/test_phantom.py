@@ -250,3 +250,22 @@ def test_bad_input_messages():
         make_specimen(spacing=(0.2, 0, 0.2))
     with pytest.raises(ValueError, match="crown_wdth"):
         tooth_mesh("mandibular_molar", {"crown_wdth": 3.0})
+
+
+def test_cli_generate_and_preview(tmp_path):
+    from click.testing import CliRunner
+
+    from dentdb.phantom.cli import phantom
+
+    runner = CliRunner()
+    out = tmp_path / "pop"
+    result = runner.invoke(phantom, ["generate", str(out), "--n", "1", "--kind", "teeth_on_wax",
+                                     "--tooth", "mandibular_incisor", "--spacing", "0.6"])
+    assert result.exit_code == 0, result.output
+    row = next(csv.DictReader(open(out / "manifest.csv")))
+    png = tmp_path / "p.png"
+    result = runner.invoke(phantom, ["preview", str(out / row["folder"]), "--out", str(png)])
+    assert result.exit_code == 0, result.output
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    result = runner.invoke(phantom, ["preview", str(tmp_path)])
+    assert result.exit_code != 0 and "truth" in result.output
