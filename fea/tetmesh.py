@@ -535,15 +535,33 @@ def tooth_model_mesh(teeth, *, size: float = 0.6, pdl_thickness: float = 0.25, p
         below it.
     bone_margin, bone_below_apex : bone block extent beyond the PDL sideways and below (mm).
     bone_size : element size on the bone block faces and inside (default 2 * size).
-    pulp : "void" (a cavity), "region" (its own material) or "dentine" (filled as dentine).
+    pulp : "void" (a cavity), "region" (its own material) or "dentine" (filled as dentine); when
+        the volume mesher fails with the pulp surface, the model is meshed with the pulp filled
+        and ``params["pulp_fallback"]`` says so.
     cortical_thickness : if given, bone elements within this distance (mm) of the block's outer
         faces and top are "cortical_bone", the rest "trabecular_bone"; otherwise all "bone".
     frame : 4x4 model frame -> LPS recorded with the mesh (default identity).
 
-    See the module notes above for the route and why it was chosen.
+    See the module docstring for the route and why it was chosen.
     """
-    t_start = time.perf_counter()
+    args = dict(size=size, pdl_thickness=pdl_thickness, pdl_layers=pdl_layers, crest_depth=crest_depth,
+                bone_margin=bone_margin, bone_below_apex=bone_below_apex, bone_size=bone_size,
+                cortical_thickness=cortical_thickness, normal_smoothing=normal_smoothing, frame=frame)
     teeth = [teeth] if isinstance(teeth, ToothSurfaces) else list(teeth)
+    try:
+        return _mesh_teeth(teeth, pulp=pulp, **args)
+    except MeshingError as exc:
+        if pulp == "dentine" or all(t.pulp is None for t in teeth):
+            raise
+        # thin canals remeshed at this size can touch the root surface: retry with a filled pulp
+        mesh = _mesh_teeth(teeth, pulp="dentine", **args)
+        mesh.params["pulp_fallback"] = f"pulp {pulp!r} failed ({exc}); meshed with the pulp filled as dentine"
+        return mesh
+
+
+def _mesh_teeth(teeth, *, size, pdl_thickness, pdl_layers, crest_depth, bone_margin, bone_below_apex, bone_size,
+                pulp, cortical_thickness, normal_smoothing, frame) -> ToothMesh:
+    t_start = time.perf_counter()
     if pulp not in ("void", "region", "dentine"):
         raise ValueError(f"pulp={pulp!r}: expected 'void', 'region' or 'dentine'")
     if not (size > 0 and pdl_thickness > 0 and pdl_layers >= 1 and crest_depth >= 0):
@@ -600,7 +618,10 @@ def tooth_model_mesh(teeth, *, size: float = 0.6, pdl_thickness: float = 0.25, p
         surfaces.append(outer_ids[root_f])
         tooth_bounds = [[s_crown, s_root]]
         if pulp != "dentine" and tooth.pulp is not None:
-            pv, pf = remesh_surface(tooth.pulp.vertices, tooth.pulp.faces, 0.5 * size)
+            try:
+                pv, pf = remesh_surface(tooth.pulp.vertices, tooth.pulp.faces, 0.5 * size)
+            except Exception as exc:  # gmsh raises plain Exception
+                raise MeshingError(f"{tooth.name}: pulp surface could not be remeshed ({exc})") from None
             surfaces.append(count + pf)
             chunks.append(pv)
             count += len(pv)

@@ -159,3 +159,23 @@ def test_region_volumes_match_the_phantom(tooth):
     assert got["enamel"] == pytest.approx(truth["enamel"], rel=0.08)
     # dentine (pulp is a void) plus enamel: the tooth minus its pulp, within the chordal error
     assert got["enamel"] + got["dentine"] == pytest.approx(truth["enamel"] + truth["dentine"], rel=0.06)
+
+
+def test_pulp_region_and_cortical_shell_options():
+    from dentdb.phantom import tooth_mesh
+
+    mesh = tooth_model_mesh(phantom_surfaces("mandibular_incisor", voxel_mm=0.3), size=1.0, pulp="region",
+                            cortical_thickness=1.0)
+    regions = mesh.quality["regions"]
+    assert set(regions) == {"enamel", "dentine", "pulp", "pdl", "cortical_bone", "trabecular_bone"}
+    assert "pulp_fallback" not in mesh.params
+    truth = tooth_mesh("mandibular_incisor", {}, "pulp", voxel_mm=0.2).volume
+    assert regions["pulp"]["volume_mm3"] == pytest.approx(truth, rel=0.1)
+    # cortical shell: every cortical element centroid lies within 1 mm of the block's outer faces
+    lo, hi = (np.array(v) for v in mesh.params["bone_box_mm"])
+    cortical = mesh.region == REGIONS.index("cortical_bone")
+    c = mesh.nodes[mesh.tets[cortical]].mean(axis=1)
+    depth = np.minimum(np.min(c - lo, axis=1), np.min(hi - c, axis=1))
+    assert depth.max() < 1.0
+    model = build_model(mesh, load_materials("literature"), "occlusal:200N")
+    assert {m.name: m.E for m in model.materials}["cortical_bone"] == 13700.0
