@@ -50,7 +50,8 @@ DEFAULT_PARAMS = {
     "n_classes": None,  # with no kind/names: fixed count, or None for BIC over bic_range
     "bic_range": (2, 8),
     "metal": "auto",  # True, False or "auto" (extra class kept when BIC and the gap say so)
-    "metal_gap_ratio": 0.5,  # metal mean above the brightest tissue by this fraction of the tissue span
+    "metal_gap_ratio": 0.6,  # metal: top gap over the gray-value range of the tissues below it
+    "metal_outlier_ratio": 2.0,  # ... and over the largest gap between neighbouring tissues
     "n_bins": 2048,
     "max_iter": 300,
     "tol": 1e-7,  # relative change of the histogram log-likelihood
@@ -317,11 +318,18 @@ def _select_mixture(centres, counts, p: dict) -> tuple[dict, list[str], dict]:
         return base_fit, names, diag
     metal_fit = fit_histogram_mixture(centres, counts, k + 1, partial_volume=p["partial_volume"],
                                       max_iter=p["max_iter"], tol=p["tol"])
+    # metal = an outlier: the top class of the fit with a spare class stands further above the
+    # next than any two neighbouring tissues are apart (a spare class splitting a tissue does not)
+    # and stands above the brightest tissue by a good part of the whole tissue range
     mu = metal_fit["means"]
-    gap = (mu[-1] - mu[-2]) / max(mu[-2] - mu[0], 1e-9)
+    steps = np.diff(mu)
+    outlier = steps[-1] / max(steps[:-1].max(), 1e-9) if len(steps) > 1 else 0.0
+    gap = steps[-1] / max(mu[-2] - mu[0], 1e-9) if len(steps) > 1 else 0.0
     diag["metal_gap"] = float(gap)
+    diag["metal_outlier"] = float(outlier)
     diag["metal_bic_gain"] = float(base_fit["bic"] - metal_fit["bic"])
-    has_metal = p["metal"] is True or (gap > p["metal_gap_ratio"] and metal_fit["bic"] < base_fit["bic"])
+    has_metal = p["metal"] is True or (gap > p["metal_gap_ratio"] and outlier > p["metal_outlier_ratio"]
+                                       and metal_fit["bic"] < base_fit["bic"])
     diag["metal_found"] = bool(has_metal)
     if has_metal:
         return metal_fit, names + ["metal"], diag
@@ -605,6 +613,9 @@ def labels_from_classes(classes: np.ndarray, y: np.ndarray, means, names: list[s
     codes = class_codes[classes]
     if "cortical_bone" in names and "dentine" in names:
         _split_hard_tissue(codes, y)
+        # the PDL: the dark rim between a root and its socket falls in the trabecular class
+        rim = ndimage.binary_dilation(codes == L.DENTINE) & (codes == L.TRABECULAR_BONE)
+        codes[rim] = L.SOFT_TISSUE
     dentine = [m for m, n in zip(means, names) if n == "dentine"]
     n_pulp = _name_pulp(codes, y, float(dentine[0]) if dentine else None,
                         int(p["pulp_closing_voxels"]), float(p["pulp_threshold_fraction"]))

@@ -90,3 +90,91 @@ def test_bad_inputs_name_the_problem():
         build_meshes(labels[:-1], None, vol)
     with pytest.raises(ValueError, match="unknown structure"):
         build_meshes(labels, None, vol, {"structures": ("cementum",)})
+
+
+# ---- on the phantom: meshes of the segmentation against the exact surfaces -------------------
+
+def _surface_errors(meshes, sp, instances):
+    """Mean and 95th percentile |signed distance| (mm) of every mesh's vertices to its exact surface."""
+    out = {}
+    for name, mesh in meshes.items():
+        parts = name.split("/")
+        structure = "tooth" if parts[-1] == "outer" else parts[-1]
+        if parts[0] == "tooth":
+            ids, overlap = np.unique(sp.instances[instances == int(parts[1])], return_counts=True)
+            d = sp.teeth[ids[np.argmax(overlap)] - 1].signed_distance(structure, mesh.vertices)
+        else:
+            d = sp.signed_distance(structure, mesh.vertices)
+        out[name] = (float(np.abs(d).mean()), float(np.percentile(np.abs(d), 95)))
+    return out
+
+
+def _check_topology(params, names):
+    for name in names:
+        rep = params["reports"][name]
+        assert rep["watertight"] and rep["edge_manifold"] and rep["vertex_manifold"], (name, rep)
+        assert rep["winding_consistent"] and rep["volume"] > 0, (name, rep)
+
+
+def test_meshes_of_the_default_specimen():
+    from test_segment import segmented, specimen
+
+    from dentdb.teeth import split_teeth
+
+    sp, seg = specimen(seed=0), segmented(seed=0)
+    instances, teeth = split_teeth(seg.labels, sp.volume)
+    meshes, params = build_meshes(seg.labels, instances, sp.volume)
+    assert set(meshes) == {f"{g}/{s}" for g in ("structure", "tooth/1")
+                           for s in ("enamel", "dentine", "pulp")} | {"tooth/1/outer"}
+    _check_topology(params, meshes)
+    assert params["reports"]["tooth/1/outer"]["euler_number"] == 2  # a sphere: no holes, no handles
+    err = _surface_errors(meshes, sp, instances)
+    # measured (mean, p95): outer 0.013/0.037, enamel 0.022/0.072, dentine 0.032/0.095,
+    # pulp 0.079/0.43 (canals thinner than the blur: their walls cannot be placed to 0.05 mm)
+    limits = {"tooth/1/outer": (0.02, 0.045), "structure/enamel": (0.03, 0.09),
+              "structure/dentine": (0.04, 0.12), "structure/pulp": (0.095, 0.5)}
+    for name, (mean_max, p95_max) in limits.items():
+        assert err[name][0] <= mean_max and err[name][1] <= p95_max, (name, err[name])
+    assert params["reports"]["tooth/1/outer"]["volume"] == pytest.approx(
+        np.sum(sp.instances == 1) * sp.volume.voxel_volume, rel=0.02)
+
+
+def test_meshes_of_two_teeth_in_a_bone_block():
+    from test_segment import segmented, specimen
+
+    from dentdb.teeth import split_teeth
+
+    kw = {"contact": True, "tooth_types": ("mandibular_premolar", "mandibular_premolar")}
+    sp, seg = specimen("bone_block", 0, **kw), segmented("bone_block", 0, **kw)
+    instances, _ = split_teeth(seg.labels, sp.volume)
+    meshes, params = build_meshes(seg.labels, instances, sp.volume,
+                                  {"structures": ("bone",), "target_faces": 20000})
+    assert sorted(meshes) == ["structure/bone"] + [f"tooth/{k}/{s}" for k in (1, 2)
+                                                   for s in ("dentine", "enamel", "outer", "pulp")]
+    _check_topology(params, meshes)
+    assert all(r["n_faces"] <= 20000 for r in params["reports"].values())
+    err = _surface_errors(meshes, sp, instances)
+    # measured after decimation to 20k faces (mean): outer 0.022/0.023, bone 0.066
+    for k in (1, 2):
+        assert err[f"tooth/{k}/outer"][0] <= 0.03, err
+        assert err[f"tooth/{k}/enamel"][0] <= 0.035, err
+    assert err["structure/bone"][0] <= 0.075, err
+
+
+def test_render_png(tmp_path):
+    from test_segment import segmented, specimen
+
+    import matplotlib.image as mpimg
+
+    from dentdb.render import render_record_png
+
+    sp, seg = specimen(seed=0), segmented(seed=0)
+    meshes, _ = build_meshes(seg.labels, sp.instances, sp.volume,
+                             {"structures": (), "target_faces": 3000})
+    out = render_record_png(sp.volume, seg.labels, meshes, tmp_path / "record.png")
+    img = mpimg.imread(out)
+    assert img.shape[0] > 300 and img.shape[1] > 900
+    rgb = img[..., :3]
+    # the overlay colours (enamel green, dentine blue) and the shaded mesh are there
+    assert np.sum((rgb[..., 1] > 0.6) & (rgb[..., 0] < 0.5)) > 200
+    assert np.sum((rgb[..., 2] > 0.6) & (rgb[..., 0] < 0.5)) > 200

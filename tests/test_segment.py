@@ -56,11 +56,13 @@ def test_dice_on_default_specimens(seed):
     sp = specimen(seed=seed)
     seg = segmented(seed=seed)
     got = scores(seg.labels, sp.labels)
-    assert got["enamel"] >= 0.97, got
-    assert got["dentine"] >= 0.97, got
-    assert got["pulp"] >= 0.86, got  # thin canals: see test_mesh for the surface error
-    assert got["base"] >= 0.98, got
-    assert not seg.params["diagnostics"]["metal_found"]
+    # measured: enamel 0.984 / 0.984, dentine 0.980 / 0.983, pulp 0.889 / 0.940, wax 0.995 / 0.994
+    assert got["enamel"] >= 0.975, got
+    assert got["dentine"] >= 0.975, got
+    assert got["pulp"] >= 0.87, got  # canals 1-2 voxels wide, blurred by the 0.4 mm PSF
+    assert got["base"] >= 0.99, got
+    diag = seg.params["diagnostics"]
+    assert not diag["metal_found"] and diag["metal_gap"] < 0.5 and diag["metal_outlier"] < 1.0
     assert seg.converged and list(seg.class_codes) == [L.BACKGROUND, L.BASE, L.DENTINE, L.ENAMEL]
     # class means are fitted per scan: they land on the specimen's drawn intensities
     for name in ("background", "base", "dentine", "enamel"):
@@ -93,9 +95,10 @@ def test_regularised_em_beats_plain_em_at_high_noise():
                        truth) for reg in ("none", "mrf")}
     for name in ("enamel", "dentine", "base"):
         assert got["mrf"][name] > got["none"][name], (name, got)
+    # measured: plain EM enamel 0.966, dentine 0.954; HMRF-EM 0.974, 0.968
     gain = np.mean([got["mrf"][n] - got["none"][n] for n in ("enamel", "dentine")])
-    assert gain > 0.007, got
-    assert got["mrf"]["enamel"] >= 0.96 and got["mrf"]["dentine"] >= 0.955, got
+    assert gain > 0.008, got
+    assert got["mrf"]["enamel"] >= 0.97 and got["mrf"]["dentine"] >= 0.962, got
 
 
 def test_metal_restoration_is_its_own_class():
@@ -104,8 +107,10 @@ def test_metal_restoration_is_its_own_class():
     seg = segmented(seed=0, **kw)
     assert seg.params["diagnostics"]["metal_found"] and seg.class_codes[-1] == L.METAL
     got = scores(seg.labels, sp.labels)
-    assert got["metal"] >= 0.9, got
-    assert got["enamel"] >= 0.9 and got["dentine"] >= 0.93, got
+    # measured: metal 0.968, enamel 0.960 (streaks), dentine 0.978, pulp 0.925
+    assert got["metal"] >= 0.95, got
+    assert got["enamel"] >= 0.95 and got["dentine"] >= 0.97 and got["pulp"] >= 0.9, got
+    assert seg.params["diagnostics"]["metal_gap"] > 1.0
 
 
 def test_bone_block_with_two_teeth_in_contact():
@@ -113,8 +118,9 @@ def test_bone_block_with_two_teeth_in_contact():
     sp = specimen("bone_block", 0, **kw)
     seg = segmented("bone_block", 0, **kw)
     got = scores(seg.labels, sp.labels)
-    assert got["bone"] >= 0.95, got
-    assert got["enamel"] >= 0.96 and got["dentine"] >= 0.95 and got["pulp"] >= 0.8, got
+    # measured: bone 0.987, enamel 0.980, dentine 0.975, pulp 0.913
+    assert got["bone"] >= 0.98, got
+    assert got["enamel"] >= 0.97 and got["dentine"] >= 0.965 and got["pulp"] >= 0.89, got
     # the crowns touch: one connected component, split into exactly two teeth
     instances, teeth = split_teeth(seg.labels, sp.volume, {"tooth_types": list(kw["tooth_types"])})
     assert len(teeth) == 2 and instances.max() == 2
@@ -124,13 +130,13 @@ def test_bone_block_with_two_teeth_in_contact():
         match = truth_ids[np.argmax(overlap)]
         assert match > 0
         d = dice(instances == t["index"], sp.instances == match)
-        assert d >= 0.95, (t["index"], d)
+        assert d >= 0.98, (t["index"], d)  # measured 0.991, 0.992
         truth = sp.teeth[match - 1]
         assert t["volume_mm3"] == pytest.approx(np.sum(sp.instances == match) * sp.volume.voxel_volume,
-                                                rel=0.06)
+                                                rel=0.02)
         # long axis: roots -> crown, along the tooth's occlusal axis
         occlusal = np.asarray(truth.pose)[:3, 2]
-        assert np.degrees(np.arccos(np.clip(np.dot(t["long_axis"], occlusal), -1, 1))) < 12.0
+        assert np.degrees(np.arccos(np.clip(np.dot(t["long_axis"], occlusal), -1, 1))) < 7.0  # 4.0, 4.5
 
 
 def test_bad_parameters_are_named():
