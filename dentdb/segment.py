@@ -61,7 +61,7 @@ DEFAULT_PARAMS = {
     "icm_max_sweeps": 10,
     "icm_stop_fraction": 1e-3,  # stop ICM when fewer candidates than this fraction change
     "hmrf_em_iter": 2,  # mixture re-estimations from MRF posteriors
-    "partial_volume": True,
+    "partial_volume": True,  # mixel components in the EM and the boundary rule on the labels
     "partial_volume_passes": 2,
     "partial_volume_smoothing": "auto",  # Gaussian sigma (voxels) of the image the boundary rule reads
     "pulp_closing_voxels": 2,  # closing radius that seals the apical foramen before hole filling
@@ -78,11 +78,13 @@ class Segmentation:
     labels : ndarray of uint8, same shape as the volume
         ``dentdb.labels`` codes.
     means, variances, weights : ndarray, shape (n_classes,)
-        Fitted Gaussian mixture of intensities, classes sorted by mean.
+        Gaussian mixture of intensities (pure classes), sorted by mean: the histogram EM fit,
+        re-estimated by HMRF-EM when ``regularization="mrf"``.
     class_codes : ndarray of uint8, shape (n_classes,)
         ``dentdb.labels`` code each mixture class was named as.
     log_likelihood : float
-        Mixture log-likelihood of all voxels (histogram bins at their centres).
+        Log-likelihood of all voxels under the histogram EM fit (pure and partial-volume
+        components, bins at their centres).
     n_iter : int
         EM iterations of the histogram fit.
     converged : bool
@@ -721,14 +723,12 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
 
     codes, class_codes, diag["pulp_voxels"] = labels_from_classes(cls, y, means, names, p)
 
-    # mixture log-likelihood under the final parameters
-    logp = _log_gauss(centres, means, variances, weights)
-    top = logp.max(0)
-    ll = float(counts @ (top + np.log(np.exp(logp - top).sum(0))))
+    diag["pv_fraction"] = float(fit["pv_fraction"])
     p_out = dict(p)
     p_out.update({"class_names": names, "bic_range": list(p["bic_range"]),
                   "histogram_range": [lo, hi], "diagnostics": diag})
     return Segmentation(labels=codes, means=np.asarray(means, float),
                         variances=np.asarray(variances, float), weights=np.asarray(weights, float),
-                        class_codes=class_codes, log_likelihood=ll, n_iter=int(fit["n_iter"]),
+                        class_codes=class_codes, log_likelihood=float(fit["log_likelihood"]),
+                        n_iter=int(fit["n_iter"]),
                         converged=bool(fit["converged"]), params=p_out)
