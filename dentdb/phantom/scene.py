@@ -46,6 +46,9 @@ class PosedTooth:
         return c.min(axis=0), c.max(axis=0)
 
 
+_TOOTH_CLEARANCE_MM = 1.0
+
+
 @dataclass
 class Arch:
     """A dental arch curve ``y = c x^2`` (LPS mm; +y posterior) at the height of the CEJ plane.
@@ -185,8 +188,9 @@ class Scene:
     def classify(self, p: np.ndarray, clearance: bool = False):
         """Label code (uint8) and tooth instance (uint16, 0 none) at LPS points ``(N, 3)``.
 
-        With ``clearance=True`` also returns a lower bound (mm) on the distance from each point to
-        the nearest interface between labels, so a caller can skip regions that are certainly pure.
+        With ``clearance=True`` also returns a lower bound (mm, capped at 1 mm) on the distance from
+        each point to the nearest interface between labels, so a caller can skip regions that are
+        certainly pure.
         """
         n = len(p)
         lab = np.zeros(n, dtype=np.uint8)
@@ -214,19 +218,18 @@ class Scene:
             np.minimum(clear, np.minimum(np.abs(bone_env), np.abs(bone_env + self.cortical_mm)), out=clear)
         best = np.full(n, np.inf)
         top_level = self.pdl_mm + self.lamina_dura_mm if has_bone else 0.0
-        margin = top_level + 1.0 + 3.0 * bool(self.metal)
+        margin = top_level + _TOOTH_CLEARANCE_MM + 3.0 * bool(self.metal)
+        # tooth surfaces lie at least _TOOTH_CLEARANCE_MM inside each tooth's box, so points outside
+        # every box need no tooth evaluation; clearance is reported capped at that value
+        np.minimum(clear, _TOOTH_CLEARANCE_MM, out=clear)
+        # candidates per tooth by a binary search on x instead of a box test of every point
+        x_order = np.argsort(p[:, 0], kind="stable")
+        x_sorted = p[x_order, 0]
         for tooth in self.teeth:
             lo, hi = tooth.aabb(margin)
-            if clearance:
-                outside = np.maximum(np.maximum(lo - p, p - hi), 0.0)
-                box_gap = np.sqrt(np.einsum("ij,ij->i", outside, outside))
-                sel = np.nonzero(box_gap == 0)[0]
-                # surfaces of this tooth lie at least `margin - top_level` inside its box
-                far = box_gap > 0
-                clear[far] = np.minimum(clear[far], box_gap[far] + (margin - top_level - 3.0 * bool(self.metal)))
-            else:
-                sel = np.nonzero((p[:, 0] >= lo[0]) & (p[:, 0] <= hi[0]) & (p[:, 1] >= lo[1])
-                                 & (p[:, 1] <= hi[1]) & (p[:, 2] >= lo[2]) & (p[:, 2] <= hi[2]))[0]
+            cand = x_order[np.searchsorted(x_sorted, lo[0]):np.searchsorted(x_sorted, hi[0], side="right")]
+            pc = p[cand]
+            sel = cand[(pc[:, 1] >= lo[1]) & (pc[:, 1] <= hi[1]) & (pc[:, 2] >= lo[2]) & (pc[:, 2] <= hi[2])]
             if len(sel) == 0:
                 continue
             q = tooth.to_frame(p[sel])

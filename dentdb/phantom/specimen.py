@@ -20,7 +20,7 @@ from ..volume import Volume
 from . import imaging
 from .anatomy import _surface_along, tooth_landmarks, tooth_mesh, tooth_shape
 from .anatomy import TOOTH_TYPES, sample_tooth_params, tooth_signed_distance
-from .scene import Arch, PosedTooth, Scene, affine_points
+from .scene import _TOOTH_CLEARANCE_MM, Arch, PosedTooth, Scene, affine_points
 
 __all__ = ["Specimen", "ToothTruth", "make_specimen", "SPECIMEN_KINDS", "ARCH_TYPES",
            "SPECIMEN_STRUCTURES"]
@@ -341,7 +341,7 @@ def _voxel_lps(vol: Volume, ijk: np.ndarray) -> np.ndarray:
     return affine_points(ijk, vol.direction * np.asarray(vol.spacing)[None, :], np.asarray(vol.origin))
 
 
-def _classify_grid(scene: Scene, vol: Volume, block: int = 3, chunk: int = 1_000_000):
+def _classify_grid(scene: Scene, vol: Volume, chunk: int = 1_000_000):
     """Voxel-centre labels, instances and a mask of voxels an interface may cross.
 
     Coarse pass at the centres of ``block^3`` voxel blocks; blocks whose clearance exceeds their
@@ -351,11 +351,13 @@ def _classify_grid(scene: Scene, vol: Volume, block: int = 3, chunk: int = 1_000
     """
     nk, nj, ni = vol.shape
     shape_kji = np.array([nk, nj, ni])
+    half_diag = 0.5 * np.linalg.norm(vol.spacing)
+    # blocks up to 3 voxels wide, small enough that the clearance cap (1 mm) can prove them pure
+    block = int(max(1, min(3, np.floor(_TOOTH_CLEARANCE_MM / half_diag))))
     nb = -(-shape_kji // block)
     # block centres beyond the last voxel are fine: they are points in space like any other
     centres = np.argwhere(np.ones(nb, dtype=bool)) * block + block // 2
     lab_c, inst_c, clear_c = scene.classify(_voxel_lps(vol, centres[:, ::-1].astype(float)), clearance=True)
-    half_diag = 0.5 * np.linalg.norm(vol.spacing)
     lip = 1.0  # clearance terms are lower bounds of 1-Lipschitz distances
     labels = np.repeat(np.repeat(np.repeat(lab_c.reshape(nb), block, 0), block, 1), block, 2)[:nk, :nj, :ni].copy()
     instances = np.repeat(np.repeat(np.repeat(inst_c.reshape(nb), block, 0), block, 1), block, 2)[:nk, :nj, :ni].copy()
