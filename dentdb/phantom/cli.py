@@ -40,19 +40,21 @@ def phantom():
 @click.option("--tooth", "teeth", multiple=True, type=click.Choice(TOOTH_TYPES),
               help="The same teeth in every specimen (repeatable; default kind-dependent random).")
 @click.option("--spacing", default=None, help="Voxel size mm, 'd' or 'di,dj,dk' (default 0.2; 0.4 for arches).")
-@click.option("--noise-sigma", default=60.0, show_default=True, type=float)
+@click.option("--noise-sigma", default=None, type=float, help="Noise SD (default: drawn from 40-80 per series).")
+@click.option("--ring", is_flag=True, help="Add ring artifacts.")
 @click.option("--metal", default="none", type=click.Choice(["none", "restoration", "bracket"]), show_default=True)
 @click.option("--enhanced", is_flag=True, help="Enhanced CT multi-frame files.")
 @click.option("--transfer-syntax", default="explicit_le", show_default=True,
               type=click.Choice(["explicit_le", "rle", "jpeg2000"]))
 @click.option("--no-pairs", is_flag=True, help="One series per jaw/cast subject instead of a pre/post pair.")
-def generate(out, n, seed, kinds, teeth, spacing, noise_sigma, metal, enhanced, transfer_syntax, no_pairs):
+def generate(out, n, seed, kinds, teeth, spacing, noise_sigma, ring, metal, enhanced, transfer_syntax, no_pairs):
     """Write a population of DICOM series, truth files and OUT/manifest.csv."""
     from .io import generate_population
 
+    extra = {} if noise_sigma is None else {"noise_sigma": noise_sigma}
     manifest = generate_population(out, n, seed=seed, kinds=kinds or SPECIMEN_KINDS, spacing=_spacing(spacing),
                                    enhanced=enhanced, transfer_syntax=transfer_syntax, pairs=not no_pairs,
-                                   tooth_types=teeth or None, noise_sigma=noise_sigma, metal=_metal(metal))
+                                   tooth_types=teeth or None, metal=_metal(metal), ring=ring, **extra)
     click.echo(f"wrote {manifest}")
 
 

@@ -187,7 +187,8 @@ def generate_population(out_dir, n: int, seed: int = 0, kinds=SPECIMEN_KINDS, sp
     tooth_types : sequence of str, optional
         The same teeth for every specimen instead of kind-dependent random ones.
     **specimen_kwargs
-        Passed to :func:`~dentdb.phantom.specimen.make_specimen` (noise_sigma, metal, ...).
+        Passed to :func:`~dentdb.phantom.specimen.make_specimen` (metal, ring, ...). Without
+        ``noise_sigma`` each series draws its noise level from U(40, 80).
 
     Returns
     -------
@@ -216,11 +217,18 @@ def generate_population(out_dir, n: int, seed: int = 0, kinds=SPECIMEN_KINDS, sp
         repairs = ("pre", "post") if pairs and kind in ("jaw", "mold") else (str(rng.choice(["pre", "post"])),)
         for r, repair in enumerate(repairs):
             step = spacing or ((0.4,) * 3 if kind in ("jaw", "mold") else (0.2,) * 3)
-            jobs.append(dict(kind=kind, tooth_types=tuple(str(t) for t in teeth), jaw=jaw, repair=repair,
-                             subject_seed=subject_seed, seed=subject_seed * 2 + r, spacing=step))
+            job = dict(kind=kind, tooth_types=tuple(str(t) for t in teeth), jaw=jaw, repair=repair,
+                       subject_seed=subject_seed, seed=subject_seed * 2 + r, spacing=step)
+            if "noise_sigma" not in specimen_kwargs:
+                # scanners and protocols differ: each series gets its own noise level
+                job["noise_sigma"] = float(rng.uniform(40.0, 80.0))
+            jobs.append(job)
     rows = []
     for job in tqdm(jobs, desc="phantom specimens", unit="series", disable=not progress):
-        specimen = make_specimen(**job, **specimen_kwargs)
+        kwargs = {**specimen_kwargs, **job}
+        if job["kind"] == "mold":
+            kwargs["metal"] = False  # a stone cast carries no metal
+        specimen = make_specimen(**kwargs)
         written = write_specimen(specimen, out_dir, enhanced=enhanced, transfer_syntax=transfer_syntax)
         rows.append(written["row"])
     manifest = out_dir / "manifest.csv"
