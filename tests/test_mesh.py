@@ -178,3 +178,25 @@ def test_render_png(tmp_path):
     # the overlay colours (enamel green, dentine blue) and the shaded mesh are there
     assert np.sum((rgb[..., 1] > 0.6) & (rgb[..., 0] < 0.5)) > 200
     assert np.sum((rgb[..., 2] > 0.6) & (rgb[..., 0] < 0.5)) > 200
+
+
+def test_render_command_reads_a_stored_record(tmp_path):
+    from click.testing import CliRunner
+
+    from dentdb import store
+    from dentdb.render import render_command
+
+    vol, labels, _ = _oblique_ball_volume(n=24)
+    instances = (labels > 0).astype(np.uint16)
+    meshes, _ = build_meshes(labels, instances, vol)
+    db = store.open(tmp_path / "db")
+    provenance = {"dentdb_version": "test", "input_hash": "0" * 64, "parameters": {}, "deidentification": {},
+                  "time": "2026-01-01T00:00:00+00:00", "series_uid_hash": "r1"}
+    db.write_record(store.RecordContent(
+        record_id="r1", meta={"subject": "0123456789abcdef"}, provenance=provenance, spacing=vol.spacing, origin=vol.origin,
+        direction=vol.direction, shape=vol.shape, volume=vol.array, labels=labels,
+        instances=instances, meshes=meshes))
+    out = tmp_path / "r1.png"
+    result = CliRunner().invoke(render_command, ["--db", str(tmp_path / "db"), "r1", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert out.stat().st_size > 10_000
