@@ -372,7 +372,8 @@ def _root_towards(start_xy, direction_xy, z_start: float, root_length: float, di
     return _Root(start, apex, r_start, r_apex, split, name)
 
 
-@lru_cache(maxsize=256)
+# Shapes carry their sampled fields (a few MB each): keep enough for the 14 teeth of a pre/post pair.
+@lru_cache(maxsize=32)
 def _tooth_shape_cached(tooth_type: str, items: tuple) -> ToothShape:
     p = dict(items)
     w, d, h, ch = p["crown_width"], p["crown_depth"], p["crown_height"], p["cusp_height"]
@@ -515,7 +516,7 @@ def tooth_mesh(tooth_type: str, params: dict, structure: str = "tooth", voxel_mm
     return _mesh_cached(tooth_type, tuple(sorted(shape.params.items())), structure, float(voxel_mm)).copy()
 
 
-@lru_cache(maxsize=64)
+@lru_cache(maxsize=32)
 def _mesh_distance(tooth_type: str, items: tuple, structure: str) -> MeshDistance:
     shape = tooth_shape(tooth_type, dict(items))
     mesh = _mesh_cached(tooth_type, items, structure, REFERENCE_STEP_MM)
