@@ -2,9 +2,19 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy import ndimage
 
 __all__ = ["sample_grid"]
+
+
+def _upsample_linear(values: np.ndarray, axis: int, n: int, factor: int) -> np.ndarray:
+    """Linear interpolation along one axis onto ``n`` points ``factor`` times denser."""
+    pos = np.arange(n) / factor
+    i0 = np.minimum(pos.astype(int), values.shape[axis] - 2)
+    w = (pos - i0).astype(np.float32)
+    shape = [1] * values.ndim
+    shape[axis] = n
+    w = w.reshape(shape)
+    return np.take(values, i0, axis=axis) * (1 - w) + np.take(values, i0 + 1, axis=axis) * w
 
 
 def sample_grid(func, lo, shape, step: float, coarse: int = 4, levels=(0.0, 0.0)) -> np.ndarray:
@@ -41,9 +51,9 @@ def sample_grid(func, lo, shape, step: float, coarse: int = 4, levels=(0.0, 0.0)
     axes_c = [lo[a] + step * coarse * np.arange(nc[a]) for a in range(3)]
     pts_c = np.stack(np.meshgrid(*axes_c, indexing="ij"), axis=-1).reshape(-1, 3)
     vals_c = func(pts_c).reshape(nc).astype(np.float32)
-    fine_coords = np.meshgrid(*[np.arange(n) / coarse for n in shape], indexing="ij", sparse=True)
-    fine_coords = np.broadcast_arrays(*fine_coords)
-    out = ndimage.map_coordinates(vals_c, fine_coords, order=1, mode="nearest").astype(np.float32)
+    out = vals_c
+    for axis, n in enumerate(shape):
+        out = _upsample_linear(out, axis, n, coarse)
     # A coarse cell needs exact values when any corner is within one cell diagonal of the surface.
     reach = step * coarse * np.sqrt(3.0) * 1.05
     near_c = (vals_c > levels[0] - reach) & (vals_c < levels[1] + reach)
