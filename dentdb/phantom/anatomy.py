@@ -36,7 +36,16 @@ Distances. The primitives are exact signed distances; their smooth unions are ex
 blend zones. :func:`tooth_signed_distance` with ``method="mesh"`` (default) returns true Euclidean
 distances to a marching-cubes reference surface of the implicit shape (0.15 mm grid, closest point on
 triangles; error well below 0.01 mm), signed by the implicit inside test; ``method="implicit"`` is the
-fast implicit value, first-order corrected near the surface.
+fast implicit value (a true distance away from blends, a close bound inside them).
+
+Specimens label voxels from :class:`ToothField`: the implicit functions sampled on a 0.1-0.2 mm
+tooth-frame grid (exact evaluation from 1 mm outside the surface down to the dentine-enamel
+junction, first-order redistanced in the PDL band) and read by trilinear lookup; near the root
+surface it agrees with the exact distance to about 0.002 mm (median), so a 0.25 mm PDL measures
+0.25 mm.
+
+Right/left: shapes are those of one side; arches use them rotated (not mirrored) on both sides so
+that every pose stays rigid.
 """
 from __future__ import annotations
 
