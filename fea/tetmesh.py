@@ -170,7 +170,7 @@ def phantom_surfaces(tooth_type: str, params: dict | None = None, offset=(0.0, 0
                          source={"phantom": tooth_type, "params": params, "offset_mm": off.tolist()})
 
 
-def _frame_from_axis(centroid, axis) -> np.ndarray:
+def _frame_from_axis(axis) -> np.ndarray:
     """Rotation (3x3, det +1) whose third row is `axis`: maps LPS to a frame with z = axis."""
     z = np.asarray(axis, float) / np.linalg.norm(axis)
     helper = np.array([1.0, 0, 0]) if abs(z[0]) < 0.9 else np.array([0, 1.0, 0])
@@ -199,7 +199,7 @@ def record_surfaces(record, tooth: int = 1, frame: np.ndarray | None = None) -> 
             np.linalg.svd(outer.vertices - outer.vertices.mean(0))[2][0]
         if np.dot(enamel.vertices.mean(0) - outer.vertices.mean(0), axis) < 0:
             axis = -axis
-        rot = _frame_from_axis(outer.vertices.mean(0), axis)
+        rot = _frame_from_axis(axis)
         local = (enamel.vertices - outer.vertices.mean(0)) @ rot.T
         origin = outer.vertices.mean(0) + rot[2] * local[:, 2].min()
         frame = np.eye(4)
@@ -364,6 +364,9 @@ def _boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
 
 
 def _vertex_normals(verts, faces, fixed_horizontal: np.ndarray, smoothing: int) -> np.ndarray:
+    """Area-weighted vertex normals, averaged `smoothing` times with the neighbours (so the PDL
+    offset does not fold in concave grooves); `fixed_horizontal` vertices keep n_z = 0 (the rim
+    stays in the crest plane)."""
     fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
     normals = np.zeros_like(verts)
     for k in range(3):
