@@ -58,7 +58,7 @@ from scipy import ndimage
 from skimage import measure
 
 from .grid import sample_grid
-from .sdf import MeshDistance, redistance, round_cone, rounded_box, smooth_max, smooth_min, sphere
+from .sdf import MeshDistance, redistance, round_cone, rounded_box, smooth_min, sphere
 
 __all__ = [
     "TOOTH_TYPES", "PARAM_NAMES", "PARAM_TABLE", "STRUCTURES", "sample_tooth_params",

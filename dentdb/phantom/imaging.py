@@ -9,8 +9,7 @@ from scipy import ndimage
 
 from .. import labels as L
 
-__all__ = ["INTENSITY_RANGES", "draw_intensities", "boundary_voxels", "subvoxel_offsets",
-           "apply_scanner"]
+__all__ = ["INTENSITY_RANGES", "draw_intensities", "intensity_table", "subvoxel_offsets", "apply_scanner"]
 
 # Uniform ranges each class intensity is drawn from, per specimen (issue 7).
 INTENSITY_RANGES = {
@@ -41,12 +40,6 @@ def intensity_table(intensities: dict[str, float]) -> np.ndarray:
     return table
 
 
-def boundary_voxels(labels: np.ndarray) -> np.ndarray:
-    """Voxels with a face neighbour of another label (partial-volume candidates)."""
-    cross = ndimage.generate_binary_structure(3, 1)
-    return ndimage.maximum_filter(labels, footprint=cross) != ndimage.minimum_filter(labels, footprint=cross)
-
-
 def subvoxel_offsets(n: int) -> np.ndarray:
     """``n^3`` sample offsets (in voxel units) at the centres of an ``n x n x n`` split of a voxel."""
     c = (np.arange(n) + 0.5) / n - 0.5
@@ -58,7 +51,7 @@ def _smooth_noise(rng, shape, sigma_vox) -> np.ndarray:
     return field / max(float(field.std()), 1e-6)
 
 
-def apply_scanner(image: np.ndarray, labels: np.ndarray, spacing_kji, rng: np.random.Generator, *,
+def apply_scanner(image: np.ndarray, spacing_kji, rng: np.random.Generator, *,
                   psf_fwhm_mm: float, noise_sigma: float, cupping: float, ring: bool,
                   trabecular_fraction: np.ndarray, trabecular_value: float,
                   trabecular_contrast: float = 0.35, noise_corr_mm: float = 0.1,
@@ -69,8 +62,6 @@ def apply_scanner(image: np.ndarray, labels: np.ndarray, spacing_kji, rng: np.ra
     ----------
     image : ndarray (nk, nj, ni), float32
         Partial-volume mixture of class intensities.
-    labels : ndarray
-        Voxel-centre truth labels (unused by the physics, kept for metal streak placement).
     spacing_kji : tuple
         Voxel size along the array axes (k, j, i) in mm.
     rng : numpy.random.Generator

@@ -2,7 +2,7 @@
 
 All functions take points as an ``(N, 3)`` float array in mm and return ``(N,)`` arrays, negative
 inside. The primitives (sphere, round cone, rounded box) are exact Euclidean signed distances; the
-smooth union/intersection of two exact distances is exact away from the blend zone (width ``k``) and
+smooth union of two exact distances is exact away from the blend zone (width ``k``) and
 a close bound inside it. :func:`redistance` turns such a blended function into a first-order
 accurate distance near its zero level set, and :class:`MeshDistance` gives exact distances to a
 fine reference surface where a test needs them anywhere.
@@ -13,7 +13,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 __all__ = [
-    "sphere", "round_cone", "rounded_box", "smooth_min", "smooth_max", "redistance",
+    "sphere", "round_cone", "rounded_box", "smooth_min", "redistance",
     "MeshDistance", "point_triangle_distance",
 ]
 
@@ -64,11 +64,6 @@ def smooth_min(a: np.ndarray, b: np.ndarray, k: float) -> np.ndarray:
         return np.minimum(a, b)
     h = np.clip(0.5 + 0.5 * (b - a) / k, 0.0, 1.0)
     return b + (a - b) * h - k * h * (1.0 - h)
-
-
-def smooth_max(a: np.ndarray, b: np.ndarray, k: float) -> np.ndarray:
-    """Smooth maximum (smooth intersection) with blend width ``k`` mm."""
-    return -smooth_min(-a, -b, k)
 
 
 def redistance(func, p: np.ndarray, values: np.ndarray, step: float = 1e-3) -> np.ndarray:

@@ -515,7 +515,7 @@ def make_specimen(kind: str = "teeth_on_wax", tooth_types=None, seed: int = 0,
     table = imaging.intensity_table(intensities)
     image, trab = _partial_volume(scene, grid, labels, mixed, table, supersample)
     cupping = float(image_rng.uniform(0.02, 0.08)) if cupping is None else float(cupping)
-    imaging.apply_scanner(image, labels, spacing[::-1], image_rng, psf_fwhm_mm=psf_fwhm_mm,
+    imaging.apply_scanner(image, spacing[::-1], image_rng, psf_fwhm_mm=psf_fwhm_mm,
                           noise_sigma=noise_sigma, cupping=cupping, ring=ring,
                           trabecular_fraction=trab, trabecular_value=intensities["trabecular_bone"],
                           metal_mask=(labels == L.METAL) if scene.metal else None)
