@@ -269,3 +269,30 @@ def test_cli_generate_and_preview(tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
     result = runner.invoke(phantom, ["preview", str(tmp_path)])
     assert result.exit_code != 0 and "truth" in result.output
+
+
+def test_scanner_cupping_rings_streaks_psf():
+    from dentdb.phantom.imaging import apply_scanner
+
+    shape, spacing = (8, 101, 101), (0.2, 0.2, 0.2)
+    kw = dict(psf_fwhm_mm=0.0, noise_sigma=0.0, trabecular_fraction=None, trabecular_value=400.0)
+    flat = apply_scanner(np.full(shape, 1000.0, np.float32), spacing, np.random.default_rng(0),
+                         cupping=0.05, ring=False, **kw)
+    # attenuation (gray + 1000) 5 % low on the rotation axis, untouched at the field's corners
+    assert flat[4, 50, 50] == pytest.approx(900.0, abs=0.5)
+    assert flat[4, 0, 0] == pytest.approx(1000.0, abs=0.5)
+    rings = apply_scanner(np.zeros(shape, np.float32), spacing, np.random.default_rng(1),
+                          cupping=0.0, ring=True, **kw)
+    assert np.ptp(rings) > 10 and np.allclose(rings[0], rings[-1])  # same rings in every slice
+    metal = np.zeros(shape, bool)
+    metal[:, 48:53, 48:53] = True
+    streaks = apply_scanner(np.zeros(shape, np.float32), spacing, np.random.default_rng(2), cupping=0.0,
+                            ring=False, metal_mask=metal, **kw)
+    assert np.abs(streaks[:, 50, 80]).max() > 0 and np.percentile(np.abs(streaks), 99) > 50
+    point = np.zeros(shape, np.float32)
+    point[4, 50, 50] = 1.0
+    blurred = apply_scanner(point, spacing, np.random.default_rng(3), cupping=0.0, ring=False,
+                            **{**kw, "psf_fwhm_mm": 0.4})
+    # half maximum 0.2 mm (one voxel) from the centre along a row
+    profile = blurred[4, 50] / blurred[4, 50, 50]
+    assert 0.3 < profile[51] < 0.7 and profile[52] < 0.15
