@@ -248,6 +248,8 @@ def test_bad_input_messages():
         make_specimen(tooth_types=("wisdom",))
     with pytest.raises(ValueError, match="spacing"):
         make_specimen(spacing=(0.2, 0, 0.2))
+    with pytest.raises(ValueError, match="right-handed"):
+        make_specimen(direction=np.diag([1.0, 1.0, -1.0]))
     with pytest.raises(ValueError, match="crown_wdth"):
         tooth_mesh("mandibular_molar", {"crown_wdth": 3.0})
 

@@ -447,7 +447,7 @@ def make_specimen(kind: str = "teeth_on_wax", tooth_types=None, seed: int = 0,
     ring : bool
         Add ring artifacts.
     direction : array_like (3, 3), optional
-        Grid axes (columns = LPS directions of i, j, k); identity when None.
+        Grid axes (columns = LPS directions of i, j, k; orthonormal, right-handed); identity when None.
     margin_mm : float
         Air margin around the specimen.
 
@@ -495,6 +495,9 @@ def make_specimen(kind: str = "teeth_on_wax", tooth_types=None, seed: int = 0,
     direction = np.eye(3) if direction is None else np.asarray(direction, dtype=float)
     if direction.shape != (3, 3) or not np.allclose(direction.T @ direction, np.eye(3), atol=1e-6):
         raise ValueError("direction must be a 3x3 orthonormal matrix (columns = LPS axes of i, j, k)")
+    if np.linalg.det(direction) < 0:
+        # DICOM readers stack slices along i x j: a left-handed grid would come back flipped
+        raise ValueError("direction must be right-handed (k = i x j), as DICOM readers assume")
     subject_seed = seed if subject_seed is None else int(subject_seed)
 
     subject_rng = np.random.default_rng(np.random.SeedSequence([subject_seed, 7001]))
