@@ -40,11 +40,13 @@ class SolverFailed(RuntimeError):
 @dataclass
 class Solution:
     """Displacement (n, 3) mm per node; per element at its centroid: stress (M, 6) MPa in
-    FEBio's order sx, sy, sz, sxy, syz, sxz, von Mises (M,) MPa; solver facts in `params`."""
+    FEBio's order sx, sy, sz, sxy, syz, sxz, von Mises (M,) MPa; reaction (n, 3) N, the force
+    the supports exert on each node (zero where the node is free); solver facts in `params`."""
 
     displacement: np.ndarray
     stress: np.ndarray
     von_mises: np.ndarray
+    reaction: np.ndarray
     params: dict = field(default_factory=dict)
 
 
@@ -191,8 +193,9 @@ def solve_linear(model: FEModel, tol: float = 1e-10, maxiter: int = 2000) -> Sol
     u = np.zeros(basis.N)
     u[free] = x
     displacement = u[node_dofs]
+    reaction = np.where(fixed, K @ u - f, 0.0)[node_dofs]
     stress = element_stress(model, displacement)
-    return Solution(displacement, stress, von_mises(stress), params={
+    return Solution(displacement, stress, von_mises(stress), reaction, params={
         "solver": "scikit-fem + pyamg smoothed aggregation (rigid-body modes) + CG",
         "element_type": etype, "quadrature_points": 1 if etype == "tet4" else 4, "dofs": int(basis.N),
         "free_dofs": int(len(free)), "cg_iterations": len(iterations), "relative_residual": residual,
@@ -203,7 +206,8 @@ def solve_linear(model: FEModel, tol: float = 1e-10, maxiter: int = 2000) -> Sol
 
 def summarize(model: FEModel, solution: Solution) -> dict:
     """Per part: element count, max |u| (mm) over its nodes, max and 95th-percentile von Mises
-    (MPa), mean hydrostatic stress (MPa, negative = compression); plus the model-wide max |u|."""
+    (MPa), mean hydrostatic stress (MPa, negative = compression); plus the model-wide max |u|
+    and the total support reaction (N; equals minus the applied load in equilibrium)."""
     out = {"units": {"displacement": "mm", "stress": "MPa"}, "parts": {}}
     offsets = model.part_offsets()
     umag = np.linalg.norm(solution.displacement, axis=1)
@@ -217,6 +221,7 @@ def summarize(model: FEModel, solution: Solution) -> dict:
             "max_hydrostatic_MPa": float(hyd.max()),
         }
     out["max_displacement_mm"] = float(umag.max())
+    out["support_reaction_N"] = solution.reaction.sum(axis=0).tolist()
     return out
 
 

@@ -4,7 +4,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 import pytest
 
-from fea.febio import FebFormatError, default_logs, read_feb, write_feb
+from fea.febio import FebFormatError, default_logs, read_feb, read_logfile, write_feb
 from fea.model import FEModel, FixedBC, InvalidModel, Material, NodalLoad, Part, SurfaceLoad, boundary_facets
 from fea.tetmesh import structured_box
 
@@ -113,3 +113,12 @@ def test_reader_is_strict(tmp_path):
     bad.write_text(text, encoding="ISO-8859-1")
     with pytest.raises(FebFormatError, match="rigid_thing"):
         read_feb(bad)
+
+
+def test_logfile_reader(tmp_path):
+    log = tmp_path / "bar_displacement.csv"
+    log.write_text("*Step  = 0\n*Time  = 0\n*Data  = ux;uy;uz\n1,0,0,0\n2,0,0,0\n"
+                   "*Step  = 1\n*Time  = 1\n*Data  = ux;uy;uz\n1,0.5,0,-1e-3\n2,0.25,0,0\n")
+    blocks = read_logfile(log)
+    assert [t for t, _ in blocks] == [0.0, 1.0]
+    assert np.allclose(blocks[1][1], [[1, 0.5, 0, -1e-3], [2, 0.25, 0, 0]])

@@ -91,6 +91,8 @@ def test_occlusal_load_split_over_cusps_and_feb_round_trip(tooth, tmp_path):
 def test_tipping_response(tipping, tooth):
     model, sol = tipping["dissertation-2014"]
     assert np.allclose(sol.params["load_resultant_N"], [0, -2.0, 0], atol=1e-9)
+    # equilibrium: the fixed bone base carries the whole load
+    assert np.allclose(sol.reaction[tooth.base_nodes].sum(axis=0), [0, 2.0, 0], atol=1e-6)
     u = sol.displacement
     assert np.isfinite(u).all()
     crown = tooth.crown_nodes[0]
