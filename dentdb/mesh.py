@@ -56,6 +56,11 @@ def class_means_from_labels(labels: np.ndarray, array: np.ndarray) -> tuple[np.n
     Returns an array indexed by label code (NaN for absent codes) and the median absolute
     deviation based noise sigma of the interiors (robust to partial volume at edges).
     """
+    # statistics inside the bounding box of the non-air labels (plus some air) are enough
+    idx = np.nonzero(labels != L.BACKGROUND)
+    if idx[0].size:
+        box = tuple(slice(max(0, int(a.min()) - 4), int(a.max()) + 5) for a in idx)
+        labels, array = labels[box], array[box]
     lo = ndimage.minimum_filter(labels, size=3)
     hi = ndimage.maximum_filter(labels, size=3)
     interior = lo == hi
@@ -135,8 +140,9 @@ def _fans_per_vertex(mesh: trimesh.Trimesh) -> np.ndarray:
     rows, cols = np.concatenate(rows), np.concatenate(cols)
     graph = sparse.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(3 * n_faces, 3 * n_faces))
     _, comp = csgraph.connected_components(graph, directed=False)
-    pairs = np.unique(np.stack([faces.reshape(-1), comp]), axis=1)
-    return np.bincount(pairs[0], minlength=len(mesh.vertices))
+    # distinct (vertex, fan) pairs, as one int64 key each (np.unique on rows is far slower)
+    keys = np.unique(faces.reshape(-1).astype(np.int64) * (3 * n_faces) + comp)
+    return np.bincount(keys // (3 * n_faces), minlength=len(mesh.vertices))
 
 
 def mesh_report(mesh: trimesh.Trimesh) -> dict:
@@ -152,7 +158,8 @@ def mesh_report(mesh: trimesh.Trimesh) -> dict:
         return {"watertight": False, "winding_consistent": False, "edge_manifold": False,
                 "vertex_manifold": False, "euler_number": 0, "n_components": 0, "volume": 0.0,
                 "area": 0.0, "n_vertices": int(len(mesh.vertices)), "n_faces": 0}
-    edge_use = np.unique(np.sort(np.asarray(mesh.edges), axis=1), axis=0, return_counts=True)[1]
+    edges = np.sort(np.asarray(mesh.edges), axis=1).astype(np.int64)
+    edge_use = np.unique(edges[:, 0] * len(mesh.vertices) + edges[:, 1], return_counts=True)[1]
     fans = _fans_per_vertex(mesh)
     used = np.zeros(len(mesh.vertices), bool)
     used[np.asarray(mesh.faces).reshape(-1)] = True
@@ -178,7 +185,8 @@ def _clean(mesh: trimesh.Trimesh, p: dict) -> trimesh.Trimesh:
     mesh.remove_unreferenced_vertices()
     parts = mesh.split(only_watertight=False)
     if len(parts) > 1:
-        sizes = np.array([abs(part.volume) for part in parts])
+        with np.errstate(invalid="ignore", divide="ignore"):  # degenerate slivers have no centroid
+            sizes = np.array([abs(part.volume) for part in parts])
         keep = sizes >= max(float(p["min_component_mm3"]), float(p["keep_fraction"]) * sizes.max())
         mesh = trimesh.util.concatenate([part for part, k in zip(parts, keep) if k])
     if not mesh.is_watertight:
@@ -203,6 +211,14 @@ def decimate_mesh(mesh: trimesh.Trimesh, target_faces: int) -> trimesh.Trimesh:
 def _surface(mask: np.ndarray, offset_kji: np.ndarray, crop_labels, crop_array, means, sigma,
              volume: Volume, p: dict) -> trimesh.Trimesh | None:
     """Mesh of one mask given on a crop whose voxel [0,0,0] is ``offset_kji`` of the volume."""
+    # debris (single partial-volume voxels, noise specks) would become hundreds of tiny shells
+    min_voxels = float(p["min_component_mm3"]) / volume.voxel_volume
+    pieces, n_pieces = ndimage.label(mask)
+    if n_pieces > 1:
+        sizes = np.bincount(pieces.reshape(-1))
+        keep = sizes >= max(min_voxels, float(p["keep_fraction"]) * sizes[1:].max())
+        keep[0] = False
+        mask = keep[pieces]
     if p["subvoxel"]:
         field = fraction_field(mask, crop_labels, crop_array, means, sigma,
                                int(p["band_voxels"]), float(p["min_contrast_sigma"]),

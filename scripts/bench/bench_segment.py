@@ -81,6 +81,8 @@ def main() -> None:
     print(f"{'':12s}{'time s':>9s}" + "".join(f"{n:>10s}" for n in STRUCTURES))
     print(f"{'dentdb':12s}{t_ours:9.2f}" + "".join(f"{ours[n]:10.4f}" for n in STRUCTURES))
     print(f"{'sklearn GMM':12s}{t_sk:9.2f}" + "".join(f"{theirs[n]:10.4f}" for n in STRUCTURES))
+    print("class means  dentdb: " + ", ".join(f"{m:.0f}" for m in seg.means)
+          + " | sklearn: " + ", ".join(f"{m:.0f}" for m in np.sort(gmm.means_.ravel())))
     print(f"meshing (split_teeth + build_meshes, {len(meshes)} meshes): {t_mesh:.2f} s")
     print(f"speed-up, segmentation only:       {t_sk / t_ours:6.1f} x")
     print(f"speed-up, segmentation + meshing:  {(t_sk + t_mesh) / (t_ours + t_mesh):6.1f} x")
