@@ -301,9 +301,12 @@ def _parse_shape(text: str) -> tuple[int, int]:
     click.option("--shape", "shape_text", default="100x100", show_default=True, help="Grid ROWSxCOLS."),
     click.option("--pixel-size", type=click.FloatRange(min=0, min_open=True), default=None,
                  help="mm per pixel (default: the grid just covers the whole aligned group)."),
+    click.option("--min-height", type=float, default=None,
+                 help="Keep only the surface at or above this height (mm along --axis), e.g. the "
+                      "crown above the cervical line; default: everything seen from above."),
 ] + ALIGN_OPTIONS)
 def heightmaps_command(db_path, group, mesh_name, name, alignment, axis, shape_text, pixel_size,
-                       **align_options):
+                       min_height, **align_options):
     """Height maps (Monge patches) of an aligned group on one grid; stores heightmaps/NAME."""
     from .monge import height_map, viewing_frame
 
@@ -315,12 +318,16 @@ def heightmaps_command(db_path, group, mesh_name, name, alignment, axis, shape_t
     # One grid for the group: centred on, and (by default) just covering, all projections.
     frame = viewing_frame(axis_vector)
     local = np.vstack([np.asarray(m.vertices) @ frame for m in aligned])
+    if min_height is not None:
+        local = local[local[:, 2] >= min_height]
+        if len(local) == 0:
+            raise click.ClickException(f"--min-height {min_height}: no surface that high")
     low, high = local[:, :2].min(axis=0), local[:, :2].max(axis=0)
     if pixel_size is None:
         pixel_size = float(max((high[0] - low[0]) / cols, (high[1] - low[1]) / rows))
     origin = 0.5 * (low + high) - 0.5 * pixel_size * np.array([cols - 1, rows - 1])
     maps = [height_map(m, axis=axis_vector, shape=(rows, cols), pixel_size=pixel_size,
-                       origin=origin) for m in aligned]
+                       origin=origin, min_height=min_height) for m in aligned]
     arrays = {"heights": np.stack([m.heights for m in maps]),
               "masks": np.stack([m.mask for m in maps]), "record_ids": np.array(ids),
               "pixel_size": np.array(pixel_size), "origin": origin, "axis": frame[:, 2],

@@ -79,7 +79,7 @@ def viewing_frame(axis, u_hint=None) -> np.ndarray:
 
 
 def height_map(mesh: trimesh.Trimesh, axis=(0.0, 0.0, 1.0), shape=(100, 100), pixel_size=None,
-               origin=None, u_hint=None) -> HeightMap:
+               origin=None, u_hint=None, min_height=None) -> HeightMap:
     """Orthographic height map of `mesh` seen from above along -`axis`.
 
     Parameters
@@ -98,6 +98,10 @@ def height_map(mesh: trimesh.Trimesh, axis=(0.0, 0.0, 1.0), shape=(100, 100), pi
         In-plane coordinates of pixel [0, 0]'s centre. Default: grid centred on the projection.
     u_hint : 3-vector, optional
         Direction of the grid's column axis (see `viewing_frame`).
+    min_height : float, optional
+        Keep only the surface at or above this height (mm along `axis`), e.g. a crown above its
+        cervical line: lower hits (roots seen beside the crown) are left out of the mask, and the
+        default grid covers only the kept part.
 
     Returns
     -------
@@ -109,6 +113,10 @@ def height_map(mesh: trimesh.Trimesh, axis=(0.0, 0.0, 1.0), shape=(100, 100), pi
         raise ValueError(f"shape: need at least 2 x 2 pixels, got {shape!r}")
     frame = viewing_frame(axis, u_hint)
     local = np.asarray(mesh.vertices, dtype=np.float64) @ frame
+    if min_height is not None:
+        local = local[local[:, 2] >= min_height]
+        if len(local) == 0:
+            raise ValueError(f"min_height: no surface at or above {min_height} mm along the axis")
     low, high = local.min(axis=0), local.max(axis=0)
     if pixel_size is None:
         extent = high[:2] - low[:2]
@@ -126,10 +134,14 @@ def height_map(mesh: trimesh.Trimesh, axis=(0.0, 0.0, 1.0), shape=(100, 100), pi
     top = high[2] + max(1.0, 0.1 * (high[2] - low[2]))
     starts = np.column_stack([uv, np.full(len(uv), top)]) @ frame.T
     t_hit, faces = MeshQuery(mesh).cast_rays(starts, np.tile(-frame[:, 2], (len(uv), 1)))
+    heights = (top - t_hit).reshape(rows, cols)
     mask = (faces >= 0).reshape(rows, cols)
-    heights = np.where(mask, top - t_hit.reshape(rows, cols), np.nan)
+    if min_height is not None:
+        mask &= heights >= min_height
+    heights = np.where(mask, heights, np.nan)
     params = {"axis": frame[:, 2].tolist(), "shape": [rows, cols], "pixel_size_mm": pixel_size,
-              "origin_uv_mm": origin.tolist(), "u_axis": frame[:, 0].tolist()}
+              "origin_uv_mm": origin.tolist(), "u_axis": frame[:, 0].tolist(),
+              "min_height_mm": min_height}
     return HeightMap(heights=heights, mask=mask, pixel_size=pixel_size, origin=origin,
                      axis=frame[:, 2].copy(), frame=frame, params=params)
 
