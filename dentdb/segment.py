@@ -65,6 +65,7 @@ DEFAULT_PARAMS = {
     "partial_volume_passes": 2,
     "partial_volume_smoothing": "auto",  # Gaussian sigma (voxels) of the image the boundary rule reads
     "pulp_closing_voxels": 2,  # closing radius that seals the apical foramen before hole filling
+    "hard_tissue_separation": 6.0,  # dentine/cortical means closer than this many sigmas: by context
     "pulp_threshold_fraction": 0.4,  # canal voxels: darker than dentine by this share of the contrast
 }
 
@@ -316,7 +317,8 @@ def _select_mixture(centres, counts, p: dict) -> tuple[dict, list[str], dict]:
     k = len(names)
     base_fit = fit_histogram_mixture(centres, counts, k, partial_volume=p["partial_volume"],
                                      max_iter=p["max_iter"], tol=p["tol"])
-    if p["metal"] is False:
+    # with fewer than three tissues there is no gap pattern to call an outlier against
+    if p["metal"] is False or (p["metal"] == "auto" and len(names) < 3):
         return base_fit, names, diag
     metal_fit = fit_histogram_mixture(centres, counts, k + 1, partial_volume=p["partial_volume"],
                                       max_iter=p["max_iter"], tol=p["tol"])
@@ -589,7 +591,7 @@ def _name_pulp(codes: np.ndarray, y: np.ndarray, dentine_mean: float | None, clo
 # --------------------------------------------------------------------------------------------------
 
 
-def labels_from_classes(classes: np.ndarray, y: np.ndarray, means, names: list[str],
+def labels_from_classes(classes: np.ndarray, y: np.ndarray, means, variances, names: list[str],
                         params: dict | None = None) -> tuple[np.ndarray, np.ndarray, int]:
     """Name mixture classes: ``dentdb.labels`` codes per voxel, with pulp found by topology.
 
@@ -599,12 +601,13 @@ def labels_from_classes(classes: np.ndarray, y: np.ndarray, means, names: list[s
         Mixture class per voxel, classes sorted by mean.
     y : ndarray
         Gray values (for the pulp canals).
-    means : sequence of float
-        Class means (sorted).
+    means, variances : sequence of float
+        Class means (sorted) and variances.
     names : list of str
         Class names (``dentdb.labels`` names), darkest first.
     params : dict, optional
-        ``pulp_closing_voxels`` and ``pulp_threshold_fraction`` (defaults from DEFAULT_PARAMS).
+        ``pulp_closing_voxels``, ``pulp_threshold_fraction``, ``hard_tissue_separation``
+        (defaults from DEFAULT_PARAMS).
 
     Returns
     -------
@@ -614,7 +617,11 @@ def labels_from_classes(classes: np.ndarray, y: np.ndarray, means, names: list[s
     class_codes = np.array([L.CODES.get(n, L.SOFT_TISSUE) for n in names], np.uint8)
     codes = class_codes[classes]
     if "cortical_bone" in names and "dentine" in names:
-        _split_hard_tissue(codes, y)
+        # context decides only where the gray values cannot (overlapping classes)
+        k_c, k_d = names.index("cortical_bone"), names.index("dentine")
+        spread = np.sqrt(0.5 * (variances[k_c] + variances[k_d]))
+        if abs(means[k_d] - means[k_c]) < float(p["hard_tissue_separation"]) * spread:
+            _split_hard_tissue(codes, y)
         # the PDL: the dark rim between a root and its socket falls in the trabecular class
         rim = ndimage.binary_dilation(codes == L.DENTINE) & (codes == L.TRABECULAR_BONE)
         codes[rim] = L.SOFT_TISSUE
@@ -721,7 +728,7 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
         diag["partial_volume_changed"] = _boundary_by_mixing(
             cls, y_pv, np.asarray(means, np.float32), int(p["partial_volume_passes"]))
 
-    codes, class_codes, diag["pulp_voxels"] = labels_from_classes(cls, y, means, names, p)
+    codes, class_codes, diag["pulp_voxels"] = labels_from_classes(cls, y, means, variances, names, p)
 
     diag["pv_fraction"] = float(fit["pv_fraction"])
     p_out = dict(p)

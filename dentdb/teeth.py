@@ -43,6 +43,25 @@ def _split_component(mask: np.ndarray, spacing_kji: np.ndarray, h_mm: float, sig
     return watershed(-dist, markers, mask=mask), n
 
 
+def _instances(comp, components, spacing_kji, h_mm, sigma, vox_mm3, min_mm3):
+    """Instance map of the given components, each split at its distance saddles deeper than h."""
+    instances = np.zeros(comp.shape, np.uint16)
+    next_id = 1
+    for ci, sl in components:
+        mask = comp[sl] == ci
+        pad = 2
+        parts, n = _split_component(np.pad(mask, pad), spacing_kji, h_mm, sigma)
+        parts = parts[pad:-pad, pad:-pad, pad:-pad]
+        view = instances[sl]
+        for part in range(1, n + 1):
+            sel = (parts == part) & mask
+            if sel.sum() * vox_mm3 < min_mm3:
+                continue
+            view[sel] = next_id
+            next_id += 1
+    return instances, next_id
+
+
 def _long_axis(points_lps: np.ndarray, crown_lps: np.ndarray | None) -> np.ndarray:
     """Unit principal axis of the points, pointing from the roots to the crown (enamel side)."""
     centred = points_lps - points_lps.mean(0)
@@ -88,27 +107,19 @@ def split_teeth(labels: np.ndarray, volume: Volume, params: dict | None = None):
     spacing_kji = np.asarray(volume.spacing[::-1])
     vox_mm3 = volume.voxel_volume
     tooth = np.isin(labels, L.TOOTH_CLASSES + (L.METAL,))  # a filling or bracket belongs to its tooth
-    comp, n_comp = ndimage.label(tooth, structure=np.ones((3, 3, 3)))
-    instances = np.zeros(labels.shape, np.uint16)
-    next_id = 1
-    for ci, sl in enumerate(ndimage.find_objects(comp), start=1):
-        if sl is None:
-            continue
-        mask = comp[sl] == ci
-        if mask.sum() * vox_mm3 < p["min_tooth_mm3"]:
-            continue
-        pad = 2
-        padded = np.pad(mask, pad)
-        parts, n = _split_component(padded, spacing_kji, float(p["h_maximum_mm"]),
-                                    float(p["smooth_distance_voxels"]))
-        parts = parts[pad:-pad, pad:-pad, pad:-pad]
-        view = instances[sl]
-        for part in range(1, n + 1):
-            sel = (parts == part) & mask
-            if sel.sum() * vox_mm3 < p["min_tooth_mm3"]:
-                continue
-            view[sel] = next_id
-            next_id += 1
+    comp, _ = ndimage.label(tooth, structure=np.ones((3, 3, 3)))
+    components = [(ci, sl) for ci, sl in enumerate(ndimage.find_objects(comp), start=1)
+                  if sl is not None and np.sum(comp[sl] == ci) * vox_mm3 >= p["min_tooth_mm3"]]
+    # with the manifest's tooth count, lower the saddle depth until broad contacts split too
+    h_tried = [float(p["h_maximum_mm"])]
+    expected = len(p["tooth_types"]) if p["tooth_types"] is not None else None
+    while True:
+        instances, next_id = _instances(comp, components, spacing_kji, h_tried[-1],
+                                        float(p["smooth_distance_voxels"]), vox_mm3,
+                                        float(p["min_tooth_mm3"]))
+        if expected is None or next_id - 1 >= expected or h_tried[-1] < 0.25:
+            break
+        h_tried.append(h_tried[-1] * 0.7)
 
     # describe, then order the instances along the arch (largest centroid spread) for stable ids
     info = []
@@ -131,7 +142,7 @@ def split_teeth(labels: np.ndarray, volume: Volume, params: dict | None = None):
     types_match = types is not None and len(types) == len(info)
     remap = np.zeros(next_id, np.uint16)
     teeth = []
-    p_out = dict(p, tooth_types=list(types) if types is not None else None,
+    p_out = dict(p, tooth_types=list(types) if types is not None else None, h_maximum_mm_used=h_tried[-1],
                  tooth_count_matches_types=types_match if types is not None else None)
     for new, t in enumerate(info, start=1):
         remap[t["old"]] = new

@@ -69,7 +69,8 @@ def main() -> None:
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))
     classes = rank[gmm.predict(x)].reshape(vol.shape).astype(np.uint8)
-    sk_labels, _, _ = labels_from_classes(classes, vol.array, np.sort(gmm.means_.ravel()), names)
+    sk_labels, _, _ = labels_from_classes(classes, vol.array, gmm.means_.ravel()[order],
+                                          gmm.covariances_.ravel()[order], names)
     t_sk = time.perf_counter() - t0
 
     t0 = time.perf_counter()
