@@ -150,3 +150,12 @@ def test_bad_parameters_are_named():
     with pytest.raises(ValueError, match="specimen_kind"):
         segment_volume(vol.with_array(np.arange(64, dtype=np.float32).reshape(4, 4, 4)),
                        {"specimen_kind": "skull"})
+
+
+def test_dental_stone_cast():
+    kw = {"tooth_types": ("mandibular_premolar", "mandibular_molar")}
+    sp = specimen("mold", 1, **kw)
+    seg = segmented("mold", 1, **kw)
+    assert [L.NAMES[c] for c in seg.class_codes] == ["background", "stone"]  # no metal search
+    stone = dice(seg.labels == L.STONE, sp.labels == L.STONE)
+    assert stone >= 0.995, stone  # measured 0.998
