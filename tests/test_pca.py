@@ -165,7 +165,8 @@ def test_prior_figures(tmp_path, model, population):
 
 def test_phantom_molar_crowns_are_explained_by_their_four_crown_parameters():
     """Occlusal height maps of dentdb.phantom molars: only crown width, depth, height and cusp height
-    shape them, so 4 modes must carry those parameters and explain unseen crowns."""
+    shape them, so 4 modes carry >99% of the variance, 5 predict the parameters and 4 explain unseen
+    crowns."""
     from dentdb.phantom import sample_tooth_params, tooth_mesh
     from shapemodel.monge import height_map
     from shapemodel.pca2d import TwoDPCAShapeModel
@@ -176,13 +177,17 @@ def test_phantom_molar_crowns_are_explained_by_their_four_crown_parameters():
     for _ in range(20):
         params = sample_tooth_params("mandibular_molar", rng)
         mesh = tooth_mesh("mandibular_molar", params, voxel_mm=0.3)
-        maps.append(height_map(mesh, axis=(0, 0, 1), shape=(40, 40), pixel_size=0.33, origin=(-6.6, -6.6)).heights)
+        maps.append(height_map(mesh, axis=(0, 0, 1), shape=(40, 40), pixel_size=0.33, origin=(-6.6, -6.6),
+                               min_height=0.0).heights)  # the crown, above the cervical line
         truth.append([params[name] for name in names])
     heights, truth = np.array(maps), np.array(truth)
     train, test = slice(0, 16), slice(16, 20)
     for model in (PCAShapeModel(), TwoDPCAShapeModel(k=10)):
         model.fit(heights[train], np.isfinite(heights[train]))
-        design = np.column_stack([model.training_coefficients_[:, :4], np.ones(16)])
+        # The cusps are spheres whose reach grows with their height: the crown is a slightly
+        # curved 4-parameter family, so a fifth, small mode finishes what the first four carry.
+        assert model.explained_variance_ratio_[:4].sum() > 0.99, model.model_type
+        design = np.column_stack([model.training_coefficients_[:, :5], np.ones(16)])
         fitted = design @ np.linalg.lstsq(design, truth[train], rcond=None)[0]
         r_squared = 1 - ((truth[train] - fitted) ** 2).sum(0) / ((truth[train] - truth[train].mean(0)) ** 2).sum(0)
         unseen = heights[test]
@@ -190,5 +195,5 @@ def test_phantom_molar_crowns_are_explained_by_their_four_crown_parameters():
         mean_only = np.nanmean(np.abs(model.mean_shape_ - unseen)[:, model.mask_])
         print(f"phantom {model.model_type}: R^2 {np.round(r_squared, 3)}, held-out error 4 modes {error:.4f} mm, "
               f"mean only {mean_only:.4f} mm")
-        assert r_squared.min() > 0.9, model.model_type
+        assert r_squared.min() > 0.95, model.model_type
         assert error < 0.05 and error < 0.1 * mean_only, model.model_type
