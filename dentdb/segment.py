@@ -31,7 +31,8 @@ from skimage.segmentation import watershed
 from dentdb import labels as L
 from dentdb.volume import Volume
 
-__all__ = ["Segmentation", "segment_volume", "fit_histogram_mixture", "labels_from_classes", "dice", "DEFAULT_PARAMS",
+__all__ = ["Segmentation", "segment_volume", "fit_histogram_mixture", "labels_from_classes", "dice",
+           "DEFAULT_PARAMS",
            "CLASS_SETS"]
 
 # Intensity classes of each specimen kind, darkest first. Pulp is not an intensity class: it has the

@@ -1,10 +1,11 @@
 """Separate the teeth of a label volume into instances and describe each one.
 
-Teeth are the connected components of enamel + dentine + pulp (+ metal: fillings, brackets). Teeth that touch (an approximal
-contact, or two crowns fused by partial volume) form one component; such a component is split by a
-marker-controlled watershed on its distance transform: every tooth body is a distance maximum, and
-the contact is a narrow neck whose distance is far lower, so maxima that stand at least
-``h_maximum_mm`` above the saddle between them are separate teeth.
+Teeth are the connected components of enamel + dentine + pulp (+ metal: fillings, brackets). Teeth
+that touch (an approximal contact, or two crowns fused by partial volume) form one component; such
+a component is split by a marker-controlled watershed on its distance transform: every tooth body
+is a distance maximum, and the contact is a narrow neck whose distance is far lower, so maxima that
+stand at least ``h_maximum_mm`` above the saddle between them are separate teeth. When the manifest
+gives the tooth count, the saddle depth is lowered (x0.7 steps) until broad contacts split as well.
 """
 from __future__ import annotations
 
@@ -20,9 +21,9 @@ __all__ = ["split_teeth", "DEFAULT_PARAMS"]
 
 DEFAULT_PARAMS = {
     "min_tooth_mm3": 5.0,  # components smaller than this are debris, not teeth
-    "h_maximum_mm": 1.0,  # depth of the distance saddle that separates two touching teeth
+    "h_maximum_mm": 1.0,  # depth of the distance saddle that separates two touching teeth (start)
     "smooth_distance_voxels": 1.0,  # Gaussian sigma on the distance map before finding maxima
-    "tooth_types": None,  # list of tooth types (manifest), assigned in the instance order
+    "tooth_types": None,  # list of tooth types (manifest): the expected count, assigned in order
     "order_axis": None,  # LPS axis index (0, 1, 2) to order instances by; None -> largest spread
 }
 

@@ -193,7 +193,8 @@ def test_render_command_reads_a_stored_record(tmp_path):
     provenance = {"dentdb_version": "test", "input_hash": "0" * 64, "parameters": {}, "deidentification": {},
                   "time": "2026-01-01T00:00:00+00:00", "series_uid_hash": "r1"}
     db.write_record(store.RecordContent(
-        record_id="r1", meta={"subject": "0123456789abcdef"}, provenance=provenance, spacing=vol.spacing, origin=vol.origin,
+        record_id="r1", meta={"subject": "0123456789abcdef"}, provenance=provenance,
+        spacing=vol.spacing, origin=vol.origin,
         direction=vol.direction, shape=vol.shape, volume=vol.array, labels=labels,
         instances=instances, meshes=meshes))
     out = tmp_path / "r1.png"

@@ -35,7 +35,8 @@ def scores(labels, truth) -> dict:
 
 def test_histogram_em_recovers_a_known_mixture():
     rng = np.random.default_rng(1)
-    means, sigmas, weights = [-1000.0, -100.0, 1600.0, 2800.0], [60.0, 50.0, 70.0, 65.0], [0.7, 0.2, 0.07, 0.03]
+    means, sigmas = [-1000.0, -100.0, 1600.0, 2800.0], [60.0, 50.0, 70.0, 65.0]
+    weights = [0.7, 0.2, 0.07, 0.03]
     x = np.concatenate([rng.normal(m, s, int(w * 400_000)) for m, s, w in zip(means, sigmas, weights)])
     counts, edges = np.histogram(x, bins=2048)
     fit = fit_histogram_mixture(0.5 * (edges[1:] + edges[:-1]), counts, 4)
