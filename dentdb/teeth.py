@@ -2,10 +2,11 @@
 
 Teeth are the connected components of enamel + dentine + pulp (+ metal: fillings, brackets). Teeth
 that touch (an approximal contact, or two crowns fused by partial volume) form one component; such
-a component is split by a marker-controlled watershed on its distance transform: every tooth body
-is a distance maximum, and the contact is a narrow neck whose distance is far lower, so maxima that
-stand at least ``h_maximum_mm`` above the saddle between them are separate teeth. When the manifest
-gives the tooth count, the saddle depth is lowered (x0.7 steps) until broad contacts split as well.
+a component is split by a marker-controlled watershed on its distance transform. Markers are the
+separate dentine cores (crowns touch enamel to enamel, so each tooth's dentine is its own piece);
+failing that, the distance maxima standing at least ``h_maximum_mm`` above the saddle between them
+(every tooth body is a distance maximum, a contact a neck). When the manifest gives the tooth
+count, the saddle depth is lowered (x0.7 steps) until broad contacts split as well.
 """
 from __future__ import annotations
 
@@ -33,25 +34,39 @@ def _check_inputs(labels: np.ndarray, volume: Volume) -> None:
         raise ValueError(f"split_teeth: labels shape {labels.shape} != volume shape {volume.shape}")
 
 
-def _split_component(mask: np.ndarray, spacing_kji: np.ndarray, h_mm: float, sigma: float):
-    """Watershed split of one connected component (a cropped boolean mask). Returns int labels."""
+def _split_component(mask: np.ndarray, core: np.ndarray, spacing_kji: np.ndarray, h_mm: float,
+                     sigma: float, min_core_voxels: float):
+    """Watershed split of one connected component (a cropped boolean mask). Returns int labels.
+
+    Markers: the separate dentine cores (crowns touch enamel to enamel, so each tooth's dentine is
+    its own piece); if there is only one, the distance maxima standing ``h_mm`` above their saddle.
+    """
     dist = ndimage.distance_transform_edt(mask, sampling=spacing_kji)
     if sigma > 0:
         dist = ndimage.gaussian_filter(dist, sigma) * mask
-    markers, n = ndimage.label(h_maxima(dist, h_mm))
+    markers, n = ndimage.label(core & mask, structure=np.ones((3, 3, 3)))
+    if n > 1:
+        sizes = np.bincount(markers.reshape(-1))[1:]
+        big = np.nonzero(sizes >= min_core_voxels)[0] + 1
+        markers = np.where(np.isin(markers, big), np.searchsorted(big, markers) + 1, 0)
+        n = len(big)
+    if n <= 1:
+        markers, n = ndimage.label(h_maxima(dist, h_mm))
     if n <= 1:
         return mask.astype(np.int32), 1
     return watershed(-dist, markers, mask=mask), n
 
 
-def _instances(comp, components, spacing_kji, h_mm, sigma, vox_mm3, min_mm3):
-    """Instance map of the given components, each split at its distance saddles deeper than h."""
+def _instances(comp, core, components, spacing_kji, h_mm, sigma, vox_mm3, min_mm3, use_cores):
+    """Instance map of the given components, each split by :func:`_split_component`."""
     instances = np.zeros(comp.shape, np.uint16)
     next_id = 1
     for ci, sl in components:
         mask = comp[sl] == ci
         pad = 2
-        parts, n = _split_component(np.pad(mask, pad), spacing_kji, h_mm, sigma)
+        core_sl = np.pad(core[sl], pad) if use_cores else np.zeros(np.add(mask.shape, 2 * pad), bool)
+        parts, n = _split_component(np.pad(mask, pad), core_sl, spacing_kji, h_mm, sigma,
+                                    0.3 * min_mm3 / vox_mm3)
         parts = parts[pad:-pad, pad:-pad, pad:-pad]
         view = instances[sl]
         for part in range(1, n + 1):
@@ -114,12 +129,15 @@ def split_teeth(labels: np.ndarray, volume: Volume, params: dict | None = None):
     # with the manifest's tooth count, lower the saddle depth until broad contacts split too
     h_tried = [float(p["h_maximum_mm"])]
     expected = len(p["tooth_types"]) if p["tooth_types"] is not None else None
+    core = np.isin(labels, (L.DENTINE, L.PULP))
+    use_cores = True
     while True:
-        instances, next_id = _instances(comp, components, spacing_kji, h_tried[-1],
+        instances, next_id = _instances(comp, core, components, spacing_kji, h_tried[-1],
                                         float(p["smooth_distance_voxels"]), vox_mm3,
-                                        float(p["min_tooth_mm3"]))
+                                        float(p["min_tooth_mm3"]), use_cores)
         if expected is None or next_id - 1 >= expected or h_tried[-1] < 0.25:
             break
+        use_cores = False  # the dentine cores did not tell the teeth apart: saddles only
         h_tried.append(h_tried[-1] * 0.7)
 
     # describe, then order the instances along the arch (largest centroid spread) for stable ids
