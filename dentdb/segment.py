@@ -50,6 +50,7 @@ DEFAULT_PARAMS = {
     "class_names": None,  # explicit intensity classes, darkest first (overrides specimen_kind)
     "n_classes": None,  # with no kind/names: fixed count, or None for BIC over bic_range
     "bic_range": (2, 8),
+    "bic_tolerance": 1e-3,  # relative BIC margin within which fewer classes are preferred
     "metal": "auto",  # True, False or "auto" (extra class kept when BIC and the gap say so)
     "metal_gap_ratio": 0.6,  # metal: top gap over the gray-value range of the tissues below it
     "metal_outlier_ratio": 2.0,  # ... and over the largest gap between neighbouring tissues
@@ -308,8 +309,12 @@ def _select_mixture(centres, counts, p: dict) -> tuple[dict, list[str], dict]:
                                       max_iter=p["max_iter"], tol=p["tol"])
                 for k in range(int(lo), int(hi) + 1)}
         diag["bic"] = {int(k): float(f["bic"]) for k, f in fits.items()}
-        best = min(fits, key=lambda k: fits[k]["bic"])
-        names = _names_for_count(best)
+        # the fewest classes within a small relative margin of the best BIC: with millions of
+        # voxels, cupping and texture, the raw criterion keeps splitting air and wax
+        best = min(f["bic"] for f in fits.values())
+        chosen = min(k for k, f in fits.items() if f["bic"] <= best + p["bic_tolerance"] * abs(best))
+        diag["bic_chosen"] = int(chosen)
+        names = _names_for_count(chosen)
     for name in names:
         if name not in L.CODES and not name.startswith("extra_"):
             raise ValueError(f"params['class_names']: unknown class {name!r}; use dentdb.labels names")
@@ -707,11 +712,13 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
                                     int(p["icm_max_sweeps"]), float(p["icm_stop_fraction"])))
             if em_round == int(p["hmrf_em_iter"]):
                 break
-            means, variances, weights = _interior_mixture(label_pad, bin_pad, n_classes, centres,
-                                                          width ** 2)
-            order = np.argsort(means)
-            if np.any(order != np.arange(n_classes)):
-                raise RuntimeError("HMRF-EM reordered the classes; lower params['beta']")
+            new_means, new_variances, new_weights = _interior_mixture(label_pad, bin_pad, n_classes,
+                                                                      centres, width ** 2)
+            if np.any(np.diff(new_means) <= 0):
+                # two classes swapped (a spare class with no interior of its own): keep the fit
+                diag["hmrf_em_stopped"] = "class order changed"
+                break
+            means, variances, weights = new_means, new_variances, new_weights
             cost = _cost_table(centres, means, variances, weights)
         cls = label_pad[1:-1, 1:-1, 1:-1].copy()
         diag["icm_sweeps"] = sweeps_done

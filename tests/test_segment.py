@@ -49,7 +49,8 @@ def test_histogram_em_recovers_a_known_mixture():
     seg = segment_volume(Volume(rng.permutation(x)[: 64 ** 3].reshape(64, 64, 64).astype(np.float32),
                                 (0.2, 0.2, 0.2)), {"regularization": "none", "metal": False})
     assert len(seg.params["class_names"]) == 4
-    assert min(seg.params["diagnostics"]["bic"], key=seg.params["diagnostics"]["bic"].get) == 4
+    bic = seg.params["diagnostics"]["bic"]
+    assert seg.params["diagnostics"]["bic_chosen"] == 4 and bic[4] < bic[3] and bic[4] < bic[2]
 
 
 @pytest.mark.parametrize("seed", [0, 2])
@@ -74,9 +75,10 @@ def test_dice_on_default_specimens(seed):
 def test_labels_do_not_depend_on_the_scanner_calibration():
     sp = specimen(seed=0)
     ref = segmented(seed=0).labels
-    other = segment_volume(sp.volume.with_array(0.55 * sp.volume.array + 2300.0),
-                           {"specimen_kind": "teeth_on_wax"}).labels
-    assert np.mean(ref == other) > 0.999
+    # another scanner's gray scale, and no specimen kind: BIC picks the classes, order names them
+    other = segment_volume(sp.volume.with_array(0.55 * sp.volume.array + 2300.0))
+    assert other.params["class_names"] == ["background", "base", "dentine", "enamel"]
+    assert np.mean(ref == other.labels) > 0.999
 
 
 def crop_to_teeth(sp, margin: int = 8):
