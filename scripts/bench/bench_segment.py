@@ -1,8 +1,9 @@
 """Benchmark: dentdb segmentation (histogram EM + HMRF) and meshing on a 256^3 specimen against
 scikit-learn's GaussianMixture fitted on all voxels with the same classes.
 
-Both label maps are named the same way (class order -> dentdb codes, pulp by topology) and scored
-with Dice against the phantom truth; both are meshed with the same ``build_meshes``.
+scikit-learn runs twice: as shipped (k-means initialisation) and started from our fitted means.
+All label maps are named the same way (class order -> dentdb codes, pulp by topology) and scored
+with Dice against the phantom truth; the meshing time (same ``build_meshes``) is added to both.
 
     /work/venv/bin/python scripts/bench/bench_segment.py [--size 256] [--seed 0]
 """
@@ -61,34 +62,43 @@ def main() -> None:
     t_ours = time.perf_counter() - t0
     names = seg.params["class_names"]
 
-    t0 = time.perf_counter()
-    gmm = GaussianMixture(n_components=len(names), random_state=0)
     x = vol.array.reshape(-1, 1).astype(np.float64)
-    gmm.fit(x)
-    order = np.argsort(gmm.means_.ravel())
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
-    classes = rank[gmm.predict(x)].reshape(vol.shape).astype(np.uint8)
-    sk_labels, _, _ = labels_from_classes(classes, vol.array, gmm.means_.ravel()[order],
-                                          gmm.covariances_.ravel()[order], names)
-    t_sk = time.perf_counter() - t0
+
+    def sklearn_labels(**kw):
+        """GaussianMixture on every voxel, labels named exactly like ours; (labels, means, s)."""
+        t0 = time.perf_counter()
+        gmm = GaussianMixture(n_components=len(names), random_state=0, **kw).fit(x)
+        order = np.argsort(gmm.means_.ravel())
+        rank = np.empty_like(order)
+        rank[order] = np.arange(len(order))
+        classes = rank[gmm.predict(x)].reshape(vol.shape).astype(np.uint8)
+        labels, _, _ = labels_from_classes(classes, vol.array, gmm.means_.ravel()[order],
+                                           gmm.covariances_.ravel()[order], names)
+        return labels, gmm.means_.ravel()[order], time.perf_counter() - t0
+
+    # scikit-learn as shipped (k-means initialisation), and started from our fitted means
+    sk_labels, sk_means, t_sk = sklearn_labels()
+    sk2_labels, sk2_means, t_sk2 = sklearn_labels(means_init=seg.means.reshape(-1, 1))
 
     t0 = time.perf_counter()
     inst, _ = split_teeth(seg.labels, vol)
     meshes, _ = build_meshes(seg.labels, inst, vol)
     t_mesh = time.perf_counter() - t0
 
-    ours, theirs = scores(seg.labels, truth), scores(sk_labels, truth)
-    print(f"{'':12s}{'time s':>9s}" + "".join(f"{n:>10s}" for n in STRUCTURES))
-    print(f"{'dentdb':12s}{t_ours:9.2f}" + "".join(f"{ours[n]:10.4f}" for n in STRUCTURES))
-    print(f"{'sklearn GMM':12s}{t_sk:9.2f}" + "".join(f"{theirs[n]:10.4f}" for n in STRUCTURES))
-    print("class means  dentdb: " + ", ".join(f"{m:.0f}" for m in seg.means)
-          + " | sklearn: " + ", ".join(f"{m:.0f}" for m in np.sort(gmm.means_.ravel())))
+    ours, theirs, theirs2 = scores(seg.labels, truth), scores(sk_labels, truth), scores(sk2_labels, truth)
+    print(f"{'':24s}{'time s':>9s}" + "".join(f"{n:>10s}" for n in STRUCTURES) + "   class means")
+    for label, t, sc, mu in (("dentdb", t_ours, ours, seg.means), ("sklearn GMM", t_sk, theirs, sk_means),
+                             ("sklearn GMM, our init", t_sk2, theirs2, sk2_means)):
+        print(f"{label:24s}{t:9.2f}" + "".join(f"{sc[n]:10.4f}" for n in STRUCTURES)
+              + "   " + ", ".join(f"{m:.0f}" for m in mu))
     print(f"meshing (split_teeth + build_meshes, {len(meshes)} meshes): {t_mesh:.2f} s")
-    print(f"speed-up, segmentation only:       {t_sk / t_ours:6.1f} x")
-    print(f"speed-up, segmentation + meshing:  {(t_sk + t_mesh) / (t_ours + t_mesh):6.1f} x")
+    for label, t in (("sklearn GMM", t_sk), ("sklearn GMM, our init", t_sk2)):
+        print(f"speed-up vs {label:22s} segmentation only {t / t_ours:6.1f} x, "
+              f"segmentation + meshing {(t + t_mesh) / (t_ours + t_mesh):6.1f} x")
     print("Dice difference (dentdb - sklearn): "
           + ", ".join(f"{n} {ours[n] - theirs[n]:+.4f}" for n in STRUCTURES))
+    print("Dice difference (dentdb - sklearn, our init): "
+          + ", ".join(f"{n} {ours[n] - theirs2[n]:+.4f}" for n in STRUCTURES))
 
 
 if __name__ == "__main__":
