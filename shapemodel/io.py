@@ -41,6 +41,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
+from functools import cached_property
 from pathlib import Path
 
 import h5py
@@ -265,14 +266,20 @@ class StatismoModel:
     def n_components(self) -> int:
         return len(self.variance)
 
+    @cached_property
+    def shape_model(self):
+        """This model as a fitted :class:`shapemodel.pca.PCAShapeModel` (see :meth:`to_shape_model`),
+        built once: instances, sampling and coefficients are computed by it."""
+        return self.to_shape_model()
+
     def instance(self, coefficients) -> np.ndarray:
         """mean + basis @ (sqrt(variance) * alpha) as (N, 3); fewer coefficients than modes allowed."""
         alpha = np.asarray(coefficients, dtype=np.float64)
         if alpha.ndim != 1 or not 0 <= len(alpha) <= self.n_components:
             raise ValueError(f"coefficients: expected (k <= {self.n_components},), got shape {alpha.shape}")
-        k = len(alpha)
-        displacement = self.basis[:, :k].astype(np.float64) @ (np.sqrt(self.variance[:k].astype(np.float64)) * alpha)
-        return self.mean.astype(np.float64) + displacement.reshape(-1, 3)
+        if len(alpha) == 0:
+            return self.mean.astype(np.float64)
+        return self.shape_model.inverse_transform(alpha)
 
     def sample(self, coefficients=None, rng=None, add_noise=False) -> np.ndarray:
         """An instance for ``coefficients``, or a random one (alpha ~ N(0, I)) if None, as (N, 3).
@@ -292,9 +299,7 @@ class StatismoModel:
         points = np.asarray(points, dtype=np.float64)
         if points.shape != self.mean.shape:
             raise ValueError(f"points: expected shape {self.mean.shape}, got {points.shape}")
-        variance = self.variance.astype(np.float64)
-        projection = self.basis.astype(np.float64).T @ (points - self.mean).ravel()
-        return np.sqrt(variance) * projection / (variance + float(self.noise_variance))
+        return self.shape_model.transform(points)
 
     def to_shape_model(self):
         """This model as a fitted :class:`shapemodel.pca.PCAShapeModel` on points (N, 3), in float64.

@@ -267,6 +267,8 @@ class LinearShapeModel:
         Fully observed shapes are projected on the orthonormal modes. Where a shape has missing
         values inside the model mask (``masks`` False or NaN), the coefficients are the least-squares
         fit to its observed values only, so a partial height map is still explained by the model.
+        With a noise variance s^2 > 0 (probabilistic PCA, as statismo models carry) the coefficients
+        are the posterior mean (W^T W + s^2 I)^-1 W^T (x - mean), W = modes * sqrt(variances).
         """
         self._check_fitted()
         X, single = self._as_batch(X)
@@ -280,12 +282,16 @@ class LinearShapeModel:
         weighted = self._components[:k].T * scale  # (D, k): coefficient -> displacement
         # outside the model mask there are no data: the offset from the mean counts as zero there
         deviation = np.where(observed, values - self._mean, 0.0)
-        coefficients = deviation @ self._components[:k].T / scale
+        noise = float(self.noise_variance_)
+        # orthonormal modes: W^T W = diag(variances), so the posterior mean is a per-mode shrinkage
+        coefficients = deviation @ self._components[:k].T * (scale / (scale ** 2 + noise))
         for i in np.flatnonzero((~observed & self._in_mask).any(axis=1)):
             rows = observed[i]
             if rows.sum() < k:
                 raise ValueError(f"X: shape {i} has {rows.sum()} observed values, fewer than {k} modes")
-            coefficients[i] = linalg.lstsq(weighted[rows], deviation[i, rows])[0]
+            w = weighted[rows]
+            coefficients[i] = linalg.solve(w.T @ w + noise * np.eye(k), w.T @ deviation[i, rows],
+                                           assume_a="pos") if noise > 0 else linalg.lstsq(w, deviation[i, rows])[0]
         return coefficients[0] if single else coefficients
 
     def inverse_transform(self, coefficients) -> np.ndarray:
@@ -314,6 +320,8 @@ class LinearShapeModel:
         """Standard normal coefficients (n_samples, k); ``sd_limit`` truncates them to +/- sd_limit."""
         self._check_fitted()
         k = self._coefficients(n_modes)
+        if sd_limit is not None and not sd_limit > 0:
+            raise ValueError(f"sd_limit: must be positive (standard deviations), got {sd_limit}")
         rng = np.random.default_rng(rng)
         coefficients = rng.standard_normal((int(n_samples), k))
         if sd_limit is not None:

@@ -197,3 +197,12 @@ def test_phantom_molar_crowns_are_explained_by_their_four_crown_parameters():
               f"mean only {mean_only:.4f} mm")
         assert r_squared.min() > 0.95, model.model_type
         assert error < 0.05 and error < 0.1 * mean_only, model.model_type
+
+
+def test_truncated_sampling_rejects_a_limit_that_cannot_be_met(population):
+    model = PCAShapeModel(n_components=3).fit(population.heights, population.masks)
+    samples = model.sample_coefficients(200, rng=0, sd_limit=1.5)
+    assert np.abs(samples).max() <= 1.5 and np.abs(samples).max() > 1.0
+    for bad in (0.0, -1.0):
+        with pytest.raises(ValueError, match="sd_limit"):
+            model.sample_coefficients(3, rng=0, sd_limit=bad)

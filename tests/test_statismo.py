@@ -144,3 +144,20 @@ def test_bad_statismo_input(tmp_path):
         read_statismo(tmp_path / "empty.h5")
     with pytest.raises(ValueError, match="point model"):
         write_statismo_model(tmp_path / "y.h5", PCAShapeModel().fit(np.random.default_rng(0).random((5, 8))), faces)
+
+
+def test_noise_variance_shrinks_coefficients_the_same_way_everywhere(tmp_path):
+    """With noise s^2 the coefficients are the posterior mean var / (var + s^2) * alpha, whether
+    computed by the statismo model or by the dentdb model it converts to."""
+    points, faces = _sphere_population()
+    path = write_statismo_model(tmp_path / "spheres.h5", PCAShapeModel().fit(points), faces)
+    exact = read_statismo(path)
+    noisy = read_statismo(path)
+    noisy.noise_variance = 0.5
+    alpha = np.array([1.0, -1.0, 0.5])
+    shape = exact.instance(alpha)
+    k = len(alpha)
+    variance = noisy.variance[:k].astype(np.float64)
+    np.testing.assert_allclose(exact.coefficients(shape)[:k], alpha, atol=1e-4)
+    np.testing.assert_allclose(noisy.coefficients(shape)[:k], alpha * variance / (variance + 0.5), atol=1e-4)
+    np.testing.assert_allclose(noisy.to_shape_model().transform(shape), noisy.coefficients(shape), atol=1e-9)
