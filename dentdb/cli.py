@@ -27,7 +27,7 @@ def _open_existing(db_path: str):
 
 
 # Commands owned by other modules, imported only when used (matplotlib, open3d, gmsh are slow to
-# import): name -> "module:click object". A module not present in this installation is left out.
+# import): name -> "module:click object".
 LAZY_COMMANDS = {
     "phantom": "dentdb.phantom.cli:phantom",
     "render": "dentdb.render:render_command",
@@ -43,27 +43,16 @@ class _LazyGroup(click.Group):
     """A click group that imports the LAZY_COMMANDS on demand."""
 
     def list_commands(self, ctx):
-        lazy = [name for name, target in LAZY_COMMANDS.items() if _module_exists(target)]
-        return sorted(set(super().list_commands(ctx)) | set(lazy))
+        return sorted(set(super().list_commands(ctx)) | set(LAZY_COMMANDS))
 
     def get_command(self, ctx, name):
         command = super().get_command(ctx, name)
-        if command is None and name in LAZY_COMMANDS and _module_exists(LAZY_COMMANDS[name]):
+        if command is None and name in LAZY_COMMANDS:
             import importlib
 
             module_name, attr = LAZY_COMMANDS[name].split(":")
             command = getattr(importlib.import_module(module_name), attr)
         return command
-
-
-def _module_exists(target: str) -> bool:
-    import importlib.util
-
-    module_name = target.split(":")[0]
-    try:
-        return importlib.util.find_spec(module_name) is not None
-    except ModuleNotFoundError:  # the parent package is missing
-        return False
 
 
 @click.group(cls=_LazyGroup,

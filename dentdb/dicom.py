@@ -430,10 +430,11 @@ def _examine(path: Path) -> tuple[str | None, dict, str | None]:
         if "SOPClassUID" not in ds and not is_dicomdir:
             why = f": {caught[0].message}" if caught else " (no SOP Class or Series Instance UID)"
             return None, {}, f"unreadable DICOM header{why}"
-        if "Rows" in ds or "Columns" in ds:
-            return None, {}, "image without SeriesInstanceUID"
+        if "Rows" in ds or "Columns" in ds or _is_image_storage(ds):
+            return None, {}, "image without SeriesInstanceUID (truncated or incomplete header)"
         return None, {}, None
-    if "Rows" not in ds and "Columns" not in ds and "PixelSpacing" not in ds:
+    if ("Rows" not in ds and "Columns" not in ds and "PixelSpacing" not in ds
+            and not _is_image_storage(ds)):
         return None, {}, None  # not an image object (report, presentation state, ...)
     info = {"meta": {}, "file": None}
     try:
@@ -447,6 +448,16 @@ def _examine(path: Path) -> tuple[str | None, dict, str | None]:
     if declared != found:
         return uid, info, f"{path.name} declares {declared} frames but has geometry for {found}"
     return uid, info, None
+
+
+def _is_image_storage(ds: Dataset) -> bool:
+    """Whether the SOP class (or the file meta's) is an image storage class: such a file without
+    its series tags is a damaged image, not a document to ignore."""
+    meta = getattr(ds, "file_meta", None)
+    for sop_class in (ds.get("SOPClassUID"), meta.get("MediaStorageSOPClassUID") if meta else None):
+        if sop_class and "Image Storage" in pydicom.uid.UID(str(sop_class)).name:
+            return True
+    return False
 
 
 def _is_dicomdir(ds: Dataset) -> bool:

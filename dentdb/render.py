@@ -122,9 +122,13 @@ def render_record_png(volume: Volume, labels: np.ndarray | None, meshes: dict, o
               help="PNG file to write.")
 def render_command(db_path, record_id, out_png):
     """Render RECORD_ID of the database as a PNG (slices with labels + tooth meshes)."""
-    from dentdb import store
+    from dentdb.cli import _open_existing, _resolve_record
 
-    record = store.open(db_path, create=False).record(record_id)
+    db = _open_existing(db_path)
+    record = db.record(_resolve_record(db, record_id))
+    if not record.has_volume:
+        raise click.ClickException(f"record {record.record_id} was stored without its volume "
+                                   "(ingest --no-volume): nothing to render")
     meshes = {name: record.mesh(name) for name in record.mesh_names()}
     path = render_record_png(record.volume(), record.labels(), meshes, out_png)
     click.echo(str(path))

@@ -445,7 +445,8 @@ def test_header_truncated_file_is_reported_not_skipped(tmp_path, cut):
             outcomes[ref.description or "orphan"] = str(exc)
     assert outcomes.pop("fine") == "ok"
     assert outcomes and all(v != "ok" for v in outcomes.values())  # the cut file is never silent
-    assert any(paths[2].name in v or "cut" in v for v in outcomes.values())
+    # a file cut inside its header is no longer DICOM: the series then lacks a slice
+    assert any(paths[2].name in v or "missing slices" in v for v in outcomes.values()), outcomes
 
 
 @pytest.mark.parametrize("enhanced", [False, True], ids=["classic", "enhanced"])
@@ -465,9 +466,17 @@ def test_damaged_headers_give_a_volume_or_a_rejection_never_a_crash(tmp_path, en
         if rng.random() < 0.3:
             data = data[: rng.integers(0, len(data))]
         victim.write_bytes(bytes(data))
-        for ref in discover_series(folder):
+        refs = discover_series(folder)
+        for ref in refs:
             try:
-                read_series(ref)
+                volume = read_series(ref)
+                if volume.shape == truth.shape:
+                    # a changed position, spacing or orientation in one file disagrees with the
+                    # other slices: a series that reads whole has the true geometry
+                    assert_same_grid(volume, truth, atol=1e-6)
+                else:  # the damaged file left the series: it is reported on its own, unless
+                    # it is no longer recognisable as DICOM at all (cut before its 'DICM' magic)
+                    assert len(refs) > 1 or bytes(data[128:132]) != b"DICM", (seed, volume.shape)
                 outcomes["read"] += 1
             except SeriesRejected as exc:
                 assert "\n" not in str(exc)
