@@ -39,7 +39,7 @@ def fea():
 @click.option("--tooth", type=int, default=1, show_default=True, help="Tooth index k of the record (meshes tooth/<k>/...).")
 @click.option("--neighbour", type=int, default=None, help="Second tooth index for the contact case (default k + 1).")
 @click.option("--phantom", "phantom_type", default=None, help="Use a phantom tooth of this type instead of a record.")
-@click.option("--load", "load_text", required=True, help="tipping:<F>N | occlusal:<F>N | contact:<F>N")
+@click.option("--load", "load_text", required=True, help="tipping:<F>N | occlusal:<F>N | contact:<F>N[,gap=<g>mm] (gap default: measured on the mesh)")
 @click.option("--materials", default="dissertation-2014", show_default=True, help="Preset name or JSON/TOML file.")
 @click.option("--override", type=click.Path(exists=True, dir_okay=False), default=None, help="JSON/TOML file overriding material values.")
 @click.option("--order", type=click.Choice(["1", "2"]), default="1", show_default=True, help="1 = tet4, 2 = tet10 (tet4 locks in the near-incompressible PDL).")

@@ -9,13 +9,18 @@ stress singularity); the patch traction is F / (patch area) so the resultant is 
 - ``occlusal:<F>N``: vertical force -z (biting, e.g. 200 N) split equally over up to 4 cusp
   regions; cusps are the height maxima of the crown surface (local maxima of z over the crown
   top, at least `cusp_separation` apart).
-- ``contact:<F>N``: two teeth; the first is pushed by F towards the second (patch on its far
-  side) and touches it at the facing crown points. The contact force R is found from linear
-  compatibility (the patch-averaged normal displacements of the two contact patches are equal,
-  i.e. a closed, frictionless contact that stays closed) by superposing two solutions of
-  `fea.solve.solve_linear`; R is then written as equal and opposite tractions on the two
-  contact patches, so FEBio and our solver see the same statically equivalent model. When the
-  teeth would separate (R < 0) the contact is dropped (R = 0).
+- ``contact:<F>N[,gap=<g>mm]``: two teeth; the first is pushed by F towards the second (patch on
+  its far side). The contact points are the closest points of the two crown surfaces; the
+  initial gap g0 is their separation along the push direction d, measured on the mesh, or the
+  given `gap` (``gap=0`` declares teeth that touch, e.g. a CBCT pair whose contact the mesh
+  cannot resolve: straight-edged triangles leave a chordal gap of ~size^2 / (8 x crown radius)
+  on each crown). The contact is a frictionless linear complementarity with one unknown, the
+  contact force R >= 0: with the closing c = c_push - R k of the patch-averaged normal
+  displacements (c_push from the push alone, k from a unit pair of contact forces, two solves
+  of `fea.solve.solve_linear`), the gap after loading g = g0 - c >= 0 and R g = 0, so
+  R = max(0, (c_push - g0) / k). R is written as equal and opposite tractions on the two contact
+  patches, so FEBio and our solver see the same statically equivalent model; when the push does
+  not close the gap, R = 0, no contact patch is written and the deck's title says so.
 
 The bone block's base nodes are fixed (zero displacement, all dofs).
 """
@@ -41,17 +46,24 @@ class LoadCase:
     patch_radius_mm: float = 1.0
     n_cusps: int = 4
     cusp_separation_mm: float | None = None  # default: 0.3 x the crown's larger horizontal extent
+    initial_gap_mm: float | None = None  # contact: None = measured on the mesh
+
+
+_NUMBER = r"([-+]?[0-9]*\.?[0-9]+(?:[eE][-+]?\d+)?)"
 
 
 def parse_load(text: str) -> LoadCase:
-    """'tipping:2N', 'occlusal:200N', 'contact:3N' (the unit N is optional)."""
-    m = re.fullmatch(r"\s*(tipping|occlusal|contact)\s*:\s*([0-9]*\.?[0-9]+(?:[eE][-+]?\d+)?)\s*(N)?\s*", text or "")
+    """'tipping:2N', 'occlusal:200N', 'contact:3N', 'contact:3N,gap=0mm' (units optional)."""
+    m = re.fullmatch(r"\s*(tipping|occlusal|contact)\s*:\s*" + _NUMBER + r"\s*(?:N)?\s*(?:,\s*gap\s*=\s*" + _NUMBER
+                     + r"\s*(?:mm)?\s*)?", text or "")
     if not m:
-        raise ValueError(f"--load {text!r}: expected tipping:<F>N, occlusal:<F>N or contact:<F>N (e.g. tipping:2N)")
+        raise ValueError(f"--load {text!r}: expected tipping:<F>N, occlusal:<F>N or contact:<F>N[,gap=<g>mm] (e.g. tipping:2N)")
     force = float(m.group(2))
     if force <= 0:
         raise ValueError(f"--load {text!r}: force must be positive")
-    return LoadCase(m.group(1), force)
+    if m.group(3) is not None and m.group(1) != "contact":
+        raise ValueError(f"--load {text!r}: gap= applies only to the contact load")
+    return LoadCase(m.group(1), force, initial_gap_mm=None if m.group(3) is None else float(m.group(3)))
 
 
 def crown_facets(tm: ToothMesh, tooth: int) -> np.ndarray:
@@ -138,11 +150,12 @@ def build_model(tm: ToothMesh, materials: dict[str, Material], load: LoadCase | 
     pdl_part = [i for i, p in enumerate(parts) if p.material == "pdl"]
     model = FEModel(nodes=tm.nodes, materials=mats, parts=parts,
                     node_sets={"bone_base": tm.base_nodes}, fixed=[FixedBC("fixed_base", "bone_base")],
-                    time_steps=time_steps, title=f"dentdb tooth model ({load.kind} {load.force_N:g} N)")
+                    time_steps=time_steps)
     if pdl_part:
         i = pdl_part[0]
         model.element_sets[PDL_SET] = np.arange(offsets[i], offsets[i + 1])
     info = _apply_load(model, tm, load)
+    model.title = f"dentdb tooth model ({load.kind} {load.force_N:g} N{info.pop('title_note', '')})"
     model.logs = default_logs(model, stem, PDL_SET if pdl_part else None)
     model.params = {"mesh": tm.params, "quality": tm.quality, "frame_to_lps": np.asarray(tm.frame).tolist(),
                     "materials": {m.name: {"E_MPa": m.E, "v": m.v, "type": m.type, "source": m.source} for m in mats},
@@ -198,6 +211,23 @@ def _apply_load(model: FEModel, tm: ToothMesh, load: LoadCase) -> dict:
     raise ValueError(f"load kind {load.kind!r} not tipping, occlusal or contact")
 
 
+def closest_crown_points(tm: ToothMesh, first: int = 0, second: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """The closest pair of points (p on tooth `first`, q on tooth `second`) of the two crown
+    surfaces of the mesh: crown nodes of each tooth projected onto the other's crown facets."""
+    import trimesh
+
+    best = (np.inf, None, None)
+    for here, there in ((first, second), (second, first)):
+        facets = crown_facets(tm, there)
+        surface = trimesh.Trimesh(tm.nodes, facets, process=False)
+        pts = tm.nodes[tm.crown_nodes[here]]
+        closest, dist, _ = trimesh.proximity.closest_point(surface, pts)
+        i = int(np.argmin(dist))
+        if dist[i] < best[0]:
+            best = (dist[i], pts[i], closest[i]) if here == first else (dist[i], closest[i], pts[i])
+    return best[1], best[2]
+
+
 def _apply_contact(model: FEModel, tm: ToothMesh, load: LoadCase) -> dict:
     from .solve import solve_linear
 
@@ -209,27 +239,41 @@ def _apply_contact(model: FEModel, tm: ToothMesh, load: LoadCase) -> dict:
     d[2] = 0.0
     d /= np.linalg.norm(d)
     push_f, push_c = _side_patch(tm, 0, -d, load.patch_radius_mm)
-    a_f, a_c = _side_patch(tm, 0, d, load.patch_radius_mm)
-    b_f, b_c = _side_patch(tm, 1, -d, load.patch_radius_mm)
+    a_c, b_c = closest_crown_points(tm)
+    a_f = patch(tm.nodes, crown_facets(tm, 0), a_c, load.patch_radius_mm)
+    b_f = patch(tm.nodes, crown_facets(tm, 1), b_c, load.patch_radius_mm)
+    measured_gap = float((b_c - a_c) @ d)
+    gap0 = measured_gap if load.initial_gap_mm is None else float(load.initial_gap_mm)
 
-    def mean_normal_displacement(sol, facets):
-        return float((sol.displacement[np.unique(facets)] @ d).mean())
+    def closing(sol):
+        """How far patch a moves towards patch b (patch-averaged displacement along d)."""
+        return float((sol.displacement[np.unique(a_f)] @ d).mean() - (sol.displacement[np.unique(b_f)] @ d).mean())
 
     # Unit solutions: push alone; unit contact pair (-d on tooth 0, +d on tooth 1).
     push = _with_loads(model, {"push": (push_f, load.force_N * d)})
     pair = _with_loads(model, {"contact_a": (a_f, -d), "contact_b": (b_f, d)})
-    s_push, s_pair = solve_linear(push), solve_linear(pair)
-    gap_push = mean_normal_displacement(s_push, a_f) - mean_normal_displacement(s_push, b_f)
-    gap_pair = mean_normal_displacement(s_pair, a_f) - mean_normal_displacement(s_pair, b_f)
-    # closing (a moves towards b more than b moves) must vanish: gap_push + R gap_pair = 0
-    contact = max(0.0, -gap_push / gap_pair)
+    closing_push = closing(solve_linear(push))
+    compliance = -closing(solve_linear(pair))  # mm/N; > 0: the unit pair opens the gap
+    if not compliance > 0:
+        raise ValueError(f"contact load: the contact pair does not open the gap (compliance {compliance:.3g} mm/N)")
+    # One-unknown linear complementarity: g = gap0 - closing_push + R compliance >= 0, R >= 0, R g = 0.
+    contact = max(0.0, (closing_push - gap0) / compliance)
     info = {"patches": {"push": _traction_patch(model, "push_patch", push_f, load.force_N * d)},
             "direction": d.tolist(), "contact_force_N": contact,
+            "initial_gap_mm": gap0, "measured_gap_mm": measured_gap,
+            "initial_gap_source": "measured on the mesh" if load.initial_gap_mm is None else "given",
+            "closing_without_contact_mm": closing_push, "contact_compliance_mm_per_N": compliance,
+            "gap_after_loading_mm": gap0 - closing_push + contact * compliance,
             "contact_points_mm": [a_c.tolist(), b_c.tolist()],
-            "contact_model": "closed frictionless contact by linear compatibility of patch-averaged normal displacement"}
+            "contact_model": "frictionless contact, linear complementarity of patch-averaged normal displacement "
+                             "with the initial gap"}
     if contact > 0:
         info["patches"]["contact_a"] = _traction_patch(model, "contact_a_patch", a_f, -contact * d)
         info["patches"]["contact_b"] = _traction_patch(model, "contact_b_patch", b_f, contact * d)
+        info["title_note"] = f", contact force {contact:.3g} N"
+    else:
+        info["title_note"] = (f", contact force 0 N: the push closes {1e3 * closing_push:.3g} um of the "
+                              f"{1e3 * gap0:.3g} um gap")
     return info
 
 

@@ -710,11 +710,25 @@ def _gmsh_version() -> str:
 
 
 def phantom_pair(tooth_type: str = "mandibular_premolar", neighbour_type: str = "mandibular_molar",
-                 gap: float = 0.3, voxel_mm: float = 0.25) -> list[ToothSurfaces]:
+                 gap: float = 0.0, voxel_mm: float = 0.25) -> list[ToothSurfaces]:
     """Two phantom teeth side by side along +x (mesial of the first -> distal of the second),
-    crowns `gap` mm apart at their closest horizontal extent; CEJ planes at z = 0."""
+    crowns `gap` mm apart at their closest points (0: touching); CEJ planes at z = 0.
+
+    The shift along x starts from the x extents and is corrected by the closest distance of the
+    two crown surfaces (a few steps; the distance changes by at most the change of shift).
+    """
+    import trimesh
+
     first = phantom_surfaces(tooth_type, voxel_mm=voxel_mm, name="tooth1")
     probe = phantom_surfaces(neighbour_type, voxel_mm=voxel_mm, name="tooth2")
     shift = first.outer.vertices[:, 0].max() - probe.outer.vertices[:, 0].min() + gap
+    crown = first.outer.vertices[first.outer.vertices[:, 2] > first.cej_z]
+    for _ in range(6):
+        moved = probe.outer.copy()
+        moved.apply_translation((shift, 0.0, 0.0))
+        distance = float(trimesh.proximity.closest_point(moved, crown)[1].min())
+        if abs(distance - gap) < 1e-3:
+            break
+        shift -= distance - gap
     second = phantom_surfaces(neighbour_type, voxel_mm=voxel_mm, offset=(shift, 0.0, 0.0), name="tooth2")
     return [first, second]

@@ -138,22 +138,51 @@ def test_tet10_is_more_compliant_than_tet4(tooth, tipping):
     assert 1.0 < u10 / u4 < 3.0
 
 
-def test_contact_force_from_compatibility():
-    """A tooth pushed against an identical neighbour: the neighbour takes a share of the push
-    (about half for similar teeth), and with that contact force the two contact patches move
-    together (compatibility), while the pushed tooth moves towards the neighbour."""
+@pytest.fixture(scope="module")
+def touching_pair():
     from fea.tetmesh import phantom_pair
 
-    pair = tooth_model_mesh(phantom_pair(TOOTH, TOOTH, gap=0.3, voxel_mm=0.3), size=1.2)
-    assert pair.quality["inverted"] == 0 and pair.quality["layers_pdl"] >= 2
-    model = build_model(pair, load_materials("dissertation-2014"), "contact:3N")
+    return tooth_model_mesh(phantom_pair(TOOTH, TOOTH, gap=0.0, voxel_mm=0.3), size=1.2)
+
+
+def test_contact_force_zero_when_the_push_cannot_close_the_gap(touching_pair, tmp_path):
+    """0.301 mm between the teeth; 3 N moves the pushed crown a few micrometres: no contact."""
+    model = build_model(touching_pair, load_materials("dissertation-2014"), "contact:3N,gap=0.301mm")
     info = model.params["load"]
-    assert 0.3 * 3.0 < info["contact_force_N"] < 0.7 * 3.0
+    assert info["initial_gap_mm"] == 0.301 and info["initial_gap_source"] == "given"
+    assert 0 < info["closing_without_contact_mm"] < 0.01
+    assert info["contact_force_N"] == 0.0
+    assert info["gap_after_loading_mm"] == pytest.approx(0.301 - info["closing_without_contact_mm"])
+    assert set(model.surfaces) == {"push_patch"}
+    assert "contact force 0 N" in read_feb(write_feb(model, tmp_path / "open.feb")).title
+
+
+def test_contact_force_closes_the_measured_gap(touching_pair):
+    """Touching phantom crowns: the mesh keeps a gap of a few micrometres (straight-edged
+    facets), 10 N closes it; the contact force makes the gap after loading zero, checked on a
+    separate solve of the written load case, and the fixed base carries exactly the push."""
+    pair = touching_pair
+    assert pair.quality["inverted"] == 0 and pair.quality["layers_pdl"] >= 2
+    model = build_model(pair, load_materials("dissertation-2014"), "contact:10N")
+    info = model.params["load"]
+    gap0 = info["initial_gap_mm"]
+    assert info["initial_gap_source"] == "measured on the mesh" and 0 <= gap0 < 0.02
+    # the pushed tooth alone would close more than the gap, so the neighbour is loaded
+    assert info["closing_without_contact_mm"] > gap0
+    force = info["contact_force_N"]
+    # identical teeth share a closed contact's push about equally; the gap takes some of it
+    assert 0.05 * 10.0 < force < 0.6 * 10.0
     sol = solve_linear(model)
     d = np.array(info["direction"])
     move_a = (sol.displacement[np.unique(model.surfaces["contact_a_patch"])] @ d).mean()
     move_b = (sol.displacement[np.unique(model.surfaces["contact_b_patch"])] @ d).mean()
-    assert move_a > 0 and move_b == pytest.approx(move_a, rel=1e-6)
+    assert move_a > move_b > 0  # both teeth move with the push, the gap closes
+    assert gap0 - (move_a - move_b) == pytest.approx(0.0, abs=1e-6 * gap0 + 1e-9)
+    # equilibrium: the contact pair is internal, the base reaction balances the push alone
+    assert np.allclose(sol.reaction[pair.base_nodes].sum(axis=0), -10.0 * d, atol=1e-6)
+    # contact patches: equal and opposite tractions of resultant R
+    patches = info["patches"]
+    assert np.allclose(patches["contact_a"]["force_N"], -force * d) and np.allclose(patches["contact_b"]["force_N"], force * d)
 
 
 def test_region_volumes_match_the_phantom(tooth):
