@@ -15,9 +15,10 @@ from pathlib import Path
 import click
 import numpy as np
 
-from .febio import read_feb, write_feb, write_vtu
+from .febio import FebFormatError, read_feb, write_feb, write_vtu
 from .loads import build_model, parse_load
 from .materials import load_materials
+from .model import InvalidModel
 from .quality import check_valid
 from .solve import FEBioNotInstalled, SolverFailed, run_febio, solve_linear, summarize
 from .tetmesh import MeshingError, REGIONS, phantom_pair, phantom_surfaces, record_surfaces, tooth_model_mesh
@@ -125,10 +126,10 @@ def solve(feb, check):
         _fail(str(exc))
     if not check:
         return
-    model = read_feb(feb)
     try:
+        model = read_feb(feb)
         sol = solve_linear(model)
-    except SolverFailed as exc:
+    except (FebFormatError, InvalidModel, SolverFailed) as exc:
         _fail(str(exc))
     summary = summarize(model, sol)
     summary["solver"] = sol.params

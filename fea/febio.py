@@ -29,6 +29,7 @@ from .model import (
     FACET_FOR_ELEMENT,
     FEModel,
     FixedBC,
+    InvalidModel,
     LogEntry,
     Material,
     NodalLoad,
@@ -194,10 +195,33 @@ def _expect(el: ET.Element, allowed: set[str], where: str) -> None:
             raise FebFormatError(f"{where}: unknown tag <{child.tag}>")
 
 
+def _child(parent: ET.Element, tag: str, where: str) -> ET.Element:
+    el = parent.find(tag)
+    if el is None:
+        raise FebFormatError(f"<{where}> has no required <{tag}>")
+    return el
+
+
+def _attr(el: ET.Element, name: str, where: str) -> str:
+    value = el.get(name)
+    if value is None:
+        raise FebFormatError(f"<{where}> has no required attribute {name}=")
+    return value
+
+
+def _number(text: str | None, where: str, kind=float):
+    try:
+        return kind(text)
+    except (TypeError, ValueError):
+        raise FebFormatError(f"<{where}>: expected a number, got {text!r}") from None
+
+
 def read_feb(path: str | Path) -> FEModel:
     """Read a `.feb` written by `write_feb` back into an `FEModel` (0-based indices).
 
-    Strict like FEBio: unknown sections or tags raise `FebFormatError` naming the tag.
+    Strict like FEBio: a missing required section, tag or attribute, or an unknown one, raises
+    `FebFormatError` with a one-line message naming the file and the tag; a deck whose model is
+    inconsistent raises `fea.model.InvalidModel` naming the file.
     """
     path = Path(path)
     parser = ET.XMLParser(target=ET.TreeBuilder(insert_comments=True))
@@ -205,111 +229,151 @@ def read_feb(path: str | Path) -> FEModel:
         root = ET.parse(path, parser=parser).getroot()
     except ET.ParseError as exc:
         raise FebFormatError(f"{path}: not well-formed XML ({exc})") from None
+    except OSError as exc:
+        raise FebFormatError(f"{path}: cannot read ({exc.strerror})") from None
+    try:
+        model = _model_from_root(root, path)
+    except FebFormatError as exc:
+        raise FebFormatError(f"{path}: {exc}") from None
+    try:
+        validate(model)
+    except InvalidModel as exc:
+        raise InvalidModel(f"{path}: {exc}") from None
+    return model
+
+
+def _model_from_root(root: ET.Element, path: Path) -> FEModel:
     if root.tag != "febio_spec" or root.get("version") != "4.0":
-        raise FebFormatError(f"{path}: root is <{root.tag} version={root.get('version')!r}>, expected febio_spec version 4.0")
+        raise FebFormatError(f"root is <{root.tag} version={root.get('version')!r}>, expected febio_spec version 4.0")
     params, title = {}, ""
     with open(path, encoding="ISO-8859-1") as fh:
         head = fh.read(200000)
     for chunk in head.split("<!--")[1:3]:
         body = chunk.split("-->", 1)[0].strip()
         if body.startswith(_PARAMS_PREFIX):
-            params = json.loads(body[len(_PARAMS_PREFIX):])
+            try:
+                params = json.loads(body[len(_PARAMS_PREFIX):])
+            except ValueError:
+                raise FebFormatError("dentdb-params comment is not valid JSON") from None
         elif ": written by dentdb" in body:
             title = body.split(": written by dentdb", 1)[0]
-    _expect(root, {"Module", "Control", "Material", "Mesh", "MeshDomains", "Boundary", "Loads", "LoadData", "Output"}, str(path))
-    module = root.find("Module")
-    if module is None or module.get("type") != "solid":
-        raise FebFormatError(f"{path}: Module type must be 'solid'")
-    control = root.find("Control")
-    if control is None or control.find("solver") is None or control.find("solver").get("type") != "solid":
-        raise FebFormatError(f"{path}: Control needs <solver type=\"solid\"/>")
+    _expect(root, {"Module", "Control", "Material", "Mesh", "MeshDomains", "Boundary", "Loads", "LoadData", "Output"}, "febio_spec")
+    if _child(root, "Module", "febio_spec").get("type") != "solid":
+        raise FebFormatError("Module type must be 'solid'")
+    control = _child(root, "Control", "febio_spec")
     _expect(control, {"analysis", "time_steps", "step_size", "solver"}, "Control")
-    time_steps = int(control.findtext("time_steps"))
+    if _child(control, "solver", "Control").get("type") != "solid":
+        raise FebFormatError("Control needs <solver type=\"solid\"/>")
+    time_steps = _number(_child(control, "time_steps", "Control").text, "time_steps", int)
 
     materials = []
-    mat_section = root.find("Material")
+    mat_section = _child(root, "Material", "febio_spec")
     _expect(mat_section, {"material"}, "Material")
     for i, m in enumerate(mat_section.findall("material"), start=1):
-        if int(m.get("id")) != i:
+        where = f"material {m.get('name')}"
+        if _number(_attr(m, "id", where), f"{where} id", int) != i:
             raise FebFormatError(f"Material: ids must run 1..N, got {m.get('id')} at position {i}")
-        _expect(m, {"density", "E", "v"}, f"material {m.get('name')}")
-        materials.append(Material(m.get("name"), float(m.findtext("E")), float(m.findtext("v")),
-                                  m.get("type"), float(m.findtext("density", "1"))))
+        _expect(m, {"density", "E", "v"}, where)
+        materials.append(Material(_attr(m, "name", where), _number(_child(m, "E", where).text, f"{where} E"),
+                                  _number(_child(m, "v", where).text, f"{where} v"), _attr(m, "type", where),
+                                  _number(m.findtext("density", "1"), f"{where} density")))
 
-    mesh = root.find("Mesh")
+    mesh = _child(root, "Mesh", "febio_spec")
     _expect(mesh, {"Nodes", "Elements", "NodeSet", "ElementSet", "Surface"}, "Mesh")
     node_blocks = mesh.findall("Nodes")
     if len(node_blocks) != 1:
         raise FebFormatError(f"Mesh: expected one <Nodes> block, got {len(node_blocks)}")
     node_els = node_blocks[0].findall("node")
-    ids = np.array([int(n.get("id")) for n in node_els])
+    ids = np.array([_number(_attr(n, "id", "node"), "node id", int) for n in node_els])
     if not np.array_equal(ids, np.arange(1, len(ids) + 1)):
         raise FebFormatError("Nodes: ids must run 1..n in increasing order")
     nodes = np.array([_floats(n.text, f"node {n.get('id')}") for n in node_els])
+    if nodes.ndim != 2 or nodes.shape[1] != 3:
+        raise FebFormatError("Nodes: every <node> needs three coordinates x,y,z")
     parts, next_id = [], 1
     for block in mesh.findall("Elements"):
-        etype = block.get("type")
+        name = _attr(block, "name", "Elements")
+        etype = _attr(block, "type", f"Elements {name}")
         if etype not in ELEMENT_NODES:
-            raise FebFormatError(f"Elements {block.get('name')}: type {etype!r} not supported")
+            raise FebFormatError(f"Elements {name}: type {etype!r} not supported")
         els = block.findall("elem")
-        eids = np.array([int(e.get("id")) for e in els])
+        eids = np.array([_number(_attr(e, "id", f"Elements {name} elem"), "elem id", int) for e in els])
         if not np.array_equal(eids, np.arange(next_id, next_id + len(eids))):
-            raise FebFormatError(f"Elements {block.get('name')}: element ids must continue consecutively from {next_id}")
+            raise FebFormatError(f"Elements {name}: element ids must continue consecutively from {next_id}")
         next_id += len(eids)
-        conn = np.array([_ints(e.text, f"elem {e.get('id')}") for e in els]) - 1
-        parts.append(Part(block.get("name"), "", etype, conn))
-    node_sets = {s.get("name"): _ints(s.text, f"NodeSet {s.get('name')}") - 1 for s in mesh.findall("NodeSet")}
-    element_sets = {s.get("name"): _ints(s.text, f"ElementSet {s.get('name')}") - 1 for s in mesh.findall("ElementSet")}
+        conn = [_ints(e.text, f"elem {e.get('id')}") for e in els]
+        if any(len(c) != ELEMENT_NODES[etype] for c in conn):
+            raise FebFormatError(f"Elements {name}: every {etype} <elem> needs {ELEMENT_NODES[etype]} node ids")
+        parts.append(Part(name, "", etype, np.array(conn).reshape(len(conn), ELEMENT_NODES[etype]) - 1))
+    if not parts:
+        raise FebFormatError("<Mesh> has no required <Elements>")
+    node_sets = {_attr(s, "name", "NodeSet"): _ints(s.text, f"NodeSet {s.get('name')}") - 1 for s in mesh.findall("NodeSet")}
+    element_sets = {_attr(s, "name", "ElementSet"): _ints(s.text, f"ElementSet {s.get('name')}") - 1
+                    for s in mesh.findall("ElementSet")}
     surfaces = {}
     for s in mesh.findall("Surface"):
+        name = _attr(s, "name", "Surface")
         facets = [f for f in s if isinstance(f.tag, str)]
         if any(f.tag not in ("tri3", "tri6") for f in facets):
-            raise FebFormatError(f"Surface {s.get('name')}: only tri3/tri6 facets are supported")
-        surfaces[s.get("name")] = np.array([_ints(f.text, f"Surface {s.get('name')}") for f in facets]) - 1
+            raise FebFormatError(f"Surface {name}: only tri3/tri6 facets are supported")
+        rows = [_ints(f.text, f"Surface {name}") for f in facets]
+        if len({len(r) for r in rows}) > 1:
+            raise FebFormatError(f"Surface {name}: facets with different node counts")
+        surfaces[name] = np.array(rows) - 1
 
-    domains = root.find("MeshDomains")
+    domains = _child(root, "MeshDomains", "febio_spec")
     _expect(domains, {"SolidDomain"}, "MeshDomains")
     by_name = {p.name: p for p in parts}
     for d in domains.findall("SolidDomain"):
-        if d.get("name") not in by_name:
-            raise FebFormatError(f"SolidDomain {d.get('name')!r} names no Elements block")
-        by_name[d.get("name")].material = d.get("mat")
+        name = _attr(d, "name", "SolidDomain")
+        if name not in by_name:
+            raise FebFormatError(f"SolidDomain {name!r} names no Elements block")
+        by_name[name].material = _attr(d, "mat", f"SolidDomain {name}")
+    for p in parts:
+        if not p.material:
+            raise FebFormatError(f"<MeshDomains> has no <SolidDomain> for Elements {p.name!r}")
 
     fixed = []
     boundary = root.find("Boundary")
     if boundary is not None:
         _expect(boundary, {"bc"}, "Boundary")
         for bc in boundary.findall("bc"):
+            name = _attr(bc, "name", "bc")
             if bc.get("type") != "zero displacement":
-                raise FebFormatError(f"bc {bc.get('name')}: type {bc.get('type')!r} not supported")
-            _expect(bc, {"x_dof", "y_dof", "z_dof"}, f"bc {bc.get('name')}")
-            dofs = tuple(d for d in "xyz" if bc.findtext(f"{d}_dof", "0").strip() == "1")
-            fixed.append(FixedBC(bc.get("name"), bc.get("node_set"), dofs))
+                raise FebFormatError(f"bc {name}: type {bc.get('type')!r} not supported")
+            _expect(bc, {"x_dof", "y_dof", "z_dof"}, f"bc {name}")
+            dofs = tuple(d for d in "xyz" if (bc.findtext(f"{d}_dof") or "0").strip() == "1")
+            fixed.append(FixedBC(name, _attr(bc, "node_set", f"bc {name}"), dofs))
     surface_loads, nodal_loads = [], []
     loads = root.find("Loads")
     if loads is not None:
         _expect(loads, {"surface_load", "nodal_load"}, "Loads")
         for sl in loads.findall("surface_load"):
+            name = _attr(sl, "name", "surface_load")
+            where = f"surface_load {name}"
             kind = sl.get("type")
             if kind == "traction":
-                _expect(sl, {"scale", "traction"}, f"surface_load {sl.get('name')}")
-                scale = float(sl.findtext("scale"))
-                value = scale * _floats(sl.findtext("traction"), f"surface_load {sl.get('name')}")
-                lc = int(sl.find("scale").get("lc", "1"))
+                _expect(sl, {"scale", "traction"}, where)
+                scale = _child(sl, "scale", where)
+                value = _number(scale.text, f"{where} scale") * _floats(_child(sl, "traction", where).text, where)
+                lc = _number(scale.get("lc", "1"), f"{where} lc", int)
             elif kind == "pressure":
-                _expect(sl, {"pressure"}, f"surface_load {sl.get('name')}")
-                value = float(sl.findtext("pressure"))
-                lc = int(sl.find("pressure").get("lc", "1"))
+                _expect(sl, {"pressure"}, where)
+                pressure = _child(sl, "pressure", where)
+                value = _number(pressure.text, f"{where} pressure")
+                lc = _number(pressure.get("lc", "1"), f"{where} lc", int)
             else:
-                raise FebFormatError(f"surface_load {sl.get('name')}: type {kind!r} not supported")
-            surface_loads.append(SurfaceLoad(sl.get("name"), sl.get("surface"), kind, value, lc))
+                raise FebFormatError(f"{where}: type {kind!r} not supported")
+            surface_loads.append(SurfaceLoad(name, _attr(sl, "surface", where), kind, value, lc))
         for nl in loads.findall("nodal_load"):
+            name = _attr(nl, "name", "nodal_load")
+            where = f"nodal_load {name}"
             if nl.get("type") != "nodal_force":
-                raise FebFormatError(f"nodal_load {nl.get('name')}: type {nl.get('type')!r} not supported")
-            _expect(nl, {"value"}, f"nodal_load {nl.get('name')}")
-            nodal_loads.append(NodalLoad(nl.get("name"), nl.get("node_set"),
-                                         _floats(nl.findtext("value"), f"nodal_load {nl.get('name')}"),
-                                         int(nl.find("value").get("lc", "1"))))
+                raise FebFormatError(f"{where}: type {nl.get('type')!r} not supported")
+            _expect(nl, {"value"}, where)
+            value = _child(nl, "value", where)
+            nodal_loads.append(NodalLoad(name, _attr(nl, "node_set", where), _floats(value.text, where),
+                                         _number(value.get("lc", "1"), f"{where} lc", int)))
     logs = []
     output = root.find("Output")
     if output is not None:
@@ -319,12 +383,11 @@ def read_feb(path: str | Path) -> FEModel:
             _expect(logfile, {"node_data", "element_data"}, "logfile")
             for entry in logfile:
                 if isinstance(entry.tag, str):
-                    logs.append(LogEntry(entry.tag.split("_")[0], entry.get("data"), entry.get("file"), entry.get("elem_set")))
-    model = FEModel(nodes=nodes, materials=materials, parts=parts, node_sets=node_sets, surfaces=surfaces,
-                    element_sets=element_sets, fixed=fixed, surface_loads=surface_loads,
-                    nodal_loads=nodal_loads, logs=logs, time_steps=time_steps, title=title, params=params)
-    validate(model)
-    return model
+                    logs.append(LogEntry(entry.tag.split("_")[0], _attr(entry, "data", entry.tag),
+                                         _attr(entry, "file", entry.tag), entry.get("elem_set")))
+    return FEModel(nodes=nodes, materials=materials, parts=parts, node_sets=node_sets, surfaces=surfaces,
+                   element_sets=element_sets, fixed=fixed, surface_loads=surface_loads,
+                   nodal_loads=nodal_loads, logs=logs, time_steps=time_steps, title=title, params=params)
 
 
 def read_logfile(path: str | Path) -> list[tuple[float, np.ndarray]]:

@@ -65,6 +65,22 @@ def test_export_record_and_check(tmp_path):
     assert (tmp_path / "inc_check.vtu").exists()
 
 
+def test_solve_check_refuses_foreign_decks_with_one_line(tmp_path):
+    runner = CliRunner()
+    foreign = tmp_path / "foreign.feb"
+    foreign.write_text('<?xml version="1.0"?>\n<febio_spec version="4.0"><Module type="solid"/>'
+                       '<Control><time_steps>1</time_steps><solver type="solid"/></Control></febio_spec>\n')
+    res = runner.invoke(fea, ["solve", str(foreign), "--check"])
+    assert res.exit_code == 1
+    lines = [line for line in res.output.splitlines() if line.startswith("error:")]
+    assert lines == [f"error: {foreign}: <febio_spec> has no required <Material>"]
+    assert "Traceback" not in res.output
+    broken = tmp_path / "broken.feb"
+    broken.write_text("<febio_spec version='4.0'><Mesh>")
+    res = runner.invoke(fea, ["solve", str(broken), "--check"])
+    assert res.exit_code == 1 and f"error: {broken}: not well-formed XML" in res.output
+
+
 def test_export_refuses_bad_arguments(tmp_path):
     runner = CliRunner()
     res = runner.invoke(fea, ["export", "--phantom", "mandibular_incisor", "--load", "twist:2N", "--out", str(tmp_path / "x.feb")])

@@ -115,6 +115,33 @@ def test_reader_is_strict(tmp_path):
         read_feb(bad)
 
 
+@pytest.mark.parametrize("edit, message", [
+    (lambda t: t[:t.index("\t<Material>")] + t[t.index("\t<Mesh>"):], "no required <Material>"),
+    (lambda t: t.replace("<E>1000</E>", ""), "material stiff> has no required <E>"),
+    (lambda t: t.replace('<node id="1">', "<node>"), "<node> has no required attribute id="),
+    (lambda t: t.replace('\t\t<SolidDomain name="right" mat="soft"/>\n', ""), "no <SolidDomain> for Elements 'right'"),
+    (lambda t: t.replace("<time_steps>10</time_steps>", "<time_steps>ten</time_steps>"), "time_steps>: expected a number"),
+    (lambda t: t[:t.index("\t<Mesh>")] + t[t.index("\t<MeshDomains>"):], "no required <Mesh>"),
+    (lambda t: t.replace('<elem id="1">1,', '<elem id="1">'), "tet4 <elem> needs 4 node ids"),
+])
+def test_reader_names_file_and_missing_tag(tmp_path, edit, message):
+    text = write_feb(_bar(), tmp_path / "bar.feb").read_text(encoding="ISO-8859-1")
+    bad = tmp_path / "bad.feb"
+    bad.write_text(edit(text), encoding="ISO-8859-1")
+    with pytest.raises(FebFormatError, match=message) as err:
+        read_feb(bad)
+    assert str(err.value).startswith(f"{bad}: ") and "\n" not in str(err.value)
+
+
+def test_reader_refuses_inconsistent_deck_naming_the_file(tmp_path):
+    text = write_feb(_bar(), tmp_path / "bar.feb").read_text(encoding="ISO-8859-1")
+    bad = tmp_path / "bad.feb"
+    bad.write_text(text.replace('<NodeSet name="base">', '<NodeSet name="base">999,'), encoding="ISO-8859-1")
+    with pytest.raises(InvalidModel, match="node set 'base' refers to index 998") as err:
+        read_feb(bad)
+    assert str(err.value).startswith(f"{bad}: ")
+
+
 def test_logfile_reader(tmp_path):
     log = tmp_path / "bar_displacement.csv"
     log.write_text("*Step  = 0\n*Time  = 0\n*Data  = ux;uy;uz\n1,0,0,0\n2,0,0,0\n"
