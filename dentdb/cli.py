@@ -124,11 +124,11 @@ def ingest(paths, db_path, manifest, jobs, force, no_volume, no_segment, max_vox
     if as_json:
         click.echo(json.dumps(summary.to_dict(), indent=2))
     else:
-        if not quiet:
+        if not quiet:  # rejections were reported as they happened, above the progress bar
             for series, message in summary.warnings:
                 click.echo(f"warning: {series}: {message}", err=True)
-            for series, reason in summary.rejected:
-                click.echo(f"rejected: {series}: {reason}", err=True)
+            if not (summary.stored or summary.skipped or summary.rejected):
+                click.echo(f"warning: no DICOM image series found under {', '.join(paths)}", err=True)
         click.echo(summary.line())
     sys.exit(0 if summary.ok else 1)
 

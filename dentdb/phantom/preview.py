@@ -12,7 +12,7 @@ __all__ = ["render_preview"]
 
 _COLOURS = {
     L.BASE: "tab:olive", L.SOFT_TISSUE: "tab:pink", L.TRABECULAR_BONE: "tab:orange",
-    L.CORTICAL_BONE: "tab:red", L.PULP: "tab:purple", L.DENTINE: "tab:cyan", L.ENAMEL: "white",
+    L.CORTICAL_BONE: "tab:red", L.PULP: "tab:purple", L.DENTINE: "tab:cyan", L.ENAMEL: "gold",
     L.METAL: "yellow", L.STONE: "tab:green",
 }
 
