@@ -98,7 +98,8 @@ def export(record, db, tooth, neighbour, phantom_type, load_text, materials, ove
     click.echo(f"wrote {out}: {len(model.nodes)} nodes, {q['elements']} {'tet4' if order == '1' else 'tet10'} elements "
                f"({counts}); min dihedral "
                f"{q['min_dihedral_deg']:.1f} deg, min radius ratio {q['min_radius_ratio']:.3f}, "
-               f"{q['layers_pdl']} layers across the PDL, 0 inverted; units mm, N, MPa")
+               f"{q['layers_pdl']} layers across the PDL, {q['inverted']} inverted, {q['zero_volume']} zero-volume; "
+               "units mm, N, MPa")
     if vtu:
         click.echo(f"wrote {write_vtu(model, out.with_suffix('.vtu'))}")
     if db and record:

@@ -1,8 +1,10 @@
 """`fea export` from a stored record (rotated into LPS) and `fea solve --check`."""
 import json
+import re
 
 import meshio
 import numpy as np
+import pytest
 import trimesh
 from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
@@ -41,8 +43,16 @@ def test_export_record_and_check(tmp_path):
     res = runner.invoke(fea, ["export", "--db", str(tmp_path / "db"), RECORD, "--load", "tipping:1N", "--size", "1.0",
                               "--materials", "literature", "--out", str(out), "--vtu"])
     assert res.exit_code == 0, res.output
-    assert "2 layers across the PDL, 0 inverted" in res.output
     model = read_feb(out)
+    # the summary line reports the mesh's own quality report, number for number
+    q = model.params["quality"]
+    m = re.search(r"wrote .*: (\d+) nodes, (\d+) tet4 elements \(.*\); min dihedral ([\d.]+) deg, min radius ratio "
+                  r"([\d.]+), (\d+) layers across the PDL, (\d+) inverted, (\d+) zero-volume", res.output)
+    assert m, res.output
+    assert int(m[1]) == len(model.nodes) == q["nodes"] and int(m[2]) == q["elements"] == len(model.all_elements()[0])
+    assert float(m[3]) == pytest.approx(q["min_dihedral_deg"], abs=0.05)
+    assert float(m[4]) == pytest.approx(q["min_radius_ratio"], abs=5e-4)
+    assert (int(m[5]), int(m[6]), int(m[7])) == (q["layers_pdl"], q["inverted"], q["zero_volume"]) == (2, 0, 0)
     assert {m.name for m in model.materials} == {"enamel", "dentine", "pdl", "bone"}
     assert model.params["materials"]["pdl"]["E_MPa"] == 0.67
     # the model frame maps the crown back onto the record's LPS surface
