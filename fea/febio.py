@@ -19,6 +19,7 @@ check the structure of a deck without FEBio.
 from __future__ import annotations
 
 import json
+import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -55,6 +56,11 @@ def _ids(idx) -> str:
     return ",".join(str(int(i) + 1) for i in idx)
 
 
+def _comment_safe(text: str) -> str:
+    """`text` made legal inside an XML comment: no run of two or more '-', no trailing '-'."""
+    return re.sub("-{2,}", "-", text).rstrip("-")
+
+
 def default_logs(model: FEModel, stem: str, pdl_set: str | None = None) -> list[LogEntry]:
     """Logfiles of node displacement, element stress and von Mises stress (all elements), plus
     the same two stresses for the element set `pdl_set` when given. Files land beside the .feb."""
@@ -78,7 +84,7 @@ def feb_text(model: FEModel) -> str:
 
     params = json.dumps(model.params, sort_keys=True, default=str).replace("--", "\\u002d\\u002d")
     out = ['<?xml version="1.0" encoding="ISO-8859-1"?>',
-           f"<!-- {model.title.replace('--', '-')}: written by dentdb {__version__} (fea.febio); {UNITS_COMMENT} -->",
+           f"<!-- {_comment_safe(model.title)}: written by dentdb {__version__} (fea.febio); {UNITS_COMMENT} -->",
            f"<!-- {_PARAMS_PREFIX}{params} -->",
            '<febio_spec version="4.0">',
            '\t<Module type="solid"/>',

@@ -52,6 +52,15 @@ def test_round_trip_is_exact(tmp_path):
     assert back.logs == model.logs and back.params == model.params and back.time_steps == model.time_steps
 
 
+@pytest.mark.parametrize("title, kept", [("molar --- case -- 2", "molar - case - 2"), ("a----b-", "a-b"), ("plain", "plain")])
+def test_title_with_dashes_gives_valid_xml(tmp_path, title, kept):
+    model = _bar()
+    model.title = title
+    path = write_feb(model, tmp_path / "bar.feb")
+    ET.parse(path)  # raises ParseError on '--' inside a comment
+    assert read_feb(path).title == kept
+
+
 def test_schema_of_written_deck(tmp_path):
     root = ET.parse(write_feb(_bar(), tmp_path / "bar.feb")).getroot()
     assert root.tag == "febio_spec" and root.get("version") == "4.0"
