@@ -19,6 +19,9 @@ Pipeline of :func:`segment_volume`:
    metal = extreme outlier class; dentine vs cortical bone (overlapping gray values) by a watershed
    from the enamel and from the trabecular bone that stops at the dark PDL gap; tissue darker than
    dentine enclosed by the tooth = pulp.
+5. Pulp at sub-blur scale: canals and horns thinner than the point-spread function are found with
+   a model of the blurred image (edge spread measured on the scan, pulp contrast measured in the
+   chamber, the wall level of a blurred tube along thin canals); see :func:`_name_pulp`.
 """
 from __future__ import annotations
 
@@ -26,13 +29,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage, special
+from scipy.stats import ncx2
 from skimage.segmentation import watershed
 
 from dentdb import labels as L
 from dentdb.volume import Volume
 
 __all__ = ["Segmentation", "segment_volume", "fit_histogram_mixture", "labels_from_classes", "dice",
-           "DEFAULT_PARAMS",
+           "edge_blur_sigma", "DEFAULT_PARAMS",
            "CLASS_SETS"]
 
 # Intensity classes of each specimen kind, darkest first. Pulp is not an intensity class: it has the
@@ -68,7 +72,9 @@ DEFAULT_PARAMS = {
     "partial_volume_smoothing": "auto",  # Gaussian sigma (voxels) of the image the boundary rule reads
     "pulp_closing_voxels": 2,  # closing radius that seals the apical foramen before hole filling
     "hard_tissue_separation": 6.0,  # dentine/cortical means closer than this many sigmas: by context
-    "pulp_threshold_fraction": 0.4,  # canal voxels: darker than dentine by this share of the contrast
+    "psf_sigma_mm": "auto",  # Gaussian edge spread of the scan (auto: measured on its edges;
+    # None: pulp by topology alone, no blurred-image model)
+    "pulp_ridge_voxels": 5,  # window in which a canal's axis value is looked for
 }
 
 
@@ -544,19 +550,90 @@ def _ball(radius: int) -> np.ndarray:
     return (g ** 2).sum(0) <= r * r
 
 
-def _name_pulp(codes: np.ndarray, y: np.ndarray, dentine_mean: float | None, closing_voxels: int,
-               threshold_fraction: float) -> int:
-    """Tissue darker than dentine that is enclosed by the tooth (after sealing the apical foramen
-    with a small closing) becomes pulp, in place. Returns the number of pulp voxels.
+def edge_blur_sigma(codes: np.ndarray, y: np.ndarray, spacing_kji, derivative_mm: float | None = None,
+                    min_voxels: int = 500) -> float | None:
+    """Standard deviation (mm) of the scan's Gaussian edge spread, measured on the image itself.
 
-    Root canals are often only 1-2 voxels wide: blurred by the scanner, their centre never gets
-    down to the dentine-pulp mid-point. So the canal is then grown from the enclosed pulp through
-    the voxels of the tooth hull darker than ``dentine - threshold_fraction * (dentine - pulp)``,
-    the pulp gray value measured in the chamber (voxels at least two voxels deep).
+    Across a planar edge between two tissues of means ``mu_a > mu_b``, the contrast fraction
+    ``f = (y - mu_b) / (mu_a - mu_b)`` of the image smoothed by a Gaussian derivative filter of
+    scale ``s_d`` is ``Phi(d / s)`` with ``s^2 = sigma^2 + s_d^2``, and its gradient is
+    ``phi(d / s) / s``: so every edge voxel gives ``s = phi(Phi^-1(f)) / |grad f|`` whatever its
+    distance ``d`` to the edge. The median over the voxels of the highest-contrast two-tissue edge
+    (at least ``min_voxels`` with ``0.3 < f < 0.7``) gives ``sigma`` (point-spread function and
+    voxel partial volume together). ``codes`` are labels on the grid of ``y``; ``derivative_mm``
+    defaults to the largest voxel size. Returns None when no edge qualifies.
+    """
+    spacing_kji = np.asarray(spacing_kji, float)
+    s_d = float(spacing_kji.max() if derivative_mm is None else derivative_mm)
+    lo = ndimage.minimum_filter(codes, size=3)
+    hi = ndimage.maximum_filter(codes, size=3)
+    interior = lo == hi
+    means = {int(c): float(np.median(y[interior & (codes == c)]))
+             for c in np.unique(codes[interior])}
+    y = y.astype(np.float32, copy=False)
+    sig = s_d / spacing_kji
+    smooth = ndimage.gaussian_filter(y, sig)
+    grad = np.sqrt(sum((ndimage.gaussian_filter(y, sig, order=o) / h) ** 2
+                       for o, h in zip(((1, 0, 0), (0, 1, 0), (0, 0, 1)), spacing_kji)))
+    best = None
+    two_class = lo != hi
+    for a, mu_a in means.items():
+        for b, mu_b in means.items():
+            if mu_a <= mu_b:
+                continue
+            # edge voxels whose 5x5x5 neighbourhood holds only these two tissues
+            pure = ndimage.minimum_filter(np.isin(codes, (a, b)).view(np.uint8), size=5) > 0
+            sel = two_class & pure & np.isin(lo, (a, b)) & np.isin(hi, (a, b))
+            contrast = mu_a - mu_b
+            f = (smooth[sel] - mu_b) / contrast
+            ok = (f > 0.3) & (f < 0.7)
+            if ok.sum() < min_voxels or (best is not None and contrast <= best[0]):
+                continue
+            s_tot = np.median(np.exp(-0.5 * special.ndtri(f[ok]) ** 2) / np.sqrt(2 * np.pi)
+                              / (grad[sel][ok] / contrast))
+            best = (contrast, float(np.sqrt(max(s_tot ** 2 - s_d ** 2, 0.0))))
+    return None if best is None else best[1]
+
+
+def _tooth_crop(codes: np.ndarray, y: np.ndarray, margin: int = 4):
+    """Labels and gray values cut to the tooth (enamel, dentine, metal) plus ``margin`` voxels."""
+    idx = np.nonzero(np.isin(codes, (L.DENTINE, L.ENAMEL, L.METAL)))
+    if idx[0].size == 0:
+        return codes, y
+    box = tuple(slice(max(0, int(a.min()) - margin), int(a.max()) + margin + 1) for a in idx)
+    return codes[box], y[box]
+
+
+def _tube_edge_level(peak: np.ndarray) -> np.ndarray:
+    """Contrast fraction at the wall of a blurred tube whose axis reaches the fraction ``peak``.
+
+    A tube of radius R blurred by a Gaussian of sigma s has ``peak = 1 - exp(-R^2 / 2 s^2)`` on
+    its axis and, at its wall, the chance that a 2-D Gaussian centred on the wall falls inside
+    the disk (a non-central chi-square). Wide structures (peak -> 1) give 1/2, thin canals less.
+    """
+    r2 = -2.0 * np.log1p(-np.clip(peak, 1e-4, 1.0 - 1e-6))
+    return ncx2.cdf(r2, 2, r2)
+
+
+def _name_pulp(codes: np.ndarray, y: np.ndarray, closing_voxels: int, sigma_mm: float | None,
+               spacing_kji, ridge_voxels: int) -> tuple[int, dict]:
+    """Tissue darker than dentine that is enclosed by the tooth (after sealing the apical foramen
+    with a small closing) becomes pulp, in place. Returns the number of pulp voxels and diagnostics.
+
+    Root canals and pulp horns are often thinner than the blur: their centre never gets down to
+    the dentine-pulp mid-point, and near the enamel the bright neighbour fills them in. So the
+    enclosed pulp is refined by a model of the blurred image: ``y = G * x_bg - C * (G * chi)``
+    with ``x_bg`` the scan without pulp (tissue means of the labels, pulp as dentine), ``G`` the
+    Gaussian edge spread measured on the scan (:func:`edge_blur_sigma`), ``chi`` the pulp and
+    ``C`` the dentine-pulp contrast, measured where the pulp is deep enough not to be blurred.
+    The pulp signal ``(G * x_bg - y) / C`` is then cut at the level of the wall of a blurred tube
+    (:func:`_tube_edge_level`) whose axis value is the signal's maximum within ``ridge_voxels``:
+    1/2 at the walls of the chamber, lower along thin canals.
     """
     tooth = np.isin(codes, (L.DENTINE, L.ENAMEL, L.METAL))  # a filling is part of the crown
+    diag: dict = {}
     if not tooth.any():
-        return 0
+        return 0, diag
     idx = np.nonzero(tooth)
     pad = closing_voxels + 2
     lo = [max(0, int(a.min()) - pad) for a in idx]
@@ -578,27 +655,68 @@ def _name_pulp(codes: np.ndarray, y: np.ndarray, dentine_mean: float | None, clo
     core = (ndimage.binary_fill_holes(sub_tooth) & ~sub_tooth & dark) | (inside & ~sealed & dark)
     # the sealed foramen itself: dark voxels inside the hull connected to the enclosed core
     if not core.any():
-        return 0
+        return 0, diag
     pulp = ndimage.binary_propagation(core, mask=inside & dark)
-    sub_y = y[box]
-    deep = ndimage.distance_transform_edt(pulp) >= 2
-    if dentine_mean is not None and deep.sum() >= 20:
-        pulp_mean = float(np.median(sub_y[deep]))
-        level = dentine_mean - threshold_fraction * (dentine_mean - pulp_mean)
-        # not within two voxels of the outside: the partial-volume skin of a root is dark too
-        outside = ~ndimage.binary_fill_holes(sub_tooth | pulp)
-        deep_inside = ~ndimage.binary_dilation(outside, iterations=2)
-        canal = deep_inside & (sub_y < level) & (dark | (sub_codes == L.DENTINE))
-        pulp = ndimage.binary_propagation(pulp, mask=canal | pulp)
+    if sigma_mm is not None and sigma_mm > 0 and pulp.sum() >= 20:
+        refined = _refine_pulp(pulp, sub_codes, y[box].astype(np.float32), dark, sub_tooth,
+                               sigma_mm / np.asarray(spacing_kji, float), ridge_voxels, diag)
+        # dark voxels the tooth itself encloses that the model does not call pulp are the blurred
+        # skin of its wall (those only the sealing encloses keep their class: PDL, bone)
+        sub_codes[pulp & ~refined & ndimage.binary_fill_holes(sub_tooth)] = L.DENTINE
+        pulp = refined
     sub_codes[pulp] = L.PULP
-    return int(pulp.sum())
+    return int(pulp.sum()), diag
+
+
+def _refine_pulp(pulp, codes, y, dark, tooth, sigma_vox, ridge_voxels, diag, rounds: int = 2):
+    """Pulp from the blurred-image model of :func:`_name_pulp` (crop arrays; returns the mask)."""
+    lo = ndimage.minimum_filter(codes, size=3)
+    hi = ndimage.maximum_filter(codes, size=3)
+    interior = lo == hi
+    table = np.zeros(256, np.float32)
+    for c in np.unique(codes):
+        m = interior & (codes == c)
+        table[c] = np.median(y[m]) if m.any() else np.median(y[codes == c])
+    dentine = interior & (codes == L.DENTINE)
+    if not dentine.any():
+        return pulp
+    noise = 1.4826 * float(np.median(np.abs(y[dentine] - table[L.DENTINE])))
+    background = codes.copy()
+    background[pulp | dark] = L.DENTINE
+    predicted = ndimage.gaussian_filter(table[background], sigma_vox)  # the scan without pulp
+    # not within two voxels of the outside: the partial-volume skin of a root is dark too
+    outside = ~ndimage.binary_fill_holes(tooth | pulp)
+    allowed = ~ndimage.binary_dilation(outside, iterations=2) & (dark | (codes == L.DENTINE))
+    seed = pulp.copy()
+    for _ in range(rounds):
+        blurred = ndimage.gaussian_filter(pulp.astype(np.float32), sigma_vox)
+        deep = blurred >= 0.95
+        if deep.sum() >= 20:
+            contrast = float(np.median((predicted - y)[deep] / blurred[deep]))
+        else:  # no unblurred pulp voxel: least squares over the whole pulp neighbourhood
+            near = blurred > 0.05
+            contrast = float((blurred[near] * (predicted - y)[near]).sum() / (blurred[near] ** 2).sum())
+        if not contrast > 0:
+            break
+        signal = np.where(allowed, (predicted - y) / contrast, 0.0).astype(np.float32)
+        peak = ndimage.maximum_filter(signal, size=ridge_voxels)
+        # a ridge must stand clear of the noise to count as a canal
+        candidate = allowed & (signal >= _tube_edge_level(peak)) & (peak >= 4.0 * noise / contrast)
+        grown = ndimage.binary_propagation(seed & candidate, mask=candidate)
+        if not grown.any():
+            break
+        pulp = grown
+        diag["pulp_contrast"] = contrast
+    diag["pulp_noise_sigma"] = noise
+    return pulp
 
 
 # --------------------------------------------------------------------------------------------------
 
 
 def labels_from_classes(classes: np.ndarray, y: np.ndarray, means, variances, names: list[str],
-                        params: dict | None = None) -> tuple[np.ndarray, np.ndarray, int]:
+                        params: dict | None = None,
+                        spacing_kji=(1.0, 1.0, 1.0)) -> tuple[np.ndarray, np.ndarray, dict]:
     """Name mixture classes: ``dentdb.labels`` codes per voxel, with pulp found by topology.
 
     Parameters
@@ -612,12 +730,15 @@ def labels_from_classes(classes: np.ndarray, y: np.ndarray, means, variances, na
     names : list of str
         Class names (``dentdb.labels`` names), darkest first.
     params : dict, optional
-        ``pulp_closing_voxels``, ``pulp_threshold_fraction``, ``hard_tissue_separation``
+        ``pulp_closing_voxels``, ``psf_sigma_mm``, ``pulp_ridge_voxels``, ``hard_tissue_separation``
         (defaults from DEFAULT_PARAMS).
+    spacing_kji : sequence of 3 floats
+        Voxel size (mm) along the array axes; needed with ``psf_sigma_mm="auto"`` or a number.
 
     Returns
     -------
-    codes (uint8, same shape), class_codes (uint8 per class), number of pulp voxels.
+    codes (uint8, same shape), class_codes (uint8 per class), and diagnostics (``pulp_voxels``,
+    ``psf_sigma_mm_used``, the pulp contrast and noise).
     """
     p = dict(DEFAULT_PARAMS, **(params or {}))
     class_codes = np.array([L.CODES.get(n, L.SOFT_TISSUE) for n in names], np.uint8)
@@ -631,10 +752,15 @@ def labels_from_classes(classes: np.ndarray, y: np.ndarray, means, variances, na
         # the PDL: the dark rim between a root and its socket falls in the trabecular class
         rim = ndimage.binary_dilation(codes == L.DENTINE) & (codes == L.TRABECULAR_BONE)
         codes[rim] = L.SOFT_TISSUE
-    dentine = [m for m, n in zip(means, names) if n == "dentine"]
-    n_pulp = _name_pulp(codes, y, float(dentine[0]) if dentine else None,
-                        int(p["pulp_closing_voxels"]), float(p["pulp_threshold_fraction"]))
-    return codes, class_codes, n_pulp
+    sigma = p["psf_sigma_mm"]
+    if sigma == "auto":
+        sigma = edge_blur_sigma(*_tooth_crop(codes, y), spacing_kji)
+    elif sigma is not None:
+        sigma = float(sigma)
+    n_pulp, diag = _name_pulp(codes, y, int(p["pulp_closing_voxels"]), sigma, spacing_kji,
+                              int(p["pulp_ridge_voxels"]))
+    diag.update({"pulp_voxels": n_pulp, "psf_sigma_mm_used": sigma})
+    return codes, class_codes, diag
 
 
 def _volume_array(volume) -> np.ndarray:
@@ -736,7 +862,9 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
         diag["partial_volume_changed"] = _boundary_by_mixing(
             cls, y_pv, np.asarray(means, np.float32), int(p["partial_volume_passes"]))
 
-    codes, class_codes, diag["pulp_voxels"] = labels_from_classes(cls, y, means, variances, names, p)
+    spacing_kji = tuple(volume.spacing[::-1]) if isinstance(volume, Volume) else (1.0, 1.0, 1.0)
+    codes, class_codes, pulp_diag = labels_from_classes(cls, y, means, variances, names, p, spacing_kji)
+    diag.update(pulp_diag)
 
     diag["pv_fraction"] = float(fit["pv_fraction"])
     p_out = dict(p)

@@ -58,10 +58,14 @@ def test_dice_on_default_specimens(seed):
     sp = specimen(seed=seed)
     seg = segmented(seed=seed)
     got = scores(seg.labels, sp.labels)
-    # measured: enamel 0.984 / 0.984, dentine 0.980 / 0.983, pulp 0.889 / 0.940, wax 0.995 / 0.994
+    # measured: enamel 0.984 / 0.984, dentine 0.981 / 0.984, pulp 0.914 / 0.953, wax 0.995 / 0.994
+    # (pulp: canals 1-2 voxels wide under the 0.4 mm PSF, placed by the blurred-image model;
+    # the plain mid-contrast threshold gave 0.889 / 0.940)
     assert got["enamel"] >= 0.975, got
     assert got["dentine"] >= 0.975, got
-    assert got["pulp"] >= 0.87, got  # canals 1-2 voxels wide, blurred by the 0.4 mm PSF
+    assert got["pulp"] >= 0.905, got
+    # the edge spread measured on the scan: PSF sigma 0.4 / 2.355 = 0.170 mm plus partial volume
+    assert 0.165 <= seg.params["diagnostics"]["psf_sigma_mm_used"] <= 0.19
     assert got["base"] >= 0.99, got
     diag = seg.params["diagnostics"]
     assert not diag["metal_found"] and diag["metal_gap"] < 0.5 and diag["metal_outlier"] < 1.0
@@ -110,9 +114,9 @@ def test_metal_restoration_is_its_own_class():
     seg = segmented(seed=0, **kw)
     assert seg.params["diagnostics"]["metal_found"] and seg.class_codes[-1] == L.METAL
     got = scores(seg.labels, sp.labels)
-    # measured: metal 0.968, enamel 0.960 (streaks), dentine 0.978, pulp 0.925
+    # measured: metal 0.968, enamel 0.960 (streaks), dentine 0.980, pulp 0.952
     assert got["metal"] >= 0.95, got
-    assert got["enamel"] >= 0.95 and got["dentine"] >= 0.97 and got["pulp"] >= 0.9, got
+    assert got["enamel"] >= 0.95 and got["dentine"] >= 0.97 and got["pulp"] >= 0.94, got
     assert seg.params["diagnostics"]["metal_gap"] > 1.0
 
 
@@ -121,9 +125,9 @@ def test_bone_block_with_two_teeth_in_contact():
     sp = specimen("bone_block", 0, **kw)
     seg = segmented("bone_block", 0, **kw)
     got = scores(seg.labels, sp.labels)
-    # measured: bone 0.987, enamel 0.980, dentine 0.975, pulp 0.913
+    # measured: bone 0.987, enamel 0.980, dentine 0.978, pulp 0.958
     assert got["bone"] >= 0.98, got
-    assert got["enamel"] >= 0.97 and got["dentine"] >= 0.965 and got["pulp"] >= 0.89, got
+    assert got["enamel"] >= 0.97 and got["dentine"] >= 0.965 and got["pulp"] >= 0.945, got
     # the crowns touch: one connected component, split into exactly two teeth
     instances, teeth = split_teeth(seg.labels, sp.volume, {"tooth_types": list(kw["tooth_types"])})
     assert len(teeth) == 2 and instances.max() == 2

@@ -73,7 +73,8 @@ def main() -> None:
         rank[order] = np.arange(len(order))
         classes = rank[gmm.predict(x)].reshape(vol.shape).astype(np.uint8)
         labels, _, _ = labels_from_classes(classes, vol.array, gmm.means_.ravel()[order],
-                                           gmm.covariances_.ravel()[order], names)
+                                           gmm.covariances_.ravel()[order], names,
+                                           spacing_kji=vol.spacing[::-1])
         return labels, gmm.means_.ravel()[order], time.perf_counter() - t0
 
     # scikit-learn as shipped (k-means initialisation), and started from our fitted means
