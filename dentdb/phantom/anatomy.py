@@ -195,8 +195,9 @@ class ToothShape:
         return t * np.clip(z / (h - t), 0.0, 1.0) ** 0.6
 
     def dentine_core(self, p: np.ndarray) -> np.ndarray:
-        """Implicit dentine-enamel junction + root surface (dentine and pulp inside)."""
-        return self.outer(p) + self.enamel_offset(p[:, 2])
+        """Dentine-enamel junction + root surface (dentine and pulp inside): the enamel offset of
+        the true depth below the outer surface, read from the 0.1 mm field (see `ToothField`)."""
+        return self.field().core(p)
 
     def pulp(self, p: np.ndarray) -> np.ndarray:
         """Implicit pulp chamber, horns and root canals."""
@@ -299,7 +300,13 @@ class ToothField:
         outer = sample_grid(shape.outer, lo, n, step, coarse=3,
                             levels=(-shape.params["enamel_thickness"] - 0.1, 0.0))
         z = (lo[2] + step * np.arange(n[2])).astype(np.float32)
-        core = outer + shape.enamel_offset(z)[None, None, :].astype(np.float32)
+        # Unions of primitives read shallower than the true depth where parts overlap (inside the
+        # crown above the root trunk, under the central fossa): offsetting them would leave false
+        # enamel pockets deep inside. The Euclidean distance to the outside grid points (minus half
+        # a step, where the surface lies on average) gives the true depth there.
+        depth = ndimage.distance_transform_edt(outer < 0, sampling=step) - 0.5 * step
+        inner = np.where(outer < 0, np.minimum(outer, -depth.astype(np.float32)), outer)
+        core = inner + shape.enamel_offset(z)[None, None, :].astype(np.float32)
         band = (outer > -0.3) & (outer < 0.65)
         grad_sq = sum(g[band] ** 2 for g in np.gradient(outer, step))
         outer[band] /= np.sqrt(np.maximum(grad_sq, 1e-6)).astype(np.float32)
