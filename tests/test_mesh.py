@@ -95,16 +95,24 @@ def test_bad_inputs_name_the_problem():
 # ---- on the phantom: meshes of the segmentation against the exact surfaces -------------------
 
 def _surface_errors(meshes, sp, instances):
-    """Mean and 95th percentile |signed distance| (mm) of every mesh's vertices to its exact surface."""
+    """Mean and 95th percentile |signed distance| (mm) of every mesh's vertices to its exact surface.
+
+    The phantom images pulp only inside the dentine core (horn tips past the dentine-enamel
+    junction are enamel in its labels and gray values), while its "pulp" distance includes them:
+    the imaged pulp is their intersection, whose signed distance is the larger of the two (exact
+    away from the junction curve).
+    """
     out = {}
     for name, mesh in meshes.items():
         parts = name.split("/")
         structure = "tooth" if parts[-1] == "outer" else parts[-1]
+        truth = sp
         if parts[0] == "tooth":
             ids, overlap = np.unique(sp.instances[instances == int(parts[1])], return_counts=True)
-            d = sp.teeth[ids[np.argmax(overlap)] - 1].signed_distance(structure, mesh.vertices)
-        else:
-            d = sp.signed_distance(structure, mesh.vertices)
+            truth = sp.teeth[ids[np.argmax(overlap)] - 1]
+        d = truth.signed_distance(structure, mesh.vertices)
+        if structure == "pulp":
+            d = np.maximum(d, truth.signed_distance("dentine_core", mesh.vertices))
         out[name] = (float(np.abs(d).mean()), float(np.percentile(np.abs(d), 95)))
     return out
 
@@ -129,10 +137,10 @@ def test_meshes_of_the_default_specimen():
     _check_topology(params, meshes)
     assert params["reports"]["tooth/1/outer"]["euler_number"] == 2  # a sphere: no holes, no handles
     err = _surface_errors(meshes, sp, instances)
-    # measured (mean, p95): outer 0.013/0.037, enamel 0.022/0.072, dentine 0.032/0.095,
-    # pulp 0.079/0.43 (canals thinner than the blur: their walls cannot be placed to 0.05 mm)
+    # measured (mean, p95): outer 0.013/0.037, enamel 0.022/0.071, dentine 0.031/0.088,
+    # pulp 0.037/0.094
     limits = {"tooth/1/outer": (0.02, 0.045), "structure/enamel": (0.03, 0.09),
-              "structure/dentine": (0.04, 0.12), "structure/pulp": (0.095, 0.5)}
+              "structure/dentine": (0.04, 0.11), "structure/pulp": (0.045, 0.12)}
     for name, (mean_max, p95_max) in limits.items():
         assert err[name][0] <= mean_max and err[name][1] <= p95_max, (name, err[name])
     assert params["reports"]["tooth/1/outer"]["volume"] == pytest.approx(
@@ -154,10 +162,12 @@ def test_meshes_of_two_teeth_in_a_bone_block():
     _check_topology(params, meshes)
     assert all(r["n_faces"] <= 20000 for r in params["reports"].values())
     err = _surface_errors(meshes, sp, instances)
-    # measured after decimation to 20k faces (mean): outer 0.022/0.023, bone 0.066
+    # measured after decimation to 20k faces (mean): outer 0.024/0.026, enamel 0.025/0.026,
+    # pulp 0.032/0.038, bone 0.072
     for k in (1, 2):
         assert err[f"tooth/{k}/outer"][0] <= 0.03, err
         assert err[f"tooth/{k}/enamel"][0] <= 0.035, err
+        assert err[f"tooth/{k}/pulp"][0] <= 0.045, err
     assert err["structure/bone"][0] <= 0.075, err
 
 
