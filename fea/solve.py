@@ -204,6 +204,47 @@ def solve_linear(model: FEModel, tol: float = 1e-10, maxiter: int = 2000) -> Sol
     })
 
 
+def _skew(c: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) matrices with skew(c) @ w = c x w."""
+    z = np.zeros_like(c[..., 0])
+    return np.stack([np.stack([z, -c[..., 2], c[..., 1]], -1), np.stack([c[..., 2], z, -c[..., 0]], -1),
+                     np.stack([-c[..., 1], c[..., 0], z], -1)], -2)
+
+
+def rigid_root_estimate(model: FEModel, root_facets: np.ndarray, pdl_E: float, pdl_v: float,
+                        thickness: float) -> np.ndarray:
+    """Rigid-body motion (6,) = (translation mm, rotation rad about the origin) of a rigid tooth
+    held by a thin elastic PDL on rigid bone, under the model's loads: an analytic estimate
+    independent of the finite-element solution (displacement at x: q[:3] + q[3:] x x).
+
+    The PDL is a Winkler foundation over the root facets: per unit area, normal stiffness
+    E (1 - v) / ((1 + v)(1 - 2v)) / thickness (a thin layer under uniaxial strain) and shear
+    stiffness G / thickness. Valid when the tooth and the bone are much stiffer than the PDL.
+    """
+    nodes = np.asarray(model.nodes, float)
+    p = nodes[np.asarray(root_facets)[:, :3]]
+    cross = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    n = cross / (2 * area[:, None])
+    k_n = pdl_E * (1 - pdl_v) / ((1 + pdl_v) * (1 - 2 * pdl_v)) / thickness
+    k_s = pdl_E / (2 * (1 + pdl_v)) / thickness
+    nn = np.einsum("fi,fj->fij", n, n)
+    stiff = k_n * nn + k_s * (np.eye(3) - nn)
+    b = np.concatenate([np.broadcast_to(np.eye(3), (len(p), 3, 3)), -_skew(p.mean(axis=1))], axis=2)
+    K = np.einsum("f,fia,fij,fjb->ab", area, b, stiff, b)
+    load = np.zeros(6)
+    for sl in model.surface_loads:
+        q = nodes[np.asarray(model.surfaces[sl.surface])[:, :3]]
+        c = np.cross(q[:, 1] - q[:, 0], q[:, 2] - q[:, 0]) / 2  # area-weighted outward normals
+        traction = np.broadcast_to(np.asarray(sl.value, float), c.shape) if sl.kind == "traction" else -float(sl.value) * c
+        force = traction * (np.linalg.norm(c, axis=1)[:, None] if sl.kind == "traction" else 1.0)
+        load += np.concatenate([force.sum(axis=0), np.cross(q.mean(axis=1), force).sum(axis=0)])
+    for nl in model.nodal_loads:
+        x = nodes[model.node_sets[nl.node_set]]
+        load += np.concatenate([len(x) * np.asarray(nl.value, float), np.cross(x, nl.value).sum(axis=0)])
+    return np.linalg.solve(K, load)
+
+
 def summarize(model: FEModel, solution: Solution) -> dict:
     """Per part: element count, max |u| (mm) over its nodes, max and 95th-percentile von Mises
     (MPa), mean hydrostatic stress (MPa, negative = compression); plus the model-wide max |u|

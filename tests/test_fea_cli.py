@@ -14,6 +14,8 @@ from dentdb.phantom import tooth_mesh
 from dentdb.store import RecordContent
 from fea.cli import fea
 from fea.febio import read_feb
+from fea.model import boundary_facets
+from fea.solve import rigid_root_estimate
 
 RECORD = "0123456789abcdef"
 
@@ -71,7 +73,20 @@ def test_export_record_and_check(tmp_path):
     assert res.exit_code == 0, res.output
     summary = json.loads(res.output[res.output.index("{"):res.output.rindex("}") + 1])
     assert summary["units"] == {"displacement": "mm", "stress": "MPa"}
-    assert 1e-4 < summary["max_displacement_mm"] < 0.5
+    # equilibrium: the supports carry exactly the 1 N push of the deck
+    force = np.array(model.params["load"]["patches"]["tipping"]["force_N"])
+    assert np.linalg.norm(force) == pytest.approx(1.0)
+    assert np.allclose(summary["support_reaction_N"], -force, atol=1e-6)
+    # the reported maximum displacement against a rigid incisor on a Winkler PDL (see
+    # test_fea_tooth.test_tipping_matches_rigid_root_on_pdl_foundation for the 15 %)
+    elems, part_of = model.all_elements()
+    pdl = elems[model.element_sets["PDL"]]
+    tooth_nodes = np.unique(np.concatenate([model.part(n).elements.ravel() for n in ("enamel_part", "dentine_part")]))
+    root = boundary_facets(pdl)
+    root = root[np.isin(root, tooth_nodes).all(axis=1)]
+    q = rigid_root_estimate(model, root, 0.67, 0.45, 0.25)
+    estimate = np.linalg.norm(q[:3] + np.cross(q[3:], model.nodes[tooth_nodes]), axis=1).max()
+    assert summary["max_displacement_mm"] == pytest.approx(estimate, rel=0.15)
     assert (tmp_path / "inc_check.vtu").exists()
 
 

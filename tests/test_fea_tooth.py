@@ -6,9 +6,9 @@ from dentdb.phantom import tooth_landmarks, tooth_mesh
 from fea.febio import read_feb, write_feb
 from fea.loads import build_model, crown_facets, detect_cusps, parse_load
 from fea.materials import load_materials
-from fea.model import boundary_facets
+from fea.model import TET_FACES, boundary_facets
 from fea.quality import check_valid
-from fea.solve import solve_linear, summarize
+from fea.solve import rigid_root_estimate, solve_linear, summarize
 from fea.tetmesh import REGIONS, phantom_surfaces, tooth_model_mesh
 
 TOOTH = "mandibular_premolar"
@@ -101,11 +101,13 @@ def test_tipping_response(tipping, tooth):
     assert u[tip, 1] < 0
     apex = tooth.root_nodes[0][np.argmin(tooth.nodes[tooth.root_nodes[0], 2])]
     assert abs(u[apex, 1]) < 0.5 * abs(u[tip, 1])
-    summary = summarize(model, sol)
-    crown_um = 1e3 * np.linalg.norm(u[crown], axis=1).max()
-    assert 0.1 < crown_um < 50  # micrometres for 2 N with a 68.9 MPa PDL
-    pdl = summary["parts"]["pdl_part"]
-    assert 1e-4 < pdl["max_von_mises_MPa"] < 5.0
+    # moment equilibrium about the origin: reactions balance the moment of the patch traction
+    facets = model.surfaces["tipping_patch"]
+    tri = model.nodes[facets]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    moment = np.cross((area[:, None] * tri.mean(axis=1)).sum(axis=0), model.surface_loads[0].value)
+    reaction_moment = np.cross(model.nodes, sol.reaction).sum(axis=0)
+    assert np.allclose(reaction_moment + moment, 0, atol=1e-6 * np.abs(moment).max())
     # pressure side (lingual, -y) of the cervical PDL is compressed, the buccal side in tension
     start = model.part_offsets()[[p.name for p in model.parts].index("pdl_part")]
     elems = model.part("pdl_part").elements
@@ -113,6 +115,64 @@ def test_tipping_response(tipping, tooth):
     cervical = centre[:, 2] > tooth.params["crest_z_mm"] - 2.0
     hydro = sol.stress[start:start + len(elems), :3].mean(axis=1)
     assert hydro[cervical & (centre[:, 1] < 0)].mean() < 0 < hydro[cervical & (centre[:, 1] > 0)].mean()
+
+
+def test_tipping_is_linear(tipping, tooth):
+    """Doubling the load doubles every displacement and stress (a linear model, exact traction
+    scaling): u(4 N) = 2 u(2 N) to 1e-9 relative."""
+    model2, sol2 = tipping["dissertation-2014"]
+    sol4 = solve_linear(build_model(tooth, load_materials("dissertation-2014"), "tipping:4N"))
+    scale = np.abs(sol2.displacement).max()
+    assert np.abs(sol4.displacement - 2 * sol2.displacement).max() < 1e-9 * scale
+    assert np.abs(sol4.von_mises - 2 * sol2.von_mises).max() < 1e-9 * sol2.von_mises.max()
+
+
+def _root_facets(tooth):
+    pdl = tooth.region == REGIONS.index("pdl")
+    facets = boundary_facets(tooth.tets[pdl])
+    return facets[np.isin(facets, tooth.root_nodes[0]).all(axis=1)]
+
+
+def test_tipping_matches_rigid_root_on_pdl_foundation(tipping, tooth):
+    """Literature PDL (0.67 MPa) between a tooth and bone >= 2000x stiffer: the tooth moves as
+    a rigid body on a thin elastic layer (Winkler foundation, `rigid_root_estimate`). The
+    estimate leaves out the bone's and the tooth's compliance (+, ~1 % at 2000x), the layer's
+    lateral squeeze (+) and tet4's stiffening of the v = 0.45 layer (-); 15 % covers these
+    (measured: crown tip 1.7 %, rotation 5 %, PDL normal stress 2 %), while a wrong modulus,
+    thickness or load (confined vs unconfined layer alone is 2.7x) fails."""
+    model, sol = tipping["literature"]
+    pdl = load_materials("literature")["pdl"]
+    root = _root_facets(tooth)
+    q = rigid_root_estimate(model, root, pdl.E, pdl.v, tooth.params["pdl_thickness_mm"])
+    crown = tooth.crown_nodes[0]
+    tip = crown[np.argmax(tooth.nodes[crown, 2])]
+    estimate_tip = q[:3] + np.cross(q[3:], tooth.nodes[tip])
+    assert np.linalg.norm(sol.displacement[tip]) == pytest.approx(np.linalg.norm(estimate_tip), rel=0.15)
+    # the crown's rigid rotation (least-squares fit of the crown nodes' displacement)
+    x = tooth.nodes[crown]
+    design = np.concatenate([np.broadcast_to(np.eye(3), (len(x), 3, 3)),
+                             -np.cross(x[:, None, :], np.eye(3)[None]).transpose(0, 2, 1)], axis=2)
+    fit = np.linalg.lstsq(design.reshape(-1, 6), sol.displacement[crown].ravel(), rcond=None)[0]
+    assert np.linalg.norm(fit[3:]) == pytest.approx(np.linalg.norm(q[3:]), rel=0.15)
+    assert np.dot(fit[3:], q[3:]) / (np.linalg.norm(fit[3:]) * np.linalg.norm(q[3:])) > 0.98
+    # PDL normal stress on the root: element next to each root facet against k_n x normal motion
+    start = model.part_offsets()[[p.name for p in model.parts].index("pdl_part")]
+    elems = model.part("pdl_part").elements
+    faces = {tuple(sorted(e[list(f)].tolist())): i for i, e in enumerate(elems) for f in TET_FACES}
+    owner = np.array([faces[tuple(sorted(f))] for f in root.tolist()])
+    tri = tooth.nodes[root]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    n = cross / (2 * area[:, None])  # out of the PDL, into the tooth
+    sx, sy, sz, sxy, syz, sxz = sol.stress[start + owner].T
+    sigma = np.array([[sx, sxy, sxz], [sxy, sy, syz], [sxz, syz, sz]]).transpose(2, 0, 1)
+    fe_normal = np.einsum("fi,fij,fj->f", n, sigma, n)
+    k_n = pdl.E * (1 - pdl.v) / ((1 + pdl.v) * (1 - 2 * pdl.v)) / tooth.params["pdl_thickness_mm"]
+    motion = q[:3] + np.cross(q[3:], tri.mean(axis=1))
+    estimate_normal = k_n * np.einsum("fi,fi->f", motion, n)  # tooth moving into the PDL compresses it
+    rms = lambda s: np.sqrt((area * s ** 2).sum() / area.sum())  # noqa: E731
+    assert rms(fe_normal) == pytest.approx(rms(estimate_normal), rel=0.15)
+    assert np.corrcoef(fe_normal, estimate_normal)[0, 1] > 0.9
 
 
 def test_softer_literature_pdl_moves_tooth_more(tipping, tooth):
