@@ -17,11 +17,11 @@ import numpy as np
 
 from .febio import FebFormatError, read_feb, write_feb, write_vtu
 from .loads import build_model, parse_load
-from .materials import load_materials
+from .materials import REGIONS, load_materials
 from .model import InvalidModel
 from .quality import check_valid
 from .solve import FEBioNotInstalled, SolverFailed, run_febio, solve_linear, summarize
-from .tetmesh import MeshingError, REGIONS, phantom_pair, phantom_surfaces, record_surfaces, tooth_model_mesh
+from .tetmesh import MeshingError, phantom_pair, phantom_surfaces, record_surfaces, tooth_model_mesh
 
 
 def _fail(message: str) -> None:

@@ -19,6 +19,7 @@ check the structure of a deck without FEBio.
 from __future__ import annotations
 
 import json
+import os
 import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -170,8 +171,14 @@ def write_feb(model: FEModel, path: str | Path) -> Path:
     path = Path(path)
     text = feb_text(model)
     tmp = path.with_name(path.name + ".part")
-    tmp.write_text(text, encoding="ISO-8859-1")
-    tmp.replace(path)
+    try:
+        with open(tmp, "w", encoding="ISO-8859-1") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())  # the data is on disk before the rename makes it visible
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
     return path
 
 

@@ -4,8 +4,9 @@ All loads are spread over small surface patches as uniform tractions (a point lo
 stress singularity); the patch traction is F / (patch area) so the resultant is exactly F.
 
 - ``tipping:<F>N``: horizontal force (0.5-3 N in orthodontics) perpendicular to the long axis
-  (+z), default towards -y (buccal -> lingual in the phantom's tooth frame), on a patch of the
-  crown side it pushes, centred at 55 % of the crown height.
+  (+z), default towards -y (buccal -> lingual in the phantom's tooth frame), on a patch around
+  the crown point furthest against the push (the side it pushes) between 40 % and 70 % of the
+  crown height (cervical line to crown top).
 - ``occlusal:<F>N``: vertical force -z (biting, e.g. 200 N) split equally over up to 4 cusp
   regions; cusps are the height maxima of the crown surface (local maxima of z over the crown
   top, at least `cusp_separation` apart).
@@ -33,7 +34,8 @@ import numpy as np
 
 from .febio import default_logs
 from .model import FEModel, FixedBC, Material, Part, SurfaceLoad, boundary_facets
-from .tetmesh import REGIONS, ToothMesh, elevate_to_tet10
+from .materials import REGIONS
+from .tetmesh import ToothMesh, elevate_to_tet10
 
 PDL_SET = "PDL"
 
@@ -108,7 +110,7 @@ def detect_cusps(nodes: np.ndarray, facets: np.ndarray, n_max: int = 4, separati
     tips = []
     for i in order:
         p = pts[i]
-        # a local maximum: nothing higher within the separation radius
+        # a local maximum: nothing higher within the horizontal radius `local`
         near = np.linalg.norm(pts[:, :2] - p[:2], axis=1) < local
         if pts[near, 2].max() > p[2]:
             continue
@@ -146,13 +148,13 @@ def build_model(tm: ToothMesh, materials: dict[str, Material], load: LoadCase | 
     if order not in (1, 2):
         raise ValueError(f"order={order}: expected 1 (tet4) or 2 (tet10)")
     parts, mats, perm = _tooth_parts(tm, materials)
-    offsets = np.concatenate([[0], np.cumsum([len(p.elements) for p in parts])])
     pdl_part = [i for i, p in enumerate(parts) if p.material == "pdl"]
     model = FEModel(nodes=tm.nodes, materials=mats, parts=parts,
                     node_sets={"bone_base": tm.base_nodes}, fixed=[FixedBC("fixed_base", "bone_base")],
                     time_steps=time_steps)
     if pdl_part:
         i = pdl_part[0]
+        offsets = model.part_offsets()
         model.element_sets[PDL_SET] = np.arange(offsets[i], offsets[i + 1])
     info = _apply_load(model, tm, load)
     model.title = f"dentdb tooth model ({load.kind} {load.force_N:g} N{info.pop('title_note', '')})"

@@ -159,12 +159,18 @@ def tet_signed_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), p[:, 3] - p[:, 0]) / 6.0
 
 
-def boundary_facets(tets: np.ndarray) -> np.ndarray:
-    """Corner facets (f, 3) that belong to exactly one tet, wound outward (CCW from outside)."""
-    faces = np.concatenate([tets[:, list(f)] for f in TET_FACES])
+def boundary_facets(cells: np.ndarray, local_faces=TET_FACES, return_owner: bool = False):
+    """Faces that belong to exactly one cell, in the cell's own winding: for tets (default
+    `TET_FACES`) the boundary facets (f, 3) wound outward (CCW from outside); for triangles
+    with `local_faces=TRI6_EDGES` the boundary edges (e, 2) in the triangles' direction.
+    With `return_owner`, also the index of the cell owning each face."""
+    cells = np.asarray(cells)
+    faces = np.concatenate([cells[:, list(f)] for f in local_faces])
+    owner = np.tile(np.arange(len(cells)), len(local_faces))
     key = np.sort(faces, axis=1)
     _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    return faces[counts[inverse.ravel()] == 1]
+    once = counts[inverse.ravel()] == 1
+    return (faces[once], owner[once]) if return_owner else faces[once]
 
 
 def _check_name(kind: str, name: str) -> None:
@@ -292,17 +298,22 @@ def validate(model: FEModel, volume_tol: float = 0.0) -> None:
         raise InvalidModel(f"time_steps={model.time_steps} must be >= 1")
 
 
-def _tet10_jacobians(nodes: np.ndarray, el: np.ndarray, xi: np.ndarray) -> np.ndarray:
-    """det J of the quadratic tet map at reference point xi (barycentric r, s, t)."""
+def tet10_shape_derivatives(xi) -> np.ndarray:
+    """dN/d(r, s, t) (3, 10) of the tet10 shape functions at reference point xi = (r, s, t),
+    N = [u(2u-1), r(2r-1), s(2s-1), t(2t-1), 4ur, 4rs, 4su, 4ut, 4rt, 4st] with u = 1-r-s-t
+    (FEBio node order)."""
     r, s, t = xi
     u = 1 - r - s - t
-    # dN/d(r, s, t) for N = [u(2u-1), r(2r-1), s(2s-1), t(2t-1), 4ur, 4rs, 4su, 4ut, 4rt, 4st]
-    d = np.array([
+    return np.array([
         [1 - 4 * u, 4 * r - 1, 0, 0, 4 * (u - r), 4 * s, -4 * s, -4 * t, 4 * t, 0],
         [1 - 4 * u, 0, 4 * s - 1, 0, -4 * r, 4 * r, 4 * (u - s), -4 * t, 0, 4 * t],
         [1 - 4 * u, 0, 0, 4 * t - 1, -4 * r, 0, -4 * s, 4 * (u - t), 4 * r, 4 * s],
-    ])
-    jac = np.einsum("ak,mkc->mac", d, nodes[el])
+    ], dtype=float)
+
+
+def _tet10_jacobians(nodes: np.ndarray, el: np.ndarray, xi: np.ndarray) -> np.ndarray:
+    """det J of the quadratic tet map at reference point xi (barycentric r, s, t)."""
+    jac = np.einsum("ak,mkc->mac", tet10_shape_derivatives(xi), nodes[el])
     return np.linalg.det(jac)
 
 
@@ -322,13 +333,8 @@ def _check_tet10(name: str, nodes: np.ndarray, el: np.ndarray) -> None:
 def _check_surfaces(model: FEModel, nodes: np.ndarray, elems: np.ndarray, etype: str) -> None:
     ftype = FACET_FOR_ELEMENT[etype]
     # Every outward-wound boundary facet, keyed by its sorted corners.
-    faces = np.concatenate([elems[:, list(f)] for f in TET_FACES])
-    owner = np.tile(np.arange(len(elems)), len(TET_FACES))
-    key = np.sort(faces, axis=1)
-    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    boundary = counts[inverse.ravel()] == 1
-    lookup = {tuple(k): i for i, k in enumerate(key[boundary].tolist())}
-    b_faces, b_owner = faces[boundary], owner[boundary]
+    b_faces, b_owner = boundary_facets(elems[:, :4], return_owner=True)
+    lookup = {tuple(k): i for i, k in enumerate(np.sort(b_faces, axis=1).tolist())}
     for name, fac in model.surfaces.items():
         _check_name("surface", name)
         fac = np.asarray(fac)

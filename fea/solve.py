@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .model import FEModel, TET10_EDGES, validate
+from .model import FEModel, TET10_EDGES, tet10_shape_derivatives, validate
 
 FEBIO_URL = "https://febio.org (FEBio Studio bundles the febio4 solver; put febio4 on PATH)"
 
@@ -65,13 +65,7 @@ def _shape_gradients_at_centroid(nodes: np.ndarray, elems: np.ndarray) -> np.nda
     if elems.shape[1] == 4:
         d = np.array([[-1, 1, 0, 0], [-1, 0, 1, 0], [-1, 0, 0, 1]], float)
     else:
-        r = s = t = 0.25
-        u = 1 - r - s - t
-        d = np.array([
-            [1 - 4 * u, 4 * r - 1, 0, 0, 4 * (u - r), 4 * s, -4 * s, -4 * t, 4 * t, 0],
-            [1 - 4 * u, 0, 4 * s - 1, 0, -4 * r, 4 * r, 4 * (u - s), -4 * t, 0, 4 * t],
-            [1 - 4 * u, 0, 0, 4 * t - 1, -4 * r, 0, -4 * s, 4 * (u - t), 4 * r, 4 * s],
-        ])
+        d = tet10_shape_derivatives((0.25, 0.25, 0.25))
     jt = np.einsum("ak,mkc->mac", d, nodes[elems])  # J^T: jt[m, a, c] = dx_c / dxi_a
     return np.einsum("mca,ak->mkc", np.linalg.inv(jt), d)
 

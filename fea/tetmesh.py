@@ -40,7 +40,8 @@ from typing import Callable
 
 import numpy as np
 
-from .model import tet_signed_volumes
+from .materials import REGIONS
+from .model import TRI6_EDGES, boundary_facets, tet_signed_volumes
 
 # Kuhn subdivision of the unit cube (corner index = i + 2j + 4k) into six tets along the main
 # diagonal 0-7; every cube is cut the same way, so neighbouring cubes share face diagonals.
@@ -122,7 +123,6 @@ def elevate_to_tet10(model):
 # ---- tooth models ----
 
 
-REGIONS = ("enamel", "dentine", "pulp", "pdl", "bone", "cortical_bone", "trabecular_bone")
 # Prism (bottom 0,1,2 / top 3,4,5) -> three tets, after rotating the smallest vertex id to 0.
 _PRISM_ROT = ((0, 1, 2, 3, 4, 5), (1, 2, 0, 4, 5, 3), (2, 0, 1, 5, 3, 4),
               (3, 5, 4, 0, 2, 1), (4, 3, 5, 1, 0, 2), (5, 4, 3, 2, 1, 0))
@@ -346,10 +346,7 @@ def split_at_plane(verts: np.ndarray, faces: np.ndarray, z0: float, snap: float)
 
 def _boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
     """Ordered vertex loops of the boundary edges of an oriented triangle set."""
-    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    key = np.sort(edges, axis=1)
-    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    bnd = edges[cnt[inv.ravel()] == 1]
+    bnd = boundary_facets(faces, TRI6_EDGES)
     nxt = dict(zip(bnd[:, 0].tolist(), bnd[:, 1].tolist()))
     if len(nxt) != len(bnd):
         raise MeshingError("surface boundary is not a set of simple loops (non-manifold cut)")

@@ -127,3 +127,20 @@ def test_run_febio_says_how_to_get_it(tmp_path, monkeypatch):
     monkeypatch.setenv("PATH", str(tmp_path))
     with pytest.raises(FEBioNotInstalled, match="febio.org"):
         run_febio(tmp_path / "x.feb")
+
+
+def test_boundary_facets_owners_and_surface_edges():
+    nodes, tets = structured_box((2.0, 1.0, 1.0), (2, 1, 1))
+    facets, owner = boundary_facets(tets, return_owner=True)
+    assert len(facets) == 2 * (2 + 4 * 2)  # 2 x 1 x 1 cells: 10 boundary squares, two triangles each
+    for f, o in zip(facets, owner):
+        assert set(f) <= set(tets[o])
+    # outward: facet normals point away from the owning tet's centroid
+    normal = np.cross(nodes[facets[:, 1]] - nodes[facets[:, 0]], nodes[facets[:, 2]] - nodes[facets[:, 0]])
+    assert (np.einsum("ij,ij->i", normal, nodes[facets].mean(axis=1) - nodes[tets[owner]].mean(axis=1)) > 0).all()
+    # a closed surface has no boundary edge; one triangle off leaves its three edges, reversed by no neighbour
+    from fea.model import TRI6_EDGES
+
+    assert len(boundary_facets(facets, TRI6_EDGES)) == 0
+    open_edges = boundary_facets(facets[1:], TRI6_EDGES)
+    assert {frozenset(e) for e in open_edges.tolist()} == {frozenset(e) for e in facets[0][[[0, 1], [1, 2], [2, 0]]].tolist()}

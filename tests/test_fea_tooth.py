@@ -4,11 +4,11 @@ import pytest
 
 from dentdb.phantom import tooth_landmarks, tooth_mesh
 from fea.febio import read_feb, write_feb
-from fea.loads import build_model, crown_facets, detect_cusps, parse_load
+from fea.loads import build_model, detect_cusps, parse_load
 from fea.materials import load_materials
-from fea.model import TET_FACES, boundary_facets
+from fea.model import boundary_facets
 from fea.quality import check_valid
-from fea.solve import rigid_root_estimate, solve_linear, summarize
+from fea.solve import rigid_root_estimate, solve_linear
 from fea.tetmesh import REGIONS, phantom_surfaces, tooth_model_mesh
 
 TOOTH = "mandibular_premolar"
@@ -157,9 +157,9 @@ def test_tipping_matches_rigid_root_on_pdl_foundation(tipping, tooth):
     assert np.dot(fit[3:], q[3:]) / (np.linalg.norm(fit[3:]) * np.linalg.norm(q[3:])) > 0.98
     # PDL normal stress on the root: element next to each root facet against k_n x normal motion
     start = model.part_offsets()[[p.name for p in model.parts].index("pdl_part")]
-    elems = model.part("pdl_part").elements
-    faces = {tuple(sorted(e[list(f)].tolist())): i for i, e in enumerate(elems) for f in TET_FACES}
-    owner = np.array([faces[tuple(sorted(f))] for f in root.tolist()])
+    facets, owners = boundary_facets(model.part("pdl_part").elements, return_owner=True)
+    owner_of = {tuple(sorted(f)): o for f, o in zip(facets.tolist(), owners.tolist())}
+    owner = np.array([owner_of[tuple(sorted(f))] for f in root.tolist()])
     tri = tooth.nodes[root]
     cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     area = 0.5 * np.linalg.norm(cross, axis=1)
