@@ -100,6 +100,10 @@ def export(record, db, tooth, neighbour, phantom_type, load_text, materials, ove
                f"{q['min_dihedral_deg']:.1f} deg, min radius ratio {q['min_radius_ratio']:.3f}, "
                f"{q['layers_pdl']} layers across the PDL, {q['inverted']} inverted, {q['zero_volume']} zero-volume; "
                "units mm, N, MPa")
+    if load.kind == "contact":
+        info = model.params["load"]
+        click.echo(f"contact force {info['contact_force_N']:.3g} N: initial gap {1e3 * info['initial_gap_mm']:.3g} um "
+                   f"({info['initial_gap_source']}), the push alone closes {1e3 * info['closing_without_contact_mm']:.3g} um")
     if vtu:
         click.echo(f"wrote {write_vtu(model, out.with_suffix('.vtu'))}")
     if db and record:
