@@ -471,7 +471,8 @@ def _face_boundary(cls: np.ndarray) -> np.ndarray:
     return np.flatnonzero(edge)
 
 
-def _boundary_by_mixing(cls: np.ndarray, y: np.ndarray, means: np.ndarray, passes: int) -> int:
+def _boundary_by_mixing(cls: np.ndarray, y: np.ndarray, means: np.ndarray, passes: int,
+                        y_smooth: np.ndarray | None = None, smooth_pairs: np.ndarray | None = None) -> int:
     """Re-decide every voxel on a class boundary by its mixing fraction, in place.
 
     A boundary voxel whose 3x3x3 neighbourhood holds classes ``lo`` (darkest) to ``hi``
@@ -479,7 +480,9 @@ def _boundary_by_mixing(cls: np.ndarray, y: np.ndarray, means: np.ndarray, passe
     their mid-point, else ``lo``. This puts two-class boundaries at the half-intensity level of the
     blurred edge (not where unequal class variances would put them) and removes the rim of
     intermediate classes on high-contrast edges (a "dentine" skin on enamel-air). ``cls`` holds
-    class indices sorted by mean (index order is intensity order). Returns the voxels changed.
+    class indices sorted by mean (index order is intensity order). With ``y_smooth``, the pairs
+    marked in the boolean class-by-class table ``smooth_pairs`` (low contrast to the noise) read
+    that denoised image instead. Returns the voxels changed.
     """
     pad = np.pad(cls, 1, mode="edge")
     flat = pad.reshape(-1)
@@ -490,13 +493,15 @@ def _boundary_by_mixing(cls: np.ndarray, y: np.ndarray, means: np.ndarray, passe
     j, i = np.divmod(rem, ni)
     rim_pad = ((k + 1) * (nj + 2) + (j + 1)) * (ni + 2) + (i + 1)
     y_rim = y.reshape(-1)[rim]
+    ys_rim = None if y_smooth is None else y_smooth.reshape(-1)[rim]
     mid_table = 0.5 * (means[:, None] + means[None, :])
     total = 0
     for _ in range(passes):
         nb = flat[rim_pad[:, None] + offs[None, :]]
         lo = np.minimum(nb.min(1), flat[rim_pad])
         hi = np.maximum(nb.max(1), flat[rim_pad])
-        new = np.where(y_rim >= mid_table[lo, hi], hi, lo).astype(cls.dtype)
+        y_read = y_rim if ys_rim is None else np.where(smooth_pairs[lo, hi], ys_rim, y_rim)
+        new = np.where(y_read >= mid_table[lo, hi], hi, lo).astype(cls.dtype)
         changed = new != flat[rim_pad]
         total += int(changed.sum())
         flat[rim_pad] = new
@@ -851,16 +856,21 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
         diag["mrf_candidates_last"] = int(candidates.size)
 
     if p["partial_volume"]:
-        # decide boundary voxels on a lightly denoised image when noise rivals the contrast
+        # decide boundary voxels on a lightly denoised image where noise rivals the contrast: with
+        # "auto" only between such classes (dentine / cortical bone), since smoothing moves the
+        # mid-level of a sharp edge (bone / air) by the blur of the curved profile
         sigma = p["partial_volume_smoothing"]
+        mu = np.asarray(means, float)
+        smooth_pairs = np.ones((len(mu), len(mu)), bool)
         if sigma == "auto":
             noise = float(np.sqrt(np.min(variances)))
-            contrast = float(np.min(np.diff(means)))
-            sigma = 0.0 if contrast > 8.0 * noise else 0.7
-        y_pv = ndimage.gaussian_filter(y, float(sigma)) if sigma else y
+            smooth_pairs = np.abs(mu[:, None] - mu[None, :]) <= 8.0 * noise
+            sigma = 0.7 if smooth_pairs[~np.eye(len(mu), dtype=bool)].any() else 0.0
+        y_smooth = ndimage.gaussian_filter(y, float(sigma)) if sigma else None
         diag["partial_volume_smoothing_used"] = float(sigma)
+        diag["partial_volume_smoothed_pairs"] = int(np.triu(smooth_pairs, 1).sum()) if sigma else 0
         diag["partial_volume_changed"] = _boundary_by_mixing(
-            cls, y_pv, np.asarray(means, np.float32), int(p["partial_volume_passes"]))
+            cls, y, np.asarray(means, np.float32), int(p["partial_volume_passes"]), y_smooth, smooth_pairs)
 
     spacing_kji = tuple(volume.spacing[::-1]) if isinstance(volume, Volume) else (1.0, 1.0, 1.0)
     codes, class_codes, pulp_diag = labels_from_classes(cls, y, means, variances, names, p, spacing_kji)

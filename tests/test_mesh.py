@@ -137,10 +137,10 @@ def test_meshes_of_the_default_specimen():
     _check_topology(params, meshes)
     assert params["reports"]["tooth/1/outer"]["euler_number"] == 2  # a sphere: no holes, no handles
     err = _surface_errors(meshes, sp, instances)
-    # measured (mean, p95): outer 0.013/0.037, enamel 0.022/0.071, dentine 0.031/0.088,
-    # pulp 0.037/0.094
-    limits = {"tooth/1/outer": (0.02, 0.045), "structure/enamel": (0.03, 0.09),
-              "structure/dentine": (0.04, 0.11), "structure/pulp": (0.045, 0.12)}
+    # measured (mean, p95): outer 0.013/0.037, enamel 0.017/0.049, dentine 0.027/0.064,
+    # pulp 0.031/0.079
+    limits = {"tooth/1/outer": (0.02, 0.045), "structure/enamel": (0.025, 0.06),
+              "structure/dentine": (0.035, 0.08), "structure/pulp": (0.04, 0.1)}
     for name, (mean_max, p95_max) in limits.items():
         assert err[name][0] <= mean_max and err[name][1] <= p95_max, (name, err[name])
     assert params["reports"]["tooth/1/outer"]["volume"] == pytest.approx(
@@ -162,13 +162,13 @@ def test_meshes_of_two_teeth_in_a_bone_block():
     _check_topology(params, meshes)
     assert all(r["n_faces"] <= 20000 for r in params["reports"].values())
     err = _surface_errors(meshes, sp, instances)
-    # measured after decimation to 20k faces (mean): outer 0.024/0.026, enamel 0.025/0.026,
-    # pulp 0.032/0.038, bone 0.072
+    # measured after decimation to 20k faces (mean): outer 0.026/0.028, enamel 0.021/0.020,
+    # pulp 0.032/0.036, bone 0.063 (its socket walls sit ~0.09 mm into the 0.25 mm PDL)
     for k in (1, 2):
-        assert err[f"tooth/{k}/outer"][0] <= 0.03, err
-        assert err[f"tooth/{k}/enamel"][0] <= 0.035, err
+        assert err[f"tooth/{k}/outer"][0] <= 0.033, err
+        assert err[f"tooth/{k}/enamel"][0] <= 0.03, err
         assert err[f"tooth/{k}/pulp"][0] <= 0.045, err
-    assert err["structure/bone"][0] <= 0.075, err
+    assert err["structure/bone"][0] <= 0.07, err
 
 
 def test_render_png(tmp_path):

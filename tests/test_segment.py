@@ -58,12 +58,12 @@ def test_dice_on_default_specimens(seed):
     sp = specimen(seed=seed)
     seg = segmented(seed=seed)
     got = scores(seg.labels, sp.labels)
-    # measured: enamel 0.984 / 0.984, dentine 0.981 / 0.984, pulp 0.914 / 0.953, wax 0.995 / 0.994
+    # measured: enamel 0.987 / 0.985, dentine 0.987 / 0.986, pulp 0.964 / 0.966, wax 0.995 / 0.994
     # (pulp: canals 1-2 voxels wide under the 0.4 mm PSF, placed by the blurred-image model;
     # the plain mid-contrast threshold gave 0.889 / 0.940)
-    assert got["enamel"] >= 0.975, got
-    assert got["dentine"] >= 0.975, got
-    assert got["pulp"] >= 0.905, got
+    assert got["enamel"] >= 0.98, got
+    assert got["dentine"] >= 0.98, got
+    assert got["pulp"] >= 0.95, got
     # the edge spread measured on the scan: PSF sigma 0.4 / 2.355 = 0.170 mm plus partial volume
     assert 0.165 <= seg.params["diagnostics"]["psf_sigma_mm_used"] <= 0.19
     assert got["base"] >= 0.99, got
@@ -102,7 +102,7 @@ def test_regularised_em_beats_plain_em_at_high_noise():
                        truth) for reg in ("none", "mrf")}
     for name in ("enamel", "dentine", "base"):
         assert got["mrf"][name] > got["none"][name], (name, got)
-    # measured: plain EM enamel 0.966, dentine 0.954; HMRF-EM 0.974, 0.968
+    # measured: plain EM enamel 0.964, dentine 0.962; HMRF-EM 0.973, 0.974
     gain = np.mean([got["mrf"][n] - got["none"][n] for n in ("enamel", "dentine")])
     assert gain > 0.008, got
     assert got["mrf"]["enamel"] >= 0.97 and got["mrf"]["dentine"] >= 0.962, got
@@ -114,7 +114,7 @@ def test_metal_restoration_is_its_own_class():
     seg = segmented(seed=0, **kw)
     assert seg.params["diagnostics"]["metal_found"] and seg.class_codes[-1] == L.METAL
     got = scores(seg.labels, sp.labels)
-    # measured: metal 0.968, enamel 0.960 (streaks), dentine 0.980, pulp 0.952
+    # measured: metal 0.970, enamel 0.959 (streaks), dentine 0.981, pulp 0.952
     assert got["metal"] >= 0.95, got
     assert got["enamel"] >= 0.95 and got["dentine"] >= 0.97 and got["pulp"] >= 0.94, got
     assert seg.params["diagnostics"]["metal_gap"] > 1.0
@@ -125,9 +125,9 @@ def test_bone_block_with_two_teeth_in_contact():
     sp = specimen("bone_block", 0, **kw)
     seg = segmented("bone_block", 0, **kw)
     got = scores(seg.labels, sp.labels)
-    # measured: bone 0.987, enamel 0.980, dentine 0.978, pulp 0.958
-    assert got["bone"] >= 0.98, got
-    assert got["enamel"] >= 0.97 and got["dentine"] >= 0.965 and got["pulp"] >= 0.945, got
+    # measured: bone 0.989, enamel 0.984, dentine 0.980, pulp 0.959
+    assert got["bone"] >= 0.985, got
+    assert got["enamel"] >= 0.975 and got["dentine"] >= 0.97 and got["pulp"] >= 0.945, got
     # the crowns touch: one connected component, split into exactly two teeth
     instances, teeth = split_teeth(seg.labels, sp.volume, {"tooth_types": list(kw["tooth_types"])})
     assert len(teeth) == 2 and instances.max() == 2
