@@ -580,23 +580,27 @@ def edge_blur_sigma(codes: np.ndarray, y: np.ndarray, spacing_kji, derivative_mm
     smooth = ndimage.gaussian_filter(y, sig)
     grad = np.sqrt(sum((ndimage.gaussian_filter(y, sig, order=o) / h) ** 2
                        for o, h in zip(((1, 0, 0), (0, 1, 0), (0, 0, 1)), spacing_kji)))
+    # edge voxels between two tissues only, as far as the 5x5x5 neighbourhood reaches (its lowest
+    # and highest codes are those of the 3x3x3 one)
+    edge = (lo != hi) & (ndimage.minimum_filter(codes, size=5) == lo) & (
+        ndimage.maximum_filter(codes, size=5) == hi)
     best = None
-    two_class = lo != hi
-    for a, mu_a in means.items():
-        for b, mu_b in means.items():
-            if mu_a <= mu_b:
-                continue
-            # edge voxels whose 5x5x5 neighbourhood holds only these two tissues
-            pure = ndimage.minimum_filter(np.isin(codes, (a, b)).view(np.uint8), size=5) > 0
-            sel = two_class & pure & np.isin(lo, (a, b)) & np.isin(hi, (a, b))
-            contrast = mu_a - mu_b
-            f = (smooth[sel] - mu_b) / contrast
-            ok = (f > 0.3) & (f < 0.7)
-            if ok.sum() < min_voxels or (best is not None and contrast <= best[0]):
-                continue
-            s_tot = np.median(np.exp(-0.5 * special.ndtri(f[ok]) ** 2) / np.sqrt(2 * np.pi)
-                              / (grad[sel][ok] / contrast))
-            best = (contrast, float(np.sqrt(max(s_tot ** 2 - s_d ** 2, 0.0))))
+    for a, b in sorted({(int(u), int(v)) for u, v in zip(lo[edge], hi[edge])}):
+        # metal edges are distorted by streaks and beam hardening
+        if a not in means or b not in means or L.METAL in (a, b):
+            continue
+        mu_a, mu_b = max(means[a], means[b]), min(means[a], means[b])
+        contrast = mu_a - mu_b
+        if contrast <= 0 or (best is not None and contrast <= best[0]):
+            continue
+        sel = edge & (lo == a) & (hi == b)
+        f = (smooth[sel] - mu_b) / contrast
+        ok = (f > 0.3) & (f < 0.7)
+        if ok.sum() < min_voxels:
+            continue
+        s_tot = np.median(np.exp(-0.5 * special.ndtri(f[ok]) ** 2) / np.sqrt(2 * np.pi)
+                          / (grad[sel][ok] / contrast))
+        best = (contrast, float(np.sqrt(max(s_tot ** 2 - s_d ** 2, 0.0))))
     return None if best is None else best[1]
 
 

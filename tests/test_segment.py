@@ -118,6 +118,8 @@ def test_metal_restoration_is_its_own_class():
     assert got["metal"] >= 0.95, got
     assert got["enamel"] >= 0.95 and got["dentine"] >= 0.97 and got["pulp"] >= 0.94, got
     assert seg.params["diagnostics"]["metal_gap"] > 1.0
+    # the edge spread is measured away from the streaked metal edges
+    assert 0.165 <= seg.params["diagnostics"]["psf_sigma_mm_used"] <= 0.19
 
 
 def test_bone_block_with_two_teeth_in_contact():
