@@ -188,14 +188,20 @@ def test_softer_literature_pdl_moves_tooth_more(tipping, tooth):
 @pytest.mark.slow
 def test_tet10_is_more_compliant_than_tet4(tooth, tipping):
     """tet4 locks in the near-incompressible PDL (v = 0.45) and in bending: the quadratic model
-    of the same mesh moves more, by a bounded amount."""
+    of the same mesh moves more, by a few per cent at v = 0.45 (measured +6.9 %; bound 15 %),
+    and stays within 15 % of the rigid-root estimate (measured +5 %)."""
     model4, sol4 = tipping["literature"]
     model10 = build_model(tooth, load_materials("literature"), "tipping:2N", order=2)
     sol10 = solve_linear(model10)
     crown = tooth.crown_nodes[0]
     u4 = np.linalg.norm(sol4.displacement[crown], axis=1).max()
     u10 = np.linalg.norm(sol10.displacement[crown], axis=1).max()
-    assert 1.0 < u10 / u4 < 3.0
+    assert 1.0 < u10 / u4 < 1.15
+    pdl = load_materials("literature")["pdl"]
+    q = rigid_root_estimate(model4, _root_facets(tooth), pdl.E, pdl.v, tooth.params["pdl_thickness_mm"])
+    tip = crown[np.argmax(tooth.nodes[crown, 2])]
+    estimate = np.linalg.norm(q[:3] + np.cross(q[3:], tooth.nodes[tip]))
+    assert np.linalg.norm(sol10.displacement[tip]) == pytest.approx(estimate, rel=0.15)
 
 
 @pytest.fixture(scope="module")
