@@ -94,8 +94,12 @@ def test_bad_inputs_name_the_problem():
 
 # ---- on the phantom: meshes of the segmentation against the exact surfaces -------------------
 
-def _surface_errors(meshes, sp, instances):
-    """Mean and 95th percentile |signed distance| (mm) of every mesh's vertices to its exact surface.
+def _surface_errors(meshes, sp, instances, n_samples=20000):
+    """Mean and 95th percentile |signed distance| (mm) of every mesh to its exact surface.
+
+    Measured on points spread uniformly over the mesh area (a fixed-seed sample), not on its
+    vertices: decimation concentrates vertices where the surface bends, which would weight the
+    mean towards those places.
 
     The phantom images pulp only inside the dentine core (horn tips past the dentine-enamel
     junction are enamel in its labels and gray values), while its "pulp" distance includes them:
@@ -110,9 +114,10 @@ def _surface_errors(meshes, sp, instances):
         if parts[0] == "tooth":
             ids, overlap = np.unique(sp.instances[instances == int(parts[1])], return_counts=True)
             truth = sp.teeth[ids[np.argmax(overlap)] - 1]
-        d = truth.signed_distance(structure, mesh.vertices)
+        points, _ = trimesh.sample.sample_surface(mesh, n_samples, seed=0)
+        d = truth.signed_distance(structure, points)
         if structure == "pulp":
-            d = np.maximum(d, truth.signed_distance("dentine_core", mesh.vertices))
+            d = np.maximum(d, truth.signed_distance("dentine_core", points))
         out[name] = (float(np.abs(d).mean()), float(np.percentile(np.abs(d), 95)))
     return out
 
@@ -137,10 +142,10 @@ def test_meshes_of_the_default_specimen():
     _check_topology(params, meshes)
     assert params["reports"]["tooth/1/outer"]["euler_number"] == 2  # a sphere: no holes, no handles
     err = _surface_errors(meshes, sp, instances)
-    # measured (mean, p95): outer 0.013/0.037, enamel 0.017/0.049, dentine 0.027/0.064,
-    # pulp 0.031/0.079
-    limits = {"tooth/1/outer": (0.02, 0.045), "structure/enamel": (0.025, 0.06),
-              "structure/dentine": (0.035, 0.08), "structure/pulp": (0.04, 0.1)}
+    # measured (mean, p95): outer 0.014/0.037, enamel 0.016/0.047, dentine 0.028/0.065,
+    # pulp 0.033/0.083
+    limits = {"tooth/1/outer": (0.02, 0.045), "structure/enamel": (0.022, 0.06),
+              "structure/dentine": (0.035, 0.08), "structure/pulp": (0.042, 0.1)}
     for name, (mean_max, p95_max) in limits.items():
         assert err[name][0] <= mean_max and err[name][1] <= p95_max, (name, err[name])
     assert params["reports"]["tooth/1/outer"]["volume"] == pytest.approx(
@@ -162,13 +167,13 @@ def test_meshes_of_two_teeth_in_a_bone_block():
     _check_topology(params, meshes)
     assert all(r["n_faces"] <= 20000 for r in params["reports"].values())
     err = _surface_errors(meshes, sp, instances)
-    # measured after decimation to 20k faces (mean): outer 0.026/0.028, enamel 0.021/0.020,
-    # pulp 0.032/0.036, bone 0.063 (its socket walls sit ~0.09 mm into the 0.25 mm PDL)
+    # measured after decimation to 20k faces (mean): outer 0.024/0.025, enamel 0.019/0.017,
+    # pulp 0.036/0.040, bone 0.042 (p95 0.15: its socket walls sit ~0.1 mm into the 0.25 mm PDL)
     for k in (1, 2):
-        assert err[f"tooth/{k}/outer"][0] <= 0.033, err
-        assert err[f"tooth/{k}/enamel"][0] <= 0.03, err
+        assert err[f"tooth/{k}/outer"][0] <= 0.03, err
+        assert err[f"tooth/{k}/enamel"][0] <= 0.025, err
         assert err[f"tooth/{k}/pulp"][0] <= 0.045, err
-    assert err["structure/bone"][0] <= 0.07, err
+    assert err["structure/bone"][0] <= 0.05 and err["structure/bone"][1] <= 0.18, err
 
 
 def test_render_png(tmp_path):
