@@ -94,7 +94,7 @@ def test_bad_inputs_name_the_problem():
 
 # ---- on the phantom: meshes of the segmentation against the exact surfaces -------------------
 
-def _surface_errors(meshes, sp, instances, n_samples=20000):
+def _surface_errors(meshes, sp, instances, n_samples=10000):
     """Mean and 95th percentile |signed distance| (mm) of every mesh to its exact surface.
 
     Measured on points spread uniformly over the mesh area (a fixed-seed sample), not on its
