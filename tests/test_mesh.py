@@ -106,9 +106,14 @@ def _surface_errors(meshes, sp, instances, n_samples=10000):
     the imaged pulp is their intersection, whose signed distance is the larger of the two (exact
     away from the junction curve).
     """
-    out = {}
+    out, seen = {}, {}
     for name, mesh in meshes.items():
         parts = name.split("/")
+        key = (parts[-1], mesh.vertices.tobytes())  # a one-tooth structure is its tooth's part
+        if key in seen:
+            out[name] = out[seen[key]]
+            continue
+        seen[key] = name
         structure = "tooth" if parts[-1] == "outer" else parts[-1]
         truth = sp
         if parts[0] == "tooth":
