@@ -100,11 +100,6 @@ def _surface_errors(meshes, sp, instances, n_samples=10000):
     Measured on points spread uniformly over the mesh area (a fixed-seed sample), not on its
     vertices: decimation concentrates vertices where the surface bends, which would weight the
     mean towards those places.
-
-    The phantom images pulp only inside the dentine core (horn tips past the dentine-enamel
-    junction are enamel in its labels and gray values), while its "pulp" distance includes them:
-    the imaged pulp is their intersection, whose signed distance is the larger of the two (exact
-    away from the junction curve).
     """
     out, seen = {}, {}
     for name, mesh in meshes.items():
@@ -121,8 +116,6 @@ def _surface_errors(meshes, sp, instances, n_samples=10000):
             truth = sp.teeth[ids[np.argmax(overlap)] - 1]
         points, _ = trimesh.sample.sample_surface(mesh, n_samples, seed=0)
         d = truth.signed_distance(structure, points)
-        if structure == "pulp":
-            d = np.maximum(d, truth.signed_distance("dentine_core", points))
         out[name] = (float(np.abs(d).mean()), float(np.percentile(np.abs(d), 95)))
     return out
 

@@ -29,7 +29,7 @@ anatomy tables), so a population has known modes of variation:
     Size factor of the pulp chamber and canals (1 = typical adult).
 
 Structures: ``"tooth"`` (outer surface), ``"dentine_core"`` (dentine + pulp, bounded by the
-dentine-enamel junction and the root surface), ``"pulp"``, and the label regions ``"enamel"`` =
+dentine-enamel junction and the root surface), ``"pulp"`` (inside the core: horn tips past the junction are enamel), and the label regions ``"enamel"`` =
 tooth minus core and ``"dentine"`` = core minus pulp.
 
 Distances. The primitives are exact signed distances; their smooth unions are exact away from the
@@ -212,7 +212,8 @@ class ToothShape:
         if structure == "dentine_core":
             return self.dentine_core(p)
         if structure == "pulp":
-            return self.pulp(p)
+            # horn tips that reach past the dentine-enamel junction are enamel (as labelled)
+            return np.maximum(self.pulp(p), self.dentine_core(p))
         if structure == "enamel":
             return np.maximum(self.outer(p), -self.dentine_core(p))
         if structure == "dentine":
@@ -327,7 +328,9 @@ class ToothField:
     def structure_grid(self, structure: str) -> tuple[np.ndarray, np.ndarray]:
         """``(values, lo)`` of a structure's implicit function on the field grid."""
         if structure == "pulp":
-            return self.pulp_grid, self.pulp_lo
+            # horn tips that reach past the dentine-enamel junction are enamel (as labelled)
+            pts = _grid_points(self.pulp_lo, self.pulp_grid.shape, self.step)
+            return np.maximum(self.pulp_grid, self.core(pts).reshape(self.pulp_grid.shape)), self.pulp_lo
         core = self.core_grid
         if structure == "tooth":
             return self.outer_grid, self.lo
