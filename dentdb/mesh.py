@@ -21,6 +21,7 @@ from skimage.measure import marching_cubes
 
 from dentdb import labels as L
 from dentdb.volume import Volume
+from dentdb.params import stage_params
 
 __all__ = ["build_meshes", "mesh_report", "decimate_mesh", "fraction_field", "class_means_from_labels",
            "DEFAULT_PARAMS"]
@@ -278,12 +279,7 @@ def build_meshes(labels: np.ndarray, instances: np.ndarray, volume: Volume, para
     params : dict
         Parameters used, plus ``reports``: :func:`mesh_report` of every mesh.
     """
-    p = dict(DEFAULT_PARAMS)
-    if params:
-        unknown = set(params) - set(DEFAULT_PARAMS)
-        if unknown:
-            raise ValueError(f"build_meshes: unknown params {sorted(unknown)}")
-        p.update(params)
+    p = stage_params(DEFAULT_PARAMS, params, "build_meshes")
     labels = np.asarray(labels)
     if labels.shape != volume.shape:
         raise ValueError(f"build_meshes: labels shape {labels.shape} != volume shape {volume.shape}")

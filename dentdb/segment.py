@@ -34,6 +34,7 @@ from skimage.segmentation import watershed
 
 from dentdb import labels as L
 from dentdb.volume import Volume
+from dentdb.params import stage_params
 
 __all__ = ["Segmentation", "segment_volume", "fit_histogram_mixture", "labels_from_classes", "dice",
            "edge_blur_sigma", "DEFAULT_PARAMS",
@@ -796,12 +797,7 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
     Segmentation
         Labels in ``dentdb.labels`` codes and the fitted mixture, with all parameters.
     """
-    p = dict(DEFAULT_PARAMS)
-    if params:
-        unknown = set(params) - set(DEFAULT_PARAMS)
-        if unknown:
-            raise ValueError(f"segment_volume: unknown params {sorted(unknown)}")
-        p.update(params)
+    p = stage_params(DEFAULT_PARAMS, params, "segment_volume")
     if p["regularization"] not in ("mrf", "none"):
         raise ValueError(f"params['regularization']={p['regularization']!r}: expected 'mrf' or 'none'")
     y = _volume_array(volume).astype(np.float32, copy=False)

@@ -17,6 +17,7 @@ from skimage.segmentation import watershed
 
 from dentdb import labels as L
 from dentdb.volume import Volume
+from dentdb.params import stage_params
 
 __all__ = ["split_teeth", "DEFAULT_PARAMS"]
 
@@ -112,12 +113,7 @@ def split_teeth(labels: np.ndarray, volume: Volume, params: dict | None = None):
         ``params["tooth_types"]`` when given and its length matches the teeth found, else None)
         and ``params`` (the parameters used, plus ``tooth_count_matches_types``).
     """
-    p = dict(DEFAULT_PARAMS)
-    if params:
-        unknown = set(params) - set(DEFAULT_PARAMS)
-        if unknown:
-            raise ValueError(f"split_teeth: unknown params {sorted(unknown)}")
-        p.update(params)
+    p = stage_params(DEFAULT_PARAMS, params, "split_teeth")
     labels = np.asarray(labels)
     _check_inputs(labels, volume)
     spacing_kji = np.asarray(volume.spacing[::-1])
