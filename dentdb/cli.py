@@ -204,12 +204,12 @@ def query(db_path, filter_text, fmt, columns):
             sys.exit(2)
         frame = frame[wanted]
     if fmt == "json":
-        from .store import _json_default
+        from .params import json_default
 
         rows = [{k: (None if v is None or (isinstance(v, float) and v != v) else
                      list(v) if isinstance(v, tuple) else v) for k, v in row.items()}
                 for row in frame.to_dict("records")]
-        click.echo(json.dumps(rows, indent=2, default=_json_default))
+        click.echo(json.dumps(rows, indent=2, default=json_default))
     elif fmt == "csv":
         text = frame.map(_cell_text).to_csv(index=False) if len(frame.columns) else ""
         click.echo(text, nl=False)

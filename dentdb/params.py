@@ -20,3 +20,20 @@ def stage_params(defaults: dict, params: dict | None, stage: str) -> dict:
             raise ValueError(f"{stage}: unknown params {sorted(unknown)}; known: {sorted(defaults)}")
         merged.update(params)
     return merged
+
+
+def json_default(obj):
+    """``json.dumps(..., default=json_default)``: numpy arrays and scalars, sets, tuples and paths
+    as JSON values, the types parameters and results carry."""
+    import numpy as np
+    from pathlib import Path
+
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, (set, tuple)):
+        return list(obj)
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"{type(obj).__name__} is not JSON-serialisable")

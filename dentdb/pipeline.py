@@ -22,6 +22,7 @@ import numpy as np
 
 from . import __version__
 from . import store as _store
+from .params import json_default
 
 __all__ = ["ingest", "IngestSummary", "input_hash"]
 
@@ -128,7 +129,7 @@ def _series_meta(volume, record_id: str) -> dict:
 
 
 def _json_safe(obj):
-    return json.loads(json.dumps(obj, default=_store._json_default))
+    return json.loads(json.dumps(obj, default=json_default))
 
 
 def _analyse(volume, meta: dict, params: dict, stage: list) -> dict:

@@ -41,6 +41,7 @@ import numpy as np
 import pandas as pd
 
 from . import __version__
+from .params import json_default
 from .volume import Volume
 
 __all__ = [
@@ -152,20 +153,8 @@ def _from_attr(value: Any):
     return value
 
 
-def _json_default(obj):
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, (set, tuple)):
-        return list(obj)
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"{type(obj).__name__} is not JSON-serialisable")
-
-
 def _dumps(obj) -> str:
-    return json.dumps(obj, default=_json_default, sort_keys=True, allow_nan=True)
+    return json.dumps(obj, default=json_default, sort_keys=True, allow_nan=True)
 
 
 # --------------------------------------------------------------------------------------------

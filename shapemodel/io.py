@@ -47,6 +47,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from dentdb.params import json_default
+
 PRIOR_FORMAT = "dentdb-prior"
 PRIOR_FORMAT_VERSION = "1.0"
 GRID_KEYS = ("pixel_size", "origin", "axis", "frame")
@@ -84,17 +86,6 @@ def load_prior(path) -> dict:
         prior["record_ids"] = np.asarray(prior["record_ids"], dtype=str)
     return prior
 # ---- end of the self-contained reader -----------------------------------------------------------------
-
-
-def _json_default(value):
-    """JSON for numpy scalars/arrays and paths found in params."""
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"params: {type(value).__name__} is not JSON-serialisable")
 
 
 def _grid_arrays(grid) -> dict:
@@ -154,8 +145,8 @@ def write_prior(path, model, *, grid=None, faces=None, record_ids=None, group_qu
                 "total_variance": model.total_variance_, "noise_variance": model.noise_variance_,
                 "group_query": group_query, "source": source, "dentdb_version": dentdb.__version__,
                 "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-                "params": json.dumps(all_params, default=_json_default),
-                "model_params": json.dumps(model.get_params(), default=_json_default),
+                "params": json.dumps(all_params, default=json_default),
+                "model_params": json.dumps(model.get_params(), default=json_default),
             })
             f["mean"] = model.mean_.reshape(shape)
             f["modes"] = model.components_.reshape((model.n_components_,) + shape)
@@ -423,7 +414,7 @@ def write_statismo_model(path, model, faces, *, data_uris=None) -> Path:
     return write_statismo(path, model.mean_shape_, model.components_.T, model.explained_variance_, faces,
                           noise_variance=model.noise_variance_, scores=model.training_coefficients_.T,
                           data_uris=uris, parameters={"NoiseVariance ": f"{model.noise_variance_:g}",
-                                                      "dentdb_params": json.dumps(model.params_, default=_json_default)})
+                                                      "dentdb_params": json.dumps(model.params_, default=json_default)})
 
 
 def read_statismo(path) -> StatismoModel:
