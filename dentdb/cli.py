@@ -17,7 +17,7 @@ DB_OPTION = click.option("--db", "db_path", required=True, type=click.Path(file_
 GROUP_FIELDS = ("specimen_kind", "jaw", "repair", "gender", "race")
 
 
-def _open_existing(db_path: str):
+def open_database(db_path: str):
     from .store import open as open_db
 
     try:
@@ -189,7 +189,7 @@ def query(db_path, filter_text, fmt, columns):
     """
     from .query import FilterError
 
-    db = _open_existing(db_path)
+    db = open_database(db_path)
     try:
         frame = db.query(filter_text)
     except FilterError as exc:
@@ -224,7 +224,7 @@ def query(db_path, filter_text, fmt, columns):
 # info
 
 
-def _resolve_record(db, record: str) -> str:
+def resolve_record(db, record: str) -> str:
     """A full record id from a unique prefix."""
     matches = [r for r in db.record_ids() if r.startswith(record)]
     if len(matches) == 1:
@@ -240,9 +240,9 @@ def _resolve_record(db, record: str) -> str:
 def info(db_path, record):
     """Counts of the database's records by group, or the details of one RECORD (id or unique
     prefix): subject fields, geometry, provenance with every parameter, meshes, teeth."""
-    db = _open_existing(db_path)
+    db = open_database(db_path)
     if record:
-        _print_record(db.record(_resolve_record(db, record)))
+        _print_record(db.record(resolve_record(db, record)))
         return
     frame = db.catalog()
     click.echo(f"database {db.root}: {len(frame)} records")
@@ -338,8 +338,8 @@ def export(db_path, record, out_dir, fmt, mesh_format):
     geometry, and its meshes as files under OUT/meshes/."""
     import SimpleITK as sitk
 
-    db = _open_existing(db_path)
-    rec = db.record(_resolve_record(db, record))
+    db = open_database(db_path)
+    rec = db.record(resolve_record(db, record))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     suffix = ".nrrd" if fmt == "nrrd" else ".nii.gz"

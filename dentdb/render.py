@@ -122,10 +122,10 @@ def render_record_png(volume: Volume, labels: np.ndarray | None, meshes: dict, o
               help="PNG file to write.")
 def render_command(db_path, record_id, out_png):
     """Render RECORD_ID of the database as a PNG (slices with labels + tooth meshes)."""
-    from dentdb.cli import _open_existing, _resolve_record
+    from dentdb.cli import open_database, resolve_record
 
-    db = _open_existing(db_path)
-    record = db.record(_resolve_record(db, record_id))
+    db = open_database(db_path)
+    record = db.record(resolve_record(db, record_id))
     if not record.has_volume:
         raise click.ClickException(f"record {record.record_id} was stored without its volume "
                                    "(ingest --no-volume): nothing to render")

@@ -72,10 +72,12 @@ def export(record, db, tooth, neighbour, phantom_type, load_text, materials, ove
     else:
         if not (db and record):
             _fail("give --db DB RECORD (or --phantom TOOTH_TYPE)")
-        from dentdb import store
+        from dentdb.cli import open_database, resolve_record
 
+        database = open_database(db)
+        record = resolve_record(database, record)  # a unique prefix names the record too
         try:
-            rec = store.open(db, create=False).record(record)
+            rec = database.record(record)
             first, frame = record_surfaces(rec, tooth)
             teeth = [first]
             if load.kind == "contact":

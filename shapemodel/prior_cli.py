@@ -183,7 +183,7 @@ def describe(path) -> str:
              f"modes {prior['n_components']}, training shapes {prior['n_training']}, "
              f"explained {100 * ratio.sum():.1f}% (first: " + ", ".join(f"{100 * r:.1f}%" for r in ratio[:5]) + ")",
              f"mask: {int(prior['mask'].sum())} of {prior['mask'].size} values",
-             f"group {prior['group_query']!r} from {prior['source'] or '-'}, {len(prior['record_ids'])} records",
+             f"group {prior['group_query'] or '(all records)'!r} from {prior['source'] or '-'}, {len(prior['record_ids'])} records",
              f"created {prior['created']} with dentdb {prior['dentdb_version']}"]
     grid = {key.split("/", 1)[1]: np.round(value, 4).tolist() for key, value in prior.items() if key.startswith("grid/")}
     if grid:
