@@ -308,7 +308,7 @@ def _parse_shape(text: str) -> tuple[int, int]:
 def heightmaps_command(db_path, group, mesh_name, name, alignment, axis, shape_text, pixel_size,
                        min_height, **align_options):
     """Height maps (Monge patches) of an aligned group on one grid; stores heightmaps/NAME."""
-    from .monge import height_map, viewing_frame
+    from .monge import covering_grid, height_map, viewing_frame
 
     axis_vector = _parse_vector(axis, "--axis")
     rows, cols = _parse_shape(shape_text)
@@ -317,15 +317,10 @@ def heightmaps_command(db_path, group, mesh_name, name, alignment, axis, shape_t
                                                    align_options)
     # One grid for the group: centred on, and (by default) just covering, all projections.
     frame = viewing_frame(axis_vector)
-    local = np.vstack([np.asarray(m.vertices) @ frame for m in aligned])
-    if min_height is not None:
-        local = local[local[:, 2] >= min_height]
-        if len(local) == 0:
-            raise click.ClickException(f"--min-height {min_height}: no surface that high")
-    low, high = local[:, :2].min(axis=0), local[:, :2].max(axis=0)
-    if pixel_size is None:
-        pixel_size = float(max((high[0] - low[0]) / cols, (high[1] - low[1]) / rows))
-    origin = 0.5 * (low + high) - 0.5 * pixel_size * np.array([cols - 1, rows - 1])
+    try:
+        pixel_size, origin = covering_grid(aligned, frame, (rows, cols), pixel_size, min_height)
+    except ValueError as exc:
+        raise click.ClickException(f"--min-height {min_height}: {exc}") from None
     maps = [height_map(m, axis=axis_vector, shape=(rows, cols), pixel_size=pixel_size,
                        origin=origin, min_height=min_height) for m in aligned]
     arrays = {"heights": np.stack([m.heights for m in maps]),

@@ -78,6 +78,31 @@ def viewing_frame(axis, u_hint=None) -> np.ndarray:
     return np.column_stack([u, np.cross(w, u), w])
 
 
+def _kept_vertices(meshes, frame: np.ndarray, min_height) -> np.ndarray:
+    """Vertices of `meshes` in `frame` coordinates, those below `min_height` left out."""
+    local = np.vstack([np.asarray(as_trimesh(m).vertices, dtype=np.float64) @ frame for m in meshes])
+    if min_height is not None:
+        local = local[local[:, 2] >= min_height]
+        if len(local) == 0:
+            raise ValueError(f"min_height: no surface at or above {min_height} mm along the axis")
+    return local
+
+
+def covering_grid(meshes, frame: np.ndarray, shape, pixel_size=None, min_height=None):
+    """``(pixel_size, origin)`` of the grid centred on the projections of `meshes` along
+    ``frame[:, 2]`` (above `min_height`); the default pixel size just covers them all.
+
+    One grid for a whole group: every member's height map then has the same pixels.
+    """
+    rows, cols = (int(n) for n in shape)
+    local = _kept_vertices(meshes, frame, min_height)
+    low, high = local[:, :2].min(axis=0), local[:, :2].max(axis=0)
+    if pixel_size is None:
+        pixel_size = float(max((high[0] - low[0]) / cols, (high[1] - low[1]) / rows))
+    origin = 0.5 * (low + high) - 0.5 * float(pixel_size) * np.array([cols - 1, rows - 1])
+    return float(pixel_size), origin
+
+
 def height_map(mesh: trimesh.Trimesh, axis=(0.0, 0.0, 1.0), shape=(100, 100), pixel_size=None,
                origin=None, u_hint=None, min_height=None) -> HeightMap:
     """Orthographic height map of `mesh` seen from above along -`axis`.
@@ -112,21 +137,16 @@ def height_map(mesh: trimesh.Trimesh, axis=(0.0, 0.0, 1.0), shape=(100, 100), pi
     if rows < 2 or cols < 2:
         raise ValueError(f"shape: need at least 2 x 2 pixels, got {shape!r}")
     frame = viewing_frame(axis, u_hint)
-    local = np.asarray(mesh.vertices, dtype=np.float64) @ frame
-    if min_height is not None:
-        local = local[local[:, 2] >= min_height]
-        if len(local) == 0:
-            raise ValueError(f"min_height: no surface at or above {min_height} mm along the axis")
+    local = _kept_vertices([mesh], frame, min_height)
     low, high = local.min(axis=0), local.max(axis=0)
-    if pixel_size is None:
-        extent = high[:2] - low[:2]
-        pixel_size = float(max(extent[0] / cols, extent[1] / rows))
+    if pixel_size is None or origin is None:
+        covering_size, covering_origin = covering_grid([mesh], frame, (rows, cols), pixel_size,
+                                                       min_height)
+        pixel_size = covering_size if pixel_size is None else pixel_size
+        origin = covering_origin if origin is None else origin
     pixel_size = float(pixel_size)
     if not pixel_size > 0:
         raise ValueError(f"pixel_size: must be positive, got {pixel_size}")
-    if origin is None:
-        centre = 0.5 * (low[:2] + high[:2])
-        origin = centre - 0.5 * pixel_size * np.array([cols - 1, rows - 1])
     origin = np.asarray(origin, dtype=np.float64).reshape(2)
 
     c, r = np.meshgrid(np.arange(cols), np.arange(rows))
