@@ -196,7 +196,7 @@ def _run_task(task: _Task) -> tuple:
         parameters = {"read": read_params, "store_volume": task.store_volume,
                       "segmented": task.segment, **parts["params"]}
         provenance = {"dentdb_version": __version__, "input_hash": input_hash(volume),
-                      "parameters": parameters, "time": _store._now(),
+                      "parameters": parameters, "time": _store.now(),
                       "deidentification": DEIDENTIFICATION,
                       "series_uid_hash": task.record_id, "source": source}
         if "study" in meta:

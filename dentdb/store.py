@@ -19,30 +19,27 @@ from the records that changed whenever it disagrees with the ``records/`` folder
 """
 from __future__ import annotations
 
-import builtins
 import contextlib
 import errno
 import fcntl
-import functools
 import json
 import os
 import re
 import secrets
 import time
-import zlib
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Iterator
 
 import h5py
 import numpy as np
 import pandas as pd
 
-from . import __version__
-from .params import json_default
-from .volume import Volume
+from . import __version__, atomic
+from .catalog import (CATALOG_EXTRA_FIELDS, catalog_row, fingerprint, fingerprints_match,
+                      frame_from_rows, read_catalog, write_catalog)
+from .record import (RECORD_FORMAT_VERSION, Record, RecordContent, check_record_file, describe_h5,
+                     dumps, new_h5_file, write_record_file)
 
 __all__ = [
     "open",
@@ -53,19 +50,15 @@ __all__ = [
     "write_record_file",
     "describe_h5",
     "check_record_file",
+    "catalog_row",
+    "now",
     "RECORD_FORMAT_VERSION",
+    "CATALOG_EXTRA_FIELDS",
 ]
 
-RECORD_FORMAT_VERSION = 1
-CATALOG_FORMAT_VERSION = 1
 SALT_BYTES = 32
 _MARKER = {"format": "dentdb-database", "version": 1}
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
-# Catalog columns every record has, whatever its metadata; subject fields come after these.
-_BASE_COLUMNS = ("record_id",)
-# Catalog columns beyond schemas/subject.json (filter kinds for dentdb.query).
-CATALOG_EXTRA_FIELDS = {"has_volume": "boolean", "has_labels": "boolean", "n_meshes": "integer",
-                        "ingested": "string"}
 
 
 class DatabaseBusy(RuntimeError):
@@ -73,553 +66,7 @@ class DatabaseBusy(RuntimeError):
 
 
 # --------------------------------------------------------------------------------------------
-# atomic files
-
-
-def _fsync_dir(folder: Path) -> None:
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _temp_name(final: Path) -> Path:
-    return final.with_name(f".{final.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-
-
-@contextlib.contextmanager
-def _atomic_h5(final: Path, validate=None) -> Iterator[h5py.File]:
-    """Yield an HDF5 file that appears at ``final`` only once it is complete and on disk
-    (and, with ``validate(temp_path)``, only if it passes that check)."""
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _temp_name(final)
-    try:
-        with h5py.File(tmp, "w", libver="latest") as f:
-            yield f
-        if validate is not None:
-            validate(tmp)
-        fd = os.open(tmp, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, final)
-        _fsync_dir(final.parent)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-
-
-def _atomic_bytes(final: Path, data: bytes) -> None:
-    tmp = _temp_name(final)
-    try:
-        with builtins.open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, final)
-        _fsync_dir(final.parent)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-
-
-# --------------------------------------------------------------------------------------------
-# attribute (de)serialisation
-
-
-def _to_attr(value: Any):
-    """A metadata value as an HDF5 attribute: str, number, bool or 1-D array of them."""
-    if isinstance(value, (list, tuple)):
-        if all(isinstance(v, str) for v in value):
-            return np.array(list(value), dtype=h5py.string_dtype())
-        return np.asarray(value)
-    if isinstance(value, np.ndarray) and value.dtype.kind in "OUS":
-        return np.array([str(v) for v in value.ravel()], dtype=h5py.string_dtype())
-    return value
-
-
-def _from_attr(value: Any):
-    """An HDF5 attribute as plain Python (str, int, float, bool, list)."""
-    if isinstance(value, bytes):
-        return value.decode("utf-8")
-    if isinstance(value, np.ndarray):
-        if value.dtype.kind == "O":
-            return [v.decode("utf-8") if isinstance(v, bytes) else str(v) for v in value]
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
-
-
-def _dumps(obj) -> str:
-    return json.dumps(obj, default=json_default, sort_keys=True, allow_nan=True)
-
-
-# --------------------------------------------------------------------------------------------
-# record files
-
-
-@dataclass
-class RecordContent:
-    """Everything one record file holds; computed by an ingest worker, written by write_record_file.
-
-    Parameters
-    ----------
-    record_id : str
-        Salted hash of the SeriesInstanceUID.
-    meta : dict
-        De-identified subject fields (schemas/subject.json); None values are left out.
-    provenance : dict
-        dentdb version, input hash, parameters, time, de-identification profile, source facts.
-    spacing, origin, direction, shape
-        Grid geometry of the volume (see dentdb.volume).
-    volume : ndarray or None
-        Gray values ``[k, j, i]``; None when ingested without the volume.
-    labels, instances : ndarray or None
-        Tissue labels (uint8, dentdb.labels codes) and tooth instances (uint16) on the same grid.
-    segmentation : dict or None
-        Mixture fit: means, variances, weights, class_codes, log_likelihood, n_iter, converged, params.
-    meshes : dict
-        name -> (vertices (n, 3) float LPS mm, faces (m, 3) int) or a trimesh.Trimesh.
-    teeth : list of dict
-        Per tooth instance facts (index, bbox, volume_mm3, centroid, long_axis, ...).
-    landmarks : dict
-        name -> LPS xyz in mm.
-    """
-
-    record_id: str
-    meta: dict
-    provenance: dict
-    spacing: tuple
-    origin: tuple
-    direction: np.ndarray
-    shape: tuple
-    volume: np.ndarray | None = None
-    labels: np.ndarray | None = None
-    instances: np.ndarray | None = None
-    segmentation: dict | None = None
-    meshes: dict = field(default_factory=dict)
-    teeth: list = field(default_factory=list)
-    landmarks: dict = field(default_factory=dict)
-
-
-def _volume_chunks(shape: tuple) -> tuple:
-    # Slabs of whole slices keep slice-wise reads cheap; ~0.5 MB float32 chunks compress well.
-    return (min(shape[0], 8), min(shape[1], 128), min(shape[2], 128))
-
-
-def _volume_on_disk(array: np.ndarray) -> np.ndarray:
-    """The gray values as stored: int16 when every value is an integer in its range (CT with
-    slope 1: fewer bytes to compress, read back exactly as float32), else float32."""
-    if array.dtype.kind in "fiu" and array.size:
-        info = np.iinfo(np.int16)
-        low, high = array.min(), array.max()  # NaN propagates and fails the range test
-        if info.min <= low and high <= info.max:
-            packed = array.astype(np.int16)
-            if np.array_equal(packed, array):
-                return packed
-    return np.asarray(array, dtype=np.float32)
-
-
-def _shuffled_deflate(chunk: np.ndarray, level: int) -> bytes:
-    """One chunk as HDF5's shuffle + deflate filters would store it."""
-    raw = np.ascontiguousarray(chunk).view(np.uint8).reshape(-1, chunk.dtype.itemsize)
-    return zlib.compress(np.ascontiguousarray(raw.T).tobytes(), level)
-
-
-def _write_grid_dataset(f: h5py.File, name: str, data: np.ndarray, level: int) -> None:
-    """A chunked, shuffled, gzip-compressed 3-D dataset; chunks compressed on all cores.
-
-    HDF5 compresses chunk by chunk in one thread. zlib releases the GIL, so compressing the chunks
-    in a thread pool and handing them to HDF5 already filtered (direct chunk write) gives the same
-    file, readable by any HDF5 reader, in a fraction of the time.
-    """
-    chunks = _volume_chunks(data.shape)
-    ds = f.create_dataset(name, shape=data.shape, dtype=data.dtype, chunks=chunks,
-                          compression="gzip", compression_opts=level, shuffle=True)
-    origins = [(k, j, i) for k in range(0, data.shape[0], chunks[0])
-               for j in range(0, data.shape[1], chunks[1])
-               for i in range(0, data.shape[2], chunks[2])]
-
-    def compress(origin):
-        block = data[tuple(slice(o, o + c) for o, c in zip(origin, chunks))]
-        if block.shape != chunks:  # edge chunks are stored full size
-            full = np.zeros(chunks, dtype=data.dtype)
-            full[tuple(slice(0, n) for n in block.shape)] = block
-            block = full
-        return origin, _shuffled_deflate(block, level)
-
-    workers = min(4, os.cpu_count() or 1)
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        for origin, payload in pool.map(compress, origins):
-            ds.id.write_direct_chunk(origin, payload)
-
-
-def write_record_file(path: Path, content: RecordContent) -> Path:
-    """Write one record atomically to ``path`` (temp file, layout check, fsync, rename).
-
-    Returns
-    -------
-    Path
-        ``path``, which now holds the complete record.
-    """
-    path = Path(path)
-    shape = tuple(int(s) for s in content.shape)
-    # A file that breaks the documented layout never becomes a record.
-    with _atomic_h5(path, validate=check_record_file) as f:
-        f.attrs["format"] = "dentdb-record"
-        f.attrs["format_version"] = RECORD_FORMAT_VERSION
-        f.attrs["record_id"] = content.record_id
-
-        geo = f.create_group("geometry")
-        geo.attrs["spacing"] = np.asarray(content.spacing, dtype=float)
-        geo.attrs["origin"] = np.asarray(content.origin, dtype=float)
-        geo.attrs["direction"] = np.asarray(content.direction, dtype=float).reshape(3, 3)
-        geo.attrs["shape"] = np.asarray(shape, dtype=np.int64)
-
-        meta = f.create_group("meta")
-        for key, value in sorted(content.meta.items()):
-            if value is not None:
-                meta.attrs[key] = _to_attr(value)
-
-        prov = f.create_group("provenance")
-        for key, value in sorted(content.provenance.items()):
-            if isinstance(value, (dict, list, tuple)):
-                prov.attrs[key] = _dumps(value)
-            elif value is not None:
-                prov.attrs[key] = value
-
-        for name, array, level in (
-            ("volume", content.volume, 1),
-            ("labels", content.labels, 4),
-            ("instances", content.instances, 4),
-        ):
-            if array is None:
-                continue
-            if tuple(array.shape) != shape:
-                raise ValueError(f"record {content.record_id}: {name} has shape {array.shape}, "
-                                 f"the grid is {shape}")
-            data = (_volume_on_disk(array) if name == "volume" else
-                    np.asarray(array, dtype=np.uint8 if name == "labels" else np.uint16))
-            _write_grid_dataset(f, name, data, level)
-
-        if content.segmentation is not None:
-            seg = f.create_group("segmentation")
-            for key, value in sorted(content.segmentation.items()):
-                if key == "params":
-                    seg.attrs["params"] = _dumps(value)
-                elif value is not None:
-                    seg.attrs[key] = np.asarray(value) if isinstance(value, (list, tuple)) else value
-
-        meshes = f.create_group("meshes")
-        for name, mesh in sorted(content.meshes.items()):
-            vertices, faces = (mesh.vertices, mesh.faces) if hasattr(mesh, "vertices") else mesh
-            g = meshes.create_group(name)
-            g.create_dataset("vertices", data=np.asarray(vertices, dtype=np.float32),
-                             compression="gzip", compression_opts=4, shuffle=True)
-            g.create_dataset("faces", data=np.asarray(faces, dtype=np.int32),
-                             compression="gzip", compression_opts=4, shuffle=True)
-
-        teeth = f.create_group("teeth")
-        teeth.attrs["json"] = _dumps(list(content.teeth))
-
-        lm = f.create_group("landmarks")
-        for name, xyz in sorted(content.landmarks.items()):
-            lm.attrs[name] = np.asarray(xyz, dtype=float).reshape(3)
-    return path
-
-
-def describe_h5(path: Path) -> dict:
-    """A JSON-able description of an HDF5 file: every object by path, with its attributes.
-
-    Groups are ``{"type": "group", "attrs": {...}}``; datasets are ``{"type": "dataset",
-    "dtype": "float32", "shape": [...], "chunks": [...] | None, "compression": str | None,
-    "attrs": {...}}``. ``schemas/record.json`` is a JSON Schema over this description.
-    """
-    out: dict[str, dict] = {}
-
-    def attrs_of(obj) -> dict:
-        return {k: _from_attr(v) for k, v in obj.attrs.items()}
-
-    with h5py.File(path, "r") as f:
-        out["/"] = {"type": "group", "attrs": attrs_of(f)}
-
-        def visit(name, obj):
-            key = "/" + name
-            if isinstance(obj, h5py.Dataset):
-                out[key] = {"type": "dataset", "dtype": obj.dtype.name if obj.dtype.kind != "O"
-                            else "string", "shape": list(obj.shape),
-                            "chunks": list(obj.chunks) if obj.chunks else None,
-                            "compression": obj.compression, "attrs": attrs_of(obj)}
-            else:
-                out[key] = {"type": "group", "attrs": attrs_of(obj)}
-
-        f.visititems(visit)
-    return out
-
-
-def check_record_file(path: Path) -> None:
-    """Validate a record file against ``schemas/record.json`` (layout) and its /meta against
-    ``schemas/subject.json`` (fields and vocabularies); raise ValueError naming the problem."""
-    import jsonschema
-
-    from .schemas import load
-
-    description = describe_h5(path)
-    errors = sorted(jsonschema.Draft202012Validator(load("record")).iter_errors(description),
-                    key=lambda e: list(e.absolute_path))
-    if errors:
-        e = errors[0]
-        where = "/".join(str(p) for p in e.absolute_path) or "file"
-        raise ValueError(f"{path}: record layout: at {where}: {e.message}")
-    from .metadata import validate
-
-    validate(description["/meta"]["attrs"], "subject", where=f"{path}: /meta")
-    shape = description["/geometry"]["attrs"]["shape"]
-    for name in ("volume", "labels", "instances"):
-        if f"/{name}" in description and description[f"/{name}"]["shape"] != shape:
-            raise ValueError(f"{path}: record layout: /{name} shape differs from /geometry shape")
-
-
-class Record:
-    """One stored record (read-only). Small parts are read at once, arrays on demand.
-
-    Attributes
-    ----------
-    record_id : str
-    path : Path
-    meta : dict
-        De-identified subject fields.
-    provenance : dict
-        dentdb version, input hash, parameters (decoded JSON), time, de-identification profile.
-    geometry : dict
-        spacing, origin, direction (3x3 ndarray), shape.
-    teeth : list of dict
-    landmarks : dict of name -> ndarray (3,)
-    segmentation : dict or None
-    """
-
-    def __init__(self, path: Path):
-        self.path = Path(path)
-        with h5py.File(self.path, "r") as f:
-            if f.attrs.get("format") != "dentdb-record":
-                raise ValueError(f"{self.path}: not a dentdb record file")
-            self.record_id = str(f.attrs["record_id"])
-            g = f["geometry"].attrs
-            self.geometry = {"spacing": tuple(float(s) for s in g["spacing"]),
-                             "origin": tuple(float(o) for o in g["origin"]),
-                             "direction": np.asarray(g["direction"], dtype=float),
-                             "shape": tuple(int(s) for s in g["shape"])}
-            order = _subject_field_order()
-            self.meta = {k: _from_attr(v) for k, v in
-                         sorted(f["meta"].attrs.items(), key=lambda kv: order.get(kv[0], len(order)))}
-            self.provenance = {}
-            for k, v in f["provenance"].attrs.items():
-                v = _from_attr(v)
-                if isinstance(v, str) and v[:1] in "[{":
-                    with contextlib.suppress(ValueError):
-                        v = json.loads(v)
-                self.provenance[k] = v
-            self.teeth = json.loads(f["teeth"].attrs["json"])
-            self.landmarks = {k: np.asarray(v, dtype=float) for k, v in f["landmarks"].attrs.items()}
-            self.segmentation = None
-            if "segmentation" in f:
-                seg = {k: _from_attr(v) for k, v in f["segmentation"].attrs.items()}
-                seg["params"] = json.loads(seg.get("params", "{}"))
-                self.segmentation = seg
-            self._datasets = {n for n in ("volume", "labels", "instances") if n in f}
-            self._mesh_names = []
-            f["meshes"].visititems(
-                lambda name, obj: self._mesh_names.append(name)
-                if isinstance(obj, h5py.Group) and "vertices" in obj else None)
-
-    def __repr__(self) -> str:
-        return f"Record({self.record_id!r}, shape={self.geometry['shape']}, meshes={len(self._mesh_names)})"
-
-    @property
-    def has_volume(self) -> bool:
-        return "volume" in self._datasets
-
-    def _read(self, name: str) -> np.ndarray | None:
-        if name not in self._datasets:
-            return None
-        with h5py.File(self.path, "r") as f:
-            return f[name][()]
-
-    def volume(self) -> Volume:
-        """The gray-value volume with its geometry (LPS mm)."""
-        array = self._read("volume")
-        if array is None:
-            raise LookupError(f"record {self.record_id} was stored without its volume (--no-volume)")
-        array = array.astype(np.float32, copy=False)  # int16 on disk when the values are integers
-        g = self.geometry
-        header = dict(self.provenance.get("source", {}) or {})
-        return Volume(array, g["spacing"], g["origin"], g["direction"], header)
-
-    def labels(self) -> np.ndarray | None:
-        """Tissue labels (uint8, dentdb.labels codes), or None when not segmented."""
-        return self._read("labels")
-
-    def instances(self) -> np.ndarray | None:
-        """Tooth instance map (uint16, 0 = no tooth), or None when not segmented."""
-        return self._read("instances")
-
-    def mesh_names(self) -> list[str]:
-        """Names of the stored meshes, e.g. ``structure/enamel``, ``tooth/1/outer``."""
-        return sorted(self._mesh_names)
-
-    def mesh(self, name: str):
-        """The mesh ``name`` as a trimesh.Trimesh in LPS mm."""
-        import trimesh
-
-        if name not in self._mesh_names:
-            raise KeyError(f"record {self.record_id} has no mesh {name!r} "
-                           f"(it has: {', '.join(self.mesh_names()) or 'none'})")
-        with h5py.File(self.path, "r") as f:
-            g = f["meshes"][name]
-            return trimesh.Trimesh(g["vertices"][()].astype(float), g["faces"][()], process=False)
-
-
-# --------------------------------------------------------------------------------------------
-# catalog
-
-
-@functools.lru_cache(maxsize=1)
-def _subject_field_order() -> dict[str, int]:
-    """Catalog column order: that of the fields in schemas/subject.json."""
-    from .schemas import load
-
-    return {name: i for i, name in enumerate(load("subject").get("properties", {}))}
-
-
-def catalog_row(record: Record) -> dict:
-    """The catalog's row for one record: its id, subject fields and a few grid facts."""
-    row: dict[str, Any] = {"record_id": record.record_id}
-    row.update(record.meta)  # subject and series fields of schemas/subject.json, in schema order
-    if record.segmentation is not None:
-        row["n_teeth"] = len(record.teeth)
-    row["has_volume"] = record.has_volume
-    row["has_labels"] = "labels" in record._datasets
-    row["n_meshes"] = len(record._mesh_names)
-    row["ingested"] = record.provenance.get("time")
-    return row
-
-
-def _column_kind(values: list) -> str:
-    present = [v for v in values if v is not None and not (isinstance(v, float) and np.isnan(v))]
-    if not present:
-        return "str"
-    if all(isinstance(v, (bool, np.bool_)) for v in present):
-        return "bool" if len(present) == len(values) else "json"
-    if all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in present):
-        return "int" if len(present) == len(values) else "float"
-    if all(isinstance(v, (int, float, np.number)) and not isinstance(v, bool) for v in present):
-        return "float"
-    if all(isinstance(v, str) for v in present):
-        return "str"
-    return "json"
-
-
-def _catalog_columns(rows: list[dict]) -> list[str]:
-    columns: list[str] = list(_BASE_COLUMNS)
-    for row in rows:
-        columns.extend(k for k in row if k not in columns)
-    return columns
-
-
-def _encode_column(values: list) -> tuple[str, np.ndarray]:
-    """(kind, array) of one catalog column as stored in catalog.h5."""
-    kind = _column_kind(values)
-    if kind == "str":
-        return kind, np.array(["" if v is None else v for v in values], dtype=h5py.string_dtype())
-    if kind == "json":
-        return kind, np.array([_dumps(v) for v in values], dtype=h5py.string_dtype())
-    if kind == "float":
-        return kind, np.array([np.nan if v is None else v for v in values], dtype=float)
-    return kind, np.array(values, dtype=np.int64 if kind == "int" else bool)
-
-
-def _decode_column(kind: str, values: np.ndarray):
-    """A stored catalog column as DataFrame cells: None for missing text, tuples for lists."""
-    if kind not in ("str", "json"):
-        return values
-    # Catalog text repeats a lot (vocabularies, spacings, tooth lists): decode each value once.
-    decoded: dict = {b"": None, "": None} if kind == "str" else {}
-    out = []
-    for v in values:
-        cell = decoded.get(v, _MISSING)
-        if cell is _MISSING:
-            text = v.decode("utf-8") if isinstance(v, bytes) else v
-            cell = decoded[v] = text if kind == "str" else _from_json_cell(text)
-        out.append(cell)
-    return out
-
-
-_MISSING = object()
-
-
-def _frame_from_rows(rows: list[dict]) -> pd.DataFrame:
-    """The catalog frame of ``rows``, with exactly the cell types a catalog read from disk has."""
-    columns = _catalog_columns(rows)
-    data = {}
-    for name in columns:
-        kind, values = _encode_column([row.get(name) for row in rows])
-        data[name] = _decode_column(kind, values.astype(object) if kind in ("str", "json") else values)
-    return pd.DataFrame(data, columns=columns)
-
-
-def _write_catalog(path: Path, rows: list[dict], fingerprints: dict[str, tuple]) -> None:
-    columns = _catalog_columns(rows)
-    with _atomic_h5(path) as f:
-        f.attrs["format"] = "dentdb-catalog"
-        f.attrs["format_version"] = CATALOG_FORMAT_VERSION
-        f.attrs["columns"] = _dumps(columns)
-        cols = f.create_group("columns")
-        for name in columns:
-            kind, data = _encode_column([row.get(name) for row in rows])
-            ds = cols.create_dataset(name, data=data, compression="gzip" if len(rows) > 1000 else None)
-            ds.attrs["kind"] = kind
-        ids = [row["record_id"] for row in rows]
-        fp = np.array([fingerprints[i] for i in ids], dtype=np.int64).reshape(len(ids), 3)
-        f.create_dataset("fingerprints", data=fp)
-
-
-def _read_catalog(path: Path) -> tuple[list[str], pd.DataFrame, np.ndarray] | None:
-    """(record ids, catalog frame, fingerprints (n, 3)), or None when missing or unreadable."""
-    try:
-        with h5py.File(path, "r") as f:
-            if f.attrs.get("format_version") != CATALOG_FORMAT_VERSION:
-                return None
-            columns = json.loads(f.attrs["columns"])
-            data = {name: _decode_column(f["columns"][name].attrs["kind"], f["columns"][name][()])
-                    for name in columns}
-            fp = f["fingerprints"][()]
-    except (OSError, KeyError, ValueError):
-        return None
-    frame = pd.DataFrame(data, columns=columns)
-    return list(frame["record_id"]), frame, fp
-
-
-def _fingerprints_match(ids: list[str], stored: np.ndarray, current: dict[str, tuple]) -> np.ndarray:
-    """Per catalog row: does the record file still have the fingerprint the catalog saw?"""
-    now = np.array([current.get(i, (-1, -1, -1)) for i in ids], dtype=np.int64).reshape(-1, 3)
-    return np.all(now == stored.reshape(-1, 3), axis=1)
-
-
-def _from_json_cell(text: str):
-    value = json.loads(text)
-    return tuple(value) if isinstance(value, list) else value
-
-
-# --------------------------------------------------------------------------------------------
 # database
-
-
-def _fingerprint(path: Path) -> tuple[int, int, int]:
-    st = path.stat()
-    return (st.st_ino, st.st_size, st.st_mtime_ns)
 
 
 class Database:
@@ -644,7 +91,7 @@ class Database:
             self._create_salt()
             (self.root / "records").mkdir(exist_ok=True)
             (self.root / "results").mkdir(exist_ok=True)
-            _atomic_bytes(marker, (_dumps(_MARKER) + "\n").encode())
+            atomic.write_bytes(marker, (dumps(_MARKER) + "\n").encode())
         self.records_dir = self.root / "records"
         self.results_dir = self.root / "results"
         self.catalog_path = self.root / "catalog.h5"
@@ -660,7 +107,7 @@ class Database:
         path = self.root / "salt"
         if path.exists():
             return
-        tmp = _temp_name(path)
+        tmp = atomic.temporary_name(path)
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
         try:
             os.write(fd, secrets.token_bytes(SALT_BYTES))
@@ -669,7 +116,7 @@ class Database:
             # link() never overwrites: if two processes create the same database, one salt wins.
             with contextlib.suppress(FileExistsError):
                 os.link(tmp, path)
-            _fsync_dir(self.root)
+            atomic.fsync_dir(self.root)
         finally:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(tmp)
@@ -733,7 +180,7 @@ class Database:
     def _remove_stale_temp_files(self) -> None:
         # Under the lock no other writer is running, so any temp file is a crashed writer's.
         for folder in (self.root, self.records_dir):
-            for tmp in folder.glob(".*.tmp"):
+            for tmp in folder.glob(f".*{atomic.TEMP_SUFFIX}"):
                 with contextlib.suppress(FileNotFoundError):
                     tmp.unlink()
 
@@ -780,7 +227,7 @@ class Database:
         src = self.record_path(record_id)
         if not src.exists():
             raise KeyError(f"{self.root}: no record {record_id!r}")
-        with self.lock(timeout=10.0), _atomic_h5(src, validate=check_record_file) as dst, \
+        with self.lock(timeout=10.0), new_h5_file(src, validate=check_record_file) as dst, \
                 h5py.File(src, "r") as old:
             for key, value in old.attrs.items():
                 dst.attrs[key] = value
@@ -808,9 +255,9 @@ class Database:
             True: write the catalog file (caller holds the lock). None: write it only if it was
             stale and the lock is free. False: never write.
         """
-        current = {p.stem: _fingerprint(p) for p in self.records_dir.glob("[!.]*.h5")}
-        cached = _read_catalog(self.catalog_path)
-        unchanged = _fingerprints_match(cached[0], cached[2], current) if cached else np.zeros(0, bool)
+        current = {p.stem: fingerprint(p) for p in self.records_dir.glob("[!.]*.h5")}
+        cached = read_catalog(self.catalog_path)
+        unchanged = fingerprints_match(cached[0], cached[2], current) if cached else np.zeros(0, bool)
         if cached is not None and len(cached[0]) == len(current) and unchanged.all():
             frame = cached[1]
         else:
@@ -830,15 +277,15 @@ class Database:
                     rows.append(catalog_row(Record(self.records_dir / f"{rid}.h5")))
                 except FileNotFoundError:  # removed meanwhile by a forced re-ingest's replace
                     current.pop(rid)
-            frame = _frame_from_rows(rows)
+            frame = frame_from_rows(rows)
             if write is None:
                 try:
                     with self.lock():
-                        _write_catalog(self.catalog_path, rows, current)
+                        write_catalog(self.catalog_path, rows, current)
                 except DatabaseBusy:
                     pass  # the writer holding the lock refreshes it when done
             elif write:
-                _write_catalog(self.catalog_path, rows, current)
+                write_catalog(self.catalog_path, rows, current)
         self._catalog = frame
         return frame.copy()
 
@@ -878,13 +325,13 @@ class Database:
         """
         path = self._result_path(kind, name)
         attrs = dict(attrs or {})
-        text = _dumps(attrs)  # fails early on what JSON cannot hold
-        with _atomic_h5(path) as f:
+        text = dumps(attrs)  # fails early on what JSON cannot hold
+        with new_h5_file(path) as f:
             f.attrs["format"] = "dentdb-result"
             f.attrs["kind"] = kind
             f.attrs["name"] = name
             f.attrs["dentdb_version"] = __version__
-            f.attrs["time"] = _now()
+            f.attrs["time"] = now()
             f.attrs["attrs_json"] = text
             arrays_group = f.create_group("arrays")
             for key, value in arrays.items():
@@ -934,7 +381,7 @@ def _is_missing(v) -> bool:
     return v is None or (isinstance(v, float) and np.isnan(v))
 
 
-def _now() -> str:
+def now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 
