@@ -19,12 +19,13 @@ check the structure of a deck without FEBio.
 from __future__ import annotations
 
 import json
-import os
 import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
+
+from dentdb.atomic import atomic_path, write_text
 
 from .model import (
     ELEMENT_NODES,
@@ -168,18 +169,7 @@ def write_feb(model: FEModel, path: str | Path) -> Path:
     Raises `fea.model.InvalidModel` (naming the offending set, element or facet) and writes
     nothing when the model is inconsistent.
     """
-    path = Path(path)
-    text = feb_text(model)
-    tmp = path.with_name(path.name + ".part")
-    try:
-        with open(tmp, "w", encoding="ISO-8859-1") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())  # the data is on disk before the rename makes it visible
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    return write_text(path, feb_text(model), encoding="ISO-8859-1")
 
 
 class FebFormatError(ValueError):
@@ -258,6 +248,23 @@ def read_feb(path: str | Path) -> FEModel:
 def _model_from_root(root: ET.Element, path: Path) -> FEModel:
     if root.tag != "febio_spec" or root.get("version") != "4.0":
         raise FebFormatError(f"root is <{root.tag} version={root.get('version')!r}>, expected febio_spec version 4.0")
+    params, title = _read_comments(path)
+    _expect(root, {"Module", "Control", "Material", "Mesh", "MeshDomains", "Boundary", "Loads", "LoadData", "Output"}, "febio_spec")
+    if _child(root, "Module", "febio_spec").get("type") != "solid":
+        raise FebFormatError("Module type must be 'solid'")
+    time_steps = _read_control(_child(root, "Control", "febio_spec"))
+    materials = _read_materials(_child(root, "Material", "febio_spec"))
+    nodes, parts, node_sets, element_sets, surfaces = _read_mesh(_child(root, "Mesh", "febio_spec"))
+    _read_domains(_child(root, "MeshDomains", "febio_spec"), parts)
+    surface_loads, nodal_loads = _read_loads(root.find("Loads"))
+    return FEModel(nodes=nodes, materials=materials, parts=parts, node_sets=node_sets, surfaces=surfaces,
+                   element_sets=element_sets, fixed=_read_boundary(root.find("Boundary")),
+                   surface_loads=surface_loads, nodal_loads=nodal_loads, logs=_read_logs(root.find("Output")),
+                   time_steps=time_steps, title=title, params=params)
+
+
+def _read_comments(path: Path) -> tuple[dict, str]:
+    """The model's parameters and title from the two header comments `feb_text` writes."""
     params, title = {}, ""
     with open(path, encoding="ISO-8859-1") as fh:
         head = fh.read(200000)
@@ -270,19 +277,20 @@ def _model_from_root(root: ET.Element, path: Path) -> FEModel:
                 raise FebFormatError("dentdb-params comment is not valid JSON") from None
         elif ": written by dentdb" in body:
             title = body.split(": written by dentdb", 1)[0]
-    _expect(root, {"Module", "Control", "Material", "Mesh", "MeshDomains", "Boundary", "Loads", "LoadData", "Output"}, "febio_spec")
-    if _child(root, "Module", "febio_spec").get("type") != "solid":
-        raise FebFormatError("Module type must be 'solid'")
-    control = _child(root, "Control", "febio_spec")
+    return params, title
+
+
+def _read_control(control: ET.Element) -> int:
     _expect(control, {"analysis", "time_steps", "step_size", "solver"}, "Control")
     if _child(control, "solver", "Control").get("type") != "solid":
         raise FebFormatError("Control needs <solver type=\"solid\"/>")
-    time_steps = _number(_child(control, "time_steps", "Control").text, "time_steps", int)
+    return _number(_child(control, "time_steps", "Control").text, "time_steps", int)
 
+
+def _read_materials(section: ET.Element) -> list[Material]:
     materials = []
-    mat_section = _child(root, "Material", "febio_spec")
-    _expect(mat_section, {"material"}, "Material")
-    for i, m in enumerate(mat_section.findall("material"), start=1):
+    _expect(section, {"material"}, "Material")
+    for i, m in enumerate(section.findall("material"), start=1):
         where = f"material {m.get('name')}"
         if _number(_attr(m, "id", where), f"{where} id", int) != i:
             raise FebFormatError(f"Material: ids must run 1..N, got {m.get('id')} at position {i}")
@@ -290,9 +298,10 @@ def _model_from_root(root: ET.Element, path: Path) -> FEModel:
         materials.append(Material(_attr(m, "name", where), _number(_child(m, "E", where).text, f"{where} E"),
                                   _number(_child(m, "v", where).text, f"{where} v"), _attr(m, "type", where),
                                   _number(m.findtext("density", "1"), f"{where} density")))
+    return materials
 
-    mesh = _child(root, "Mesh", "febio_spec")
-    _expect(mesh, {"Nodes", "Elements", "NodeSet", "ElementSet", "Surface"}, "Mesh")
+
+def _read_nodes(mesh: ET.Element) -> np.ndarray:
     node_blocks = mesh.findall("Nodes")
     if len(node_blocks) != 1:
         raise FebFormatError(f"Mesh: expected one <Nodes> block, got {len(node_blocks)}")
@@ -303,6 +312,11 @@ def _model_from_root(root: ET.Element, path: Path) -> FEModel:
     nodes = np.array([_floats(n.text, f"node {n.get('id')}") for n in node_els])
     if nodes.ndim != 2 or nodes.shape[1] != 3:
         raise FebFormatError("Nodes: every <node> needs three coordinates x,y,z")
+    return nodes
+
+
+def _read_parts(mesh: ET.Element) -> list[Part]:
+    """Element blocks (material filled in from MeshDomains later), ids consecutive across blocks."""
     parts, next_id = [], 1
     for block in mesh.findall("Elements"):
         name = _attr(block, "name", "Elements")
@@ -320,6 +334,13 @@ def _model_from_root(root: ET.Element, path: Path) -> FEModel:
         parts.append(Part(name, "", etype, np.array(conn).reshape(len(conn), ELEMENT_NODES[etype]) - 1))
     if not parts:
         raise FebFormatError("<Mesh> has no required <Elements>")
+    return parts
+
+
+def _read_mesh(mesh: ET.Element):
+    """(nodes, parts, node sets, element sets, surfaces), 0-based."""
+    _expect(mesh, {"Nodes", "Elements", "NodeSet", "ElementSet", "Surface"}, "Mesh")
+    nodes, parts = _read_nodes(mesh), _read_parts(mesh)
     node_sets = {_attr(s, "name", "NodeSet"): _ints(s.text, f"NodeSet {s.get('name')}") - 1 for s in mesh.findall("NodeSet")}
     element_sets = {_attr(s, "name", "ElementSet"): _ints(s.text, f"ElementSet {s.get('name')}") - 1
                     for s in mesh.findall("ElementSet")}
@@ -333,8 +354,11 @@ def _model_from_root(root: ET.Element, path: Path) -> FEModel:
         if len({len(r) for r in rows}) > 1:
             raise FebFormatError(f"Surface {name}: facets with different node counts")
         surfaces[name] = np.array(rows) - 1
+    return nodes, parts, node_sets, element_sets, surfaces
 
-    domains = _child(root, "MeshDomains", "febio_spec")
+
+def _read_domains(domains: ET.Element, parts: list[Part]) -> None:
+    """Set each part's material from its SolidDomain."""
     _expect(domains, {"SolidDomain"}, "MeshDomains")
     by_name = {p.name: p for p in parts}
     for d in domains.findall("SolidDomain"):
@@ -346,61 +370,72 @@ def _model_from_root(root: ET.Element, path: Path) -> FEModel:
         if not p.material:
             raise FebFormatError(f"<MeshDomains> has no <SolidDomain> for Elements {p.name!r}")
 
+
+def _read_boundary(boundary: ET.Element | None) -> list[FixedBC]:
     fixed = []
-    boundary = root.find("Boundary")
-    if boundary is not None:
-        _expect(boundary, {"bc"}, "Boundary")
-        for bc in boundary.findall("bc"):
-            name = _attr(bc, "name", "bc")
-            if bc.get("type") != "zero displacement":
-                raise FebFormatError(f"bc {name}: type {bc.get('type')!r} not supported")
-            _expect(bc, {"x_dof", "y_dof", "z_dof"}, f"bc {name}")
-            dofs = tuple(d for d in "xyz" if (bc.findtext(f"{d}_dof") or "0").strip() == "1")
-            fixed.append(FixedBC(name, _attr(bc, "node_set", f"bc {name}"), dofs))
-    surface_loads, nodal_loads = [], []
-    loads = root.find("Loads")
-    if loads is not None:
-        _expect(loads, {"surface_load", "nodal_load"}, "Loads")
-        for sl in loads.findall("surface_load"):
-            name = _attr(sl, "name", "surface_load")
-            where = f"surface_load {name}"
-            kind = sl.get("type")
-            if kind == "traction":
-                _expect(sl, {"scale", "traction"}, where)
-                scale = _child(sl, "scale", where)
-                value = _number(scale.text, f"{where} scale") * _floats(_child(sl, "traction", where).text, where)
-                lc = _number(scale.get("lc", "1"), f"{where} lc", int)
-            elif kind == "pressure":
-                _expect(sl, {"pressure"}, where)
-                pressure = _child(sl, "pressure", where)
-                value = _number(pressure.text, f"{where} pressure")
-                lc = _number(pressure.get("lc", "1"), f"{where} lc", int)
-            else:
-                raise FebFormatError(f"{where}: type {kind!r} not supported")
-            surface_loads.append(SurfaceLoad(name, _attr(sl, "surface", where), kind, value, lc))
-        for nl in loads.findall("nodal_load"):
-            name = _attr(nl, "name", "nodal_load")
-            where = f"nodal_load {name}"
-            if nl.get("type") != "nodal_force":
-                raise FebFormatError(f"{where}: type {nl.get('type')!r} not supported")
-            _expect(nl, {"value"}, where)
-            value = _child(nl, "value", where)
-            nodal_loads.append(NodalLoad(name, _attr(nl, "node_set", where), _floats(value.text, where),
-                                         _number(value.get("lc", "1"), f"{where} lc", int)))
+    if boundary is None:
+        return fixed
+    _expect(boundary, {"bc"}, "Boundary")
+    for bc in boundary.findall("bc"):
+        name = _attr(bc, "name", "bc")
+        if bc.get("type") != "zero displacement":
+            raise FebFormatError(f"bc {name}: type {bc.get('type')!r} not supported")
+        _expect(bc, {"x_dof", "y_dof", "z_dof"}, f"bc {name}")
+        dofs = tuple(d for d in "xyz" if (bc.findtext(f"{d}_dof") or "0").strip() == "1")
+        fixed.append(FixedBC(name, _attr(bc, "node_set", f"bc {name}"), dofs))
+    return fixed
+
+
+def _read_surface_load(sl: ET.Element) -> SurfaceLoad:
+    name = _attr(sl, "name", "surface_load")
+    where = f"surface_load {name}"
+    kind = sl.get("type")
+    if kind == "traction":
+        _expect(sl, {"scale", "traction"}, where)
+        scale = _child(sl, "scale", where)
+        value = _number(scale.text, f"{where} scale") * _floats(_child(sl, "traction", where).text, where)
+        lc = _number(scale.get("lc", "1"), f"{where} lc", int)
+    elif kind == "pressure":
+        _expect(sl, {"pressure"}, where)
+        pressure = _child(sl, "pressure", where)
+        value = _number(pressure.text, f"{where} pressure")
+        lc = _number(pressure.get("lc", "1"), f"{where} lc", int)
+    else:
+        raise FebFormatError(f"{where}: type {kind!r} not supported")
+    return SurfaceLoad(name, _attr(sl, "surface", where), kind, value, lc)
+
+
+def _read_loads(loads: ET.Element | None) -> tuple[list[SurfaceLoad], list[NodalLoad]]:
+    if loads is None:
+        return [], []
+    _expect(loads, {"surface_load", "nodal_load"}, "Loads")
+    surface_loads = [_read_surface_load(sl) for sl in loads.findall("surface_load")]
+    nodal_loads = []
+    for nl in loads.findall("nodal_load"):
+        name = _attr(nl, "name", "nodal_load")
+        where = f"nodal_load {name}"
+        if nl.get("type") != "nodal_force":
+            raise FebFormatError(f"{where}: type {nl.get('type')!r} not supported")
+        _expect(nl, {"value"}, where)
+        value = _child(nl, "value", where)
+        nodal_loads.append(NodalLoad(name, _attr(nl, "node_set", where), _floats(value.text, where),
+                                     _number(value.get("lc", "1"), f"{where} lc", int)))
+    return surface_loads, nodal_loads
+
+
+def _read_logs(output: ET.Element | None) -> list[LogEntry]:
     logs = []
-    output = root.find("Output")
-    if output is not None:
-        _expect(output, {"plotfile", "logfile"}, "Output")
-        logfile = output.find("logfile")
-        if logfile is not None:
-            _expect(logfile, {"node_data", "element_data"}, "logfile")
-            for entry in logfile:
-                if isinstance(entry.tag, str):
-                    logs.append(LogEntry(entry.tag.split("_")[0], _attr(entry, "data", entry.tag),
-                                         _attr(entry, "file", entry.tag), entry.get("elem_set")))
-    return FEModel(nodes=nodes, materials=materials, parts=parts, node_sets=node_sets, surfaces=surfaces,
-                   element_sets=element_sets, fixed=fixed, surface_loads=surface_loads,
-                   nodal_loads=nodal_loads, logs=logs, time_steps=time_steps, title=title, params=params)
+    if output is None:
+        return logs
+    _expect(output, {"plotfile", "logfile"}, "Output")
+    logfile = output.find("logfile")
+    if logfile is not None:
+        _expect(logfile, {"node_data", "element_data"}, "logfile")
+        for entry in logfile:
+            if isinstance(entry.tag, str):
+                logs.append(LogEntry(entry.tag.split("_")[0], _attr(entry, "data", entry.tag),
+                                     _attr(entry, "file", entry.tag), entry.get("elem_set")))
+    return logs
 
 
 def read_logfile(path: str | Path) -> list[tuple[float, np.ndarray]]:
@@ -438,5 +473,6 @@ def write_vtu(model: FEModel, path: str | Path, point_data: dict | None = None, 
     mesh = meshio.Mesh(np.asarray(model.nodes, float), [(cell_type, elems)],
                        point_data={k: np.asarray(v) for k, v in (point_data or {}).items()},
                        cell_data=cells)
-    mesh.write(str(path))
+    with atomic_path(path) as tmp:
+        mesh.write(str(tmp), file_format="vtu")  # the temporary name has no .vtu suffix
     return Path(path)

@@ -1,6 +1,7 @@
 """Tetrahedral meshes: structured boxes for validation, and multi-material tooth models.
 
-Tooth models (`tooth_model_mesh`) are built in six steps:
+Tooth models (`tooth_model_mesh`, input `fea.surfaces.ToothSurfaces`) are built in six steps
+(gmsh calls in `fea.gmshmesh`):
 
 1. The tooth's outer surface (a watertight triangle mesh: a record's ``tooth/<k>/outer`` or the
    phantom's marching-cubes surface) is remeshed by gmsh to the element size (discrete surface,
@@ -28,20 +29,25 @@ nodes. Linear tets lock in the near-incompressible PDL (v = 0.45) and in bending
 too stiff, so compare with tet10 before trusting PDL stresses (measured in
 scripts/bench/bench_fea.py and tests/test_fea_tooth.py).
 
-Why this route: TetGen wrappers left slivers and fTetWild has no region labels (DESIGN.md);
-gmsh meshes discrete volumes from shared triangulations robustly and quickly, and building the
-thin PDL as prism layers gives the required layers at a fraction of the element count.
+Why this route: TetGen wrappers left slivers and fTetWild writes no region labels, while gmsh
+meshes discrete volumes from shared triangulations robustly and quickly; building the thin PDL
+as prism layers gives the required layers at a fraction of the element count.
 """
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
+from .gmshmesh import MeshingError, box_surface, gmsh_version, mesh_volumes, remesh_surface
 from .materials import REGIONS
 from .model import TRI6_EDGES, boundary_facets, tet_signed_volumes
+from .surfaces import ToothSurfaces, phantom_pair, phantom_surfaces, record_surfaces
+
+__all__ = ["MeshingError", "REGIONS", "ToothMesh", "ToothSurfaces", "elevate_to_tet10", "orient_positive",
+           "phantom_pair", "phantom_surfaces", "prism_tets", "record_surfaces", "split_at_plane",
+           "structured_box", "tooth_model_mesh"]
 
 # Kuhn subdivision of the unit cube (corner index = i + 2j + 4k) into six tets along the main
 # diagonal 0-7; every cube is cut the same way, so neighbouring cubes share face diagonals.
@@ -126,172 +132,6 @@ def elevate_to_tet10(model):
 # Prism (bottom 0,1,2 / top 3,4,5) -> three tets, after rotating the smallest vertex id to 0.
 _PRISM_ROT = ((0, 1, 2, 3, 4, 5), (1, 2, 0, 4, 5, 3), (2, 0, 1, 5, 3, 4),
               (3, 5, 4, 0, 2, 1), (4, 3, 5, 1, 0, 2), (5, 4, 3, 2, 1, 0))
-
-
-class MeshingError(RuntimeError):
-    pass
-
-
-@dataclass
-class ToothSurfaces:
-    """One tooth in the model frame (mm): +z occlusal, crown above z = `cej_z`.
-
-    outer: watertight outward surface; enamel_inside: points (n, 3) -> bool; pulp: watertight
-    pulp surface or None; name: label used for region and set names.
-    """
-
-    outer: object  # trimesh.Trimesh
-    enamel_inside: Callable[[np.ndarray], np.ndarray]
-    pulp: object | None = None
-    cej_z: float = 0.0
-    name: str = "tooth1"
-    source: dict = field(default_factory=dict)
-
-
-def phantom_surfaces(tooth_type: str, params: dict | None = None, offset=(0.0, 0.0, 0.0), name: str = "tooth1",
-                     voxel_mm: float = 0.25) -> ToothSurfaces:
-    """Surfaces of a phantom tooth (`dentdb.phantom`), translated by `offset` (mm).
-
-    `voxel_mm` is the marching-cubes step of the input surfaces (the pulp uses 2/3 of it); they
-    are remeshed to the element size afterwards, so it only needs to resolve the shape.
-    """
-    from dentdb.phantom import tooth_mesh, tooth_signed_distance
-
-    params = dict(params or {})
-    off = np.asarray(offset, float)
-    outer = tooth_mesh(tooth_type, params, "tooth", voxel_mm=voxel_mm)
-    pulp = tooth_mesh(tooth_type, params, "pulp", voxel_mm=voxel_mm * 2 / 3)
-    outer.apply_translation(off)
-    pulp.apply_translation(off)
-
-    def enamel_inside(p):
-        return tooth_signed_distance(tooth_type, params, "enamel", np.asarray(p) - off, method="implicit") < 0
-
-    return ToothSurfaces(outer, enamel_inside, pulp, cej_z=float(off[2]), name=name,
-                         source={"phantom": tooth_type, "params": params, "offset_mm": off.tolist()})
-
-
-def _frame_from_axis(axis) -> np.ndarray:
-    """Rotation (3x3, det +1) whose third row is `axis`: maps LPS to a frame with z = axis."""
-    z = np.asarray(axis, float) / np.linalg.norm(axis)
-    helper = np.array([1.0, 0, 0]) if abs(z[0]) < 0.9 else np.array([0, 1.0, 0])
-    x = np.cross(helper, z)
-    x /= np.linalg.norm(x)
-    return np.array([x, np.cross(z, x), z])
-
-
-def record_surfaces(record, tooth: int = 1, frame: np.ndarray | None = None) -> tuple[ToothSurfaces, np.ndarray]:
-    """Surfaces of tooth `tooth` of a stored record, in a tooth frame.
-
-    The frame has z along the tooth's long axis (record.teeth[k]["long_axis"]) pointing to the
-    enamel, and z = 0 at the cervical line (the lowest enamel vertex). Returns
-    (surfaces, frame 4x4 mapping frame -> LPS). A given `frame` (4x4) is reused (two teeth).
-    """
-    names = record.mesh_names()
-    need = [f"tooth/{tooth}/outer", f"tooth/{tooth}/enamel"]
-    missing = [n for n in need if n not in names]
-    if missing:
-        raise ValueError(f"record {getattr(record, 'record_id', '')}: meshes {missing} not stored (have {names})")
-    outer, enamel = record.mesh(need[0]), record.mesh(need[1])
-    pulp = record.mesh(f"tooth/{tooth}/pulp") if f"tooth/{tooth}/pulp" in names else None
-    if frame is None:
-        info = next((t for t in record.teeth if int(t.get("index", -1)) == tooth), None)
-        axis = np.asarray(info["long_axis"], float) if info and "long_axis" in info else \
-            np.linalg.svd(outer.vertices - outer.vertices.mean(0))[2][0]
-        if np.dot(enamel.vertices.mean(0) - outer.vertices.mean(0), axis) < 0:
-            axis = -axis
-        rot = _frame_from_axis(axis)
-        local = (enamel.vertices - outer.vertices.mean(0)) @ rot.T
-        origin = outer.vertices.mean(0) + rot[2] * local[:, 2].min()
-        frame = np.eye(4)
-        frame[:3, :3] = rot.T
-        frame[:3, 3] = origin
-    inv = np.linalg.inv(frame)
-
-    def to_frame(m):
-        m = m.copy()
-        m.apply_transform(inv)
-        if m.volume < 0:
-            m.invert()
-        return m
-
-    outer_f, enamel_f = to_frame(outer), to_frame(enamel)
-    for m, n in ((outer_f, need[0]), (enamel_f, need[1])):
-        if not m.is_watertight:
-            raise ValueError(f"record mesh {n} is not watertight; cannot build a solid model from it")
-    inside = _inside_test(enamel_f)
-
-    cej = float(enamel_f.vertices[:, 2].min())
-    surf = ToothSurfaces(outer_f, inside, to_frame(pulp) if pulp is not None and pulp.is_watertight else None,
-                         cej_z=cej, name=f"tooth{tooth}", source={"record_tooth": tooth})
-    return surf, frame
-
-
-def _inside_test(mesh) -> Callable[[np.ndarray], np.ndarray]:
-    """Fast point-in-closed-mesh test (open3d ray casting)."""
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
-
-    def inside(points):
-        pts = o3d.core.Tensor(np.asarray(points, np.float32).reshape(-1, 3))
-        return scene.compute_occupancy(pts).numpy() > 0.5
-
-    return inside
-
-
-def _gmsh_session():
-    import gmsh
-
-    if gmsh.isInitialized():
-        gmsh.finalize()
-    gmsh.initialize(interruptible=False)
-    gmsh.option.setNumber("General.Terminal", 0)
-    gmsh.option.setNumber("General.NumThreads", 1)
-    return gmsh
-
-
-def remesh_surface(vertices: np.ndarray, faces: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
-    """Isotropic remeshing of a closed triangle surface with gmsh (target edge length `size`)."""
-    gmsh = _gmsh_session()
-    try:
-        gmsh.model.add("remesh")
-        gmsh.model.addDiscreteEntity(2, 1)
-        gmsh.model.mesh.addNodes(2, 1, np.arange(1, len(vertices) + 1), np.asarray(vertices, float).ravel())
-        gmsh.model.mesh.addElementsByType(1, 2, [], (np.asarray(faces) + 1).ravel())
-        # smooth anatomy: no feature angle; split into patches that gmsh can parametrise
-        gmsh.model.mesh.classifySurfaces(np.pi, True, True, np.pi)
-        gmsh.model.mesh.createGeometry()
-        for name, value in (("Mesh.MeshSizeMin", 0.7 * size), ("Mesh.MeshSizeMax", size),
-                            ("Mesh.MeshSizeFromCurvature", 0), ("Mesh.Algorithm", 6)):
-            gmsh.option.setNumber(name, value)
-        gmsh.model.mesh.generate(2)
-        tags, xyz, _ = gmsh.model.mesh.getNodes()
-        index = np.full(int(tags.max()) + 1, -1)
-        index[tags] = np.arange(len(tags))
-        tri = np.concatenate([gmsh.model.mesh.getElementsByType(2, s)[1] for _, s in gmsh.model.getEntities(2)])
-        tri = index[tri.reshape(-1, 3)]
-    finally:
-        gmsh.finalize()
-    used = np.unique(tri)
-    remap = np.full(len(tags), -1)
-    remap[used] = np.arange(len(used))
-    verts, tri = xyz.reshape(-1, 3)[used], remap[tri]
-    return verts, _orient_outward(verts, tri)
-
-
-def _orient_outward(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    import trimesh
-
-    m = trimesh.Trimesh(verts, faces, process=False)
-    trimesh.repair.fix_winding(m)
-    if m.volume < 0:
-        m.invert()
-    if not m.is_watertight:
-        raise MeshingError(f"remeshed surface is not watertight ({len(faces)} triangles)")
-    return np.asarray(m.faces)
 
 
 def split_at_plane(verts: np.ndarray, faces: np.ndarray, z0: float, snap: float):
@@ -395,108 +235,6 @@ def prism_tets(bottom: np.ndarray, top: np.ndarray) -> np.ndarray:
     return np.where(first[:, None, None], a, b).reshape(-1, 4)
 
 
-def _box_surface(lo, hi, rings: list[np.ndarray], size: float) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
-    """Triangulated surface of the bone box [lo, hi] whose top face has one hole per ring
-    (ordered (m, 3) points in the plane z = hi[2]); ring points are kept exactly (no new nodes
-    on the ring). Returns (verts, faces, ring_vertex_ids)."""
-    gmsh = _gmsh_session()
-    try:
-        geo = gmsh.model.geo
-        x0, y0, z0 = lo
-        x1, y1, z1 = hi
-        c = {(i, j, k): geo.addPoint([x0, x1][i], [y0, y1][j], [z0, z1][k], size)
-             for i in (0, 1) for j in (0, 1) for k in (0, 1)}
-
-        def loop(points):
-            lines = [geo.addLine(points[n], points[(n + 1) % len(points)]) for n in range(len(points))]
-            return geo.addCurveLoop(lines), lines
-
-        faces = [[c[0, 0, 0], c[0, 1, 0], c[1, 1, 0], c[1, 0, 0]],  # bottom
-                 [c[0, 0, 0], c[1, 0, 0], c[1, 0, 1], c[0, 0, 1]], [c[1, 0, 0], c[1, 1, 0], c[1, 1, 1], c[1, 0, 1]],
-                 [c[1, 1, 0], c[0, 1, 0], c[0, 1, 1], c[1, 1, 1]], [c[0, 1, 0], c[0, 0, 0], c[0, 0, 1], c[0, 1, 1]]]
-        # geo lines are created per loop; shared box edges must be the same line entity
-        line_of = {}
-
-        def shared_loop(points):
-            tags = []
-            for n in range(len(points)):
-                a, b = points[n], points[(n + 1) % len(points)]
-                if (b, a) in line_of:
-                    tags.append(-line_of[b, a])
-                else:
-                    line_of[a, b] = geo.addLine(a, b)
-                    tags.append(line_of[a, b])
-            return geo.addCurveLoop(tags)
-
-        for f in faces:
-            geo.addPlaneSurface([shared_loop(f)])
-        top_outer = shared_loop([c[0, 0, 1], c[1, 0, 1], c[1, 1, 1], c[0, 1, 1]])
-        ring_points, holes, ring_lines = [], [], []
-        for ring in rings:
-            pts = [geo.addPoint(*p, size) for p in ring]
-            tag, lines = loop(pts)
-            ring_points.append(pts)
-            holes.append(tag)
-            ring_lines += lines
-        geo.addPlaneSurface([top_outer] + holes)
-        geo.synchronize()
-        for line in ring_lines:
-            gmsh.model.mesh.setTransfiniteCurve(line, 2)
-        gmsh.option.setNumber("Mesh.MeshSizeMax", size)
-        gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 1)
-        gmsh.model.mesh.generate(2)
-        tags, xyz, _ = gmsh.model.mesh.getNodes()
-        index = np.full(int(tags.max()) + 1, -1)
-        index[tags] = np.arange(len(tags))
-        tri = index[np.concatenate([gmsh.model.mesh.getElementsByType(2, s)[1] for _, s in gmsh.model.getEntities(2)]).reshape(-1, 3)]
-        ring_ids = [index[np.array([gmsh.model.mesh.getNodes(0, p)[0][0] for p in pts])] for pts in ring_points]
-    finally:
-        gmsh.finalize()
-    return xyz.reshape(-1, 3), tri, ring_ids
-
-
-def _mesh_volumes(nodes: np.ndarray, surfaces: list[np.ndarray], volumes: list[list[int]], size: float) -> list[np.ndarray]:
-    """gmsh 3D Delaunay of discrete volumes bounded by shared triangulations.
-
-    nodes: all boundary nodes (global ids = row index); surfaces: triangle arrays (global ids);
-    volumes: per volume, its surface loops (outer first, then cavities), each a list of surface
-    indices. Returns (new_nodes, tets per volume) with
-    tets in global ids (new interior nodes appended after `nodes`)."""
-    gmsh = _gmsh_session()
-    try:
-        gmsh.model.add("volumes")
-        for s, tri in enumerate(surfaces, start=1):
-            gmsh.model.addDiscreteEntity(2, s)
-        gmsh.model.mesh.addNodes(2, 1, np.arange(1, len(nodes) + 1), np.asarray(nodes, float).ravel())
-        for s, tri in enumerate(surfaces, start=1):
-            gmsh.model.mesh.addElementsByType(s, 2, [], (np.asarray(tri) + 1).ravel())
-        for v, loops in enumerate(volumes, start=1):
-            tags = [gmsh.model.geo.addSurfaceLoop([b + 1 for b in loop]) for loop in loops]
-            gmsh.model.geo.addVolume(tags, v)
-        gmsh.model.geo.synchronize()
-        for name, value in (("Mesh.MeshSizeMax", size), ("Mesh.Algorithm3D", 1), ("Mesh.Optimize", 1),
-                            ("Mesh.OptimizeThreshold", 0.3), ("Mesh.OptimizeNetgen", 1)):
-            gmsh.option.setNumber(name, value)
-        gmsh.model.mesh.generate(3)
-        tags, xyz, _ = gmsh.model.mesh.getNodes()
-        index = np.full(int(tags.max()) + 1, -1)
-        extra = tags > len(nodes)
-        index[tags[~extra]] = tags[~extra] - 1
-        index[tags[extra]] = len(nodes) + np.arange(extra.sum())
-        new_nodes = xyz.reshape(-1, 3)[extra]
-        tets = []
-        for v in range(1, len(volumes) + 1):
-            types, _, conn = gmsh.model.mesh.getElements(3, v)
-            if len(types) == 0 or types[0] != 4:
-                raise MeshingError(f"gmsh produced no tetrahedra for volume {v}")
-            tets.append(index[conn[0].reshape(-1, 4)])
-    except Exception as exc:  # gmsh raises plain Exception with its log message
-        raise MeshingError(f"gmsh 3D meshing failed: {exc}") from None
-    finally:
-        gmsh.finalize()
-    return new_nodes, tets
-
-
 @dataclass
 class ToothMesh:
     """A conforming multi-material tet4 mesh of one or more teeth with PDL and a bone block.
@@ -560,172 +298,197 @@ def tooth_model_mesh(teeth, *, size: float = 0.6, pdl_thickness: float = 0.25, p
         return mesh
 
 
+@dataclass
+class _Boundary:
+    """The shared boundary triangulations that gmsh fills, assembled in global node ids.
+
+    chunks: node coordinate blocks in id order; surfaces: triangle arrays; volumes: per gmsh
+    volume its surface loops (outer first, then cavities), as surface indices; kinds: per
+    volume ("tooth" | "pulp" | "bone", tooth index or -1)."""
+
+    chunks: list = field(default_factory=list)
+    count: int = 0
+    surfaces: list = field(default_factory=list)
+    volumes: list = field(default_factory=list)
+    kinds: list = field(default_factory=list)
+
+    def add_nodes(self, xyz: np.ndarray) -> int:
+        """Append nodes; returns the global id of the first."""
+        base = self.count
+        self.chunks.append(np.asarray(xyz, float))
+        self.count += len(xyz)
+        return base
+
+    def add_surface(self, tri: np.ndarray) -> int:
+        self.surfaces.append(np.asarray(tri))
+        return len(self.surfaces) - 1
+
+    def nodes(self) -> np.ndarray:
+        return np.vstack(self.chunks)
+
+
+@dataclass
+class _ToothBoundary:
+    """What one tooth contributes: PDL tets and the node ids of its crown, root and PDL outer
+    surfaces; the PDL's rim on the crest plane (global ids and points) for the bone's top face;
+    the surface index of the PDL's bone side."""
+
+    pdl_tets: np.ndarray
+    crown_nodes: np.ndarray
+    root_nodes: np.ndarray
+    outer_nodes: np.ndarray
+    ring_ids: np.ndarray
+    ring_points: np.ndarray
+    outer_surface: int
+
+
+def _pdl_offset(root_pts, root_f, on_ring, pdl_thickness, pdl_layers, normal_smoothing, name):
+    """The PDL's node layers along smoothed root normals and its prism tets (local ids: layer 0
+    = the root vertices, layer k = k-th offset); the normals are smoothed more until no tet folds."""
+    n = len(root_pts)
+    for attempt in range(4):
+        normals = _vertex_normals(root_pts, root_f, on_ring, normal_smoothing * 4 ** attempt)
+        layers = np.vstack([root_pts + (k / pdl_layers) * pdl_thickness * normals for k in range(1, pdl_layers + 1)])
+        tets = np.concatenate([prism_tets(root_f + k * n, root_f + (k + 1) * n) for k in range(pdl_layers)])
+        vol = tet_signed_volumes(np.vstack([root_pts, layers]), tets)
+        if vol.min() > 0:
+            return layers, tets
+    raise MeshingError(f"{name}: the {pdl_thickness} mm PDL offset folds at {(vol <= 0).sum()} places even with "
+                       "smoothed normals (root surface too curved for this thickness/size)")
+
+
+def _add_tooth(boundary: _Boundary, tooth, ti: int, z_crest: float, *, size, pdl_thickness, pdl_layers,
+               normal_smoothing, pulp) -> _ToothBoundary:
+    """Steps 1-3 for one tooth: remesh its surface, cut it at the crest, build the PDL layers;
+    adds its crown, root, PDL-outer (and pulp) surfaces and its tooth (and pulp) volume."""
+    verts, faces = remesh_surface(tooth.outer.vertices, tooth.outer.faces, size)
+    verts, faces, below = split_at_plane(verts, faces, z_crest, 0.3 * size)
+    loops = _boundary_loops(faces[below])
+    if len(loops) != 1:
+        raise MeshingError(f"{tooth.name}: the crest plane z={z_crest:.2f} cuts the tooth in {len(loops)} loops; "
+                           "expected one (change crest_depth)")
+    root_v = np.unique(faces[below])
+    local = np.full(len(verts), -1)
+    local[root_v] = np.arange(len(root_v))
+    root_f = local[faces[below]]
+    ring = local[loops[0]]
+    on_ring = np.zeros(len(root_v), bool)
+    on_ring[ring] = True
+    layers, tets = _pdl_offset(verts[root_v], root_f, on_ring, pdl_thickness, pdl_layers, normal_smoothing, tooth.name)
+    if (layers[:, 2] > z_crest + 1e-9).any():
+        raise MeshingError(f"{tooth.name}: the PDL offset rises above the crest plane; increase crest_depth")
+    base = boundary.add_nodes(verts)
+    first_layer = boundary.add_nodes(layers)
+    # local stack index -> global id: layer 0 = the root surface vertices, then the offset layers
+    stack_global = np.concatenate([base + root_v, first_layer + np.arange(len(layers))])
+    outer_ids = stack_global[pdl_layers * len(root_v) + np.arange(len(root_v))]
+    crown = boundary.add_surface(base + faces[~below])
+    root = boundary.add_surface(base + faces[below])
+    outer_surface = boundary.add_surface(outer_ids[root_f])
+    tooth_loops = [[crown, root]]
+    if pulp != "dentine" and tooth.pulp is not None:
+        try:
+            pv, pf = remesh_surface(tooth.pulp.vertices, tooth.pulp.faces, 0.5 * size)
+        except Exception as exc:  # gmsh raises plain Exception
+            raise MeshingError(f"{tooth.name}: pulp surface could not be remeshed ({exc})") from None
+        cavity = boundary.add_surface(boundary.add_nodes(pv) + pf)
+        tooth_loops.append([cavity])
+        if pulp == "region":
+            boundary.volumes.append([[cavity]])
+            boundary.kinds.append(("pulp", ti))
+    boundary.volumes.append(tooth_loops)
+    boundary.kinds.append(("tooth", ti))
+    return _ToothBoundary(stack_global[tets], base + np.setdiff1d(np.unique(faces[~below]), root_v), base + root_v,
+                          outer_ids, outer_ids[ring], layers[-len(root_v):][ring], outer_surface)
+
+
+def _add_bone(boundary: _Boundary, teeth: list[_ToothBoundary], z_crest, bone_margin, bone_below_apex,
+              bone_size) -> tuple[np.ndarray, np.ndarray]:
+    """Step 4: the bone block's surface around the PDLs (top face at the crest with the PDL rims
+    as holes, their nodes shared) and the bone volume. Returns the block's corners (lo, hi)."""
+    outer = boundary.nodes()[np.concatenate([t.outer_nodes for t in teeth])]
+    lo, hi = outer.min(0) - bone_margin, outer.max(0) + bone_margin
+    lo[2], hi[2] = outer[:, 2].min() - bone_below_apex, z_crest
+    box_v, box_f, box_ring_ids = box_surface(lo, hi, [t.ring_points for t in teeth], bone_size)
+    # the box ring points are the PDL ring points (gmsh keeps geo points exactly)
+    ring_err = max(np.abs(box_v[ids] - t.ring_points).max() for t, ids in zip(teeth, box_ring_ids))
+    if ring_err > 1e-9:
+        raise MeshingError(f"bone top face does not meet the PDL ring (gap {ring_err:.2e} mm)")
+    box_global = np.full(len(box_v), -1)
+    for t, ids in zip(teeth, box_ring_ids):
+        box_global[ids] = t.ring_ids
+    fresh = box_global < 0
+    box_global[fresh] = boundary.add_nodes(box_v[fresh]) + np.arange(fresh.sum())
+    block = boundary.add_surface(box_global[box_f])
+    boundary.volumes.append([[block] + [t.outer_surface for t in teeth]])
+    boundary.kinds.append(("bone", -1))
+    return lo, hi
+
+
+def _regions(nodes, kinds, vol_tets, teeth, lo, hi, cortical_thickness):
+    """Step 6: positively oriented tets per gmsh volume with their region codes and tooth index;
+    enamel/dentine by the enamel test at the centroid, cortical/trabecular by depth below the
+    block's faces."""
+    code = {name: i for i, name in enumerate(REGIONS)}
+    tets, region, tooth_of = [], [], []
+    for (kind, ti), t in zip(kinds, vol_tets):
+        t = orient_positive(nodes, t)
+        centre = nodes[t].mean(axis=1)
+        if kind == "tooth":
+            enamel = np.asarray(teeth[ti].enamel_inside(centre), bool)
+            region.append(np.where(enamel, code["enamel"], code["dentine"]))
+        elif kind == "pulp":
+            region.append(np.full(len(t), code["pulp"]))
+        elif cortical_thickness is None:
+            region.append(np.full(len(t), code["bone"]))
+        else:
+            depth = np.min(np.column_stack([centre - lo, hi - centre]), axis=1)
+            region.append(np.where(depth < cortical_thickness, code["cortical_bone"], code["trabecular_bone"]))
+        tets.append(t)
+        tooth_of.append(np.full(len(t), ti))
+    return tets, region, tooth_of
+
+
 def _mesh_teeth(teeth, *, size, pdl_thickness, pdl_layers, crest_depth, bone_margin, bone_below_apex, bone_size,
                 pulp, cortical_thickness, normal_smoothing, frame) -> ToothMesh:
     t_start = time.perf_counter()
     if pulp not in ("void", "region", "dentine"):
         raise ValueError(f"pulp={pulp!r}: expected 'void', 'region' or 'dentine'")
     if not (size > 0 and pdl_thickness > 0 and pdl_layers >= 1 and crest_depth >= 0):
-        raise ValueError(f"size={size}, pdl_thickness={pdl_thickness}, pdl_layers={pdl_layers}, crest_depth={crest_depth}: need positive values")
+        raise ValueError(f"size={size}, pdl_thickness={pdl_thickness}, pdl_layers={pdl_layers}, "
+                         f"crest_depth={crest_depth}: need positive values")
     bone_size = 2.0 * size if bone_size is None else float(bone_size)
     z_crest = min(t.cej_z for t in teeth) - crest_depth
-    chunks, surfaces, volumes, volume_kind = [], [], [], []
-    pdl_tets, pdl_tooth, crown_nodes, root_nodes, outer_nodes, rings, outer_surface_ids = [], [], [], [], [], [], []
-    count = 0
-    timing = {}
+    boundary, parts, timing = _Boundary(), [], {}
     for ti, tooth in enumerate(teeth):
         t0 = time.perf_counter()
-        verts, faces = remesh_surface(tooth.outer.vertices, tooth.outer.faces, size)
-        verts, faces, below = split_at_plane(verts, faces, z_crest, 0.3 * size)
-        loops = _boundary_loops(faces[below])
-        if len(loops) != 1:
-            raise MeshingError(f"{tooth.name}: the crest plane z={z_crest:.2f} cuts the tooth in {len(loops)} loops; expected one (change crest_depth)")
-        root_v = np.unique(faces[below])
-        local = np.full(len(verts), -1)
-        local[root_v] = np.arange(len(root_v))
-        root_f = local[faces[below]]
-        on_ring = np.zeros(len(root_v), bool)
-        on_ring[local[loops[0]]] = True
-        base = count
-        for attempt in range(4):
-            normals = _vertex_normals(verts[root_v], root_f, on_ring, normal_smoothing * 4 ** attempt)
-            layers = [verts[root_v] + (k / pdl_layers) * pdl_thickness * normals for k in range(1, pdl_layers + 1)]
-            tets = [prism_tets(root_f + k * len(root_v), root_f + (k + 1) * len(root_v))
-                    for k in range(pdl_layers)]
-            stack = np.vstack([verts[root_v]] + layers)
-            vol = np.concatenate([tet_signed_volumes(stack, t) for t in tets])
-            if vol.min() > 0:
-                break
-        else:
-            raise MeshingError(f"{tooth.name}: the {pdl_thickness} mm PDL offset folds at {(vol <= 0).sum()} places even with smoothed normals (root surface too curved for this thickness/size)")
-        if (np.vstack(layers)[:, 2] > z_crest + 1e-9).any():
-            raise MeshingError(f"{tooth.name}: the PDL offset rises above the crest plane; increase crest_depth")
-        n_layer_nodes = len(root_v) * pdl_layers
-        layer_global = base + len(verts) + np.arange(n_layer_nodes)
-        # local stack index -> global id: layer 0 = the root surface vertices, then new nodes
-        stack_global = np.concatenate([base + root_v, layer_global])
-        pdl_tets.append(stack_global[np.concatenate(tets)])
-        pdl_tooth.append(np.full(sum(len(t) for t in tets), ti))
-        chunks += [verts, np.vstack(layers)]
-        count += len(verts) + n_layer_nodes
-        outer_ids = stack_global[pdl_layers * len(root_v) + np.arange(len(root_v))]
-        crown_nodes.append(base + np.setdiff1d(np.unique(faces[~below]), root_v))
-        root_nodes.append(base + root_v)
-        outer_nodes.append(outer_ids)
-        rings.append((outer_ids[local[loops[0]]], np.vstack(layers)[-len(root_v):][local[loops[0]]]))
-        s_crown, s_root = len(surfaces), len(surfaces) + 1
-        surfaces += [base + faces[~below], base + faces[below]]
-        outer_surface_ids.append(len(surfaces))
-        surfaces.append(outer_ids[root_f])
-        tooth_bounds = [[s_crown, s_root]]
-        if pulp != "dentine" and tooth.pulp is not None:
-            try:
-                pv, pf = remesh_surface(tooth.pulp.vertices, tooth.pulp.faces, 0.5 * size)
-            except Exception as exc:  # gmsh raises plain Exception
-                raise MeshingError(f"{tooth.name}: pulp surface could not be remeshed ({exc})") from None
-            surfaces.append(count + pf)
-            chunks.append(pv)
-            count += len(pv)
-            tooth_bounds.append([len(surfaces) - 1])
-            if pulp == "region":
-                volumes.append([[len(surfaces) - 1]])
-                volume_kind.append(("pulp", ti))
-        volumes.append(tooth_bounds)
-        volume_kind.append(("tooth", ti))
+        parts.append(_add_tooth(boundary, tooth, ti, z_crest, size=size, pdl_thickness=pdl_thickness,
+                                pdl_layers=pdl_layers, normal_smoothing=normal_smoothing, pulp=pulp))
         timing[f"{tooth.name}_surfaces_s"] = round(time.perf_counter() - t0, 3)
-    # bone block
     t0 = time.perf_counter()
-    pdl_pts = np.vstack([c for c in chunks])
-    all_outer = np.concatenate(outer_nodes)
-    lo = pdl_pts[all_outer].min(0) - bone_margin
-    hi = pdl_pts[all_outer].max(0) + bone_margin
-    lo[2] = pdl_pts[all_outer][:, 2].min() - bone_below_apex
-    hi[2] = z_crest
-    box_v, box_f, box_ring_ids = _box_surface(lo, hi, [r[1] for r in rings], bone_size)
-    box_global = np.full(len(box_v), -1)
-    for (ring_global, _), ids in zip(rings, box_ring_ids):
-        box_global[ids] = ring_global
-    fresh = box_global < 0
-    box_global[fresh] = count + np.arange(fresh.sum())
-    chunks.append(box_v[fresh])
-    count += int(fresh.sum())
-    surfaces.append(box_global[box_f])
-    volumes.append([[len(surfaces) - 1] + outer_surface_ids])
-    volume_kind.append(("bone", -1))
-    boundary_nodes = np.vstack(chunks)
-    # the box ring points are the PDL ring points (gmsh keeps geo points exactly)
-    ring_err = max(np.abs(box_v[ids] - boundary_nodes[rg]).max() for (rg, _), ids in zip(rings, box_ring_ids))
-    if ring_err > 1e-9:
-        raise MeshingError(f"bone top face does not meet the PDL ring (gap {ring_err:.2e} mm)")
-    new_nodes, vol_tets = _mesh_volumes(boundary_nodes, surfaces, volumes, bone_size)
+    lo, hi = _add_bone(boundary, parts, z_crest, bone_margin, bone_below_apex, bone_size)
+    boundary_nodes = boundary.nodes()
+    new_nodes, vol_tets = mesh_volumes(boundary_nodes, boundary.surfaces, boundary.volumes, bone_size)
     nodes = np.vstack([boundary_nodes, new_nodes])
     timing["volume_mesh_s"] = round(time.perf_counter() - t0, 3)
-    # regions
-    code = {name: i for i, name in enumerate(REGIONS)}
-    tets, region, tooth_of = [], [], []
-    for (kind, ti), t in zip(volume_kind, vol_tets):
-        t = orient_positive(nodes, t)
-        if kind == "tooth":
-            enamel = np.asarray(teeth[ti].enamel_inside(nodes[t].mean(axis=1)), bool)
-            region.append(np.where(enamel, code["enamel"], code["dentine"]))
-        elif kind == "pulp":
-            region.append(np.full(len(t), code["pulp"]))
-        else:
-            if cortical_thickness is None:
-                region.append(np.full(len(t), code["bone"]))
-            else:
-                c = nodes[t].mean(axis=1)
-                depth = np.min(np.column_stack([c[:, 0] - lo[0], hi[0] - c[:, 0], c[:, 1] - lo[1], hi[1] - c[:, 1],
-                                                c[:, 2] - lo[2], hi[2] - c[:, 2]]), axis=1)
-                region.append(np.where(depth < cortical_thickness, code["cortical_bone"], code["trabecular_bone"]))
-        tets.append(t)
-        tooth_of.append(np.full(len(t), ti))
-    tets += pdl_tets
-    region += [np.full(len(t), code["pdl"]) for t in pdl_tets]
-    tooth_of += pdl_tooth
+    tets, region, tooth_of = _regions(nodes, boundary.kinds, vol_tets, teeth, lo, hi, cortical_thickness)
+    tets += [p.pdl_tets for p in parts]
+    region += [np.full(len(p.pdl_tets), REGIONS.index("pdl")) for p in parts]
+    tooth_of += [np.full(len(p.pdl_tets), ti) for ti, p in enumerate(parts)]
     tets, region, tooth_of = np.concatenate(tets), np.concatenate(region), np.concatenate(tooth_of)
     from .quality import quality_report
 
+    root_nodes, outer_nodes = [p.root_nodes for p in parts], [p.outer_nodes for p in parts]
     quality = quality_report(nodes, tets, region, REGIONS, shell={
-        "region": "pdl", "inner_nodes": np.concatenate(root_nodes), "outer_nodes": all_outer})
-    params = {"mesher": f"gmsh {_gmsh_version()} (surface remeshing, discrete-volume Delaunay) + prism-layer PDL",
+        "region": "pdl", "inner_nodes": np.concatenate(root_nodes), "outer_nodes": np.concatenate(outer_nodes)})
+    params = {"mesher": f"gmsh {gmsh_version()} (surface remeshing, discrete-volume Delaunay) + prism-layer PDL",
               "size_mm": size, "pdl_thickness_mm": pdl_thickness, "pdl_layers": pdl_layers,
               "crest_depth_mm": crest_depth, "crest_z_mm": float(z_crest), "bone_margin_mm": bone_margin,
               "bone_below_apex_mm": bone_below_apex, "bone_size_mm": bone_size, "pulp": pulp,
               "cortical_thickness_mm": cortical_thickness, "normal_smoothing": normal_smoothing,
               "bone_box_mm": [lo.tolist(), hi.tolist()], "teeth": [t.name for t in teeth],
-              "sources": [t.source for t in teeth], "timing": {**timing, "total_s": round(time.perf_counter() - t_start, 3)}}
-    return ToothMesh(nodes, tets, region, tooth_of, [t.name for t in teeth], crown_nodes, root_nodes, outer_nodes,
-                     np.flatnonzero(np.isclose(nodes[:, 2], lo[2])), np.eye(4) if frame is None else np.asarray(frame),
-                     params, quality)
-
-
-def _gmsh_version() -> str:
-    import gmsh
-
-    return gmsh.__version__
-
-
-def phantom_pair(tooth_type: str = "mandibular_premolar", neighbour_type: str = "mandibular_molar",
-                 gap: float = 0.0, voxel_mm: float = 0.25) -> list[ToothSurfaces]:
-    """Two phantom teeth side by side along +x (mesial of the first -> distal of the second),
-    crowns `gap` mm apart at their closest points (0: touching); CEJ planes at z = 0.
-
-    The shift along x starts from the x extents and is corrected by the closest distance of the
-    two crown surfaces (a few steps; the distance changes by at most the change of shift).
-    """
-    import trimesh
-
-    first = phantom_surfaces(tooth_type, voxel_mm=voxel_mm, name="tooth1")
-    probe = phantom_surfaces(neighbour_type, voxel_mm=voxel_mm, name="tooth2")
-    shift = first.outer.vertices[:, 0].max() - probe.outer.vertices[:, 0].min() + gap
-    crown = first.outer.vertices[first.outer.vertices[:, 2] > first.cej_z]
-    for _ in range(6):
-        moved = probe.outer.copy()
-        moved.apply_translation((shift, 0.0, 0.0))
-        distance = float(trimesh.proximity.closest_point(moved, crown)[1].min())
-        if abs(distance - gap) < 1e-3:
-            break
-        shift -= distance - gap
-    second = phantom_surfaces(neighbour_type, voxel_mm=voxel_mm, offset=(shift, 0.0, 0.0), name="tooth2")
-    return [first, second]
+              "sources": [t.source for t in teeth],
+              "timing": {**timing, "total_s": round(time.perf_counter() - t_start, 3)}}
+    return ToothMesh(nodes, tets, region, tooth_of, [t.name for t in teeth], [p.crown_nodes for p in parts],
+                     root_nodes, outer_nodes, np.flatnonzero(np.isclose(nodes[:, 2], lo[2])),
+                     np.eye(4) if frame is None else np.asarray(frame), params, quality)

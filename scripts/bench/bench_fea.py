@@ -29,7 +29,8 @@ from fea.febio import write_feb
 from fea.loads import build_model
 from fea.materials import load_materials
 from fea.solve import solve_linear, summarize
-from fea.tetmesh import _gmsh_session, phantom_surfaces, tooth_model_mesh
+from fea.gmshmesh import gmsh_session
+from fea.tetmesh import phantom_surfaces, tooth_model_mesh
 
 
 def timed(function):
@@ -41,7 +42,7 @@ def timed(function):
 def box_reference(n_target: int) -> tuple[int, float]:
     """Seconds for gmsh to mesh a 10 mm cube with ~n_target tets (same 3D options)."""
     def mesh(size):
-        gmsh = _gmsh_session()
+        gmsh = gmsh_session()
         try:
             gmsh.model.occ.addBox(0, 0, 0, 10, 10, 10)
             gmsh.model.occ.synchronize()
