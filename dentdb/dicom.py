@@ -40,6 +40,7 @@ from pydicom.uid import (
 )
 from pydicom.uid import MediaStorageDirectoryStorage as MEDIA_STORAGE_DIRECTORY
 
+from .deid import scrub_header
 from .volume import Volume
 
 __all__ = [
@@ -47,6 +48,7 @@ __all__ = [
     "FileInfo",
     "SeriesRef",
     "SeriesRejected",
+    "SeriesRead",
     "discover_series",
     "read_series",
     "supported_transfer_syntaxes",
@@ -79,7 +81,7 @@ _DISCOVERY_TAGS = [
     "SharedFunctionalGroupsSequence", "PerFrameFunctionalGroupsSequence",
 ]
 
-# Facts about the acquisition that identify no one; copied into Volume.header.
+# Facts about the acquisition (SeriesRead.header); scrubbed of UIDs and free text for Volume.header.
 _HEADER_KEYWORDS = [
     "Modality", "SOPClassUID", "Manufacturer", "ManufacturerModelName", "SoftwareVersions",
     "KVP", "XRayTubeCurrent", "ExposureTime", "Exposure", "ConvolutionKernel", "FilterType",
@@ -89,7 +91,7 @@ _HEADER_KEYWORDS = [
 ]
 
 # Identifying or demographic tags outside the Patient module (group 0x0010, copied whole), handed
-# to the metadata stage under header["dicom_subject"] to be pseudonymised or dropped there.
+# to the metadata stage as SeriesRead.subject_tags to be pseudonymised or dropped there.
 _SUBJECT_KEYWORDS = [
     "InstitutionName", "InstitutionAddress", "InstitutionalDepartmentName", "StationName",
     "ReferringPhysicianName", "PerformingPhysicianName", "OperatorsName",
@@ -745,8 +747,37 @@ def _fill_frames(ref: SeriesRef, file_index: int, array: np.ndarray, slot: dict)
                                   f"{len(info.frames)} frames decoded)")
 
 
+@dataclass
+class SeriesRead:
+    """What reading one series gives: the volume, and the DICOM facts kept apart from it.
+
+    Attributes
+    ----------
+    volume : Volume
+        ``array[k, j, i]`` sorted along the slice normal; spacing ``(column, row, slice)`` with
+        the slice spacing derived from the positions; origin = position of the first slice;
+        direction columns = row direction, column direction, slice normal. Its ``header`` holds
+        only facts that identify no one (modality, manufacturer, kVp, transfer syntax, counts):
+        instance UIDs and free text are left out.
+    header : dict
+        The series' DICOM facts by keyword (the above plus SeriesInstanceUID, StudyInstanceUID,
+        FrameOfReferenceUID, SeriesDescription, ``geometry_checks``): to be scrubbed
+        (``dentdb.deid.scrub_header``) before anything of it is stored.
+    subject_tags : dict
+        The raw demographic and identifying tags (Patient module, institution, operators, dates,
+        ...) for the metadata stage, which pseudonymises or drops them; never stored.
+    params : dict
+        The reading parameters used, defaults included.
+    """
+
+    volume: Volume
+    header: dict
+    subject_tags: dict
+    params: dict
+
+
 def read_series(ref: SeriesRef, max_voxels: int = DEFAULT_MAX_VOXELS, *,
-                spacing_tolerance: float = DEFAULT_SPACING_TOLERANCE) -> Volume:
+                spacing_tolerance: float = DEFAULT_SPACING_TOLERANCE) -> SeriesRead:
     """Read one discovered series into a volume of gray values (float32, rescaled).
 
     Parameters
@@ -760,14 +791,9 @@ def read_series(ref: SeriesRef, max_voxels: int = DEFAULT_MAX_VOXELS, *,
 
     Returns
     -------
-    Volume
-        ``array[k, j, i]`` sorted along the slice normal; spacing ``(column, row, slice)`` with the
-        slice spacing derived from the positions; origin = position of the first slice; direction
-        columns = row direction, column direction, slice normal. ``header`` holds non-identifying
-        facts (Modality, Manufacturer, KVP, SeriesDescription, TransferSyntax, n_files,
-        SeriesInstanceUID, StudyInstanceUID, ImageType, ...), ``header["params"]`` the reading
-        parameters and ``header["dicom_subject"]`` the raw demographic/identifying tags for the
-        metadata stage (which must pseudonymise and drop them).
+    SeriesRead
+        The volume, the series' DICOM facts, the identifying tags (kept out of the volume) and
+        the reading parameters.
 
     Raises
     ------
@@ -818,14 +844,14 @@ def read_series(ref: SeriesRef, max_voxels: int = DEFAULT_MAX_VOXELS, *,
         "series_key": ref.key,
         "n_localizers_dropped": len(ref.dropped),
         "geometry_checks": details,
-        "params": {
-            "max_voxels": int(max_voxels),
-            "spacing_tolerance": float(spacing_tolerance),
-            "slice_order": "position on slice normal",
-            "slice_spacing_from": sorted({f.spacing_source for f in ref.files}),
-            "orientation_atol": ORIENTATION_ATOL,
-            "pixel_spacing_rtol": PIXEL_SPACING_RTOL,
-        },
-        "dicom_subject": subject,
     })
-    return Volume(array, spacing, tuple(origin), direction, header)
+    params = {
+        "max_voxels": int(max_voxels),
+        "spacing_tolerance": float(spacing_tolerance),
+        "slice_order": "position on slice normal",
+        "slice_spacing_from": sorted({f.spacing_source for f in ref.files}),
+        "orientation_atol": ORIENTATION_ATOL,
+        "pixel_spacing_rtol": PIXEL_SPACING_RTOL,
+    }
+    volume = Volume(array, spacing, tuple(origin), direction, scrub_header(header, subject_tags=subject))
+    return SeriesRead(volume=volume, header=header, subject_tags=subject, params=params)

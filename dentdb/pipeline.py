@@ -1,20 +1,35 @@
 """Ingest: DICOM folders -> one de-identified, optionally segmented record per series.
 
-One task per series: read (dentdb.dicom) -> subject metadata and header scrubbing
-(dentdb.metadata) -> segmentation, tooth separation and meshes (dentdb.segment, dentdb.teeth,
-dentdb.mesh) -> one record file written atomically by the task itself. With ``jobs > 1`` the tasks
-run in a spawn-started process pool; each worker writes only its own record file and the parent,
-which holds the database lock, updates the catalog. A task's result does not depend on the process
-it ran in, so ``jobs=N`` stores the same records as ``jobs=1`` (only the ingest time differs).
+Read top to bottom: :func:`ingest` plans the batch (discovery, record ids, manifest rows) and runs
+one :class:`SeriesTask` per series through :func:`ingest_series`, the per-series work. That is a
+pure function of (series files, parameters) that writes one record file atomically and returns a
+:class:`SeriesOutcome`; where it runs (this process or a spawn-started process pool) is the
+caller's choice, and ``jobs=N`` stores the same records as ``jobs=1`` (only the times differ). The
+coordinating process alone holds the database lock and updates the catalogue.
+
+The stages of one series, each a plain function returning its result with the parameters it used:
+
+1. read (:func:`dentdb.dicom.read_series` -> ``SeriesRead``: volume, DICOM facts, identifying
+   tags kept apart, parameters);
+2. metadata (:func:`dentdb.metadata.subject_metadata`, :func:`dentdb.deid.scrub_header`);
+3. analysis (:func:`analyse_volume`: segmentation, tooth separation, meshes -> ``Analysis``);
+4. store (:func:`dentdb.record.write_record_file`).
+
+A stage that fails raises :class:`StageFailed` naming itself; a failed read or metadata stage
+rejects the series, a failed analysis stage still stores the scan (volume, metadata) with the
+failed stage and its reason in the record, so nothing that was read is lost.
 """
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import multiprocessing
+import resource
 import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,9 +39,13 @@ from . import __version__
 from . import store as _store
 from .params import json_default
 
-__all__ = ["ingest", "IngestSummary", "input_hash"]
+__all__ = ["ingest", "ingest_series", "analyse_volume", "check_params", "IngestSummary",
+           "SeriesTask", "SeriesOutcome", "Analysis", "StageFailed", "input_hash", "STAGES"]
 
+#: Stages whose parameters ``ingest(params=...)`` takes, in the order they run.
+STAGES = ("read", "segment", "teeth", "mesh")
 CATALOG_REFRESH_SECONDS = 30.0  # a long batch keeps its catalog current; the records stay the truth
+ENHANCED_CT_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.2.1"
 
 
 @dataclass
@@ -36,9 +55,14 @@ class IngestSummary:
     Attributes
     ----------
     stored : list of (series, record_id)
+        Records written, complete or not (see ``incomplete``).
     skipped : list of (series, record_id)
         Already in the database (re-ingest without ``force``).
     rejected : list of (series, reason)
+        Series not stored (unreadable, not CT, bad metadata, ...).
+    incomplete : list of (series, record_id, reason)
+        Stored with the scan and its metadata, but a later stage (segmentation, tooth separation,
+        meshing) failed; the reason names the stage. ``dentdb segment`` can re-run it.
     warnings : list of (series, message)
         Metadata problems that did not stop the series (malformed age, manifest overrides, ...).
     """
@@ -46,179 +70,163 @@ class IngestSummary:
     stored: list = field(default_factory=list)
     skipped: list = field(default_factory=list)
     rejected: list = field(default_factory=list)
+    incomplete: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
-        return not self.rejected
+        """True when every series was stored whole or skipped."""
+        return not self.rejected and not self.incomplete
 
     def line(self) -> str:
         """One-line human summary."""
-        return (f"{len(self.stored)} stored, {len(self.skipped)} skipped, "
+        text = (f"{len(self.stored)} stored, {len(self.skipped)} skipped, "
                 f"{len(self.rejected)} rejected")
+        if self.incomplete:
+            text += f" ({len(self.incomplete)} stored with a failed stage)"
+        return text
 
     def to_dict(self) -> dict:
         return {"stored": len(self.stored), "skipped": len(self.skipped),
-                "rejected": len(self.rejected),
+                "rejected": len(self.rejected), "incomplete": len(self.incomplete),
                 "records": {"stored": [{"series": s, "record_id": r} for s, r in self.stored],
                             "skipped": [{"series": s, "record_id": r} for s, r in self.skipped],
-                            "rejected": [{"series": s, "reason": r} for s, r in self.rejected]},
+                            "rejected": [{"series": s, "reason": r} for s, r in self.rejected],
+                            "incomplete": [{"series": s, "record_id": r, "reason": why}
+                                           for s, r, why in self.incomplete]},
                 "warnings": [{"series": s, "message": m} for s, m in self.warnings]}
 
 
-@dataclass
-class _Task:
-    """Everything one worker needs for one series (picklable)."""
-
-    ref: object  # dentdb.dicom.SeriesRef
-    series: str  # name for messages: the series folder relative to its ingest root
-    record_path: str
-    record_id: str
-    salt: bytes
-    manifest_row: dict | None
-    store_volume: bool
-    segment: bool
-    params: dict
+class IngestFailed(RuntimeError):
+    """``ingest(strict=True)`` found rejected or incomplete series."""
 
 
-def _relative(path: Path, root: Path) -> str:
-    """``path`` relative to the ingest root, '/'-separated ('' for the root itself)."""
-    try:
-        rel = Path(path).resolve().relative_to(root.resolve()).as_posix()
-    except ValueError:
-        return Path(path).as_posix()
-    return "" if rel == "." else rel
+def ingest(paths, db, manifest=None, jobs: int = 1, force: bool = False,
+           store_volume: bool = True, segment: bool = True, params: dict | None = None,
+           progress: bool = True, lock_timeout: float = 2.0, on_outcome=None,
+           strict: bool = False) -> IngestSummary:
+    """Ingest every DICOM series under ``paths`` into the database ``db``.
+
+    Parameters
+    ----------
+    paths : path or list of paths
+        Files or folders, walked recursively; DICOM files are found by content.
+    db : Database or path
+        Target database (created if a new path).
+    manifest : path, optional
+        CSV or JSON manifest (schemas/manifest.json); its fields win over DICOM tags.
+    jobs : int
+        Worker processes; 1 runs in this process. From a script, call ``ingest(jobs>1)`` under
+        ``if __name__ == "__main__":`` (the worker processes import the script).
+    force : bool
+        Re-ingest series already stored (replacing their records).
+    store_volume : bool
+        Keep the gray-value volume in the record (``--no-volume`` keeps geometry, labels, meshes).
+    segment : bool
+        Run segmentation, tooth separation and meshing.
+    params : dict, optional
+        Per stage parameters: ``{"read": {"max_voxels": N}, "segment": {...}, "teeth": {...},
+        "mesh": {...}}``; checked before any work, saved in each record's provenance.
+    progress : bool
+        tqdm progress bar on stderr.
+    lock_timeout : float
+        Seconds to wait for another writer before raising DatabaseBusy.
+    on_outcome : callable(status, series, detail), optional
+        Called as each series finishes: ("stored", series, record_id) once its record is on disk,
+        ("incomplete", series, record_id) when stored with a failed stage, or ("rejected", series,
+        reason).
+    strict : bool
+        Raise :class:`IngestFailed` after the batch when a series was rejected or incomplete
+        (the other series are stored either way).
+
+    Returns
+    -------
+    IngestSummary
+    """
+    from .deid import hash_uid
+    from .manifest import read_manifest
+
+    if isinstance(paths, (str, Path)):
+        paths = [paths]
+    if jobs < 1:
+        raise ValueError(f"ingest: jobs must be >= 1, got {jobs}")
+    if jobs > 1:
+        _refuse_inside_worker_import()
+    params = check_params(params)
+    database = db if isinstance(db, _store.Database) else _store.open(db)
+    manifest_obj = read_manifest(manifest) if manifest is not None else None
+    summary = IngestSummary()
+
+    with database.lock(timeout=lock_timeout):
+        tasks: list[SeriesTask] = []
+        for ref, root in _discover(paths, progress):
+            series = _series_name(ref, root)
+            # ref.key is the SeriesInstanceUID (plus #part when one UID holds several stacks).
+            record_id = hash_uid(ref.key, database.salt)
+            row = (manifest_obj.match(ref.series_uid, _relative(ref.folder, root))
+                   if manifest_obj else None)
+            if record_id in database and not force:
+                summary.skipped.append((series, record_id))
+                continue
+            tasks.append(SeriesTask(ref=ref, series=series,
+                                    record_path=str(database.record_path(record_id)),
+                                    record_id=record_id, salt=database.salt, manifest_row=row,
+                                    store_volume=store_volume, segment=segment, params=params))
+        _reject_duplicates(tasks, summary)
+        if manifest_obj is not None and manifest_obj.unmatched_rows():
+            rows = ", ".join(str(n) for n in manifest_obj.unmatched_rows())
+            summary.warnings.append((str(manifest), f"rows {rows} matched no series"))
+        try:
+            _run_all(tasks, jobs, summary, database, progress, on_outcome)
+        finally:
+            database.refresh_catalog(write=True)
+    for part in (summary.stored, summary.rejected, summary.incomplete):
+        part.sort(key=lambda s: s[0])
+    if strict and not summary.ok:
+        raise IngestFailed(f"ingest: {summary.line()}; first problem: "
+                           f"{(summary.rejected or summary.incomplete)[0]}")
+    return summary
 
 
-def _series_name(ref, root: Path) -> str:
-    """A series named for messages by its folder, or an unidentified file by its path (never by a
-    UID or a patient name)."""
-    if ref.series_uid is None and getattr(ref, "unidentified_file", None):
-        return _relative(ref.unidentified_file, root)
-    label = _relative(ref.folder, root) or root.resolve().name
-    return f"{label} part {ref.part}" if ref.part else label
+def check_params(params: dict | None) -> dict:
+    """Per-stage parameters with every stage and name checked, before any series is read.
+
+    Raises
+    ------
+    ValueError
+        Naming the unknown stage or parameter and the known ones.
+    """
+    from .dicom import read_series
+    from .mesh import DEFAULT_PARAMS as MESH_DEFAULTS
+    from .segment import DEFAULT_PARAMS as SEGMENT_DEFAULTS
+    from .teeth import DEFAULT_PARAMS as TEETH_DEFAULTS
+
+    known = {"read": [name for name in inspect.signature(read_series).parameters if name != "ref"],
+             "segment": list(SEGMENT_DEFAULTS), "teeth": list(TEETH_DEFAULTS),
+             "mesh": list(MESH_DEFAULTS)}
+    checked = {stage: {} for stage in STAGES}
+    for stage, values in (params or {}).items():
+        if stage not in known:
+            raise ValueError(f"params: unknown stage {stage!r}; stages: {', '.join(STAGES)}")
+        unknown = sorted(set(values or {}) - set(known[stage]))
+        if unknown:
+            raise ValueError(f"params: unknown {stage} parameter {unknown[0]!r}; known: "
+                             f"{', '.join(sorted(known[stage]))}")
+        checked[stage] = dict(values or {})
+    return checked
 
 
-def input_hash(volume) -> str:
-    """sha256 over the voxel values and the geometry: the same image gives the same hash whatever
-    its file names, file order or transfer syntax."""
-    h = hashlib.sha256()
-    array = np.ascontiguousarray(volume.array, dtype=np.float32)
-    h.update(json.dumps({"shape": list(array.shape), "spacing": list(volume.spacing),
-                         "origin": list(volume.origin),
-                         "direction": np.asarray(volume.direction).round(12).tolist()}).encode())
-    h.update(memoryview(array).cast("B"))
-    return h.hexdigest()
+def _refuse_inside_worker_import() -> None:
+    # A spawn-started worker imports the caller's script as __mp_main__; an unguarded ingest() in
+    # it would start a batch of its own in every worker. Say what to do instead.
+    main = sys.modules.get("__main__")
+    if multiprocessing.parent_process() is not None and getattr(main, "__name__", "") == "__mp_main__":
+        raise RuntimeError("dentdb.ingest(jobs>1) ran while a worker process imported your script: "
+                           "put the call under `if __name__ == \"__main__\":` (or use jobs=1)")
 
 
-ENHANCED_CT_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.2.1"
-
-
-def _series_meta(volume, record_id: str) -> dict:
-    """Catalogued series facts of schemas/subject.json that come from the image, not the subject."""
-    header = volume.header
-    meta = {"record_id": record_id,
-            "modality": header.get("Modality"),
-            "manufacturer": header.get("Manufacturer") or None,
-            "manufacturer_model": header.get("ManufacturerModelName") or None,
-            "spacing_mm": [float(s) for s in volume.spacing],
-            "voxel_mm": float(max(volume.spacing)),
-            "shape": [int(s) for s in volume.shape],
-            "enhanced": header.get("SOPClassUID") == ENHANCED_CT_IMAGE_STORAGE}
-    return {k: v for k, v in meta.items() if v is not None}
-
-
-def _json_safe(obj):
-    return json.loads(json.dumps(obj, default=json_default))
-
-
-def _analyse(volume, meta: dict, params: dict, stage: list) -> dict:
-    """Segmentation, tooth separation and meshes: the parts of a record they produce.
-    ``stage[0]`` names the step running, for the rejection message if one fails."""
-    from .mesh import build_meshes
-    from .segment import segment_volume
-    from .teeth import split_teeth
-
-    stage[0] = "segmentation"
-    seg_params = dict(params.get("segment") or {})
-    if "specimen_kind" in meta:  # picks the tissue classes to fit
-        seg_params.setdefault("specimen_kind", meta["specimen_kind"])
-    seg = segment_volume(volume, seg_params)
-    stage[0] = "tooth separation"
-    teeth_params = dict(params.get("teeth") or {})
-    if meta.get("tooth_types"):  # names the instances when the count matches
-        teeth_params.setdefault("tooth_types", list(meta["tooth_types"]))
-    instances, teeth = split_teeth(seg.labels, volume, teeth_params)
-    if teeth:
-        teeth_params = teeth[0]["params"]  # the parameters used, defaults included
-    stage[0] = "meshing"
-    meshes, mesh_params = build_meshes(seg.labels, instances, volume, params.get("mesh"))
-    segmentation = {"means": np.asarray(seg.means, float).tolist(),
-                    "variances": np.asarray(seg.variances, float).tolist(),
-                    "weights": np.asarray(seg.weights, float).tolist(),
-                    "class_codes": np.asarray(seg.class_codes, int).tolist(),
-                    "log_likelihood": float(seg.log_likelihood), "n_iter": int(seg.n_iter),
-                    "converged": bool(seg.converged), "params": _json_safe(seg.params)}
-    return {"labels": seg.labels, "instances": instances, "segmentation": segmentation,
-            "meshes": meshes, "teeth": _json_safe([{k: v for k, v in t.items() if k != "params"}
-                                                    for t in teeth]),
-            "params": {"segment": _json_safe(seg.params), "teeth": _json_safe(teeth_params),
-                       "mesh": _json_safe(mesh_params)}}
-
-
-def _run_task(task: _Task) -> tuple:
-    """Ingest one series. Returns ("stored", series, record_id, warnings) or
-    ("rejected", series, reason, warnings); never raises, so the batch goes on."""
-    from .dicom import SeriesRejected, read_series
-    from .metadata import DEIDENTIFICATION, scrub_header, subject_metadata, validate
-
-    stage = ["read"]  # the step running, named in a rejection
-    warnings: list[str] = []
-    try:
-        read_params = dict(task.params.get("read") or {})
-        volume = read_series(task.ref, **read_params)
-        stage[0] = "metadata"
-        header = dict(volume.header)
-        read_params = header.pop("params", read_params)
-        # The instance UIDs sit among the header facts; the subject stage hashes the study's.
-        tags = {k: header[k] for k in ("StudyInstanceUID", "SeriesInstanceUID") if k in header}
-        tags.update(header.get("dicom_subject") or {})
-        subject, warnings = subject_metadata(tags, task.manifest_row, task.salt)
-        meta = dict(subject)
-        meta.update(_series_meta(volume, task.record_id))
-        source = scrub_header(header, salt=task.salt)
-        parts: dict = {"labels": None, "instances": None, "segmentation": None, "meshes": {},
-                       "teeth": [], "params": {}}
-        if task.segment:
-            parts = _analyse(volume, meta, task.params, stage)
-            meta["n_teeth"] = len(parts["teeth"])
-        meta = validate(meta, "subject", where=f"series {task.series}")
-        parameters = {"read": read_params, "store_volume": task.store_volume,
-                      "segmented": task.segment, **parts["params"]}
-        provenance = {"dentdb_version": __version__, "input_hash": input_hash(volume),
-                      "parameters": parameters, "time": _store.now(),
-                      "deidentification": DEIDENTIFICATION,
-                      "series_uid_hash": task.record_id, "source": source}
-        if "study" in meta:
-            provenance["study_uid_hash"] = meta["study"]
-        if task.ref.files:
-            provenance["n_files"] = len(task.ref.files)
-        stage[0] = "store"
-        content = _store.RecordContent(
-            record_id=task.record_id, meta=meta, provenance=provenance,
-            spacing=volume.spacing, origin=volume.origin, direction=volume.direction,
-            shape=volume.shape, volume=volume.array if task.store_volume else None,
-            labels=parts["labels"], instances=parts["instances"],
-            segmentation=parts["segmentation"], meshes=parts["meshes"], teeth=parts["teeth"])
-        _store.write_record_file(Path(task.record_path), content)
-    except SeriesRejected as exc:
-        return ("rejected", task.series, str(getattr(exc, "reason", exc)), warnings)
-    except MemoryError:
-        return ("rejected", task.series, f"{stage[0]}: out of memory", warnings)
-    except Exception as exc:  # noqa: BLE001 - one bad series must not stop the batch
-        message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        return ("rejected", task.series, f"{stage[0]} failed: {message}", warnings)
-    return ("stored", task.series, task.record_id, warnings)
+# ------------------------------------------------------------------------------------------------
+# planning: which series, named how
 
 
 def _discover(paths, progress: bool) -> list[tuple[object, Path]]:
@@ -243,83 +251,25 @@ def _discover(paths, progress: bool) -> list[tuple[object, Path]]:
     return found
 
 
-def ingest(paths, db, manifest=None, jobs: int = 1, force: bool = False,
-           store_volume: bool = True, segment: bool = True, params: dict | None = None,
-           progress: bool = True, lock_timeout: float = 2.0, on_outcome=None) -> IngestSummary:
-    """Ingest every DICOM series under ``paths`` into the database ``db``.
-
-    Parameters
-    ----------
-    paths : path or list of paths
-        Files or folders, walked recursively; DICOM files are found by content.
-    db : Database or path
-        Target database (created if a new path).
-    manifest : path, optional
-        CSV or JSON manifest (schemas/manifest.json); its fields win over DICOM tags.
-    jobs : int
-        Worker processes; 1 runs in this process.
-    force : bool
-        Re-ingest series already stored (replacing their records).
-    store_volume : bool
-        Keep the gray-value volume in the record (``--no-volume`` keeps geometry, labels, meshes).
-    segment : bool
-        Run segmentation, tooth separation and meshing.
-    params : dict, optional
-        Per stage parameters: ``{"read": {"max_voxels": N}, "segment": {...}, "teeth": {...},
-        "mesh": {...}}``; all saved in each record's provenance.
-    progress : bool
-        tqdm progress bar on stderr.
-    lock_timeout : float
-        Seconds to wait for another writer before raising DatabaseBusy.
-    on_outcome : callable(status, series, detail), optional
-        Called as each series finishes: ("stored", series, record_id) once its record is on disk,
-        or ("rejected", series, reason).
-
-    Returns
-    -------
-    IngestSummary
-    """
-    from .metadata import hash_uid, read_manifest
-
-    if isinstance(paths, (str, Path)):
-        paths = [paths]
-    if jobs < 1:
-        raise ValueError(f"ingest: jobs must be >= 1, got {jobs}")
-    database = db if isinstance(db, _store.Database) else _store.open(db)
-    params = dict(params or {})
-    params["read"] = dict(params.get("read") or {})
-    manifest_obj = read_manifest(manifest) if manifest is not None else None
-    summary = IngestSummary()
-
-    with database.lock(timeout=lock_timeout):
-        tasks: list[_Task] = []
-        for ref, root in _discover(paths, progress):
-            series = _series_name(ref, root)
-            # ref.key is the SeriesInstanceUID (plus #part when one UID holds several stacks).
-            record_id = hash_uid(ref.key, database.salt)
-            if record_id in database and not force:
-                summary.skipped.append((series, record_id))
-                continue
-            row = (manifest_obj.match(ref.series_uid, _relative(ref.folder, root))
-                   if manifest_obj else None)
-            tasks.append(_Task(ref=ref, series=series,
-                               record_path=str(database.record_path(record_id)),
-                               record_id=record_id, salt=database.salt, manifest_row=row,
-                               store_volume=store_volume, segment=segment, params=params))
-        _reject_duplicates(tasks, summary)
-        if manifest_obj is not None and manifest_obj.unmatched_rows():
-            rows = ", ".join(str(n) for n in manifest_obj.unmatched_rows())
-            summary.warnings.append((str(manifest), f"rows {rows} matched no series"))
-        try:
-            _run_all(tasks, jobs, summary, database, progress, on_outcome)
-        finally:
-            database.refresh_catalog(write=True)
-    summary.stored.sort(key=lambda s: s[0])
-    summary.rejected.sort(key=lambda s: s[0])
-    return summary
+def _relative(path: Path, root: Path) -> str:
+    """``path`` relative to the ingest root, '/'-separated ('' for the root itself)."""
+    try:
+        rel = Path(path).resolve().relative_to(root.resolve()).as_posix()
+    except ValueError:
+        return Path(path).as_posix()
+    return "" if rel == "." else rel
 
 
-def _reject_duplicates(tasks: list[_Task], summary: IngestSummary) -> None:
+def _series_name(ref, root: Path) -> str:
+    """A series named for messages by its folder, or an unidentified file by its path (never by a
+    UID or a patient name)."""
+    if ref.series_uid is None and getattr(ref, "unidentified_file", None):
+        return _relative(ref.unidentified_file, root)
+    label = _relative(ref.folder, root) or root.resolve().name
+    return f"{label} part {ref.part}" if ref.part else label
+
+
+def _reject_duplicates(tasks: list[SeriesTask], summary: IngestSummary) -> None:
     """Two series with one SeriesInstanceUID (e.g. the same folder given twice): keep the first."""
     seen: dict[str, str] = {}
     for task in list(tasks):
@@ -330,60 +280,405 @@ def _reject_duplicates(tasks: list[_Task], summary: IngestSummary) -> None:
             seen[task.record_id] = task.series
 
 
-def _record_outcome(outcome: tuple, summary: IngestSummary, bar, on_outcome) -> None:
-    status, series, detail, warnings = outcome
-    if on_outcome is not None:
-        on_outcome(status, series, detail)
-    summary.warnings.extend((series, w) for w in warnings)
-    if status == "stored":
-        summary.stored.append((series, detail))
-    else:
-        summary.rejected.append((series, detail))
-        if bar is not None:
-            bar.write(f"rejected: {series}: {detail}", file=sys.stderr)
-    if bar is not None:
-        bar.update(1)
+# ------------------------------------------------------------------------------------------------
+# running the tasks: in this process or in a process pool
 
 
-def _run_all(tasks: list[_Task], jobs: int, summary: IngestSummary, database, progress: bool,
-             on_outcome):
+def _run_all(tasks: list[SeriesTask], jobs: int, summary: IngestSummary, database, progress: bool,
+             on_outcome) -> None:
     from tqdm import tqdm
 
     bar = tqdm(total=len(tasks), unit="series", desc="ingest", file=sys.stderr,
                disable=not progress or not tasks)
-    last_refresh = [time.monotonic()]
+    last_refresh = time.monotonic()
 
-    def keep_catalog_current():
-        if time.monotonic() - last_refresh[0] > CATALOG_REFRESH_SECONDS:
+    def finished(outcome: SeriesOutcome) -> None:
+        nonlocal last_refresh
+        _record_outcome(outcome, summary, bar, on_outcome)
+        if time.monotonic() - last_refresh > CATALOG_REFRESH_SECONDS:
             database.refresh_catalog(write=True)
-            last_refresh[0] = time.monotonic()
+            last_refresh = time.monotonic()
 
     try:
         if jobs == 1 or len(tasks) <= 1:
             for task in tasks:
-                _record_outcome(_run_task(task), summary, bar, on_outcome)
-                keep_catalog_current()
-            return
-        context = multiprocessing.get_context("spawn")
-        pool = ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=context)
-        try:
-            pending = {pool.submit(_run_task, task): task for task in tasks}
-            while pending:
-                done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for future in done:
-                    task = pending.pop(future)
-                    try:
-                        outcome = future.result()
-                    except Exception as exc:  # noqa: BLE001 - a worker died (killed, OOM)
-                        outcome = ("rejected", task.series, f"worker process failed: {exc}", [])
-                    _record_outcome(outcome, summary, bar, on_outcome)
-                keep_catalog_current()
-        except BaseException:
-            # Interrupted (Ctrl-C): drop the queued series instead of waiting for all of them;
-            # records already renamed into place are complete and stay.
-            pool.shutdown(wait=False, cancel_futures=True)
-            raise
-        pool.shutdown()
+                finished(ingest_series(task))
+        else:
+            _run_in_pool(tasks, jobs, finished)
     finally:
         bar.close()
 
+
+def _run_in_pool(tasks: list[SeriesTask], jobs: int, finished) -> None:
+    context = multiprocessing.get_context("spawn")
+    pool = ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=context)
+    n_finished = 0
+    try:
+        pending = {pool.submit(ingest_series, task): task for task in tasks}
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for future in done:
+                task = pending.pop(future)
+                try:
+                    outcome = future.result()
+                except BrokenProcessPool:
+                    if n_finished == 0:  # the workers could not even start
+                        raise RuntimeError(
+                            "ingest: the worker processes died before finishing any series; when "
+                            "ingest(jobs>1) is called from a script, put the call under "
+                            "`if __name__ == \"__main__\":`, or use jobs=1") from None
+                    outcome = SeriesOutcome("rejected", task.series,
+                                            "worker process died (killed or out of memory)")
+                except Exception as exc:  # noqa: BLE001 - any other worker failure
+                    outcome = SeriesOutcome("rejected", task.series, f"worker process failed: {exc}")
+                n_finished += 1
+                finished(outcome)
+    except BaseException:
+        # Interrupted (Ctrl-C) or broken: drop the queued series instead of waiting for all of
+        # them; records already renamed into place are complete and stay.
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
+
+
+def _record_outcome(outcome: SeriesOutcome, summary: IngestSummary, bar, on_outcome) -> None:
+    if on_outcome is not None:
+        on_outcome(outcome.status, outcome.series, outcome.detail)
+    summary.warnings.extend((outcome.series, w) for w in outcome.warnings)
+    if outcome.status in ("stored", "incomplete"):
+        summary.stored.append((outcome.series, outcome.detail))
+    if outcome.status == "incomplete":
+        summary.incomplete.append((outcome.series, outcome.detail, outcome.failure))
+    elif outcome.status == "rejected":
+        summary.rejected.append((outcome.series, outcome.detail))
+    if bar is not None:
+        if outcome.status != "stored":
+            problem = outcome.failure if outcome.status == "incomplete" else outcome.detail
+            verb = "stored without analysis" if outcome.status == "incomplete" else "rejected"
+            bar.write(f"{verb}: {outcome.series}: {problem}", file=sys.stderr)
+        bar.update(1)
+
+
+# ------------------------------------------------------------------------------------------------
+# one series
+
+
+@dataclass
+class SeriesTask:
+    """Everything the work on one series needs (picklable, so it can run in any process).
+
+    Attributes
+    ----------
+    ref : dentdb.dicom.SeriesRef
+        The discovered series (its files and header facts).
+    series : str
+        Name for messages: the series folder relative to its ingest root.
+    record_path, record_id : str
+        Where the record file goes, and its id (salted hash of the SeriesInstanceUID).
+    salt : bytes
+        The database salt (pseudonyms, UID hashes).
+    manifest_row : dict or None
+        The manifest row matched to the series.
+    store_volume, segment : bool
+        Keep the gray values; run the analysis stages.
+    params : dict
+        Per-stage parameters (:func:`check_params`).
+    """
+
+    ref: object
+    series: str
+    record_path: str
+    record_id: str
+    salt: bytes
+    manifest_row: dict | None
+    store_volume: bool
+    segment: bool
+    params: dict
+
+
+@dataclass
+class SeriesOutcome:
+    """What :func:`ingest_series` did: ``status`` "stored", "incomplete" (stored, a later stage
+    failed: ``failure``) or "rejected"; ``detail`` is the record id, or the rejection reason."""
+
+    status: str
+    series: str
+    detail: str
+    warnings: list = field(default_factory=list)
+    failure: str | None = None
+
+
+class StageFailed(Exception):
+    """A stage of one series failed; ``stage`` names it ("read", "metadata", "segmentation",
+    "tooth separation", "meshing", "store") and ``reason`` says why in one line."""
+
+    def __init__(self, stage: str, reason: str):
+        super().__init__(f"{stage} failed: {reason}")
+        self.stage, self.reason = stage, reason
+
+    def __reduce__(self):  # picklable across worker processes despite the two-argument init
+        return (StageFailed, (self.stage, self.reason))
+
+
+@dataclass
+class Analysis:
+    """What the analysis stages made of one volume (:func:`analyse_volume`).
+
+    Attributes
+    ----------
+    labels : ndarray of uint8
+        ``dentdb.labels`` codes.
+    instances : ndarray of uint16
+        Tooth instances (0 = none).
+    segmentation : dict
+        The fitted mixture as stored (``Segmentation.to_record()``).
+    teeth : list of dict
+        Per tooth facts (``split_teeth``).
+    meshes : dict
+        name -> trimesh.Trimesh (LPS mm).
+    params : dict
+        ``{"segment": ..., "teeth": ..., "mesh": ...}``: every parameter used, defaults included.
+    costs : dict
+        Per stage wall time, CPU time and peak memory (:func:`_measured`).
+    """
+
+    labels: np.ndarray
+    instances: np.ndarray
+    segmentation: dict
+    teeth: list
+    meshes: dict
+    params: dict
+    costs: dict
+
+
+def ingest_series(task: SeriesTask) -> SeriesOutcome:
+    """Read, describe, analyse and store one series; never raises, so the batch goes on.
+
+    A failed read or metadata stage rejects the series. A failed analysis stage (segmentation,
+    tooth separation, meshing) still stores the record, with its volume, metadata and the failed
+    stage and reason under ``provenance["failed_stage"]``.
+    """
+    warnings: list[str] = []
+    try:
+        costs: dict = {}
+        with _measured(costs, "read"):
+            series = _read(task)
+        meta, source, warnings = _describe(task, series)
+        analysis, failure = None, None
+        if task.segment:
+            try:
+                analysis = analyse_volume(series.volume, meta, task.params)
+                costs.update(analysis.costs)
+                meta["n_teeth"] = len(analysis.teeth)
+            except StageFailed as exc:
+                failure = exc
+        content = _record_content(task, series, meta, source, analysis, failure, costs)
+        try:
+            _store.write_record_file(Path(task.record_path), content)
+        except Exception as exc:  # noqa: BLE001 - named and reported, the batch goes on
+            raise StageFailed("store", _first_line(exc)) from None
+    except StageFailed as exc:
+        return SeriesOutcome("rejected", task.series, str(exc), warnings)
+    if failure is not None:
+        return SeriesOutcome("incomplete", task.series, task.record_id, warnings, str(failure))
+    return SeriesOutcome("stored", task.series, task.record_id, warnings)
+
+
+def _read(task: SeriesTask):
+    from .dicom import SeriesRejected, read_series
+
+    try:
+        return read_series(task.ref, **task.params.get("read", {}))
+    except SeriesRejected as exc:
+        raise StageFailed("read", str(getattr(exc, "reason", exc))) from None
+    except MemoryError:
+        raise StageFailed("read", "out of memory") from None
+    except Exception as exc:  # noqa: BLE001 - one bad series must not stop the batch
+        raise StageFailed("read", _first_line(exc)) from None
+
+
+def _describe(task: SeriesTask, series) -> tuple[dict, dict, list[str]]:
+    """The record's catalogued fields (subject + series facts), its scrubbed source header and
+    the metadata warnings."""
+    from .deid import scrub_header
+    from .metadata import subject_metadata, validate
+
+    try:
+        # The instance UIDs sit among the header facts; the subject stage hashes the study's.
+        tags = {k: series.header[k] for k in ("StudyInstanceUID", "SeriesInstanceUID")
+                if k in series.header}
+        tags.update(series.subject_tags)
+        subject, warnings = subject_metadata(tags, task.manifest_row, task.salt)
+        meta = {**subject, **_series_meta(series, task.record_id)}
+        meta = validate(meta, "subject", where=f"series {task.series}")
+        source = scrub_header(series.header, salt=task.salt, subject_tags=series.subject_tags)
+    except Exception as exc:  # noqa: BLE001 - named and reported, the batch goes on
+        raise StageFailed("metadata", _first_line(exc)) from None
+    return meta, source, warnings
+
+
+def analyse_volume(volume, meta: dict, params: dict) -> Analysis:
+    """Segmentation, tooth separation and meshes of one volume.
+
+    Parameters
+    ----------
+    volume : Volume
+    meta : dict
+        Catalogued fields; ``specimen_kind`` picks the tissue classes and ``tooth_types`` names
+        the teeth when given (the stage parameters win over both).
+    params : dict
+        Per-stage parameters ``{"segment": ..., "teeth": ..., "mesh": ...}``.
+
+    Raises
+    ------
+    StageFailed
+        Naming the stage that failed ("segmentation", "tooth separation", "meshing").
+    """
+    from .mesh import build_meshes
+    from .segment import segment_volume
+    from .teeth import split_teeth
+
+    costs: dict = {}
+    seg_params = dict(params.get("segment") or {})
+    if "specimen_kind" in meta:
+        seg_params.setdefault("specimen_kind", meta["specimen_kind"])
+    teeth_params = dict(params.get("teeth") or {})
+    if meta.get("tooth_types"):  # names the instances when the count matches
+        teeth_params.setdefault("tooth_types", list(meta["tooth_types"]))
+    with _stage("segmentation"), _measured(costs, "segment"):
+        seg = segment_volume(volume, seg_params)
+    with _stage("tooth separation"), _measured(costs, "teeth"):
+        instances, teeth, teeth_used = split_teeth(seg.labels, volume, teeth_params)
+    with _stage("meshing"), _measured(costs, "mesh"):
+        meshes, mesh_used = build_meshes(seg.labels, instances, volume, params.get("mesh"))
+    return Analysis(labels=seg.labels, instances=instances, segmentation=seg.to_record(),
+                    teeth=_json_safe(teeth), meshes=meshes,
+                    params={"segment": _json_safe(seg.params), "teeth": _json_safe(teeth_used),
+                            "mesh": _json_safe(mesh_used)},
+                    costs=costs)
+
+
+def _record_content(task: SeriesTask, series, meta: dict, source: dict,
+                    analysis: Analysis | None, failure: StageFailed | None, costs: dict):
+    from .deid import DEIDENTIFICATION
+
+    volume = series.volume
+    parameters = {"read": series.params, "store_volume": task.store_volume,
+                  "segmented": analysis is not None,
+                  **(analysis.params if analysis is not None else {})}
+    provenance = {"dentdb_version": __version__, "input_hash": input_hash(volume),
+                  "parameters": parameters, "time": _store.now(), "costs": costs,
+                  "deidentification": DEIDENTIFICATION,
+                  "series_uid_hash": task.record_id, "source": source}
+    if failure is not None:
+        provenance["failed_stage"] = {"stage": failure.stage, "reason": failure.reason}
+        # what the failed analysis would have used, so a re-run can start from it
+        provenance["parameters"].update({k: task.params.get(k, {}) for k in ("segment", "teeth", "mesh")})
+    if "study" in meta:
+        provenance["study_uid_hash"] = meta["study"]
+    if task.ref.files:
+        provenance["n_files"] = len(task.ref.files)
+    return _store.RecordContent(
+        record_id=task.record_id, meta=meta, provenance=provenance,
+        spacing=volume.spacing, origin=volume.origin, direction=volume.direction,
+        shape=volume.shape, volume=volume.array if task.store_volume else None,
+        labels=analysis.labels if analysis else None,
+        instances=analysis.instances if analysis else None,
+        segmentation=analysis.segmentation if analysis else None,
+        meshes=analysis.meshes if analysis else {}, teeth=analysis.teeth if analysis else [])
+
+
+# ------------------------------------------------------------------------------------------------
+# helpers
+
+
+def input_hash(volume) -> str:
+    """sha256 over the voxel values and the geometry: the same image gives the same hash whatever
+    its file names, file order or transfer syntax."""
+    h = hashlib.sha256()
+    array = np.ascontiguousarray(volume.array, dtype=np.float32)
+    h.update(json.dumps({"shape": list(array.shape), "spacing": list(volume.spacing),
+                         "origin": list(volume.origin),
+                         "direction": np.asarray(volume.direction).round(12).tolist()}).encode())
+    h.update(memoryview(array).cast("B"))
+    return h.hexdigest()
+
+
+def _series_meta(series, record_id: str) -> dict:
+    """Catalogued series facts of schemas/subject.json that come from the image, not the subject."""
+    header, volume = series.header, series.volume
+    meta = {"record_id": record_id,
+            "modality": header.get("Modality"),
+            "manufacturer": header.get("Manufacturer") or None,
+            "manufacturer_model": header.get("ManufacturerModelName") or None,
+            "spacing_mm": [float(s) for s in volume.spacing],
+            "voxel_mm": float(max(volume.spacing)),
+            "shape": [int(s) for s in volume.shape],
+            "enhanced": header.get("SOPClassUID") == ENHANCED_CT_IMAGE_STORAGE}
+    return {k: v for k, v in meta.items() if v is not None}
+
+
+class _stage:
+    """``with _stage("meshing"):`` turns any failure inside into ``StageFailed("meshing", ...)``."""
+
+    def __init__(self, name: str):
+        self.name = name
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, exc, tb):
+        if exc is None or isinstance(exc, (StageFailed, KeyboardInterrupt, SystemExit)):
+            return False
+        reason = "out of memory" if isinstance(exc, MemoryError) else _first_line(exc)
+        raise StageFailed(self.name, reason) from None
+
+
+class _measured:
+    """``with _measured(costs, "segment"):`` adds the block's wall time, CPU time and peak resident
+    memory (MB; the process's high-water mark, reset at the start where Linux allows it) to
+    ``costs["segment"]``."""
+
+    def __init__(self, costs: dict, name: str):
+        self.costs, self.name = costs, name
+
+    def __enter__(self):
+        _reset_peak_memory()
+        self.wall, self.cpu = time.perf_counter(), time.process_time()
+        return self
+
+    def __exit__(self, kind, exc, tb):
+        self.costs[self.name] = {"wall_s": round(time.perf_counter() - self.wall, 3),
+                                 "cpu_s": round(time.process_time() - self.cpu, 3),
+                                 "peak_memory_mb": _peak_memory_mb()}
+        return False
+
+
+def _reset_peak_memory() -> None:
+    try:  # Linux >= 4.0: "5" resets the high-water mark VmHWM of this process
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+    except OSError:
+        pass
+
+
+def _peak_memory_mb() -> float:
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return round(int(line.split()[1]) / 1024.0, 1)
+    except OSError:
+        pass
+    # elsewhere: the peak since the process started (kB on Linux, bytes on macOS)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return round(peak / (1024.0 ** 2 if sys.platform == "darwin" else 1024.0), 1)
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc)
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _json_safe(obj):
+    return json.loads(json.dumps(obj, default=json_default))

@@ -25,6 +25,7 @@ Pipeline of :func:`segment_volume`:
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,7 +35,7 @@ from skimage.segmentation import watershed
 
 from dentdb import labels as L
 from dentdb.volume import Volume
-from dentdb.params import stage_params
+from dentdb.params import json_default, stage_params
 
 __all__ = ["Segmentation", "segment_volume", "fit_histogram_mixture", "labels_from_classes", "dice",
            "edge_blur_sigma", "DEFAULT_PARAMS",
@@ -112,6 +113,17 @@ class Segmentation:
     n_iter: int
     converged: bool
     params: dict = field(default_factory=dict)
+
+    def to_record(self) -> dict:
+        """The fit as a record stores it (``/segmentation`` attributes): everything but the labels,
+        as plain JSON values."""
+        return {"means": np.asarray(self.means, float).tolist(),
+                "variances": np.asarray(self.variances, float).tolist(),
+                "weights": np.asarray(self.weights, float).tolist(),
+                "class_codes": np.asarray(self.class_codes, int).tolist(),
+                "log_likelihood": float(self.log_likelihood), "n_iter": int(self.n_iter),
+                "converged": bool(self.converged),
+                "params": json.loads(json.dumps(self.params, default=json_default))}
 
 
 def dice(a: np.ndarray, b: np.ndarray) -> float:

@@ -110,8 +110,10 @@ def split_teeth(labels: np.ndarray, volume: Volume, params: dict | None = None):
         Per tooth: ``index`` (k), ``bbox`` (half-open array-index ranges ``[[k0, k1], [j0, j1],
         [i0, i1]]``), ``volume_mm3``, ``centroid`` (LPS mm), ``long_axis`` (unit LPS vector from the
         roots to the crown, first principal axis), ``n_voxels``, ``tooth_type`` (from
-        ``params["tooth_types"]`` when given and its length matches the teeth found, else None)
-        and ``params`` (the parameters used, plus ``tooth_count_matches_types``).
+        ``params["tooth_types"]`` when given and its length matches the teeth found, else None).
+    params : dict
+        The parameters used, defaults included, plus ``h_maximum_mm_used`` (the saddle depth that
+        split the teeth) and ``tooth_count_matches_types``.
     """
     p = stage_params(DEFAULT_PARAMS, params, "split_teeth")
     labels = np.asarray(labels)
@@ -164,6 +166,5 @@ def split_teeth(labels: np.ndarray, volume: Volume, params: dict | None = None):
         teeth.append({"index": new, "bbox": t["bbox"], "n_voxels": t["n_voxels"],
                       "volume_mm3": t["volume_mm3"], "centroid": [float(v) for v in t["centroid"]],
                       "long_axis": [float(v) for v in t["long_axis"]],
-                      "tooth_type": types[new - 1] if types_match else None,
-                      "params": p_out})
-    return remap[instances], teeth
+                      "tooth_type": types[new - 1] if types_match else None})
+    return remap[instances], teeth, p_out

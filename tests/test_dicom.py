@@ -78,7 +78,7 @@ def test_round_trip_exact_geometry_and_values(tmp_path, enhanced, syntax):
     assert ds.preamble is not None and ds.file_meta.TransferSyntaxUID == \
         {"explicit_le": "1.2.840.10008.1.2.1", "rle": "1.2.840.10008.1.2.5",
          "jpeg2000": "1.2.840.10008.1.2.4.90"}[syntax]
-    volume = read_series(only_series(tmp_path))
+    volume = read_series(only_series(tmp_path)).volume
     assert_same_grid(volume, truth)
     assert volume.array.dtype == np.float32
     np.testing.assert_array_equal(volume.array, truth.array)
@@ -98,7 +98,7 @@ def test_simpleitk_reads_the_same_grid(tmp_path, enhanced, syntax):
         reader = sitk.ImageSeriesReader()
         reader.SetFileNames(reader.GetGDCMSeriesFileNames(str(tmp_path)))
         image = reader.Execute()
-    ours = read_series(only_series(tmp_path))
+    ours = read_series(only_series(tmp_path)).volume
     np.testing.assert_allclose(image.GetOrigin(), ours.origin, rtol=0, atol=1e-9)
     np.testing.assert_allclose(image.GetSpacing(), ours.spacing, rtol=0, atol=1e-9)
     np.testing.assert_allclose(np.reshape(image.GetDirection(), (3, 3)), ours.direction, rtol=0, atol=1e-9)
@@ -127,7 +127,7 @@ def test_rescale_is_applied_per_slice(tmp_path):
     ds.PixelData = (ds.pixel_array.astype(np.int16) * 2).astype("<i2").tobytes()
     ds.RescaleSlope = "0.25"
     ds.save_as(paths[5])
-    volume = read_series(only_series(tmp_path))
+    volume = read_series(only_series(tmp_path)).volume
     np.testing.assert_allclose(volume.array, expected, rtol=0, atol=1e-3)
     assert np.abs(volume.array - gray).max() <= 0.25 + 1e-3  # rounding to the 0.5 step
 
@@ -138,13 +138,13 @@ def test_values_beyond_int16_are_stored_unsigned(tmp_path, syntax):
     truth = make_volume().with_array(gray)
     paths = write_ct_series(truth, tmp_path, transfer_syntax=syntax, rescale=(1.0, 0.0))
     assert pydicom.dcmread(paths[0], stop_before_pixels=True).PixelRepresentation == 0
-    np.testing.assert_array_equal(read_series(only_series(tmp_path)).array, gray)
+    np.testing.assert_array_equal(read_series(only_series(tmp_path)).volume.array, gray)
 
 
 def test_spacing_comes_from_positions_not_slice_thickness(tmp_path):
     truth = make_volume(seed=4)
     write_ct_series(truth, tmp_path, study={"SliceThickness": "2.5", "SpacingBetweenSlices": "2.5"})
-    assert_same_grid(read_series(only_series(tmp_path)), truth)
+    assert_same_grid(read_series(only_series(tmp_path)).volume, truth)
 
 
 def test_left_handed_direction_reads_back_as_the_same_physical_voxels(tmp_path):
@@ -152,7 +152,7 @@ def test_left_handed_direction_reads_back_as_the_same_physical_voxels(tmp_path):
     flip[:, 2] *= -1  # k = -(i x j)
     truth = make_volume(seed=5, direction=flip)
     write_ct_series(truth, tmp_path)
-    volume = read_series(only_series(tmp_path))
+    volume = read_series(only_series(tmp_path)).volume
     np.testing.assert_allclose(volume.direction[:, 2], -flip[:, 2], atol=1e-9)
     np.testing.assert_array_equal(volume.array, truth.array[::-1])
     corner = (SHAPE[2] - 1, SHAPE[1] - 1, 0)  # voxel (i, j, k=0) of the read volume
@@ -170,7 +170,7 @@ def test_enhanced_frames_out_of_order_are_sorted_by_position(tmp_path):
         [ds.PerFrameFunctionalGroupsSequence[p] for p in permutation])
     ds.PixelData = np.ascontiguousarray(frames, dtype="<i2").tobytes()
     ds.save_as(path)
-    volume = read_series(only_series(tmp_path))
+    volume = read_series(only_series(tmp_path)).volume
     assert_same_grid(volume, truth)
     np.testing.assert_array_equal(volume.array, truth.array)
 
@@ -190,10 +190,10 @@ def test_classic_multiframe_file(tmp_path, spacing_element):
         ds.GridFrameOffsetVector = [f"{k * SPACING[2]:.4f}" for k in range(SHAPE[0])]
     (tmp_path / "multiframe").mkdir()
     ds.save_as(tmp_path / "multiframe" / "volume.dcm")
-    volume = read_series(only_series(tmp_path / "multiframe"))
-    assert_same_grid(volume, truth, atol=1e-9)
-    np.testing.assert_array_equal(volume.array, truth.array)
-    assert volume.header["params"]["slice_spacing_from"] == [spacing_element]
+    series = read_series(only_series(tmp_path / "multiframe"))
+    assert_same_grid(series.volume, truth, atol=1e-9)
+    np.testing.assert_array_equal(series.volume.array, truth.array)
+    assert series.params["slice_spacing_from"] == [spacing_element]
 
 
 def test_enhanced_per_frame_rescale(tmp_path):
@@ -210,7 +210,7 @@ def test_enhanced_per_frame_rescale(tmp_path):
         frame.PixelValueTransformationSequence = pydicom.Sequence([item])
     ds.PixelData = stored.astype("<i2").tobytes()
     ds.save_as(path)
-    np.testing.assert_array_equal(read_series(only_series(tmp_path)).array, expected)
+    np.testing.assert_array_equal(read_series(only_series(tmp_path)).volume.array, expected)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -249,7 +249,7 @@ def test_messy_folder_shuffled_nested_noext_with_scouts(tmp_path):
     ref = refs[0]
     assert ticks[-1][0] == ticks[-1][1] == len(paths) + 3  # overlapping arguments counted once
     assert len(ref.files) == SHAPE[0] and len(ref.dropped) == 1 and "orientation outlier" in ref.dropped[0]
-    volume = read_series(ref)
+    volume = read_series(ref).volume
     assert_same_grid(volume, truth)
     np.testing.assert_array_equal(volume.array, truth.array)
     assert volume.header["n_localizers_dropped"] == 1
@@ -263,7 +263,7 @@ def test_raw_dataset_without_preamble_is_found_by_content(tmp_path):
         ds.preamble = None
         pydicom.dcmwrite(path, ds, implicit_vr=True, little_endian=True)  # no 'DICM', no meta
     assert path.read_bytes()[128:132] != b"DICM"
-    volume = read_series(only_series(tmp_path))
+    volume = read_series(only_series(tmp_path)).volume
     assert_same_grid(volume, truth)
     np.testing.assert_array_equal(volume.array, truth.array)
     assert volume.header["TransferSyntax"] == "Implicit VR Little Endian"
@@ -286,23 +286,26 @@ def test_discovery_reads_headers_only(tmp_path, monkeypatch):
     assert [r.n_frames for r in refs] == [SHAPE[0], SHAPE[0]] and len(calls) == SHAPE[0] + 1
 
 
-def test_demographics_go_to_dicom_subject_only(tmp_path):
+def test_demographics_go_to_subject_tags_only(tmp_path):
     phi = {"PatientName": "Fakename^Alice", "PatientID": "PID-778899", "PatientBirthDate": "19800102",
            "PatientAge": "045Y", "PatientSex": "F", "EthnicGroup": "asian",
            "PatientComments": "post repair", "InstitutionName": "Fake Dental Clinic",
            "OperatorsName": "Op^Bob", "BodyPartExamined": "JAW"}
     write_ct_series(make_volume(seed=10), tmp_path, patient=phi, study={"KVP": "90"})
-    volume = read_series(only_series(tmp_path))
-    subject = volume.header["dicom_subject"]
+    series = read_series(only_series(tmp_path))
     for keyword, value in phi.items():
         if keyword != "BodyPartExamined":
-            assert subject[keyword] == value
-    facts = {k: v for k, v in volume.header.items() if k != "dicom_subject"}
-    text = repr(facts)
-    for keyword in ("PatientName", "PatientID", "PatientBirthDate", "InstitutionName", "OperatorsName"):
-        assert phi[keyword] not in text
-    assert facts["BodyPartExamined"] == "JAW" and facts["KVP"] == 90.0 and facts["Modality"] == "CT"
-    assert facts["SeriesInstanceUID"] and facts["StudyInstanceUID"]
+            assert series.subject_tags[keyword] == value
+    for facts in (series.header, series.volume.header):
+        text = repr(facts)
+        for keyword in ("PatientName", "PatientID", "PatientBirthDate", "InstitutionName",
+                        "OperatorsName"):
+            assert phi[keyword] not in text
+        assert facts["BodyPartExamined"] == "JAW" and facts["KVP"] == 90.0 and facts["Modality"] == "CT"
+    assert series.header["SeriesInstanceUID"] and series.header["StudyInstanceUID"]
+    # the volume that every later stage receives carries no instance UID at all
+    uids = [v for k, v in series.header.items() if k.endswith("UID") and k != "SOPClassUID"]
+    assert uids and not any(uid in repr(series.volume.header) for uid in uids)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -365,7 +368,7 @@ def test_each_rejection_names_its_series_and_the_others_still_read(tmp_path, mon
     orphans = [r for r in refs if r.series_uid is None]
     assert len(orphans) == 1 and "unreadable DICOM header" in orphans[0].problems[0]
     with pytest.raises(SeriesRejected, match="unreadable DICOM header"):
-        read_series(orphans[0])
+        read_series(orphans[0]).volume
 
     pixel_reads = []
     real_iter_pixels = dicom_reader.iter_pixels
@@ -377,12 +380,12 @@ def test_each_rejection_names_its_series_and_the_others_still_read(tmp_path, mon
     monkeypatch.setattr(dicom_reader, "iter_pixels", recording_iter_pixels)
     for name, reason in expected.items():
         with pytest.raises(SeriesRejected) as excinfo:
-            read_series(by_name[name])
+            read_series(by_name[name]).volume
         message = str(excinfo.value)
         assert f"'{name}'" in message and reason in message and "\n" not in message, message
         if name == "huge":  # rejected from the headers, before any pixel data is read
             assert not [c for c in pixel_reads if "huge" in c]
-    volume = read_series(by_name["good"])
+    volume = read_series(by_name["good"]).volume
     assert len([c for c in pixel_reads if "good" in c]) == SHAPE[0]
     assert_same_grid(volume, truth)
     np.testing.assert_array_equal(volume.array, truth.array)
@@ -398,10 +401,10 @@ def test_stacks_in_two_orientations_under_one_uid_become_two_parts(tmp_path):
     assert [(r.part, len(r.files)) for r in refs] == [(1, SHAPE[0]), (2, 5)]
     assert len({r.key for r in refs}) == 2
     for ref, truth in zip(refs, (axial, coronal)):
-        volume = read_series(ref)
-        assert_same_grid(volume, truth)
-        np.testing.assert_array_equal(volume.array, truth.array)
-        assert volume.header["series_key"] == ref.key
+        series = read_series(ref)
+        assert_same_grid(series.volume, truth)
+        np.testing.assert_array_equal(series.volume.array, truth.array)
+        assert series.header["series_key"] == ref.key
 
 
 def test_transfer_syntax_without_decoder_is_rejected_before_decoding(tmp_path):
@@ -417,17 +420,17 @@ def test_transfer_syntax_without_decoder_is_rejected_before_decoding(tmp_path):
     else:
         reason = "no installed decoder for transfer syntax JPEG-LS Lossless"
     with pytest.raises(SeriesRejected, match=reason):
-        read_series(ref)
+        read_series(ref).volume
 
 
 def test_size_limit_is_configurable(tmp_path):
     write_ct_series(make_volume(seed=12), tmp_path, series_description="small")
     ref = only_series(tmp_path)
     with pytest.raises(SeriesRejected, match="too large: headers declare 13,824 voxels") as excinfo:
-        read_series(ref, max_voxels=10_000)
+        read_series(ref, max_voxels=10_000).volume
     copy = pickle.loads(pickle.dumps(excinfo.value))  # crosses process pools intact
     assert str(copy) == str(excinfo.value) and copy.reason == excinfo.value.reason
-    assert read_series(ref, max_voxels=12 * 32 * 36).shape == SHAPE
+    assert read_series(ref, max_voxels=12 * 32 * 36).volume.shape == SHAPE
 
 
 @pytest.mark.parametrize("cut", [200, 700, 1500])
@@ -439,7 +442,7 @@ def test_header_truncated_file_is_reported_not_skipped(tmp_path, cut):
     outcomes = {}
     for ref in discover_series(tmp_path):
         try:
-            read_series(ref)
+            read_series(ref).volume
             outcomes[ref.description] = "ok"
         except SeriesRejected as exc:
             outcomes[ref.description or "orphan"] = str(exc)
@@ -469,7 +472,7 @@ def test_damaged_headers_give_a_volume_or_a_rejection_never_a_crash(tmp_path, en
         refs = discover_series(folder)
         for ref in refs:
             try:
-                volume = read_series(ref)
+                volume = read_series(ref).volume
                 if volume.shape == truth.shape:
                     # a changed position, spacing or orientation in one file disagrees with the
                     # other slices: a series that reads whole has the true geometry

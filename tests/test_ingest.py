@@ -71,12 +71,13 @@ def assert_same_grid(rec: store.Record, truth: Volume):
 
 
 def record_content(path) -> dict:
-    """Every dataset and attribute of a record file, except the ingest time."""
+    """Every dataset and attribute of a record file, except the ingest time and its costs
+    (seconds and megabytes measured while it ran)."""
     out = {}
     with h5py.File(path, "r") as f:
         def visit(name, obj):
             for key, value in obj.attrs.items():
-                if not (name == "provenance" and key == "time"):
+                if not (name == "provenance" and key in ("time", "costs")):
                     out[f"{name}@{key}"] = value.tolist() if isinstance(value, np.ndarray) else value
             if isinstance(obj, h5py.Dataset):
                 out[name] = obj[()].tobytes()

@@ -133,7 +133,7 @@ def test_meshes_of_the_default_specimen():
     from dentdb.teeth import split_teeth
 
     sp, seg = specimen(seed=0), segmented(seed=0)
-    instances, teeth = split_teeth(seg.labels, sp.volume)
+    instances, teeth, _ = split_teeth(seg.labels, sp.volume)
     meshes, params = build_meshes(seg.labels, instances, sp.volume)
     assert set(meshes) == {f"{g}/{s}" for g in ("structure", "tooth/1")
                            for s in ("enamel", "dentine", "pulp")} | {"tooth/1/outer"}
@@ -157,7 +157,7 @@ def test_meshes_of_two_teeth_in_a_bone_block():
 
     kw = {"contact": True, "tooth_types": ("mandibular_premolar", "mandibular_premolar")}
     sp, seg = specimen("bone_block", 0, **kw), segmented("bone_block", 0, **kw)
-    instances, _ = split_teeth(seg.labels, sp.volume)
+    instances, _, _ = split_teeth(seg.labels, sp.volume)
     meshes, params = build_meshes(seg.labels, instances, sp.volume,
                                   {"structures": ("bone",), "target_faces": 20000})
     assert sorted(meshes) == ["structure/bone"] + [f"tooth/{k}/{s}" for k in (1, 2)

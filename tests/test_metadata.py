@@ -6,8 +6,9 @@ import re
 import pytest
 
 from dentdb import metadata, schemas
-from dentdb.metadata import (DEIDENTIFICATION, ManifestError, MetadataError, hash_uid, parse_dicom_age,
-                             pseudonym, read_manifest, scrub_header, subject_metadata, validate)
+from dentdb.deid import DEIDENTIFICATION, DeidentificationError, hash_uid, pseudonym, scrub_header
+from dentdb.manifest import read_manifest
+from dentdb.metadata import ManifestError, MetadataError, parse_dicom_age, subject_metadata, validate
 
 SALT = b"0123456789abcdef-test-salt"
 OTHER_SALT = b"another-database-salt-000"
@@ -160,9 +161,9 @@ def test_pseudonyms_are_stable_salted_and_short():
     assert pseudonym("MRN-884214", SALT) != p
     assert hash_uid("MRN-884213", SALT) != p  # UIDs and subjects hash in separate domains
     assert hash_uid(SERIES_UID, SALT) == hash_uid(SERIES_UID, SALT) != hash_uid(SERIES_UID, OTHER_SALT)
-    with pytest.raises(MetadataError, match="salt must be at least 16 bytes"):
+    with pytest.raises(DeidentificationError, match="salt must be at least 16 bytes"):
         pseudonym("x", b"short")
-    with pytest.raises(MetadataError, match="empty subject identifier"):
+    with pytest.raises(DeidentificationError, match="empty subject identifier"):
         pseudonym("  ", SALT)
 
 
@@ -254,13 +255,12 @@ def identifying_header():
                                     "PerformingPhysicianName": "House^Greg"}],
         "ContrastBolusAgent": "none (Doe)",  # a value still holding the patient's name
         "series_key": SERIES_UID, "notes": [f"from {STUDY_UID}"],  # raw UIDs under other names
-        "dicom_subject": dicom_subject(),
         **PHI,
     }
 
 
 def test_scrub_header_removes_phi_and_keeps_characteristics():
-    scrubbed = scrub_header(identifying_header(), salt=SALT)
+    scrubbed = scrub_header(identifying_header(), salt=SALT, subject_tags=dicom_subject())
     assert_no_phi(scrubbed)
     for key in ("Modality", "Manufacturer", "ManufacturerModelName", "KVP", "ExposureTime",
                 "PatientPosition", "BodyPartExamined", "ImageType", "SOPClassUID",
@@ -270,7 +270,7 @@ def test_scrub_header_removes_phi_and_keeps_characteristics():
     assert scrubbed["SeriesInstanceUID"] == hash_uid(SERIES_UID, SALT)
     assert scrubbed["FrameOfReferenceUID"] == hash_uid(FRAME_UID, SALT)
     assert scrubbed["AnatomicRegionSequence"] == [{"CodeValue": "T-D0100", "CodeMeaning": "Jaw region"}]
-    for key in ("dicom_subject", "(0009,1010)", "(0010,0020)", "patient_name", "StudyDate",
+    for key in ("(0009,1010)", "(0010,0020)", "patient_name", "StudyDate",
                 "SeriesTime", "AcquisitionDateTime", "SeriesDescription", "ProtocolName", "StudyID",
                 "ContrastBolusAgent", "ReferencedImageSequence", "series_key", *PHI):
         assert key not in scrubbed, key
@@ -282,7 +282,7 @@ def test_scrub_header_without_salt_drops_uids_and_leaves_input_intact():
     assert not any(str(k).endswith("InstanceUID") or k == "FrameOfReferenceUID" for k in scrubbed)
     assert "SOPClassUID" in scrubbed
     assert header["PatientName"] == PHI["PatientName"]  # a copy, not in place
-    with pytest.raises(MetadataError, match="scrub_header: expected a dict"):
+    with pytest.raises(DeidentificationError, match="scrub_header: expected a dict"):
         scrub_header(["PatientName"])
 
 
@@ -312,14 +312,16 @@ def test_real_dicom_header_scrubbed_end_to_end(tmp_path):
     patient.update(PatientAge="034Y", PatientSex="F", EthnicGroup="Hispanic")
     volume = Volume(np.zeros((3, 6, 6), np.float32), (0.3, 0.3, 0.4))
     write_ct_series(volume, tmp_path / "scan", patient=patient)
-    header = read_series(discover_series([tmp_path])[0]).header
+    series = read_series(discover_series([tmp_path])[0])
+    header = series.header
     uids = sorted({v for k, v in header.items() if k.endswith("UID") and k != "SOPClassUID"}
-                  | {v for k, v in header["dicom_subject"].items() if k.endswith("UID")})
+                  | {v for k, v in series.subject_tags.items() if k.endswith("UID")})
     assert len(uids) >= 3  # study, series, frame of reference (+ SOP instance)
-    tags = {**{k: header[k] for k in ("StudyInstanceUID", "SeriesInstanceUID")}, **header["dicom_subject"]}
+    tags = {**{k: header[k] for k in ("StudyInstanceUID", "SeriesInstanceUID")}, **series.subject_tags}
     fields, warnings = subject_metadata(tags, None, SALT)
     assert (fields["age"], fields["gender"], fields["race"], warnings) == (34.0, "F", "hispanic", [])
-    kept = json.dumps([fields, scrub_header(header, salt=SALT)], default=str)
+    kept = json.dumps([fields, scrub_header(header, salt=SALT, subject_tags=series.subject_tags),
+                       series.volume.header], default=str)
     for value in [*patient.values(), "Doe", "Jane", *uids]:
         if value not in ("034Y", "F", "Hispanic"):  # retained patient characteristics
             assert value not in kept, value

@@ -131,7 +131,7 @@ def test_bone_block_with_two_teeth_in_contact():
     assert got["bone"] >= 0.985, got
     assert got["enamel"] >= 0.975 and got["dentine"] >= 0.97 and got["pulp"] >= 0.945, got
     # the crowns touch: one connected component, split into exactly two teeth
-    instances, teeth = split_teeth(seg.labels, sp.volume, {"tooth_types": list(kw["tooth_types"])})
+    instances, teeth, _ = split_teeth(seg.labels, sp.volume, {"tooth_types": list(kw["tooth_types"])})
     assert len(teeth) == 2 and instances.max() == 2
     assert [t["tooth_type"] for t in teeth] == list(kw["tooth_types"])
     for t in teeth:

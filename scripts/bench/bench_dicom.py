@@ -67,10 +67,10 @@ def main() -> None:
             write_time = time.perf_counter() - start
             ref = discover_series(folder)[0]
             t_bare = best_time(lambda: bare_read(paths), args.repeat)
-            t_read = best_time(lambda: read_series(ref), args.repeat)
-            t_all = best_time(lambda: read_series(discover_series(folder)[0]), args.repeat)
-            memory = peak_memory_ratio(lambda: read_series(discover_series(folder)[0]), volume_bytes)
-            assert np.array_equal(read_series(ref).array, array)
+            t_read = best_time(lambda: read_series(ref).volume, args.repeat)
+            t_all = best_time(lambda: read_series(discover_series(folder)[0]).volume, args.repeat)
+            memory = peak_memory_ratio(lambda: read_series(discover_series(folder)[0]).volume, volume_bytes)
+            assert np.array_equal(read_series(ref).volume.array, array)
             kind = "enhanced (1 file)" if enhanced else f"classic ({len(paths)} files)"
             print(f"{kind:22s} write {write_time:6.2f} s | bare pydicom read+stack {t_bare:6.3f} s | "
                   f"read_series {t_read:6.3f} s (x{t_read / t_bare:.2f}) | discover+read {t_all:6.3f} s "

@@ -82,7 +82,7 @@ def main() -> None:
     sk2_labels, sk2_means, t_sk2 = sklearn_labels(means_init=seg.means.reshape(-1, 1))
 
     t0 = time.perf_counter()
-    inst, _ = split_teeth(seg.labels, vol)
+    inst, _, _ = split_teeth(seg.labels, vol)
     meshes, _ = build_meshes(seg.labels, inst, vol)
     t_mesh = time.perf_counter() - t0
 
