@@ -2,40 +2,42 @@
 
 Rigid alignment (``shapemodel.align``), dense correspondence (``shapemodel.correspond``), Monge-patch
 height maps (``shapemodel.monge``), anatomical landmarks (``shapemodel.landmarks``), PCA / 2D-PCA /
-(2D)^2PCA priors in scikit-learn style (``shapemodel.pca``, ``shapemodel.pca2d``), their evaluation
-(``shapemodel.metrics``) and prior files, including statismo-compatible HDF5 (``shapemodel.io``).
-"""
-from .align import GroupAlignment, Registration, align_group, moment_frame, rigid_register
-from .correspond import correspond, correspond_group, tps_image_to_surface, transfer_points
-from .distances import surface_distances
-from .io import load_prior, read_statismo, write_prior, write_statismo_model
-from .landmarks import detect_landmarks, read_landmarks, write_landmarks
-from .monge import HeightMap, height_map, height_map_to_mesh
-from .pca import PCAShapeModel
-from .pca2d import TwoDPCAShapeModel, TwoSidedTwoDPCAShapeModel
+(2D)^2PCA priors as scikit-learn estimators (``shapemodel.pca``, ``shapemodel.pca2d``), their
+evaluation (``shapemodel.metrics``), prior files (``shapemodel.io``) and statismo-compatible HDF5
+(``shapemodel.statismo``).
 
-__all__ = [
-    "GroupAlignment",
-    "HeightMap",
-    "PCAShapeModel",
-    "Registration",
-    "TwoDPCAShapeModel",
-    "TwoSidedTwoDPCAShapeModel",
-    "align_group",
-    "correspond",
-    "correspond_group",
-    "detect_landmarks",
-    "height_map",
-    "height_map_to_mesh",
-    "load_prior",
-    "moment_frame",
-    "read_landmarks",
-    "read_statismo",
-    "rigid_register",
-    "surface_distances",
-    "tps_image_to_surface",
-    "transfer_points",
-    "write_landmarks",
-    "write_prior",
-    "write_statismo_model",
-]
+The names below are imported on first use (PEP 562): open3d, trimesh and scikit-learn take
+seconds to import, and reading a prior file needs none of them.
+"""
+from __future__ import annotations
+
+import importlib
+
+# public name -> the submodule that defines it
+_LAZY_NAMES = {
+    "GroupAlignment": "align", "Registration": "align", "align_group": "align", "moment_frame": "align",
+    "rigid_register": "align",
+    "correspond": "correspond", "correspond_group": "correspond", "tps_image_to_surface": "correspond",
+    "transfer_points": "correspond",
+    "surface_distances": "distances",
+    "load_prior": "io", "write_prior": "io",
+    "detect_landmarks": "landmarks", "read_landmarks": "landmarks", "write_landmarks": "landmarks",
+    "HeightMap": "monge", "height_map": "monge", "height_map_to_mesh": "monge",
+    "PCAShapeModel": "pca",
+    "TwoDPCAShapeModel": "pca2d", "TwoSidedTwoDPCAShapeModel": "pca2d",
+    "read_statismo": "statismo", "write_statismo_model": "statismo",
+}
+
+__all__ = sorted(_LAZY_NAMES)
+
+
+def __getattr__(name):
+    if name not in _LAZY_NAMES:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{_LAZY_NAMES[name]}", __name__), name)
+    globals()[name] = value  # later look-ups skip __getattr__
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY_NAMES))

@@ -21,7 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import linalg
-
+from sklearn.base import clone
+from sklearn.utils.validation import check_is_fitted
 
 
 @dataclass
@@ -101,7 +102,7 @@ def generalisation(model, X, masks=None, max_modes=None, distance="auto") -> Mod
     errors = np.full((len(n_modes), n_shapes), np.nan)
     for left_out in range(n_shapes):
         keep = np.arange(n_shapes) != left_out
-        fitted = model.clone().fit(X[keep], None if masks is None else masks[keep])
+        fitted = clone(model).fit(X[keep], masks=None if masks is None else masks[keep])
         target = np.where(observed[left_out], X[left_out], np.nan)
         usable = n_modes[n_modes <= fitted.n_components_]
         if np.isfinite(target[fitted.mask_]).all():
@@ -117,12 +118,33 @@ def generalisation(model, X, masks=None, max_modes=None, distance="auto") -> Mod
                    "model_type": model.model_type})
 
 
+def reconstruction_errors(model, X, masks=None, n_modes=None, distance="auto") -> np.ndarray:
+    """Distance (data units, mm) of each shape to its reconstruction by a fitted model, (M,).
+
+    A shape is reconstructed from its valid values (``masks`` True and not NaN) with the leading
+    ``n_modes`` modes (default all) and compared on those values, as in :func:`generalisation`.
+    """
+    X = np.asarray(X, dtype=np.float64)
+    target = X if masks is None else np.where(np.asarray(masks, dtype=bool), X, np.nan)
+    return shape_distances(model.reconstruct(target, n_modes=n_modes), target, distance)
+
+
+def neg_reconstruction_error(model, X, y=None) -> float:
+    """Scorer for model selection: minus the mean reconstruction error of shapes ``X`` (mm).
+
+    With held-out shapes (``GridSearchCV(..., scoring=neg_reconstruction_error)``) this is the
+    cross-validated generalisation of the model; greater is better, as scikit-learn scorers are.
+    ``y`` is ignored.
+    """
+    return -float(reconstruction_errors(model, X).mean())
+
+
 def specificity(model, X, masks=None, n_samples=200, max_modes=None, rng=0, distance="auto") -> ModeCurve:
     """Mean distance S(k) of ``n_samples`` random model shapes to their nearest training shape (mm).
 
     ``model`` must be fitted on the training shapes ``X``; samples are standard normal in SD units.
     """
-    model._check_fitted()
+    check_is_fitted(model)
     X = np.asarray(X, dtype=np.float64)
     training = X if masks is None else np.where(np.asarray(masks, dtype=bool), X, np.nan)
     n_modes = _mode_counts(model.n_components_, max_modes)
@@ -216,7 +238,7 @@ def compare_models(models: dict, X, masks=None, max_modes=10, n_samples=200, rng
     """
     results = {}
     for label, model in models.items():
-        fitted = model.clone().fit(X, masks)
+        fitted = clone(model).fit(X, masks=masks)
         variance = compactness(fitted)
         keep = variance.n_modes <= max_modes
         total = fitted.total_variance_

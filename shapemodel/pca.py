@@ -7,107 +7,47 @@ model of this form, so projection, reconstruction, sampling, evaluation and expo
 
 Data are arrays ``(M, *feature_shape)``: height maps ``(M, n, m)``, corresponded point sets
 ``(M, N, 3)`` (flattened x0, y0, z0, x1, ... as statismo does) or plain vectors ``(M, D)``.
-Missing values (``masks`` False or NaN) are handled by :func:`prepare_training_data`: the model is
-built on the pixels valid in at least ``min_valid_fraction`` of the shapes (the model mask); inside
-it, a shape's missing pixels are filled (documented in ``fill``); outside it the model returns NaN.
+Missing values (``masks`` False or NaN) are handled by :func:`shapemodel.training.prepare_training_data`:
+the model is built on the pixels valid in at least ``min_valid_fraction`` of the shapes (the model
+mask); inside it, a shape's missing pixels are filled (documented in ``fill``); outside it the
+model returns NaN.
 Variances use the unbiased 1/(M-1) normalisation, as statismo does.
+
+The models are scikit-learn estimators (``get_params``, ``set_params``, ``sklearn.base.clone``,
+``check_is_fitted``), so model selection works as for any transformer. Choosing the number of
+modes by cross-validated generalisation (held-out reconstruction error in mm) keeps the fewest
+modes whose error is within one standard error of the best (``std_test_score`` is the spread
+over the 5 folds, divided by sqrt(5 - 1) it is the standard error of their mean):
+
+>>> import numpy as np
+>>> from sklearn.model_selection import GridSearchCV, KFold
+>>> from shapemodel.metrics import crown_population, neg_reconstruction_error
+>>> population = crown_population(n_shapes=30, shape=(24, 24), n_fields=4, noise_sd=0.01, rng=0)
+>>> def fewest_modes_within_one_se(results):
+...     best = np.argmax(results["mean_test_score"])
+...     standard_error = results["std_test_score"][best] / np.sqrt(5 - 1)
+...     good = results["mean_test_score"] >= results["mean_test_score"][best] - standard_error
+...     return int(np.flatnonzero(good)[np.argmin(np.asarray(results["param_n_components"])[good])])
+>>> search = GridSearchCV(PCAShapeModel(), {"n_components": [2, 3, 4, 5, 6]},
+...                       scoring=neg_reconstruction_error, cv=KFold(5, shuffle=True, random_state=0),
+...                       refit=fewest_modes_within_one_se)
+>>> search.fit(population.heights).best_params_
+{'n_components': 4}
 """
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
-from scipy import linalg, ndimage
+from scipy import linalg
+from sklearn.base import BaseEstimator, TransformerMixin
+from sklearn.utils.validation import check_array, check_is_fitted
 
-FILL_METHODS = ("mean", "nearest", "pca")
-# Iterative (EM-PCA) fill: stop when no filled value moves more than this fraction of the data's sd.
-FILL_TOLERANCE = 1e-4
-FILL_MAX_ITERATIONS = 500
+from .io import load_prior, write_prior
+from .training import prepare_training_data
+
 # Modes whose variance is below this fraction of the largest are numerically zero (rank deficiency).
 RELATIVE_VARIANCE_TOLERANCE = 1e-10
-
-
-def prepare_training_data(X, masks=None, *, min_valid_fraction=1.0, fill="mean", fill_modes=3):
-    """Validate training shapes, choose the model mask and fill missing values inside it.
-
-    Parameters
-    ----------
-    X : array_like, shape (M, *feature_shape)
-        Training shapes; NaN marks a missing value.
-    masks : array_like of bool, shape (M, *feature_shape), optional
-        True where a value is valid (e.g. a height map's valid region). Combined with ``isfinite(X)``.
-    min_valid_fraction : float in (0, 1]
-        A feature enters the model mask if valid in at least this fraction of the shapes:
-        1.0 is the intersection of the masks, any value <= 1/M their union.
-    fill : {"mean", "nearest", "pca"}
-        How a shape's missing values inside the model mask are filled before the decomposition:
-        "mean" uses the mean of the valid values of the other shapes at that feature (one
-        imputation step; it under-estimates variance where data are missing and can add spurious
-        modes), "nearest" the shape's own nearest valid pixel (Euclidean distance transform; 2-D
-        height maps only), "pca" iterates a rank-``fill_modes`` PCA fit of all shapes and replaces
-        the missing values by their reconstruction until they settle (EM-PCA / hard impute; the
-        choice when masks differ a lot). With the default intersection mask nothing is filled.
-    fill_modes : int
-        Rank of the "pca" fill: the number of modes that are trusted to predict missing values.
-
-    Returns
-    -------
-    filled : ndarray, float64, shape (M, *feature_shape)
-        Training data with missing values inside the model mask filled and NaN outside it.
-    model_mask : ndarray of bool, shape feature_shape
-    """
-    X = np.asarray(X, dtype=np.float64)
-    if X.ndim < 2 or X.shape[0] < 2:
-        raise ValueError(f"X: need an array (M >= 2 shapes, *feature_shape), got shape {X.shape}")
-    if not 0.0 < min_valid_fraction <= 1.0:
-        raise ValueError(f"min_valid_fraction: must be in (0, 1], got {min_valid_fraction}")
-    if fill not in FILL_METHODS:
-        raise ValueError(f"fill: must be one of {FILL_METHODS}, got {fill!r}")
-    valid = np.isfinite(X)
-    if masks is not None:
-        masks = np.asarray(masks, dtype=bool)
-        if masks.shape != X.shape:
-            raise ValueError(f"masks: shape {masks.shape} does not match X shape {X.shape}")
-        valid &= masks
-    fraction_valid = valid.mean(axis=0)
-    model_mask = fraction_valid >= min_valid_fraction - 1e-12
-    if not model_mask.any():
-        raise ValueError(f"masks: no feature is valid in {min_valid_fraction:.0%} of the shapes")
-    filled = np.where(valid, X, np.nan)
-    missing = ~valid & model_mask
-    if missing.any():
-        if fill in ("mean", "pca"):
-            feature_mean = np.nanmean(np.where(model_mask, filled, 0.0), axis=0)
-            filled = np.where(missing, feature_mean, filled)
-            if fill == "pca":
-                filled[:, model_mask] = _low_rank_fill(filled[:, model_mask], missing[:, model_mask], fill_modes)
-        else:
-            if X.ndim != 3:
-                raise ValueError(f"fill='nearest' needs 2-D height maps (M, n, m), got shape {X.shape}")
-            for i in np.flatnonzero(missing.reshape(len(X), -1).any(axis=1)):
-                if not valid[i].any():
-                    raise ValueError(f"X: shape {i} has no valid pixel to fill from")
-                _, (rows, cols) = ndimage.distance_transform_edt(~valid[i], return_indices=True)
-                filled[i] = np.where(missing[i], filled[i][rows, cols], filled[i])
-    filled[:, ~model_mask] = np.nan
-    return filled, model_mask
-
-
-def _low_rank_fill(data, missing, n_modes):
-    """Iteratively replace ``missing`` entries of ``data`` (M, D) by their rank-n PCA reconstruction."""
-    if not isinstance(n_modes, (int, np.integer)) or not 1 <= n_modes <= len(data) - 2:
-        raise ValueError(f"fill_modes: must be an int in 1..{len(data) - 2} (M - 2), got {n_modes!r}")
-    data = data.copy()
-    tolerance = FILL_TOLERANCE * max(float(np.std(data[~missing])), np.finfo(float).tiny)
-    for _ in range(FILL_MAX_ITERATIONS):
-        mean = data.mean(axis=0)
-        left, singular_values, right = linalg.svd(data - mean, full_matrices=False)
-        low_rank = mean + (left[:, :n_modes] * singular_values[:n_modes]) @ right[:n_modes]
-        change = np.abs(low_rank[missing] - data[missing]).max()
-        data[missing] = low_rank[missing]
-        if change < tolerance:
-            break
-    return data
 
 
 def choose_n_components(variances, total_variance, n_components, parameter="n_components"):
@@ -162,8 +102,11 @@ def principal_modes(centred):
     return modes, variances, total_variance
 
 
-class LinearShapeModel:
-    """A fitted linear Gaussian shape model; base of PCA, 2D-PCA and (2D)^2PCA.
+class LinearShapeModel(TransformerMixin, BaseEstimator):
+    """A linear Gaussian shape model, base of PCA, 2D-PCA and (2D)^2PCA (a scikit-learn transformer).
+
+    Subclasses set ``model_type``, take their parameters in ``__init__`` (stored as given) and
+    implement ``fit``; a fitted model can also be built from its arrays with :meth:`from_arrays`.
 
     Fitted attributes
     -----------------
@@ -172,66 +115,110 @@ class LinearShapeModel:
         2D-PCA modes D_l B^T may not be (shapes are NaN there whatever the modes hold).
     explained_variance_ : ndarray (k,), variance of each mode (mm^2 for data in mm).
     explained_variance_ratio_ : ndarray (k,), variance over the total variance of the training data.
+    n_components_ : int, k.
     total_variance_ : float, total variance of the (filled) training data inside the mask.
     noise_variance_ : float, isotropic noise variance (0: a plain PCA model).
     feature_shape_ : tuple, shape of one training item, e.g. (n, m) or (N, 3).
+    n_features_in_ : int, values per shape (the product of ``feature_shape_``).
     mask_ : ndarray of bool, feature_shape_, features the model describes.
+    n_samples_ : int, number of training shapes.
     training_coefficients_ : ndarray (M, k), training shapes' coefficients in SD units.
     params_ : dict, every parameter that shaped the model.
     """
 
     model_type = "linear"
 
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.input_tags.allow_nan = True  # NaN marks a missing value (see prepare_training_data)
+        return tags
+
     # ---- construction -------------------------------------------------------------------------
-    def get_params(self) -> dict:
-        """Constructor parameters (scikit-learn style)."""
-        return {}
+    @classmethod
+    def from_arrays(cls, mean, components, explained_variance, *, total_variance, n_samples, mask=None,
+                    noise_variance=0.0, training_coefficients=None, params=None, model_params=None):
+        """A fitted model from its arrays, as prior and statismo files store them.
 
-    def clone(self):
-        """An unfitted model with the same constructor parameters."""
-        return type(self)(**self.get_params())
+        Parameters
+        ----------
+        mean : array_like, feature_shape
+            Mean shape; its shape is the model's feature shape. Ignored outside ``mask``.
+        components : array_like, (k, *feature_shape) or (k, D)
+            Orthonormal modes.
+        explained_variance : array_like, (k,)
+            Variance of each mode.
+        total_variance : float
+            Total variance of the training data (the denominator of ``explained_variance_ratio_``).
+        n_samples : int
+            Number of training shapes.
+        mask : array_like of bool, feature_shape, optional
+            Features the model describes; default all.
+        noise_variance : float
+            Isotropic noise variance (probabilistic PCA); 0 for a plain PCA model.
+        training_coefficients : array_like, (M, k), optional
+            Training shapes' coefficients in SD units; default none stored, shape (0, k).
+        params : dict, optional
+            Entries of ``params_`` beyond the model's own (e.g. where it was imported from).
+        model_params : dict, optional
+            Constructor parameters of the model (``get_params()`` of the model that was fitted).
+        """
+        mean = np.asarray(mean, dtype=np.float64)
+        model = cls(**(model_params or {}))
+        model._store_fit(mean=mean, components=components, explained_variance=explained_variance,
+                         total_variance=total_variance,
+                         mask=np.ones(mean.shape, bool) if mask is None else mask, n_samples=n_samples,
+                         noise_variance=noise_variance, params=params)
+        model.training_coefficients_ = (np.zeros((0, model.n_components_)) if training_coefficients is None
+                                        else np.asarray(training_coefficients, dtype=np.float64))
+        return model
 
-    def _set_fitted(self, *, mean, components, variances, total_variance, mask, feature_shape,
-                    n_samples, extra_params=None):
-        """Store a fitted model: mean (D,) (ignored outside ``mask``), orthonormal components (k, D)."""
-        self.feature_shape_ = tuple(int(s) for s in feature_shape)
+    @classmethod
+    def from_prior(cls, prior: dict, source="prior"):
+        """A fitted model from a :func:`shapemodel.io.load_prior` dict, of the class its model_type names.
+
+        The class is ``cls`` or one of its subclasses; ``source`` names the prior in error messages.
+        """
+        model_type = prior["model_type"]
+        classes = {model_class.model_type: model_class for model_class in _with_subclasses(cls)}
+        if model_type not in classes:
+            raise TypeError(f"{source}: holds a {model_type!r} model, not a {cls.__name__} "
+                            f"(model types: {', '.join(sorted(classes))})")
+        # the prior's model/<key> datasets are the model's own fitted arrays (2D-PCA bases)
+        own_arrays = {key.removeprefix("model/"): value for key, value in prior.items() if key.startswith("model/")}
+        return classes[model_type].from_arrays(
+            prior["mean"], prior["modes"], prior["variances"], total_variance=prior["total_variance"],
+            n_samples=prior["n_training"], mask=prior["mask"], noise_variance=prior["noise_variance"],
+            training_coefficients=prior["training_coefficients"], params=prior["params"],
+            model_params=prior["model_params"], **own_arrays)
+
+    def _store_fit(self, *, mean, components, explained_variance, total_variance, mask, n_samples,
+                   noise_variance=0.0, params=None):
+        """Set the fitted attributes; mean and mask have the feature shape, components (k, D)."""
+        self.feature_shape_ = tuple(int(s) for s in np.shape(mean))
+        self.n_features_in_ = int(np.prod(self.feature_shape_))
         self.mask_ = np.asarray(mask, dtype=bool).reshape(self.feature_shape_)
         self._in_mask = self.mask_.ravel()
-        self._mean = np.where(self._in_mask, np.asarray(mean, dtype=np.float64).ravel(), 0.0)
-        self._components = np.asarray(components, dtype=np.float64).reshape(len(variances), -1)
-        self.explained_variance_ = np.asarray(variances, dtype=np.float64)
+        self.mean_ = np.where(self._in_mask, np.asarray(mean, dtype=np.float64).ravel(), np.nan)
+        self._mean_or_zero = np.where(self._in_mask, self.mean_, 0.0)  # what projections subtract
+        self.explained_variance_ = np.asarray(explained_variance, dtype=np.float64)
+        self.n_components_ = len(self.explained_variance_)
+        self.components_ = np.asarray(components, dtype=np.float64).reshape(self.n_components_, -1)
         self.total_variance_ = float(total_variance)
-        self.noise_variance_ = 0.0
+        self.explained_variance_ratio_ = self.explained_variance_ / self.total_variance_
+        self.noise_variance_ = float(noise_variance)
         self.n_samples_ = int(n_samples)
-        self.params_ = {"model_type": self.model_type, **self.get_params(), **(extra_params or {}),
-                        "n_components_kept": int(len(variances)), "n_training": int(n_samples)}
-        return self
+        self.params_ = {"model_type": self.model_type, **self.get_params(),
+                        "n_components_kept": self.n_components_, "n_training": self.n_samples_, **(params or {})}
 
-    def _check_fitted(self):
-        if not hasattr(self, "_mean"):
-            raise RuntimeError(f"{type(self).__name__}: call fit() before using the model")
+    def _training_array(self, X, y):
+        """Training shapes as float64 (M >= 2, *feature_shape); complex or sparse input is refused."""
+        X = check_array(X, dtype=np.float64, ensure_all_finite=False, allow_nd=True, ensure_min_samples=2)
+        if isinstance(y, np.ndarray) and y.dtype == bool and y.shape == X.shape:
+            # fit(X, masks) was the call before masks became keyword-only: refuse it, never ignore it
+            raise TypeError(f"{type(self).__name__}.fit: pass validity masks as fit(X, masks=masks); y is ignored")
+        return X
 
     # ---- fitted views -------------------------------------------------------------------------
-    @property
-    def n_components_(self) -> int:
-        self._check_fitted()
-        return len(self.explained_variance_)
-
-    @property
-    def explained_variance_ratio_(self) -> np.ndarray:
-        self._check_fitted()
-        return self.explained_variance_ / self.total_variance_
-
-    @property
-    def mean_(self) -> np.ndarray:
-        self._check_fitted()
-        return np.where(self._in_mask, self._mean, np.nan)
-
-    @property
-    def components_(self) -> np.ndarray:
-        self._check_fitted()
-        return self._components.copy()
-
     @property
     def mean_shape_(self) -> np.ndarray:
         """The mean shape in the feature shape (e.g. the mean height map), NaN outside the mask."""
@@ -245,13 +232,16 @@ class LinearShapeModel:
 
     # ---- projection, reconstruction, sampling ------------------------------------------------
     def _as_batch(self, X, name="X", dtype=np.float64):
-        X = np.asarray(X, dtype=dtype)
+        check_is_fitted(self)
+        X = check_array(X, dtype=dtype, ensure_all_finite=False, allow_nd=True, ensure_2d=False)
         single = X.shape == self.feature_shape_
         if single:
             X = X[None]
-        if X.shape[1:] != self.feature_shape_:
-            raise ValueError(f"{name}: expected shape {self.feature_shape_} or (M, *{self.feature_shape_}), "
-                             f"got {X.shape}")
+        if X.ndim < 2 or X.shape[1:] != self.feature_shape_:
+            n_features = int(np.prod(X.shape[1:])) if X.ndim >= 2 else X.size
+            raise ValueError(f"{name} has {n_features} features, but {type(self).__name__} is expecting "
+                             f"{self.n_features_in_} features as input (a shape {self.feature_shape_} or "
+                             f"shapes (M, *{self.feature_shape_}), got {X.shape})")
         return X, single
 
     def _coefficients(self, n_modes):
@@ -260,6 +250,10 @@ class LinearShapeModel:
         if not 1 <= n_modes <= self.n_components_:
             raise ValueError(f"n_modes: must be in 1..{self.n_components_}, got {n_modes}")
         return int(n_modes)
+
+    def fit_transform(self, X, y=None, *, masks=None):
+        """Fit, then the coefficients of the training shapes with the same masks, (M, k)."""
+        return self.fit(X, y, masks=masks).transform(X, masks=masks)
 
     def transform(self, X, masks=None, n_modes=None) -> np.ndarray:
         """Coefficients (SD units) of shapes, shape (M, k) or (k,) for a single shape.
@@ -270,7 +264,6 @@ class LinearShapeModel:
         With a noise variance s^2 > 0 (probabilistic PCA, as statismo models carry) the coefficients
         are the posterior mean (W^T W + s^2 I)^-1 W^T (x - mean), W = modes * sqrt(variances).
         """
-        self._check_fitted()
         X, single = self._as_batch(X)
         k = self._coefficients(n_modes)
         values = X.reshape(len(X), -1)
@@ -279,12 +272,12 @@ class LinearShapeModel:
             masks, _ = self._as_batch(masks, name="masks", dtype=bool)
             observed &= masks.reshape(len(X), -1)
         scale = np.sqrt(self.explained_variance_[:k])
-        weighted = self._components[:k].T * scale  # (D, k): coefficient -> displacement
+        weighted = self.components_[:k].T * scale  # (D, k): coefficient -> displacement
         # outside the model mask there are no data: the offset from the mean counts as zero there
-        deviation = np.where(observed, values - self._mean, 0.0)
+        deviation = np.where(observed, values - self._mean_or_zero, 0.0)
         noise = float(self.noise_variance_)
         # orthonormal modes: W^T W = diag(variances), so the posterior mean is a per-mode shrinkage
-        coefficients = deviation @ self._components[:k].T * (scale / (scale ** 2 + noise))
+        coefficients = deviation @ self.components_[:k].T * (scale / (scale ** 2 + noise))
         for i in np.flatnonzero((~observed & self._in_mask).any(axis=1)):
             rows = observed[i]
             if rows.sum() < k:
@@ -299,7 +292,7 @@ class LinearShapeModel:
 
         Fewer coefficients than modes are allowed (the rest are zero). NaN outside the model mask.
         """
-        self._check_fitted()
+        check_is_fitted(self)
         coefficients = np.asarray(coefficients, dtype=np.float64)
         single = coefficients.ndim == 1
         coefficients = np.atleast_2d(coefficients)
@@ -307,8 +300,8 @@ class LinearShapeModel:
         if coefficients.ndim != 2 or not 1 <= k <= self.n_components_:
             raise ValueError(f"coefficients: expected (M, k<= {self.n_components_}) or (k,), "
                              f"got shape {coefficients.shape}")
-        displacement = (coefficients * np.sqrt(self.explained_variance_[:k])) @ self._components[:k]
-        shapes = np.where(self._in_mask, self._mean + displacement, np.nan)
+        displacement = (coefficients * np.sqrt(self.explained_variance_[:k])) @ self.components_[:k]
+        shapes = np.where(self._in_mask, self._mean_or_zero + displacement, np.nan)
         shapes = shapes.reshape((len(coefficients),) + self.feature_shape_)
         return shapes[0] if single else shapes
 
@@ -318,7 +311,7 @@ class LinearShapeModel:
 
     def sample_coefficients(self, n_samples, rng=None, n_modes=None, sd_limit=None) -> np.ndarray:
         """Standard normal coefficients (n_samples, k); ``sd_limit`` truncates them to +/- sd_limit."""
-        self._check_fitted()
+        check_is_fitted(self)
         k = self._coefficients(n_modes)
         if sd_limit is not None and not sd_limit > 0:
             raise ValueError(f"sd_limit: must be positive (standard deviations), got {sd_limit}")
@@ -339,19 +332,19 @@ class LinearShapeModel:
     # ---- persistence --------------------------------------------------------------------------
     def save(self, path, **metadata) -> Path:
         """Write the model as a dentdb prior HDF5 file; ``metadata`` goes to :func:`shapemodel.io.write_prior`."""
-        from .io import write_prior
-
         return write_prior(path, self, **metadata)
 
     @classmethod
     def load(cls, path):
-        """Read a model written by :meth:`save` (any model type)."""
-        from .io import load_prior, model_from_prior
+        """Read a model written by :meth:`save`: a ``cls`` or a subclass, as the file's model_type says."""
+        return cls.from_prior(load_prior(path), source=path)
 
-        model = model_from_prior(load_prior(path))
-        if not isinstance(model, cls):
-            raise TypeError(f"{path}: holds a {type(model).__name__}, not a {cls.__name__}")
-        return model
+
+def _with_subclasses(cls):
+    """``cls`` and every class derived from it (the model types it can load)."""
+    yield cls
+    for subclass in cls.__subclasses__():
+        yield from _with_subclasses(subclass)
 
 
 class PCAShapeModel(LinearShapeModel):
@@ -363,7 +356,7 @@ class PCAShapeModel(LinearShapeModel):
         None keeps every non-zero mode (at most M - 1), an int that many, a float in (0, 1] the
         fewest modes explaining that fraction of the total variance.
     min_valid_fraction, fill, fill_modes :
-        Missing-data handling, see :func:`prepare_training_data`.
+        Missing-data handling, see :func:`shapemodel.training.prepare_training_data`.
     """
 
     model_type = "pca"
@@ -374,12 +367,12 @@ class PCAShapeModel(LinearShapeModel):
         self.fill = fill
         self.fill_modes = fill_modes
 
-    def get_params(self) -> dict:
-        return {"n_components": self.n_components, "min_valid_fraction": self.min_valid_fraction,
-                "fill": self.fill, "fill_modes": self.fill_modes}
+    def fit(self, X, y=None, *, masks=None):
+        """Fit on training shapes ``X`` (M, *feature_shape), optionally with validity ``masks``; returns self.
 
-    def fit(self, X, masks=None):
-        """Fit on training shapes ``X`` (M, *feature_shape); returns self."""
+        ``y`` is ignored (scikit-learn's transformer signature).
+        """
+        X = self._training_array(X, y)
         filled, model_mask = prepare_training_data(X, masks, min_valid_fraction=self.min_valid_fraction,
                                                    fill=self.fill, fill_modes=self.fill_modes)
         data = filled.reshape(len(filled), -1)[:, model_mask.ravel()]
@@ -390,8 +383,8 @@ class PCAShapeModel(LinearShapeModel):
         full_mean[model_mask.ravel()] = mean
         components = np.zeros((k, model_mask.size))  # a PCA mode does not move features without data
         components[:, model_mask.ravel()] = modes[:k]
-        self._set_fitted(mean=full_mean, components=components, variances=variances[:k],
-                         total_variance=total_variance, mask=model_mask, feature_shape=filled.shape[1:],
-                         n_samples=len(filled))
+        self._store_fit(mean=full_mean.reshape(model_mask.shape), components=components,
+                        explained_variance=variances[:k], total_variance=total_variance, mask=model_mask,
+                        n_samples=len(filled))
         self.training_coefficients_ = self.transform(filled)
         return self

@@ -27,7 +27,8 @@ from __future__ import annotations
 import numpy as np
 from scipy import linalg
 
-from .pca import LinearShapeModel, PCAShapeModel, choose_n_components, prepare_training_data
+from .pca import LinearShapeModel, PCAShapeModel, choose_n_components
+from .training import prepare_training_data
 
 
 def leading_eigenvectors(matrix, count):
@@ -49,7 +50,7 @@ class TwoDPCAShapeModel(LinearShapeModel):
         Final modes L: None all non-zero, an int that many, a float the fewest modes explaining
         that fraction of the total variance of the training height maps.
     min_valid_fraction, fill, fill_modes :
-        Missing-data handling, see :func:`shapemodel.pca.prepare_training_data`.
+        Missing-data handling, see :func:`shapemodel.training.prepare_training_data`.
 
     Fitted attributes (besides those of :class:`LinearShapeModel`)
     --------------------------------------------------------------
@@ -68,17 +69,35 @@ class TwoDPCAShapeModel(LinearShapeModel):
         self.fill = fill
         self.fill_modes = fill_modes
 
-    def get_params(self) -> dict:
-        return {"k": self.k, "n_components": self.n_components, "min_valid_fraction": self.min_valid_fraction,
-                "fill": self.fill, "fill_modes": self.fill_modes}
-
     def _row_basis(self, offsets):
         """Row-side projection A (n x K_rows), or None for one-sided 2D-PCA."""
         return None
 
-    def fit(self, X, masks=None):
-        """Fit on height maps ``X`` (M, n, m), optionally with validity ``masks``; returns self."""
-        X = np.asarray(X, dtype=np.float64)
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.input_tags.two_d_array = False  # a stack of height maps (M, n, m), not a data matrix
+        tags.input_tags.three_d_array = True
+        return tags
+
+    @classmethod
+    def from_arrays(cls, mean, components, explained_variance, *, column_basis, column_eigenvalues,
+                    feature_components, row_basis=None, **fitted):
+        """A fitted model from its arrays: those of :meth:`LinearShapeModel.from_arrays` (``fitted``)
+        and the 2D-PCA bases B (``column_basis``), the eigenvalues of G, the feature-matrix modes D_l
+        and, for (2D)^2PCA, A (``row_basis``)."""
+        model = super().from_arrays(mean, components, explained_variance, **fitted)
+        model.column_basis_ = np.asarray(column_basis, dtype=np.float64)
+        model.column_eigenvalues_ = np.asarray(column_eigenvalues, dtype=np.float64)
+        model.feature_components_ = np.asarray(feature_components, dtype=np.float64)
+        model.row_basis_ = None if row_basis is None else np.asarray(row_basis, dtype=np.float64)
+        return model
+
+    def fit(self, X, y=None, *, masks=None):
+        """Fit on height maps ``X`` (M, n, m), optionally with validity ``masks``; returns self.
+
+        ``y`` is ignored (scikit-learn's transformer signature).
+        """
+        X = self._training_array(X, y)
         if X.ndim != 3:
             raise ValueError(f"X: 2D-PCA needs height maps (M, n, m), got shape {X.shape}")
         if not isinstance(self.k, (int, np.integer)) or self.k < 1:
@@ -111,11 +130,10 @@ class TwoDPCAShapeModel(LinearShapeModel):
         self.column_eigenvalues_ = column_eigenvalues
         self.row_basis_ = row_basis
         self.feature_components_ = feature_components[:n_modes]
-        self._set_fitted(mean=mean, components=modes[:n_modes],
-                         variances=variances[:n_modes], total_variance=total_variance, mask=model_mask,
-                         feature_shape=filled.shape[1:], n_samples=n_shapes,
-                         extra_params={"k_used": int(column_basis.shape[1]),
-                                       "k_rows_used": None if row_basis is None else int(row_basis.shape[1])})
+        self._store_fit(mean=mean, components=modes[:n_modes], explained_variance=variances[:n_modes],
+                        total_variance=total_variance, mask=model_mask, n_samples=n_shapes,
+                        params={"k_used": int(column_basis.shape[1]),
+                                "k_rows_used": None if row_basis is None else int(row_basis.shape[1])})
         self.training_coefficients_ = self.transform(filled)
         return self
 
@@ -156,9 +174,6 @@ class TwoSidedTwoDPCAShapeModel(TwoDPCAShapeModel):
         super().__init__(k=k, n_components=n_components, min_valid_fraction=min_valid_fraction, fill=fill,
                          fill_modes=fill_modes)
         self.k_rows = k_rows
-
-    def get_params(self) -> dict:
-        return {**super().get_params(), "k_rows": self.k_rows}
 
     def _row_basis(self, offsets):
         if not isinstance(self.k_rows, (int, np.integer)) or self.k_rows < 1:

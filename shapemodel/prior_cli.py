@@ -9,6 +9,9 @@ Group results read from the store (``db.get_result(kind, name)``):
   ``record_ids`` (M,).
 
 The group's members are the result's records that match the ``--group`` query.
+
+The model classes (scikit-learn) are imported by the commands that fit models, so that
+``dentdb prior info`` starts fast.
 """
 from __future__ import annotations
 
@@ -16,12 +19,12 @@ import json
 from pathlib import Path
 
 import click
+import h5py
 import numpy as np
 
-from .io import GRID_KEYS, load_prior, model_from_prior, write_prior, export_npz, read_statismo, \
-    write_statismo_model
-from .pca import FILL_METHODS, PCAShapeModel
-from .pca2d import TwoDPCAShapeModel, TwoSidedTwoDPCAShapeModel
+from .io import GRID_KEYS, export_npz, load_prior, write_prior
+from .statismo import read_statismo, write_statismo_model
+from .training import FILL_METHODS
 
 SOURCE_KINDS = {"heightmaps": "heightmaps", "points": "correspondence"}
 METHODS = ("pca", "2dpca", "2d2pca")
@@ -62,6 +65,9 @@ def parse_n_components(text):
 
 def make_model(method, n_components=None, k=10, k_rows=10, min_valid_fraction=1.0, fill="mean", fill_modes=3):
     """An unfitted model for ``method`` in pca | 2dpca | 2d2pca."""
+    from .pca import PCAShapeModel
+    from .pca2d import TwoDPCAShapeModel, TwoSidedTwoDPCAShapeModel
+
     common = {"n_components": n_components, "min_valid_fraction": min_valid_fraction, "fill": fill,
               "fill_modes": fill_modes}
     if method == "pca":
@@ -130,7 +136,7 @@ def build_prior(db, out, *, group="", method="pca", source=None, n_components=No
     if training["kind"] != "heightmaps" and method != "pca":
         raise ValueError(f"--method: {method} works on height maps only; use pca for {training['label']}")
     model = make_model(method, n_components, k, k_rows, min_valid_fraction, fill, fill_modes)
-    model.fit(training["data"], training["masks"])
+    model.fit(training["data"], masks=training["masks"])
     attrs = training["attrs"]
     params = {"source": training["label"], "group": group, "method": method,
               "source_params": attrs.get("params", {}), "source_dentdb_version": attrs.get("dentdb_version", "")}
@@ -162,8 +168,6 @@ def evaluate_group(db, out_dir, *, group="", source=None, methods=("pca", "2dpca
 
 def describe(path) -> str:
     """A short human-readable summary of a prior or statismo file."""
-    import h5py
-
     with h5py.File(path, "r") as f:
         is_statismo = "version" in f and "representer" in f
     if is_statismo:
@@ -200,8 +204,11 @@ def export_prior(path, fmt, out) -> Path:
         if prior["data_kind"] != "points" or "faces" not in prior:
             raise ValueError(f"{path}: statismo export needs a point model with faces, this is a "
                              f"{prior['data_kind']} {prior['model_type']} prior")
+        from .pca import PCAShapeModel
+
         uris = list(prior["record_ids"]) or None
-        return write_statismo_model(out, model_from_prior(prior), prior["faces"], data_uris=uris)
+        return write_statismo_model(out, PCAShapeModel.from_prior(prior, source=path), prior["faces"],
+                                    data_uris=uris)
     raise ValueError(f"--format: must be npz or statismo, got {fmt!r}")
 
 

@@ -4,10 +4,17 @@ import numpy as np
 import pytest
 from sklearn.decomposition import PCA
 
-from shapemodel.metrics import (compactness, crown_population, generalisation, principal_angles,
-                                shape_distances, specificity)
-from shapemodel.pca import PCAShapeModel, prepare_training_data
+from shapemodel.metrics import (
+    compactness,
+    crown_population,
+    generalisation,
+    principal_angles,
+    shape_distances,
+    specificity,
+)
+from shapemodel.pca import PCAShapeModel
 from shapemodel.plots import plot_mode_curves, plot_prior_figures
+from shapemodel.training import prepare_training_data
 
 NOISE_SD = 0.01  # mm, iid pixel noise of the generated population
 
@@ -19,7 +26,7 @@ def population():
 
 @pytest.fixture(scope="module")
 def model(population):
-    return PCAShapeModel().fit(population.heights, population.masks)
+    return PCAShapeModel().fit(population.heights, masks=population.masks)
 
 
 def test_leading_modes_recover_the_generating_subspace(population, model):
@@ -72,13 +79,13 @@ def test_n_components_by_count_and_variance_fraction(population):
     with pytest.raises(ValueError, match="n_components"):
         PCAShapeModel(n_components=1.5).fit(population.heights)
     with pytest.raises(ValueError, match="masks"):
-        PCAShapeModel().fit(population.heights, population.masks[:, :10])
+        PCAShapeModel().fit(population.heights, masks=population.masks[:, :10])
 
 
 def test_generalisation_falls_and_specificity_follows_theory(population, model):
     """Styner et al. 2003: G(k) falls to the noise floor at the true dimension (4); S(k) rises."""
     heights, masks = population.heights[:30], population.masks[:30]
-    small = PCAShapeModel().fit(heights, masks)
+    small = PCAShapeModel().fit(heights, masks=masks)
     general = generalisation(PCAShapeModel(), heights, masks, max_modes=6)
     specific = specificity(small, heights, masks, n_samples=300, max_modes=6, rng=2)
     print("generalisation (mm):", np.round(general.value, 4))
@@ -103,7 +110,7 @@ def test_masks_intersection_and_partial_observations():
     population = crown_population(n_shapes=30, shape=(40, 40), n_fields=3, noise_sd=NOISE_SD,
                                   outline_sd=0.08, rng=2)
     masks = population.masks
-    model = PCAShapeModel(n_components=3).fit(population.heights, masks)
+    model = PCAShapeModel(n_components=3).fit(population.heights, masks=masks)
     np.testing.assert_array_equal(model.mask_, masks.all(axis=0))
     assert np.isnan(model.mean_shape_[~model.mask_]).all() and np.isfinite(model.mean_shape_[model.mask_]).all()
     reconstruction = model.reconstruct(population.heights)
@@ -126,7 +133,8 @@ def test_masks_intersection_and_partial_observations():
     union_fields = population.basis_fields.reshape(3, -1)[:, masks.any(axis=0).ravel()]
     errors = {}
     for fill in ("pca", "mean", "nearest"):
-        union = PCAShapeModel(n_components=3, min_valid_fraction=1 / 30, fill=fill).fit(population.heights, masks)
+        union = PCAShapeModel(n_components=3, min_valid_fraction=1 / 30, fill=fill).fit(population.heights,
+                                                                                         masks=masks)
         np.testing.assert_array_equal(union.mask_, masks.any(axis=0))
         angles = principal_angles(union.components_[:, union.mask_.ravel()], union_fields)
         errors[fill] = np.mean(np.abs(union.reconstruct(population.heights) - clean)[:, union.mask_])
@@ -183,7 +191,7 @@ def test_phantom_molar_crowns_are_explained_by_their_four_crown_parameters():
     heights, truth = np.array(maps), np.array(truth)
     train, test = slice(0, 16), slice(16, 20)
     for model in (PCAShapeModel(), TwoDPCAShapeModel(k=10)):
-        model.fit(heights[train], np.isfinite(heights[train]))
+        model.fit(heights[train], masks=np.isfinite(heights[train]))
         # The cusps are spheres whose reach grows with their height: the crown is a slightly
         # curved 4-parameter family, so a fifth, small mode finishes what the first four carry.
         assert model.explained_variance_ratio_[:4].sum() > 0.99, model.model_type
@@ -200,7 +208,7 @@ def test_phantom_molar_crowns_are_explained_by_their_four_crown_parameters():
 
 
 def test_truncated_sampling_rejects_a_limit_that_cannot_be_met(population):
-    model = PCAShapeModel(n_components=3).fit(population.heights, population.masks)
+    model = PCAShapeModel(n_components=3).fit(population.heights, masks=population.masks)
     samples = model.sample_coefficients(200, rng=0, sd_limit=1.5)
     assert np.abs(samples).max() <= 1.5 and np.abs(samples).max() > 1.0
     for bad in (0.0, -1.0):

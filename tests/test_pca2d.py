@@ -2,6 +2,7 @@
 subspace recovery and metrics side by side with PCA."""
 import numpy as np
 import pytest
+from sklearn.exceptions import NotFittedError
 
 from shapemodel.metrics import crown_population, generalisation, principal_angles, specificity
 from shapemodel.pca import PCAShapeModel
@@ -15,7 +16,7 @@ def population():
 
 def test_follows_equations_46_to_50(population):
     heights = population.heights
-    model = TwoDPCAShapeModel(k=6).fit(heights, population.masks)
+    model = TwoDPCAShapeModel(k=6).fit(heights, masks=population.masks)
     inside = model.mask_
     mean = np.nanmean(heights, axis=0)
     offsets = np.where(inside, heights - mean, 0.0)
@@ -80,7 +81,7 @@ def test_subspace_recovery_and_metrics_side_by_side(population):
     results = {}
     for name, model in (("pca", PCAShapeModel()), ("2dpca K=10", TwoDPCAShapeModel(k=10)),
                         ("2d2pca 10x10", TwoSidedTwoDPCAShapeModel(k=10, k_rows=10))):
-        model.fit(heights, masks)
+        model.fit(heights, masks=masks)
         inside = model.mask_.ravel()
         angles = principal_angles(model.components_[:4, inside], population.basis_fields.reshape(4, -1)[:, inside])
         general = generalisation(model, heights, masks, max_modes=5)
@@ -98,7 +99,7 @@ def test_subspace_recovery_and_metrics_side_by_side(population):
 
 def test_masks_and_bad_input():
     population = crown_population(n_shapes=20, shape=(30, 30), n_fields=3, outline_sd=0.08, rng=4)
-    model = TwoDPCAShapeModel(k=8, n_components=3).fit(population.heights, population.masks)
+    model = TwoDPCAShapeModel(k=8, n_components=3).fit(population.heights, masks=population.masks)
     np.testing.assert_array_equal(model.mask_, population.masks.all(axis=0))
     reconstruction = model.reconstruct(population.heights)
     assert np.isnan(reconstruction[:, ~model.mask_]).all() and np.isfinite(reconstruction[:, model.mask_]).all()
@@ -107,5 +108,5 @@ def test_masks_and_bad_input():
         TwoDPCAShapeModel().fit(population.heights.reshape(20, -1))
     with pytest.raises(ValueError, match="k_rows"):
         TwoSidedTwoDPCAShapeModel(k_rows=0).fit(population.heights)
-    with pytest.raises(RuntimeError, match="fit"):
+    with pytest.raises(NotFittedError, match="not fitted"):
         TwoDPCAShapeModel().transform(population.heights)

@@ -8,17 +8,18 @@ import jsonschema
 import numpy as np
 import pytest
 from click.testing import CliRunner
-
 from dentdb.schemas import load as load_schema
+
 from dentdb.store import RecordContent
 from dentdb.store import open as open_database
 from shapemodel import io as prior_io
-from shapemodel.io import describe_prior, export_npz, load_prior, read_statismo, write_prior
+from shapemodel.io import describe_prior, export_npz, load_prior, write_prior
 from shapemodel.metrics import crown_population
 from shapemodel.monge import HeightMap, viewing_frame
 from shapemodel.pca import PCAShapeModel
 from shapemodel.pca2d import TwoDPCAShapeModel, TwoSidedTwoDPCAShapeModel
 from shapemodel.prior_cli import prior
+from shapemodel.statismo import read_statismo
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +37,7 @@ def _grid():
                                    TwoSidedTwoDPCAShapeModel(k=6, k_rows=5, n_components=0.99)],
                          ids=lambda m: m.model_type)
 def test_round_trip_through_the_plain_loader(tmp_path, population, model):
-    model.fit(population.heights, population.masks)
+    model.fit(population.heights, masks=population.masks)
     ids = [f"rec{i:02d}" for i in range(16)]
     path = model.save(tmp_path / "prior.h5", grid=_grid(), record_ids=ids, group_query='jaw == "lower"',
                       source="heightmaps:test", params={"note": "unit test"})
@@ -66,7 +67,7 @@ def test_round_trip_through_the_plain_loader(tmp_path, population, model):
 
 def test_loader_runs_with_numpy_and_h5py_only(tmp_path, population):
     """The loader's source, executed with nothing but numpy, h5py and json, reads the same dict."""
-    path = PCAShapeModel().fit(population.heights, population.masks).save(tmp_path / "p.h5", grid=_grid())
+    path = PCAShapeModel().fit(population.heights, masks=population.masks).save(tmp_path / "p.h5", grid=_grid())
     namespace = {"np": np, "h5py": h5py, "json": json}
     exec(inspect.getsource(prior_io.load_prior), namespace)  # noqa: S102 - our own code, by design
     copied, original = namespace["load_prior"](path), load_prior(path)
@@ -83,7 +84,7 @@ def test_loader_runs_with_numpy_and_h5py_only(tmp_path, population):
 
 
 def test_npz_export(tmp_path, population):
-    model = TwoDPCAShapeModel(k=5).fit(population.heights, population.masks)
+    model = TwoDPCAShapeModel(k=5).fit(population.heights, masks=population.masks)
     path = model.save(tmp_path / "p.h5", grid=_grid())
     npz = np.load(export_npz(path, tmp_path / "p.npz"))
     prior = load_prior(path)
@@ -94,7 +95,7 @@ def test_npz_export(tmp_path, population):
 
 
 def test_bad_prior_input(tmp_path, population):
-    model = PCAShapeModel().fit(population.heights, population.masks)
+    model = PCAShapeModel().fit(population.heights, masks=population.masks)
     with pytest.raises(ValueError, match="record_ids: 2 ids for 16"):
         write_prior(tmp_path / "p.h5", model, record_ids=["a", "b"])
     with pytest.raises(ValueError, match="pixel_size"):
@@ -135,7 +136,7 @@ def test_prior_commands_on_a_store(tmp_path):
     built = load_prior(out)
     assert built["n_training"] == 7 and built["record_ids"].tolist() == ids[:7]
     assert built["grid/pixel_size"] == 0.15 and built["source"] == "heightmaps:molars"
-    expected = TwoDPCAShapeModel(k=8).fit(population.heights[:7], population.masks[:7])
+    expected = TwoDPCAShapeModel(k=8).fit(population.heights[:7], masks=population.masks[:7])
     np.testing.assert_allclose(built["variances"], expected.explained_variance_, rtol=1e-12)
     assert (tmp_path / "fig" / "modes.png").stat().st_size > 5000
 

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from shapemodel.io import read_statismo, write_statismo, write_statismo_model
 from shapemodel.pca import PCAShapeModel
+from shapemodel.statismo import read_statismo, write_statismo, write_statismo_model
 
 MANDIBLES = Path(__file__).resolve().parents[2] / "shared/data/statismo/mandibles.h5"
 
