@@ -20,7 +20,8 @@ from .loads import build_model, parse_load
 from .materials import REGIONS, load_materials
 from .model import InvalidModel
 from .quality import check_valid
-from .solve import FEBioNotInstalled, SolverFailed, run_febio, solve_linear, summarize
+from .results import ResultsError, febio_log_facts, read_febio_results, write_pdl_png, write_results_vtu
+from .solve import FEBioNotInstalled, SolverFailed, compare, find_febio, run_febio, solve_linear, summarize
 from .tetmesh import MeshingError, phantom_pair, phantom_surfaces, record_surfaces, tooth_model_mesh
 
 
@@ -50,18 +51,24 @@ def fea():
 @click.option("--pulp", type=click.Choice(["void", "region", "dentine"]), default="void", show_default=True)
 @click.option("--cortical", type=float, default=None, help="Cortical shell thickness (mm); default one bone material.")
 @click.option("--min-dihedral", type=float, default=1.0, show_default=True, help="Refuse meshes with a smaller dihedral angle (degrees).")
+@click.option("--steps", type=int, default=1, show_default=True,
+              help="FEBio load steps (1: linear small strain needs no ramp; more ramp the load, e.g. for contact).")
+@click.option("--allow-gap", is_flag=True, help="Contact: accept a push that does not close the gap (teeth never touch).")
+@click.option("--strict", is_flag=True, help="Fail instead of falling back (a pulp that does not mesh is filled as dentine).")
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="Output .feb file.")
 @click.option("--vtu", is_flag=True, help="Also write <out>.vtu with region ids for ParaView.")
 def export(record, db, tooth, neighbour, phantom_type, load_text, materials, override, order, size, pdl_thickness,
-           pdl_layers, pulp, cortical, min_dihedral, out, vtu):
+           pdl_layers, pulp, cortical, min_dihedral, steps, allow_gap, strict, out, vtu):
     """Mesh a tooth (or two for contact) with PDL and bone, apply a load, write an FEBio 4.0 deck."""
     try:
-        load = parse_load(load_text)
+        load = parse_load(load_text, allow_gap=allow_gap)
         mats = load_materials(materials, override)
     except ValueError as exc:
         _fail(str(exc))
     if pdl_layers < 2:
         _fail(f"--pdl-layers {pdl_layers}: at least two element layers across the PDL are required")
+    if steps < 1:
+        _fail(f"--steps {steps}: at least one load step is required")
     frame = None
     if phantom_type:
         try:
@@ -87,12 +94,17 @@ def export(record, db, tooth, neighbour, phantom_type, load_text, materials, ove
         source = {"db": str(db), "record": record, "tooth": tooth}
     try:
         tm = tooth_model_mesh(teeth, size=size, pdl_thickness=pdl_thickness, pdl_layers=pdl_layers, pulp=pulp,
-                              cortical_thickness=cortical, frame=frame)
+                              cortical_thickness=cortical, frame=frame, strict=strict)
         check_valid(tm.quality, min_dihedral_deg=min_dihedral, min_layers=2)
     except (MeshingError, ValueError) as exc:
         _fail(str(exc))
+    if "pulp_fallback" in tm.params:
+        click.echo(f"warning: {tm.params['pulp_fallback']} (--strict makes this an error)", err=True)
     out = Path(out)
-    model = build_model(tm, mats, load, order=int(order), stem=out.stem)
+    try:
+        model = build_model(tm, mats, load, order=int(order), stem=out.stem, time_steps=steps)
+    except ValueError as exc:
+        _fail(str(exc))
     model.params["source"] = source
     write_feb(model, out)
     q = tm.quality
@@ -104,7 +116,8 @@ def export(record, db, tooth, neighbour, phantom_type, load_text, materials, ove
                "units mm, N, MPa")
     if load.kind == "contact":
         info = model.params["load"]
-        click.echo(f"contact force {info['contact_force_N']:.3g} N: initial gap {1e3 * info['initial_gap_mm']:.3g} um "
+        click.echo(f"contact: FEBio sliding-elastic between the crowns; our check's contact force "
+                   f"{info['contact_force_N']:.3g} N: initial gap {1e3 * info['initial_gap_mm']:.3g} um "
                    f"({info['initial_gap_source']}), the push alone closes {1e3 * info['closing_without_contact_mm']:.3g} um")
     if vtu:
         click.echo(f"wrote {write_vtu(model, out.with_suffix('.vtu'))}")
@@ -119,37 +132,105 @@ def export(record, db, tooth, neighbour, phantom_type, load_text, materials, ove
 
 @fea.command("solve")
 @click.argument("feb", type=click.Path(exists=True, dir_okay=False))
-@click.option("--check", is_flag=True, help="Run the built-in scikit-fem linear-elastic check and write a VTU.")
-def solve(feb, check):
-    """Run FEBio on a deck (when febio4 is installed); --check solves it with our own solver."""
+@click.option("--check", is_flag=True, help="Also solve the deck with our own linear-elastic solver; with FEBio, "
+                                            "print the largest difference between the two.")
+@click.option("--febio", "febio_exe", default=None, help="FEBio executable (default: febio4 on PATH).")
+@click.option("--timeout", type=float, default=None, help="Stop FEBio after this many seconds.")
+@click.option("--quiet", is_flag=True, help="Do not stream FEBio's console output.")
+def solve(feb, check, febio_exe, timeout, quiet):
+    """Run FEBio on a deck and read its results back; --check solves it with our own solver too.
+
+    Writes beside the deck: FEBio's own files (<deck>.log, .xplt, logfiles), <deck>_febio.vtu
+    and <deck>_pdl_stress.png from FEBio's results, and <deck>_check.vtu from ours. A deck
+    exported from a database stores FEBio's results there too (kind fe_result).
+    """
+    feb = Path(feb)
     try:
-        log = run_febio(feb)
-        click.echo(f"FEBio finished normally: {log}")
+        model = read_feb(feb)
+    except (FebFormatError, InvalidModel) as exc:
+        _fail(str(exc))
+    summaries, solutions = {}, {}
+    try:
+        exe = find_febio(febio_exe)
     except FEBioNotInstalled as exc:
         click.echo(str(exc), err=True)
         if not check:
             sys.exit(2)
-    except SolverFailed as exc:
-        _fail(str(exc))
-    if not check:
-        return
-    try:
-        model = read_feb(feb)
-        sol = solve_linear(model)
-    except (FebFormatError, InvalidModel, SolverFailed) as exc:
-        _fail(str(exc))
-    summary = summarize(model, sol)
-    summary["solver"] = sol.params
-    vtu = Path(feb).with_name(Path(feb).stem + "_check.vtu")
-    write_vtu(model, vtu, point_data={"displacement": sol.displacement},
-              cell_data={"stress": sol.stress, "von_mises": sol.von_mises})
-    click.echo(json.dumps(summary, indent=1))
-    pdl = summary["parts"].get("pdl_part")
+        exe = None
+    if exe is not None:
+        echo = None if quiet else (lambda line: click.echo(f"febio | {line}", err=True))
+        click.echo(f"running {exe} on {feb} ...", err=True)
+        try:
+            run = run_febio(feb, exe, timeout=timeout, echo=echo)
+            sol = read_febio_results(feb, model)
+        except (SolverFailed, ResultsError) as exc:
+            _fail(str(exc))
+        log = run.log
+        sol.params.update(febio_log_facts(log), executable=exe, wall_s=run.wall_s, peak_memory_mb=run.peak_memory_mb)
+        solutions["febio"] = sol
+        summaries["febio"] = {**summarize(model, sol), "solver": sol.params}
+        stem = feb.with_name(feb.stem)
+        outputs = [write_results_vtu(model, sol, f"{stem}_febio.vtu")]
+        if "PDL" in model.element_sets:
+            outputs.append(write_pdl_png(model, sol, f"{stem}_pdl_stress.png",
+                                         title=f"{model.title}: FEBio, PDL hydrostatic stress on the root"))
+        stored = _store_febio_result(model, feb, sol, summaries["febio"])
+        click.echo(f"FEBio finished normally ({sol.params['wall_s']} s): {log}; wrote "
+                   + ", ".join(str(o) for o in outputs) + (f"; stored {stored}" if stored else ""))
+    if check:
+        try:
+            sol = solve_linear(model)
+        except SolverFailed as exc:
+            _fail(f"{feb}: {exc}")
+        solutions["check"] = sol
+        summaries["check"] = {**summarize(model, sol), "solver": sol.params}
+        vtu = write_results_vtu(model, sol, feb.with_name(feb.stem + "_check.vtu"))
+        click.echo(f"wrote {vtu}")
+    if len(summaries) == 1:
+        (name, summary), = summaries.items()
+        click.echo(json.dumps(summary, indent=1))
+    else:
+        summaries["difference"] = compare(model, solutions["check"], solutions["febio"])
+        click.echo(json.dumps(summaries, indent=1))
+    for name, summary in summaries.items():
+        if name != "difference":
+            _echo_headline("FEBio" if name == "febio" else "our solve", summary)
+    if "difference" in summaries:
+        worst = summaries["difference"]["largest"]
+        click.echo(f"FEBio vs our solve: largest difference {100 * worst['relative_difference']:.2f} % "
+                   f"({worst['what']}); displacement {100 * summaries['difference']['displacement_difference_rel']:.3f} %")
+
+
+def _echo_headline(solver: str, summary: dict) -> None:
+    parts = summary["parts"]
+    line = f"{solver}: max displacement {1e3 * summary['max_displacement_mm']:.3f} um"
+    pdl = parts.get("pdl_part")
     if pdl:
-        click.echo(f"max displacement {1e3 * summary['max_displacement_mm']:.2f} um; PDL von Mises max "
-                   f"{1e3 * pdl['max_von_mises_MPa']:.2f} kPa, hydrostatic {1e3 * pdl['min_hydrostatic_MPa']:.2f}"
-                   f"..{1e3 * pdl['max_hydrostatic_MPa']:.2f} kPa")
-    click.echo(f"wrote {vtu}")
+        line += (f"; PDL von Mises max {1e3 * pdl['max_von_mises_MPa']:.2f} kPa, hydrostatic "
+                 f"{1e3 * pdl['min_hydrostatic_MPa']:.2f}..{1e3 * pdl['max_hydrostatic_MPa']:.2f} kPa, principal "
+                 f"s3 min {1e3 * pdl['min_principal_MPa']:.2f} / s1 max {1e3 * pdl['max_principal_MPa']:.2f} kPa")
+    for name in ("enamel_part", "dentine_part"):
+        if name in parts:
+            line += f"; {name.split('_')[0]} von Mises max {parts[name]['max_von_mises_MPa']:.3g} MPa"
+    click.echo(line)
+
+
+def _store_febio_result(model, feb: Path, sol, summary: dict) -> str | None:
+    """Store FEBio's results beside the FE model in the database the deck was exported from."""
+    source = model.params.get("source") or {}
+    if "db" not in source or not Path(source["db"]).is_dir():
+        return None
+    from dentdb import store
+
+    name = f"{feb.stem}_febio"
+    elems, part_of = model.all_elements()
+    store.open(source["db"], create=False).put_result("fe_result", name, {
+        "nodes": np.asarray(model.nodes, np.float64), "elements": elems.astype(np.int64),
+        "part": part_of.astype(np.int16), "displacement": sol.displacement, "stress": sol.stress,
+        "principal": sol.principal, "von_mises": sol.von_mises},
+        {"feb": str(feb.resolve()), "parts": [p.name for p in model.parts], "summary": summary,
+         "units": "mm, N, MPa", "source": source})
+    return f"fe_result/{name} in {source['db']}"
 
 
 def main() -> None:  # pragma: no cover - `python -m fea.cli`

@@ -30,6 +30,7 @@ from dentdb.atomic import atomic_path, write_text
 from .model import (
     ELEMENT_NODES,
     FACET_FOR_ELEMENT,
+    ContactPair,
     FEModel,
     FixedBC,
     InvalidModel,
@@ -38,11 +39,14 @@ from .model import (
     NodalLoad,
     Part,
     SurfaceLoad,
+    rcm_order,
+    renumber_nodes,
     validate,
 )
 
 UNITS_COMMENT = "units: length mm, force N, stress and modulus MPa, time s (static: pseudo-time 0..1)"
 _PARAMS_PREFIX = "dentdb-params: "
+_CHECK_PREFIX = "dentdb-check: "
 
 
 def _num(x: float) -> str:
@@ -63,25 +67,26 @@ def _comment_safe(text: str) -> str:
     return re.sub("-{2,}", "-", text).rstrip("-")
 
 
-def default_logs(model: FEModel, stem: str, pdl_set: str | None = None) -> list[LogEntry]:
-    """Logfiles of node displacement, element stress and von Mises stress (all elements), plus
-    the same two stresses for the element set `pdl_set` when given. Files land beside the .feb."""
-    logs = [
-        LogEntry("node", "ux;uy;uz", f"{stem}_displacement.csv"),
-        LogEntry("element", "sx;sy;sz;sxy;syz;sxz", f"{stem}_stress.csv"),
-        LogEntry("element", "effective stress", f"{stem}_von_mises.csv"),
-    ]
-    if pdl_set is not None:
-        logs += [
-            LogEntry("element", "sx;sy;sz;sxy;syz;sxz", f"{stem}_{pdl_set}_stress.csv", pdl_set),
-            LogEntry("element", "effective stress", f"{stem}_{pdl_set}_von_mises.csv", pdl_set),
-        ]
-    return logs
+STRESS_LOG = "sx;sy;sz;sxy;syz;sxz;s1;s2;s3"
+# plotfile variables FEBio Studio shows for a solid model (contact ones only with contact)
+PLOT_VARIABLES = ("displacement", "stress", "Lagrange strain", "reaction forces")
+CONTACT_PLOT_VARIABLES = ("contact pressure", "contact gap")
 
 
-def feb_text(model: FEModel) -> str:
+def default_logs(stem: str) -> list[LogEntry]:
+    """The logfiles `fea.results` reads back: node displacement of every node and the stress
+    tensor with principal stresses of every element (files beside the .feb, named after `stem`)."""
+    return [LogEntry("node", "ux;uy;uz", f"{stem}_displacement.csv"),
+            LogEntry("element", STRESS_LOG, f"{stem}_stress.csv")]
+
+
+def feb_text(model: FEModel, node_order: str = "rcm", optimize_bw: bool = True) -> str:
     """The .feb document for a validated model (see `write_feb`)."""
     validate(model)
+    if node_order == "rcm":
+        model = renumber_nodes(model, rcm_order(model))
+    elif node_order != "given":
+        raise ValueError(f"node_order={node_order!r}: expected 'rcm' or 'given'")
     from dentdb import __version__
 
     params = json.dumps(model.params, sort_keys=True, default=str).replace("--", "\\u002d\\u002d")
@@ -89,25 +94,48 @@ def feb_text(model: FEModel) -> str:
            f"<!-- {_comment_safe(model.title)}: written by dentdb {__version__} (fea.febio); {UNITS_COMMENT} -->",
            f"<!-- {_PARAMS_PREFIX}{params} -->",
            '<febio_spec version="4.0">',
-           '\t<Module type="solid"/>',
-           "\t<Control>",
-           "\t\t<analysis>STATIC</analysis>",
-           f"\t\t<time_steps>{int(model.time_steps)}</time_steps>",
-           f"\t\t<step_size>{_num(1.0 / int(model.time_steps))}</step_size>",
-           '\t\t<solver type="solid"/>',
-           "\t</Control>",
-           "\t<Material>"]
+           '\t<Module type="solid"/>']
+    out += _control(model, optimize_bw) + _materials(model) + _mesh(model)
+    out += ["\t<MeshDomains>"]
+    out += [f'\t\t<SolidDomain name="{p.name}" mat="{p.material}"/>' for p in model.parts]
+    out += ["\t</MeshDomains>"] + _boundary(model) + _loads(model) + _contact(model)
+    out += ["\t<LoadData>",
+            '\t\t<load_controller id="1" name="ramp" type="loadcurve">',
+            "\t\t\t<interpolate>LINEAR</interpolate>",
+            "\t\t\t<extend>CONSTANT</extend>",
+            "\t\t\t<points><pt>0,0</pt><pt>1,1</pt></points>",
+            "\t\t</load_controller>",
+            "\t</LoadData>"]
+    out += _output(model) + ["</febio_spec>", ""]
+    return "\n".join(out)
+
+
+def _control(model: FEModel, optimize_bw: bool) -> list[str]:
+    # optimize_bw: without it FEBio's skyline solver (every build without MKL) factorises the
+    # stiffness in the given node order and a tooth model takes many minutes instead of seconds.
+    solver = ['\t\t<solver type="solid">', f"\t\t\t<optimize_bw>{int(optimize_bw)}</optimize_bw>", "\t\t</solver>"]
+    return ["\t<Control>",
+            "\t\t<analysis>STATIC</analysis>",
+            f"\t\t<time_steps>{int(model.time_steps)}</time_steps>",
+            f"\t\t<step_size>{_num(1.0 / int(model.time_steps))}</step_size>"] + solver + ["\t</Control>"]
+
+
+def _materials(model: FEModel) -> list[str]:
+    out = ["\t<Material>"]
     for i, m in enumerate(model.materials, start=1):
-        out.append(f'\t\t<material id="{i}" name="{m.name}" type="{m.type}">')
-        out.append(f"\t\t\t<density>{_num(m.density)}</density>")
-        out.append(f"\t\t\t<E>{_num(m.E)}</E>")
-        out.append(f"\t\t\t<v>{_num(m.v)}</v>")
-        out.append("\t\t</material>")
-    out += ["\t</Material>", "\t<Mesh>", '\t\t<Nodes name="nodes">']
+        out += [f'\t\t<material id="{i}" name="{m.name}" type="{m.type}">',
+                f"\t\t\t<density>{_num(m.density)}</density>",
+                f"\t\t\t<E>{_num(m.E)}</E>",
+                f"\t\t\t<v>{_num(m.v)}</v>",
+                "\t\t</material>"]
+    return out + ["\t</Material>"]
+
+
+def _mesh(model: FEModel) -> list[str]:
+    out = ["\t<Mesh>", '\t\t<Nodes name="nodes">']
     out += [f'\t\t\t<node id="{i + 1}">{_vec(p)}</node>' for i, p in enumerate(np.asarray(model.nodes, float))]
     out.append("\t\t</Nodes>")
-    offsets = model.part_offsets()
-    for p, start in zip(model.parts, offsets):
+    for p, start in zip(model.parts, model.part_offsets()):
         out.append(f'\t\t<Elements type="{p.element_type}" name="{p.name}">')
         out += [f'\t\t\t<elem id="{start + j + 1}">{_ids(e)}</elem>' for j, e in enumerate(np.asarray(p.elements))]
         out.append("\t\t</Elements>")
@@ -120,14 +148,23 @@ def feb_text(model: FEModel) -> str:
         out.append(f'\t\t<Surface name="{name}">')
         out += [f'\t\t\t<{ftype} id="{j + 1}">{_ids(f)}</{ftype}>' for j, f in enumerate(np.asarray(fac))]
         out.append("\t\t</Surface>")
-    out += ["\t</Mesh>", "\t<MeshDomains>"]
-    out += [f'\t\t<SolidDomain name="{p.name}" mat="{p.material}"/>' for p in model.parts]
-    out += ["\t</MeshDomains>", "\t<Boundary>"]
+    for c in model.contacts:
+        out += [f'\t\t<SurfacePair name="{c.name}">', f"\t\t\t<primary>{c.primary}</primary>",
+                f"\t\t\t<secondary>{c.secondary}</secondary>", "\t\t</SurfacePair>"]
+    return out + ["\t</Mesh>"]
+
+
+def _boundary(model: FEModel) -> list[str]:
+    out = ["\t<Boundary>"]
     for bc in model.fixed:
-        out.append(f'\t\t<bc name="{bc.name}" type="zero displacement" node_set="{bc.node_set}">')
-        out.append("\t\t\t" + "".join(f"<{d}_dof>{int(d in bc.dofs)}</{d}_dof>" for d in "xyz"))
-        out.append("\t\t</bc>")
-    out += ["\t</Boundary>", "\t<Loads>"]
+        out += [f'\t\t<bc name="{bc.name}" type="zero displacement" node_set="{bc.node_set}">',
+                "\t\t\t" + "".join(f"<{d}_dof>{int(d in bc.dofs)}</{d}_dof>" for d in "xyz"),
+                "\t\t</bc>"]
+    return out + ["\t</Boundary>"]
+
+
+def _loads(model: FEModel) -> list[str]:
+    out = ["\t<Loads>"]
     for load in model.surface_loads:
         out.append(f'\t\t<surface_load name="{load.name}" type="{load.kind}" surface="{load.surface}">')
         if load.kind == "traction":
@@ -137,39 +174,61 @@ def feb_text(model: FEModel) -> str:
             out.append(f'\t\t\t<pressure lc="{load.load_controller}">{_num(load.value)}</pressure>')
         out.append("\t\t</surface_load>")
     for load in model.nodal_loads:
-        out.append(f'\t\t<nodal_load name="{load.name}" type="nodal_force" node_set="{load.node_set}">')
-        out.append(f'\t\t\t<value lc="{load.load_controller}">{_vec(load.value)}</value>')
-        out.append("\t\t</nodal_load>")
-    out += ["\t</Loads>",
-            "\t<LoadData>",
-            '\t\t<load_controller id="1" name="ramp" type="loadcurve">',
-            "\t\t\t<interpolate>LINEAR</interpolate>",
-            "\t\t\t<extend>CONSTANT</extend>",
-            "\t\t\t<points><pt>0,0</pt><pt>1,1</pt></points>",
-            "\t\t</load_controller>",
-            "\t</LoadData>",
-            "\t<Output>",
-            '\t\t<plotfile type="febio">',
-            '\t\t\t<var type="displacement"/>',
-            '\t\t\t<var type="stress"/>',
-            "\t\t</plotfile>"]
+        out += [f'\t\t<nodal_load name="{load.name}" type="nodal_force" node_set="{load.node_set}">',
+                f'\t\t\t<value lc="{load.load_controller}">{_vec(load.value)}</value>',
+                "\t\t</nodal_load>"]
+    return out + ["\t</Loads>"]
+
+
+# Contact parameters written besides the ones a ContactPair sets: frictionless penalty contact
+# with automatic penalty scaling, two-pass (neither crown is the master), search radius 0.1 mm.
+_CONTACT_FIXED = (("laugon", "PENALTY"), ("auto_penalty", "1"), ("two_pass", "1"), ("search_radius", "0.1"),
+                  ("symmetric_stiffness", "0"))
+
+
+def _contact(model: FEModel) -> list[str]:
+    if not model.contacts:
+        return []
+    out = ["\t<Contact>"]
+    for c in model.contacts:
+        out.append(f'\t\t<contact name="{c.name}" type="sliding-elastic" surface_pair="{c.name}">')
+        out += [f"\t\t\t<{k}>{v}</{k}>" for k, v in _CONTACT_FIXED]
+        out += [f"\t\t\t<penalty>{_num(c.penalty)}</penalty>", f"\t\t\t<offset>{_num(c.offset_mm)}</offset>"]
+        # our own solve's stand-in for the contact (FEBio has no such parameter: kept in a comment)
+        out.append(f"\t\t\t<!-- {_CHECK_PREFIX}{json.dumps({'force_N': float(c.check_force_N), 'direction': [float(x) for x in c.direction]})} -->")
+        out.append("\t\t</contact>")
+    return out + ["\t</Contact>"]
+
+
+def _output(model: FEModel) -> list[str]:
+    variables = PLOT_VARIABLES + (CONTACT_PLOT_VARIABLES if model.contacts else ())
+    out = ["\t<Output>", '\t\t<plotfile type="febio">']
+    out += [f'\t\t\t<var type="{v}"/>' for v in variables]
+    out.append("\t\t</plotfile>")
     if model.logs:
         out.append("\t\t<logfile>")
         for log in model.logs:
             where = f' elem_set="{log.element_set}"' if log.element_set else ""
             out.append(f'\t\t\t<{log.kind}_data data="{log.data}" delim="," file="{log.file}"{where}/>')
         out.append("\t\t</logfile>")
-    out += ["\t</Output>", "</febio_spec>", ""]
-    return "\n".join(out)
+    return out + ["\t</Output>"]
 
 
-def write_feb(model: FEModel, path: str | Path) -> Path:
+def write_feb(model: FEModel, path: str | Path, node_order: str = "rcm", optimize_bw: bool = True) -> Path:
     """Validate `model` and write it as an FEBio 4.0 deck; returns the path.
+
+    Parameters
+    ----------
+    node_order : "rcm" (default) writes the nodes in reverse Cuthill-McKee order
+        (`fea.model.rcm_order`), "given" in the model's order. The deck read back with
+        `read_feb` has the written numbering.
+    optimize_bw : write FEBio's ``<optimize_bw>1</optimize_bw>`` solver option (FEBio reorders
+        the equations itself as well).
 
     Raises `fea.model.InvalidModel` (naming the offending set, element or facet) and writes
     nothing when the model is inconsistent.
     """
-    return write_text(path, feb_text(model), encoding="ISO-8859-1")
+    return write_text(path, feb_text(model, node_order, optimize_bw), encoding="ISO-8859-1")
 
 
 class FebFormatError(ValueError):
@@ -249,18 +308,21 @@ def _model_from_root(root: ET.Element, path: Path) -> FEModel:
     if root.tag != "febio_spec" or root.get("version") != "4.0":
         raise FebFormatError(f"root is <{root.tag} version={root.get('version')!r}>, expected febio_spec version 4.0")
     params, title = _read_comments(path)
-    _expect(root, {"Module", "Control", "Material", "Mesh", "MeshDomains", "Boundary", "Loads", "LoadData", "Output"}, "febio_spec")
+    _expect(root, {"Module", "Control", "Material", "Mesh", "MeshDomains", "Boundary", "Loads", "Contact", "LoadData",
+                   "Output"}, "febio_spec")
     if _child(root, "Module", "febio_spec").get("type") != "solid":
         raise FebFormatError("Module type must be 'solid'")
     time_steps = _read_control(_child(root, "Control", "febio_spec"))
     materials = _read_materials(_child(root, "Material", "febio_spec"))
-    nodes, parts, node_sets, element_sets, surfaces = _read_mesh(_child(root, "Mesh", "febio_spec"))
+    mesh = _child(root, "Mesh", "febio_spec")
+    nodes, parts, node_sets, element_sets, surfaces = _read_mesh(mesh)
     _read_domains(_child(root, "MeshDomains", "febio_spec"), parts)
     surface_loads, nodal_loads = _read_loads(root.find("Loads"))
     return FEModel(nodes=nodes, materials=materials, parts=parts, node_sets=node_sets, surfaces=surfaces,
                    element_sets=element_sets, fixed=_read_boundary(root.find("Boundary")),
                    surface_loads=surface_loads, nodal_loads=nodal_loads, logs=_read_logs(root.find("Output")),
-                   time_steps=time_steps, title=title, params=params)
+                   contacts=_read_contacts(root.find("Contact"), mesh), time_steps=time_steps, title=title,
+                   params=params)
 
 
 def _read_comments(path: Path) -> tuple[dict, str]:
@@ -282,8 +344,10 @@ def _read_comments(path: Path) -> tuple[dict, str]:
 
 def _read_control(control: ET.Element) -> int:
     _expect(control, {"analysis", "time_steps", "step_size", "solver"}, "Control")
-    if _child(control, "solver", "Control").get("type") != "solid":
+    solver = _child(control, "solver", "Control")
+    if solver.get("type") != "solid":
         raise FebFormatError("Control needs <solver type=\"solid\"/>")
+    _expect(solver, {"optimize_bw"}, "solver")
     return _number(_child(control, "time_steps", "Control").text, "time_steps", int)
 
 
@@ -339,7 +403,7 @@ def _read_parts(mesh: ET.Element) -> list[Part]:
 
 def _read_mesh(mesh: ET.Element):
     """(nodes, parts, node sets, element sets, surfaces), 0-based."""
-    _expect(mesh, {"Nodes", "Elements", "NodeSet", "ElementSet", "Surface"}, "Mesh")
+    _expect(mesh, {"Nodes", "Elements", "NodeSet", "ElementSet", "Surface", "SurfacePair"}, "Mesh")
     nodes, parts = _read_nodes(mesh), _read_parts(mesh)
     node_sets = {_attr(s, "name", "NodeSet"): _ints(s.text, f"NodeSet {s.get('name')}") - 1 for s in mesh.findall("NodeSet")}
     element_sets = {_attr(s, "name", "ElementSet"): _ints(s.text, f"ElementSet {s.get('name')}") - 1
@@ -421,6 +485,40 @@ def _read_loads(loads: ET.Element | None) -> tuple[list[SurfaceLoad], list[Nodal
         nodal_loads.append(NodalLoad(name, _attr(nl, "node_set", where), _floats(value.text, where),
                                      _number(value.get("lc", "1"), f"{where} lc", int)))
     return surface_loads, nodal_loads
+
+
+def _read_contacts(contact: ET.Element | None, mesh: ET.Element) -> list[ContactPair]:
+    if contact is None:
+        return []
+    pairs = {}
+    for sp in mesh.findall("SurfacePair"):
+        name = _attr(sp, "name", "SurfacePair")
+        _expect(sp, {"primary", "secondary"}, f"SurfacePair {name}")
+        pairs[name] = (_child(sp, "primary", f"SurfacePair {name}").text, _child(sp, "secondary", f"SurfacePair {name}").text)
+    _expect(contact, {"contact"}, "Contact")
+    contacts = []
+    for c in contact.findall("contact"):
+        name = _attr(c, "name", "contact")
+        where = f"contact {name}"
+        if c.get("type") != "sliding-elastic":
+            raise FebFormatError(f"{where}: type {c.get('type')!r} not supported")
+        pair = _attr(c, "surface_pair", where)
+        if pair not in pairs:
+            raise FebFormatError(f"{where}: surface_pair {pair!r} names no <SurfacePair>")
+        _expect(c, {k for k, _ in _CONTACT_FIXED} | {"penalty", "offset"}, where)
+        check = [x.text.strip()[len(_CHECK_PREFIX):] for x in c if not isinstance(x.tag, str)
+                 and x.text.strip().startswith(_CHECK_PREFIX)]
+        if len(check) != 1:
+            raise FebFormatError(f"{where}: no '{_CHECK_PREFIX.strip()}' comment (not written by dentdb)")
+        try:
+            info = json.loads(check[0])
+            force, direction = float(info["force_N"]), np.array(info["direction"], float)
+        except (ValueError, KeyError, TypeError):
+            raise FebFormatError(f"{where}: the '{_CHECK_PREFIX.strip()}' comment is not valid") from None
+        contacts.append(ContactPair(name, *pairs[pair], direction, force,
+                                    _number(c.findtext("offset", "0"), f"{where} offset"),
+                                    _number(c.findtext("penalty", "1"), f"{where} penalty")))
+    return contacts
 
 
 def _read_logs(output: ET.Element | None) -> list[LogEntry]:

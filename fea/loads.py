@@ -15,13 +15,15 @@ stress singularity); the patch traction is F / (patch area) so the resultant is 
   initial gap g0 is their separation along the push direction d, measured on the mesh, or the
   given `gap` (``gap=0`` declares teeth that touch, e.g. a CBCT pair whose contact the mesh
   cannot resolve: straight-edged triangles leave a chordal gap of ~size^2 / (8 x crown radius)
-  on each crown). The contact is a frictionless linear complementarity with one unknown, the
-  contact force R >= 0: with the closing c = c_push - R k of the patch-averaged normal
-  displacements (c_push from the push alone, k from a unit pair of contact forces, two solves
-  of `fea.solve.solve_linear`), the gap after loading g = g0 - c >= 0 and R g = 0, so
-  R = max(0, (c_push - g0) / k). R is written as equal and opposite tractions on the two contact
-  patches, so FEBio and our solver see the same statically equivalent model; when the push does
-  not close the gap, R = 0, no contact patch is written and the deck's title says so.
+  on each crown). The deck carries a frictionless FEBio contact (``sliding-elastic``, penalty)
+  between crown patches around the two contact points (radius `contact_radius_mm`), with an
+  offset of (measured - g0) so that FEBio sees the declared gap. Our own solver has no
+  contact: it applies the force R of a one-unknown linear complementarity instead, with the
+  closing c = c_push - R k of the patch-averaged normal displacements (c_push from the push
+  alone, k from a unit pair of contact forces, two solves of `fea.solve.solve_linear`), the gap
+  after loading g = g0 - c >= 0 and R g = 0, so R = max(0, (c_push - g0) / k), as equal and
+  opposite tractions on the two patches. A push that does not close the gap (R = 0) is refused
+  unless the load case allows it (``--allow-gap``): such a deck models two free teeth.
 
 The bone block's base nodes are fixed (zero displacement, all dofs).
 """
@@ -33,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .febio import default_logs
-from .model import FEModel, FixedBC, Material, Part, SurfaceLoad, boundary_facets
+from .model import ContactPair, FEModel, FixedBC, Material, Part, SurfaceLoad, boundary_facets
 from .materials import REGIONS
 from .tetmesh import ToothMesh, elevate_to_tet10
 
@@ -49,12 +51,14 @@ class LoadCase:
     n_cusps: int = 4
     cusp_separation_mm: float | None = None  # default: 0.3 x the crown's larger horizontal extent
     initial_gap_mm: float | None = None  # contact: None = measured on the mesh
+    contact_radius_mm: float = 1.5  # contact: radius of the FEBio contact patches
+    allow_gap: bool = False  # contact: accept a push that does not close the gap
 
 
 _NUMBER = r"([-+]?[0-9]*\.?[0-9]+(?:[eE][-+]?\d+)?)"
 
 
-def parse_load(text: str) -> LoadCase:
+def parse_load(text: str, allow_gap: bool = False) -> LoadCase:
     """'tipping:2N', 'occlusal:200N', 'contact:3N', 'contact:3N,gap=0mm' (units optional)."""
     m = re.fullmatch(r"\s*(tipping|occlusal|contact)\s*:\s*" + _NUMBER + r"\s*(?:N)?\s*(?:,\s*gap\s*=\s*" + _NUMBER
                      + r"\s*(?:mm)?\s*)?", text or "")
@@ -65,7 +69,8 @@ def parse_load(text: str) -> LoadCase:
         raise ValueError(f"--load {text!r}: force must be positive")
     if m.group(3) is not None and m.group(1) != "contact":
         raise ValueError(f"--load {text!r}: gap= applies only to the contact load")
-    return LoadCase(m.group(1), force, initial_gap_mm=None if m.group(3) is None else float(m.group(3)))
+    return LoadCase(m.group(1), force, initial_gap_mm=None if m.group(3) is None else float(m.group(3)),
+                    allow_gap=allow_gap)
 
 
 def crown_facets(tm: ToothMesh, tooth: int) -> np.ndarray:
@@ -135,11 +140,13 @@ def _tooth_parts(tm: ToothMesh, materials: dict[str, Material]):
 
 
 def build_model(tm: ToothMesh, materials: dict[str, Material], load: LoadCase | str, order: int = 1,
-                stem: str = "model", time_steps: int = 10) -> FEModel:
+                stem: str = "model", time_steps: int = 1) -> FEModel:
     """The FEBio-ready model of a tooth mesh with materials, a load case and the fixed base.
 
     Elements are grouped per region into parts (`<region>_part`, material `<region>`); the PDL
-    elements also form the element set "PDL" used by the logfiles. `order=2` gives tet10.
+    elements also form the element set "PDL". `order=2` gives tet10. `time_steps`: FEBio's
+    load steps (1: the linear small-strain case needs no ramp; more for a load ramp, e.g. with
+    contact).
     """
     from .quality import check_valid
 
@@ -158,7 +165,7 @@ def build_model(tm: ToothMesh, materials: dict[str, Material], load: LoadCase | 
         model.element_sets[PDL_SET] = np.arange(offsets[i], offsets[i + 1])
     info = _apply_load(model, tm, load)
     model.title = f"dentdb tooth model ({load.kind} {load.force_N:g} N{info.pop('title_note', '')})"
-    model.logs = default_logs(model, stem, PDL_SET if pdl_part else None)
+    model.logs = default_logs(stem)
     model.params = {"mesh": tm.params, "quality": tm.quality, "frame_to_lps": np.asarray(tm.frame).tolist(),
                     "materials": {m.name: {"E_MPa": m.E, "v": m.v, "type": m.type, "source": m.source} for m in mats},
                     "load": {"kind": load.kind, "force_N": load.force_N, **info},
@@ -242,8 +249,8 @@ def _apply_contact(model: FEModel, tm: ToothMesh, load: LoadCase) -> dict:
     d /= np.linalg.norm(d)
     push_f, push_c = _side_patch(tm, 0, -d, load.patch_radius_mm)
     a_c, b_c = closest_crown_points(tm)
-    a_f = patch(tm.nodes, crown_facets(tm, 0), a_c, load.patch_radius_mm)
-    b_f = patch(tm.nodes, crown_facets(tm, 1), b_c, load.patch_radius_mm)
+    a_f = patch(tm.nodes, crown_facets(tm, 0), a_c, load.contact_radius_mm)
+    b_f = patch(tm.nodes, crown_facets(tm, 1), b_c, load.contact_radius_mm)
     measured_gap = float((b_c - a_c) @ d)
     gap0 = measured_gap if load.initial_gap_mm is None else float(load.initial_gap_mm)
 
@@ -260,19 +267,25 @@ def _apply_contact(model: FEModel, tm: ToothMesh, load: LoadCase) -> dict:
         raise ValueError(f"contact load: the contact pair does not open the gap (compliance {compliance:.3g} mm/N)")
     # One-unknown linear complementarity: g = gap0 - closing_push + R compliance >= 0, R >= 0, R g = 0.
     contact = max(0.0, (closing_push - gap0) / compliance)
+    if contact == 0.0 and not load.allow_gap:
+        raise ValueError(f"contact:{load.force_N:g}N: the push closes {1e3 * closing_push:.3g} um of the "
+                         f"{1e3 * gap0:.3g} um gap, so the teeth never touch (raise the force, declare touching "
+                         "teeth with gap=0mm, or accept it with --allow-gap)")
     info = {"patches": {"push": _traction_patch(model, "push_patch", push_f, load.force_N * d)},
             "direction": d.tolist(), "contact_force_N": contact,
             "initial_gap_mm": gap0, "measured_gap_mm": measured_gap,
             "initial_gap_source": "measured on the mesh" if load.initial_gap_mm is None else "given",
             "closing_without_contact_mm": closing_push, "contact_compliance_mm_per_N": compliance,
             "gap_after_loading_mm": gap0 - closing_push + contact * compliance,
-            "contact_points_mm": [a_c.tolist(), b_c.tolist()],
-            "contact_model": "frictionless contact, linear complementarity of patch-averaged normal displacement "
-                             "with the initial gap"}
+            "contact_points_mm": [a_c.tolist(), b_c.tolist()], "contact_radius_mm": load.contact_radius_mm,
+            "contact_model": "FEBio: frictionless sliding-elastic penalty contact of the two crown patches, offset "
+                             "by (measured - initial gap); our check: linear complementarity of patch-averaged "
+                             "normal displacement with the initial gap, as equal and opposite tractions"}
+    model.surfaces["contact_a_patch"], model.surfaces["contact_b_patch"] = a_f, b_f
+    model.contacts.append(ContactPair("crown_contact", "contact_a_patch", "contact_b_patch", d, contact,
+                                      offset_mm=measured_gap - gap0))
     if contact > 0:
-        info["patches"]["contact_a"] = _traction_patch(model, "contact_a_patch", a_f, -contact * d)
-        info["patches"]["contact_b"] = _traction_patch(model, "contact_b_patch", b_f, contact * d)
-        info["title_note"] = f", contact force {contact:.3g} N"
+        info["title_note"] = f", contact force {contact:.3g} N in our check"
     else:
         info["title_note"] = (f", contact force 0 N: the push closes {1e3 * closing_push:.3g} um of the "
                               f"{1e3 * gap0:.3g} um gap")
@@ -283,7 +296,7 @@ def _with_loads(base: FEModel, loads: dict) -> FEModel:
     """A copy of `base` carrying only the given traction patches {name: (facets, force N)}."""
     from dataclasses import replace
 
-    m = replace(base, surfaces={}, surface_loads=[], logs=[])
+    m = replace(base, surfaces={}, surface_loads=[], logs=[], contacts=[])
     for name, (facets, force) in loads.items():
         _traction_patch(m, name, facets, np.asarray(force, float))
     return m

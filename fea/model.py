@@ -102,6 +102,27 @@ class LogEntry:
 
 
 @dataclass
+class ContactPair:
+    """Frictionless contact between two surfaces (FEBio ``sliding-elastic``, penalty method).
+
+    primary, secondary: surface names; offset_mm: added to FEBio's gap function, so that an
+    initial separation of `offset_mm` counts as touching (a mesh's chordal gap between teeth
+    declared touching); penalty: FEBio's penalty factor (scaled by its automatic penalty).
+    check_force_N: the contact force our own solver applies instead, as equal and opposite
+    tractions on the two surfaces along `direction` (unit, from primary to secondary): the
+    linear complementarity solution of `fea.loads` (0 when the load does not close the gap).
+    """
+
+    name: str
+    primary: str
+    secondary: str
+    direction: np.ndarray
+    check_force_N: float
+    offset_mm: float = 0.0
+    penalty: float = 1.0
+
+
+@dataclass
 class FEModel:
     """A complete static model; see the module docstring for conventions."""
 
@@ -115,7 +136,8 @@ class FEModel:
     surface_loads: list[SurfaceLoad] = field(default_factory=list)
     nodal_loads: list[NodalLoad] = field(default_factory=list)
     logs: list[LogEntry] = field(default_factory=list)
-    time_steps: int = 10
+    contacts: list[ContactPair] = field(default_factory=list)
+    time_steps: int = 1
     title: str = "dentdb model"
     params: dict = field(default_factory=dict)
 
@@ -147,6 +169,53 @@ class FEModel:
             if p.name == name:
                 return p
         raise KeyError(f"part {name!r} not in model (have {[p.name for p in self.parts]})")
+
+
+def renumber_nodes(model: FEModel, order: np.ndarray) -> FEModel:
+    """A copy of `model` whose node i is node ``order[i]`` of `model` (a permutation); elements,
+    node sets and surfaces are mapped, so it is the same model with other node ids."""
+    from dataclasses import replace
+
+    order = np.asarray(order, dtype=np.int64)
+    if not np.array_equal(np.sort(order), np.arange(len(model.nodes))):
+        raise ValueError("renumber_nodes: order is not a permutation of the node ids")
+    new_id = np.empty_like(order)
+    new_id[order] = np.arange(len(order))
+    parts = [replace(p, elements=new_id[np.asarray(p.elements)]) for p in model.parts]
+    return replace(model, nodes=np.asarray(model.nodes)[order], parts=parts,
+                   node_sets={k: new_id[np.asarray(v)] for k, v in model.node_sets.items()},
+                   surfaces={k: new_id[np.asarray(v)] for k, v in model.surfaces.items()})
+
+
+def node_graph(model: FEModel):
+    """Sparse symmetric node adjacency (n x n, CSR): nodes sharing an element are neighbours."""
+    import scipy.sparse as sp
+
+    elems, _ = model.all_elements()
+    k = elems.shape[1]
+    rows = np.repeat(elems, k, axis=1).ravel()
+    cols = np.tile(elems, (1, k)).ravel()
+    n = len(model.nodes)
+    return sp.csr_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n, n))
+
+
+def rcm_order(model: FEModel) -> np.ndarray:
+    """Node order by reverse Cuthill-McKee (``scipy.sparse.csgraph``): a small stiffness-matrix
+    bandwidth and profile, which FEBio's skyline solver needs to factorise quickly."""
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+    return np.asarray(reverse_cuthill_mckee(node_graph(model), symmetric_mode=True), dtype=np.int64)
+
+
+def bandwidth(model: FEModel) -> tuple[int, int]:
+    """(half-bandwidth, profile) of the node graph in the model's numbering: the largest and the
+    summed distance |i - j| over node pairs sharing an element (x 3 per dof in the stiffness)."""
+    g = node_graph(model).tocoo()
+    d = np.abs(g.row - g.col)
+    lower = g.row >= g.col
+    per_row = np.zeros(len(model.nodes), np.int64)
+    np.maximum.at(per_row, g.row[lower], d[lower])
+    return int(d.max()), int(per_row.sum())
 
 
 class InvalidModel(ValueError):
@@ -294,6 +363,18 @@ def validate(model: FEModel, volume_tol: float = 0.0) -> None:
             raise InvalidModel(f"log entry {log.file!r}: kind {log.kind!r} not 'node' or 'element'")
         if log.element_set is not None and log.element_set not in model.element_sets:
             raise InvalidModel(f"log entry {log.file!r} uses element set {log.element_set!r}, which is not defined")
+    for c in model.contacts:
+        _check_name("contact", c.name)
+        for side in (c.primary, c.secondary):
+            if side not in model.surfaces:
+                raise InvalidModel(f"contact {c.name!r} uses surface {side!r}, which is not defined")
+        if c.primary == c.secondary:
+            raise InvalidModel(f"contact {c.name!r}: primary and secondary are the same surface")
+        d = np.asarray(c.direction, float)
+        if d.shape != (3,) or not np.isclose(np.linalg.norm(d), 1.0):
+            raise InvalidModel(f"contact {c.name!r}: direction must be a unit 3-vector")
+        if not (np.isfinite(c.check_force_N) and c.check_force_N >= 0 and np.isfinite(c.offset_mm) and c.penalty > 0):
+            raise InvalidModel(f"contact {c.name!r}: needs check_force_N >= 0, a finite offset and penalty > 0")
     if int(model.time_steps) < 1:
         raise InvalidModel(f"time_steps={model.time_steps} must be >= 1")
 

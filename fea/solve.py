@@ -11,16 +11,20 @@ smoothed aggregation given the six rigid-body modes (default pyamg settings take
 same systems). Stresses are recovered per element at its centroid from our own shape-function
 derivatives.
 
-`run_febio(path)` runs `febio4 -i path` when it is on PATH; otherwise it raises
-`FEBioNotInstalled` saying where to get FEBio.
+`run_febio(path)` runs `febio4 -i path` when it is on PATH (or a given executable), streaming its
+console output; otherwise it raises `FEBioNotInstalled` saying where to get FEBio. Its results
+are read back by `fea.results.read_febio_results` into the same `Solution`; `compare` measures
+how far they are from ours.
 """
 from __future__ import annotations
 
 import shutil
 import subprocess
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -39,15 +43,21 @@ class SolverFailed(RuntimeError):
 
 @dataclass
 class Solution:
-    """Displacement (n, 3) mm per node; per element at its centroid: stress (M, 6) MPa in
-    FEBio's order sx, sy, sz, sxy, syz, sxz, von Mises (M,) MPa; reaction (n, 3) N, the force
-    the supports exert on each node (zero where the node is free); solver facts in `params`."""
+    """Displacement (n, 3) mm per node; per element (at its centroid in our solve, FEBio's
+    element average in its results): stress (M, 6) MPa in FEBio's order sx, sy, sz, sxy, syz,
+    sxz, von Mises (M,) MPa; reaction (n, 3) N, the force the supports exert on each node (zero
+    where the node is free; None when the solver did not report it); solver facts in `params`."""
 
     displacement: np.ndarray
     stress: np.ndarray
     von_mises: np.ndarray
-    reaction: np.ndarray
+    reaction: np.ndarray | None
     params: dict = field(default_factory=dict)
+
+    @property
+    def principal(self) -> np.ndarray:
+        """Principal stresses (M, 3) MPa, largest first (FEBio's s1 >= s2 >= s3)."""
+        return principal_stresses(self.stress)
 
 
 def lame(E: float, v: float) -> tuple[float, float]:
@@ -58,6 +68,17 @@ def lame(E: float, v: float) -> tuple[float, float]:
 def von_mises(stress: np.ndarray) -> np.ndarray:
     sx, sy, sz, sxy, syz, sxz = stress.T
     return np.sqrt(0.5 * ((sx - sy) ** 2 + (sy - sz) ** 2 + (sz - sx) ** 2) + 3 * (sxy ** 2 + syz ** 2 + sxz ** 2))
+
+
+def stress_tensors(stress: np.ndarray) -> np.ndarray:
+    """(M, 3, 3) symmetric tensors from Voigt rows sx, sy, sz, sxy, syz, sxz."""
+    sx, sy, sz, sxy, syz, sxz = np.asarray(stress, float).T
+    return np.stack([np.stack([sx, sxy, sxz], -1), np.stack([sxy, sy, syz], -1), np.stack([sxz, syz, sz], -1)], -2)
+
+
+def principal_stresses(stress: np.ndarray) -> np.ndarray:
+    """Principal stresses (M, 3) MPa of Voigt rows, largest first."""
+    return np.linalg.eigvalsh(stress_tensors(stress))[:, ::-1]
 
 
 def _shape_gradients_at_centroid(nodes: np.ndarray, elems: np.ndarray) -> np.ndarray:
@@ -157,6 +178,19 @@ def solve_linear(model: FEModel, tol: float = 1e-10, maxiter: int = 2000) -> Sol
             def traction(v, w, p=p):
                 return -p * dot(w.n, v)  # positive pressure pushes inward (FEBio convention)
         f += asm(traction, fb)
+    for c in model.contacts:  # no contact here: its linear-complementarity force (see fea.loads)
+        for surface, sign in ((c.primary, -1.0), (c.secondary, 1.0)):
+            fac = np.asarray(model.surfaces[surface])[:, :3]
+            ids = np.array([facet_key[tuple(sorted(vertex_of[fc].tolist()))] for fc in fac])
+            area = np.linalg.norm(np.cross(nodes[fac[:, 1]] - nodes[fac[:, 0]], nodes[fac[:, 2]] - nodes[fac[:, 0]]),
+                                  axis=1).sum() / 2
+            tr = sign * c.check_force_N * np.asarray(c.direction, float) / area
+
+            @LinearForm
+            def contact_traction(v, w, tr=tr):
+                return tr[0] * v[0] + tr[1] * v[1] + tr[2] * v[2]
+
+            f += asm(contact_traction, FacetBasis(mesh, element, facets=ids, intorder=2))
     for load in model.nodal_loads:
         for c in range(3):
             np.add.at(f, node_dofs[model.node_sets[load.node_set], c], load.value[c])
@@ -167,7 +201,7 @@ def solve_linear(model: FEModel, tol: float = 1e-10, maxiter: int = 2000) -> Sol
                 fixed[node_dofs[model.node_sets[bc.node_set], c]] = True
     if not fixed.any():
         raise SolverFailed("model has no fixed dof: the stiffness is singular (rigid-body motion)")
-    if not np.abs(f).max() > 0:
+    if not np.abs(f).max() > 0 and not model.contacts:
         raise SolverFailed("model has no load: the solution is zero")
     free = np.flatnonzero(~fixed)
     A = K[free][:, free].tocsr()
@@ -241,11 +275,14 @@ def rigid_root_estimate(model: FEModel, root_facets: np.ndarray, pdl_E: float, p
 
 def summarize(model: FEModel, solution: Solution) -> dict:
     """Per part: element count, max |u| (mm) over its nodes, max and 95th-percentile von Mises
-    (MPa), mean hydrostatic stress (MPa, negative = compression); plus the model-wide max |u|
-    and the total support reaction (N; equals minus the applied load in equilibrium)."""
+    (MPa), hydrostatic stress mean / min / max and the principal stress extremes (largest s1,
+    smallest s3) (MPa, negative = compression); plus the model-wide max |u| and the total
+    support reaction (N; equals minus the applied load in equilibrium; None when the solver
+    does not report reactions)."""
     out = {"units": {"displacement": "mm", "stress": "MPa"}, "parts": {}}
     offsets = model.part_offsets()
     umag = np.linalg.norm(solution.displacement, axis=1)
+    principal = solution.principal
     for p, start, stop in zip(model.parts, offsets[:-1], offsets[1:]):
         vm = solution.von_mises[start:stop]
         hyd = solution.stress[start:stop, :3].mean(axis=1)
@@ -254,27 +291,120 @@ def summarize(model: FEModel, solution: Solution) -> dict:
             "max_von_mises_MPa": float(vm.max()), "p95_von_mises_MPa": float(np.percentile(vm, 95)),
             "mean_hydrostatic_MPa": float(hyd.mean()), "min_hydrostatic_MPa": float(hyd.min()),
             "max_hydrostatic_MPa": float(hyd.max()),
+            "max_principal_MPa": float(principal[start:stop, 0].max()),
+            "min_principal_MPa": float(principal[start:stop, 2].min()),
         }
     out["max_displacement_mm"] = float(umag.max())
-    out["support_reaction_N"] = solution.reaction.sum(axis=0).tolist()
+    out["support_reaction_N"] = None if solution.reaction is None else solution.reaction.sum(axis=0).tolist()
     return out
 
 
-def run_febio(path: str | Path, timeout: float | None = None) -> Path:
-    """Run `febio4 -i path -nosplash` beside the deck; return the .log path.
+def compare(model: FEModel, reference: Solution, other: Solution) -> dict:
+    """How far `other` (FEBio) is from `reference` (our solve) on the same model.
 
-    Raises `FEBioNotInstalled` when febio4 is not on PATH and `SolverFailed` unless the log
-    reports NORMAL TERMINATION (FEBio's exit code alone is not reliable).
+    Largest nodal displacement difference relative to the reference's largest displacement;
+    per part, the relative difference of the peak von Mises stress and of the principal stress
+    extremes (largest s1, smallest s3), and the largest elementwise von Mises difference relative
+    to the part's peak. The single largest of the relative figures is `largest`.
     """
-    exe = shutil.which("febio4")
+    umax = np.linalg.norm(reference.displacement, axis=1).max()
+    du = np.linalg.norm(other.displacement - reference.displacement, axis=1).max()
+    out = {"max_displacement_mm": [float(umax), float(np.linalg.norm(other.displacement, axis=1).max())],
+           "displacement_difference_rel": float(du / umax), "parts": {}}
+    offsets = model.part_offsets()
+    pr, po = reference.principal, other.principal
+    figures = {"displacement": out["displacement_difference_rel"]}
+    for p, start, stop in zip(model.parts, offsets[:-1], offsets[1:]):
+        vr, vo = reference.von_mises[start:stop], other.von_mises[start:stop]
+
+        def rel(a, b):
+            return float(abs(b - a) / max(abs(a), 1e-300))
+
+        part = {"peak_von_mises_rel": rel(vr.max(), vo.max()),
+                "max_principal_rel": rel(pr[start:stop, 0].max(), po[start:stop, 0].max()),
+                "min_principal_rel": rel(pr[start:stop, 2].min(), po[start:stop, 2].min()),
+                "von_mises_elementwise_rel": float(np.abs(vo - vr).max() / vr.max())}
+        out["parts"][p.name] = part
+        figures.update({f"{p.name} {k}": v for k, v in part.items() if k != "von_mises_elementwise_rel"})
+    worst = max(figures, key=figures.get)
+    out["largest"] = {"what": worst, "relative_difference": figures[worst]}
+    return out
+
+
+def find_febio(executable: str | None = None) -> str:
+    """The FEBio executable: `executable` if given (a path or a name on PATH), else febio4 on
+    PATH; raises `FEBioNotInstalled` saying where to get it."""
+    exe = shutil.which(executable or "febio4")
     if exe is None:
-        raise FEBioNotInstalled(f"FEBio is not installed (no febio4 on PATH); get it from {FEBIO_URL}. "
+        what = f"{executable} is not an executable" if executable else "FEBio is not installed (no febio4 on PATH)"
+        raise FEBioNotInstalled(f"{what}; get FEBio from {FEBIO_URL}. "
                                 "`fea solve --check` runs the built-in linear-elastic check instead.")
+    return exe
+
+
+@dataclass
+class FEBioRun:
+    """One finished FEBio run: its .log, wall time (s) and peak resident memory (MB, sampled
+    from /proc every 0.2 s; None where /proc is unavailable)."""
+
+    log: Path
+    wall_s: float
+    peak_memory_mb: float | None
+
+
+def _peak_memory_mb(pid: int) -> float | None:
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return None
+
+
+def run_febio(path: str | Path, executable: str | None = None, timeout: float | None = None,
+              echo: Callable[[str], None] | None = None) -> FEBioRun:
+    """Run FEBio (`find_febio`) on the deck, beside it; returns the `FEBioRun`.
+
+    FEBio's console output is passed line by line to `echo` as it runs (its progress). Raises
+    `FEBioNotInstalled` when there is no FEBio, and `SolverFailed` (with the tail of FEBio's
+    output) on a timeout or unless the log reports NORMAL TERMINATION with exit code 0.
+    """
+    exe = find_febio(executable)
     path = Path(path).resolve()
-    proc = subprocess.run([exe, "-i", path.name, "-nosplash"], cwd=path.parent, capture_output=True, text=True, timeout=timeout)
     log = path.with_suffix(".log")
-    text = (log.read_text(errors="replace") if log.exists() else "") + proc.stdout
-    if proc.returncode != 0 or "N O R M A L   T E R M I N A T I O N" not in text:
-        tail = "\n".join((proc.stdout + proc.stderr).splitlines()[-15:])
-        raise SolverFailed(f"FEBio failed on {path} (exit {proc.returncode}):\n{tail}")
-    return log
+    log.unlink(missing_ok=True)  # a previous run's log must not pass for this one
+    start = time.perf_counter()
+    proc = subprocess.Popen([exe, "-i", path.name, "-nosplash"], cwd=path.parent, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True, errors="replace")
+    peak = [None]
+
+    def watch():  # VmHWM is the peak so far; the last sample before exit is the run's peak
+        while proc.poll() is None:
+            peak[0] = _peak_memory_mb(proc.pid) or peak[0]
+            time.sleep(0.2)
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    timer = threading.Timer(timeout, proc.kill) if timeout else None
+    if timer:
+        timer.start()
+    tail: list[str] = []
+    try:
+        for line in proc.stdout:
+            line = line.rstrip("\n")
+            tail = (tail + [line])[-15:]
+            if echo is not None:
+                echo(line)
+        code = proc.wait()
+    finally:
+        if timer:
+            timer.cancel()
+        watcher.join()
+    wall = time.perf_counter() - start
+    text = log.read_text(errors="replace") if log.exists() else ""
+    if code != 0 or "N O R M A L   T E R M I N A T I O N" not in text:
+        why = "killed after the timeout" if timer and code < 0 else f"exit {code}"
+        raise SolverFailed(f"FEBio failed on {path} ({why}, no NORMAL TERMINATION in {log.name}):\n" + "\n".join(tail))
+    return FEBioRun(log, round(wall, 2), None if peak[0] is None else round(peak[0], 1))

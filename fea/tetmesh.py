@@ -263,7 +263,7 @@ class ToothMesh:
 def tooth_model_mesh(teeth, *, size: float = 0.6, pdl_thickness: float = 0.25, pdl_layers: int = 2,
                      crest_depth: float = 1.5, bone_margin: float = 2.5, bone_below_apex: float = 2.0,
                      bone_size: float | None = None, pulp: str = "void", cortical_thickness: float | None = None,
-                     normal_smoothing: int = 4, frame: np.ndarray | None = None) -> ToothMesh:
+                     normal_smoothing: int = 4, frame: np.ndarray | None = None, strict: bool = False) -> ToothMesh:
     """Mesh teeth (`ToothSurfaces`, one or a list in a common frame) with PDL and bone.
 
     Parameters
@@ -275,8 +275,9 @@ def tooth_model_mesh(teeth, *, size: float = 0.6, pdl_thickness: float = 0.25, p
     bone_margin, bone_below_apex : bone block extent beyond the PDL sideways and below (mm).
     bone_size : element size on the bone block faces and inside (default 2 * size).
     pulp : "void" (a cavity), "region" (its own material) or "dentine" (filled as dentine); when
-        the volume mesher fails with the pulp surface, the model is meshed with the pulp filled
-        and ``params["pulp_fallback"]`` says so.
+        the pulp cannot be meshed, the model is meshed with the pulp filled and
+        ``params["pulp_fallback"]`` says why, unless `strict`.
+    strict : raise `MeshingError` instead of falling back to a filled pulp.
     cortical_thickness : if given, bone elements within this distance (mm) of the block's outer
         faces and top are "cortical_bone", the rest "trabecular_bone"; otherwise all "bone".
     frame : 4x4 model frame -> LPS recorded with the mesh (default identity).
@@ -290,7 +291,7 @@ def tooth_model_mesh(teeth, *, size: float = 0.6, pdl_thickness: float = 0.25, p
     try:
         return _mesh_teeth(teeth, pulp=pulp, **args)
     except MeshingError as exc:
-        if pulp == "dentine" or all(t.pulp is None for t in teeth):
+        if strict or pulp == "dentine" or all(t.pulp is None for t in teeth):
             raise
         # thin canals remeshed at this size can touch the root surface: retry with a filled pulp
         mesh = _mesh_teeth(teeth, pulp="dentine", **args)

@@ -36,7 +36,7 @@ def _record_db(path, rotation, shift):
     return meshes
 
 
-def test_export_record_and_check(tmp_path):
+def test_export_record_and_check(tmp_path, monkeypatch):
     rotation = Rotation.from_euler("xyz", [20, -30, 50], degrees=True).as_matrix()
     shift = np.array([10.0, -20.0, 35.0])
     meshes = _record_db(tmp_path / "db", rotation, shift)
@@ -67,6 +67,7 @@ def test_export_record_and_check(tmp_path):
     assert set(np.unique(vtu.cell_data["region"][0])) == {1, 2, 3, 4}
     assert store.open(tmp_path / "db").list_results("fe_model") == [f"{RECORD}_tooth1_tipping1N"]
 
+    monkeypatch.setenv("PATH", str(tmp_path))  # no febio4: solve says where to get it
     res = runner.invoke(fea, ["solve", str(out)])
     assert res.exit_code == 2 and "febio.org" in res.output
     res = runner.invoke(fea, ["solve", str(out), "--check"])

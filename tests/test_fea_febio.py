@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from fea.febio import FebFormatError, default_logs, read_feb, read_logfile, write_feb
-from fea.model import FEModel, FixedBC, InvalidModel, Material, NodalLoad, Part, SurfaceLoad, boundary_facets
+from fea.model import (FEModel, FixedBC, InvalidModel, LogEntry, Material, NodalLoad, Part, SurfaceLoad, bandwidth,
+                       boundary_facets, rcm_order, renumber_nodes)
 from fea.tetmesh import structured_box
 
 
@@ -29,13 +30,13 @@ def _bar(order_swap=False):
         nodal_loads=[NodalLoad("poke", "tip", np.array([0.0, 0.0, -0.1]))],
         params={"case": "bar", "size_mm": 0.5},
     )
-    model.logs = default_logs(model, "bar", "soft_set")
+    model.logs = default_logs("bar") + [LogEntry("element", "effective stress", "bar_soft.csv", "soft_set")]
     return model
 
 
 def test_round_trip_is_exact(tmp_path):
     model = _bar()
-    path = write_feb(model, tmp_path / "bar.feb")
+    path = write_feb(model, tmp_path / "bar.feb", node_order="given")
     back = read_feb(path)
     assert np.array_equal(back.nodes, model.nodes)
     for a, b in zip(back.parts, model.parts):
@@ -129,12 +130,12 @@ def test_reader_is_strict(tmp_path):
     (lambda t: t.replace("<E>1000</E>", ""), "material stiff> has no required <E>"),
     (lambda t: t.replace('<node id="1">', "<node>"), "<node> has no required attribute id="),
     (lambda t: t.replace('\t\t<SolidDomain name="right" mat="soft"/>\n', ""), "no <SolidDomain> for Elements 'right'"),
-    (lambda t: t.replace("<time_steps>10</time_steps>", "<time_steps>ten</time_steps>"), "time_steps>: expected a number"),
+    (lambda t: t.replace("<time_steps>1</time_steps>", "<time_steps>ten</time_steps>"), "time_steps>: expected a number"),
     (lambda t: t[:t.index("\t<Mesh>")] + t[t.index("\t<MeshDomains>"):], "no required <Mesh>"),
     (lambda t: t.replace('<elem id="1">1,', '<elem id="1">'), "tet4 <elem> needs 4 node ids"),
 ])
 def test_reader_names_file_and_missing_tag(tmp_path, edit, message):
-    text = write_feb(_bar(), tmp_path / "bar.feb").read_text(encoding="ISO-8859-1")
+    text = write_feb(_bar(), tmp_path / "bar.feb", node_order="given").read_text(encoding="ISO-8859-1")
     bad = tmp_path / "bad.feb"
     bad.write_text(edit(text), encoding="ISO-8859-1")
     with pytest.raises(FebFormatError, match=message) as err:

@@ -1,4 +1,6 @@
 """Tooth models from the phantom: mesh invariants, loads, .feb export and the solved response."""
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -211,16 +213,24 @@ def touching_pair():
     return tooth_model_mesh(phantom_pair(TOOTH, TOOTH, gap=0.0, voxel_mm=0.3), size=1.2)
 
 
-def test_contact_force_zero_when_the_push_cannot_close_the_gap(touching_pair, tmp_path):
-    """0.301 mm between the teeth; 3 N moves the pushed crown a few micrometres: no contact."""
-    model = build_model(touching_pair, load_materials("dissertation-2014"), "contact:3N,gap=0.301mm")
+def test_contact_gap_the_push_cannot_close_is_refused_unless_allowed(touching_pair, tmp_path):
+    """0.301 mm between the teeth; 3 N moves the pushed crown a few micrometres: the teeth never
+    touch, which is an error unless allowed; the allowed deck says so and keeps the contact."""
+    with pytest.raises(ValueError, match=r"closes .* um of the 301 um gap.*--allow-gap"):
+        build_model(touching_pair, load_materials("dissertation-2014"), "contact:3N,gap=0.301mm")
+    model = build_model(touching_pair, load_materials("dissertation-2014"), parse_load("contact:3N,gap=0.301mm", allow_gap=True))
     info = model.params["load"]
     assert info["initial_gap_mm"] == 0.301 and info["initial_gap_source"] == "given"
     assert 0 < info["closing_without_contact_mm"] < 0.01
     assert info["contact_force_N"] == 0.0
     assert info["gap_after_loading_mm"] == pytest.approx(0.301 - info["closing_without_contact_mm"])
-    assert set(model.surfaces) == {"push_patch"}
-    assert "contact force 0 N" in read_feb(write_feb(model, tmp_path / "open.feb")).title
+    assert set(model.surfaces) == {"push_patch", "contact_a_patch", "contact_b_patch"}
+    back = read_feb(write_feb(model, tmp_path / "open.feb"))
+    assert "contact force 0 N" in back.title
+    (contact,) = back.contacts
+    # FEBio sees the declared gap: its gap function is offset by (measured - declared)
+    assert contact.offset_mm == pytest.approx(info["measured_gap_mm"] - 0.301)
+    assert contact.check_force_N == 0.0 and np.allclose(contact.direction, info["direction"])
 
 
 def test_contact_force_closes_the_measured_gap(touching_pair):
@@ -238,6 +248,8 @@ def test_contact_force_closes_the_measured_gap(touching_pair):
     force = info["contact_force_N"]
     # identical teeth share a closed contact's push about equally; the gap takes some of it
     assert 0.05 * 10.0 < force < 0.6 * 10.0
+    (contact,) = model.contacts
+    assert contact.check_force_N == force and contact.offset_mm == pytest.approx(info["measured_gap_mm"] - gap0)
     sol = solve_linear(model)
     d = np.array(info["direction"])
     move_a = (sol.displacement[np.unique(model.surfaces["contact_a_patch"])] @ d).mean()
@@ -246,9 +258,11 @@ def test_contact_force_closes_the_measured_gap(touching_pair):
     assert gap0 - (move_a - move_b) == pytest.approx(0.0, abs=1e-6 * gap0 + 1e-9)
     # equilibrium: the contact pair is internal, the base reaction balances the push alone
     assert np.allclose(sol.reaction[pair.base_nodes].sum(axis=0), -10.0 * d, atol=1e-6)
-    # contact patches: equal and opposite tractions of resultant R
-    patches = info["patches"]
-    assert np.allclose(patches["contact_a"]["force_N"], -force * d) and np.allclose(patches["contact_b"]["force_N"], force * d)
+    # our solve puts the contact force R on the two contact patches; without it the gap overlaps
+    free = solve_linear(replace(model, contacts=[]))
+    overlap = ((free.displacement[np.unique(model.surfaces["contact_a_patch"])] @ d).mean()
+               - (free.displacement[np.unique(model.surfaces["contact_b_patch"])] @ d).mean())
+    assert overlap > gap0 + 1e-6
 
 
 def test_region_volumes_match_the_phantom(tooth):

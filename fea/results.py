@@ -1,0 +1,164 @@
+"""FEBio's results read back, and the files a user opens: VTU for ParaView, PNG of the PDL stress.
+
+`read_febio_results(deck, model)` reads the logfiles the deck asks for (`fea.febio.default_logs`:
+``ux;uy;uz`` of every node, ``sx;sy;sz;sxy;syz;sxz;s1;s2;s3`` of every element; FEBio writes
+them beside the deck as ``*Step/*Time/*Data`` blocks of ``id,v1,v2,...`` rows, a t = 0 block
+first) and returns the state at the end of the load (t = 1) as a `fea.solve.Solution`, so
+`fea.solve.summarize` and `fea.solve.compare` treat FEBio's answer and ours alike. FEBio's
+``s1;s2;s3`` are checked against the principal stresses of its own stress tensor. Reactions are
+not read: FEBio reports none for nodes held by ``zero displacement``.
+
+`write_pdl_png` draws the root surface (the PDL's tooth side) coloured by the stress of the PDL
+element on it, seen from the four horizontal sides; matplotlib is imported on first use.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .febio import STRESS_LOG, read_logfile
+from .model import FEModel, boundary_facets
+from .solve import Solution, principal_stresses, von_mises
+
+
+class ResultsError(ValueError):
+    """FEBio's output files are missing, incomplete or do not belong to the deck."""
+
+
+def _last_block(path: Path, count: int, what: str) -> np.ndarray:
+    """The rows (count, 1 + values) of the t = 1 block of a logfile, ordered by id 1..count."""
+    if not path.exists():
+        raise ResultsError(f"{path}: missing (FEBio writes it beside the deck when the run finishes)")
+    try:
+        blocks = read_logfile(path)
+    except (ValueError, IndexError) as exc:
+        raise ResultsError(f"{path}: not an FEBio logfile ({exc})") from None
+    if not blocks:
+        raise ResultsError(f"{path}: holds no *Time block")
+    time, rows = blocks[-1]
+    if not np.isclose(time, 1.0):
+        raise ResultsError(f"{path}: the last block is at t={time:g}, not at the end of the load (t=1)")
+    if rows.ndim != 2 or len(rows) != count:
+        raise ResultsError(f"{path}: {len(rows)} rows at t=1, the deck has {count} {what}")
+    rows = rows[np.argsort(rows[:, 0], kind="stable")]
+    if not np.array_equal(rows[:, 0], np.arange(1, count + 1)):
+        raise ResultsError(f"{path}: {what} ids do not run 1..{count}")
+    return rows
+
+
+def read_febio_results(deck: str | Path, model: FEModel) -> Solution:
+    """FEBio's displacement and element stresses at t = 1 for `model` (read from `deck`)."""
+    deck = Path(deck)
+    node_log = next((log for log in model.logs if log.kind == "node" and log.data == "ux;uy;uz"
+                     and log.element_set is None), None)
+    stress_log = next((log for log in model.logs if log.kind == "element" and log.data == STRESS_LOG
+                       and log.element_set is None), None)
+    if node_log is None or stress_log is None:
+        raise ResultsError(f"{deck}: the deck's logfiles do not record ux;uy;uz of all nodes and "
+                           f"{STRESS_LOG} of all elements (re-export it with dentdb fea export)")
+    n_elements = len(model.all_elements()[0])
+    u = _last_block(deck.with_name(node_log.file), len(model.nodes), "nodes")
+    s = _last_block(deck.with_name(stress_log.file), n_elements, "elements")
+    if u.shape[1] != 4 or s.shape[1] != 10:
+        raise ResultsError(f"{deck}: logfile rows have {u.shape[1] - 1} / {s.shape[1] - 1} values, "
+                           "expected 3 (ux;uy;uz) and 9 (sx..sxz, s1..s3)")
+    stress = s[:, 1:7]
+    # FEBio's principal stresses must be those of its own tensor (a check on the column order)
+    scale = max(np.abs(stress).max(), 1e-300)
+    mismatch = np.abs(principal_stresses(stress) - s[:, 7:10]).max() / scale
+    if mismatch > 1e-6:
+        raise ResultsError(f"{deck.with_name(stress_log.file)}: s1;s2;s3 do not match the stress tensor "
+                           f"(relative {mismatch:.2g}); columns are not {STRESS_LOG}")
+    return Solution(u[:, 1:4], stress, von_mises(stress), None,
+                    params={"solver": "FEBio", "logfiles": [node_log.file, stress_log.file]})
+
+
+def febio_log_facts(log: str | Path) -> dict:
+    """Facts from FEBio's .log: version, equations, time steps, iterations, reformations and
+    FEBio's own elapsed time (keys present only when the log states them)."""
+    facts = {}
+    for line in Path(log).read_text(errors="replace").splitlines():
+        text = line.strip()
+        low = text.lower()
+        if "version" in low and "febio" in low and "version" not in facts:
+            facts["version"] = text
+        elif low.startswith("number of equations") and "equations" not in facts:
+            facts["equations"] = int(text.split(":")[-1].split()[0].replace(".", ""))
+        elif low.startswith("number of time steps completed"):
+            facts["time_steps"] = int(text.split(":")[-1].split()[0].replace(".", ""))
+        elif low.startswith("total number of equilibrium iterations"):
+            facts["iterations"] = int(text.split(":")[-1].split()[0].replace(".", ""))
+        elif low.startswith("total number of reformations"):
+            facts["reformations"] = int(text.split(":")[-1].split()[0].replace(".", ""))
+        elif low.startswith("total elapsed time"):
+            facts["elapsed"] = text.split(":", 1)[-1].strip()
+    return facts
+
+
+def write_results_vtu(model: FEModel, solution: Solution, path: str | Path) -> Path:
+    """VTU (ParaView) of `solution`: displacement per node; stress (6), von Mises, principal
+    (3) and hydrostatic stress per element; region and material ids."""
+    from .febio import write_vtu
+
+    return write_vtu(model, path, point_data={"displacement": solution.displacement},
+                     cell_data={"stress": solution.stress, "von_mises": solution.von_mises,
+                                "principal": solution.principal,
+                                "hydrostatic": solution.stress[:, :3].mean(axis=1)})
+
+
+def root_facets(model: FEModel, pdl_set: str = "PDL") -> tuple[np.ndarray, np.ndarray]:
+    """The root surface: facets of the PDL elements that lie on tooth elements, with the index
+    (into all elements) of the PDL element owning each."""
+    elems, part_of = model.all_elements()
+    pdl = np.asarray(model.element_sets[pdl_set])
+    in_pdl = np.zeros(len(elems), bool)
+    in_pdl[pdl] = True
+    tooth_parts = [i for i, p in enumerate(model.parts) if p.material in ("enamel", "dentine", "pulp")]
+    tooth_nodes = np.zeros(len(model.nodes), bool)
+    tooth_nodes[elems[np.isin(part_of, tooth_parts)][:, :4].ravel()] = True
+    facets, owner = boundary_facets(elems[pdl][:, :4], return_owner=True)
+    on_root = tooth_nodes[facets].all(axis=1)
+    return facets[on_root], pdl[owner[on_root]]
+
+
+def write_pdl_png(model: FEModel, solution: Solution, path: str | Path, quantity: str = "hydrostatic",
+                  title: str = "") -> Path:
+    """PNG of a PDL stress on the root surface, four views around the tooth (kPa).
+
+    quantity: "hydrostatic" (mean normal stress; blue compression, red tension), "s1", "s3"
+    (largest / smallest principal stress) or "von_mises".
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    from dentdb.atomic import atomic_path
+
+    facets, owner = root_facets(model)
+    values = {"hydrostatic": solution.stress[:, :3].mean(axis=1), "s1": solution.principal[:, 0],
+              "s3": solution.principal[:, 2], "von_mises": solution.von_mises}[quantity][owner] * 1e3
+    tri = np.asarray(model.nodes, float)[facets]
+    signed = quantity != "von_mises"
+    limit = float(np.percentile(np.abs(values), 99)) or 1.0
+    norm = matplotlib.colors.Normalize(-limit if signed else 0.0, limit)
+    cmap = plt.get_cmap("coolwarm" if signed else "viridis")
+    fig = plt.figure(figsize=(12, 4.2))
+    centre, extent = tri.reshape(-1, 3).mean(axis=0), np.ptp(tri.reshape(-1, 3), axis=0).max() / 2
+    for k, (azim, side) in enumerate(((-90, "-y"), (0, "+x"), (90, "+y"), (180, "-x"))):
+        ax = fig.add_subplot(1, 4, k + 1, projection="3d")
+        ax.add_collection3d(Poly3DCollection(tri, facecolors=cmap(norm(values)), edgecolor="none"))
+        for axis, c in zip("xyz", centre):
+            getattr(ax, f"set_{axis}lim")(c - extent, c + extent)
+        ax.view_init(elev=10, azim=azim)
+        ax.set_axis_off()
+        ax.set_title(f"seen from {side}", fontsize=9)
+    bar = fig.colorbar(matplotlib.cm.ScalarMappable(norm=norm, cmap=cmap), ax=fig.axes, shrink=0.7)
+    bar.set_label(f"PDL {quantity.replace('_', ' ')} stress (kPa)")
+    fig.suptitle(title or f"PDL {quantity.replace('_', ' ')} stress on the root surface", fontsize=10)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=110)
+    plt.close(fig)
+    return Path(path)
