@@ -62,7 +62,10 @@ class IngestSummary:
         Series not stored (unreadable, not CT, bad metadata, ...).
     incomplete : list of (series, record_id, reason)
         Stored with the scan and its metadata, but a later stage (segmentation, tooth separation,
-        meshing) failed; the reason names the stage. ``dentdb segment`` can re-run it.
+        meshing) failed; the reason names the stage.
+    flagged : list of (series, record_id, verdict)
+        Stored, but the segmentation's quality checks warned or failed (``dentdb.qc``; the
+        reasons are among the warnings and in the record's ``qc_reasons``).
     warnings : list of (series, message)
         Metadata problems that did not stop the series (malformed age, manifest overrides, ...).
     """
@@ -71,6 +74,7 @@ class IngestSummary:
     skipped: list = field(default_factory=list)
     rejected: list = field(default_factory=list)
     incomplete: list = field(default_factory=list)
+    flagged: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
 
     @property
@@ -82,18 +86,26 @@ class IngestSummary:
         """One-line human summary."""
         text = (f"{len(self.stored)} stored, {len(self.skipped)} skipped, "
                 f"{len(self.rejected)} rejected")
+        notes = []
         if self.incomplete:
-            text += f" ({len(self.incomplete)} stored with a failed stage)"
-        return text
+            notes.append(f"{len(self.incomplete)} stored with a failed stage")
+        if self.flagged:
+            verdicts = [v for _, _, v in self.flagged]
+            notes.append(f"{verdicts.count('fail')} failed and {verdicts.count('warn')} warned "
+                         "quality checks: dentdb query 'qc != \"pass\"'")
+        return text + (f" ({'; '.join(notes)})" if notes else "")
 
     def to_dict(self) -> dict:
         return {"stored": len(self.stored), "skipped": len(self.skipped),
                 "rejected": len(self.rejected), "incomplete": len(self.incomplete),
+                "flagged": len(self.flagged),
                 "records": {"stored": [{"series": s, "record_id": r} for s, r in self.stored],
                             "skipped": [{"series": s, "record_id": r} for s, r in self.skipped],
                             "rejected": [{"series": s, "reason": r} for s, r in self.rejected],
                             "incomplete": [{"series": s, "record_id": r, "reason": why}
-                                           for s, r, why in self.incomplete]},
+                                           for s, r, why in self.incomplete],
+                            "flagged": [{"series": s, "record_id": r, "qc": v}
+                                        for s, r, v in self.flagged]},
                 "warnings": [{"series": s, "message": m} for s, m in self.warnings]}
 
 
@@ -180,7 +192,7 @@ def ingest(paths, db, manifest=None, jobs: int = 1, force: bool = False,
             _run_all(tasks, jobs, summary, database, progress, on_outcome)
         finally:
             database.refresh_catalog(write=True)
-    for part in (summary.stored, summary.rejected, summary.incomplete):
+    for part in (summary.stored, summary.rejected, summary.incomplete, summary.flagged):
         part.sort(key=lambda s: s[0])
     if strict and not summary.ok:
         raise IngestFailed(f"ingest: {summary.line()}; first problem: "
@@ -347,6 +359,8 @@ def _record_outcome(outcome: SeriesOutcome, summary: IngestSummary, bar, on_outc
     summary.warnings.extend((outcome.series, w) for w in outcome.warnings)
     if outcome.status in ("stored", "incomplete"):
         summary.stored.append((outcome.series, outcome.detail))
+    if outcome.status == "stored" and outcome.qc in ("warn", "fail"):
+        summary.flagged.append((outcome.series, outcome.detail, outcome.qc))
     if outcome.status == "incomplete":
         summary.incomplete.append((outcome.series, outcome.detail, outcome.failure))
     elif outcome.status == "rejected":
@@ -399,13 +413,15 @@ class SeriesTask:
 @dataclass
 class SeriesOutcome:
     """What :func:`ingest_series` did: ``status`` "stored", "incomplete" (stored, a later stage
-    failed: ``failure``) or "rejected"; ``detail`` is the record id, or the rejection reason."""
+    failed: ``failure``) or "rejected"; ``detail`` is the record id, or the rejection reason;
+    ``qc`` the quality verdict of a segmented record."""
 
     status: str
     series: str
     detail: str
     warnings: list = field(default_factory=list)
     failure: str | None = None
+    qc: str | None = None
 
 
 class StageFailed(Exception):
@@ -438,6 +454,8 @@ class Analysis:
         name -> trimesh.Trimesh (LPS mm).
     params : dict
         ``{"segment": ..., "teeth": ..., "mesh": ...}``: every parameter used, defaults included.
+    quality : dentdb.qc.QualityReport
+        The quality checks of the result.
     costs : dict
         Per stage wall time, CPU time and peak memory (:func:`_measured`).
     """
@@ -448,6 +466,7 @@ class Analysis:
     teeth: list
     meshes: dict
     params: dict
+    quality: object
     costs: dict
 
 
@@ -469,9 +488,11 @@ def ingest_series(task: SeriesTask) -> SeriesOutcome:
             try:
                 analysis = analyse_volume(series.volume, meta, task.params)
                 costs.update(analysis.costs)
-                meta["n_teeth"] = len(analysis.teeth)
+                meta.update(n_teeth=len(analysis.teeth), qc=analysis.quality.verdict,
+                            qc_reasons=list(analysis.quality.reasons))
             except StageFailed as exc:
                 failure = exc
+                meta.update(qc="fail", qc_reasons=[f"fail: {exc}"])
         content = _record_content(task, series, meta, source, analysis, failure, costs)
         try:
             _store.write_record_file(Path(task.record_path), content)
@@ -481,7 +502,9 @@ def ingest_series(task: SeriesTask) -> SeriesOutcome:
         return SeriesOutcome("rejected", task.series, str(exc), warnings)
     if failure is not None:
         return SeriesOutcome("incomplete", task.series, task.record_id, warnings, str(failure))
-    return SeriesOutcome("stored", task.series, task.record_id, warnings)
+    flags = meta.get("qc_reasons") or []
+    return SeriesOutcome("stored", task.series, task.record_id, warnings + [f"qc {r}" for r in flags],
+                         qc=meta.get("qc"))
 
 
 def _read(task: SeriesTask):
@@ -535,6 +558,7 @@ def analyse_volume(volume, meta: dict, params: dict) -> Analysis:
         Naming the stage that failed ("segmentation", "tooth separation", "meshing").
     """
     from .mesh import build_meshes
+    from .qc import check_segmentation
     from .segment import segment_volume
     from .teeth import split_teeth
 
@@ -551,11 +575,16 @@ def analyse_volume(volume, meta: dict, params: dict) -> Analysis:
         instances, teeth, teeth_used = split_teeth(seg.labels, volume, teeth_params)
     with _stage("meshing"), _measured(costs, "mesh"):
         meshes, mesh_used = build_meshes(seg.labels, instances, volume, params.get("mesh"))
+    with _stage("quality checks"):
+        quality = check_segmentation(seg.labels, instances, teeth, volume,
+                                     segmentation=seg.to_record(),
+                                     specimen_kind=seg.params.get("specimen_kind"),
+                                     expected_tooth_types=meta.get("tooth_types"))
     return Analysis(labels=seg.labels, instances=instances, segmentation=seg.to_record(),
                     teeth=_json_safe(teeth), meshes=meshes,
                     params={"segment": _json_safe(seg.params), "teeth": _json_safe(teeth_used),
                             "mesh": _json_safe(mesh_used)},
-                    costs=costs)
+                    quality=quality, costs=costs)
 
 
 def _record_content(task: SeriesTask, series, meta: dict, source: dict,
@@ -570,6 +599,8 @@ def _record_content(task: SeriesTask, series, meta: dict, source: dict,
                   "parameters": parameters, "time": _store.now(), "costs": costs,
                   "deidentification": DEIDENTIFICATION,
                   "series_uid_hash": task.record_id, "source": source}
+    if analysis is not None:
+        provenance["qc"] = _json_safe(analysis.quality.measures)
     if failure is not None:
         provenance["failed_stage"] = {"stage": failure.stage, "reason": failure.reason}
         # what the failed analysis would have used, so a re-run can start from it

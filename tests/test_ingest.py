@@ -9,6 +9,7 @@ import shutil
 import click
 import h5py
 import numpy as np
+import pytest
 import SimpleITK as sitk
 import trimesh
 from click.testing import CliRunner
@@ -16,7 +17,7 @@ from click.testing import CliRunner
 import dentdb.store as store
 from dentdb.cli import cli
 from dentdb.dicom_write import write_ct_series
-from dentdb.pipeline import ingest
+from dentdb.pipeline import IngestFailed, ingest
 from dentdb.phantom.specimen import make_specimen
 from dentdb.segment import dice
 from dentdb.volume import Volume
@@ -281,6 +282,12 @@ def test_segmented_ingest_stores_labels_meshes_and_parameters(tmp_path):
     distance = np.abs(specimen.signed_distance("tooth", outer.vertices))
     assert np.median(distance) < 0.25
     assert db.query("n_teeth == 2 and has_labels")["record_id"].tolist() == [rec.record_id]
+    # The quality checks ran, are stored with their measures, and are catalogued.
+    assert rec.meta["qc"] == "pass", rec.meta.get("qc_reasons")
+    assert len(rec.provenance["qc"]["teeth"]) == 2
+    assert db.query('qc == "pass"')["record_id"].tolist() == [rec.record_id]
+    assert set(rec.provenance["costs"]) == {"read", "segment", "teeth", "mesh"}
+    assert all(c["wall_s"] >= 0 and c["peak_memory_mb"] > 0 for c in rec.provenance["costs"].values())
 
     out = tmp_path / "export"
     result = CliRunner().invoke(cli, ["export", "--db", str(tmp_path / "db"), rec.record_id,
@@ -296,6 +303,40 @@ def test_segmented_ingest_stores_labels_meshes_and_parameters(tmp_path):
     assert np.allclose(exported.TransformIndexToPhysicalPoint(ijk), rec.volume().index_to_lps(ijk))
     ply = trimesh.load(out / "meshes" / "tooth_1_outer.ply", process=False)
     np.testing.assert_allclose(ply.vertices, outer.vertices, atol=1e-5)
+
+
+def test_a_failed_analysis_stage_keeps_the_scan(tmp_path):
+    """Meshing fails (an impossible structure list): the record is stored with its volume and
+    metadata, the failed stage and reason are in it, it is catalogued as qc fail, and the batch
+    reports it as incomplete (not ok) rather than as a success or a lost scan."""
+    specimen = tooth_specimen()
+    write_ct_series(specimen.volume, tmp_path / "scans" / "teeth", patient=PHI)
+    summary = ingest(tmp_path / "scans", tmp_path / "db", progress=False,
+                     params={"mesh": {"structures": ["enamel", "gums"]}})
+    assert not summary.ok and not summary.rejected
+    [(series, record_id, reason)] = summary.incomplete
+    assert summary.stored == [(series, record_id)]
+    assert reason.startswith("meshing failed: ") and "'gums'" in reason
+    assert "stored with a failed stage" in summary.line()
+    rec = store.open(tmp_path / "db").record(record_id)
+    assert rec.provenance["failed_stage"]["stage"] == "meshing"
+    assert rec.has_volume and rec.labels() is None and rec.mesh_names() == []
+    np.testing.assert_allclose(rec.volume().array, specimen.volume.array, atol=0.5)  # DICOM integers
+    assert rec.meta["qc"] == "fail" and rec.meta["qc_reasons"] == [f"fail: {reason}"]
+    assert rec.provenance["parameters"]["mesh"] == {"structures": ["enamel", "gums"]}
+    with pytest.raises(IngestFailed, match="stored with a failed stage"):
+        ingest(tmp_path / "scans", tmp_path / "db2", progress=False, strict=True,
+               params={"mesh": {"structures": ["gums"]}})
+
+
+def test_parameter_names_are_checked_before_any_work(tmp_path):
+    write_specimens(tmp_path / "scans", n=1)
+    for params, message in [({"segment": {"betta": 1}}, "unknown segment parameter 'betta'"),
+                            ({"segmentation": {}}, "unknown stage 'segmentation'"),
+                            ({"read": {"max_voxel": 5}}, "unknown read parameter 'max_voxel'")]:
+        with pytest.raises(ValueError, match=message):
+            ingest(tmp_path / "scans", tmp_path / "db", progress=False, params=params)
+    assert not (tmp_path / "db").exists()  # refused before the database was even created
 
 
 def test_no_volume_keeps_geometry_and_labels(tmp_path):

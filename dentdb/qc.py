@@ -1,0 +1,218 @@
+"""Quality checks on a segmentation: anatomy that must hold, so a wrong result is never silent.
+
+:func:`check_segmentation` looks at the labels, the tooth instances and the fitted mixture of one
+scan and returns a :class:`QualityReport`: a verdict (``pass``, ``warn`` or ``fail``), one short
+reason per failed check and the measured values. The ingest pipeline stores the verdict and the
+reasons with the record (catalogued, so ``dentdb query 'qc != "pass"'`` finds them) and prints
+them in its summary.
+
+The checks are anatomical and physical, not tuned to one scanner:
+
+* tooth count: 1-32 where the specimen has teeth (not for head CT), and equal to the manifest's
+  tooth list when it gives one;
+* tooth volumes plausible for their type (a tooth cut by the field of view is smaller: warn);
+* pulp inside dentine: most of the pulp's boundary touches dentine, and the pulp is a small share
+  of its tooth (real pulps are about 2-10 % of the tooth);
+* enamel is a cap on one end of each tooth (the crown), not spread along it;
+* bone present where the specimen kind has bone (bone block, jaw);
+* class volumes consistent with the histogram: each class's share of the labels agrees with the
+  weight the mixture fit gave it (a class the labels lost or invented is a misnamed class).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from . import labels as L
+
+__all__ = ["QualityReport", "check_segmentation", "TOOTH_VOLUME_MM3", "VERDICTS"]
+
+VERDICTS = ("pass", "warn", "fail")
+
+#: Plausible volumes (mm^3) of a whole tooth, crown and roots, by type group: from the smallest
+#: mandibular incisor to the largest molar, with room for size variation between people.
+TOOTH_VOLUME_MM3 = {
+    "incisor": (100.0, 900.0),
+    "canine": (200.0, 1300.0),
+    "premolar": (200.0, 1300.0),
+    "molar": (350.0, 2500.0),
+}
+ANY_TOOTH_MM3 = (80.0, 2500.0)
+MAX_PULP_SHARE = (0.15, 0.30)  # warn, fail: pulp volume over tooth volume
+MIN_PULP_IN_DENTINE = (0.7, 0.5)  # warn, fail: share of the pulp's boundary that touches dentine
+MIN_ENAMEL_AT_CROWN = 0.85  # share of a tooth's enamel in the crown half along its long axis
+MIN_BONE_SHARE = 0.01  # of the non-background volume, for kinds that have bone
+CLASS_SHARE_TOLERANCE = (0.5, 0.02)  # relative and absolute disagreement of label and mixture shares
+KINDS_WITH_BONE = ("bone_block", "jaw")
+KINDS_WITHOUT_TEETH = ("head_ct",)
+
+
+@dataclass
+class QualityReport:
+    """The outcome of :func:`check_segmentation`.
+
+    Attributes
+    ----------
+    verdict : {"pass", "warn", "fail"}
+        The worst outcome of the checks.
+    reasons : list of str
+        One short line per check that warned or failed, naming the tooth where it applies.
+    measures : dict
+        The measured values behind the checks (JSON-able), for the record's provenance.
+    """
+
+    verdict: str = "pass"
+    reasons: list = field(default_factory=list)
+    measures: dict = field(default_factory=dict)
+
+    def add(self, level: str, reason: str) -> None:
+        """Record a check that warned (``level="warn"``) or failed (``"fail"``)."""
+        self.reasons.append(f"{level}: {reason}")
+        if VERDICTS.index(level) > VERDICTS.index(self.verdict):
+            self.verdict = level
+
+
+def _type_group(tooth_type: str | None) -> str | None:
+    if not tooth_type:
+        return None
+    return next((group for group in TOOTH_VOLUME_MM3 if group in tooth_type), None)
+
+
+def check_segmentation(labels: np.ndarray, instances: np.ndarray, teeth: list, geometry, *, segmentation: dict | None = None, specimen_kind: str | None = None,
+                       expected_tooth_types=None) -> QualityReport:
+    """Check one scan's segmentation against anatomy.
+
+    Parameters
+    ----------
+    labels : ndarray of uint8
+        ``dentdb.labels`` codes.
+    instances : ndarray of uint16
+        Tooth instances (0 = none), as :func:`dentdb.teeth.split_teeth` gives them.
+    teeth : list of dict
+        Per tooth facts from ``split_teeth`` (``index``, ``bbox``, ``volume_mm3``, ``long_axis``,
+        ``tooth_type``).
+    geometry : Volume
+        The scan's grid (spacing, direction); its voxels are not read.
+    segmentation : dict, optional
+        The fitted mixture as stored (``Segmentation.to_record()``): ``weights`` and
+        ``class_codes`` for the histogram-consistency check.
+    specimen_kind : str, optional
+        Known or inferred kind; decides whether bone and teeth are expected.
+    expected_tooth_types : sequence of str, optional
+        The manifest's tooth list.
+
+    Returns
+    -------
+    QualityReport
+    """
+    report = QualityReport()
+    labels = np.asarray(labels)
+    _check_tooth_count(report, teeth, specimen_kind, expected_tooth_types)
+    for tooth in teeth:
+        _check_tooth(report, tooth, labels, instances, geometry)
+    _check_bone(report, labels, specimen_kind)
+    if segmentation is not None:
+        _check_class_shares(report, labels, segmentation)
+    return report
+
+
+def _check_tooth_count(report: QualityReport, teeth: list, kind: str | None, expected) -> None:
+    n = len(teeth)
+    report.measures["n_teeth"] = n
+    if kind in KINDS_WITHOUT_TEETH:
+        return
+    if n == 0:
+        report.add("fail", "no tooth found")
+    elif n > 32:
+        report.add("fail", f"{n} teeth found (at most 32 in a dentition)")
+    if expected is not None and len(expected) != n:
+        report.add("warn", f"{n} teeth found, the manifest lists {len(expected)}")
+
+
+def _tooth_crop(tooth: dict, labels: np.ndarray, instances: np.ndarray):
+    """The tooth's bounding box of the labels, and its own voxels in it (a one-voxel margin so
+    that the pulp's outer boundary stays inside)."""
+    box = tuple(slice(max(lo - 1, 0), hi + 1) for lo, hi in tooth["bbox"])
+    return labels[box], instances[box] == tooth["index"]
+
+
+def _check_tooth(report: QualityReport, tooth: dict, labels: np.ndarray, instances: np.ndarray,
+                 geometry) -> None:
+    name = f"tooth {tooth['index']}" + (f" ({tooth['tooth_type']})" if tooth.get("tooth_type") else "")
+    crop, mine = _tooth_crop(tooth, labels, instances)
+    tooth_labels = np.where(mine, crop, 0)
+    volume = float(mine.sum() * geometry.voxel_volume)
+    pulp = tooth_labels == L.PULP
+    pulp_share = float(pulp.sum()) / max(float(mine.sum()), 1.0)
+    measures = {"volume_mm3": round(volume, 1), "pulp_share": round(pulp_share, 4)}
+
+    low, high = TOOTH_VOLUME_MM3.get(_type_group(tooth.get("tooth_type")), ANY_TOOTH_MM3)
+    if volume > high:
+        report.add("fail" if volume > 2 * high else "warn",
+                   f"{name}: {volume:.0f} mm^3, above the {high:.0f} mm^3 a tooth of its type has")
+    elif volume < low:
+        report.add("warn", f"{name}: {volume:.0f} mm^3, below {low:.0f} mm^3 (cut by the field "
+                           "of view, or not a tooth)")
+
+    if pulp_share > MAX_PULP_SHARE[0]:
+        level = "fail" if pulp_share > MAX_PULP_SHARE[1] else "warn"
+        report.add(level, f"{name}: pulp is {100 * pulp_share:.0f} % of the tooth (real pulps: "
+                          f"2-10 %)")
+    if pulp.sum() >= 8:
+        # the pulp's outer boundary: which labels lie just outside it
+        shell = ndimage.binary_dilation(pulp) & ~pulp
+        touching = crop[shell]
+        in_dentine = float(np.mean(touching == L.DENTINE)) if touching.size else 1.0
+        measures["pulp_boundary_in_dentine"] = round(in_dentine, 3)
+        if in_dentine < MIN_PULP_IN_DENTINE[0]:
+            level = "fail" if in_dentine < MIN_PULP_IN_DENTINE[1] else "warn"
+            report.add(level, f"{name}: only {100 * in_dentine:.0f} % of the pulp's boundary is "
+                              "dentine (pulp lies inside dentine)")
+
+    enamel = np.argwhere(tooth_labels == L.ENAMEL)
+    if len(enamel) and tooth.get("long_axis") is not None:
+        # heights (mm) along the long axis, in the crop's (k, j, i) index frame
+        axis_kji = (geometry.direction.T @ np.asarray(tooth["long_axis"], float))[::-1]
+        spacing_kji = np.asarray(geometry.spacing[::-1])
+        heights = (np.argwhere(mine) * spacing_kji) @ axis_kji
+        enamel_heights = (enamel * spacing_kji) @ axis_kji
+        crown_cut = 0.5 * (heights.min() + heights.max())
+        top = float(np.mean(enamel_heights >= crown_cut))
+        share = max(top, 1.0 - top)  # the crown end is whichever end holds the enamel
+        measures["enamel_at_crown"] = round(share, 3)
+        if share < MIN_ENAMEL_AT_CROWN:
+            report.add("warn", f"{name}: enamel is spread along the tooth ({100 * share:.0f} % at "
+                               "one end; a crown caps one end)")
+    report.measures.setdefault("teeth", []).append({"index": tooth["index"], **measures})
+
+
+def _check_bone(report: QualityReport, labels: np.ndarray, kind: str | None) -> None:
+    if kind not in KINDS_WITH_BONE:
+        return
+    counts = np.bincount(labels.reshape(-1), minlength=len(L.NAMES))
+    foreground = max(float(counts.sum() - counts[L.BACKGROUND]), 1.0)
+    share = float(sum(counts[c] for c in L.BONE_CLASSES)) / foreground
+    report.measures["bone_share"] = round(share, 4)
+    if share < MIN_BONE_SHARE:
+        report.add("fail", f"a {kind} without bone: {100 * share:.1f} % of the specimen labelled "
+                           "bone")
+
+
+def _check_class_shares(report: QualityReport, labels: np.ndarray, segmentation: dict) -> None:
+    codes = [int(c) for c in segmentation.get("class_codes", [])]
+    weights = np.asarray(segmentation.get("weights", []), float)
+    if not codes or len(codes) != len(weights):
+        return
+    counts = np.bincount(labels.reshape(-1), minlength=max(codes) + 1).astype(float)
+    shares = counts / max(counts.sum(), 1.0)
+    relative, absolute = CLASS_SHARE_TOLERANCE
+    found = {}
+    for code, weight in zip(codes, weights / max(weights.sum(), 1e-12)):
+        share = float(shares[code]) if code < len(shares) else 0.0
+        found[L.NAMES.get(code, str(code))] = {"labels": round(share, 4), "mixture": round(float(weight), 4)}
+        if abs(share - weight) > max(absolute, relative * weight):
+            report.add("warn", f"{L.NAMES.get(code, code)}: {100 * share:.1f} % of the voxels "
+                               f"labelled, the histogram fit gives {100 * weight:.1f} %")
+    report.measures["class_shares"] = found

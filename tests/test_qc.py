@@ -1,0 +1,94 @@
+"""Quality checks (dentdb.qc) on phantom truth labels and on labels broken the way real failures
+break them: a verdict of pass on anatomy, fail on misnamed classes."""
+import functools
+
+import numpy as np
+import pytest
+
+from dentdb import labels as L
+from dentdb.phantom import make_specimen
+from dentdb.qc import check_segmentation
+from dentdb.teeth import split_teeth
+
+
+@functools.lru_cache(maxsize=None)
+def bone_block():
+    """Three teeth in a block of bone on wax, 0.4 mm voxels, with its truth labels."""
+    return make_specimen("bone_block", seed=21, spacing=(0.4, 0.4, 0.4))
+
+
+def checked(labels, kind="bone_block", expected=None, segmentation=None):
+    sp = bone_block()
+    instances, teeth, _ = split_teeth(labels, sp.volume)
+    return check_segmentation(labels, instances, teeth, sp.volume, specimen_kind=kind,
+                              expected_tooth_types=expected, segmentation=segmentation)
+
+
+def test_truth_labels_pass_every_check():
+    sp = bone_block()
+    report = checked(sp.labels, expected=[t.tooth_type for t in sp.teeth])
+    assert report.verdict == "pass", report.reasons
+    teeth = report.measures["teeth"]
+    assert len(teeth) == 3
+    for tooth in teeth:
+        assert 0.005 < tooth["pulp_share"] < 0.10
+        assert tooth["pulp_boundary_in_dentine"] > 0.8
+        assert tooth["enamel_at_crown"] > 0.95
+    assert report.measures["bone_share"] > 0.2
+
+
+def test_bone_named_pulp_and_dentine_fails():
+    """The failure seen on bone blocks: trabecular bone labelled pulp, cortical bone dentine, so
+    the 'teeth' swallow the bone."""
+    sp = bone_block()
+    broken = sp.labels.copy()
+    broken[sp.labels == L.TRABECULAR_BONE] = L.PULP
+    broken[sp.labels == L.CORTICAL_BONE] = L.DENTINE
+    report = checked(broken)
+    assert report.verdict == "fail"
+    text = " ".join(report.reasons)
+    assert "pulp is" in text and "without bone" in text
+
+
+def test_missing_bone_and_wrong_tooth_count_are_named():
+    sp = bone_block()
+    no_bone = np.where(np.isin(sp.labels, L.BONE_CLASSES), L.BASE, sp.labels).astype(np.uint8)
+    report = checked(no_bone, expected=["mandibular_molar"] * 5)
+    assert report.verdict == "fail"
+    assert any("without bone" in r for r in report.reasons)
+    assert any("3 teeth found, the manifest lists 5" in r for r in report.reasons)
+    # the same labels on wax are fine: teeth on wax have no bone
+    assert checked(no_bone, kind="teeth_on_wax").verdict == "pass"
+
+
+def test_enamel_spread_along_the_tooth_warns():
+    sp = bone_block()
+    broken = sp.labels.copy()
+    broken[sp.labels == L.DENTINE] = L.ENAMEL  # a dentine/enamel swap at a low contrast
+    broken[sp.labels == L.ENAMEL] = L.DENTINE
+    report = checked(broken)
+    assert report.verdict in ("warn", "fail")
+    assert any("enamel is spread" in r for r in report.reasons)
+
+
+def test_class_shares_must_agree_with_the_histogram_fit():
+    sp = bone_block()
+    counts = np.bincount(sp.labels.reshape(-1), minlength=len(L.NAMES)).astype(float)
+    codes = [c for c in range(len(counts)) if counts[c] and c != L.PULP]
+    weights = counts[codes] / counts[codes].sum()
+    agreeing = {"class_codes": codes, "weights": weights.tolist()}
+    assert checked(sp.labels, segmentation=agreeing).verdict == "pass"
+    swapped = {"class_codes": codes, "weights": weights[::-1].tolist()}
+    report = checked(sp.labels, segmentation=swapped)
+    assert report.verdict == "warn" and any("histogram fit gives" in r for r in report.reasons)
+
+
+@pytest.mark.parametrize("n_teeth", [0, 33])
+def test_tooth_count_outside_a_dentition_fails(n_teeth):
+    sp = bone_block()
+    teeth = [{"index": k + 1, "bbox": [[0, 1], [0, 1], [0, 1]], "tooth_type": None} for k in range(n_teeth)]
+    empty = np.zeros_like(sp.labels)
+    report = check_segmentation(empty, np.zeros(empty.shape, np.uint16), teeth, sp.volume)
+    assert report.verdict == "fail"
+    assert check_segmentation(empty, np.zeros(empty.shape, np.uint16), [], sp.volume,
+                              specimen_kind="head_ct").verdict == "pass"
