@@ -488,7 +488,7 @@ def _mean_shape(reference: trimesh.Trimesh, aligned: list[trimesh.Trimesh]) -> t
 
 
 def align_group(meshes, reference: str = "first", max_mean_iterations: int = 5,
-                mean_tolerance_mm: float = 0.01, distance_samples: int = 5000,
+                mean_tolerance_mm: float = 0.01, distance_samples: int = 5000, progress=None,
                 **register_kwargs) -> GroupAlignment:
     """Align every mesh of a group to the first one or to an iteratively re-estimated mean.
 
@@ -502,6 +502,9 @@ def align_group(meshes, reference: str = "first", max_mean_iterations: int = 5,
         `mean_tolerance_mm` (max vertex displacement) or `max_mean_iterations` rounds.
     distance_samples : int
         Surface samples per mesh for the residual distances.
+    progress : callable, optional
+        Called as ``progress(stage, done, total)`` after each mesh of a stage ("align", "align to
+        the mean (round k)", "distances"), e.g. to drive a progress bar.
     **register_kwargs
         Passed to `rigid_register` (init, method, scaling, max_correspondence_mm, ...).
 
@@ -515,21 +518,33 @@ def align_group(meshes, reference: str = "first", max_mean_iterations: int = 5,
     if reference not in ("first", "mean"):
         raise ValueError(f"reference: expected 'first' or 'mean', got {reference!r}")
     ref_mesh = meshes[0]
-    registrations = [rigid_register(m, ref_mesh, **register_kwargs) for m in meshes]
+
+    def each(stage, function, items):
+        results = []
+        for item in items:
+            results.append(function(*item))
+            if progress is not None:
+                progress(stage, len(results), len(items))
+        return results
+
+    registrations = each("align", lambda m: rigid_register(m, ref_mesh, **register_kwargs),
+                         [(m,) for m in meshes])
     register_params = registrations[0].params if registrations else {}
     rounds = 0
     if reference == "mean" and len(meshes) > 1:
+        kwargs = {k: v for k, v in register_kwargs.items() if k != "init"}
         for rounds in range(1, max_mean_iterations + 1):
             new_ref = _mean_shape(ref_mesh, [r.apply(m) for r, m in zip(registrations, meshes)])
             shift = np.linalg.norm(new_ref.vertices - ref_mesh.vertices, axis=1).max()
             ref_mesh = new_ref
-            kwargs = {k: v for k, v in register_kwargs.items() if k != "init"}
-            registrations = [rigid_register(m, ref_mesh, init=r.transform, **kwargs)
-                             for m, r in zip(meshes, registrations)]
+            registrations = each(f"align to the mean (round {rounds})",
+                                 lambda m, r: rigid_register(m, ref_mesh, init=r.transform, **kwargs),
+                                 list(zip(meshes, registrations)))
             if shift < mean_tolerance_mm:
                 break
-    distances = [surface_distances(r.apply(m), ref_mesh, n_samples=distance_samples)
-                 for r, m in zip(registrations, meshes)]
+    distances = each("distances", lambda r, m: surface_distances(r.apply(m), ref_mesh,
+                                                                 n_samples=distance_samples),
+                     list(zip(registrations, meshes)))
     residuals = {
         "fitness": np.array([r.fitness for r in registrations]),
         "inlier_rmse_mm": np.array([r.inlier_rmse for r in registrations]),

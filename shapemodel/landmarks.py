@@ -187,24 +187,38 @@ def shared_names(*landmark_dicts) -> list[str]:
     first = landmark_dicts[0]
     return [n for n in first if all(n in d for d in landmark_dicts[1:])]
 
-
 # ----------------------------------------------------------------------------------------------
 # Automatic detection
-#: Cusp tips kept per tooth type, and the names of the molar quadrants (angle sectors around the
-#: occlusal axis measured from the mesial towards the buccal direction).
-CUSP_COUNT = {"molar": 4, "premolar": 2, "canine": 1, "incisor": 0}
-MOLAR_SECTORS = (("cusp_mesiobuccal", 45.0), ("cusp_distobuccal", 135.0),
-                 ("cusp_distolingual", 225.0), ("cusp_mesiolingual", 315.0))
+#: Cusp tips per tooth family, each with its direction from the crown centre as an angle (degrees)
+#: around the occlusal axis measured from mesial towards buccal; detected tips are named by a
+#: one-to-one assignment to these directions.
+CUSPS = {"molar": (("cusp_mesiobuccal", 45.0), ("cusp_distobuccal", 135.0),
+                   ("cusp_distolingual", 225.0), ("cusp_mesiolingual", 315.0)),
+         "premolar": (("cusp_buccal", 90.0), ("cusp_lingual", 270.0)),
+         "canine": (("cusp_tip", 90.0),),
+         "incisor": ()}
+INCISAL = ("incisal_mesial", "incisal_distal", "incisal_mid")
 #: Root apices per tooth type, named by their direction from the long axis (mesial, buccal) or "apex".
 ROOTS = {"mandibular_molar": (("apex_mesial", (1, 0)), ("apex_distal", (-1, 0))),
          "third_molar": (("apex_mesial", (1, 0)), ("apex_distal", (-1, 0))),
          "deciduous_molar": (("apex_mesial", (1, 0)), ("apex_distal", (-1, 0))),
          "maxillary_molar": (("apex_mesiobuccal", (1, 0.6)), ("apex_distobuccal", (-1, 0.6)),
                              ("apex_palatal", (0, -1)))}
+SINGLE_ROOT = (("apex", (0, 0)),)
+CERVICAL = ("cervical_mesial", "cervical_distal", "cervical_buccal", "cervical_lingual")
 FAMILIES = {"molar": ("mandibular_molar", "maxillary_molar", "third_molar", "deciduous_molar"),
             "premolar": ("mandibular_premolar", "maxillary_premolar"),
             "canine": ("maxillary_canine", "mandibular_canine"),
             "incisor": ("maxillary_incisor", "mandibular_incisor")}
+#: Least distance of two cusp tips as a fraction of the crown's larger extent: the tips of a
+#: crown with wide cusps (thick enamel) sit as little as ~0.2 x its extent apart.
+CUSP_SEPARATION = 0.15
+#: Crown vertices whose normal is within this cosine of the occlusal axis make the occlusal plane.
+OCCLUSAL_NORMAL_COS = 0.7
+
+
+class MissingLandmarksWarning(UserWarning):
+    """`detect_landmarks` found fewer landmarks than the tooth type has."""
 
 
 def _family(tooth_type: str) -> str:
@@ -213,6 +227,13 @@ def _family(tooth_type: str) -> str:
             return family
     known = ", ".join(t for members in FAMILIES.values() for t in members)
     raise ValueError(f"tooth_type: {tooth_type!r} is not one of {known}")
+
+
+def expected_landmarks(tooth_type: str) -> list[str]:
+    """Names of every landmark `detect_landmarks` places on a tooth of this type, in its order."""
+    family = _family(tooth_type)
+    crown = [name for name, _ in CUSPS[family]] if CUSPS[family] else list(INCISAL)
+    return crown + [name for name, _ in ROOTS.get(tooth_type, SINGLE_ROOT)] + list(CERVICAL)
 
 
 def _fit_sphere(points: np.ndarray):
@@ -224,32 +245,72 @@ def _fit_sphere(points: np.ndarray):
     return centre, float(np.sqrt(max(solution[3] + centre @ centre, 0.0)))
 
 
-def _extreme_point(vertices, seed_index, direction, radius):
+def _extreme_point(vertices, seed_index, direction, radius, max_shift=None):
     """Sub-voxel extreme of a rounded tip along `direction` near vertex `seed_index`.
 
     A sphere fitted to the vertices within `radius` of the seed gives the tip as
     centre + r * direction (exact for spherical cusps and apices, a local cap fit otherwise).
+    The tip may lie up to `max_shift` (default `radius`) from the seed: a cusp found by its
+    prominence above a tilted occlusal plane sits beside its top along the occlusal axis.
     """
     near = vertices[np.linalg.norm(vertices - vertices[seed_index], axis=1) < radius]
     if len(near) < 10:
         return vertices[seed_index].copy()
     centre, r = _fit_sphere(near)
     tip = centre + r * direction
-    # A poor fit (flat or saddle-shaped tip) must not move the point further than the patch.
-    return tip if np.linalg.norm(tip - vertices[seed_index]) < radius else vertices[seed_index].copy()
+    # A poor fit (flat or saddle-shaped tip) must not move the point far from the seed.
+    limit = radius if max_shift is None else max_shift
+    return tip if np.linalg.norm(tip - vertices[seed_index]) < limit else vertices[seed_index].copy()
 
 
-def _local_maxima(mesh: trimesh.Trimesh, height: np.ndarray, radius: float) -> list[int]:
-    """Vertices highest within `radius` (euclidean), highest first (non-maximum suppression)."""
-    neighbours = mesh.vertex_neighbors
-    candidates = [i for i in np.argsort(height)[::-1]
-                  if all(height[i] >= height[j] for j in neighbours[i])]
-    kept: list[int] = []
+def _local_maxima(mesh: trimesh.Trimesh, value: np.ndarray, radius: float, allowed) -> list[int]:
+    """Allowed vertices whose `value` no edge neighbour exceeds, at least `radius` (euclidean)
+    apart, largest value first (non-maximum suppression)."""
+    edges = np.asarray(mesh.edges_unique)
+    beaten = np.zeros(len(value), dtype=bool)
+    a, b = edges[:, 0], edges[:, 1]
+    beaten[a[value[a] < value[b]]] = True
+    beaten[b[value[b] < value[a]]] = True
+    candidates = np.flatnonzero(allowed & ~beaten)
     vertices = np.asarray(mesh.vertices)
-    for i in candidates:
+    kept: list[int] = []
+    for i in candidates[np.argsort(value[candidates])[::-1]]:
         if all(np.linalg.norm(vertices[i] - vertices[k]) > radius for k in kept):
             kept.append(int(i))
     return kept
+
+
+def _cusp_seeds(mesh, local, normals_z, crown, count, separation) -> list[int]:
+    """Vertices of up to `count` cusp tips, at least `separation` apart.
+
+    The tips are the highest local maxima of height on the crown. A crown tilted a few degrees off
+    the axis, or with one side's cusps lower, can have cusps that are no local maximum of height
+    (shoulders on the slope of a taller cusp); when tips are missing, the local maxima of the
+    height above the least-squares occlusal plane (through the occlusal-facing crown vertices),
+    out of which every such cusp stands, fill them in.
+    """
+    height = local[:, 2]
+    tips = _local_maxima(mesh, height, separation, crown)[:count]
+    occlusal = crown & (normals_z > OCCLUSAL_NORMAL_COS)
+    if len(tips) < count and occlusal.sum() >= 3:
+        design = np.column_stack([np.ones(occlusal.sum()), local[occlusal, :2]])
+        coefficients, *_ = np.linalg.lstsq(design, height[occlusal], rcond=None)
+        prominence = height - np.column_stack([np.ones(len(local)), local[:, :2]]) @ coefficients
+        vertices = np.asarray(mesh.vertices)
+        for i in _local_maxima(mesh, prominence, separation, crown):
+            if len(tips) == count:
+                break
+            if all(np.linalg.norm(vertices[i] - vertices[k]) > separation for k in tips):
+                tips.append(i)
+    return tips
+
+
+def _assign(cost: np.ndarray) -> list[tuple[int, int]]:
+    """(row, column) pairs of the one-to-one assignment with the least total cost."""
+    from scipy.optimize import linear_sum_assignment
+
+    rows, columns = linear_sum_assignment(cost)
+    return list(zip(rows.tolist(), columns.tolist()))
 
 
 def detect_landmarks(mesh: trimesh.Trimesh, tooth_type: str, occlusal_axis=(0.0, 0.0, 1.0),
@@ -259,28 +320,37 @@ def detect_landmarks(mesh: trimesh.Trimesh, tooth_type: str, occlusal_axis=(0.0,
 
     The mesh must be roughly in a tooth frame: `occlusal_axis` points to the crown, `mesial_axis`
     mesially, buccal is occlusal x mesial (the dentdb tooth frame: +z, +x, +y), and `centre` lies
-    on the long axis. Names follow `dentdb.phantom.tooth_landmarks`.
+    on the long axis. Names follow `dentdb.phantom.tooth_landmarks`; `expected_landmarks` lists
+    them per type.
 
-    - Cusp tips (molars 4, premolars 2, canines 1): vertices highest along the occlusal axis within
-      a radius of 0.25 x the crown's mesiodistal extent, the tallest kept, named by angle around
-      the axis (molars: mesiobuccal, distobuccal, distolingual, mesiolingual sectors; premolars:
-      buccal / lingual; canines: tip).
+    - Cusp tips (molars 4, premolars 2, canines 1): the highest vertices within a radius of
+      `CUSP_SEPARATION` x the crown's larger extent (cusps that are only shoulders in this
+      frame: the vertices standing highest above the occlusal plane, see `_cusp_seeds`), named by a one-to-one assignment of
+      their directions around the crown centre to the type's cusp directions (molars:
+      mesiobuccal, distobuccal, distolingual, mesiolingual; premolars: buccal, lingual; canines:
+      tip), so two tips never get one name.
     - Incisal edge (incisors): the mesial and distal ends are the tops of the rounded blade corners
       (sphere fitted around the vertex extreme along occlusal +- mesial), the midpoint their mean
       moved onto the surface.
     - Root apices: the mesh below the middle of the root length splits into one component per
-      root; its PCA axis points apically and the apex is the extreme point along it.
+      root; its PCA axis points apically and the apex is the extreme point along it; apices are
+      named by a one-to-one assignment of their directions from the axis to the type's roots.
     - Cervical points: rays from ``centre + cervical_height * occlusal`` along +-mesial and
       +-buccal hit the surface (the CEJ level is not visible on an outer surface, so it is given).
 
     Tips are refined below the vertex spacing with a sphere fitted to the vertices within
-    `refine_radius` mm.
+    `refine_radius` mm. A landmark that is not there (cusps worn flat, fused roots, a cervical ray
+    that misses) is left out with a `MissingLandmarksWarning` naming it; the call fails only on
+    arguments that are not a tooth type or a frame.
 
     Returns
     -------
     dict
-        Name -> (3,) ndarray in the mesh's coordinates (the call's arguments are its parameters).
+        Name -> (3,) ndarray in the mesh's coordinates, in `expected_landmarks` order (the call's
+        arguments are its parameters).
     """
+    import warnings
+
     mesh = as_trimesh(mesh)
     family = _family(tooth_type)
     z = np.asarray(occlusal_axis, dtype=float)
@@ -294,31 +364,27 @@ def detect_landmarks(mesh: trimesh.Trimesh, tooth_type: str, occlusal_axis=(0.0,
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     centre = np.asarray(centre, dtype=float)
+    basis = np.column_stack([x, y, z])
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
-    local = (vertices - centre) @ np.column_stack([x, y, z])
+    local = (vertices - centre) @ basis
     height = local[:, 2]
     marks: dict[str, np.ndarray] = {}
 
     # Cusp tips / incisal edge
     crown = height > cervical_height
-    width = np.ptp(local[crown, 0]) if crown.any() else np.ptp(local[:, 0])
-    n_cusps = CUSP_COUNT[family]
-    if n_cusps:
-        tips = _local_maxima(mesh, height, 0.25 * width)[:n_cusps]
-        tips = [_extreme_point(vertices, i, z, refine_radius) for i in tips]
-        angles = [np.degrees(np.arctan2((t - centre) @ y, (t - centre) @ x)) % 360 for t in tips]
-        if family == "molar":
-            for tip, angle in zip(tips, angles):
-                sector = min(MOLAR_SECTORS, key=lambda s: abs((angle - s[1] + 180) % 360 - 180))
-                _add(marks, sector[0], tip, "detect_landmarks")
-        elif family == "premolar":
-            for tip in tips:
-                side = "cusp_buccal" if (tip - centre) @ y > 0 else "cusp_lingual"
-                _add(marks, side, tip, "detect_landmarks")
-        else:
-            marks["cusp_tip"] = tips[0]
-        order = [name for name, _ in MOLAR_SECTORS] + ["cusp_buccal", "cusp_lingual", "cusp_tip"]
-        marks = {name: marks[name] for name in order if name in marks}
+    crown_xy = local[crown, :2] if crown.any() else local[:, :2]
+    crown_centre = 0.5 * (crown_xy.min(axis=0) + crown_xy.max(axis=0))
+    if CUSPS[family]:
+        normals_z = np.asarray(mesh.vertex_normals) @ z
+        separation = CUSP_SEPARATION * np.ptp(crown_xy, axis=0).max()
+        seeds = _cusp_seeds(mesh, local, normals_z, crown, len(CUSPS[family]), separation)
+        tips = [_extreme_point(vertices, i, z, refine_radius, separation) for i in seeds]
+        offsets = [((t - centre) @ basis)[:2] - crown_centre for t in tips]
+        angles = np.degrees([np.arctan2(o[1], o[0]) for o in offsets])
+        cost = np.array([[abs((a - direction + 180.0) % 360.0 - 180.0)
+                          for _, direction in CUSPS[family]] for a in angles]).reshape(len(tips), -1)
+        for tip, slot in _assign(cost):
+            marks[CUSPS[family][slot][0]] = tips[tip]
     else:
         # The edge ends are the tops of the rounded mesial and distal corners of the blade.
         ends = []
@@ -332,40 +398,65 @@ def detect_landmarks(mesh: trimesh.Trimesh, tooth_type: str, occlusal_axis=(0.0,
         marks["incisal_mid"] = mid[0]
 
     # Root apices
-    roots = ROOTS.get(tooth_type, (("apex", None),))
+    roots = ROOTS.get(tooth_type, SINGLE_ROOT)
     level = 0.5 * (height.min() + cervical_height)
     below = np.all(height[np.asarray(mesh.faces)] < level, axis=1)
     parts = trimesh.Trimesh(vertices, np.asarray(mesh.faces)[below], process=False).split(
         only_watertight=False) if below.any() else []
     parts = sorted(parts, key=lambda p: len(p.vertices), reverse=True)[:len(roots)]
-    found = []
+    apices = []
     for part in parts:
         points = np.asarray(part.vertices)
         _, _, vt = np.linalg.svd(points - points.mean(axis=0), full_matrices=False)
         axis = vt[0] if vt[0] @ z < 0 else -vt[0]
         seed = int(np.argmin(np.linalg.norm(vertices - points[np.argmax(points @ axis)], axis=1)))
-        found.append(_extreme_point(vertices, seed, axis, refine_radius))
-    if len(found) != len(roots):
-        raise ValueError(f"mesh: found {len(found)} root(s) below {level:.2f} mm, expected "
-                         f"{len(roots)} for {tooth_type}")
-    if len(roots) == 1:
-        marks["apex"] = found[0]
-    else:
-        # Assign roots to names by the direction of their apex around the long axis.
-        remaining = list(found)
-        for name, direction in roots:
-            d = np.asarray(direction, float) / np.linalg.norm(direction)
-            scores = [(((a - centre) @ x) * d[0] + ((a - centre) @ y) * d[1]) for a in remaining]
-            marks[name] = remaining.pop(int(np.argmax(scores)))
+        apices.append(_extreme_point(vertices, seed, axis, refine_radius))
+    # Apex directions around the long axis against each root's direction (a single root: any).
+    cost = np.array([[-(((a - centre) @ x) * d[0] + ((a - centre) @ y) * d[1])
+                      / max(np.hypot(*d), 1e-12) for _, d in roots] for a in apices])
+    for apex, slot in _assign(cost.reshape(len(apices), len(roots))):
+        marks[roots[slot][0]] = apices[apex]
 
     # Cervical points
     query = MeshQuery(mesh)
     start = centre + cervical_height * z
-    for name, direction in (("cervical_mesial", x), ("cervical_distal", -x),
-                            ("cervical_buccal", y), ("cervical_lingual", -y)):
+    for name, direction in zip(CERVICAL, (x, -x, y, -y)):
         t_hit, face = query.cast_rays(start[None], direction[None])
-        if face[0] < 0:
-            raise ValueError(f"mesh: no surface {name.split('_')[1]} of the axis at the cervical "
-                             f"height {cervical_height} mm (is the mesh in a tooth frame?)")
-        marks[name] = start + t_hit[0] * direction
-    return marks
+        if face[0] >= 0:
+            marks[name] = start + t_hit[0] * direction
+
+    expected = expected_landmarks(tooth_type)
+    missing = [name for name in expected if name not in marks]
+    if missing:
+        warnings.warn(MissingLandmarksWarning(
+            f"{tooth_type}: {len(expected) - len(missing)} of {len(expected)} landmarks found; "
+            f"missing {', '.join(missing)}"), stacklevel=2)
+    return {name: marks[name] for name in expected if name in marks}
+
+
+def match_names(reference: dict, landmarks: dict, tooth_type: str) -> dict:
+    """Rename a tooth's cusp tips and root apices after the nearest ones of a reference tooth.
+
+    Both landmark sets must be in one frame (an aligned group). Within each kind (cusp tips, root
+    apices) the tooth's points are matched one-to-one to the reference's by least total distance
+    and take their names, so a group's names agree even where the frame's mesial axis lies far
+    from the teeth's own (a principal frame) and `detect_landmarks` named each tooth by angle.
+    Other landmarks keep their names.
+    """
+    family = _family(tooth_type)
+    renamed = dict(landmarks)
+    for kind in ([name for name, _ in CUSPS[family]],
+                 [name for name, _ in ROOTS.get(tooth_type, SINGLE_ROOT)]):
+        own = [name for name in kind if name in landmarks]
+        theirs = [name for name in kind if name in reference]
+        if not own or not theirs:
+            continue
+        distance = np.linalg.norm(np.array([landmarks[n] for n in own])[:, None]
+                                  - np.array([reference[n] for n in theirs])[None], axis=2)
+        for name in own:
+            del renamed[name]
+        for i, j in _assign(distance):
+            renamed[theirs[j]] = landmarks[own[i]]
+    order = expected_landmarks(tooth_type)
+    return {name: renamed[name] for name in sorted(renamed, key=lambda n: (
+        order.index(n) if n in order else len(order)))}

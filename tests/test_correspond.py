@@ -229,7 +229,7 @@ def test_commands_store_group_results(tmp_path):
                         "time": "2026-01-01T00:00:00+00:00", "series_uid_hash": record_id,
                         "deidentification": {"profile": "PS3.15 Basic"}, "source": {"Modality": "CT"}},
             spacing=(0.2, 0.2, 0.2), origin=(0, 0, 0), direction=np.eye(3), shape=(4, 4, 4),
-            meshes={"tooth/1/outer": mesh}))
+            meshes={"tooth/1/outer": mesh}, teeth=[{"index": 1, "tooth_type": MOLAR}]))
         ids.append(record_id), params.append(p), poses.append(pose)
     db.refresh_catalog()
     common = ["--db", str(tmp_path / "db"), "--group", 'jaw == "lower"', "--n-points", "1500"]
@@ -238,6 +238,7 @@ def test_commands_store_group_results(tmp_path):
     assert result.exit_code == 0, result.output
     arrays, attrs = db.get_result("alignment", "molars")
     assert list(arrays["record_ids"]) == ids and arrays["transforms"].shape == (3, 4, 4)
+    assert list(arrays["members"]) == [f"{r}/1" for r in ids] and attrs["tooth_type"] == MOLAR
     assert attrs["params"]["register"]["method"] == "point_to_plane" and attrs["frame"] == "principal"
     # principal frame: z is occlusal; each record's tooth-frame +z lands close to it
     for transform, pose in zip(arrays["transforms"], poses):
