@@ -1,4 +1,10 @@
-"""The ``dentdb`` command line: ingest scans, query the catalog, inspect and export records."""
+"""The ``dentdb`` command line: ingest scans, query the catalog, inspect, export and share records.
+
+Exit status, the same for every command: 0 when everything worked, 1 when some of the work failed
+(e.g. a series was rejected, a release failed verification), 2 on bad arguments or input (unknown
+option, malformed filter or manifest, no such database or record, a write asked of a read-only
+release), 3 when another process is writing to the database.
+"""
 from __future__ import annotations
 
 import json
@@ -10,20 +16,75 @@ import numpy as np
 
 from . import __version__
 
-__all__ = ["cli", "main"]
+__all__ = ["cli", "main", "open_database", "resolve_record", "DB_PATH", "EXIT_OK", "EXIT_FAILED",
+           "EXIT_BAD_INPUT", "EXIT_BUSY", "BadInput"]
 
-DB_OPTION = click.option("--db", "db_path", required=True, type=click.Path(file_okay=False),
-                         help="Database folder (created by the first ingest).")
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_BUSY = 0, 1, 2, 3
+EXIT_STATUS_HELP = ("Exit status: 0 ok, 1 some work failed, 2 bad arguments or input, "
+                    "3 database busy (another process is writing to it).")
+
+# A database folder or a release file (dentdb share): opened by dentdb.store.open, which says in
+# one line what is wrong with anything else.
+DB_PATH = click.Path(dir_okay=True, file_okay=True)
+DB_OPTION = click.option("--db", "db_path", required=True, type=DB_PATH,
+                         help="Database folder, or a release file (read-only).")
+KEY_FILE_OPTION = click.option(
+    "--key-file", type=click.Path(dir_okay=False, path_type=Path), envvar="DENTDB_KEY_FILE",
+    show_envvar=True, default=None,
+    help="Key file holding the database's salt when it is kept outside the database folder "
+         "(created with the database if missing).")
 GROUP_FIELDS = ("specimen_kind", "jaw", "repair", "gender", "race")
 
 
+class BadInput(click.ClickException):
+    """Bad arguments or input: exit status 2."""
+
+    exit_code = EXIT_BAD_INPUT
+
+
+class WorkFailed(click.ClickException):
+    """Some of the asked work failed: exit status 1."""
+
+    exit_code = EXIT_FAILED
+
+
+class Busy(click.ClickException):
+    """Another process holds the database's write lock: exit status 3."""
+
+    exit_code = EXIT_BUSY
+
+
 def open_database(db_path: str):
+    """The database folder or release at ``db_path`` (never created); bad input exits 2."""
     from .store import open as open_db
 
     try:
         return open_db(db_path, create=False)
-    except (FileNotFoundError, ValueError) as exc:
-        raise click.ClickException(str(exc)) from None
+    except (FileNotFoundError, ValueError, PermissionError) as exc:
+        raise BadInput(str(exc)) from None
+
+
+def open_writable(db_path, command: str, create: bool = False, key_file=None):
+    """The database folder at ``db_path`` for a command that writes to it; a release, or
+    anything else that is not a database folder, is refused in one line (exit 2)."""
+    from .store import open as open_db
+
+    path = Path(db_path)
+    if path.is_file():
+        raise BadInput(f"{path}: is a file (a release is read-only); {command} writes to a "
+                       "database folder")
+    try:
+        return open_db(path, create=create, key_file=key_file)
+    except (FileNotFoundError, ValueError, PermissionError) as exc:
+        raise BadInput(str(exc)) from None
+
+
+def resolve_record(db, record: str) -> str:
+    """A full record id from an id or a unique prefix; no or several matches exit 2."""
+    try:
+        return db.resolve(record)
+    except KeyError as exc:
+        raise BadInput(exc.args[0]) from None
 
 
 # Commands owned by other modules, imported only when used (matplotlib, open3d, gmsh are slow to
@@ -39,8 +100,23 @@ LAZY_COMMANDS = {
 }
 
 
+def _accept_release_files(command: click.Command) -> None:
+    """Let the ``--db`` option of a command defined elsewhere take a release file too.
+
+    Some commands declare ``--db`` as a folder-only ``click.Path``, which rejects a release file
+    before dentdb.store.open can open it read-only; every ``--db`` accepts what :data:`DB_PATH`
+    does. (A command that declares ``type=dentdb.cli.DB_PATH`` itself is left as it is.)
+    """
+    for sub in (command, *getattr(command, "commands", {}).values()):
+        for param in sub.params:
+            if "--db" in param.opts and isinstance(param.type, click.Path) \
+                    and not param.type.file_okay:
+                param.type = click.Path(exists=param.type.exists, dir_okay=True, file_okay=True)
+
+
 class _LazyGroup(click.Group):
-    """A click group that imports the LAZY_COMMANDS on demand."""
+    """A click group that imports the LAZY_COMMANDS on demand and gives every command the same
+    exit status for the same kind of failure (see the module docstring)."""
 
     def list_commands(self, ctx):
         return sorted(set(super().list_commands(ctx)) | set(LAZY_COMMANDS))
@@ -52,16 +128,30 @@ class _LazyGroup(click.Group):
 
             module_name, attr = LAZY_COMMANDS[name].split(":")
             command = getattr(importlib.import_module(module_name), attr)
+            _accept_release_files(command)
         return command
 
+    def invoke(self, ctx):
+        from .keys import KeyFileError
+        from .query import FilterError
+        from .store import DatabaseBusy, ReadOnlyError
 
-@click.group(cls=_LazyGroup,
+        try:
+            return super().invoke(ctx)
+        except DatabaseBusy as exc:
+            raise Busy(str(exc)) from None
+        except (ReadOnlyError, FilterError, KeyFileError) as exc:
+            raise BadInput(str(exc)) from None
+
+
+@click.group(cls=_LazyGroup, epilog=EXIT_STATUS_HELP,
              context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
 @click.version_option(__version__, prog_name="dentdb")
 def cli():
     """dentdb: CBCT scans of teeth and jaws into a research database, shape priors and FE models.
 
     Typical use: `dentdb ingest scans/ --db mydb`, then `dentdb query --db mydb 'jaw == "lower"'`.
+    Every --db also takes a release written by `dentdb share` (read-only).
     """
 
 
@@ -93,14 +183,17 @@ def cli():
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no per-series messages.")
 @click.option("--json", "as_json", is_flag=True,
               help="Print a machine-readable JSON summary on stdout instead of the summary line.")
+@KEY_FILE_OPTION
 def ingest(paths, db_path, manifest, jobs, force, no_volume, no_segment, max_voxels, param_items,
-           wait_seconds, quiet, as_json):
+           wait_seconds, quiet, as_json, key_file):
     """Ingest every DICOM series found under PATHS (folders are walked recursively, files are
     recognised by content) as one record each.
 
     Exit status: 0 when nothing was rejected, 1 when a series was rejected, 2 on bad arguments
-    (unreadable manifest, bad manifest row), 3 when another process is writing to the database.
+    (unreadable manifest, bad manifest row, a release as --db, a wrong key file), 3 when another
+    process is writing to the database.
     """
+    from .keys import KeyFileError
     from .metadata import ManifestError
     from .pipeline import ingest as run_ingest
     from .store import DatabaseBusy
@@ -108,19 +201,24 @@ def ingest(paths, db_path, manifest, jobs, force, no_volume, no_segment, max_vox
     params = _stage_params(param_items)
     if max_voxels:
         params.setdefault("read", {})["max_voxels"] = max_voxels
+    database = open_writable(db_path, "ingest", create=True, key_file=key_file)
     try:
-        summary = run_ingest(list(paths), db_path, manifest=manifest, jobs=jobs, force=force,
+        database.salt  # a missing or wrong key is bad input, found before any series is read
+    except KeyFileError as exc:
+        raise BadInput(str(exc)) from None
+    try:
+        summary = run_ingest(list(paths), database, manifest=manifest, jobs=jobs, force=force,
                              store_volume=not no_volume, segment=not no_segment, params=params,
                              progress=not quiet and not as_json, lock_timeout=wait_seconds)
     except ManifestError as exc:
         click.echo(f"dentdb ingest: {exc}", err=True)
-        sys.exit(2)
+        sys.exit(EXIT_BAD_INPUT)
     except DatabaseBusy as exc:
         click.echo(f"dentdb ingest: {exc}", err=True)
-        sys.exit(3)
+        sys.exit(EXIT_BUSY)
     except (FileNotFoundError, ValueError) as exc:
         click.echo(f"dentdb ingest: {exc}", err=True)
-        sys.exit(2)
+        sys.exit(EXIT_BAD_INPUT)
     if as_json:
         click.echo(json.dumps(summary.to_dict(), indent=2))
     else:
@@ -130,7 +228,7 @@ def ingest(paths, db_path, manifest, jobs, force, no_volume, no_segment, max_vox
             if not (summary.stored or summary.skipped or summary.rejected):
                 click.echo(f"warning: no DICOM image series found under {', '.join(paths)}", err=True)
         click.echo(summary.line())
-    sys.exit(0 if summary.ok else 1)
+    sys.exit(EXIT_OK if summary.ok else EXIT_FAILED)
 
 
 STAGES = ("read", "segment", "teeth", "mesh")
@@ -178,7 +276,9 @@ def _cell_text(value) -> str:
               show_default=True, help="Output format.")
 @click.option("--columns", "-c", default=None,
               help="Comma-separated columns to show (default: all catalogued fields).")
-def query(db_path, filter_text, fmt, columns):
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write the result to this file (atomically) instead of standard output.")
+def query(db_path, filter_text, fmt, columns, out):
     """List the records matching FILTER, e.g.
 
     \b
@@ -187,21 +287,20 @@ def query(db_path, filter_text, fmt, columns):
     Fields are those of the catalog (schemas/subject.json plus has_volume, has_labels, n_meshes);
     operators ==, !=, <, <=, >, >=, in, and, or, not and parentheses. No code is ever run.
     """
+    from . import atomic
     from .query import FilterError
 
     db = open_database(db_path)
     try:
         frame = db.query(filter_text)
     except FilterError as exc:
-        click.echo(f"dentdb query: {exc}", err=True)
-        sys.exit(2)
+        raise BadInput(f"FILTER: {exc}") from None
     if columns:
         wanted = [c.strip() for c in columns.split(",") if c.strip()]
         unknown = [c for c in wanted if c not in frame.columns]
         if unknown:
-            click.echo(f"dentdb query: unknown column(s) {', '.join(unknown)}; "
-                       f"known: {', '.join(frame.columns)}", err=True)
-            sys.exit(2)
+            raise BadInput(f"--columns: unknown column(s) {', '.join(unknown)}; "
+                           f"known: {', '.join(frame.columns)}")
         frame = frame[wanted]
     if fmt == "json":
         from .params import json_default
@@ -209,57 +308,59 @@ def query(db_path, filter_text, fmt, columns):
         rows = [{k: (None if v is None or (isinstance(v, float) and v != v) else
                      list(v) if isinstance(v, tuple) else v) for k, v in row.items()}
                 for row in frame.to_dict("records")]
-        click.echo(json.dumps(rows, indent=2, default=json_default))
+        text = json.dumps(rows, indent=2, default=json_default) + "\n"
     elif fmt == "csv":
         text = frame.map(_cell_text).to_csv(index=False) if len(frame.columns) else ""
+    else:
+        text = ("no matching records" if frame.empty
+                else frame.map(_cell_text).to_string(index=False)) + "\n"
+    if out is None:
         click.echo(text, nl=False)
     else:
-        if frame.empty:
-            click.echo("no matching records")
-        else:
-            click.echo(frame.map(_cell_text).to_string(index=False))
+        atomic.write_text(out, text)
+        click.echo(f"{out}: {len(frame)} record(s)", err=True)
 
 
 # ------------------------------------------------------------------------------------------------
 # info
 
 
-def resolve_record(db, record: str) -> str:
-    """A full record id from a unique prefix."""
-    matches = [r for r in db.record_ids() if r.startswith(record)]
-    if len(matches) == 1:
-        return matches[0]
-    if not matches:
-        raise click.ClickException(f"{db.root}: no record {record!r}")
-    raise click.ClickException(f"record prefix {record!r} is ambiguous: {', '.join(matches[:5])} ...")
-
-
 @cli.command()
 @DB_OPTION
 @click.argument("record", required=False)
 def info(db_path, record):
-    """Counts of the database's records by group, or the details of one RECORD (id or unique
-    prefix): subject fields, geometry, provenance with every parameter, meshes, teeth."""
+    """Counts of the database's records by group, and of its teeth by type, or the details of one
+    RECORD (id or unique prefix): subject fields, geometry, provenance with every parameter,
+    meshes, teeth. A release also shows its id, version and contents."""
     db = open_database(db_path)
     if record:
         _print_record(db.record(resolve_record(db, record)))
         return
     frame = db.catalog()
-    click.echo(f"database {db.root}: {len(frame)} records")
+    if db.read_only:
+        m = db.manifest
+        contents = ", ".join(f"{k} {'yes' if v else 'no'}" for k, v in m["contents"].items())
+        click.echo(f"release {db.root}: id {m['release_id']}, dentdb {m['dentdb_version']}, "
+                   f"created {m['created']}, filter {m['filter']!r}; {contents}; read-only")
+    click.echo(f"{'release' if db.read_only else 'database'} {db.root}: {len(frame)} records")
+    click.echo("  records by:")
     for name in GROUP_FIELDS:
         if name in frame:
             counts = frame[name].map(lambda v: "unknown" if v is None or v != v else v).value_counts()
-            click.echo(f"  {name}: " + ", ".join(f"{k} {n}" for k, n in sorted(counts.items())))
-    if "tooth_types" in frame:
-        counts = frame["tooth_types"].explode().dropna().value_counts()
-        if len(counts):
-            click.echo("  tooth_type: " + ", ".join(f"{k} {n}" for k, n in sorted(counts.items())))
+            click.echo(f"    {name}: " + ", ".join(f"{k} {n}" for k, n in sorted(counts.items())))
     for column in ("has_volume", "has_labels"):
         if column in frame:
-            click.echo(f"  {column}: {int(frame[column].sum())}")
-    kinds = sorted(p.name for p in db.results_dir.iterdir() if p.is_dir()) if db.results_dir.exists() else []
-    for kind in kinds:
-        click.echo(f"  results/{kind}: {len(db.list_results(kind))}")
+            click.echo(f"    {column}: {int(frame[column].sum())}")
+    if "tooth_types" in frame:
+        # A record holds several teeth: these count teeth (one per listed type), not records.
+        listed = frame["tooth_types"].map(lambda v: list(v) if isinstance(v, (list, tuple)) else [])
+        counts = listed.explode().dropna().value_counts()
+        n_with = int((listed.map(len) > 0).sum())
+        click.echo(f"  teeth by type ({int(counts.sum())} teeth in {n_with} records): "
+                   + (", ".join(f"{k} {n}" for k, n in sorted(counts.items())) or "none"))
+    for kind in db.results.kinds():
+        click.echo(f"  results/{kind}: {len(db.list_results(kind))}"
+                   + (f" (in {db.results.folder})" if db.read_only else ""))
 
 
 def _print_record(rec) -> None:
@@ -324,6 +425,22 @@ def _sitk_image(array, geometry):
     return image
 
 
+def _write_image(image, final: Path) -> Path:
+    """Write a SimpleITK image atomically (ITK picks the format and compression from the file
+    name, so it writes a same-named file in a scratch folder that is then moved into place)."""
+    import tempfile
+
+    import SimpleITK as sitk
+
+    from . import atomic
+
+    with tempfile.TemporaryDirectory(prefix="dentdb-export-") as scratch:
+        staged = Path(scratch) / final.name
+        sitk.WriteImage(image, str(staged), True)
+        atomic.write_bytes(final, staged.read_bytes())
+    return final
+
+
 @cli.command()
 @DB_OPTION
 @click.argument("record")
@@ -335,8 +452,14 @@ def _sitk_image(array, geometry):
               show_default=True, help="Mesh file format (coordinates in LPS mm, as Slicer expects).")
 def export(db_path, record, out_dir, fmt, mesh_format):
     """Write a RECORD's volume, labels and tooth instances (when stored) as images with their
-    geometry, and its meshes as files under OUT/meshes/."""
-    import SimpleITK as sitk
+    geometry, and its meshes as files under OUT/meshes/.
+
+    Beside each label map goes a 3D Slicer colour table (labels.ctbl: tissue names and the
+    colours of `dentdb render`; instances.ctbl: one entry per tooth): load it in Slicer's Data
+    module and choose it as the label map's colour node, so segments show names, not numbers.
+    """
+    from . import atomic
+    from .render import instance_colour_entries, label_colour_entries, slicer_colour_table
 
     db = open_database(db_path)
     rec = db.record(resolve_record(db, record))
@@ -345,22 +468,118 @@ def export(db_path, record, out_dir, fmt, mesh_format):
     suffix = ".nrrd" if fmt == "nrrd" else ".nii.gz"
     written = []
     if rec.has_volume:
-        written.append(out / f"volume{suffix}")
-        sitk.WriteImage(_sitk_image(rec.volume().array, rec.geometry), str(written[-1]), True)
-    for name, array in (("labels", rec.labels()), ("instances", rec.instances())):
+        written.append(_write_image(_sitk_image(rec.volume().array, rec.geometry),
+                                    out / f"volume{suffix}"))
+    for name, array, entries in (("labels", rec.labels(), label_colour_entries),
+                                 ("instances", rec.instances(), lambda: instance_colour_entries(rec.teeth))):
         if array is not None:
-            written.append(out / f"{name}{suffix}")
-            sitk.WriteImage(_sitk_image(array, rec.geometry), str(written[-1]), True)
+            written.append(_write_image(_sitk_image(array, rec.geometry), out / f"{name}{suffix}"))
+            written.append(atomic.write_text(out / f"{name}.ctbl",
+                                             slicer_colour_table(entries(), name)))
     for name in rec.mesh_names():
         path = out / "meshes" / f"{name.replace('/', '_')}.{mesh_format}"
-        path.parent.mkdir(exist_ok=True)
-        rec.mesh(name).export(str(path))
-        written.append(path)
+        written.append(atomic.write_bytes(path, rec.mesh(name).export(file_type=mesh_format)))
     for path in written:
         click.echo(str(path))
     if not written:
-        click.echo(f"record {rec.record_id} has no volume, labels or meshes to export", err=True)
-        sys.exit(1)
+        raise WorkFailed(f"record {rec.record_id} has no volume, labels or meshes to export")
+
+
+# ------------------------------------------------------------------------------------------------
+# sharing and key custody
+
+
+@cli.command()
+@DB_OPTION
+@click.argument("filter_text", required=False, default="", metavar="[FILTER]")
+@click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="Release file to write (one zip file; refused if it exists, unless --force).")
+@click.option("--no-volumes", is_flag=True, help="Leave the gray-value volumes out.")
+@click.option("--no-meshes", is_flag=True, help="Leave the meshes out.")
+@click.option("--force", is_flag=True, help="Replace an existing release file.")
+def share(db_path, filter_text, out, no_volumes, no_meshes, force):
+    """Write the records matching FILTER (all when omitted) as one release file for
+    collaborators: the record files, their catalogue rows and provenance, a manifest with the
+    SHA-256 of every member, the dentdb version and a release id.
+
+    A release never holds the database's salt: its pseudonyms cannot be recomputed, nor tested
+    against guessed patient identifiers, by whoever receives it. Every --db reads a release
+    (read-only); `dentdb verify RELEASE` checks it.
+    """
+    from .share import write_release
+
+    db = open_database(db_path)
+    try:
+        summary = write_release(db, out, filter_text, volumes=not no_volumes, meshes=not no_meshes,
+                                overwrite=force)
+    except (FileExistsError, ValueError) as exc:  # FilterError is a ValueError
+        raise BadInput(str(exc)) from None
+    click.echo(f"wrote {summary.path}: release {summary.release_id}, {summary.n_records} records, "
+               f"{summary.bytes / 1e6:.3g} MB (no salt: pseudonyms cannot be recomputed from it)")
+
+
+@cli.command()
+@click.argument("release", type=click.Path(exists=True, dir_okay=False))
+def verify(release):
+    """Check a RELEASE against its manifest: every member's SHA-256 and size, nothing added or
+    missing, the release id. Exit status 1 when anything differs (each difference one line)."""
+    from .share import verify_release
+
+    try:
+        report = verify_release(release)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+    for problem in report.problems:
+        click.echo(problem, err=True)
+    if not report.ok:
+        raise WorkFailed(f"{release}: verification failed ({len(report.problems)} problem(s))")
+    click.echo(f"{release}: ok, release {report.release_id}, {report.n_records} records, "
+               f"{report.n_files} files match their checksums")
+
+
+KEY_WARNING = ("warning: whoever holds the key can recompute the pseudonym of any guessed patient "
+               "identifier and so re-identify the subjects of every copy of the data: keep {where} "
+               "apart from the data you share, never send it with a database or release.")
+
+
+@cli.group()
+def key():
+    """Move a database's key (the salt of its pseudonyms and record ids) deliberately.
+
+    The key is only needed to ingest. Keep it outside the database folder with `key export`
+    (later ingests then need --key-file or DENTDB_KEY_FILE); bring it back with `key import`.
+    """
+
+
+@key.command("export")
+@click.option("--db", "db_path", required=True, type=DB_PATH, help="Database folder.")
+@click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
+              help="New key file (readable by its owner only; never written over).")
+@click.option("--keep", is_flag=True, help="Copy the key: leave it in the database folder too.")
+def key_export(db_path, out, keep):
+    """Write the database's key to a new key file and, unless --keep, remove it from the folder."""
+    db = open_writable(db_path, "key export")
+    try:
+        db.export_key(out, keep=keep)
+    except (FileExistsError, ValueError) as exc:
+        raise BadInput(str(exc)) from None
+    click.echo(KEY_WARNING.format(where=out), err=True)
+    click.echo(f"{out}: the key of {db.root}" + ("" if keep else
+               "; it is no longer in the folder: ingest with --key-file or DENTDB_KEY_FILE"))
+
+
+@key.command("import")
+@click.option("--db", "db_path", required=True, type=DB_PATH, help="Database folder.")
+@click.argument("key_file", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+def key_import(db_path, key_file):
+    """Bring KEY_FILE (the database's key) into the database folder as its salt."""
+    db = open_writable(db_path, "key import")
+    try:
+        path = db.import_key(key_file)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+    click.echo(KEY_WARNING.format(where=f"{db.root} (which now holds it)"), err=True)
+    click.echo(f"{path}: the key is in the database folder; {key_file} was left where it is")
 
 
 def main():

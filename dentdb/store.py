@@ -5,6 +5,7 @@ Layout of a database folder::
     DB/
       dentdb.json           format marker
       salt                  32 random bytes, created once; pseudonyms and record ids depend on it
+                            (absent when the key is kept outside the folder: dentdb.keys)
       lock                  fcntl lock file: one writer (ingest) at a time
       catalog.h5            one row per record, columnar; rebuilt from the records when stale
       records/<id>.h5       one HDF5 file per ingested series (layout: schemas/record.json)
@@ -16,6 +17,9 @@ renamed over its final name with ``os.replace`` (atomic on POSIX). A process kil
 leaves either the old file, the new file or a stray ``*.tmp`` that no reader lists. The records are
 the truth: the catalog stores each record file's fingerprint (inode, size, mtime) and is rebuilt
 from the records that changed whenever it disagrees with the ``records/`` folder.
+
+:func:`open` also opens a release (a single file written by ``dentdb share``, see dentdb.share):
+it offers the same reading API, and every write to it raises :class:`ReadOnlyError`.
 """
 from __future__ import annotations
 
@@ -25,7 +29,6 @@ import fcntl
 import json
 import os
 import re
-import secrets
 import time
 from datetime import datetime, timezone
 from pathlib import Path
@@ -35,7 +38,7 @@ import h5py
 import numpy as np
 import pandas as pd
 
-from . import __version__, atomic
+from . import __version__, atomic, keys
 from .catalog import (CATALOG_EXTRA_FIELDS, catalog_row, fingerprint, fingerprints_match,
                       frame_from_rows, read_catalog, write_catalog)
 from .record import (RECORD_FORMAT_VERSION, Record, RecordContent, check_record_file, describe_h5,
@@ -47,6 +50,10 @@ __all__ = [
     "Record",
     "RecordContent",
     "DatabaseBusy",
+    "ReadOnlyError",
+    "ResultStore",
+    "resolve_record_id",
+    "filter_catalog",
     "write_record_file",
     "describe_h5",
     "check_record_file",
@@ -56,13 +63,52 @@ __all__ = [
     "CATALOG_EXTRA_FIELDS",
 ]
 
-SALT_BYTES = 32
+SALT_BYTES = keys.KEY_BYTES
 _MARKER = {"format": "dentdb-database", "version": 1}
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
 
 
 class DatabaseBusy(RuntimeError):
     """Another process holds the database's write lock."""
+
+
+class ReadOnlyError(PermissionError):
+    """A write asked of something that is only read (a release)."""
+
+
+def resolve_record_id(record_ids, text: str, where) -> str:
+    """The one id of ``record_ids`` that equals or starts with ``text`` (as git names commits).
+
+    Raises
+    ------
+    KeyError
+        When no id or more than one id matches; the message names ``where`` and the candidates.
+    """
+    if not isinstance(text, str) or not text:
+        raise KeyError(f"{where}: a record id or prefix must be a non-empty text, not {text!r}")
+    matches = [r for r in record_ids if r.startswith(text)]
+    if text in matches:
+        return text
+    if len(matches) == 1:
+        return matches[0]
+    if not matches:
+        raise KeyError(f"{where}: no record {text!r}")
+    raise KeyError(f"{where}: record prefix {text!r} is ambiguous: {', '.join(matches[:5])}"
+                   f"{' ...' if len(matches) > 5 else ''}")
+
+
+def filter_catalog(frame: pd.DataFrame, filter_text: str = "") -> pd.DataFrame:
+    """Rows of a catalog frame matching ``filter_text`` (dentdb.query grammar; empty = all rows).
+
+    Raises
+    ------
+    dentdb.query.FilterError
+        For a malformed filter, an unknown field or a value outside a field's vocabulary.
+    """
+    from .query import compile_filter, schema_fields
+
+    compiled = compile_filter(filter_text, schema_fields(extra=CATALOG_EXTRA_FIELDS))
+    return frame[compiled.mask(frame)].reset_index(drop=True)
 
 
 # --------------------------------------------------------------------------------------------
@@ -72,12 +118,27 @@ class DatabaseBusy(RuntimeError):
 class Database:
     """A dentdb database folder. Create or open one with :func:`dentdb.open`.
 
-    Reading needs no lock; writers (ingest) take :meth:`lock`. Record files are immutable once
-    renamed into place; re-ingesting with ``force`` replaces a record file as a whole.
+    Reading needs no lock and no key; writers (ingest) take :meth:`lock`. Record files are
+    immutable once renamed into place; re-ingesting with ``force`` replaces a record file as a whole.
+
+    Parameters
+    ----------
+    root : Path
+        The database folder.
+    create : bool
+        Make a new database when ``root`` is missing or an empty folder.
+    key_file : Path, optional
+        Where the salt (the pseudonym key) is kept when not in the folder; default the
+        ``DENTDB_KEY_FILE`` environment variable. A new database made with a key file has no
+        ``salt`` in its folder; the key file is created if it does not exist (an existing one is
+        used, so that several databases share pseudonyms). See dentdb.keys.
     """
 
-    def __init__(self, root: Path, create: bool = True):
+    read_only = False
+
+    def __init__(self, root: Path, create: bool = True, key_file: Path | None = None):
         self.root = Path(root)
+        self.key_file = Path(key_file) if key_file is not None else keys.key_file_from_env()
         marker = self.root / "dentdb.json"
         if not marker.exists():
             if not create:
@@ -88,49 +149,120 @@ class Database:
                 raise ValueError(f"{self.root}: folder is not empty and is not a dentdb database; "
                                  "choose an empty or new folder")
             self.root.mkdir(parents=True, exist_ok=True)
-            self._create_salt()
+            fields = dict(_MARKER)
+            if self.key_file is not None and not (self.root / "salt").exists():
+                fields.update(key="external", key_check=keys.key_check(keys.create_key(self.key_file)))
+            else:
+                keys.create_key(self.root / "salt")
             (self.root / "records").mkdir(exist_ok=True)
             (self.root / "results").mkdir(exist_ok=True)
-            atomic.write_bytes(marker, (dumps(_MARKER) + "\n").encode())
+            atomic.write_bytes(marker, (dumps(fields) + "\n").encode())
         self.records_dir = self.root / "records"
-        self.results_dir = self.root / "results"
+        self.results = ResultStore(self.root / "results", where=self.root)
+        self.results_dir = self.results.folder
         self.catalog_path = self.root / "catalog.h5"
-        self.salt = self._read_salt()
+        self._salt: bytes | None = None
         self._catalog: pd.DataFrame | None = None
         self._lock_fd: int | None = None
 
     def __repr__(self) -> str:
         return f"Database({str(self.root)!r}, records={len(self)})"
 
-    # -- salt ---------------------------------------------------------------------------------
-    def _create_salt(self) -> None:
-        path = self.root / "salt"
-        if path.exists():
-            return
-        tmp = atomic.temporary_name(path)
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-        try:
-            os.write(fd, secrets.token_bytes(SALT_BYTES))
-            os.fsync(fd)
-            os.close(fd)
-            # link() never overwrites: if two processes create the same database, one salt wins.
-            with contextlib.suppress(FileExistsError):
-                os.link(tmp, path)
-            atomic.fsync_dir(self.root)
-        finally:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(tmp)
+    # -- key ----------------------------------------------------------------------------------
+    def _marker(self) -> dict:
+        return json.loads((self.root / "dentdb.json").read_text())
+
+    @property
+    def salt(self) -> bytes:
+        """The database's key (32 bytes), read on first use from the folder or the key file.
+
+        Raises
+        ------
+        dentdb.keys.KeyFileError
+            When the key is kept outside and no key file is given, or the key file is not this
+            database's key.
+        """
+        if self._salt is None:
+            self._salt = self._read_salt()
+        return self._salt
 
     def _read_salt(self) -> bytes:
-        path = self.root / "salt"
-        try:
-            salt = path.read_bytes()
-        except FileNotFoundError:
-            raise FileNotFoundError(f"{path}: the database's salt is missing; pseudonyms and record "
-                                    "ids cannot be computed without it") from None
-        if len(salt) != SALT_BYTES:
-            raise ValueError(f"{path}: salt must be {SALT_BYTES} bytes, found {len(salt)}")
+        folder_key = self.root / "salt"
+        if folder_key.exists():
+            salt = keys.read_key(folder_key)
+            if (self.key_file is not None and self.key_file.resolve() != folder_key.resolve()
+                    and keys.read_key(self.key_file) != salt):
+                raise keys.KeyFileError(f"{self.key_file}: not the key of {self.root}, which keeps "
+                                        "its own salt; drop --key-file / DENTDB_KEY_FILE")
+            return salt
+        marker = self._marker()
+        if marker.get("key") != "external":
+            raise keys.KeyFileError(f"{folder_key}: the database's salt is missing; pseudonyms and "
+                                    "record ids cannot be computed without it")
+        if self.key_file is None:
+            raise keys.KeyFileError(f"{self.root}: the database's key is kept outside its folder; "
+                                    f"name the key file with --key-file or {keys.KEY_ENV}")
+        salt = keys.read_key(self.key_file)
+        if keys.key_check(salt) != marker.get("key_check"):
+            raise keys.KeyFileError(f"{self.key_file}: not the key of {self.root} (its check value "
+                                    "differs)")
         return salt
+
+    def key_location(self) -> Path:
+        """Where the key is kept: ``root/salt`` or the external key file."""
+        folder_key = self.root / "salt"
+        return folder_key if folder_key.exists() or self.key_file is None else self.key_file
+
+    def export_key(self, out: Path, keep: bool = False) -> Path:
+        """Move the key out of the folder into the new key file ``out`` (copy it with ``keep``).
+
+        The database records the key's check value, so later ingests need ``--key-file out`` (or
+        ``DENTDB_KEY_FILE``) and refuse any other key. Order: key file written and fsync'ed, then
+        the marker updated, then the folder's salt removed, so a crash never loses the key.
+        """
+        out = Path(out)
+        folder_key = self.root / "salt"
+        with self.lock():
+            if not folder_key.exists():
+                raise keys.KeyFileError(f"{self.root}: holds no key to export (it is kept outside; "
+                                        "key import brings it back)")
+            salt = keys.read_key(folder_key)
+            if out.exists() or out.is_symlink():
+                raise FileExistsError(f"{out}: exists; a key is never written over another file")
+            keys.write_key(out, salt)
+            if not keep:
+                self._write_marker(dict(self._marker(), key="external", key_check=keys.key_check(salt)))
+                folder_key.unlink()
+                atomic.fsync_dir(self.root)
+                self.key_file = out
+        return out
+
+    def import_key(self, path: Path) -> Path:
+        """Bring the key file ``path`` into the folder as ``salt`` (the file itself is left).
+
+        Raises
+        ------
+        dentdb.keys.KeyFileError
+            When the database already holds a key, or ``path`` is not its key.
+        """
+        folder_key = self.root / "salt"
+        salt = keys.read_key(Path(path))
+        with self.lock():
+            marker = self._marker()
+            if folder_key.exists():
+                same = keys.read_key(folder_key) == salt
+                raise keys.KeyFileError(f"{self.root}: already holds {'this' if same else 'another'} "
+                                        "key in its folder")
+            if marker.get("key_check") and keys.key_check(salt) != marker["key_check"]:
+                raise keys.KeyFileError(f"{path}: not the key of {self.root} (its check value differs)")
+            keys.write_key(folder_key, salt)
+            marker.pop("key", None)
+            self._write_marker(dict(marker, key_check=keys.key_check(salt)))
+        self._salt = salt
+        return folder_key
+
+    def _write_marker(self, fields: dict) -> None:
+        atomic.write_bytes(self.root / "dentdb.json", (dumps(fields) + "\n").encode())
 
     # -- lock ---------------------------------------------------------------------------------
     @contextlib.contextmanager
@@ -203,12 +335,21 @@ class Database:
     def __iter__(self) -> Iterator[Record]:
         return (self.record(i) for i in self.record_ids())
 
+    def resolve(self, record: str) -> str:
+        """The full id of the record named by its id or a unique prefix of it (KeyError if none)."""
+        if isinstance(record, str) and _SAFE_NAME.match(record) and self.record_path(record).exists():
+            return record  # a full id: no listing of records/ needed
+        return resolve_record_id(self.record_ids(), record, self.root)
+
     def record(self, record_id: str) -> Record:
-        """The stored record ``record_id``."""
-        path = self.record_path(record_id)
-        if not path.exists():
-            raise KeyError(f"{self.root}: no record {record_id!r}")
-        return Record(path)
+        """The stored record named by ``record_id`` or a unique prefix of it.
+
+        Raises
+        ------
+        KeyError
+            When no record, or more than one, matches.
+        """
+        return Record(self.record_path(self.resolve(record_id)))
 
     def write_record(self, content: RecordContent, force: bool = False) -> bool:
         """Store a record atomically under the write lock; returns False (and writes nothing) if it
@@ -290,29 +431,54 @@ class Database:
         return frame.copy()
 
     def query(self, filter_text: str = "") -> pd.DataFrame:
-        """Catalog rows matching ``filter_text`` (dentdb.query grammar; empty = all rows).
-
-        Raises
-        ------
-        dentdb.query.FilterError
-            For a malformed filter, an unknown field or a value outside a field's vocabulary.
-        """
-        from .query import compile_filter, schema_fields
-
-        compiled = compile_filter(filter_text, schema_fields(extra=CATALOG_EXTRA_FIELDS))
-        frame = self.catalog()
-        return frame[compiled.mask(frame)].reset_index(drop=True)
+        """Catalog rows matching ``filter_text`` (see :func:`filter_catalog`)."""
+        return filter_catalog(self.catalog(), filter_text)
 
     # -- group results ------------------------------------------------------------------------
-    def _result_path(self, kind: str, name: str) -> Path:
+    def put_result(self, kind: str, name: str, arrays: dict, attrs: dict | None = None) -> Path:
+        """Store a group result (see :meth:`ResultStore.put`)."""
+        return self.results.put(kind, name, arrays, attrs)
+
+    def get_result(self, kind: str, name: str) -> tuple[dict, dict]:
+        """(arrays, attrs) of a stored group result (see :meth:`ResultStore.get`)."""
+        return self.results.get(kind, name)
+
+    def list_results(self, kind: str) -> list[str]:
+        """Names of the stored results of ``kind``."""
+        return self.results.names(kind)
+
+
+# --------------------------------------------------------------------------------------------
+# group results
+
+
+class ResultStore:
+    """Group results (alignments, correspondences, height maps, FE models) as
+    ``<folder>/<kind>/<name>.h5``, each written atomically.
+
+    Parameters
+    ----------
+    folder : Path
+        ``DB/results`` for a database; ``RELEASE.results`` beside a release (a release file is
+        never written, so the results computed from it live next to it).
+    where : path
+        Named in error messages (the database or release).
+    """
+
+    def __init__(self, folder: Path, where):
+        self.folder = Path(folder)
+        self.where = where
+
+    def path(self, kind: str, name: str) -> Path:
+        """Where the result ``kind/name`` is stored (names are checked)."""
         for what, value in (("kind", kind), ("name", name)):
             if not isinstance(value, str) or not _SAFE_NAME.match(value):
                 raise ValueError(f"result {what} {value!r} must be letters, digits, '_', '-', '.' "
                                  "and start with a letter or digit")
-        return self.results_dir / kind / f"{name}.h5"
+        return self.folder / kind / f"{name}.h5"
 
-    def put_result(self, kind: str, name: str, arrays: dict, attrs: dict | None = None) -> Path:
-        """Store a group result atomically as ``results/<kind>/<name>.h5``.
+    def put(self, kind: str, name: str, arrays: dict, attrs: dict | None = None) -> Path:
+        """Store a group result atomically as ``<folder>/<kind>/<name>.h5``.
 
         Parameters
         ----------
@@ -323,7 +489,7 @@ class Database:
         attrs : dict
             JSON-serialisable; saved with the dentdb version and the time.
         """
-        path = self._result_path(kind, name)
+        path = self.path(kind, name)
         attrs = dict(attrs or {})
         text = dumps(attrs)  # fails early on what JSON cannot hold
         with new_h5_file(path) as f:
@@ -348,11 +514,11 @@ class Database:
                                                 shuffle=big)
         return path
 
-    def get_result(self, kind: str, name: str) -> tuple[dict, dict]:
+    def get(self, kind: str, name: str) -> tuple[dict, dict]:
         """(arrays, attrs) of a stored group result; attrs gain ``dentdb_version`` and ``time``."""
-        path = self._result_path(kind, name)
+        path = self.path(kind, name)
         if not path.exists():
-            raise KeyError(f"{self.root}: no {kind} result {name!r}")
+            raise KeyError(f"{self.where}: no {kind} result {name!r}")
         arrays: dict[str, np.ndarray] = {}
         with h5py.File(path, "r") as f:
             attrs = json.loads(f.attrs["attrs_json"])
@@ -370,11 +536,17 @@ class Database:
             f["arrays"].visititems(visit)
         return arrays, attrs
 
-    def list_results(self, kind: str) -> list[str]:
+    def names(self, kind: str) -> list[str]:
         """Names of the stored results of ``kind``."""
-        folder = self.results_dir / kind
-        self._result_path(kind, "x")  # validates kind
+        folder = self.folder / kind
+        self.path(kind, "x")  # validates kind
         return sorted(p.stem for p in folder.glob("[!.]*.h5")) if folder.exists() else []
+
+    def kinds(self) -> list[str]:
+        """Kinds of which results are stored (alignment, heightmaps, prior, ...)."""
+        if not self.folder.is_dir():
+            return []
+        return sorted(p.name for p in self.folder.iterdir() if p.is_dir() and _SAFE_NAME.match(p.name))
 
 
 def _is_missing(v) -> bool:
@@ -385,6 +557,27 @@ def now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 
-def open(path, create: bool = True) -> Database:  # noqa: A001 - dentdb.open is the public name
-    """Open the dentdb database at ``path``; create it (empty folder or new) if ``create``."""
-    return Database(Path(path), create=create)
+def open(path, create: bool = True, key_file=None):  # noqa: A001 - dentdb.open is the public name
+    """Open the dentdb database folder, or the release file, at ``path``.
+
+    Parameters
+    ----------
+    path : path
+        A database folder (made, when missing or empty, if ``create``) or a release written by
+        ``dentdb share`` (always opened read-only, whatever ``create``).
+    create : bool
+        Make a new database folder at ``path`` when there is none.
+    key_file : path, optional
+        Where the database's key is kept when not in its folder (see :class:`Database`).
+
+    Returns
+    -------
+    Database or dentdb.share.Release
+        Both offer the same reading API; a release raises :class:`ReadOnlyError` on writes.
+    """
+    path = Path(path)
+    if path.is_file():
+        from .share import Release
+
+        return Release(path)
+    return Database(path, create=create, key_file=key_file)
