@@ -159,7 +159,7 @@ def cli():
 # ingest
 
 
-@cli.command()
+@cli.command(epilog=EXIT_STATUS_HELP)
 @click.argument("paths", nargs=-1, required=True, type=click.Path(exists=True))
 @DB_OPTION
 @click.option("--manifest", type=click.Path(exists=True, dir_okay=False),
@@ -269,7 +269,7 @@ def _cell_text(value) -> str:
     return str(value)
 
 
-@cli.command()
+@cli.command(epilog=EXIT_STATUS_HELP)
 @DB_OPTION
 @click.argument("filter_text", required=False, default="", metavar="[FILTER]")
 @click.option("--format", "fmt", type=click.Choice(["table", "csv", "json"]), default="table",
@@ -325,7 +325,7 @@ def query(db_path, filter_text, fmt, columns, out):
 # info
 
 
-@cli.command()
+@cli.command(epilog=EXIT_STATUS_HELP)
 @DB_OPTION
 @click.argument("record", required=False)
 def info(db_path, record):
@@ -441,7 +441,7 @@ def _write_image(image, final: Path) -> Path:
     return final
 
 
-@cli.command()
+@cli.command(epilog=EXIT_STATUS_HELP)
 @DB_OPTION
 @click.argument("record")
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
@@ -489,7 +489,7 @@ def export(db_path, record, out_dir, fmt, mesh_format):
 # sharing and key custody
 
 
-@cli.command()
+@cli.command(epilog=EXIT_STATUS_HELP)
 @DB_OPTION
 @click.argument("filter_text", required=False, default="", metavar="[FILTER]")
 @click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
@@ -518,7 +518,7 @@ def share(db_path, filter_text, out, no_volumes, no_meshes, force):
                f"{summary.bytes / 1e6:.3g} MB (no salt: pseudonyms cannot be recomputed from it)")
 
 
-@cli.command()
+@cli.command(epilog=EXIT_STATUS_HELP)
 @click.argument("release", type=click.Path(exists=True, dir_okay=False))
 def verify(release):
     """Check a RELEASE against its manifest: every member's SHA-256 and size, nothing added or
@@ -542,7 +542,7 @@ KEY_WARNING = ("warning: whoever holds the key can recompute the pseudonym of an
                "apart from the data you share, never send it with a database or release.")
 
 
-@cli.group()
+@cli.group(epilog=EXIT_STATUS_HELP)
 def key():
     """Move a database's key (the salt of its pseudonyms and record ids) deliberately.
 
@@ -551,7 +551,7 @@ def key():
     """
 
 
-@key.command("export")
+@key.command("export", epilog=EXIT_STATUS_HELP)
 @click.option("--db", "db_path", required=True, type=DB_PATH, help="Database folder.")
 @click.option("--out", required=True, type=click.Path(dir_okay=False, path_type=Path),
               help="New key file (readable by its owner only; never written over).")
@@ -568,7 +568,7 @@ def key_export(db_path, out, keep):
                "; it is no longer in the folder: ingest with --key-file or DENTDB_KEY_FILE"))
 
 
-@key.command("import")
+@key.command("import", epilog=EXIT_STATUS_HELP)
 @click.option("--db", "db_path", required=True, type=DB_PATH, help="Database folder.")
 @click.argument("key_file", type=click.Path(exists=True, dir_okay=False, path_type=Path))
 def key_import(db_path, key_file):

@@ -13,7 +13,7 @@ import click
 import numpy as np
 
 from dentdb import labels as L
-from dentdb.cli import DB_OPTION
+from dentdb.cli import DB_OPTION, EXIT_STATUS_HELP
 from dentdb.volume import Volume
 
 __all__ = ["render_record_png", "record_figure", "render_command", "LABEL_COLOURS",
@@ -204,7 +204,7 @@ def render_record_png(volume: Volume, labels: np.ndarray | None, meshes: dict, o
     return out_png
 
 
-@click.command("render")
+@click.command("render", epilog=EXIT_STATUS_HELP)
 @DB_OPTION
 @click.argument("record_id")
 @click.option("--out", "out_png", required=True, type=click.Path(dir_okay=False),

@@ -346,11 +346,16 @@ class Release:
             with zipfile.ZipFile(self.path) as zf:
                 self.manifest = _read_manifest(zf, self.path)
                 catalog = json.loads(zf.read(CATALOG))
-        except (zipfile.BadZipFile, KeyError) as exc:
+            self._rows, self._columns = list(catalog["rows"]), list(catalog["columns"])
+            self.release_id = str(self.manifest["release_id"])
+            self._ids = sorted(self.manifest["records"])
+        except zipfile.BadZipFile as exc:
             raise ValueError(f"{self.path}: not a dentdb database or release ({exc})") from None
-        self._rows, self._columns = catalog["rows"], catalog["columns"]
-        self.release_id = self.manifest["release_id"]
-        self._ids = sorted(self.manifest["records"])
+        except (KeyError, TypeError, ValueError) as exc:
+            if str(exc).startswith(str(self.path)):
+                raise  # already one line naming the file (_read_manifest)
+            raise ValueError(f"{self.path}: damaged release: {CATALOG} or {MANIFEST} lacks "
+                             f"{exc}") from None
         self.results = ResultStore(self.path.with_name(self.path.name + ".results"), where=self.path)
         self.results_dir = self.results.folder
         self._extracted: dict[str, Path] = {}
