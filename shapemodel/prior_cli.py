@@ -22,7 +22,7 @@ import click
 import h5py
 import numpy as np
 
-from .io import GRID_KEYS, export_npz, load_prior, write_prior
+from .io import GRID_KEYS, PRIOR_FORMAT, export_npz, load_prior, write_prior
 from .statismo import read_statismo, write_statismo_model
 from .training import FILL_METHODS
 
@@ -166,20 +166,36 @@ def evaluate_group(db, out_dir, *, group="", source=None, methods=("pca", "2dpca
     return {"results": results, "figures": paths, "metrics": out_dir / "metrics.json"}
 
 
+CELL_NAMES = {"POLYGON_MESH": "triangles", "VOLUME_MESH": "tetrahedra"}
+
+
 def describe(path) -> str:
     """A short human-readable summary of a prior or statismo file."""
-    with h5py.File(path, "r") as f:
-        is_statismo = "version" in f and "representer" in f
+    try:
+        with h5py.File(path, "r") as f:
+            is_prior = f.attrs.get("format") in (PRIOR_FORMAT, PRIOR_FORMAT.encode())
+            is_statismo = not is_prior and ("model" in f or "representer" in f)
+    except OSError as error:
+        raise ValueError(f"{path}: unreadable HDF5 ({' '.join(str(error).split())})") from None
+    if not (is_prior or is_statismo):
+        raise ValueError(f"{path}: neither a dentdb prior (no format attribute) nor a statismo model")
     if is_statismo:
         model = read_statismo(path)
-        ratio = model.variance / model.variance.sum()
-        return "\n".join([
-            f"{path}: statismo {model.version[0]}.{model.version[1]} mesh model",
-            f"points {len(model.mean)}, cells {len(model.cells)}, modes {model.n_components}, "
-            f"noise variance {model.noise_variance:g}",
-            f"builder {model.model_info.get('builder_name', '?')}, "
-            f"{len(model.model_info.get('data_uris', []))} data sets",
-            "variance share of the first modes: " + ", ".join(f"{100 * r:.1f}%" for r in ratio[:5])])
+        total = float(model.variance.sum())
+        ratio = model.variance / total if total > 0 else np.zeros_like(model.variance)
+        cells = (f"{len(model.cells)} {CELL_NAMES[model.dataset_type]}" if model.cells is not None
+                 else "no cells (a point set)")
+        lines = [f"{path}: statismo {model.version[0]}.{model.version[1]} {model.dataset_type} model "
+                 f"({model.representer_attrs.get('name', 'unnamed representer')})",
+                 f"points {len(model.mean)}, {cells}, modes {model.n_components}, "
+                 f"noise variance {model.noise_variance:g}",
+                 f"builder {model.model_info.get('builder_name') or '?'}, "
+                 f"{len(model.model_info.get('data_uris', []))} data sets",
+                 "variance share of the first modes: " + ", ".join(f"{100 * r:.1f}%" for r in ratio[:5])]
+        if model.ignored_groups:
+            lines.append("ignored (not part of the shape model): "
+                         + ", ".join(f"/{name}" for name in model.ignored_groups))
+        return "\n".join(lines)
     prior = load_prior(path)
     ratio = prior["variances"] / prior["total_variance"]
     lines = [f"{path}: dentdb prior {prior['model_type']} on {prior['data_kind']} "
@@ -187,9 +203,11 @@ def describe(path) -> str:
              f"modes {prior['n_components']}, training shapes {prior['n_training']}, "
              f"explained {100 * ratio.sum():.1f}% (first: " + ", ".join(f"{100 * r:.1f}%" for r in ratio[:5]) + ")",
              f"mask: {int(prior['mask'].sum())} of {prior['mask'].size} values",
-             f"group {prior['group_query'] or '(all records)'!r} from {prior['source'] or '-'}, {len(prior['record_ids'])} records",
+             f"group {prior['group_query'] or '(all records)'!r} from {prior['source'] or '-'}, "
+             f"{len(prior['record_ids'])} records",
              f"created {prior['created']} with dentdb {prior['dentdb_version']}"]
-    grid = {key.split("/", 1)[1]: np.round(value, 4).tolist() for key, value in prior.items() if key.startswith("grid/")}
+    grid = {key.split("/", 1)[1]: np.round(value, 4).tolist() for key, value in prior.items()
+            if key.startswith("grid/")}
     if grid:
         lines.append(f"grid {json.dumps(grid)}")
     return "\n".join(lines)

@@ -65,7 +65,8 @@ def test_coefficients_are_in_standard_deviations(population, model):
     samples = model.sample(4000, rng=3, n_modes=4)
     sample_coefficients = model.transform(samples, n_modes=4)
     np.testing.assert_allclose(sample_coefficients.std(axis=0), 1.0, atol=0.05)
-    deviations = (samples[:, model.mask_] - model.mean_shape_[model.mask_]) @ model.components_[:4, model.mask_.ravel()].T
+    offsets = samples[:, model.mask_] - model.mean_shape_[model.mask_]
+    deviations = offsets @ model.components_[:4, model.mask_.ravel()].T
     np.testing.assert_allclose(deviations.var(axis=0), model.explained_variance_[:4], rtol=0.08)
     limited = model.sample_coefficients(2000, rng=4, n_modes=3, sd_limit=2.0)
     assert np.abs(limited).max() <= 2.0 and limited.std() > 0.7

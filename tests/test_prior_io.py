@@ -167,6 +167,7 @@ def test_prior_commands_on_a_store(tmp_path):
 
     refused = runner.invoke(prior, ["export", str(out), "--format", "statismo", "--out", str(tmp_path / "x.h5")])
     assert refused.exit_code != 0 and "needs a point model" in refused.output
-    too_few = runner.invoke(prior, ["build", "--db", str(tmp_path / "db"), "--group", 'jaw == "upper" and jaw == "lower"',
+    too_few = runner.invoke(prior, ["build", "--db", str(tmp_path / "db"),
+                                    "--group", 'jaw == "upper" and jaw == "lower"',
                                     "--out", str(tmp_path / "y.h5")])
     assert too_few.exit_code != 0 and "at least 3" in too_few.output

@@ -86,7 +86,8 @@ def _layout(path):
         def visit(name, obj):
             if "dataInfo/" in name or "parameters/" in name:
                 return  # names depend on the data sets and builder
-            attrs = {key: (obj.attrs.get_id(key).get_type().get_size(), bytes(value)) for key, value in obj.attrs.items()}
+            attrs = {key: (obj.attrs.get_id(key).get_type().get_size(), bytes(value))
+                     for key, value in obj.attrs.items()}
             if isinstance(obj, h5py.Dataset):
                 kind = obj.id.get_type()
                 string = (kind.get_strpad(), kind.get_cset(), kind.is_variable_str()) if obj.dtype.kind == "S" else None
@@ -140,7 +141,7 @@ def test_bad_statismo_input(tmp_path):
                        faces + len(points[0]))
     with h5py.File(tmp_path / "empty.h5", "w") as f:
         f["model/mean"] = np.zeros(3)
-    with pytest.raises(ValueError, match="empty.h5: not a statismo mesh model"):
+    with pytest.raises(ValueError, match="empty.h5: not a statismo model"):
         read_statismo(tmp_path / "empty.h5")
     with pytest.raises(ValueError, match="point model"):
         write_statismo_model(tmp_path / "y.h5", PCAShapeModel().fit(np.random.default_rng(0).random((5, 8))), faces)
