@@ -3,9 +3,10 @@
 Read top to bottom: :func:`ingest` plans the batch (discovery, record ids, manifest rows) and runs
 one :class:`SeriesTask` per series through :func:`ingest_series`, the per-series work. That is a
 pure function of (series files, parameters) that writes one record file atomically and returns a
-:class:`SeriesOutcome`; where it runs (this process or a spawn-started process pool) is the
-caller's choice, and ``jobs=N`` stores the same records as ``jobs=1`` (only the times differ). The
-coordinating process alone holds the database lock and updates the catalogue.
+:class:`SeriesOutcome`; where it runs (this process, a local process pool or a Dask cluster:
+:mod:`dentdb.execution`) is the caller's choice, and every choice stores the same records (only
+the times differ). The coordinating process alone holds the database lock and updates the
+catalogue.
 
 The stages of one series, each a plain function returning its result with the parameters it used:
 
@@ -24,12 +25,9 @@ from __future__ import annotations
 import hashlib
 import inspect
 import json
-import multiprocessing
 import resource
 import sys
 import time
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -116,7 +114,8 @@ class IngestFailed(RuntimeError):
 def ingest(paths, db, manifest=None, jobs: int = 1, force: bool = False,
            store_volume: bool = True, segment: bool = True, params: dict | None = None,
            progress: bool = True, lock_timeout: float = 2.0, on_outcome=None,
-           strict: bool = False) -> IngestSummary:
+           strict: bool = False, *, cluster: str | None = None, scheduler: str | None = None,
+           shared_storage: bool = True) -> IngestSummary:
     """Ingest every DICOM series under ``paths`` into the database ``db``.
 
     Parameters
@@ -128,8 +127,8 @@ def ingest(paths, db, manifest=None, jobs: int = 1, force: bool = False,
     manifest : path, optional
         CSV or JSON manifest (schemas/manifest.json); its fields win over DICOM tags.
     jobs : int
-        Worker processes; 1 runs in this process. From a script, call ``ingest(jobs>1)`` under
-        ``if __name__ == "__main__":`` (the worker processes import the script).
+        Local worker processes; 1 runs in this process. From a script, call ``ingest(jobs>1)``
+        under ``if __name__ == "__main__":`` (the worker processes import the script).
     force : bool
         Re-ingest series already stored (replacing their records).
     store_volume : bool
@@ -150,22 +149,38 @@ def ingest(paths, db, manifest=None, jobs: int = 1, force: bool = False,
     strict : bool
         Raise :class:`IngestFailed` after the batch when a series was rejected or incomplete
         (the other series are stored either way).
+    cluster : str, optional
+        ``"local:N"``: run the series on a Dask LocalCluster of N worker processes.
+    scheduler : str, optional
+        Address (``tcp://host:port``) or scheduler file of a running Dask cluster.
+    shared_storage : bool
+        With a Dask cluster: the workers see the database folder at the same path and write their
+        record files there themselves (temp + fsync + rename). False: they hand each record back
+        and this process writes it. The input folders must be visible to the workers either way;
+        both are checked on every worker before any series runs.
 
     Returns
     -------
     IngestSummary
     """
     from .deid import hash_uid
+    from .execution import Execution, in_worker_import
     from .manifest import read_manifest
 
     if isinstance(paths, (str, Path)):
         paths = [paths]
     if jobs < 1:
         raise ValueError(f"ingest: jobs must be >= 1, got {jobs}")
-    if jobs > 1:
-        _refuse_inside_worker_import()
+    if in_worker_import():
+        # a spawn-started worker is importing the caller's script: an unguarded ingest() there
+        # would start a batch of its own in every worker
+        raise RuntimeError("dentdb.ingest() ran while a worker process imported your script: put "
+                           "the call under `if __name__ == \"__main__\":` (or use jobs=1)")
     params = check_params(params)
     database = db if isinstance(db, _store.Database) else _store.open(db)
+    execution = Execution(jobs=jobs, cluster=cluster, scheduler=scheduler,
+                          shared_paths=tuple(str(Path(p).resolve()) for p in [*paths, database.root])
+                          if shared_storage else tuple(str(Path(p).resolve()) for p in paths))
     manifest_obj = read_manifest(manifest) if manifest is not None else None
     summary = IngestSummary()
 
@@ -183,13 +198,14 @@ def ingest(paths, db, manifest=None, jobs: int = 1, force: bool = False,
             tasks.append(SeriesTask(ref=ref, series=series,
                                     record_path=str(database.record_path(record_id)),
                                     record_id=record_id, salt=database.salt, manifest_row=row,
-                                    store_volume=store_volume, segment=segment, params=params))
+                                    store_volume=store_volume, segment=segment, params=params,
+                                    write_record=shared_storage or not execution.distributed))
         _reject_duplicates(tasks, summary)
         if manifest_obj is not None and manifest_obj.unmatched_rows():
             rows = ", ".join(str(n) for n in manifest_obj.unmatched_rows())
             summary.warnings.append((str(manifest), f"rows {rows} matched no series"))
         try:
-            _run_all(tasks, jobs, summary, database, progress, on_outcome)
+            _run_all(tasks, execution, summary, database, progress, on_outcome)
         finally:
             database.refresh_catalog(write=True)
     for part in (summary.stored, summary.rejected, summary.incomplete, summary.flagged):
@@ -226,15 +242,6 @@ def check_params(params: dict | None) -> dict:
                              f"{', '.join(sorted(known[stage]))}")
         checked[stage] = dict(values or {})
     return checked
-
-
-def _refuse_inside_worker_import() -> None:
-    # A spawn-started worker imports the caller's script as __mp_main__; an unguarded ingest() in
-    # it would start a batch of its own in every worker. Say what to do instead.
-    main = sys.modules.get("__main__")
-    if multiprocessing.parent_process() is not None and getattr(main, "__name__", "") == "__mp_main__":
-        raise RuntimeError("dentdb.ingest(jobs>1) ran while a worker process imported your script: "
-                           "put the call under `if __name__ == \"__main__\":` (or use jobs=1)")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -296,61 +303,41 @@ def _reject_duplicates(tasks: list[SeriesTask], summary: IngestSummary) -> None:
 # running the tasks: in this process or in a process pool
 
 
-def _run_all(tasks: list[SeriesTask], jobs: int, summary: IngestSummary, database, progress: bool,
+def _run_all(tasks: list[SeriesTask], execution, summary: IngestSummary, database, progress: bool,
              on_outcome) -> None:
     from tqdm import tqdm
+
+    from .execution import WorkerDied, run_tasks
 
     bar = tqdm(total=len(tasks), unit="series", desc="ingest", file=sys.stderr,
                disable=not progress or not tasks)
     last_refresh = time.monotonic()
-
-    def finished(outcome: SeriesOutcome) -> None:
-        nonlocal last_refresh
-        _record_outcome(outcome, summary, bar, on_outcome)
-        if time.monotonic() - last_refresh > CATALOG_REFRESH_SECONDS:
-            database.refresh_catalog(write=True)
-            last_refresh = time.monotonic()
-
     try:
-        if jobs == 1 or len(tasks) <= 1:
-            for task in tasks:
-                finished(ingest_series(task))
-        else:
-            _run_in_pool(tasks, jobs, finished)
+        for task, result in run_tasks(ingest_series, tasks, execution,
+                                      announce=lambda text: bar.write(text, file=sys.stderr)):
+            if isinstance(result, WorkerDied):
+                result = SeriesOutcome("rejected", task.series, str(result))
+            elif isinstance(result, BaseException):
+                result = SeriesOutcome("rejected", task.series,
+                                       f"worker failed: {_first_line(result)}")
+            elif result.content is not None:  # the worker handed the record back: write it here
+                result = _write_returned(task, result)
+            _record_outcome(result, summary, bar, on_outcome)
+            if time.monotonic() - last_refresh > CATALOG_REFRESH_SECONDS:
+                database.refresh_catalog(write=True)
+                last_refresh = time.monotonic()
     finally:
         bar.close()
 
 
-def _run_in_pool(tasks: list[SeriesTask], jobs: int, finished) -> None:
-    context = multiprocessing.get_context("spawn")
-    pool = ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=context)
-    n_finished = 0
+def _write_returned(task: SeriesTask, outcome: SeriesOutcome) -> SeriesOutcome:
     try:
-        pending = {pool.submit(ingest_series, task): task for task in tasks}
-        while pending:
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for future in done:
-                task = pending.pop(future)
-                try:
-                    outcome = future.result()
-                except BrokenProcessPool:
-                    if n_finished == 0:  # the workers could not even start
-                        raise RuntimeError(
-                            "ingest: the worker processes died before finishing any series; when "
-                            "ingest(jobs>1) is called from a script, put the call under "
-                            "`if __name__ == \"__main__\":`, or use jobs=1") from None
-                    outcome = SeriesOutcome("rejected", task.series,
-                                            "worker process died (killed or out of memory)")
-                except Exception as exc:  # noqa: BLE001 - any other worker failure
-                    outcome = SeriesOutcome("rejected", task.series, f"worker process failed: {exc}")
-                n_finished += 1
-                finished(outcome)
-    except BaseException:
-        # Interrupted (Ctrl-C) or broken: drop the queued series instead of waiting for all of
-        # them; records already renamed into place are complete and stay.
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise
-    pool.shutdown()
+        _store.write_record_file(Path(task.record_path), outcome.content)
+    except Exception as exc:  # noqa: BLE001 - named and reported, the batch goes on
+        return SeriesOutcome("rejected", task.series, f"store failed: {_first_line(exc)}",
+                             outcome.warnings)
+    outcome.content = None
+    return outcome
 
 
 def _record_outcome(outcome: SeriesOutcome, summary: IngestSummary, bar, on_outcome) -> None:
@@ -397,6 +384,9 @@ class SeriesTask:
         Keep the gray values; run the analysis stages.
     params : dict
         Per-stage parameters (:func:`check_params`).
+    write_record : bool
+        Write the record file (True), or hand its content back in the outcome (False: workers
+        without shared storage).
     """
 
     ref: object
@@ -408,13 +398,15 @@ class SeriesTask:
     store_volume: bool
     segment: bool
     params: dict
+    write_record: bool = True
 
 
 @dataclass
 class SeriesOutcome:
     """What :func:`ingest_series` did: ``status`` "stored", "incomplete" (stored, a later stage
     failed: ``failure``) or "rejected"; ``detail`` is the record id, or the rejection reason;
-    ``qc`` the quality verdict of a segmented record."""
+    ``qc`` the quality verdict of a segmented record; ``content`` the record itself when the
+    task was asked to hand it back instead of writing it."""
 
     status: str
     series: str
@@ -422,6 +414,7 @@ class SeriesOutcome:
     warnings: list = field(default_factory=list)
     failure: str | None = None
     qc: str | None = None
+    content: object = None  # the record, when the task does not write it itself
 
 
 class StageFailed(Exception):
@@ -494,17 +487,20 @@ def ingest_series(task: SeriesTask) -> SeriesOutcome:
                 failure = exc
                 meta.update(qc="fail", qc_reasons=[f"fail: {exc}"])
         content = _record_content(task, series, meta, source, analysis, failure, costs)
-        try:
-            _store.write_record_file(Path(task.record_path), content)
-        except Exception as exc:  # noqa: BLE001 - named and reported, the batch goes on
-            raise StageFailed("store", _first_line(exc)) from None
+        if task.write_record:
+            try:
+                _store.write_record_file(Path(task.record_path), content)
+            except Exception as exc:  # noqa: BLE001 - named and reported, the batch goes on
+                raise StageFailed("store", _first_line(exc)) from None
     except StageFailed as exc:
         return SeriesOutcome("rejected", task.series, str(exc), warnings)
+    handed_back = None if task.write_record else content
     if failure is not None:
-        return SeriesOutcome("incomplete", task.series, task.record_id, warnings, str(failure))
+        return SeriesOutcome("incomplete", task.series, task.record_id, warnings, str(failure),
+                             content=handed_back)
     flags = meta.get("qc_reasons") or []
     return SeriesOutcome("stored", task.series, task.record_id, warnings + [f"qc {r}" for r in flags],
-                         qc=meta.get("qc"))
+                         qc=meta.get("qc"), content=handed_back)
 
 
 def _read(task: SeriesTask):
