@@ -14,8 +14,22 @@ try:
 except PackageNotFoundError:  # running from a source tree that was not installed
     __version__ = "0.0.0+unknown"
 
-from .volume import Volume
-from .store import Database, Record, open
-from .pipeline import ingest
-
 __all__ = ["Database", "Record", "Volume", "__version__", "ingest", "open"]
+
+# Loaded on first use (PEP 562): `import dentdb` stays cheap for commands that need none of them.
+_LAZY = {"Volume": ".volume", "Database": ".store", "Record": ".store", "open": ".store",
+         "ingest": ".pipeline"}
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(_LAZY[name], __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'dentdb' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

@@ -1,0 +1,173 @@
+"""Benchmark: ingest on a Dask LocalCluster against local processes, and a 10,000-record catalogue.
+
+Part 1 (``--specimens``, default 8): phantom specimens (teeth on wax, 0.4 mm voxels) ingested
+with segmentation and meshing three ways in one run, each into a fresh database with the same salt:
+``jobs=1``, ``jobs=2`` and ``cluster="local:2"`` (a LocalCluster of two single-threaded worker
+processes, its start included in the time). Prints each wall time and the ratios; goal:
+LocalCluster(2) within 10 % of jobs=2, both at least 1.7x faster than jobs=1. It also prints the
+coordinating process's peak resident memory during the LocalCluster ingest (workers write the
+records) against the size of one volume (float32).
+
+Part 2 (``--records``, default 10,000): a catalogue of that many real record files (written by
+``dentdb.record.write_record_file`` with geometry, metadata and provenance but no volume, the way
+``--no-volume`` ingests store them; subjects drawn at random from the schema's vocabularies).
+Prints the time of: the first catalogue build, ``dentdb query`` with a three-term filter,
+``dentdb info`` and ``dentdb info RECORD`` (each a fresh CLI process), and opening one record.
+Goal: query, info and opening a record each under 1 s.
+
+Usage: python scripts/bench/bench_distributed.py [--specimens 8] [--records 10000] [--skip-ingest]
+"""
+from __future__ import annotations
+
+import argparse
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def write_population(folder: Path, n: int) -> int:
+    from dentdb.dicom_write import write_ct_series
+    from dentdb.phantom import make_specimen
+
+    voxels = 0
+    for s in range(n):
+        sp = make_specimen("teeth_on_wax", seed=9100 + s, spacing=(0.4, 0.4, 0.4))
+        write_ct_series(sp.volume, folder / f"specimen_{s:02d}")
+        voxels = max(voxels, sp.volume.array.size)
+    return voxels
+
+
+class PeakMemory:
+    """Samples this process's resident memory every 20 ms while running."""
+
+    def __init__(self):
+        self.peak, self._stop = 0, threading.Event()
+
+    def _sample(self):
+        while not self._stop.is_set():
+            with open("/proc/self/statm") as fh:
+                self.peak = max(self.peak, int(fh.read().split()[1]) * resource.getpagesize())
+            time.sleep(0.02)
+
+    def __enter__(self):
+        self._thread = threading.Thread(target=self._sample, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join()
+
+
+def bench_ingest(n: int) -> None:
+    import dentdb
+    from dentdb.pipeline import ingest
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        max_voxels = write_population(tmp / "scans", n)
+        first = dentdb.open(tmp / "db_jobs1")
+        times = {}
+        for name, kwargs in [("jobs=1", {"jobs": 1}), ("jobs=2", {"jobs": 2}),
+                             ("LocalCluster(2)", {"cluster": "local:2"})]:
+            db = tmp / f"db_{name}"
+            if not db.exists():
+                db.mkdir()
+                shutil.copy(first.root / "salt", db / "salt")
+            with PeakMemory() as memory:
+                start = time.perf_counter()
+                summary = ingest(tmp / "scans", db, progress=False, **kwargs)
+                times[name] = time.perf_counter() - start
+            assert len(summary.stored) == n, summary.line()
+            print(f"{name:16s} {times[name]:7.1f} s   {summary.line()}   coordinator peak RSS "
+                  f"{memory.peak / 2**20:6.0f} MB", flush=True)
+        volume_mb = max_voxels * 4 / 2**20
+        print(f"LocalCluster(2) / jobs=2 = {times['LocalCluster(2)'] / times['jobs=2']:.2f} "
+              f"(goal <= 1.10);  jobs=1 / jobs=2 = {times['jobs=1'] / times['jobs=2']:.2f}, "
+              f"jobs=1 / LocalCluster(2) = {times['jobs=1'] / times['LocalCluster(2)']:.2f} "
+              f"(goal >= 1.7);  one volume = {volume_mb:.1f} MB float32 (these specimens are "
+              "small: the coordinator's memory is its imports, not the volumes)")
+
+
+def write_catalogue(db, n: int, seed: int = 0) -> None:
+    from dentdb import schemas
+    from dentdb.record import RecordContent, write_record_file
+
+    defs = schemas.load("subject")["$defs"]
+    rng = np.random.default_rng(seed)
+    teeth = defs["tooth_type"]["enum"]
+    for i in range(n):
+        record_id = f"{i:016x}"
+        meta = {"record_id": record_id, "subject": f"{rng.integers(2**60):016x}",
+                "age": round(float(rng.uniform(12, 70)), 1),
+                "gender": str(rng.choice(defs["gender"]["enum"])),
+                "race": str(rng.choice(defs["race"]["enum"])),
+                "repair": str(rng.choice(defs["repair"]["enum"])),
+                "jaw": str(rng.choice(defs["jaw"]["enum"])),
+                "specimen_kind": str(rng.choice(defs["specimen_kind"]["enum"])),
+                "tooth_types": [str(t) for t in rng.choice(teeth, size=int(rng.integers(1, 4)))],
+                "modality": "CT", "spacing_mm": [0.2, 0.2, 0.2], "voxel_mm": 0.2,
+                "shape": [200, 200, 200]}
+        provenance = {"dentdb_version": "bench", "input_hash": f"{i:064x}", "parameters": {},
+                      "time": "2026-01-01T00:00:00+00:00", "deidentification": {},
+                      "series_uid_hash": record_id}
+        write_record_file(db.record_path(record_id), RecordContent(
+            record_id=record_id, meta=meta, provenance=provenance, spacing=(0.2, 0.2, 0.2),
+            origin=(0.0, 0.0, 0.0), direction=np.eye(3), shape=(200, 200, 200)))
+        if (i + 1) % 1000 == 0:
+            print(f"  {i + 1} records written", flush=True)
+
+
+def cli_time(*args) -> float:
+    start = time.perf_counter()
+    dentdb_command = Path(sys.executable).with_name("dentdb")  # the console script of this venv
+    done = subprocess.run([str(dentdb_command), *args], capture_output=True, text=True)
+    elapsed = time.perf_counter() - start
+    assert done.returncode == 0, done.stderr
+    return elapsed
+
+
+def bench_catalogue(n: int) -> None:
+    import dentdb
+
+    with tempfile.TemporaryDirectory() as tmp:
+        db = dentdb.open(Path(tmp) / "db")
+        start = time.perf_counter()
+        write_catalogue(db, n)
+        print(f"{n} record files written in {time.perf_counter() - start:.1f} s")
+        start = time.perf_counter()
+        dentdb.open(db.root).refresh_catalog(write=True)
+        print(f"first catalogue build: {time.perf_counter() - start:.2f} s")
+        query = 'gender == "F" and 18 <= age <= 40 and tooth_type == "mandibular_molar"'
+        t_query = cli_time("query", "--db", str(db.root), query)
+        t_info = cli_time("info", "--db", str(db.root))
+        t_record = cli_time("info", "--db", str(db.root), f"{n // 2:016x}")
+        start = time.perf_counter()
+        record = dentdb.open(db.root).record(f"{n // 2:016x}")
+        _ = record.meta
+        t_open = time.perf_counter() - start
+        print(f"dentdb query (3 terms) {t_query:.2f} s | dentdb info {t_info:.2f} s | "
+              f"dentdb info RECORD {t_record:.2f} s (each a fresh process, imports included) | "
+              f"open one record in Python {t_open * 1000:.0f} ms   (goal: each < 1 s)")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--specimens", type=int, default=8)
+    parser.add_argument("--records", type=int, default=10_000)
+    parser.add_argument("--skip-ingest", action="store_true")
+    args = parser.parse_args()
+    if not args.skip_ingest:
+        bench_ingest(args.specimens)
+    bench_catalogue(args.records)
+
+
+if __name__ == "__main__":
+    main()
