@@ -339,10 +339,12 @@ def info(db_path, record):
     frame = db.catalog()
     if db.read_only:
         m = db.manifest
-        contents = ", ".join(f"{k} {'yes' if v else 'no'}" for k, v in m["contents"].items())
-        click.echo(f"release {db.root}: id {m['release_id']}, dentdb {m['dentdb_version']}, "
-                   f"created {m['created']}, filter {m['filter']!r}; {contents}; read-only")
-    click.echo(f"{'release' if db.read_only else 'database'} {db.root}: {len(frame)} records")
+        contents = ", ".join(f"{k} {'yes' if v else 'no'}" for k, v in sorted(m["contents"].items()))
+        click.echo(f"release {db.root}: {len(frame)} records (read-only; release {m['release_id']}, "
+                   f"dentdb {m['dentdb_version']}, created {m['created']}, filter {m['filter']!r}, "
+                   f"{contents})")
+    else:
+        click.echo(f"database {db.root}: {len(frame)} records")
     click.echo("  records by:")
     for name in GROUP_FIELDS:
         if name in frame:
