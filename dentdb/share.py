@@ -345,7 +345,12 @@ class Release:
         try:
             with zipfile.ZipFile(self.path) as zf:
                 self.manifest = _read_manifest(zf, self.path)
-                catalog = json.loads(zf.read(CATALOG))
+                catalog_bytes = zf.read(CATALOG)
+            # The catalogue answers every query: it is checked on opening (records on first read).
+            if hashlib.sha256(catalog_bytes).hexdigest() != self.manifest["files"][CATALOG]["sha256"]:
+                raise ValueError(f"{self.path}: {CATALOG} does not match its checksum (the release "
+                                 "was damaged or altered; dentdb verify lists what)")
+            catalog = json.loads(catalog_bytes)
             self._rows, self._columns = list(catalog["rows"]), list(catalog["columns"])
             self.release_id = str(self.manifest["release_id"])
             self._ids = sorted(self.manifest["records"])

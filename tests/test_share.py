@@ -219,6 +219,9 @@ def test_a_tampered_release_fails_verify(shared, tmp_path):
         assert result.exit_code == 1, result.output
         problems = verify_release(path).problems
         assert problems and any("catalog.json" in p or "extra.h5" in p for p in problems), problems
+        if name == "edited":  # the catalogue is checked whenever a release is opened
+            with pytest.raises(ValueError, match="catalog.json does not match its checksum"):
+                store.open(path)
 
     not_a_release = tmp_path / "notes.txt"
     not_a_release.write_text("hello")
