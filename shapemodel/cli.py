@@ -335,7 +335,8 @@ def _read_landmarks(source: str, member: Member) -> tuple[dict, str | None]:
 
 def _group_landmarks(source, tooth_type, members, aligned, transforms, reference,
                      cervical_height, progress):
-    """(reference landmarks, per-member landmarks, left out) in the aligned frame.
+    """(reference landmarks, per-member landmarks or None, [(member index, why not)]) in the
+    aligned frame.
 
     Auto landmarks are detected on the reference and on each member, and each member's cusps and
     apices take the names of the reference's nearest (`match_names`), so names agree across the
@@ -347,7 +348,7 @@ def _group_landmarks(source, tooth_type, members, aligned, transforms, reference
 
     if source == "auto":
         reference_marks = _detect(reference, tooth_type, cervical_height, "the group's reference")
-    result, left_out = [], []
+    result, unusable = [], []
     for k, (member, mesh, transform) in enumerate(zip(members, aligned, transforms)):
         if source == "auto":
             marks = _detect(mesh, tooth_type, cervical_height, f"{member.name} ({tooth_type})")
@@ -355,7 +356,7 @@ def _group_landmarks(source, tooth_type, members, aligned, transforms, reference
         else:
             lps, why = _read_landmarks(source, member)
             if why:
-                left_out.append((k, why))
+                unusable.append((k, why))
                 result.append(None)
             else:
                 names = list(lps)
@@ -364,11 +365,16 @@ def _group_landmarks(source, tooth_type, members, aligned, transforms, reference
         progress("landmarks", k + 1, len(members))
     if source != "auto":
         used = [lm for lm in result if lm is not None]
+        if len(used) < 2:
+            for k, why in unusable:
+                click.echo(f"warning: {members[k].name}: {why}", err=True)
+            raise InputError(f"--landmarks {source}: {len(used)} member(s) with landmarks; a "
+                             f"group needs at least 2")
         names = sorted({n for lm in used for n in lm})
         mean_points = [np.mean([lm[n] for lm in used if n in lm], axis=0) for n in names]
         on_reference, _ = MeshQuery(reference).closest_points(np.array(mean_points))
         reference_marks = dict(zip(names, on_reference))
-    return reference_marks, result, left_out
+    return reference_marks, result, unusable
 
 
 def _report_shared(reference_marks, landmarks, members, tooth_type, source) -> list[str]:
@@ -402,7 +408,10 @@ ALIGN_OPTIONS = [
     click.option("--n-points", type=click.IntRange(min=100), default=3000, show_default=True,
                  help="Surface samples per mesh for ICP."),
     click.option("--frame", type=click.Choice(["principal", "reference"]), default="principal",
-                 show_default=True, help="Coordinates of the aligned group (see dentdb align --help)."),
+                 show_default=True,
+                 help="Coordinates of the aligned group: 'principal' has its origin at the "
+                      "reference's centroid and z along its long axis, occlusal; 'reference' "
+                      "keeps the reference member's LPS coordinates."),
 ]
 
 
@@ -431,8 +440,10 @@ def _options(options):
     return decorate
 
 
-EXIT_STATUS_HELP = ("Members are named record/tooth. Exit status: 0 all members used, 1 some "
-                    "work failed (a member left out; the rest stored), 2 bad arguments or input.")
+EXIT_STATUS_HELP = ("The group is every tooth of one type in the records --group selects, each "
+                    "member named record/tooth (tooth index of `dentdb info RECORD`). Exit status: "
+                    "0 all members used, 1 some work failed (a member left out, the rest stored), "
+                    "2 bad arguments or input.")
 
 
 def _finish(left_out) -> None:
@@ -495,9 +506,6 @@ def correspond_command(db_path, group, tooth_type, surface, name, quiet, alignme
             click.echo(f"warning: {members[k].name}: {why}; left out", err=True)
         keep = [k for k in range(len(members)) if landmarks[k] is not None]
         left_out = left_out + [(members[k].name, why) for k, why in unusable]
-        if len(keep) < 2:
-            raise InputError(f"--landmarks {landmark_source}: {len(keep)} member(s) with landmarks; "
-                             f"a group needs at least 2")
         members = [members[k] for k in keep]
         aligned = [aligned[k] for k in keep]
         landmarks = [landmarks[k] for k in keep]
