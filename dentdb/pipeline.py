@@ -37,7 +37,8 @@ from . import __version__
 from . import store as _store
 from .params import json_default
 
-__all__ = ["ingest", "ingest_series", "analyse_volume", "check_params", "IngestSummary",
+__all__ = ["ingest", "ingest_series", "analyse_volume", "reanalyse_record", "check_params",
+           "IngestSummary", "IngestFailed",
            "SeriesTask", "SeriesOutcome", "Analysis", "StageFailed", "input_hash", "STAGES"]
 
 #: Stages whose parameters ``ingest(params=...)`` takes, in the order they run.
@@ -613,6 +614,95 @@ def _record_content(task: SeriesTask, series, meta: dict, source: dict,
         instances=analysis.instances if analysis else None,
         segmentation=analysis.segmentation if analysis else None,
         meshes=analysis.meshes if analysis else {}, teeth=analysis.teeth if analysis else [])
+
+
+# ------------------------------------------------------------------------------------------------
+# re-running the analysis of stored records
+
+#: Catalogued fields that the analysis stages produce (replaced when they are re-run).
+ANALYSIS_FIELDS = ("n_teeth", "qc", "qc_reasons")
+
+
+def reanalyse_record(db, record_id: str, params: dict | None = None,
+                     lock_timeout: float = 2.0) -> SeriesOutcome:
+    """Re-run segmentation, tooth separation, meshing and quality checks on a stored record.
+
+    For records whose analysis failed, or to try other parameters: the stored volume (the values
+    the ingest read, exactly) and the catalogued metadata are the input; labels, instances,
+    meshes, teeth, the quality verdict and the parameters and costs of these stages are replaced
+    in one atomic rewrite of the record; everything else (metadata, landmarks, the read stage's
+    provenance) is kept.
+
+    Parameters
+    ----------
+    db : Database or path
+    record_id : str
+        Id or unique prefix.
+    params : dict, optional
+        ``{"segment": ..., "teeth": ..., "mesh": ...}`` overrides of the stage defaults (the
+        defaults, not the record's earlier parameters, are the base: the new provenance lists
+        every value used).
+    lock_timeout : float
+        Seconds to wait for another writer.
+
+    Returns
+    -------
+    SeriesOutcome
+        "stored" (``qc`` set) or "incomplete" (``failure`` names the stage that failed again).
+
+    Raises
+    ------
+    LookupError
+        The record was stored without its volume (``--no-volume``): re-ingest it instead.
+    ValueError
+        An unknown stage or parameter name, or a "read" parameter (reading is not re-run).
+    """
+    params = check_params(params)
+    if params["read"]:
+        raise ValueError("reanalyse: reading is not re-run; re-ingest with --force to change "
+                         f"read parameters ({', '.join(params['read'])})")
+    database = db if isinstance(db, _store.Database) else _store.open(db, create=False)
+    record = database.record(record_id)
+    if not record.has_volume:
+        raise LookupError(f"record {record.record_id} was stored without its volume "
+                          "(--no-volume): re-ingest the series to analyse it")
+    meta = {k: v for k, v in record.meta.items() if k not in ANALYSIS_FIELDS}
+    costs = {k: v for k, v in (record.provenance.get("costs") or {}).items() if k == "read"}
+    volume = record.volume()
+    try:
+        analysis, failure = analyse_volume(volume, meta, params), None
+        costs.update(analysis.costs)
+        meta.update(n_teeth=len(analysis.teeth), qc=analysis.quality.verdict,
+                    qc_reasons=list(analysis.quality.reasons))
+    except StageFailed as exc:
+        analysis, failure = None, exc
+        meta.update(qc="fail", qc_reasons=[f"fail: {exc}"])
+    provenance = {k: v for k, v in record.provenance.items() if k not in ("qc", "failed_stage")}
+    kept = {k: v for k, v in (provenance.get("parameters") or {}).items()
+            if k in ("read", "store_volume")}
+    provenance.update(dentdb_version=__version__, time=_store.now(), costs=costs,
+                      parameters={**kept, "segmented": analysis is not None,
+                                  **(analysis.params if analysis is not None else
+                                     {k: params[k] for k in ("segment", "teeth", "mesh")})})
+    if analysis is not None:
+        provenance["qc"] = _json_safe(analysis.quality.measures)
+    else:
+        provenance["failed_stage"] = {"stage": failure.stage, "reason": failure.reason}
+    g = record.geometry
+    content = _store.RecordContent(
+        record_id=record.record_id, meta=meta, provenance=provenance, spacing=g["spacing"],
+        origin=g["origin"], direction=g["direction"], shape=g["shape"], volume=volume.array,
+        labels=analysis.labels if analysis else None,
+        instances=analysis.instances if analysis else None,
+        segmentation=analysis.segmentation if analysis else None,
+        meshes=analysis.meshes if analysis else {}, teeth=analysis.teeth if analysis else [],
+        landmarks=dict(record.landmarks))
+    with database.lock(timeout=lock_timeout):
+        database.write_record(content, force=True)
+        database.refresh_catalog(write=True)
+    if failure is not None:
+        return SeriesOutcome("incomplete", record.record_id, record.record_id, failure=str(failure))
+    return SeriesOutcome("stored", record.record_id, record.record_id, qc=meta["qc"])
 
 
 # ------------------------------------------------------------------------------------------------

@@ -17,7 +17,7 @@ from click.testing import CliRunner
 import dentdb.store as store
 from dentdb.cli import cli
 from dentdb.dicom_write import write_ct_series
-from dentdb.pipeline import IngestFailed, ingest
+from dentdb.pipeline import IngestFailed, ingest, reanalyse_record
 from dentdb.phantom.specimen import make_specimen
 from dentdb.segment import dice
 from dentdb.volume import Volume
@@ -324,6 +324,20 @@ def test_a_failed_analysis_stage_keeps_the_scan(tmp_path):
     np.testing.assert_allclose(rec.volume().array, specimen.volume.array, atol=0.5)  # DICOM integers
     assert rec.meta["qc"] == "fail" and rec.meta["qc_reasons"] == [f"fail: {reason}"]
     assert rec.provenance["parameters"]["mesh"] == {"structures": ["enamel", "gums"]}
+    # The analysis re-run on the stored record (defaults) completes it in place.
+    outcome = reanalyse_record(tmp_path / "db", record_id[:6])
+    assert outcome.status == "stored" and outcome.qc in ("pass", "warn", "fail")
+    db = store.open(tmp_path / "db")
+    again = db.record(record_id)
+    assert "failed_stage" not in again.provenance and again.meta["qc"] == outcome.qc
+    assert again.meta["subject"] == rec.meta["subject"] and again.provenance["input_hash"] == \
+        rec.provenance["input_hash"]
+    assert again.labels() is not None and "tooth/1/outer" in again.mesh_names()
+    assert dice(np.isin(again.labels(), (6, 7)), np.isin(specimen.labels, (6, 7))) > 0.85
+    assert again.provenance["parameters"]["mesh"]["structures"] == ["enamel", "dentine", "pulp", "bone"]
+    assert db.query(f"n_teeth == {len(again.teeth)}")["record_id"].tolist() == [record_id]
+    with pytest.raises(ValueError, match="reading is not re-run"):
+        reanalyse_record(db, record_id, {"read": {"max_voxels": 10}})
     with pytest.raises(IngestFailed, match="stored with a failed stage"):
         ingest(tmp_path / "scans", tmp_path / "db2", progress=False, strict=True,
                params={"mesh": {"structures": ["gums"]}})
