@@ -87,10 +87,10 @@ def main():
     print(f"data: {train.shape[0]} training + {test.shape[0]} held-out height maps of {train.shape[1]} x "
           f"{train.shape[2]} ({int(masks[0].sum())} valid pixels each), {args.threads} BLAS thread(s)")
     candidates = {
-        "PCA (thin SVD)": lambda: PCAShapeModel().fit(train, masks),
-        "2D-PCA K=10": lambda: TwoDPCAShapeModel(k=10).fit(train, masks),
-        "2D-PCA K=20": lambda: TwoDPCAShapeModel(k=20).fit(train, masks),
-        "(2D)^2PCA 10x10": lambda: TwoSidedTwoDPCAShapeModel(k=10, k_rows=10).fit(train, masks),
+        "PCA (thin SVD)": lambda: PCAShapeModel().fit(train, masks=masks),
+        "2D-PCA K=10": lambda: TwoDPCAShapeModel(k=10).fit(train, masks=masks),
+        "2D-PCA K=20": lambda: TwoDPCAShapeModel(k=20).fit(train, masks=masks),
+        "(2D)^2PCA 10x10": lambda: TwoSidedTwoDPCAShapeModel(k=10, k_rows=10).fit(train, masks=masks),
     }
     results = {}
     with threadpool_limits(limits=args.threads, user_api="blas"):
