@@ -14,7 +14,8 @@ from dentdb.store import RecordContent, open as open_database
 from shapemodel import cli as group_cli
 from shapemodel.align import apply_transform, rigid_register, rotation_angle_deg, transform_mesh
 from shapemodel.distances import surface_distances
-from shapemodel.landmarks import MissingLandmarksWarning, detect_landmarks, expected_landmarks
+from shapemodel.landmarks import (MissingLandmarksWarning, detect_landmarks, expected_landmarks,
+                                  match_names)
 
 MOLAR, PREMOLAR, INCISOR = "mandibular_molar", "mandibular_premolar", "mandibular_incisor"
 #: Teeth of each record, in Record.teeth order: a bone block's row plus an incisor.
@@ -234,3 +235,18 @@ def test_detection_never_fails_and_names_what_it_finds_right(tooth_type, seed):
     # measured 50/50, 32/35, 35/35, 54/55: the lower lingual cusp of a mandibular premolar and the
     # distolingual one of a maxillary molar can be mere shoulders of a taller neighbour
     assert found_count >= 0.9 * expected_count
+
+
+def test_group_names_follow_the_reference_not_the_frame():
+    """A frame turned 90 degrees about the occlusal axis names every cusp of a molar after its
+    neighbour; matching to a reference in that frame gives each cusp its own name back."""
+    params = sample_tooth_params(MOLAR, np.random.default_rng(5105))
+    mesh = tooth_mesh(MOLAR, params, voxel_mm=0.3)
+    truth = tooth_landmarks(MOLAR, params)
+    turned = detect_landmarks(mesh, MOLAR, mesial_axis=(0.0, 1.0, 0.0))
+    cusps = [n for n in expected_landmarks(MOLAR) if n.startswith("cusp")]
+    assert all(np.linalg.norm(turned[n] - truth[n]) > 2.0 for n in cusps)  # all misnamed
+    matched = match_names(truth, turned, MOLAR)
+    assert list(matched) == list(turned) == expected_landmarks(MOLAR)
+    for name in cusps + ["apex_mesial", "apex_distal"]:
+        assert np.linalg.norm(matched[name] - truth[name]) < 0.2, name
