@@ -516,6 +516,8 @@ def share(db_path, filter_text, out, no_volumes, no_meshes, force):
                                 overwrite=force)
     except (FileExistsError, ValueError) as exc:  # FilterError is a ValueError
         raise BadInput(str(exc)) from None
+    except RuntimeError as exc:  # a record replaced by a concurrent ingest --force
+        raise WorkFailed(str(exc)) from None
     click.echo(f"wrote {summary.path}: release {summary.release_id}, {summary.n_records} records, "
                f"{summary.bytes / 1e6:.3g} MB (no salt: pseudonyms cannot be recomputed from it)")
 
