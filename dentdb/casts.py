@@ -1,0 +1,460 @@
+"""Orthodontic change between a subject's stone casts: tooth instances on casts and per-tooth motion.
+
+A cast (specimen kind ``mold``) is one material: crowns, gingiva and base plate are all ``STONE``,
+so teeth are found by geometry alone:
+
+1. the stone surface (marching cubes on the lightly smoothed stone mask, LPS mm);
+2. the occlusal axis from the base's flat bottom (casts are trimmed with the bottom parallel to the
+   occlusal plane), the teeth on the far side;
+3. the arch curve: a parabola fitted, in the occlusal plane, to the highest columns (the crowns);
+4. the gingival level: the top of the stone columns over the ridge leaves a gap in heights between
+   the gingiva and the crowns standing on it (the cervical step); stone above it is teeth;
+5. teeth split along the arch at the necks of the crown cross-section profile (interproximal
+   embrasures), refined by a watershed on the distance map so that cuts follow the contacts;
+6. FDI numbers from the arch position (midline, side from the occlusal and posterior directions
+   and the jaw) counted outwards, checked against the manifest's tooth list when given.
+
+:func:`compare` registers the post-repair cast onto the pre-repair one on what did not move (the
+gingiva and base, or the teeth that agree), then fits each tooth's rigid motion by trimmed
+point-to-plane ICP of its crown and reports it in the tooth's arch frame.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from . import labels as L
+
+__all__ = ["Cast", "CastTeeth", "ToothMotion", "CastComparison", "CastMismatch", "find_cast_teeth",
+           "compare", "compare_records", "expected_fdi", "fdi_tooth_type", "MOTION_COLUMNS"]
+
+# Stone above the gingival level by this much is tooth; the band below is the cervical step.
+_TOOTH_CUT_MM = 0.5
+# Crown points this far above the gingival level drive the ICP: the visible crown margin moves
+# with the tooth (intrusion, tip), so the cervical band is left out of the source.
+_ICP_SOURCE_ABOVE_MM = 1.0
+# Reference registration on the base: gingiva and plate this far below the gingival level.
+_BASE_BELOW_MM = 0.5
+_POSITION_TYPES = {1: "incisor", 2: "incisor", 3: "canine", 4: "premolar", 5: "premolar",
+                   6: "molar", 7: "molar", 8: "third_molar"}
+_QUADRANT = {("upper", "right"): 1, ("upper", "left"): 2, ("lower", "left"): 3, ("lower", "right"): 4}
+MOTION_COLUMNS = ("fdi", "tooth_type", "mesial_mm", "buccal_mm", "occlusal_mm", "rotation_deg",
+                  "tip_deg", "torque_deg", "surface_mean_mm", "surface_p95_mm", "fit_rms_mm")
+
+
+class CastMismatch(ValueError):
+    """Two casts that cannot be compared (different subjects or jaws, not casts)."""
+
+
+# ------------------------------------------------------------------------------------------------
+# casts and their teeth
+
+
+@dataclass
+class Cast:
+    """A stone cast: its stone mask on the scan grid and what the catalogue says about it.
+
+    Attributes
+    ----------
+    mask : ndarray of bool, shape (nk, nj, ni)
+        Stone voxels.
+    affine : ndarray (4, 4)
+        Voxel index ``(i, j, k, 1)`` -> LPS mm (``Volume.affine``).
+    jaw : {"lower", "upper"}
+    subject, repair, record_id : str or None
+    tooth_types : list of str or None
+        The manifest's teeth, end to end along the arch.
+    specimen_kind : str or None
+    """
+
+    mask: np.ndarray
+    affine: np.ndarray
+    jaw: str
+    subject: str | None = None
+    repair: str | None = None
+    record_id: str | None = None
+    tooth_types: list | None = None
+    specimen_kind: str | None = "mold"
+
+    @classmethod
+    def from_record(cls, record) -> "Cast":
+        """The cast of a stored record (its segmentation's ``STONE`` voxels)."""
+        labels = record.labels()
+        if labels is None:
+            raise CastMismatch(f"record {record.record_id} has no labels (not segmented)")
+        meta = record.meta
+        return cls(mask=labels == L.STONE, affine=record.volume().affine, jaw=meta.get("jaw"),
+                   subject=meta.get("subject"), repair=meta.get("repair"), record_id=record.record_id,
+                   tooth_types=meta.get("tooth_types") or None, specimen_kind=meta.get("specimen_kind"))
+
+    @property
+    def spacing(self) -> float:
+        """Largest voxel edge (mm)."""
+        return float(np.linalg.norm(self.affine[:3, :3], axis=0).max())
+
+    @property
+    def name(self) -> str:
+        return self.record_id or f"{self.subject}-{self.jaw}-{self.repair}"
+
+
+def fdi_tooth_type(fdi: int, jaw: str) -> str:
+    """Tooth type name (``dentdb.phantom`` vocabulary) of an FDI number in a jaw."""
+    kind = _POSITION_TYPES[fdi % 10]
+    if kind == "third_molar":
+        return kind
+    return f"{'maxillary' if jaw == 'upper' else 'mandibular'}_{kind}"
+
+
+def _positions_outward(types) -> list:
+    """FDI position digits of teeth listed from the midline outwards, by tooth type."""
+    counts = {"incisor": 0, "canine": 2, "premolar": 3, "molar": 5}
+    out = []
+    for t in types:
+        kind = "molar" if t in ("third_molar", "deciduous_molar") else t.split("_", 1)[-1]
+        counts[kind] += 1
+        out.append(counts[kind])
+    return out
+
+
+def expected_fdi(tooth_types, jaw: str) -> list:
+    """FDI position digits of a manifest's tooth list, per half, from the midline outwards.
+
+    The list runs end to end along the arch; its halves are the two sides (which side is which is
+    not said by the list). Returns ``[positions of the first half, positions of the second half]``.
+    """
+    types = list(tooth_types)
+    half = len(types) // 2
+    return [_positions_outward(types[:half][::-1]), _positions_outward(types[half:])]
+
+
+@dataclass
+class CastTeeth:
+    """Teeth found on one cast, in LPS mm.
+
+    Attributes
+    ----------
+    cast : Cast
+    vertices, normals : ndarray (N, 3)
+        Stone surface points and outward unit normals.
+    faces : ndarray (F, 3)
+    vertex_fdi : ndarray (N,) int
+        FDI number of the tooth each vertex belongs to, 0 gingiva/base.
+    heights : ndarray (N,)
+        Height of each vertex above the gingival level along the occlusal axis (mm).
+    frame : ndarray (4, 4)
+        Arch frame -> LPS: columns lateral (towards the patient's left), posterior, occlusal, origin
+        at the arch apex on the gingival level.
+    curvature : float
+        The arch curve ``posterior = curvature * lateral**2`` in the frame (1/mm).
+    fdi : list of int
+        Teeth found, from the patient's right end to the left end.
+    numbering : str
+        How the numbering compares with the manifest (or that there was none).
+    """
+
+    cast: Cast
+    vertices: np.ndarray
+    normals: np.ndarray
+    faces: np.ndarray
+    vertex_fdi: np.ndarray
+    heights: np.ndarray
+    frame: np.ndarray
+    curvature: float
+    fdi: list
+    numbering: str
+    numbering_ok: bool | None
+
+    def tooth_points(self, fdi: int, above_mm: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Vertices and normals of tooth ``fdi`` higher than ``above_mm`` over the gingival level."""
+        sel = (self.vertex_fdi == fdi) & (self.heights > above_mm)
+        return self.vertices[sel], self.normals[sel]
+
+    def base_points(self, below_mm: float = _BASE_BELOW_MM) -> tuple[np.ndarray, np.ndarray]:
+        """Gingiva and base vertices lower than ``below_mm`` under the gingival level."""
+        sel = (self.vertex_fdi == 0) & (self.heights < -below_mm)
+        return self.vertices[sel], self.normals[sel]
+
+    def mesh(self, fdi: int):
+        """The tooth's crown surface as a ``trimesh.Trimesh`` (faces whose vertices are all its own),
+        to store as ``tooth/<fdi>/outer``."""
+        import trimesh
+
+        own = self.vertex_fdi == fdi
+        faces = self.faces[own[self.faces].all(axis=1)]
+        return trimesh.Trimesh(self.vertices, faces, process=False).submesh([np.arange(len(faces))],
+                                                                             append=True)
+
+    def arch_axes(self, point: np.ndarray) -> np.ndarray:
+        """Rows mesial, buccal, occlusal (unit LPS vectors) of the arch at an LPS point."""
+        r, t = self.frame[:3, :3], self.frame[:3, 3]
+        q = (point - t) @ r
+        x = q[0]
+        tangent = np.array([1.0, 2 * self.curvature * x, 0.0])
+        tangent /= np.linalg.norm(tangent)
+        mesial = -np.sign(x) * tangent if x != 0 else tangent
+        buccal = np.array([2 * self.curvature * x, -1.0, 0.0])  # away from the arch's inside
+        buccal /= np.linalg.norm(buccal)
+        return np.array([r @ mesial, r @ buccal, r[:, 2]])
+
+
+def _surface(cast: Cast, smoothing_voxels: float = 0.7):
+    """Stone surface: vertices, outward normals (LPS) and faces of the smoothed mask's 0.5 level."""
+    from skimage import measure
+
+    field_ = ndimage.gaussian_filter(np.pad(cast.mask, 2).astype(np.float32), smoothing_voxels)
+    verts, faces, normals, _ = measure.marching_cubes(field_, 0.5)
+    ijk = verts[:, ::-1] - 2.0
+    lin = cast.affine[:3, :3]
+    vertices = ijk @ lin.T + cast.affine[:3, 3]
+    # skimage's normals point down the field's gradient (out of the stone); a gradient maps with
+    # the inverse transpose of the index -> LPS matrix
+    n = normals[:, ::-1] @ np.linalg.inv(lin)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    return vertices, n, faces.astype(np.int64)
+
+
+def _occlusal_axis(vertices: np.ndarray, normals: np.ndarray, rng) -> tuple[np.ndarray, float]:
+    """Occlusal unit vector and the LPS height of the flat bottom along it.
+
+    The most common normal direction (within 8 deg) is the axis of the base's flat faces; of its
+    two signs, the bottom is the one whose faces lie in one plane (the up-facing flats are the
+    plate top, the gingiva and crown tops at many heights).
+    """
+    sample = rng.choice(len(normals), min(len(normals), 20000), replace=False)
+    ns = normals[sample]
+    cand = ns[rng.choice(len(ns), min(len(ns), 1500), replace=False)]
+    scores = ((cand @ ns.T) > np.cos(np.radians(8))).sum(axis=1)
+    axis = cand[np.argmax(scores)]
+    best = None
+    for sign in (1.0, -1.0):
+        d = sign * axis
+        close = normals @ d > np.cos(np.radians(8))
+        d = normals[close].mean(axis=0)
+        d /= np.linalg.norm(d)
+        close = normals @ d > np.cos(np.radians(4))
+        heights = vertices[close] @ d
+        spread = np.percentile(heights, 90) - np.percentile(heights, 10)
+        if best is None or spread < best[0]:
+            best = (spread, d, float(np.median(heights)))
+    _, bottom_normal, bottom_level = best
+    return -bottom_normal, -bottom_level
+
+
+def _column_tops(points_2d: np.ndarray, heights: np.ndarray, cell: float = 0.5):
+    """Highest height per ``cell`` mm column: (column centres (M, 2), tops (M,))."""
+    cells = np.floor(points_2d / cell).astype(np.int64)
+    key = cells[:, 0] * 1_000_003 + cells[:, 1]
+    order = np.argsort(key, kind="stable")
+    uniq, start = np.unique(key[order], return_index=True)
+    tops = np.maximum.reduceat(heights[order], start)
+    centres = (cells[order][start] + 0.5) * cell
+    return centres, tops
+
+
+def _fit_arch(points_2d: np.ndarray):
+    """Parabola through crown columns: (angle, curvature, apex_a, apex_b).
+
+    In axes rotated by ``angle``, ``b = curvature * (a - apex_a)**2 + apex_b``; the
+    angle with the smallest residual is the arch's axis of symmetry (scanned, then refined).
+    """
+    def fit(angle):
+        c, s = np.cos(angle), np.sin(angle)
+        a = points_2d @ np.array([c, s])
+        b = points_2d @ np.array([-s, c])
+        design = np.column_stack([a * a, a, np.ones_like(a)])
+        coef, *_ = np.linalg.lstsq(design, b, rcond=None)
+        residual = float(np.sqrt(np.mean((design @ coef - b) ** 2)))
+        return residual, coef
+
+    angles = np.radians(np.arange(0.0, 360.0, 3.0))
+    # a U opening one way is the same fit as the other way with the curvature's sign flipped:
+    # keep the angle where the curve opens towards +b
+    fits = [(fit(t), t) for t in angles]
+    t0 = min((res, t) for (res, coef), t in fits if coef[0] > 0)[1]
+    fine = t0 + np.radians(np.linspace(-3, 3, 61))
+    angle = min((fit(t)[0], t) for t in fine)[1]
+    k2, k1, k0 = fit(angle)[1]
+    return angle, float(k2), float(-k1 / (2 * k2)), float(k0 - k1 * k1 / (4 * k2))
+
+
+def _arch_coordinates(q: np.ndarray, curvature: float, step: float = 0.05):
+    """Arc length ``u`` (signed, + towards the patient's left) and buccal offset ``s`` (mm) of
+    arch-frame points, from the nearest point of the curve ``y = curvature * x**2``."""
+    x = np.arange(-70.0, 70.0 + step, step)
+    curve = np.column_stack([x, curvature * x * x])
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(curve[:, 0]), np.diff(curve[:, 1])))])
+    arc -= arc[np.argmin(np.abs(x))]
+    dist, idx = cKDTree(curve).query(q[:, :2])
+    inside = q[:, 1] > curvature * q[:, 0] ** 2
+    return arc[idx], np.where(inside, -dist, dist)
+
+
+def _gingival_level(tops: np.ndarray, crown_height: float, bin_mm: float = 0.25,
+                    min_gap_mm: float = 0.75) -> float:
+    """Top of the gingiva under the crowns: lower edge of the highest empty run of column heights
+    (at least ``min_gap_mm`` wide) below ``crown_height``."""
+    edges = np.arange(float(tops.min()), crown_height + bin_mm, bin_mm)
+    counts, _ = np.histogram(tops, edges)
+    empty = counts <= max(1, int(0.001 * len(tops)))
+    need = int(np.ceil(min_gap_mm / bin_mm))
+    run = 0
+    for k in range(len(empty) - 1, -1, -1):
+        run = run + 1 if empty[k] else 0
+        if run >= need:
+            j = k
+            while j > 0 and empty[j - 1]:
+                j -= 1
+            return float(edges[j])
+    raise CastMismatch("no step between gingiva and crowns found (is this a cast with teeth?)")
+
+
+def _neck_cuts(u: np.ndarray, n_teeth: int | None, bin_mm: float = 0.25,
+               min_width_mm: float = 3.0) -> np.ndarray:
+    """Arch positions of the cuts between teeth: the deepest necks of the crown profile (voxels
+    per arc-length bin)."""
+    from scipy.signal import find_peaks
+
+    edges = np.arange(u.min() - 1.0, u.max() + 1.0 + bin_mm, bin_mm)
+    profile, _ = np.histogram(u, edges)
+    profile = ndimage.gaussian_filter1d(profile.astype(float), 0.5 / bin_mm)
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    necks, props = find_peaks(-profile, distance=int(min_width_mm / bin_mm), prominence=0.0)
+    if n_teeth is not None:
+        keep = np.argsort(props["prominences"])[::-1][:max(0, n_teeth - 1)]
+    else:
+        # a neck is a cut when it is at least a third as deep as the typical crown section
+        keep = np.nonzero(props["prominences"] > np.median(profile[profile > 0]) / 3)[0]
+    return np.sort(centres[necks[keep]])
+
+
+def _number_teeth(centres_u: np.ndarray, cuts: np.ndarray, jaw: str) -> list:
+    """FDI numbers of teeth ordered along the arch (right end first), counted out from the midline
+    (the cut nearest the arch apex when within 3 mm of it, else the apex)."""
+    near = cuts[np.argmin(np.abs(cuts))] if len(cuts) and np.min(np.abs(cuts)) < 3.0 else 0.0
+    right = [k for k in range(len(centres_u)) if centres_u[k] < near]
+    left = [k for k in range(len(centres_u)) if centres_u[k] >= near]
+    fdi = [0] * len(centres_u)
+    for side, members in (("right", right[::-1]), ("left", left)):
+        for position, k in enumerate(members, start=1):
+            fdi[k] = 10 * _QUADRANT[(jaw, side)] + min(position, 9)
+    return fdi
+
+
+def _check_numbering(fdi: list, cast: Cast) -> tuple[str, bool | None]:
+    if not cast.tooth_types:
+        return "no manifest tooth list to check against", None
+    want = expected_fdi(cast.tooth_types, cast.jaw)
+    got = [sorted(f % 10 for f in fdi if f // 10 in q) for q in ((1, 4), (2, 3))]
+    if sorted(map(sorted, want)) == sorted(got):
+        return f"agrees with the manifest ({len(fdi)} teeth)", True
+    return (f"found {len(fdi)} teeth (positions right {got[0]}, left {got[1]}), the manifest lists "
+            f"{len(cast.tooth_types)} (positions {want[0]} and {want[1]})"), False
+
+
+def find_cast_teeth(cast: Cast, n_teeth: int | None = None, seed: int = 0) -> CastTeeth:
+    """Split a cast's stone into teeth and gingiva/base and number the teeth (FDI).
+
+    Parameters
+    ----------
+    cast : Cast
+    n_teeth : int, optional
+        Number of teeth to find; default the manifest's count when the cast has one, else as
+        many as the crown profile shows.
+    seed : int
+        Seed of the normal sampling for the occlusal axis.
+
+    Returns
+    -------
+    CastTeeth
+
+    Raises
+    ------
+    CastMismatch
+        No stone, an unknown jaw, or no crowns standing on the gingiva.
+    """
+    from skimage.segmentation import watershed
+
+    if cast.jaw not in ("lower", "upper"):
+        raise CastMismatch(f"cast {cast.name}: jaw must be 'lower' or 'upper', got {cast.jaw!r}")
+    if not cast.mask.any():
+        raise CastMismatch(f"cast {cast.name}: no stone in the labels")
+    if n_teeth is None and cast.tooth_types:
+        n_teeth = len(cast.tooth_types)
+    rng = np.random.default_rng(seed)
+    vertices, normals, faces = _surface(cast)
+    occlusal, bottom = _occlusal_axis(vertices, normals, rng)
+    helper = [1.0, 0.0, 0.0] if abs(occlusal[0]) < 0.9 else [0.0, 1.0, 0.0]
+    e1 = np.cross(occlusal, helper)
+    e1 /= np.linalg.norm(e1)
+    plane = np.column_stack([e1, np.cross(occlusal, e1)])
+    heights = vertices @ occlusal - bottom
+    columns, tops = _column_tops(vertices @ plane, heights)
+    crown_columns = tops > np.percentile(tops, 85)
+    angle, curvature, apex_a, apex_b = _fit_arch(columns[crown_columns])
+    c, s = np.cos(angle), np.sin(angle)
+    lateral, posterior = plane @ np.array([c, s]), plane @ np.array([-s, c])
+    superior = occlusal if cast.jaw == "lower" else -occlusal
+    sign = 1.0 if np.dot(np.cross(posterior, superior), lateral) > 0 else -1.0  # lateral -> left
+    lateral = sign * lateral
+    rot = np.column_stack([lateral, posterior, occlusal])
+    origin = (sign * apex_a) * lateral + apex_b * posterior + bottom * occlusal
+    # the gingival level: over the ridge (4 mm either side of the curve), below the crowns
+    q_cols = np.column_stack([sign * (columns @ np.array([c, s])) - sign * apex_a,
+                              columns @ np.array([-s, c]) - apex_b, tops])
+    _, s_cols = _arch_coordinates(q_cols, curvature)
+    ridge = np.abs(s_cols) < 4.0
+    level = _gingival_level(tops[ridge], float(np.median(tops[crown_columns])))
+    origin = origin + level * occlusal
+    frame = np.eye(4)
+    frame[:3, :3], frame[:3, 3] = rot, origin
+    heights = heights - level
+
+    # teeth on the voxel grid: stone above the cervical step, split along the arch
+    kji = np.argwhere(cast.mask)
+    centres = kji[:, ::-1] @ cast.affine[:3, :3].T + cast.affine[:3, 3]
+    q = (centres - origin) @ rot
+    tooth = q[:, 2] > _TOOTH_CUT_MM
+    u, _ = _arch_coordinates(q[tooth], curvature)
+    cuts = _neck_cuts(u, n_teeth)
+    segment = np.searchsorted(cuts, u) + 1
+    lo, hi = kji[tooth].min(axis=0), kji[tooth].max(axis=0) + 1
+    box = tuple(slice(a, b) for a, b in zip(lo, hi))
+    tooth_mask = np.zeros(cast.mask.shape, dtype=bool)
+    tooth_mask[tuple(kji[tooth].T)] = True
+    sub_mask = tooth_mask[box]
+    markers = np.zeros(sub_mask.shape, dtype=np.int32)
+    # seeds: crown voxels clear of every cut; the watershed on the distance map places the
+    # boundaries at the contacts' necks
+    clear = np.min(np.abs(u[:, None] - cuts[None, :]), axis=1) > 1.0 if len(cuts) else np.ones(len(u), bool)
+    seeds = kji[tooth][clear] - lo
+    markers[tuple(seeds.T)] = segment[clear]
+    distance = ndimage.distance_transform_edt(sub_mask)
+    instance_box = watershed(-distance, markers, mask=sub_mask)
+    n_found = len(cuts) + 1
+    centre_u = np.array([np.median(u[segment == k]) if np.any(segment == k) else np.nan
+                         for k in range(1, n_found + 1)])
+    fdi = _number_teeth(centre_u, cuts, cast.jaw)
+    # vertices take the instance of their nearest tooth voxel
+    spacing = np.linalg.norm(cast.affine[:3, :3], axis=0)
+    far, nearest = ndimage.distance_transform_edt(instance_box == 0, sampling=spacing[::-1],
+                                                  return_indices=True)
+    ijk = (vertices - cast.affine[:3, 3]) @ np.linalg.inv(cast.affine[:3, :3]).T
+    idx = np.rint(ijk[:, ::-1]).astype(int) - lo
+    inside = np.all((idx >= 0) & (idx < np.array(sub_mask.shape)), axis=1) & (heights > _TOOTH_CUT_MM)
+    vertex_segment = np.zeros(len(vertices), dtype=np.int64)
+    ii = idx[inside]
+    near = far[tuple(ii.T)] < 1.5 * spacing.max()
+    picked = instance_box[tuple(nearest[(slice(None),) + tuple(ii[near].T)])]
+    vertex_segment[np.nonzero(inside)[0][near]] = picked
+    lookup = np.array([0] + fdi)
+    numbering, ok = _check_numbering(fdi, cast)
+    return CastTeeth(cast=cast, vertices=vertices, normals=normals, faces=faces,
+                     vertex_fdi=lookup[vertex_segment], heights=heights, frame=frame,
+                     curvature=curvature, fdi=fdi, numbering=numbering, numbering_ok=ok)
