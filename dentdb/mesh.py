@@ -257,6 +257,27 @@ def _crop(mask: np.ndarray, margin: int):
     return tuple(slice(a, b) for a, b in zip(lo, hi)), lo
 
 
+def _mesh_jobs(labels: np.ndarray, instances, p: dict, margin: int):
+    """(mesh name, region origin kji, mask on the region), one at a time: a structure's mask
+    covers the volume, a tooth's masks only its bounding box plus ``margin``, so no more than one
+    volume-sized mask is alive at once whatever the number of teeth."""
+    origin = np.zeros(3, int)
+    for s in p["structures"]:
+        yield f"structure/{s}", origin, np.isin(labels, STRUCTURE_CODES[s])
+    if not p["per_tooth"] or instances is None:
+        return
+    instances = np.asarray(instances)
+    for k, sl in enumerate(ndimage.find_objects(instances), start=1):
+        if sl is None:
+            continue
+        grown = tuple(slice(max(0, s.start - margin), s.stop + margin) for s in sl)
+        region_lo = np.array([s.start for s in grown])
+        mine = instances[grown] == k
+        yield f"tooth/{k}/outer", region_lo, mine
+        for part in ("enamel", "dentine", "pulp"):
+            yield f"tooth/{k}/{part}", region_lo, mine & np.isin(labels[grown], STRUCTURE_CODES[part])
+
+
 def build_meshes(labels: np.ndarray, instances: np.ndarray, volume: Volume, params: dict | None = None):
     """Surface meshes of every structure and every tooth.
 
@@ -294,32 +315,22 @@ def build_meshes(labels: np.ndarray, instances: np.ndarray, volume: Volume, para
     means, sigma = class_means_from_labels(labels, array)
     margin = int(p["band_voxels"]) + 3
 
-    jobs = [(f"structure/{s}", np.isin(labels, STRUCTURE_CODES[s])) for s in p["structures"]]
-    if p["per_tooth"] and instances is not None:
-        instances = np.asarray(instances)
-        for k, sl in enumerate(ndimage.find_objects(instances), start=1):
-            if sl is None:
-                continue
-            grown = tuple(slice(max(0, s.start - margin), s.stop + margin) for s in sl)
-            mine = np.zeros(labels.shape, bool)
-            mine[grown] = instances[grown] == k
-            jobs.append((f"tooth/{k}/outer", mine))
-            for part in ("enamel", "dentine", "pulp"):
-                jobs.append((f"tooth/{k}/{part}", mine & np.isin(labels, STRUCTURE_CODES[part])))
-
     meshes, reports, done = {}, {}, {}
-    for name, mask in jobs:
+    for name, region_lo, mask in _mesh_jobs(labels, instances, p, margin):
         crop = _crop(mask, margin)
         if crop is None:
             continue
         box, lo = crop
+        lo = lo + region_lo
+        whole = tuple(slice(a, a + (s.stop - s.start)) for a, s in zip(lo, box))
         # a structure of a one-tooth specimen is that tooth's part: mesh each distinct mask once
         key = (tuple(lo), hash(np.packbits(mask[box]).tobytes()))
         if key in done:
             meshes[name] = meshes[done[key]].copy()
             reports[name] = dict(reports[done[key]])
             continue
-        mesh = _surface(mask[box], lo.astype(float), labels[box], array[box], means, sigma, volume, p)
+        mesh = _surface(mask[box], lo.astype(float), labels[whole], array[whole], means, sigma,
+                        volume, p)
         if mesh is None or len(mesh.faces) == 0:
             continue
         meshes[name] = mesh
