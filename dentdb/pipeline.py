@@ -545,7 +545,9 @@ def analyse_volume(volume, meta: dict, params: dict) -> Analysis:
     volume : Volume
     meta : dict
         Catalogued fields; ``specimen_kind`` picks the tissue classes and ``tooth_types`` names
-        the teeth when given (the stage parameters win over both).
+        the teeth when given (the stage parameters win over both). Without a kind, segmentation
+        infers it from the image and it is set here (the evidence is in the segment parameters,
+        ``specimen_kind_inferred``).
     params : dict
         Per-stage parameters ``{"segment": ..., "teeth": ..., "mesh": ...}``.
 
@@ -561,13 +563,16 @@ def analyse_volume(volume, meta: dict, params: dict) -> Analysis:
 
     costs: dict = {}
     seg_params = dict(params.get("segment") or {})
-    if "specimen_kind" in meta:
+    if meta.get("specimen_kind"):  # the manifest wins; without it the image decides
         seg_params.setdefault("specimen_kind", meta["specimen_kind"])
     teeth_params = dict(params.get("teeth") or {})
     if meta.get("tooth_types"):  # names the instances when the count matches
         teeth_params.setdefault("tooth_types", list(meta["tooth_types"]))
     with _stage("segmentation"), _measured(costs, "segment"):
         seg = segment_volume(volume, seg_params)
+    if seg.params.get("specimen_kind_inferred"):
+        # catalogued as the kind; seg.params["specimen_kind_inferred"] says it was inferred, and why
+        meta["specimen_kind"] = seg.params["specimen_kind"]
     with _stage("tooth separation"), _measured(costs, "teeth"):
         instances, teeth, teeth_used = split_teeth(seg.labels, volume, teeth_params)
     with _stage("meshing"), _measured(costs, "mesh"):

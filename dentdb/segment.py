@@ -37,7 +37,7 @@ from dentdb import labels as L
 from dentdb.volume import Volume
 from dentdb.params import json_default, stage_params
 
-__all__ = ["Segmentation", "segment_volume", "fit_histogram_mixture", "labels_from_classes", "dice",
+__all__ = ["Segmentation", "segment_volume", "infer_specimen_kind", "KindInference", "KIND_RULES", "fit_histogram_mixture", "labels_from_classes", "dice",
            "edge_blur_sigma", "DEFAULT_PARAMS",
            "CLASS_SETS"]
 
@@ -49,10 +49,14 @@ CLASS_SETS = {
     "bone_block": ("background", "base", "trabecular_bone", "cortical_bone", "dentine", "enamel"),
     "jaw": ("background", "soft_tissue", "trabecular_bone", "cortical_bone", "dentine", "enamel"),
     "mold": ("background", "stone"),
+    # clinical CT: air, fat/soft tissue, trabecular and cortical bone; teeth are a small share and
+    # are named by the same rules (dentine under enamel)
+    "head_ct": ("background", "soft_tissue", "trabecular_bone", "cortical_bone", "dentine", "enamel"),
 }
 
 DEFAULT_PARAMS = {
-    "specimen_kind": None,  # picks the class set; None -> n_classes or BIC
+    "specimen_kind": "auto",  # picks the class set; "auto": inferred from the image
+    # (infer_specimen_kind) unless class_names or n_classes are given; None: n_classes or BIC
     "class_names": None,  # explicit intensity classes, darkest first (overrides specimen_kind)
     "n_classes": None,  # with no kind/names: fixed count, or None for BIC over bic_range
     "bic_range": (2, 8),
@@ -73,7 +77,6 @@ DEFAULT_PARAMS = {
     "partial_volume_passes": 2,
     "partial_volume_smoothing": "auto",  # Gaussian sigma (voxels) of the image the boundary rule reads
     "pulp_closing_voxels": 2,  # closing radius that seals the apical foramen before hole filling
-    "hard_tissue_separation": 6.0,  # dentine/cortical means closer than this many sigmas: by context
     "psf_sigma_mm": "auto",  # Gaussian edge spread of the scan (auto: measured on its edges;
     # None: pulp by topology alone, no blurred-image model)
     "pulp_ridge_voxels": 5,  # window in which a canal's axis value is looked for
@@ -524,14 +527,22 @@ def _boundary_by_mixing(cls: np.ndarray, y: np.ndarray, means: np.ndarray, passe
     return total
 
 
-def _split_hard_tissue(codes: np.ndarray, y: np.ndarray) -> int:
+def _split_hard_tissue(codes: np.ndarray, y: np.ndarray, spacing_kji=(1.0, 1.0, 1.0),
+                       gap_mm: float = 1.0, gap_weight: float = 4.0,
+                       cortex_crown_mm: float = 3.0, pdl_level: float | None = None) -> int:
     """Give dentine and cortical bone by context, in place; returns the voxels that changed.
 
-    Their gray values overlap from scanner to scanner, so intensity order alone cannot tell them
-    apart. Every bright (dentine- or cortical-class) voxel is flooded by a marker-controlled
-    watershed on the inverted, lightly smoothed image from the enamel (tooth) and from the deep
-    trabecular bone: each region fills at its own gray level before the flood can cross the dark
-    PDL gap between a root and its socket, so the gap becomes the boundary.
+    Their gray values overlap from scanner to scanner (they can be equal), so intensity order
+    alone cannot tell them apart. Every bright (dentine- or cortical-class) voxel is flooded by a
+    marker-controlled watershed from the enamel (tooth) and from the bone: the deep trabecular
+    bone and the cortex where it faces the outside more than ``cortex_crown_mm`` from enamel. The
+    elevation is the inverted, lightly smoothed image plus ``gap_weight`` times the depth of narrow
+    dark gaps (black top-hat: grey closing minus image over a box ``gap_mm`` wide). The inverted
+    image lets the crown fill its root before the flood from the darker trabecular bone moves
+    (a root facing marrow across a faint PDL stays tooth); the gap term stops the crown's flood at
+    the PDL where the socket wall is as bright as the root (cortical bone of dentine's gray value),
+    which the inverted image alone would let it cross. Tooth-flooded cortical-class voxels darker
+    than ``pdl_level`` (half-way from dentine to the marrow) become PDL.
     """
     hard = np.isin(codes, (L.DENTINE, L.CORTICAL_BONE))
     enamel = codes == L.ENAMEL
@@ -552,11 +563,31 @@ def _split_hard_tissue(codes: np.ndarray, y: np.ndarray) -> int:
         sizes = np.bincount(core.reshape(-1))[1:]
         big = np.nonzero(sizes >= 0.2 * sizes.max())[0] + 1
         markers[np.isin(core, big)] = 2
+    # and the cortex where it faces the outside far from any crown: a root never does, and then
+    # the bone's own flood reaches the cortex as early as the crown's (one weak spot of the PDL no
+    # longer hands the whole cortex to the tooth)
+    outside = ~region[box]
+    exterior_labels, _ = ndimage.label(outside)
+    border_ids = np.unique(np.concatenate([exterior_labels[[0, -1]].ravel(),
+                                           exterior_labels[:, [0, -1]].ravel(),
+                                           exterior_labels[:, :, [0, -1]].ravel()]))
+    exterior = np.isin(exterior_labels, border_ids[border_ids > 0])
+    exterior = ndimage.binary_opening(exterior, iterations=2)  # not the thin PDL opening at the crest
+    crown_distance = ndimage.distance_transform_edt(~enamel[box], sampling=spacing_kji)
+    facing_out = sub_hard & ndimage.binary_dilation(exterior, iterations=2)
+    markers[facing_out & (crown_distance > cortex_crown_mm) & (markers == 0)] = 2
     if not ((markers == 1).any() and (markers == 2).any()):
         return 0
-    elevation = -ndimage.gaussian_filter(y[box].astype(np.float32), 0.5)
-    flood = watershed(elevation, markers, mask=region[box])
+    smooth = ndimage.gaussian_filter(y[box].astype(np.float32), 0.5)
+    width = np.maximum(3, 2 * np.round(0.5 * gap_mm / np.asarray(spacing_kji, float)).astype(int) + 1)
+    gaps = ndimage.grey_closing(smooth, size=tuple(int(w) for w in width)) - smooth
+    flood = watershed(gap_weight * gaps - smooth, markers, mask=region[box])
     new = np.where(flood == 1, L.DENTINE, np.where(flood == 2, L.CORTICAL_BONE, sub_codes))
+    if pdl_level is not None:
+        # the crown's flood also takes the blurred PDL next to the root where the fit spent the
+        # cortical class on it (it is brighter than the marrow): there the root surface is where
+        # the image crosses half-way to the dark side (dentine-class voxels were decided so)
+        new[(flood == 1) & (sub_codes == L.CORTICAL_BONE) & (smooth < pdl_level)] = L.SOFT_TISSUE
     changed = sub_hard & (new != sub_codes)
     sub_codes[changed] = new[changed]
     return int(changed.sum())
@@ -752,7 +783,7 @@ def labels_from_classes(classes: np.ndarray, y: np.ndarray, means, variances, na
     names : list of str
         Class names (``dentdb.labels`` names), darkest first.
     params : dict, optional
-        ``pulp_closing_voxels``, ``psf_sigma_mm``, ``pulp_ridge_voxels``, ``hard_tissue_separation``
+        ``pulp_closing_voxels``, ``psf_sigma_mm``, ``pulp_ridge_voxels``
         (defaults from DEFAULT_PARAMS).
     spacing_kji : sequence of 3 floats
         Voxel size (mm) along the array axes; needed with ``psf_sigma_mm="auto"`` or a number.
@@ -766,11 +797,11 @@ def labels_from_classes(classes: np.ndarray, y: np.ndarray, means, variances, na
     class_codes = np.array([L.CODES.get(n, L.SOFT_TISSUE) for n in names], np.uint8)
     codes = class_codes[classes]
     if "cortical_bone" in names and "dentine" in names:
-        # context decides only where the gray values cannot (overlapping classes)
-        k_c, k_d = names.index("cortical_bone"), names.index("dentine")
-        spread = np.sqrt(0.5 * (variances[k_c] + variances[k_d]))
-        if abs(means[k_d] - means[k_c]) < float(p["hard_tissue_separation"]) * spread:
-            _split_hard_tissue(codes, y)
+        # context, not gray value, tells root from socket: their means can coincide, and then the
+        # fit spends the cortical class on partial-volume voxels (a narrow spurious class)
+        dark = names.index("trabecular_bone") if "trabecular_bone" in names else 0
+        _split_hard_tissue(codes, y, spacing_kji,
+                           pdl_level=0.5 * (means[names.index("dentine")] + means[dark]))
         # the PDL: the dark rim between a root and its socket falls in the trabecular class
         rim = ndimage.binary_dilation(codes == L.DENTINE) & (codes == L.TRABECULAR_BONE)
         codes[rim] = L.SOFT_TISSUE
@@ -824,6 +855,14 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
     counts = np.bincount(bin_idx.reshape(-1), minlength=n_bins).astype(float)
     centres = lo + (np.arange(n_bins) + 0.5) * width
 
+    if p["specimen_kind"] == "auto":
+        inferred = None
+        if p["class_names"] is None and p["n_classes"] is None:
+            inferred = infer_specimen_kind(volume)
+        p["specimen_kind"] = None if inferred is None else inferred.kind
+        # how the kind was chosen shapes every label: recorded with the evidence
+        p["specimen_kind_inferred"] = None if inferred is None else {"kind": inferred.kind,
+                                                                     **inferred.evidence}
     fit, names, diag = _select_mixture(centres, counts, p)
     means, variances, weights = fit["means"], fit["variances"], fit["weights"]
     n_classes = len(names)
@@ -897,3 +936,160 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
                         class_codes=class_codes, log_likelihood=float(fit["log_likelihood"]),
                         n_iter=int(fit["n_iter"]),
                         converged=bool(fit["converged"]), params=p_out)
+
+
+# --------------------------------------------------------------------------------------------------
+# Specimen kind from the image
+
+
+@dataclass
+class KindInference:
+    """Result of :func:`infer_specimen_kind`.
+
+    Attributes
+    ----------
+    kind : str
+        One of :data:`CLASS_SETS`' kinds.
+    evidence : dict
+        The measured values the decision read (JSON-able), and ``rule``: the test that decided.
+    """
+
+    kind: str
+    evidence: dict = field(default_factory=dict)
+
+
+#: Thresholds of :func:`infer_specimen_kind`, on the scan's own air-to-tooth gray scale
+#: (0 = air, 1 = the brightest tissue, i.e. the 97th percentile of the foreground).
+KIND_RULES = {
+    "inference_voxel_mm": 0.5,  # the decision reads a grid about this coarse (fast, noise averaged)
+    "foreground_level": 0.12,  # above air by more than air's noise
+    "dense_level": 0.55,  # dentine, enamel, cortical bone, stone
+    "mold_dense_share": 0.75,  # a cast: nearly all of the specimen is the one dense material
+    "mold_dense_spread": 0.12,  # ... with no enamel/dentine contrast (10th-90th percentile span)
+    "head_soft_share": 0.5,  # clinical CT: soft tissue (-250..150 HU) is most of the body
+    "bone_mid_share": 0.2,  # bone: tissue clearly above the mounting medium around the teeth
+    "bone_mid_step": 0.06,  # ... at least this far above the low material (10th percentile)
+    "bone_enclosed_ratio": 0.3,  # or: non-dense tissue enclosed by a dense shell, per dense voxel
+    "arch_solidity": 0.75,  # projected on its main plane, an arch fills little of its convex hull
+}
+
+
+def _coarse(volume) -> tuple[np.ndarray, np.ndarray]:
+    """Gray values on a grid of about ``inference_voxel_mm`` (block means) and its spacing (k, j, i)."""
+    y = _volume_array(volume).astype(np.float32, copy=False)
+    spacing = np.asarray(volume.spacing[::-1] if isinstance(volume, Volume) else (1.0, 1.0, 1.0), float)
+    step = np.maximum(1, np.round(KIND_RULES["inference_voxel_mm"] / spacing)).astype(int)
+    shape = np.asarray(y.shape) // step
+    if np.all(step == 1) or np.any(shape < 4):
+        return y, spacing
+    cut = y[: shape[0] * step[0], : shape[1] * step[1], : shape[2] * step[2]]
+    blocks = cut.reshape(shape[0], step[0], shape[1], step[1], shape[2], step[2])
+    return blocks.mean(axis=(1, 3, 5)), spacing * step
+
+
+def _hu_calibrated(header: dict) -> bool:
+    """Whether the header says the gray values are Hounsfield units (a calibrated CT)."""
+    h = {str(k).lower(): v for k, v in (header or {}).items()}
+    return str(h.get("rescaletype", "")).upper() == "HU" and str(h.get("modality", "CT")).upper() == "CT"
+
+
+def _main_plane_solidity(mask: np.ndarray, spacing, pixel_mm: float = 1.0) -> float:
+    """Area over convex-hull area of the mask projected on its two main axes (1 = convex)."""
+    from skimage.morphology import convex_hull_image
+
+    pts = np.argwhere(mask) * np.asarray(spacing, float)
+    if len(pts) < 10:
+        return 1.0
+    pts = pts - pts.mean(0)
+    _, _, vt = np.linalg.svd(pts[:: max(1, len(pts) // 20000)], full_matrices=False)
+    uv = pts @ vt[:2].T
+    ij = np.floor((uv - uv.min(0)) / pixel_mm).astype(int)
+    image = np.zeros(ij.max(0) + 1, bool)
+    image[ij[:, 0], ij[:, 1]] = True
+    image = ndimage.binary_fill_holes(ndimage.binary_closing(image, iterations=2))
+    hull = convex_hull_image(image)
+    return float(image.sum()) / max(float(hull.sum()), 1.0)
+
+
+def infer_specimen_kind(volume: Volume) -> KindInference:
+    """The specimen kind a scan shows, from its gray values and their layout alone.
+
+    Gray values are read relative to the scan itself (scanners differ by gain and offset): air is
+    the median of the field-of-view border, and the scale runs from air (0) to the brightest tissue
+    (1, the 97th percentile of the foreground, robust to a small metal outlier). Then, in order:
+
+    * ``head_ct``: HU-calibrated CT (header RescaleType HU) whose foreground is mostly soft
+      tissue (-250 to 150 HU) and in which dense tissue is a small share;
+    * ``mold``: nearly all of the foreground is one dense material with no enamel/dentine contrast
+      (a narrow spread of the dense gray values);
+    * bone (``bone_block`` or ``jaw``): a substantial share of the non-dense tissue lies clearly
+      above the mode of the low material (wax, soft tissue), or dense shells enclose non-dense
+      tissue (a cortex around marrow) far beyond what pulp chambers give; otherwise
+      ``teeth_on_wax``;
+    * ``jaw`` against ``bone_block``: the dense tissue projected on its main plane is an arch
+      (it fills little of its convex hull); a block is compact.
+
+    Parameters
+    ----------
+    volume : Volume
+        The scan; its ``header`` is read for RescaleType and Modality only.
+
+    Returns
+    -------
+    KindInference
+        The kind and the evidence (the measured values, ``rule`` naming the deciding test, and
+        the thresholds of :data:`KIND_RULES`).
+    """
+    r = KIND_RULES
+    y, spacing = _coarse(volume)
+    border = np.concatenate([y[[0, -1]].ravel(), y[:, [0, -1]].ravel(), y[:, :, [0, -1]].ravel()])
+    air = float(np.median(border))
+    top = float(np.percentile(y, 99.9))
+    if top <= air:
+        raise ValueError("infer_specimen_kind: nothing brighter than the field-of-view border")
+    rough = y > air + 0.1 * (top - air)
+    bright = float(np.percentile(y[rough], 97)) if rough.any() else top
+    z = (y - air) / max(bright - air, 1e-6)
+    fg = z > r["foreground_level"]
+    dense = z > r["dense_level"]
+    n_fg = max(int(fg.sum()), 1)
+    dense_share = float(dense.sum()) / n_fg
+    dz = z[dense]
+    dense_spread = float(np.subtract(*np.percentile(dz, [90, 10]))) if dz.size else 0.0
+    calibrated = _hu_calibrated(volume.header if isinstance(volume, Volume) else {})
+    soft = fg & (y >= -250.0) & (y <= 150.0) if calibrated else None
+    evidence = {"air_level": round(air, 1), "bright_level": round(bright, 1),
+                "hu_calibrated": calibrated, "foreground_share": round(float(fg.mean()), 4),
+                "dense_share": round(dense_share, 4), "dense_spread": round(dense_spread, 4),
+                "inference_spacing_mm": [round(float(s), 3) for s in spacing[::-1]],
+                "rules": dict(r)}
+    if soft is not None:
+        evidence["soft_tissue_share"] = round(float(soft.sum()) / n_fg, 4)
+
+    def decided(kind, rule):
+        evidence["rule"] = rule
+        return KindInference(kind, evidence)
+
+    if calibrated and evidence["soft_tissue_share"] > r["head_soft_share"] and dense_share < 0.25:
+        return decided("head_ct", "HU-calibrated CT whose foreground is mostly soft tissue")
+    if dense_share > r["mold_dense_share"] and dense_spread < r["mold_dense_spread"]:
+        return decided("mold", "one dense material without enamel/dentine contrast")
+    # tissue away from edges (partial volume at tooth and air surfaces is neither wax nor bone)
+    inner = fg & ~dense & ~ndimage.binary_dilation(dense) & ~ndimage.binary_dilation(~fg)
+    # the low material (wax, soft tissue) is the lower end of that tissue; bone stands above it
+    low_level = float(np.percentile(z[inner], 10)) if inner.any() else 0.0
+    mid = inner & (z > low_level + r["bone_mid_step"])
+    mid_share = float(mid.sum()) / max(int((fg & ~dense).sum()), 1)
+    shell = ndimage.binary_closing(dense, iterations=1)
+    enclosed = ndimage.binary_fill_holes(shell) & ~dense
+    enclosed_ratio = float(enclosed.sum()) / max(int(dense.sum()), 1)
+    evidence.update({"low_material_level": round(low_level, 4), "mid_share": round(mid_share, 4),
+                     "enclosed_per_dense": round(enclosed_ratio, 4)})
+    has_bone = mid_share > r["bone_mid_share"] or enclosed_ratio > r["bone_enclosed_ratio"]
+    if not has_bone:
+        return decided("teeth_on_wax", "no tissue between the mounting medium and the teeth")
+    solidity = _main_plane_solidity(dense, spacing)
+    evidence["main_plane_solidity"] = round(solidity, 4)
+    if solidity < r["arch_solidity"]:
+        return decided("jaw", "bone around teeth, arch-shaped")
+    return decided("bone_block", "bone around teeth, a compact block")

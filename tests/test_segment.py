@@ -45,9 +45,10 @@ def test_histogram_em_recovers_a_known_mixture():
     np.testing.assert_allclose(np.sqrt(fit["variances"]), sigmas, rtol=0.04)
     np.testing.assert_allclose(fit["weights"], weights, atol=0.005)
     assert fit["pv_fraction"] < 0.005  # no mixels in this sample
-    # BIC picks the four classes when nothing says how many there are
+    # BIC picks the four classes when nothing says how many there are (no kind: noise is no specimen)
     seg = segment_volume(Volume(rng.permutation(x)[: 64 ** 3].reshape(64, 64, 64).astype(np.float32),
-                                (0.2, 0.2, 0.2)), {"regularization": "none", "metal": False})
+                                (0.2, 0.2, 0.2)), {"regularization": "none", "metal": False,
+                                                   "specimen_kind": None})
     assert len(seg.params["class_names"]) == 4
     bic = seg.params["diagnostics"]["bic"]
     assert seg.params["diagnostics"]["bic_chosen"] == 4 and bic[4] < bic[3] and bic[4] < bic[2]
