@@ -79,9 +79,13 @@ def class_means_from_labels(labels: np.ndarray, array: np.ndarray) -> tuple[np.n
     return means, float(np.median(sigmas))
 
 
+#: Voxels per block of :func:`fraction_field` (its distance maps cost ~90 bytes per voxel).
+FIELD_BLOCK_VOXELS = 2 ** 23
+
+
 def fraction_field(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, means: np.ndarray,
                    noise_sigma: float, band_voxels: int = 2, min_contrast_sigma: float = 4.0,
-                   label_margin: float = 0.05) -> np.ndarray:
+                   label_margin: float = 0.05, block_voxels: int = FIELD_BLOCK_VOXELS) -> np.ndarray:
     """Partial-volume fraction of ``mask`` per voxel, float32 in [0, 1] (see module docstring).
 
     ``labels`` and ``array`` are the label codes and gray values on the same (cropped) grid;
@@ -90,8 +94,34 @@ def fraction_field(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, mean
     elsewhere, where the two sides have no usable contrast, or where the gray value is no mix of
     the two (beyond either mean by 3 noise sigmas), it keeps the mask value. Fractions are kept
     ``label_margin`` on the mask's side of 0.5, so the surface never cuts off a labelled voxel.
+
+    Grids larger than ``block_voxels`` are done in slabs of slices with a halo of
+    ``2 * band_voxels + 3`` slices: every voxel a band voxel's fraction reads (its nearest voxel
+    across the boundary, and that one's nearest back) lies within ``2 * band_voxels`` of it, so a
+    slab gives the whole grid's values; only where two boundary voxels are exactly equally near
+    may the distance transform pick the other one (an equally valid mix partner).
     """
     field = mask.astype(np.float32)
+    if mask.all() or not mask.any():
+        return field
+    n_slices, plane = mask.shape[0], max(int(np.prod(mask.shape[1:])), 1)
+    step = max(1, int(block_voxels) // plane)
+    if step >= n_slices:
+        return _fraction_block(field, mask, labels, array, means, noise_sigma, band_voxels,
+                               min_contrast_sigma, label_margin)
+    halo = 2 * int(band_voxels) + 3
+    for k0 in range(0, n_slices, step):
+        a, b = max(0, k0 - halo), min(n_slices, k0 + step + halo)
+        block = _fraction_block(field[a:b].copy(), mask[a:b], labels[a:b], array[a:b], means,
+                                noise_sigma, band_voxels, min_contrast_sigma, label_margin)
+        stop = min(k0 + step, n_slices)
+        field[k0:stop] = block[k0 - a:stop - a]
+    return field
+
+
+def _fraction_block(field, mask, labels, array, means, noise_sigma, band_voxels,
+                    min_contrast_sigma, label_margin) -> np.ndarray:
+    """:func:`fraction_field` on one grid (``field`` = the mask as float32, filled in place)."""
     if mask.all() or not mask.any():
         return field
     dist_in, near_out = ndimage.distance_transform_edt(mask, return_indices=True)

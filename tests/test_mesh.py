@@ -8,7 +8,9 @@ from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
 from dentdb import labels as L
-from dentdb.mesh import build_meshes, decimate_mesh, mesh_report
+from dentdb.mesh import (build_meshes, class_means_from_labels, decimate_mesh, fraction_field,
+                         mesh_report)
+from dentdb.phantom import make_specimen
 from dentdb.volume import Volume
 
 
@@ -214,3 +216,18 @@ def test_render_command_reads_a_stored_record(tmp_path):
     result = CliRunner().invoke(render_command, ["--db", str(tmp_path / "db"), "r1", "--out", str(out)])
     assert result.exit_code == 0, result.output
     assert out.stat().st_size > 10_000
+
+
+def test_fraction_field_in_slabs_equals_the_whole_grid():
+    """The sub-voxel field is computed in slabs of slices on large grids (bounded memory); the
+    halo makes every slab's values those of the whole grid."""
+    sp = make_specimen("bone_block", seed=21, spacing=(0.5, 0.5, 0.5))
+    array = sp.volume.array.astype(np.float32)
+    means, sigma = class_means_from_labels(sp.labels, array)
+    for codes in (L.BONE_CLASSES, (L.ENAMEL,), (L.PULP,)):
+        mask = np.isin(sp.labels, codes)
+        whole = fraction_field(mask, sp.labels, array, means, sigma, block_voxels=mask.size)
+        assert 0 < np.count_nonzero((whole > 0) & (whole < 1))  # a real partial-volume band
+        for block_voxels in (mask[0].size, 7 * mask[0].size):  # one-slice and 7-slice slabs
+            slabs = fraction_field(mask, sp.labels, array, means, sigma, block_voxels=block_voxels)
+            np.testing.assert_array_equal(slabs, whole)
