@@ -47,6 +47,9 @@ __all__ = ["align_command", "correspond_command", "heightmaps_command", "COMMAND
            "select_group", "principal_frame"]
 
 SURFACES = ("outer", "enamel", "dentine", "pulp")
+#: Mean surface distance (mm) to the reference above which an aligned member is reported: teeth
+#: of one type lie 0.1-0.7 mm apart (phantom populations), another tooth several mm.
+FAR_FROM_REFERENCE_MM = 1.5
 #: Seconds a step runs before its progress bar appears (quick runs print nothing).
 PROGRESS_DELAY_S = 2.0
 
@@ -245,6 +248,14 @@ def _align(db, members, meshes, name, attrs, progress, reference, init, method, 
              "init_candidates": [r.init_candidate for r in group_alignment.registrations],
              "icp_iterations": [r.iterations for r in group_alignment.registrations]}
     db.put_result("alignment", name, arrays, attrs)
+    far = [(m.name, d) for m, d in zip(members, group_alignment.residuals["mean_mm"])
+           if d > FAR_FROM_REFERENCE_MM]
+    if far:
+        click.echo(f"warning: {len(far)} of {len(members)} members lie more than "
+                   f"{FAR_FROM_REFERENCE_MM} mm (mean surface distance) from the reference "
+                   f"{members[0].name if reference == 'first' else '(the group mean)'}: "
+                   f"{_list(f'{n} {d:.2f} mm' for n, d in far)}; a tooth split or typed wrongly "
+                   f"at ingest looks like this (dentdb render RECORD)", err=True)
     return transforms, reference_mesh
 
 

@@ -33,8 +33,9 @@ def _pose(rng, angle_deg, shift_mm):
     return pose
 
 
-def _write_record(db, record_id, types, rng, drop_mesh=None, landmarks_of=None):
-    """A record holding `types` in a row, each tooth posed on its own; returns truth per tooth."""
+def _write_record(db, record_id, types, rng, drop_mesh=None, landmarks_of=None, typed_as=None):
+    """A record holding `types` in a row, each tooth posed on its own, catalogued as `typed_as`
+    (default: `types`); returns truth per tooth."""
     meshes, teeth, landmarks, truth = {}, [], {}, {}
     for k, tooth_type in enumerate(types, start=1):
         params = sample_tooth_params(tooth_type, rng)
@@ -42,14 +43,14 @@ def _write_record(db, record_id, types, rng, drop_mesh=None, landmarks_of=None):
         pose[0, 3] += 12.0 * k  # a row along x, as in a bone block
         if (record_id, k) != drop_mesh:
             meshes[f"tooth/{k}/outer"] = transform_mesh(tooth_mesh(tooth_type, params, voxel_mm=0.3), pose)
-        teeth.append({"index": k, "tooth_type": tooth_type})
+        teeth.append({"index": k, "tooth_type": (typed_as or types)[k - 1]})
         if tooth_type == landmarks_of:
             for name, point in tooth_landmarks(tooth_type, params).items():
                 landmarks[f"{k}/{name}"] = apply_transform(pose, point[None])[0]
         truth[k] = (tooth_type, params, pose)
     db.write_record(RecordContent(
         record_id=record_id, meta={"subject": record_id[::-1], "jaw": "lower",
-                                   "tooth_types": list(types)},
+                                   "tooth_types": list(typed_as or types)},
         provenance={"dentdb_version": "0.1.0", "input_hash": "ab" * 32, "parameters": {},
                     "time": "2026-01-01T00:00:00+00:00", "series_uid_hash": record_id,
                     "deidentification": {"profile": "PS3.15 Basic"}, "source": {"Modality": "CT"}},
@@ -186,19 +187,26 @@ def test_bad_input_exits_2_with_one_line(database):
 
 
 def test_a_member_without_its_mesh_is_left_out_with_exit_1(tmp_path):
+    """Four one-molar records: one without its mesh (left out, exit 1), one whose 'molar' is an
+    incisor (a wrong tooth split or type at ingest: aligned, and reported far off)."""
     db = open_database(tmp_path / "db")
     rng = np.random.default_rng(33)
-    ids = [f"{n + 1:016x}" for n in range(3)]
-    for record_id in ids:
+    ids = [f"{n + 1:016x}" for n in range(4)]
+    for record_id in ids[:3]:
         _write_record(db, record_id, (MOLAR,), rng, drop_mesh=(ids[1], 1))
+    _write_record(db, ids[3], (INCISOR,), rng, typed_as=(MOLAR,))
     db.refresh_catalog()
     result = run(group_cli.align_command, tmp_path / "db", "--group", f'tooth_type == "{MOLAR}"',
                  "--name", "molars")
     assert result.exit_code == 1, result.output
     assert f"warning: {ids[1]}/1: no mesh tooth/1/outer; left out" in result.stderr
     arrays, attrs = db.get_result("alignment", "molars")
-    assert list(arrays["members"]) == [f"{ids[0]}/1", f"{ids[2]}/1"]
+    assert list(arrays["members"]) == [f"{ids[0]}/1", f"{ids[2]}/1", f"{ids[3]}/1"]
     assert attrs["left_out"] == [[f"{ids[1]}/1", "no mesh tooth/1/outer"]]
+    far = arrays["mean_mm"][2]
+    assert far > group_cli.FAR_FROM_REFERENCE_MM > arrays["mean_mm"][1]
+    assert (f"1 of 3 members lie more than {group_cli.FAR_FROM_REFERENCE_MM} mm (mean surface "
+            f"distance) from the reference {ids[0]}/1: {ids[3]}/1 {far:.2f} mm") in result.stderr
 
 
 # ------------------------------------------------------------------------------------------------
