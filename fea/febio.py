@@ -181,9 +181,10 @@ def _loads(model: FEModel) -> list[str]:
 
 
 # Contact parameters written besides the ones a ContactPair sets: frictionless penalty contact
-# with automatic penalty scaling, two-pass (neither crown is the master), search radius 0.1 mm.
+# with automatic penalty scaling, two-pass (neither crown is the primary one), search radius
+# 0.1 mm, symmetric stiffness (the skyline solver of builds without MKL is symmetric only).
 _CONTACT_FIXED = (("laugon", "PENALTY"), ("auto_penalty", "1"), ("two_pass", "1"), ("search_radius", "0.1"),
-                  ("symmetric_stiffness", "0"))
+                  ("symmetric_stiffness", "1"))
 
 
 def _contact(model: FEModel) -> list[str]:

@@ -53,20 +53,37 @@ def _surface_triangles(gmsh, index: np.ndarray) -> np.ndarray:
     return index[tri.reshape(-1, 3)]
 
 
+# gmsh splits a discrete surface into patches it can parametrise at creases above this angle:
+# first none (smooth anatomy), then finer patches for surfaces where two sheets nearly touch
+# (thin segmented pulp canals), which at one patch come out with non-manifold seams.
+CLASSIFY_ANGLES_DEG = (180.0, 40.0, 20.0)
+
+
 def remesh_surface(vertices: np.ndarray, faces: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
     """Isotropic remeshing of a closed triangle surface with gmsh (target edge length `size`).
 
-    Returns (vertices, faces) wound outward; raises `MeshingError` when the result is not
-    watertight.
+    Returns (vertices, faces) wound outward. The surface is classified into patches at each of
+    `CLASSIFY_ANGLES_DEG` in turn until the remeshed surface is watertight; raises
+    `MeshingError` when none is.
     """
+    errors = []
+    for angle in CLASSIFY_ANGLES_DEG:
+        try:
+            verts, tri = _remesh_once(vertices, faces, size, np.radians(angle))
+            return verts, orient_outward(verts, tri)
+        except Exception as exc:  # gmsh raises plain Exception with its log message
+            errors.append(f"{angle:g} deg: {exc}")
+    raise MeshingError("surface remeshing failed at every patch angle (" + "; ".join(errors) + ")")
+
+
+def _remesh_once(vertices, faces, size: float, angle: float) -> tuple[np.ndarray, np.ndarray]:
     gmsh = gmsh_session()
     try:
         gmsh.model.add("remesh")
         gmsh.model.addDiscreteEntity(2, 1)
         gmsh.model.mesh.addNodes(2, 1, np.arange(1, len(vertices) + 1), np.asarray(vertices, float).ravel())
         gmsh.model.mesh.addElementsByType(1, 2, [], (np.asarray(faces) + 1).ravel())
-        # smooth anatomy: no feature angle; split into patches that gmsh can parametrise
-        gmsh.model.mesh.classifySurfaces(np.pi, True, True, np.pi)
+        gmsh.model.mesh.classifySurfaces(angle, True, True, np.pi)
         gmsh.model.mesh.createGeometry()
         for name, value in (("Mesh.MeshSizeMin", 0.7 * size), ("Mesh.MeshSizeMax", size),
                             ("Mesh.MeshSizeFromCurvature", 0), ("Mesh.Algorithm", 6)):
@@ -79,8 +96,7 @@ def remesh_surface(vertices: np.ndarray, faces: np.ndarray, size: float) -> tupl
     used = np.unique(tri)
     remap = np.full(len(tags), -1)
     remap[used] = np.arange(len(used))
-    verts, tri = xyz.reshape(-1, 3)[used], remap[tri]
-    return verts, orient_outward(verts, tri)
+    return xyz.reshape(-1, 3)[used], remap[tri]
 
 
 def orient_outward(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -145,19 +145,21 @@ def write_pdl_png(model: FEModel, solution: Solution, path: str | Path, quantity
     limit = float(np.percentile(np.abs(values), 99)) or 1.0
     norm = matplotlib.colors.Normalize(-limit if signed else 0.0, limit)
     cmap = plt.get_cmap("coolwarm" if signed else "viridis")
-    fig = plt.figure(figsize=(12, 4.2))
-    centre, extent = tri.reshape(-1, 3).mean(axis=0), np.ptp(tri.reshape(-1, 3), axis=0).max() / 2
+    fig = plt.figure(figsize=(12, 4.6))
+    lo, hi = tri.reshape(-1, 3).min(axis=0), tri.reshape(-1, 3).max(axis=0)
     for k, (azim, side) in enumerate(((-90, "-y"), (0, "+x"), (90, "+y"), (180, "-x"))):
         ax = fig.add_subplot(1, 4, k + 1, projection="3d")
         ax.add_collection3d(Poly3DCollection(tri, facecolors=cmap(norm(values)), edgecolor="none"))
-        for axis, c in zip("xyz", centre):
-            getattr(ax, f"set_{axis}lim")(c - extent, c + extent)
+        for axis, a, b in zip("xyz", lo, hi):
+            getattr(ax, f"set_{axis}lim")(a, b)
+        ax.set_box_aspect(hi - lo, zoom=1.15)  # true proportions, filling the panel
         ax.view_init(elev=10, azim=azim)
         ax.set_axis_off()
         ax.set_title(f"seen from {side}", fontsize=9)
     bar = fig.colorbar(matplotlib.cm.ScalarMappable(norm=norm, cmap=cmap), ax=fig.axes, shrink=0.7)
     bar.set_label(f"PDL {quantity.replace('_', ' ')} stress (kPa)")
-    fig.suptitle(title or f"PDL {quantity.replace('_', ' ')} stress on the root surface", fontsize=10)
+    fig.suptitle((title or f"PDL {quantity.replace('_', ' ')} stress on the root surface")
+                 + "\n(colour scale ends at the 99th percentile of |stress|)", fontsize=10)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110)
     plt.close(fig)

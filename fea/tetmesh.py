@@ -388,15 +388,18 @@ def _add_tooth(boundary: _Boundary, tooth, ti: int, z_crest: float, *, size, pdl
     outer_surface = boundary.add_surface(outer_ids[root_f])
     tooth_loops = [[crown, root]]
     if pulp != "dentine" and tooth.pulp is not None:
-        try:
-            pv, pf = remesh_surface(tooth.pulp.vertices, tooth.pulp.faces, 0.5 * size)
-        except Exception as exc:  # gmsh raises plain Exception
-            raise MeshingError(f"{tooth.name}: pulp surface could not be remeshed ({exc})") from None
-        cavity = boundary.add_surface(boundary.add_nodes(pv) + pf)
-        tooth_loops.append([cavity])
-        if pulp == "region":
-            boundary.volumes.append([[cavity]])
-            boundary.kinds.append(("pulp", ti))
+        # one cavity per connected piece: a segmented pulp may come in several (a chamber and a
+        # detached canal), which gmsh remeshes one by one but not together
+        for piece in tooth.pulp.split(only_watertight=False):
+            try:
+                pv, pf = remesh_surface(piece.vertices, piece.faces, 0.5 * size)
+            except MeshingError as exc:
+                raise MeshingError(f"{tooth.name}: pulp surface could not be remeshed ({exc})") from None
+            cavity = boundary.add_surface(boundary.add_nodes(pv) + pf)
+            tooth_loops.append([cavity])
+            if pulp == "region":
+                boundary.volumes.append([[cavity]])
+                boundary.kinds.append(("pulp", ti))
     boundary.volumes.append(tooth_loops)
     boundary.kinds.append(("tooth", ti))
     return _ToothBoundary(stack_global[tets], base + np.setdiff1d(np.unique(faces[~below]), root_v), base + root_v,

@@ -294,3 +294,26 @@ def test_pulp_region_and_cortical_shell_options():
     assert depth.max() < 1.0
     model = build_model(mesh, load_materials("literature"), "occlusal:200N")
     assert {m.name: m.E for m in model.materials}["cortical_bone"] == 13700.0
+
+
+def test_pdl_stress_png_and_results_vtu(tipping, tooth, tmp_path):
+    """The root surface under the PDL, coloured by PDL hydrostatic stress: tipping compresses
+    one side (blue) and stretches the other (red); the VTU carries the solution as solved."""
+    import matplotlib.image
+    import meshio
+
+    from fea.results import root_facets, write_pdl_png, write_results_vtu
+
+    model, sol = tipping["literature"]
+    facets, owner = root_facets(model)
+    assert np.array_equal(np.unique(facets), np.sort(tooth.root_nodes[0]))
+    assert np.all(np.isin(owner, model.element_sets["PDL"]))
+    img = matplotlib.image.imread(write_pdl_png(model, sol, tmp_path / "pdl.png"))
+    assert img.shape[1] > 2 * img.shape[0] > 600
+    red = (img[..., 0] > 0.6) & (img[..., 2] < 0.45)
+    blue = (img[..., 2] > 0.6) & (img[..., 0] < 0.45)
+    assert red.sum() > 500 and blue.sum() > 500
+    vtu = meshio.read(write_results_vtu(model, sol, tmp_path / "tipping.vtu"))
+    assert np.allclose(vtu.point_data["displacement"], sol.displacement)
+    assert np.allclose(vtu.cell_data["hydrostatic"][0], sol.stress[:, :3].mean(axis=1))
+    assert np.allclose(vtu.cell_data["principal"][0], sol.principal)

@@ -71,8 +71,9 @@ def main() -> None:
             start = time.perf_counter()
             tm = tooth_model_mesh(phantom_surfaces(tooth), size=args.size)
             q = tm.quality
+            pulp = tm.params.get("pulp_fallback", f"pulp {tm.params['pulp']} meshed")
             print(f"{tooth}, size {args.size} mm: {q['nodes']} nodes, {q['elements']} tet4 "
-                  f"(meshed in {time.perf_counter() - start:.0f} s)", flush=True)
+                  f"(meshed in {time.perf_counter() - start:.0f} s; {pulp})", flush=True)
             for load in args.loads.split(","):
                 row = bench_deck(tm, tooth, load, args.materials, folder, args.febio)
                 rows.append(row)
