@@ -298,18 +298,20 @@ def _aligned_group(db, group, tooth_type, surface, alignment, name, align_option
     return tooth_type, members, aligned, transforms, reference, source, left_out
 
 
-def _detect(mesh, tooth_type, cervical_height, who: str) -> dict:
-    """`detect_landmarks` with its missing-landmark warning printed as one line naming `who`."""
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", MissingLandmarksWarning)
-        marks = detect_landmarks(mesh, tooth_type, cervical_height=cervical_height)
-    for warning in caught:
-        if issubclass(warning.category, MissingLandmarksWarning):
-            click.echo(f"warning: {who}: {warning.message}", err=True)
-        else:
-            warnings.warn_explicit(warning.message, warning.category, warning.filename,
-                                   warning.lineno)
-    return marks
+def _detect(mesh, tooth_type, cervical_height) -> dict:
+    """`detect_landmarks` without its missing-landmark warning (reported after `match_names`,
+    under the names the group uses)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", MissingLandmarksWarning)
+        return detect_landmarks(mesh, tooth_type, cervical_height=cervical_height)
+
+
+def _report_missing(who: str, tooth_type: str, marks: dict) -> None:
+    expected = expected_landmarks(tooth_type)
+    missing = [n for n in expected if n not in marks]
+    if missing:
+        click.echo(f"warning: {who}: {len(expected) - len(missing)} of {len(expected)} "
+                   f"{tooth_type} landmarks found; missing {', '.join(missing)}", err=True)
 
 
 def _tooth_landmarks(points: dict, member: Member) -> dict:
@@ -358,12 +360,15 @@ def _group_landmarks(source, tooth_type, members, aligned, transforms, reference
     from .landmarks import match_names
 
     if source == "auto":
-        reference_marks = _detect(reference, tooth_type, cervical_height, "the group's reference")
+        reference_marks = _detect(reference, tooth_type, cervical_height)
+        _report_missing("the group's reference", tooth_type, reference_marks)
     result, unusable = [], []
     for k, (member, mesh, transform) in enumerate(zip(members, aligned, transforms)):
         if source == "auto":
-            marks = _detect(mesh, tooth_type, cervical_height, f"{member.name} ({tooth_type})")
-            result.append(match_names(reference_marks, marks, tooth_type))
+            marks = match_names(reference_marks, _detect(mesh, tooth_type, cervical_height),
+                                tooth_type)
+            _report_missing(member.name, tooth_type, marks)
+            result.append(marks)
         else:
             lps, why = _read_landmarks(source, member)
             if why:

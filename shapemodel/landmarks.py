@@ -213,6 +213,8 @@ FAMILIES = {"molar": ("mandibular_molar", "maxillary_molar", "third_molar", "dec
 #: Least distance of two cusp tips as a fraction of the crown's larger extent: the tips of a
 #: crown with wide cusps (thick enamel) sit as little as ~0.2 x its extent apart.
 CUSP_SEPARATION = 0.15
+#: Cusp tips lie in this top fraction of the crown's height above the cervical level.
+CUSP_ZONE = 0.4
 #: Crown vertices whose normal is within this cosine of the occlusal axis make the occlusal plane.
 OCCLUSAL_NORMAL_COS = 0.7
 
@@ -290,14 +292,19 @@ def _cusp_seeds(mesh, local, normals_z, crown, count, separation) -> list[int]:
     out of which every such cusp stands, fill them in.
     """
     height = local[:, 2]
-    tips = _local_maxima(mesh, height, separation, crown)[:count]
     occlusal = crown & (normals_z > OCCLUSAL_NORMAL_COS)
+    if not occlusal.any():
+        return []
+    # Tips face occlusally and stand in the top part of the crown (not a bulge of its wall).
+    top, cervical = height[occlusal].max(), height[crown].min()
+    allowed = occlusal & (height >= top - CUSP_ZONE * (top - cervical))
+    tips = _local_maxima(mesh, height, separation, allowed)[:count]
     if len(tips) < count and occlusal.sum() >= 3:
         design = np.column_stack([np.ones(occlusal.sum()), local[occlusal, :2]])
         coefficients, *_ = np.linalg.lstsq(design, height[occlusal], rcond=None)
         prominence = height - np.column_stack([np.ones(len(local)), local[:, :2]]) @ coefficients
         vertices = np.asarray(mesh.vertices)
-        for i in _local_maxima(mesh, prominence, separation, crown):
+        for i in _local_maxima(mesh, prominence, separation, allowed):
             if len(tips) == count:
                 break
             if all(np.linalg.norm(vertices[i] - vertices[k]) > separation for k in tips):
@@ -325,8 +332,9 @@ def detect_landmarks(mesh: trimesh.Trimesh, tooth_type: str, occlusal_axis=(0.0,
 
     - Cusp tips (molars 4, premolars 2, canines 1): the highest vertices within a radius of
       `CUSP_SEPARATION` x the crown's larger extent (cusps that are only shoulders in this
-      frame: the vertices standing highest above the occlusal plane, see `_cusp_seeds`), named by a one-to-one assignment of
-      their directions around the crown centre to the type's cusp directions (molars:
+      frame: the vertices standing highest above the occlusal plane, see `_cusp_seeds`) among
+      the occlusal-facing vertices of the crown's top `CUSP_ZONE`, named by a one-to-one
+      assignment of their directions around the crown centre to the type's cusp directions (molars:
       mesiobuccal, distobuccal, distolingual, mesiolingual; premolars: buccal, lingual; canines:
       tip), so two tips never get one name.
     - Incisal edge (incisors): the mesial and distal ends are the tops of the rounded blade corners
