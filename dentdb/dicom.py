@@ -57,7 +57,9 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-DEFAULT_MAX_VOXELS = 512 ** 3
+#: Largest series read by default: a guard against mistakes (a stitched scan, a wrong folder), not
+#: the memory model; 1024^3 voxels is above any dental CBCT field of view at its finest voxel.
+DEFAULT_MAX_VOXELS = 1024 ** 3
 
 #: Cosines closer than this are the same orientation (scanners write 6 to 16 digits).
 ORIENTATION_ATOL = 1e-4
@@ -255,21 +257,36 @@ def supported_transfer_syntaxes() -> dict[str, tuple[str, ...]]:
 # --------------------------------------------------------------------------------------------
 
 def _iter_files(paths: str | os.PathLike | Iterable[str | os.PathLike]) -> list[Path]:
+    """Every file under ``paths``, once each, as absolute paths through the folders walked.
+
+    Symbolic links to folders are followed (a study folder that links its series from elsewhere),
+    each real folder is walked once (a link back up the tree is no endless loop), and a file
+    reached twice (two links, or overlapping arguments) is listed once, under the first path
+    that reached it: so its series keeps the folder name it has under the ingest root.
+    """
     if isinstance(paths, (str, os.PathLike)):
         paths = [paths]
-    found: dict[Path, None] = {}  # ordered set: overlapping arguments list a file once
+    found: dict[str, Path] = {}  # real path -> path as walked (ordered)
+    walked: set[str] = set()
     for p in paths:
-        p = Path(p)
+        p = Path(os.path.abspath(p))
         if p.is_dir():
-            for root, dirs, names in os.walk(p):
+            for root, dirs, names in os.walk(p, followlinks=True):
+                real = os.path.realpath(root)
+                if real in walked:
+                    dirs[:] = []
+                    continue
+                walked.add(real)
                 dirs.sort()
                 for name in sorted(names):
-                    found[(Path(root) / name).resolve()] = None
+                    path = Path(root) / name
+                    if path.is_file():
+                        found.setdefault(os.path.realpath(path), path)
         elif p.is_file():
-            found[p.resolve()] = None
+            found.setdefault(os.path.realpath(p), p)
         else:
             raise FileNotFoundError(f"{p}: no such file or folder")
-    return list(found)
+    return list(found.values())
 
 
 def _looks_like_dicom(path: Path) -> bool:

@@ -25,6 +25,7 @@ from __future__ import annotations
 import hashlib
 import inspect
 import json
+import os
 import resource
 import sys
 import time
@@ -273,8 +274,8 @@ def _discover(paths, progress: bool) -> list[tuple[object, Path]]:
 
 def _relative(path: Path, root: Path) -> str:
     """``path`` relative to the ingest root, '/'-separated ('' for the root itself)."""
-    try:
-        rel = Path(path).resolve().relative_to(root.resolve()).as_posix()
+    try:  # absolute, not resolved: a series linked in from elsewhere keeps its name here
+        rel = Path(os.path.abspath(path)).relative_to(os.path.abspath(root)).as_posix()
     except ValueError:
         return Path(path).as_posix()
     return "" if rel == "." else rel

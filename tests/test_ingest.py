@@ -380,3 +380,23 @@ def test_every_option_is_explained():
             if isinstance(param, click.Option) and param.name != "help":
                 assert param.help, f"dentdb {name} {param.opts[0]} has no help text"
         assert runner.invoke(cli, [name, "--help"]).exit_code == 0
+
+
+def test_symbolic_links_to_series_folders_are_followed_once(tmp_path):
+    """A study folder that links its series from elsewhere: the linked series are ingested under
+    their names in the study folder; a link back up the tree is no loop; a series reached twice
+    is one series."""
+    truths = write_specimens(tmp_path / "archive", n=2)
+    study = tmp_path / "study"
+    study.mkdir()
+    for name in truths:
+        (study / name).symlink_to(tmp_path / "archive" / name, target_is_directory=True)
+    (study / "specimen_000" / "ct" / "up").symlink_to(study, target_is_directory=True)  # a loop
+    (study / "again").symlink_to(tmp_path / "archive" / "specimen_001", target_is_directory=True)
+    summary = ingest(study, tmp_path / "db", segment=False, progress=False)
+    # folders are walked in name order: specimen_001 is reached through "again" first
+    assert [s for s, _ in summary.stored] == ["again/ct", "specimen_000/ct"], summary.stored
+    assert not summary.rejected
+    db = store.open(tmp_path / "db")
+    assert sorted(db.record(r).geometry["shape"] for _, r in summary.stored) == \
+        sorted(v.shape for v in truths.values())
