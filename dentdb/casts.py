@@ -20,7 +20,6 @@ point-to-plane ICP of its crown and reports it in the tooth's arch frame.
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,14 +31,16 @@ from scipy.spatial.transform import Rotation
 
 from . import labels as L
 
-__all__ = ["Cast", "CastTeeth", "ToothMotion", "CastComparison", "CastMismatch", "find_cast_teeth",
+__all__ = ["Cast", "CastTeeth", "ToothMotion", "CastComparison", "CastMismatch", "find_cast_teeth", "check_pair",
            "compare", "compare_records", "expected_fdi", "fdi_tooth_type", "MOTION_COLUMNS"]
 
 # Stone above the gingival level by this much is tooth; the band below is the cervical step.
 _TOOTH_CUT_MM = 0.5
 # Crown points this far above the gingival level drive the ICP: the visible crown margin moves
-# with the tooth (intrusion, tip), so the cervical band is left out of the source.
+# with the tooth (intrusion, tip), so the cervical band is left out of the source; so are the
+# contacts, where a neighbour's stone can pass for the tooth's.
 _ICP_SOURCE_ABOVE_MM = 1.0
+_ICP_SOURCE_CLEAR_MM = 1.0
 # Reference registration on the base: gingiva and plate this far below the gingival level.
 _BASE_BELOW_MM = 0.5
 _POSITION_TYPES = {1: "incisor", 2: "incisor", 3: "canine", 4: "premolar", 5: "premolar",
@@ -102,6 +103,11 @@ class Cast:
     @property
     def name(self) -> str:
         return self.record_id or f"{self.subject}-{self.jaw}-{self.repair}"
+
+    def catalogue(self) -> dict:
+        """The fields :func:`check_pair` looks at."""
+        return {"name": self.name, "record_id": self.record_id, "subject": self.subject,
+                "jaw": self.jaw, "specimen_kind": self.specimen_kind}
 
 
 def fdi_tooth_type(fdi: int, jaw: str) -> str:
@@ -171,9 +177,15 @@ class CastTeeth:
     numbering: str
     numbering_ok: bool | None
 
-    def tooth_points(self, fdi: int, above_mm: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-        """Vertices and normals of tooth ``fdi`` higher than ``above_mm`` over the gingival level."""
+    def tooth_points(self, fdi: int, above_mm: float = 0.0, clear_mm: float = 0.0):
+        """Vertices and normals of tooth ``fdi`` higher than ``above_mm`` over the gingival level
+        and farther than ``clear_mm`` from every other tooth's vertices (contacts left out)."""
         sel = (self.vertex_fdi == fdi) & (self.heights > above_mm)
+        if clear_mm > 0:
+            others = self.vertices[(self.vertex_fdi > 0) & (self.vertex_fdi != fdi)]
+            if len(others):
+                dist, _ = cKDTree(others).query(self.vertices[sel], distance_upper_bound=clear_mm)
+                sel[np.nonzero(sel)[0][np.isfinite(dist)]] = False
         return self.vertices[sel], self.normals[sel]
 
     def base_points(self, below_mm: float = _BASE_BELOW_MM) -> tuple[np.ndarray, np.ndarray]:
@@ -458,3 +470,437 @@ def find_cast_teeth(cast: Cast, n_teeth: int | None = None, seed: int = 0) -> Ca
     return CastTeeth(cast=cast, vertices=vertices, normals=normals, faces=faces,
                      vertex_fdi=lookup[vertex_segment], heights=heights, frame=frame,
                      curvature=curvature, fdi=fdi, numbering=numbering, numbering_ok=ok)
+
+
+# ------------------------------------------------------------------------------------------------
+# rigid fits
+
+
+def _as_transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = rotation, translation
+    return m
+
+
+def _apply(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
+    return points @ transform[:3, :3].T + transform[:3, 3]
+
+
+@dataclass
+class _Fit:
+    transform: np.ndarray
+    rms: float  # RMS point-to-plane distance of the inliers (mm)
+    inliers: float  # share of source points within the final correspondence distance
+
+
+def _icp(source: np.ndarray, target: np.ndarray, target_normals: np.ndarray, init: np.ndarray,
+         schedule=(2.0, 1.0, 0.5), iterations: int = 30, tree: cKDTree | None = None) -> _Fit:
+    """Trimmed point-to-plane ICP (linearised, Gauss-Newton) of ``source`` onto ``target``.
+
+    Pairs farther apart than the stage's distance are left out, so parts of the source the target
+    lacks (a crown margin the gingiva now hides, a neighbour's contact) do not pull the fit.
+    """
+    tree = tree or cKDTree(target)
+    transform = init.copy()
+    for limit in schedule:
+        for _ in range(iterations):
+            moved = _apply(transform, source)
+            dist, idx = tree.query(moved, distance_upper_bound=limit)
+            ok = np.isfinite(dist)
+            if ok.sum() < 12:
+                return _Fit(transform, np.inf, 0.0)
+            p, qn, qp = moved[ok], target_normals[idx[ok]], target[idx[ok]]
+            residual = np.einsum("ij,ij->i", p - qp, qn)
+            jac = np.column_stack([np.cross(p, qn), qn])
+            step, *_ = np.linalg.lstsq(jac, -residual, rcond=None)
+            update = _as_transform(Rotation.from_rotvec(step[:3]).as_matrix(), step[3:])
+            transform = update @ transform
+            if np.linalg.norm(step[:3]) < 1e-5 and np.linalg.norm(step[3:]) < 1e-4:
+                break
+    moved = _apply(transform, source)
+    dist, idx = tree.query(moved, distance_upper_bound=schedule[-1])
+    ok = np.isfinite(dist)
+    if not ok.any():
+        return _Fit(transform, np.inf, 0.0)
+    residual = np.einsum("ij,ij->i", moved[ok] - target[idx[ok]], target_normals[idx[ok]])
+    return _Fit(transform, float(np.sqrt(np.mean(residual ** 2))), float(ok.mean()))
+
+
+def _fit_tooth(source: np.ndarray, target: np.ndarray, target_normals: np.ndarray, init: np.ndarray,
+               axis: np.ndarray, tree: cKDTree, target_centre: np.ndarray) -> _Fit:
+    """Best ICP of a crown over starts turned about the occlusal axis through its centre (crowns
+    are near-symmetric about it, so one start can settle on a wrong turn); starts are moved in
+    the occlusal plane onto ``target_centre``, the post crown's centre."""
+    centre = _apply(init, source).mean(axis=0)
+    shift = target_centre - centre
+    shift -= np.dot(shift, axis) * axis  # the visible crown's height changes with the gingiva
+    best = None
+    for degrees in (0.0, -12.0, 12.0, -24.0, 24.0):
+        spin = Rotation.from_rotvec(np.radians(degrees) * axis).as_matrix()
+        start = _as_transform(spin, centre + shift - spin @ centre) @ init
+        fit = _icp(source, target, target_normals, start, tree=tree)
+        score = fit.rms + 1.0 * (1.0 - fit.inliers)
+        if best is None or score < best[0]:
+            best = (score, fit)
+    return best[1]
+
+
+def _frame_alignment(pre: CastTeeth, post: CastTeeth) -> np.ndarray:
+    """Pre -> post LPS transform taking one cast's arch frame onto the other's."""
+    a, b = pre.frame.copy(), post.frame.copy()
+    return b @ np.linalg.inv(a)
+
+
+# ------------------------------------------------------------------------------------------------
+# comparing two casts
+
+
+@dataclass
+class ToothMotion:
+    """Rigid motion of one tooth from the pre- to the post-repair cast.
+
+    Translation of the crown centre and rotation, in the tooth's arch frame on the pre cast:
+    mesial (along the arch towards the midline), buccal (out of the arch: buccal/labial),
+    occlusal (extrusion positive). ``rotation_deg`` turns about the occlusal axis, positive
+    mesial-in (the mesial surface turning lingually); ``tip_deg`` positive with the crown tipping
+    mesially; ``torque_deg`` positive with the crown tipping buccally (labial crown torque).
+
+    Attributes
+    ----------
+    fdi : int
+    tooth_type : str
+    centre : ndarray (3,)
+        Pre-cast crown centre (LPS mm).
+    translation_mm : ndarray (3,)
+        Mesial, buccal, occlusal (mm).
+    rotation_deg, tip_deg, torque_deg : float
+    surface_mean_mm, surface_p95_mm : float
+        Distance of the moved pre crown from the post crown (mean, 95th percentile): the shape
+        change the rigid motion leaves unexplained (wear, fracture, a restoration).
+    fit_rms_mm : float
+        RMS point-to-plane residual of the crown fit.
+    transform : ndarray (4, 4)
+        The motion in the pre cast's LPS frame (pre crown -> post crown).
+    """
+
+    fdi: int
+    tooth_type: str
+    centre: np.ndarray
+    translation_mm: np.ndarray
+    rotation_deg: float
+    tip_deg: float
+    torque_deg: float
+    surface_mean_mm: float
+    surface_p95_mm: float
+    fit_rms_mm: float
+    transform: np.ndarray = field(repr=False)
+
+    def row(self) -> dict:
+        m, b, o = (float(v) for v in self.translation_mm)
+        return {"fdi": self.fdi, "tooth_type": self.tooth_type, "mesial_mm": m, "buccal_mm": b,
+                "occlusal_mm": o, "rotation_deg": self.rotation_deg, "tip_deg": self.tip_deg,
+                "torque_deg": self.torque_deg, "surface_mean_mm": self.surface_mean_mm,
+                "surface_p95_mm": self.surface_p95_mm, "fit_rms_mm": self.fit_rms_mm}
+
+
+@dataclass
+class CastComparison:
+    """Per-tooth orthodontic change between two casts of one arch (see :func:`compare`).
+
+    Attributes
+    ----------
+    pre, post : str
+        Record ids (or names) of the casts.
+    subject, jaw : str
+    reference : {"base", "teeth"}
+        What the casts were registered on: the gingiva and base, or the teeth that agree.
+    reference_detail : str
+        How well it fitted (residual, share of points) or which teeth agreed.
+    registration : ndarray (4, 4)
+        Pre LPS -> post LPS on the reference.
+    motions : list of ToothMotion
+        Teeth found on both casts, in arch order (patient's right end first).
+    unmatched : dict
+        ``{"pre": [...], "post": [...]}`` FDI numbers found on one cast only.
+    numbering : dict
+        ``{"pre": ..., "post": ...}`` the manifest check of each cast's numbering.
+    pre_teeth, post_teeth : CastTeeth
+    """
+
+    pre: str
+    post: str
+    subject: str | None
+    jaw: str
+    reference: str
+    reference_detail: str
+    registration: np.ndarray
+    motions: list
+    unmatched: dict
+    numbering: dict
+    pre_teeth: CastTeeth = field(repr=False)
+    post_teeth: CastTeeth = field(repr=False)
+
+    def motion(self, fdi: int) -> ToothMotion:
+        for m in self.motions:
+            if m.fdi == fdi:
+                return m
+        raise KeyError(f"tooth {fdi} is not on both casts")
+
+    def table(self):
+        """One row per tooth (:data:`MOTION_COLUMNS`) as a pandas DataFrame."""
+        import pandas as pd
+
+        return pd.DataFrame([m.row() for m in self.motions], columns=list(MOTION_COLUMNS))
+
+    def summary(self) -> dict:
+        """What the comparison was (pairs, reference, numbering), without the per-tooth rows."""
+        return {"pre": self.pre, "post": self.post, "subject": self.subject, "jaw": self.jaw,
+                "reference": self.reference, "reference_detail": self.reference_detail,
+                "registration": self.registration.tolist(), "unmatched": self.unmatched,
+                "numbering": self.numbering,
+                "units": {"translation": "mm (mesial, buccal, occlusal in the pre cast's arch frame)",
+                          "angles": "deg (rotation mesial-in, tip mesial, torque buccal crown)"}}
+
+    def to_json(self) -> str:
+        rows = [{**m.row(), "transform": m.transform.tolist()} for m in self.motions]
+        return json.dumps({**self.summary(), "teeth": rows}, indent=1)
+
+    def write(self, out_dir, stem: str | None = None) -> dict:
+        """Write ``<stem>.csv``, ``<stem>.json`` and ``<stem>.png`` (arch with arrows) to ``out_dir``."""
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        stem = stem or self.result_name
+        paths = {"csv": out_dir / f"{stem}.csv", "json": out_dir / f"{stem}.json",
+                 "png": out_dir / f"{stem}.png"}
+        self.table().to_csv(paths["csv"], index=False, float_format="%.4f")
+        paths["json"].write_text(self.to_json())
+        self.plot(paths["png"])
+        return paths
+
+    @property
+    def result_name(self) -> str:
+        """Name of the stored result: ``<subject>-<jaw>`` (the pre record when no subject)."""
+        return f"{self.subject or self.pre}-{self.jaw}"
+
+    def store(self, db) -> Path:
+        """Store the table under the subject: ``db.put_result("cast_motion", result_name, ...)``."""
+        table = self.table()
+        arrays = {c: table[c].to_numpy() for c in MOTION_COLUMNS}
+        arrays["transform"] = np.array([m.transform for m in self.motions]).reshape(-1, 4, 4)
+        arrays["centre"] = np.array([m.centre for m in self.motions]).reshape(-1, 3)
+        return db.put_result("cast_motion", self.result_name, arrays, self.summary())
+
+    def plot(self, path, arrow_scale: float | None = None) -> Path:
+        """Occlusal view of the pre cast (arch frame) with each tooth's in-plane motion as an arrow.
+
+        Arrows are scaled so the longest is 6 mm on the drawing (``arrow_scale`` overrides:
+        drawn mm per moved mm); labels give FDI and the rotation about the long axis.
+        """
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        teeth = self.pre_teeth
+        r, t = teeth.frame[:3, :3], teeth.frame[:3, 3]
+        q = (teeth.vertices - t) @ r
+        fig, ax = plt.subplots(figsize=(7, 6.5))
+        base = teeth.vertex_fdi == 0
+        step = max(1, int(base.sum() // 20000))
+        ax.scatter(q[base, 0][::step], q[base, 1][::step], s=0.2, c="0.85", rasterized=True)
+        ax.scatter(q[~base, 0], q[~base, 1], s=0.2, c="0.55", rasterized=True)
+        moves = [(m, (m.transform[:3, :3] @ m.centre + m.transform[:3, 3] - m.centre) @ r)
+                 for m in self.motions]
+        longest = max([np.hypot(d[0], d[1]) for _, d in moves] + [1e-6])
+        scale = arrow_scale or 6.0 / longest
+        for m, d in moves:
+            c = (m.centre - t) @ r
+            ax.annotate("", xy=(c[0] + scale * d[0], c[1] + scale * d[1]), xytext=(c[0], c[1]),
+                        arrowprops=dict(arrowstyle="->", color="crimson", lw=1.5))
+            ax.text(c[0], c[1] - 2.0, f"{m.fdi}\n{m.rotation_deg:+.1f}°", ha="center", va="top",
+                    fontsize=6.5)
+        ax.set_aspect("equal")
+        ax.invert_yaxis()  # anterior at the top of the drawing
+        ax.set_xlabel("patient right  <-  lateral (mm)  ->  patient left")
+        ax.set_ylabel("posterior (mm)")
+        ax.set_title(f"{self.jaw} cast {self.pre} -> {self.post}: tooth motion\n"
+                     f"registered on {self.reference} ({self.reference_detail}); "
+                     f"arrows x{scale:.1f}, labels FDI and rotation", fontsize=8)
+        fig.tight_layout()
+        fig.savefig(path, dpi=130)
+        plt.close(fig)
+        return Path(path)
+
+
+def check_pair(pre: dict, post: dict) -> None:
+    """Refuse a pair that is not two casts of one subject's jaw, in one line (CastMismatch).
+
+    ``pre`` and ``post`` hold catalogue fields: ``name``, ``subject``, ``jaw``, ``specimen_kind``
+    and ``record_id`` (:meth:`Cast.catalogue`).
+    """
+    for cast in (pre, post):
+        if cast.get("specimen_kind") not in (None, "mold"):
+            raise CastMismatch(f"{cast['name']} is a {cast['specimen_kind']} scan, not a cast (mold)")
+    if pre.get("record_id") is not None and pre.get("record_id") == post.get("record_id"):
+        raise CastMismatch(f"{pre['name']} is compared with itself")
+    if pre.get("subject") != post.get("subject"):
+        raise CastMismatch(f"{pre['name']} and {post['name']} are casts of two subjects "
+                           f"({pre.get('subject')} and {post.get('subject')})")
+    if pre.get("jaw") != post.get("jaw"):
+        raise CastMismatch(f"{pre['name']} is a {pre.get('jaw')} cast and {post['name']} a "
+                           f"{post.get('jaw')} cast")
+
+
+def _surface_distance(points: np.ndarray, tree: cKDTree, target: np.ndarray, normals: np.ndarray,
+                      near_mm: float) -> np.ndarray:
+    """Distance of points from a sampled surface: along the nearest sample's normal when that
+    sample is close (within the sampling), else to the sample itself."""
+    dist, idx = tree.query(points)
+    along = np.abs(np.einsum("ij,ij->i", points - target[idx], normals[idx]))
+    return np.where(dist < near_mm, along, dist)
+
+
+def _rotation_components(rotation: np.ndarray, axes: np.ndarray) -> tuple[float, float, float]:
+    """(rotation mesial-in, tip mesial, torque buccal) in degrees of a rotation matrix."""
+    omega = np.degrees(Rotation.from_matrix(rotation).as_rotvec())
+    m, b, o = axes
+    return (float(-omega @ np.cross(m, b)), float(omega @ np.cross(o, m)), float(omega @ np.cross(o, b)))
+
+
+def _base_reference(pre: CastTeeth, post: CastTeeth, init: np.ndarray, rng) -> tuple[_Fit, int]:
+    src, _ = pre.base_points()
+    dst, dst_n = post.base_points()
+    if len(src) < 500 or len(dst) < 500:
+        return _Fit(init, np.inf, 0.0), min(len(src), len(dst))
+    src = src[rng.choice(len(src), min(len(src), 20000), replace=False)]
+    return _icp(src, dst, dst_n, init, schedule=(3.0, 1.5, 0.75, 0.4)), len(src)
+
+
+def _teeth_reference(fits: dict, centres: dict, sources: dict, target: np.ndarray,
+                     target_normals: np.ndarray, tolerance_mm: float, tolerance_deg: float,
+                     names: str) -> tuple[_Fit, list]:
+    """The placement most teeth agree on (RANSAC over per-tooth transforms), refitted on them."""
+    best: list = []
+    for fk in fits.values():
+        agree = []
+        for j, fj in fits.items():
+            gap = np.linalg.norm(_apply(fk.transform, centres[j]) - _apply(fj.transform, centres[j]))
+            turn = np.degrees(Rotation.from_matrix(fk.transform[:3, :3].T @ fj.transform[:3, :3]).magnitude())
+            if gap < tolerance_mm and turn < tolerance_deg:
+                agree.append(j)
+        if len(agree) > len(best):
+            best = agree
+    if len(best) < 3:
+        raise CastMismatch(f"no three teeth moved alike between {names} (nothing stable to register "
+                           "on; use the base)")
+    src = np.vstack([sources[f] for f in best])
+    return _icp(src, target, target_normals, fits[best[0]].transform, schedule=(1.0, 0.5)), best
+
+
+def compare(pre: Cast, post: Cast, reference: str = "auto", seed: int = 0,
+            agree_mm: float = 0.2, agree_deg: float = 1.0) -> CastComparison:
+    """Per-tooth rigid motion from a pre-repair cast to a post-repair cast of the same arch.
+
+    Parameters
+    ----------
+    pre, post : Cast
+    reference : {"auto", "base", "teeth"}
+        Register on the gingiva and base (``"base"``), on the teeth whose fits agree
+        (``"teeth"``: RANSAC over per-tooth transforms, at least three), or ``"auto"``: the base
+        when it fits (RMS <= 0.25 mm over >= 80 % of its points), else the teeth.
+    seed : int
+        Seed of the point sampling.
+    agree_mm, agree_deg : float
+        Two teeth agree when their transforms move a crown centre within ``agree_mm`` of each
+        other and differ by less than ``agree_deg``.
+
+    Returns
+    -------
+    CastComparison
+
+    Raises
+    ------
+    CastMismatch
+        Two subjects, two jaws, not casts, or nothing stable to register on (one line).
+    """
+    if reference not in ("auto", "base", "teeth"):
+        raise ValueError(f"reference must be 'auto', 'base' or 'teeth', got {reference!r}")
+    check_pair(pre.catalogue(), post.catalogue())
+    rng = np.random.default_rng(seed)
+    pre_teeth, post_teeth = find_cast_teeth(pre, seed=seed), find_cast_teeth(post, seed=seed)
+    coarse = _frame_alignment(pre_teeth, post_teeth)
+    common = [f for f in pre_teeth.fdi if f in post_teeth.fdi]
+    unmatched = {"pre": [f for f in pre_teeth.fdi if f not in post_teeth.fdi],
+                 "post": [f for f in post_teeth.fdi if f not in pre_teeth.fdi]}
+    if not common:
+        raise CastMismatch(f"no tooth found on both {pre.name} and {post.name}")
+    post_axis = post_teeth.frame[:3, 2]
+    # crowns are fitted to the whole post surface: a contact labelled as the neighbour's on one
+    # cast and as the tooth's on the other then costs nothing
+    crowns = post_teeth.heights > 0
+    target, target_n = post_teeth.vertices[crowns], post_teeth.normals[crowns]
+    target_tree = cKDTree(target)
+    sources = {f: pre_teeth.tooth_points(f, _ICP_SOURCE_ABOVE_MM, _ICP_SOURCE_CLEAR_MM)[0] for f in common}
+    centres = {f: pre_teeth.tooth_points(f, _ICP_SOURCE_ABOVE_MM)[0].mean(axis=0) for f in common}
+
+    def tooth_fits(start: np.ndarray) -> dict:
+        return {f: _fit_tooth(sources[f], target, target_n, start, post_axis, target_tree,
+                              post_teeth.tooth_points(f)[0].mean(axis=0)) for f in common}
+
+    base_fit, n_base = (_base_reference(pre_teeth, post_teeth, coarse, rng) if reference != "teeth"
+                        else (None, 0))
+    base_ok = base_fit is not None and base_fit.rms <= 0.25 and base_fit.inliers >= 0.8
+    if reference == "base" and not np.isfinite(base_fit.rms):
+        raise CastMismatch(f"{pre.name} / {post.name}: too little gingiva and base to register on")
+    if reference == "base" or (reference == "auto" and base_ok):
+        registration = base_fit.transform
+        used = "base"
+        detail = (f"gingiva and base, RMS {base_fit.rms:.3f} mm over {100 * base_fit.inliers:.0f} % "
+                  f"of {n_base} points")
+        fits = tooth_fits(registration)
+    else:
+        fits = tooth_fits(coarse)
+        ref_fit, agreeing = _teeth_reference(fits, centres, sources, target, target_n, agree_mm, agree_deg,
+                                             f"{pre.name} and {post.name}")
+        registration = ref_fit.transform
+        used = "teeth"
+        detail = (f"{len(agreeing)} of {len(common)} teeth agree ({', '.join(map(str, agreeing))}), "
+                  f"RMS {ref_fit.rms:.3f} mm")
+        if reference == "auto" and base_fit is not None:
+            detail += f"; the base did not fit (RMS {base_fit.rms:.2f} mm, {100 * base_fit.inliers:.0f} %)"
+    inverse = np.linalg.inv(registration)
+    motions = []
+    for f in common:
+        fit = fits[f]
+        motion = inverse @ fit.transform
+        centre = centres[f]
+        axes = pre_teeth.arch_axes(centre)
+        translation = axes @ (_apply(motion, centre) - centre)
+        rotation, tip, torque = _rotation_components(motion[:3, :3], axes)
+        gaps = _surface_distance(_apply(fit.transform, sources[f]), target_tree, target, target_n,
+                                 near_mm=2.0 * post.spacing)
+        motions.append(ToothMotion(fdi=f, tooth_type=fdi_tooth_type(f, pre.jaw), centre=centre,
+                                   translation_mm=translation, rotation_deg=rotation, tip_deg=tip,
+                                   torque_deg=torque, surface_mean_mm=float(gaps.mean()),
+                                   surface_p95_mm=float(np.percentile(gaps, 95)),
+                                   fit_rms_mm=fit.rms, transform=motion))
+    return CastComparison(pre=pre.name, post=post.name, subject=pre.subject, jaw=pre.jaw,
+                          reference=used, reference_detail=detail, registration=registration,
+                          motions=motions, unmatched=unmatched,
+                          numbering={"pre": pre_teeth.numbering, "post": post_teeth.numbering},
+                          pre_teeth=pre_teeth, post_teeth=post_teeth)
+
+
+def compare_records(db, pre_id: str, post_id: str, reference: str = "auto", store: bool = True,
+                    seed: int = 0) -> CastComparison:
+    """:func:`compare` two records of a database and store the result under the subject.
+
+    Records are named by id or unique prefix; the pair is checked on the catalogue's fields
+    before any labels are read.
+    """
+    pre_rec, post_rec = db.record(pre_id), db.record(post_id)
+    check_pair(*({**r.meta, "name": r.record_id, "record_id": r.record_id} for r in (pre_rec, post_rec)))
+    result = compare(Cast.from_record(pre_rec), Cast.from_record(post_rec), reference=reference, seed=seed)
+    if store:
+        result.store(db)
+    return result
