@@ -291,8 +291,11 @@ def tooth_model_mesh(teeth, *, size: float = 0.6, pdl_thickness: float = 0.25, p
     try:
         return _mesh_teeth(teeth, pulp=pulp, **args)
     except MeshingError as exc:
-        if strict or pulp == "dentine" or all(t.pulp is None for t in teeth):
+        if pulp == "dentine" or all(t.pulp is None for t in teeth):
             raise
+        if strict:
+            raise MeshingError(f"meshing with pulp {pulp!r} failed ({exc}); strict: the pulp is not filled as "
+                               "dentine instead") from None
         # thin canals remeshed at this size can touch the root surface: retry with a filled pulp
         mesh = _mesh_teeth(teeth, pulp="dentine", **args)
         mesh.params["pulp_fallback"] = f"pulp {pulp!r} failed ({exc}); meshed with the pulp filled as dentine"

@@ -20,10 +20,12 @@ from fea.solve import rigid_root_estimate
 RECORD = "0123456789abcdef"
 
 
-def _record_db(path, rotation, shift):
+def _record_db(path, rotation, shift, pulp_scale=(1.0, 1.0, 1.0)):
     meshes = {}
     for structure, name in (("tooth", "outer"), ("enamel", "enamel"), ("pulp", "pulp")):
         m = tooth_mesh("mandibular_incisor", {}, structure, voxel_mm=0.3)
+        if structure == "pulp":  # widened about its axis: a pulp that crosses the root surface
+            m.vertices[:] = m.centroid + (m.vertices - m.centroid) * np.asarray(pulp_scale)
         meshes[f"tooth/1/{name}"] = (m.vertices @ rotation.T + shift, m.faces)
     db = store.open(path)
     db.write_record(RecordContent(
@@ -89,6 +91,24 @@ def test_export_record_and_check(tmp_path, monkeypatch):
     estimate = np.linalg.norm(q[:3] + np.cross(q[3:], model.nodes[tooth_nodes]), axis=1).max()
     assert summary["max_displacement_mm"] == pytest.approx(estimate, rel=0.15)
     assert (tmp_path / "inc_check.vtu").exists()
+
+
+def test_pulp_fallback_is_printed_stored_and_an_error_with_strict(tmp_path):
+    _record_db(tmp_path / "db", np.eye(3), np.zeros(3), pulp_scale=(2.5, 2.5, 1.0))
+    runner = CliRunner()
+    args = ["export", "--db", str(tmp_path / "db"), RECORD, "--load", "tipping:1N", "--size", "1.0"]
+    res = runner.invoke(fea, args + ["--out", str(tmp_path / "filled.feb")])
+    assert res.exit_code == 0, res.output
+    assert re.search(r"warning: pulp 'void' failed \(.*\); meshed with the pulp filled as dentine \(--strict", res.output)
+    model = read_feb(tmp_path / "filled.feb")
+    assert "pulp 'void' failed" in model.params["mesh"]["pulp_fallback"]
+    assert {m.name for m in model.materials} == {"enamel", "dentine", "pdl", "bone"}
+    res = runner.invoke(fea, args + ["--strict", "--out", str(tmp_path / "strict.feb")])
+    assert res.exit_code == 1
+    (line,) = [line for line in res.output.splitlines() if line.startswith("error:")]
+    assert re.fullmatch(r"error: meshing with pulp 'void' failed \(gmsh 3D meshing failed: .*\); strict: the pulp is "
+                        r"not filled as dentine instead", line)
+    assert not (tmp_path / "strict.feb").exists()
 
 
 def test_solve_check_refuses_foreign_decks_with_one_line(tmp_path):
