@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import re
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -77,6 +78,7 @@ IN_PLANE_DRIFT_FRACTION = 0.05
 # Tags read while discovering: enough to group, sort and size a series without pixel data.
 _DISCOVERY_TAGS = [
     "SOPClassUID", "Modality", "SeriesInstanceUID", "StudyInstanceUID", "SeriesDescription",
+    "SeriesNumber",
     "ImageType", "Rows", "Columns", "NumberOfFrames", "SamplesPerPixel", "ImagePositionPatient",
     "ImageOrientationPatient", "PixelSpacing", "SliceThickness", "SpacingBetweenSlices",
     "GridFrameOffsetVector", "RescaleSlope", "RescaleIntercept",
@@ -161,6 +163,8 @@ class SeriesRef:
         0 for a whole series; 1, 2, ... when one SeriesInstanceUID holds stacks in several
         orientations, each returned as its own part (use :attr:`key` as the identity).
     study_uid, description, modality : str
+    number : str
+        SeriesNumber ('' when absent): with the description, tells the series of one folder apart.
     folder : Path
         Deepest folder holding all the files.
     files : list of FileInfo
@@ -176,6 +180,7 @@ class SeriesRef:
     study_uid: str = ""
     description: str = ""
     modality: str = ""
+    number: str = ""
     folder: Path = Path(".")
     files: list[FileInfo] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
@@ -220,17 +225,53 @@ class SeriesRejected(Exception):
     series : SeriesRef or str
         The series (or a label for it).
     reason : str
-        What is wrong, one line.
+        What is wrong, one short line.
+    detail : list of str, optional
+        Every problem found (one per defective file), for logs and ``--json``.
     """
 
-    def __init__(self, series: SeriesRef | str, reason: str):
+    def __init__(self, series: SeriesRef | str, reason: str, detail: list[str] | None = None):
         self.series = series
         self.reason = reason
+        self.detail = list(detail or [])
         label = series.label if isinstance(series, SeriesRef) else str(series)
         super().__init__(f"{label}: {reason}")
 
-    def __reduce__(self):  # picklable across worker processes despite the two-argument init
-        return type(self), (self.series, self.reason)
+    def __reduce__(self):  # picklable across worker processes despite the three-argument init
+        return type(self), (self.series, self.reason, self.detail)
+
+
+#: A one-line reason stays below this many characters; the full list goes to the log.
+MAX_REASON_CHARS = 160
+_FILE_PREFIX = re.compile(r"^(?P<file>\S+) (?P<problem>(?:has|declares|lacks|is|cannot|truncated|"
+                          r"unreadable|[A-Z][A-Za-z]+ ).*)$")
+
+
+def summarise_problems(problems: list[str]) -> str:
+    """The problems of one series as one short line: identical defects of many files counted
+    once ("50 files: has no pixel data (no Rows/Columns)"), the first kinds listed, the rest
+    counted."""
+    if not problems:
+        return ""
+    kinds: dict[str, list[str]] = {}
+    for problem in problems:
+        match = _FILE_PREFIX.match(problem)
+        kind, where = (match["problem"], match["file"]) if match else (problem, "")
+        kinds.setdefault(kind, []).append(where)
+    parts = []
+    for kind, files in kinds.items():
+        named = [f for f in files if f]
+        parts.append(f"{len(files)} files: {kind}" if len(files) > 1 else
+                     f"{named[0]} {kind}" if named else kind)
+    line = parts[0]
+    for n, part in enumerate(parts[1:], start=1):
+        if len(line) + len(part) + 2 > MAX_REASON_CHARS - 32:  # room for the count below
+            line += f" (+{len(parts) - n} more kinds of problem)"
+            break
+        line += "; " + part
+    if len(line) > MAX_REASON_CHARS:
+        line = line[:MAX_REASON_CHARS - 3] + "..."
+    return line
 
 
 def supported_transfer_syntaxes() -> dict[str, tuple[str, ...]]:
@@ -394,6 +435,8 @@ def _transfer_syntax(ds: Dataset) -> str:
 
 def _file_info(path: Path, ds: Dataset) -> FileInfo:
     """Geometry of every frame of one image file (raises ValueError on a defect)."""
+    if "Rows" not in ds or "Columns" not in ds:
+        raise ValueError("has no pixel data (no Rows/Columns)")
     rows, columns = int(ds.Rows), int(ds.Columns)
     n_frames = int(ds.get("NumberOfFrames", 1) or 1)
     if rows < 1 or columns < 1 or n_frames < 1:
@@ -459,7 +502,8 @@ def _examine(path: Path) -> tuple[str | None, dict, str | None]:
     try:
         info["meta"] = {"study_uid": str(ds.get("StudyInstanceUID", "") or ""),
                         "description": str(ds.get("SeriesDescription", "") or ""),
-                        "modality": str(ds.get("Modality", "") or "")}
+                        "modality": str(ds.get("Modality", "") or ""),
+                        "number": str(ds.get("SeriesNumber", "") or "")}
         info["file"] = _file_info(path, ds)
     except Exception as exc:  # malformed values surface as assorted errors
         return uid, info, f"{path.name} {exc}"
@@ -746,7 +790,10 @@ def _fill_frames(ref: SeriesRef, file_index: int, array: np.ndarray, slot: dict)
     info = ref.files[file_index]
     n_decoded = 0
     try:
-        frames = iter_pixels(info.path, transfer_syntax_uid=info.transfer_syntax)
+        # correct_unused_bits=False: scanners write BitsStored 12 yet store values above 4095
+        # (bone, enamel, metal); the whole stored word is the value, never masked or sign-extended
+        frames = iter_pixels(info.path, transfer_syntax_uid=info.transfer_syntax,
+                             correct_unused_bits=False)
         for frame_index, pixels in enumerate(frames):
             if frame_index >= len(info.frames) or pixels.shape != (info.rows, info.columns):
                 raise ValueError(f"pixel data do not match the {info.rows}x{info.columns}x"
@@ -821,18 +868,18 @@ def read_series(ref: SeriesRef, max_voxels: int = DEFAULT_MAX_VOXELS, *,
     if max_voxels < 1 or not 0 < spacing_tolerance < 0.5:
         raise ValueError(f"read_series needs max_voxels >= 1 and 0 < spacing_tolerance < 0.5, got "
                          f"{max_voxels} and {spacing_tolerance}")
-    if ref.series_uid is None or not ref.files:
-        raise SeriesRejected(ref, "; ".join(ref.problems) or "no image files")
-    if ref.modality.upper() != "CT":
+    if ref.series_uid is not None and ref.modality.upper() != "CT":
         raise SeriesRejected(ref, f"modality {ref.modality or 'missing'} is not CT")
+    if ref.series_uid is None or not ref.files:
+        raise SeriesRejected(ref, summarise_problems(ref.problems) or "no image files",
+                             detail=ref.problems)
     rows, columns = ref.files[0].rows, ref.files[0].columns
     declared = sum(f.rows * f.columns * f.n_frames for f in ref.files)
     if declared > max_voxels:
         raise SeriesRejected(ref, f"too large: headers declare {declared:,} voxels "
                                   f"(limit {max_voxels:,})")
     if ref.problems:
-        more = f" (+{len(ref.problems) - 1} more)" if len(ref.problems) > 1 else ""
-        raise SeriesRejected(ref, ref.problems[0] + more)
+        raise SeriesRejected(ref, summarise_problems(ref.problems), detail=ref.problems)
     problem = _decoder_problem(ref)
     if problem:
         raise SeriesRejected(ref, problem)

@@ -29,6 +29,7 @@ import os
 import resource
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -68,6 +69,9 @@ class IngestSummary:
         reasons are among the warnings and in the record's ``qc_reasons``).
     warnings : list of (series, message)
         Metadata problems that did not stop the series (malformed age, manifest overrides, ...).
+    problems : dict of series -> list of str
+        Every problem behind a rejection whose one-line reason summarises several (one entry per
+        defective file); also written to the database folder's ``ingest.log``.
     """
 
     stored: list = field(default_factory=list)
@@ -76,6 +80,7 @@ class IngestSummary:
     incomplete: list = field(default_factory=list)
     flagged: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
+    problems: dict = field(default_factory=dict)
 
     @property
     def ok(self) -> bool:
@@ -101,7 +106,9 @@ class IngestSummary:
                 "flagged": len(self.flagged),
                 "records": {"stored": [{"series": s, "record_id": r} for s, r in self.stored],
                             "skipped": [{"series": s, "record_id": r} for s, r in self.skipped],
-                            "rejected": [{"series": s, "reason": r} for s, r in self.rejected],
+                            "rejected": [{"series": s, "reason": r,
+                                          "problems": self.problems.get(s, [r])}
+                                         for s, r in self.rejected],
                             "incomplete": [{"series": s, "record_id": r, "reason": why}
                                            for s, r, why in self.incomplete],
                             "flagged": [{"series": s, "record_id": r, "qc": v}
@@ -188,8 +195,10 @@ def ingest(paths, db, manifest=None, jobs: int = 1, force: bool = False,
 
     with database.lock(timeout=lock_timeout):
         tasks: list[SeriesTask] = []
-        for ref, root in _discover(paths, progress):
-            series = _series_name(ref, root)
+        found = _discover(paths, progress)
+        per_folder = Counter(ref.folder for ref, _ in found if ref.series_uid is not None)
+        for ref, root in found:
+            series = _series_name(ref, root, several_in_folder=per_folder[ref.folder] > 1)
             # ref.key is the SeriesInstanceUID (plus #part when one UID holds several stacks).
             record_id = hash_uid(ref.key, database.salt)
             row = (manifest_obj.match(ref.series_uid, _relative(ref.folder, root))
@@ -210,6 +219,7 @@ def ingest(paths, db, manifest=None, jobs: int = 1, force: bool = False,
             _run_all(tasks, execution, summary, database, progress, on_outcome)
         finally:
             database.refresh_catalog(write=True)
+            _append_log(database, summary)
     for part in (summary.stored, summary.rejected, summary.incomplete, summary.flagged):
         part.sort(key=lambda s: s[0])
     if strict and not summary.ok:
@@ -281,13 +291,36 @@ def _relative(path: Path, root: Path) -> str:
     return "" if rel == "." else rel
 
 
-def _series_name(ref, root: Path) -> str:
-    """A series named for messages by its folder, or an unidentified file by its path (never by a
-    UID or a patient name)."""
+def _series_name(ref, root: Path, several_in_folder: bool = False) -> str:
+    """A series named for messages by its folder (and, where a folder holds several series, its
+    SeriesNumber and description), or an unidentified file by its path; never by a UID or a
+    patient name."""
     if ref.series_uid is None and getattr(ref, "unidentified_file", None):
         return _relative(ref.unidentified_file, root)
-    label = _relative(ref.folder, root) or root.resolve().name
+    label = _relative(ref.folder, root) or Path(os.path.abspath(root)).name
+    if several_in_folder:
+        if ref.number:
+            label += f" series {ref.number}"
+        if ref.description:
+            label += f" '{ref.description[:40]}'"
     return f"{label} part {ref.part}" if ref.part else label
+
+
+#: The database folder's log of what each ingest did not store, with every problem in full.
+INGEST_LOG = "ingest.log"
+
+
+def _append_log(database, summary: IngestSummary) -> None:
+    if not (summary.rejected or summary.incomplete or summary.flagged):
+        return
+    lines = [f"# ingest {_store.now()}: {summary.line()}"]
+    for series, reason in summary.rejected:
+        lines.append(f"rejected\t{series}\t{reason}")
+        lines.extend(f"\t\t{problem}" for problem in summary.problems.get(series, []))
+    lines.extend(f"incomplete\t{s}\t{record_id}\t{why}" for s, record_id, why in summary.incomplete)
+    lines.extend(f"qc {verdict}\t{s}\t{record_id}" for s, record_id, verdict in summary.flagged)
+    with open(database.root / INGEST_LOG, "a", encoding="utf-8") as fh:  # a log, appended
+        fh.write("\n".join(lines) + "\n")
 
 
 def _reject_duplicates(tasks: list[SeriesTask], summary: IngestSummary) -> None:
@@ -354,6 +387,8 @@ def _record_outcome(outcome: SeriesOutcome, summary: IngestSummary, bar, on_outc
         summary.incomplete.append((outcome.series, outcome.detail, outcome.failure))
     elif outcome.status == "rejected":
         summary.rejected.append((outcome.series, outcome.detail))
+        if outcome.problems:
+            summary.problems[outcome.series] = list(outcome.problems)
     if bar is not None:
         if outcome.status != "stored":
             problem = outcome.failure if outcome.status == "incomplete" else outcome.detail
@@ -408,7 +443,8 @@ class SeriesOutcome:
     """What :func:`ingest_series` did: ``status`` "stored", "incomplete" (stored, a later stage
     failed: ``failure``) or "rejected"; ``detail`` is the record id, or the rejection reason;
     ``qc`` the quality verdict of a segmented record; ``content`` the record itself when the
-    task was asked to hand it back instead of writing it."""
+    task was asked to hand it back instead of writing it; ``problems`` every problem behind a
+    rejection (its reason is their one-line summary)."""
 
     status: str
     series: str
@@ -417,18 +453,20 @@ class SeriesOutcome:
     failure: str | None = None
     qc: str | None = None
     content: object = None  # the record, when the task does not write it itself
+    problems: list = field(default_factory=list)  # every problem behind a rejection
 
 
 class StageFailed(Exception):
     """A stage of one series failed; ``stage`` names it ("read", "metadata", "segmentation",
-    "tooth separation", "meshing", "store") and ``reason`` says why in one line."""
+    "tooth separation", "meshing", "store"), ``reason`` says why in one short line and
+    ``detail`` lists every problem behind it (e.g. one per defective file)."""
 
-    def __init__(self, stage: str, reason: str):
+    def __init__(self, stage: str, reason: str, detail: list | None = None):
         super().__init__(f"{stage} failed: {reason}")
-        self.stage, self.reason = stage, reason
+        self.stage, self.reason, self.detail = stage, reason, list(detail or [])
 
-    def __reduce__(self):  # picklable across worker processes despite the two-argument init
-        return (StageFailed, (self.stage, self.reason))
+    def __reduce__(self):  # picklable across worker processes despite the three-argument init
+        return (StageFailed, (self.stage, self.reason, self.detail))
 
 
 @dataclass
@@ -495,7 +533,7 @@ def ingest_series(task: SeriesTask) -> SeriesOutcome:
             except Exception as exc:  # noqa: BLE001 - named and reported, the batch goes on
                 raise StageFailed("store", _first_line(exc)) from None
     except StageFailed as exc:
-        return SeriesOutcome("rejected", task.series, str(exc), warnings)
+        return SeriesOutcome("rejected", task.series, str(exc), warnings, problems=exc.detail)
     handed_back = None if task.write_record else content
     if failure is not None:
         return SeriesOutcome("incomplete", task.series, task.record_id, warnings, str(failure),
@@ -511,7 +549,7 @@ def _read(task: SeriesTask):
     try:
         return read_series(task.ref, **task.params.get("read", {}))
     except SeriesRejected as exc:
-        raise StageFailed("read", str(getattr(exc, "reason", exc))) from None
+        raise StageFailed("read", exc.reason, detail=exc.detail) from None
     except MemoryError:
         raise StageFailed("read", "out of memory") from None
     except Exception as exc:  # noqa: BLE001 - one bad series must not stop the batch

@@ -516,3 +516,85 @@ def test_supported_transfer_syntaxes_include_rle_and_jpeg2000():
     assert "RLE Lossless" in supported
     assert "JPEG 2000 Image Compression (Lossless Only)" in supported
     assert "Explicit VR Little Endian" in supported
+
+
+# ---------------------------------------------------------------------------------------------
+# Odd files of real archives: one short line each, the full detail kept
+# ---------------------------------------------------------------------------------------------
+
+def test_bits_stored_12_with_values_above_4095_is_not_masked(tmp_path):
+    """Scanners write BitsStored 12 yet store values above 4095 (bone, enamel, metal): every
+    stored value must come back as stored, not masked to 12 bits."""
+    gray = np.random.default_rng(4).integers(0, 4869, SHAPE).astype(np.float32)
+    gray.flat[0] = 4868.0
+    paths = write_ct_series(make_volume().with_array(gray), tmp_path, rescale=(1.0, 0.0))
+    for path in paths:
+        edit(path, BitsStored=12, HighBit=11)
+    assert pydicom.dcmread(paths[0], stop_before_pixels=True).BitsStored == 12
+    np.testing.assert_array_equal(read_series(only_series(tmp_path)).volume.array, gray)
+
+
+def _image_header_only(path, series_uid, **keywords):
+    """A CT Image Storage file with a series but no pixel data at all (archives hold such)."""
+    ds = pydicom.Dataset()
+    ds.SOPClassUID = pydicom.uid.CTImageStorage
+    ds.SOPInstanceUID = generate_uid()
+    ds.SeriesInstanceUID = series_uid
+    ds.StudyInstanceUID = "1.2.3"
+    ds.Modality = "CT"
+    for keyword, value in keywords.items():
+        setattr(ds, keyword, value)
+    ds.file_meta = pydicom.dataset.FileMetaDataset()
+    ds.file_meta.MediaStorageSOPClassUID = ds.SOPClassUID
+    ds.file_meta.MediaStorageSOPInstanceUID = ds.SOPInstanceUID
+    ds.file_meta.TransferSyntaxUID = pydicom.uid.ExplicitVRLittleEndian
+    ds.save_as(path, enforce_file_format=True)
+
+
+def test_series_without_pixel_data_is_one_short_line_with_every_file_in_the_detail(tmp_path):
+    uid = generate_uid()
+    (tmp_path / "nopixels").mkdir()
+    for n in range(50):
+        _image_header_only(tmp_path / "nopixels" / f"IM{n:04d}", uid)
+    ref = only_series(tmp_path)
+    with pytest.raises(SeriesRejected) as caught:
+        read_series(ref)
+    assert caught.value.reason == "50 files: has no pixel data (no Rows/Columns)"
+    assert len(str(caught.value)) <= 200
+    assert len(caught.value.detail) == 50 and caught.value.detail[0].startswith("IM0000 has no pixel")
+
+
+def test_other_modalities_say_so_even_without_ct_geometry(tmp_path):
+    """A radiograph (CR) has no ImagePositionPatient: the reason is its modality, not the tag."""
+    (tmp_path / "cr").mkdir()
+    _image_header_only(tmp_path / "cr" / "6154", generate_uid(), Modality="CR", Rows=4, Columns=4)
+    with pytest.raises(SeriesRejected, match="modality CR is not CT"):
+        read_series(only_series(tmp_path))
+
+
+def test_several_series_of_one_folder_are_named_apart_and_logged_in_full(tmp_path):
+    from dentdb.pipeline import INGEST_LOG, ingest
+
+    folder = tmp_path / "scans" / "mr"
+    for number, description in ((3, "T1 axial"), (4, "T2 axial"), (5, "FLAIR")):
+        write_ct_series(make_volume(seed=number), folder / str(number),
+                        patient={"Modality": "MR", "SeriesNumber": number},
+                        series_description=description)
+        for path in (folder / str(number)).iterdir():  # all three series in one folder
+            path.rename(folder / f"{number}_{path.name}")
+        (folder / str(number)).rmdir()
+    uid = generate_uid()
+    (tmp_path / "scans" / "broken").mkdir()
+    for n in range(30):
+        _image_header_only(tmp_path / "scans" / "broken" / f"IM{n:04d}", uid)
+    summary = ingest(tmp_path / "scans", tmp_path / "db", segment=False, progress=False)
+    names = sorted(s for s, _ in summary.rejected)
+    assert names == ["broken", "mr series 3 'T1 axial'", "mr series 4 'T2 axial'",
+                     "mr series 5 'FLAIR'"], names
+    assert all(len(f"{s}: {r}") <= 200 for s, r in summary.rejected)
+    assert dict(summary.rejected)["broken"] == "read failed: 30 files: has no pixel data (no Rows/Columns)"
+    assert len(summary.problems["broken"]) == 30
+    log = (tmp_path / "db" / INGEST_LOG).read_text()
+    assert log.count("has no pixel data") == 31 and "modality MR is not CT" in log
+    detail = summary.to_dict()["records"]["rejected"]
+    assert [len(r["problems"]) for r in detail if r["series"] == "broken"] == [30]
