@@ -75,24 +75,24 @@ def read_febio_results(deck: str | Path, model: FEModel) -> Solution:
 
 
 def febio_log_facts(log: str | Path) -> dict:
-    """Facts from FEBio's .log: version, equations, time steps, iterations, reformations and
-    FEBio's own elapsed time (keys present only when the log states them)."""
+    """Facts from FEBio's .log: version, equations, time steps completed, equilibrium iterations,
+    stiffness reformations and FEBio's own total elapsed time (s); a key is present only when
+    the log states it."""
+    labels = {"nr of equations": "equations", "number of time steps completed": "time_steps",
+              "total number of equilibrium iterations": "iterations",
+              "total number of stiffness reformations": "reformations"}
     facts = {}
     for line in Path(log).read_text(errors="replace").splitlines():
         text = line.strip()
         low = text.lower()
-        if "version" in low and "febio" in low and "version" not in facts:
-            facts["version"] = text
-        elif low.startswith("number of equations") and "equations" not in facts:
-            facts["equations"] = int(text.split(":")[-1].split()[0].replace(".", ""))
-        elif low.startswith("number of time steps completed"):
-            facts["time_steps"] = int(text.split(":")[-1].split()[0].replace(".", ""))
-        elif low.startswith("total number of equilibrium iterations"):
-            facts["iterations"] = int(text.split(":")[-1].split()[0].replace(".", ""))
-        elif low.startswith("total number of reformations"):
-            facts["reformations"] = int(text.split(":")[-1].split()[0].replace(".", ""))
-        elif low.startswith("total elapsed time"):
-            facts["elapsed"] = text.split(":", 1)[-1].strip()
+        if low.startswith("version ") and "version" not in facts:
+            facts["version"] = text.split()[1]
+        elif low.startswith("total elapsed time") and "(" in text:
+            facts["elapsed_s"] = float(text.rsplit("(", 1)[1].split()[0])
+        else:
+            for label, key in labels.items():
+                if low.startswith(label) and key not in facts:
+                    facts[key] = int(text.rsplit(":", 1)[1].split()[0])
     return facts
 
 

@@ -299,6 +299,10 @@ def summarize(model: FEModel, solution: Solution) -> dict:
     return out
 
 
+def _relative(reference: float, other: float) -> float:
+    return float(abs(other - reference) / max(abs(reference), 1e-300))
+
+
 def compare(model: FEModel, reference: Solution, other: Solution) -> dict:
     """How far `other` (FEBio) is from `reference` (our solve) on the same model.
 
@@ -316,13 +320,9 @@ def compare(model: FEModel, reference: Solution, other: Solution) -> dict:
     figures = {"displacement": out["displacement_difference_rel"]}
     for p, start, stop in zip(model.parts, offsets[:-1], offsets[1:]):
         vr, vo = reference.von_mises[start:stop], other.von_mises[start:stop]
-
-        def rel(a, b):
-            return float(abs(b - a) / max(abs(a), 1e-300))
-
-        part = {"peak_von_mises_rel": rel(vr.max(), vo.max()),
-                "max_principal_rel": rel(pr[start:stop, 0].max(), po[start:stop, 0].max()),
-                "min_principal_rel": rel(pr[start:stop, 2].min(), po[start:stop, 2].min()),
+        part = {"peak_von_mises_rel": _relative(vr.max(), vo.max()),
+                "max_principal_rel": _relative(pr[start:stop, 0].max(), po[start:stop, 0].max()),
+                "min_principal_rel": _relative(pr[start:stop, 2].min(), po[start:stop, 2].min()),
                 "von_mises_elementwise_rel": float(np.abs(vo - vr).max() / vr.max())}
         out["parts"][p.name] = part
         figures.update({f"{p.name} {k}": v for k, v in part.items() if k != "von_mises_elementwise_rel"})

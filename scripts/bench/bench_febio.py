@@ -9,7 +9,8 @@ solve's time, the largest displacement and the PDL peak stresses (von Mises, pri
 of both, and their relative differences (`fea.solve.compare`).
 
 Goal (issue 13): FEBio <= 60 s per deck on 2 cores, displacements within 1 % and PDL peak
-stresses within 5 % of our solve.
+stresses within 5 % of our solve. Without FEBio it measures the decks (size, node-graph profile
+before and after the RCM numbering) and our solve only.
 
 Usage: ``.venv/bin/python scripts/bench/bench_febio.py [--size 0.6] [--teeth mandibular_molar,...]
 [--loads tipping:2N,occlusal:200N] [--febio PATH] [--keep DIR]``
@@ -21,37 +22,46 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from fea.febio import read_feb, write_feb
 from fea.loads import build_model
 from fea.materials import load_materials
+from fea.model import bandwidth
 from fea.results import febio_log_facts, read_febio_results
-from fea.solve import compare, run_febio, solve_linear, summarize
+from fea.solve import FEBioNotInstalled, compare, find_febio, run_febio, solve_linear, summarize
 from fea.tetmesh import phantom_surfaces, tooth_model_mesh
 
 
 def bench_deck(tm, tooth: str, load: str, preset: str, folder: Path, febio: str | None) -> dict:
+    """One deck: written, solved by FEBio (when `febio` is not None) and by us; the numbers."""
     stem = f"{tooth}_{load.split(':')[0]}"
-    model = build_model(tm, load_materials(preset), load, stem=stem)
-    deck = write_feb(model, folder / f"{stem}.feb")
+    built = build_model(tm, load_materials(preset), load, stem=stem)
+    deck = write_feb(built, folder / f"{stem}.feb")
     model = read_feb(deck)  # both solvers see the deck's numbering
+    start = time.perf_counter()
+    ours = solve_linear(model)
+    row = {"deck": stem, "deck_mb": deck.stat().st_size / 1e6, "profile_given": bandwidth(built)[1],
+           "profile_rcm": bandwidth(model)[1], "ours_s": time.perf_counter() - start,
+           "u_ours_um": 1e3 * np.linalg.norm(ours.displacement, axis=1).max(), "ours": summarize(model, ours)}
+    if febio is None:
+        return row
     run = run_febio(deck, febio)
     facts = febio_log_facts(run.log)
     theirs = read_febio_results(deck, model)
-    start = time.perf_counter()
-    ours = solve_linear(model)
-    t_ours = time.perf_counter() - start
     diff = compare(model, ours, theirs)
-    a, b = summarize(model, theirs)["parts"]["pdl_part"], summarize(model, ours)["parts"]["pdl_part"]
-    return {"deck": stem, "equations": facts.get("equations"), "iterations": facts.get("iterations"),
-            "febio_s": run.wall_s, "febio_mb": run.peak_memory_mb, "ours_s": t_ours,
-            "u_febio_um": 1e3 * diff["max_displacement_mm"][1], "u_ours_um": 1e3 * diff["max_displacement_mm"][0],
-            "du_rel": diff["displacement_difference_rel"],
-            "pdl_vm_febio_kPa": 1e3 * a["max_von_mises_MPa"], "pdl_vm_ours_kPa": 1e3 * b["max_von_mises_MPa"],
-            "pdl_s3_febio_kPa": 1e3 * a["min_principal_MPa"], "pdl_s3_ours_kPa": 1e3 * b["min_principal_MPa"],
-            "pdl_s1_febio_kPa": 1e3 * a["max_principal_MPa"], "pdl_s1_ours_kPa": 1e3 * b["max_principal_MPa"],
+    return {**row, "equations": facts.get("equations"), "iterations": facts.get("iterations"),
+            "febio_s": run.wall_s, "febio_mb": run.peak_memory_mb, "febio": summarize(model, theirs),
+            "du_rel": diff["displacement_difference_rel"], "u_febio_um": 1e3 * diff["max_displacement_mm"][1],
             "pdl_rel": max(diff["parts"]["pdl_part"][k] for k in ("peak_von_mises_rel", "max_principal_rel",
                                                                    "min_principal_rel")),
             "largest": diff["largest"]}
+
+
+def _pdl(summary: dict) -> str:
+    p = summary["parts"]["pdl_part"]
+    return (f"{1e3 * p['max_von_mises_MPa']:7.2f} {1e3 * p['min_principal_MPa']:8.2f} "
+            f"{1e3 * p['max_principal_MPa']:7.2f}")
 
 
 def main() -> None:
@@ -63,6 +73,11 @@ def main() -> None:
     parser.add_argument("--febio", default=None, help="FEBio executable (default febio4 on PATH)")
     parser.add_argument("--keep", default=None, help="write the decks and FEBio's output here")
     args = parser.parse_args()
+    try:
+        febio = find_febio(args.febio)
+    except FEBioNotInstalled as exc:
+        febio = None
+        print(f"{exc}\nOnly our solve and the decks are measured.")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(args.keep or tmp)
@@ -75,23 +90,24 @@ def main() -> None:
             print(f"{tooth}, size {args.size} mm: {q['nodes']} nodes, {q['elements']} tet4 "
                   f"(meshed in {time.perf_counter() - start:.0f} s; {pulp})", flush=True)
             for load in args.loads.split(","):
-                row = bench_deck(tm, tooth, load, args.materials, folder, args.febio)
-                rows.append(row)
-                print(f"  {load}: {row['equations']} equations, FEBio {row['febio_s']:.1f} s "
-                      f"{row['febio_mb']:.0f} MB ({row['iterations']} iterations), ours {row['ours_s']:.1f} s", flush=True)
-    print(f"\nmaterials {args.materials}; FEBio vs our solve (relative differences; PDL: worst of "
-          "von Mises peak, s1 max, s3 min)")
-    print(f"{'deck':32s} {'FEBio s':>8s} {'MB':>6s} {'max|u| um':>19s} {'du':>8s} {'PDL vM max kPa':>17s} "
-          f"{'PDL s3 min kPa':>17s} {'PDL s1 max kPa':>17s} {'PDL':>7s}")
+                r = bench_deck(tm, tooth, load, args.materials, folder, febio)
+                rows.append(r)
+                print(f"  {load}: deck {r['deck_mb']:.1f} MB, node-graph profile {r['profile_given']} -> "
+                      f"{r['profile_rcm']} (RCM), our solve {r['ours_s']:.1f} s"
+                      + (f", FEBio {r['febio_s']:.1f} s {r['febio_mb'] or float('nan'):.0f} MB "
+                         f"({r['equations']} equations, {r['iterations']} iterations)" if febio else ""), flush=True)
+    print(f"\nmaterials {args.materials}; PDL stresses in kPa: von Mises max, s3 min, s1 max")
+    print(f"{'deck':30s} {'solver':6s} {'time s':>7s} {'max|u| um':>10s} {'PDL vM':>7s} {'PDL s3':>8s} {'PDL s1':>7s}")
     for r in rows:
-        print(f"{r['deck']:32s} {r['febio_s']:8.1f} {r['febio_mb']:6.0f} {r['u_febio_um']:9.4f}/{r['u_ours_um']:<9.4f} "
-              f"{100 * r['du_rel']:7.3f}% {r['pdl_vm_febio_kPa']:8.2f}/{r['pdl_vm_ours_kPa']:<8.2f} "
-              f"{r['pdl_s3_febio_kPa']:8.2f}/{r['pdl_s3_ours_kPa']:<8.2f} {r['pdl_s1_febio_kPa']:8.2f}/{r['pdl_s1_ours_kPa']:<8.2f} "
-              f"{100 * r['pdl_rel']:6.2f}%")
+        print(f"{r['deck']:30s} {'ours':6s} {r['ours_s']:7.1f} {r['u_ours_um']:10.4f} {_pdl(r['ours'])}")
+        if febio:
+            print(f"{'':30s} {'FEBio':6s} {r['febio_s']:7.1f} {r['u_febio_um']:10.4f} {_pdl(r['febio'])}")
     for r in rows:
-        ok = r["febio_s"] <= 60 and r["du_rel"] <= 0.01 and r["pdl_rel"] <= 0.05
-        print(f"{r['deck']}: {'meets' if ok else 'MISSES'} the goal (<= 60 s, du <= 1 %, PDL <= 5 %); largest "
-              f"difference {100 * r['largest']['relative_difference']:.2f} % ({r['largest']['what']})")
+        if febio:
+            ok = r["febio_s"] <= 60 and r["du_rel"] <= 0.01 and r["pdl_rel"] <= 0.05
+            print(f"{r['deck']}: {'meets' if ok else 'MISSES'} the goal (<= 60 s, du <= 1 %, PDL <= 5 %): du "
+                  f"{100 * r['du_rel']:.3f} %, PDL {100 * r['pdl_rel']:.2f} %; largest difference "
+                  f"{100 * r['largest']['relative_difference']:.2f} % ({r['largest']['what']})")
 
 
 if __name__ == "__main__":
