@@ -342,7 +342,8 @@ def _read_landmarks(source: str, member: Member) -> tuple[dict, str | None]:
             return {}, str(exc)
     own = _tooth_landmarks(points, member)
     if not own:
-        return {}, f"no landmarks {where} (tooth {member.tooth}: names '{member.tooth}/NAME')"
+        plain = " or plain names" if len(member.record.teeth) == 1 else ""
+        return {}, f"no landmarks {where} (tooth {member.tooth}: '{member.tooth}/NAME'{plain})"
     return own, None
 
 
