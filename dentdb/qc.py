@@ -44,6 +44,13 @@ MAX_PULP_SHARE = (0.15, 0.30)  # warn, fail: pulp volume over tooth volume
 MIN_PULP_IN_DENTINE = (0.7, 0.5)  # warn, fail: share of the pulp's boundary that touches dentine
 MIN_ENAMEL_AT_CROWN = 0.85  # share of a tooth's enamel in the crown half along its long axis
 MIN_BONE_SHARE = 0.01  # of the non-background volume, for kinds that have bone
+MIN_ROOT_IN_BONE = (0.6, 0.4)  # warn, fail: share of the 1 mm shell around a root's half that is
+# bone or PDL, for kinds that have bone (a socket holds the root)
+MIN_PULP_SHARE = 0.002  # a tooth with (almost) no pulp: unresolved or misnamed (warn)
+# classes that segmentation trades by context, not by gray value: their label shares are compared
+# with the mixture weights as one group (dentine/cortical bone by the PDL; pulp and PDL carved out
+# of the dark classes)
+CONTEXT_GROUPS = ((L.DENTINE, L.CORTICAL_BONE), (L.BASE, L.SOFT_TISSUE, L.TRABECULAR_BONE, L.PULP))
 CLASS_SHARE_TOLERANCE = (0.5, 0.02)  # relative and absolute disagreement of label and mixture shares
 KINDS_WITH_BONE = ("bone_block", "jaw")
 KINDS_WITHOUT_TEETH = ("head_ct",)
@@ -111,7 +118,7 @@ def check_segmentation(labels: np.ndarray, instances: np.ndarray, teeth: list, g
     labels = np.asarray(labels)
     _check_tooth_count(report, teeth, specimen_kind, expected_tooth_types)
     for tooth in teeth:
-        _check_tooth(report, tooth, labels, instances, geometry)
+        _check_tooth(report, tooth, labels, instances, geometry, specimen_kind in KINDS_WITH_BONE)
     _check_bone(report, labels, specimen_kind)
     if segmentation is not None:
         _check_class_shares(report, labels, segmentation)
@@ -139,7 +146,7 @@ def _tooth_crop(tooth: dict, labels: np.ndarray, instances: np.ndarray):
 
 
 def _check_tooth(report: QualityReport, tooth: dict, labels: np.ndarray, instances: np.ndarray,
-                 geometry) -> None:
+                 geometry, in_bone: bool = False) -> None:
     name = f"tooth {tooth['index']}" + (f" ({tooth['tooth_type']})" if tooth.get("tooth_type") else "")
     crop, mine = _tooth_crop(tooth, labels, instances)
     tooth_labels = np.where(mine, crop, 0)
@@ -160,6 +167,9 @@ def _check_tooth(report: QualityReport, tooth: dict, labels: np.ndarray, instanc
         level = "fail" if pulp_share > MAX_PULP_SHARE[1] else "warn"
         report.add(level, f"{name}: pulp is {100 * pulp_share:.0f} % of the tooth (real pulps: "
                           f"2-10 %)")
+    if pulp_share < MIN_PULP_SHARE:
+        report.add("warn", f"{name}: pulp is {100 * pulp_share:.2f} % of the tooth (every tooth has "
+                           "a pulp: unresolved at this voxel size, or misnamed)")
     if pulp.sum() >= 8:
         # the pulp's outer boundary: which labels lie just outside it
         shell = ndimage.binary_dilation(pulp) & ~pulp
@@ -185,7 +195,31 @@ def _check_tooth(report: QualityReport, tooth: dict, labels: np.ndarray, instanc
         if share < MIN_ENAMEL_AT_CROWN:
             report.add("warn", f"{name}: enamel is spread along the tooth ({100 * share:.0f} % at "
                                "one end; a crown caps one end)")
+        if in_bone:
+            _check_socket(report, name, measures, tooth, labels, instances, geometry, axis_kji,
+                          spacing_kji, crown_cut, crown_up=top >= 0.5)
     report.measures.setdefault("teeth", []).append({"index": tooth["index"], **measures})
+
+
+def _check_socket(report, name, measures, tooth, labels, instances, geometry, axis_kji,
+                  spacing_kji, crown_cut, crown_up: bool, shell_mm: float = 1.0) -> None:
+    """The root half of a tooth in bone sits in a socket: the shell ``shell_mm`` around it is
+    bone or PDL, not wax, soft tissue outside a socket, or air (a misnamed bone class)."""
+    reach = int(np.ceil(shell_mm / float(min(geometry.spacing))))
+    box = tuple(slice(max(lo - reach - 1, 0), hi + reach + 1) for lo, hi in tooth["bbox"])
+    mine = instances[box] == tooth["index"]
+    shell = ndimage.binary_dilation(mine, iterations=reach) & (instances[box] == 0)
+    heights = ((np.argwhere(shell) + [b.start for b in box]) * spacing_kji) @ axis_kji
+    root_side = heights < crown_cut if crown_up else heights > crown_cut
+    around = labels[box][shell][root_side]
+    if around.size < 20:
+        return
+    in_socket = float(np.mean(np.isin(around, L.BONE_CLASSES + (L.SOFT_TISSUE,))))
+    measures["root_in_bone"] = round(in_socket, 3)
+    if in_socket < MIN_ROOT_IN_BONE[0]:
+        level = "fail" if in_socket < MIN_ROOT_IN_BONE[1] else "warn"
+        report.add(level, f"{name}: only {100 * in_socket:.0f} % of the tissue around its root is "
+                          "bone or PDL (a root sits in a socket)")
 
 
 def _check_bone(report: QualityReport, labels: np.ndarray, kind: str | None) -> None:
@@ -205,14 +239,23 @@ def _check_class_shares(report: QualityReport, labels: np.ndarray, segmentation:
     weights = np.asarray(segmentation.get("weights", []), float)
     if not codes or len(codes) != len(weights):
         return
-    counts = np.bincount(labels.reshape(-1), minlength=max(codes) + 1).astype(float)
+    counts = np.bincount(labels.reshape(-1), minlength=max(max(codes), len(L.NAMES)) + 1).astype(float)
     shares = counts / max(counts.sum(), 1.0)
     relative, absolute = CLASS_SHARE_TOLERANCE
+    weights = weights / max(weights.sum(), 1e-12)
+    groups = {}  # a class alone, or the context group it belongs to
+    for code, weight in zip(codes, weights):
+        group = next((g for g in CONTEXT_GROUPS if code in g), (code,))
+        members = group if len(group) == 1 else tuple(c for c in group if c in codes or c == L.PULP
+                                                      or c == L.SOFT_TISSUE)
+        entry = groups.setdefault(members, 0.0)
+        groups[members] = entry + float(weight)
     found = {}
-    for code, weight in zip(codes, weights / max(weights.sum(), 1e-12)):
-        share = float(shares[code]) if code < len(shares) else 0.0
-        found[L.NAMES.get(code, str(code))] = {"labels": round(share, 4), "mixture": round(float(weight), 4)}
+    for members, weight in groups.items():
+        share = float(sum(shares[c] for c in members))
+        name = "+".join(L.NAMES.get(c, str(c)) for c in members)
+        found[name] = {"labels": round(share, 4), "mixture": round(weight, 4)}
         if abs(share - weight) > max(absolute, relative * weight):
-            report.add("warn", f"{L.NAMES.get(code, code)}: {100 * share:.1f} % of the voxels "
-                               f"labelled, the histogram fit gives {100 * weight:.1f} %")
+            report.add("warn", f"{name}: {100 * share:.1f} % of the voxels labelled, the histogram "
+                               f"fit gives {100 * weight:.1f} %")
     report.measures["class_shares"] = found

@@ -61,6 +61,7 @@ DEFAULT_PARAMS = {
     "n_classes": None,  # with no kind/names: fixed count, or None for BIC over bic_range
     "bic_range": (2, 8),
     "bic_tolerance": 1e-3,  # relative BIC margin within which fewer classes are preferred
+    "extra_air_classes": 2,  # with a kind: classes added when the fit puts a tissue class on air
     "metal": "auto",  # True, False or "auto" (extra class kept when BIC and the gap say so)
     "metal_gap_ratio": 0.6,  # metal: top gap over the gray-value range of the tissues below it
     "metal_outlier_ratio": 2.0,  # ... and over the largest gap between neighbouring tissues
@@ -313,16 +314,47 @@ def _names_for_count(k: int) -> list[str]:
     return ["background"] + _middle_names(k - 3) + ["dentine", "enamel"]
 
 
-def _select_mixture(centres, counts, p: dict) -> tuple[dict, list[str], dict]:
-    """Fit the mixture with the class set implied by ``p``; returns (fit, names, diagnostics)."""
+def _checked_kind(kind: str) -> str:
+    if kind not in CLASS_SETS:
+        raise ValueError(f"params['specimen_kind']={kind!r}: expected one of {sorted(CLASS_SETS)}")
+    return kind
+
+
+def _select_mixture(centres, counts, p: dict, air_scale=None) -> tuple[dict, list[str], dict]:
+    """Fit the mixture with the class set implied by ``p``; returns (fit, names, diagnostics).
+
+    With ``air_scale = (air, bright)`` (gray values of the field-of-view border and of the
+    brightest tissue) and a specimen kind, a fit that spends a second class on air (cupping, an
+    uneven air level) is refitted with one more class, up to ``extra_air_classes`` times, and the
+    classes at air level are all named background: naming by rank alone would shift every tissue
+    name by one.
+    """
     diag: dict = {}
+
+    def fitted(k):
+        return fit_histogram_mixture(centres, counts, k, partial_volume=p["partial_volume"],
+                                     max_iter=p["max_iter"], tol=p["tol"])
+
+    absorb_air = p["specimen_kind"] is not None and p["class_names"] is None and air_scale is not None
+
+    def with_air_classes(names, n_top):
+        """Fit ``names`` plus ``n_top`` classes above them; while the fit spends more classes on
+        air than the names have, refit with as many more (the tissues keep a class each)."""
+        n_air = 1
+        fit = fitted(len(names) + n_top)
+        for _ in range(int(p["extra_air_classes"]) if absorb_air else 0):
+            level = (fit["means"] - air_scale[0]) / max(air_scale[1] - air_scale[0], 1e-9)
+            at_air = max(1, int(np.sum(level < KIND_RULES["foreground_level"])))
+            if at_air <= n_air:
+                break
+            n_air = at_air
+            fit = fitted(len(names) - 1 + n_air + n_top)
+        return fit, ["background"] * n_air + names[1:]
+
     if p["class_names"] is not None:
         names = list(p["class_names"])
     elif p["specimen_kind"] is not None:
-        if p["specimen_kind"] not in CLASS_SETS:
-            raise ValueError(f"params['specimen_kind']={p['specimen_kind']!r}: expected one of "
-                             f"{sorted(CLASS_SETS)}")
-        names = list(CLASS_SETS[p["specimen_kind"]])
+        names = list(CLASS_SETS[_checked_kind(p["specimen_kind"])])
     elif p["n_classes"] is not None:
         names = _names_for_count(int(p["n_classes"]))
     else:
@@ -342,14 +374,12 @@ def _select_mixture(centres, counts, p: dict) -> tuple[dict, list[str], dict]:
             raise ValueError(f"params['class_names']: unknown class {name!r}; use dentdb.labels names")
     if "metal" in names:
         raise ValueError("params['class_names']: leave 'metal' out; it is controlled by params['metal']")
-    k = len(names)
-    base_fit = fit_histogram_mixture(centres, counts, k, partial_volume=p["partial_volume"],
-                                     max_iter=p["max_iter"], tol=p["tol"])
+    base_fit, base_names = with_air_classes(names, 0)
+    diag["air_classes"] = int(sum(n == "background" for n in base_names))
     # with fewer than three tissues there is no gap pattern to call an outlier against
     if p["metal"] is False or (p["metal"] == "auto" and len(names) < 3):
-        return base_fit, names, diag
-    metal_fit = fit_histogram_mixture(centres, counts, k + 1, partial_volume=p["partial_volume"],
-                                      max_iter=p["max_iter"], tol=p["tol"])
+        return base_fit, base_names, diag
+    metal_fit, metal_names = with_air_classes(names, 1)
     # metal = an outlier: the top class of the fit with a spare class stands further above the
     # next than any two neighbouring tissues are apart (a spare class splitting a tissue does not)
     # and stands above the brightest tissue by a good part of the whole tissue range
@@ -364,8 +394,9 @@ def _select_mixture(centres, counts, p: dict) -> tuple[dict, list[str], dict]:
                                        and metal_fit["bic"] < base_fit["bic"])
     diag["metal_found"] = bool(has_metal)
     if has_metal:
-        return metal_fit, names + ["metal"], diag
-    return base_fit, names, diag
+        diag["air_classes"] = int(sum(n == "background" for n in metal_names))
+        return metal_fit, metal_names + ["metal"], diag
+    return base_fit, base_names, diag
 
 
 # --------------------------------------------------------------------------------------------------
@@ -863,7 +894,7 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
         # how the kind was chosen shapes every label: recorded with the evidence
         p["specimen_kind_inferred"] = None if inferred is None else {"kind": inferred.kind,
                                                                      **inferred.evidence}
-    fit, names, diag = _select_mixture(centres, counts, p)
+    fit, names, diag = _select_mixture(centres, counts, p, _air_and_bright(y))
     means, variances, weights = fit["means"], fit["variances"], fit["weights"]
     n_classes = len(names)
     cost = _cost_table(centres, means, variances, weights)
@@ -968,6 +999,7 @@ KIND_RULES = {
     "mold_dense_spread": 0.12,  # ... with no enamel/dentine contrast (10th-90th percentile span)
     "head_soft_share": 0.5,  # clinical CT: soft tissue (-250..150 HU) is most of the body
     "bone_mid_share": 0.2,  # bone: tissue clearly above the mounting medium around the teeth
+    "texture_mm": 0.6,  # Gaussian averaging of the gray values the bone test reads
     "bone_mid_step": 0.06,  # ... at least this far above the low material (10th percentile)
     "bone_enclosed_ratio": 0.3,  # or: non-dense tissue enclosed by a dense shell, per dense voxel
     "arch_solidity": 0.75,  # projected on its main plane, an arch fills little of its convex hull
@@ -985,6 +1017,19 @@ def _coarse(volume) -> tuple[np.ndarray, np.ndarray]:
     cut = y[: shape[0] * step[0], : shape[1] * step[1], : shape[2] * step[2]]
     blocks = cut.reshape(shape[0], step[0], shape[1], step[1], shape[2], step[2])
     return blocks.mean(axis=(1, 3, 5)), spacing * step
+
+
+def _air_and_bright(y: np.ndarray) -> tuple[float, float]:
+    """Air (median of the field-of-view border) and brightest tissue (97th percentile of what is
+    clearly above air; a small metal outlier does not move it) gray values of a scan."""
+    border = np.concatenate([y[[0, -1]].ravel(), y[:, [0, -1]].ravel(), y[:, :, [0, -1]].ravel()])
+    air = float(np.median(border))
+    sample = y[::2, ::2, ::2] if y.size > 8_000_000 else y
+    top = float(np.percentile(sample, 99.9))
+    if top <= air:
+        raise ValueError("nothing in the scan is brighter than the field-of-view border")
+    rough = sample[sample > air + 0.1 * (top - air)]
+    return air, float(np.percentile(rough, 97)) if rough.size else top
 
 
 def _hu_calibrated(header: dict) -> bool:
@@ -1042,13 +1087,7 @@ def infer_specimen_kind(volume: Volume) -> KindInference:
     """
     r = KIND_RULES
     y, spacing = _coarse(volume)
-    border = np.concatenate([y[[0, -1]].ravel(), y[:, [0, -1]].ravel(), y[:, :, [0, -1]].ravel()])
-    air = float(np.median(border))
-    top = float(np.percentile(y, 99.9))
-    if top <= air:
-        raise ValueError("infer_specimen_kind: nothing brighter than the field-of-view border")
-    rough = y > air + 0.1 * (top - air)
-    bright = float(np.percentile(y[rough], 97)) if rough.any() else top
+    air, bright = _air_and_bright(y)
     z = (y - air) / max(bright - air, 1e-6)
     fg = z > r["foreground_level"]
     dense = z > r["dense_level"]
@@ -1074,11 +1113,13 @@ def infer_specimen_kind(volume: Volume) -> KindInference:
         return decided("head_ct", "HU-calibrated CT whose foreground is mostly soft tissue")
     if dense_share > r["mold_dense_share"] and dense_spread < r["mold_dense_spread"]:
         return decided("mold", "one dense material without enamel/dentine contrast")
-    # tissue away from edges (partial volume at tooth and air surfaces is neither wax nor bone)
-    inner = fg & ~dense & ~ndimage.binary_dilation(dense) & ~ndimage.binary_dilation(~fg)
+    # tissue away from edges (partial volume at tooth and air surfaces is neither wax nor bone),
+    # gray values averaged over about a millimetre so that noise cannot fake a mid-level tissue
+    inner = fg & ~dense & ~ndimage.binary_dilation(dense, iterations=2) & ~ndimage.binary_dilation(~fg, iterations=2)
+    z_mean = ndimage.gaussian_filter(z, r["texture_mm"] / spacing)
     # the low material (wax, soft tissue) is the lower end of that tissue; bone stands above it
-    low_level = float(np.percentile(z[inner], 10)) if inner.any() else 0.0
-    mid = inner & (z > low_level + r["bone_mid_step"])
+    low_level = float(np.percentile(z_mean[inner], 10)) if inner.any() else 0.0
+    mid = inner & (z_mean > low_level + r["bone_mid_step"])
     mid_share = float(mid.sum()) / max(int((fg & ~dense).sum()), 1)
     shell = ndimage.binary_closing(dense, iterations=1)
     enclosed = ndimage.binary_fill_holes(shell) & ~dense

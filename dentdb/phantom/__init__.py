@@ -11,11 +11,12 @@ from .anatomy import (PARAM_NAMES, PARAM_TABLE, STRUCTURES, TOOTH_TYPES, sample_
                       tooth_landmarks, tooth_mesh, tooth_signed_distance)
 from .io import MANIFEST_COLUMNS, generate_population, load_specimen, load_truth, write_specimen
 from .preview import render_preview
-from .specimen import ARCH_TYPES, SPECIMEN_KINDS, Specimen, ToothTruth, make_specimen
+from .specimen import (ARCH_TYPES, GRAY_DTYPES, METAL_KINDS, SPECIMEN_KINDS, Specimen, ToothTruth,
+                       make_specimen, random_acquisition)
 
 __all__ = [
     "PARAM_NAMES", "PARAM_TABLE", "STRUCTURES", "TOOTH_TYPES", "sample_tooth_params",
     "tooth_landmarks", "tooth_mesh", "tooth_signed_distance", "make_specimen", "Specimen",
-    "ToothTruth", "SPECIMEN_KINDS", "ARCH_TYPES", "write_specimen", "generate_population",
+    "ToothTruth", "SPECIMEN_KINDS", "ARCH_TYPES", "METAL_KINDS", "GRAY_DTYPES", "random_acquisition", "write_specimen", "generate_population",
     "load_truth", "load_specimen", "MANIFEST_COLUMNS", "render_preview",
 ]

@@ -55,7 +55,7 @@ def apply_scanner(image: np.ndarray, spacing_kji, rng: np.random.Generator, *,
                   psf_fwhm_mm: float, noise_sigma: float, cupping: float, ring: bool,
                   trabecular_fraction: np.ndarray, trabecular_value: float,
                   trabecular_contrast: float = 0.35, noise_corr_mm: float = 0.1,
-                  metal_mask: np.ndarray | None = None) -> np.ndarray:
+                  metal_mask: np.ndarray | None = None, streak_amplitude: float = 500.0) -> np.ndarray:
     """Turn a partial-volume class image into a CBCT-like reconstruction (in place, float32).
 
     Parameters
@@ -81,6 +81,8 @@ def apply_scanner(image: np.ndarray, spacing_kji, rng: np.random.Generator, *,
         Gaussian correlation length of the noise.
     metal_mask : ndarray of bool, optional
         Metal voxels; each axial slice through metal gets streaks radiating from it.
+    streak_amplitude : float
+        Peak gray-value swing of the streaks next to a large metal cross-section.
     """
     spacing = np.asarray(spacing_kji, dtype=float)
     if trabecular_fraction is not None and trabecular_fraction.any():
@@ -104,7 +106,7 @@ def apply_scanner(image: np.ndarray, spacing_kji, rng: np.random.Generator, *,
             rings += rng.normal(0.0, 40.0) * np.exp(-0.5 * ((r - radius) / 0.15) ** 2)
         image += rings.astype(np.float32)[None]
     if metal_mask is not None and metal_mask.any():
-        _metal_streaks(image, metal_mask, spacing, rng)
+        _metal_streaks(image, metal_mask, spacing, rng, amplitude=streak_amplitude)
     noise = rng.standard_normal(image.shape, dtype=np.float32)
     if noise_corr_mm > 0:
         ndimage.gaussian_filter(noise, noise_corr_mm / spacing, output=noise)

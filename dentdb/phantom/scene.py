@@ -180,6 +180,12 @@ class Scene:
                 continue
             if kind == "restoration":
                 d = np.minimum(d, np.linalg.norm(q - centre, axis=1) - radius)
+            elif kind == "post":  # a cylinder along the tooth axis, half-length half[2]
+                dq = q - centre
+                d = np.minimum(d, np.maximum(np.hypot(dq[:, 0], dq[:, 1]) - radius,
+                                             np.abs(dq[:, 2]) - half[2]))
+            elif kind == "crown":  # the enamel cap replaced (classify does it); no solid of its own
+                continue
             else:
                 d = np.minimum(d, rounded_box(q, centre, half, radius))
         return d
@@ -259,6 +265,8 @@ class Scene:
                 pulp = np.full(len(idx), np.inf)
                 pulp[core < 0] = tf.pulp(qm[core < 0])
                 tissue[pulp < 0] = L.PULP
+                if any(kind == "crown" for i, kind, *_ in self.metal if i == tooth.index):
+                    tissue[tissue == L.ENAMEL] = L.METAL  # a full-coverage crown over the dentine
                 lab[idx] = tissue
                 # the enamel offset steepens near the CEJ: a conservative Lipschitz factor of 3
                 c[mine] = np.minimum(c[mine], np.minimum(np.abs(core) / 3.0, np.abs(pulp)))
@@ -267,8 +275,8 @@ class Scene:
             if self.metal:
                 dm = self.metal_distance(tooth, q)
                 hit = dm < 0
-                if any(kind == "restoration" for i, kind, *_ in self.metal if i == tooth.index):
-                    # a restoration replaces tooth substance only
+                if any(kind in ("restoration", "post") for i, kind, *_ in self.metal if i == tooth.index):
+                    # a filling or a post replaces tooth substance only
                     hit &= d < 0
                 lab[sel[hit]] = L.METAL
                 c = np.minimum(c, np.abs(dm))

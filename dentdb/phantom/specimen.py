@@ -22,8 +22,8 @@ from .anatomy import _surface_along, tooth_landmarks, tooth_mesh, tooth_shape
 from .anatomy import TOOTH_TYPES, sample_tooth_params, tooth_signed_distance
 from .scene import _TOOTH_CLEARANCE_MM, Arch, PosedTooth, Scene, affine_points
 
-__all__ = ["Specimen", "ToothTruth", "make_specimen", "SPECIMEN_KINDS", "ARCH_TYPES",
-           "SPECIMEN_STRUCTURES"]
+__all__ = ["Specimen", "ToothTruth", "make_specimen", "random_acquisition", "SPECIMEN_KINDS",
+           "ARCH_TYPES", "SPECIMEN_STRUCTURES", "METAL_KINDS", "GRAY_DTYPES"]
 
 SPECIMEN_KINDS = ("teeth_on_wax", "bone_block", "jaw", "mold")
 _TOOTH_STRUCTURES = ("tooth", "enamel", "dentine", "pulp", "dentine_core")
@@ -228,14 +228,36 @@ def _arch_teeth(shapes, subject_rng, arch: Arch, repair: str, contact: bool) -> 
     return teeth
 
 
+# Restorations by material: the solid they make and their gray value (uncalibrated CBCT scale).
+# Amalgam is the default filling ("restoration"); composite lies a little above enamel.
+METAL_KINDS = {
+    "restoration": ("restoration", (7000.0, 9000.0)),
+    "amalgam": ("restoration", (7000.0, 9000.0)),
+    "composite": ("restoration", None),  # enamel + U(150, 500), drawn per specimen
+    "gold_crown": ("crown", (9000.0, 12000.0)),
+    "titanium_post": ("post", (3800.0, 5000.0)),
+    "bracket": ("bracket", (7000.0, 9000.0)),
+}
+
+
 def _metal_parts(teeth: list, metal) -> list:
     if metal is False or metal is None:
         return []
     kind = "restoration" if metal is True else metal
-    if kind not in ("restoration", "bracket"):
-        raise ValueError(f"metal must be False, True, 'restoration' or 'bracket', got {metal!r}")
+    if kind not in METAL_KINDS:
+        raise ValueError(f"metal must be False, True or one of {', '.join(METAL_KINDS)}, got {metal!r}")
+    solid = METAL_KINDS[kind][0]
     parts = []
-    if kind == "restoration":
+    if solid in ("crown", "post"):
+        posterior = [t for t in teeth if "molar" in t.shape.tooth_type or "premolar" in t.shape.tooth_type]
+        t = (posterior or teeth)[0]
+        p = t.shape.params
+        if solid == "crown":
+            parts.append((t.index, "crown", np.zeros(3), None, 0.0))
+        else:  # from the pulp chamber 7 mm down the canal, 1.2 mm wide
+            parts.append((t.index, "post", np.array([0.0, 0.0, -3.5]), np.array([0.0, 0.0, 3.5]), 0.6))
+        return parts
+    if solid == "restoration":
         # an occlusal filling in the first posterior tooth (the first tooth if none)
         posterior = [t for t in teeth if "molar" in t.shape.tooth_type or "premolar" in t.shape.tooth_type]
         t = (posterior or teeth)[0]
@@ -398,12 +420,62 @@ def _partial_volume(scene: Scene, vol: Volume, labels: np.ndarray, mixed: np.nda
     return image, trab
 
 
+# Integer ranges of stored gray values (12-bit as CBCT detectors give them, 16-bit containers).
+GRAY_DTYPES = {"float32": None, "int16": (-32768, 32767), "uint16": (0, 65535),
+               "int12": (-2048, 2047), "uint12": (0, 4095)}
+
+
+def _stored_gray_values(image: np.ndarray, gain: float, offset: float, gray_dtype: str) -> np.ndarray:
+    """``gain * image + offset``, rounded and clipped to ``gray_dtype``'s range (float32 out)."""
+    if gain != 1.0 or offset != 0.0:
+        image = image * np.float32(gain) + np.float32(offset)
+    limits = GRAY_DTYPES[gray_dtype]
+    if limits is not None:
+        image = np.clip(np.rint(image), *limits)
+    return image.astype(np.float32, copy=False)
+
+
+def random_acquisition(rng: np.random.Generator, kind: str, spacing_range=(0.2, 0.4)) -> dict:
+    """Randomised scanner and specimen options for :func:`make_specimen` (keyword arguments).
+
+    Gain 0.3-3 and offset -1500..+3000 (gray values far from HU, signed or unsigned, 12- or
+    16-bit storage when they fit), noise 20-150, cupping 0-0.12, a third of the specimens with
+    metal of one kind, one in five cut by the field of view, anisotropic voxels within
+    ``spacing_range`` mm (the slice spacing up to 1.5 times the in-plane size), tooth types,
+    counts and contact varied for rows of teeth.
+    """
+    gain = float(np.exp(rng.uniform(np.log(0.3), np.log(3.0))))
+    offset = float(rng.uniform(-1500.0, 3000.0))
+    low, high = gain * -1100.0 + offset, gain * 12000.0 + offset
+    fits = [d for d, lim in GRAY_DTYPES.items() if lim is None or (lim[0] <= low and high <= lim[1])]
+    in_plane = float(rng.uniform(*spacing_range))
+    spacing = (in_plane, in_plane, float(np.clip(in_plane * rng.uniform(1.0, 1.5), *spacing_range)))
+    metal = False
+    if kind != "mold" and rng.uniform() < 1 / 3:
+        metal = str(rng.choice([m for m in METAL_KINDS if m not in ("restoration", "bracket")]))
+    options = {"gain": gain, "offset": offset, "gray_dtype": str(rng.choice(fits)),
+               "noise_sigma": float(rng.uniform(20.0, 150.0)), "cupping": float(rng.uniform(0.0, 0.12)),
+               "spacing": spacing, "metal": metal,
+               "fov_cut": float(rng.uniform(0.05, 0.15)) if rng.uniform() < 0.2 else 0.0}
+    if kind == "bone_block":
+        n = int(rng.integers(1, 4))
+        options["tooth_types"] = tuple(str(t) for t in rng.choice(["mandibular_premolar", "mandibular_molar",
+                                                                   "mandibular_canine"], n))
+        options["contact"] = bool(rng.uniform() < 0.3)
+    elif kind == "teeth_on_wax":
+        options["tooth_types"] = (str(rng.choice(["mandibular_molar", "maxillary_molar",
+                                                 "mandibular_premolar", "maxillary_canine"])),)
+    return options
+
+
 def make_specimen(kind: str = "teeth_on_wax", tooth_types=None, seed: int = 0,
                   spacing=(0.2, 0.2, 0.2), noise_sigma: float = 60.0, metal=False, *,
                   subject_seed: int | None = None, repair: str = "pre", jaw: str | None = None,
                   contact: bool = False, spread: float = 1.0, tooth_params: list | None = None,
                   supersample: int = 2, psf_fwhm_mm: float = 0.4, cupping: float | None = None,
-                  ring: bool = False, direction=None, margin_mm: float = 1.5) -> Specimen:
+                  ring: bool = False, direction=None, margin_mm: float = 1.5,
+                  gain: float = 1.0, offset: float = 0.0, gray_dtype: str = "float32",
+                  streak_amplitude: float | None = None, fov_cut: float = 0.0) -> Specimen:
     """Generate one synthetic CBCT specimen with exact ground truth.
 
     Parameters
@@ -422,9 +494,12 @@ def make_specimen(kind: str = "teeth_on_wax", tooth_types=None, seed: int = 0,
         Voxel size ``(di, dj, dk)`` mm (anisotropic allowed).
     noise_sigma : float
         Noise standard deviation in gray values (CBCT: 40-80).
-    metal : bool or {"restoration", "bracket"}
-        ``True``/``"restoration"``: an occlusal filling in the first posterior tooth;
-        ``"bracket"``: an orthodontic bracket on every tooth. Metal adds streak artifacts.
+    metal : bool or str
+        ``True``/``"restoration"``/``"amalgam"``: an occlusal filling in the first posterior
+        tooth; ``"composite"``: the same filling a little brighter than enamel;
+        ``"gold_crown"``: that tooth's enamel replaced by a gold crown; ``"titanium_post"``: a post
+        7 mm down its canal; ``"bracket"``: an orthodontic bracket on every tooth (see
+        :data:`METAL_KINDS`). Metal adds streak artifacts.
     subject_seed : int, optional
         Subject stream (shapes, arch, malalignment, demographics); defaults to ``seed``.
     repair : {"pre", "post"}
@@ -450,6 +525,17 @@ def make_specimen(kind: str = "teeth_on_wax", tooth_types=None, seed: int = 0,
         Grid axes (columns = LPS directions of i, j, k; orthonormal, right-handed); identity when None.
     margin_mm : float
         Air margin around the specimen.
+    gain, offset : float
+        Scanner calibration: stored gray value = ``gain * value + offset`` (values are not HU
+        unless gain 1 and offset 0).
+    gray_dtype : {"float32", "int16", "uint16", "int12", "uint12"}
+        Gray values as a scanner stores them: rounded and clipped to the integer range (12-bit:
+        0..4095 or -2048..2047), see :data:`GRAY_DTYPES`; float32 keeps them exact.
+    streak_amplitude : float, optional
+        Peak gray-value swing of the metal streaks (before ``gain``); default by metal kind.
+    fov_cut : float
+        Share (0 to 0.5) of the grid removed at its high-i end: a field of view that cuts the
+        specimen (teeth, bone) at its border. Truth arrays are cut alike.
 
     Returns
     -------
@@ -465,8 +551,15 @@ def make_specimen(kind: str = "teeth_on_wax", tooth_types=None, seed: int = 0,
         "spread": float(spread), "tooth_params": tooth_params, "supersample": int(supersample),
         "psf_fwhm_mm": float(psf_fwhm_mm), "cupping": cupping, "ring": bool(ring),
         "direction": None if direction is None else np.asarray(direction, dtype=float).tolist(),
-        "margin_mm": float(margin_mm),
+        "margin_mm": float(margin_mm), "gain": float(gain), "offset": float(offset),
+        "gray_dtype": gray_dtype, "streak_amplitude": streak_amplitude, "fov_cut": float(fov_cut),
     }
+    if gray_dtype not in GRAY_DTYPES:
+        raise ValueError(f"gray_dtype must be one of {', '.join(GRAY_DTYPES)}, got {gray_dtype!r}")
+    if not 0.0 <= fov_cut <= 0.5:
+        raise ValueError(f"fov_cut must lie in [0, 0.5], got {fov_cut}")
+    if gain == 0:
+        raise ValueError("gain must not be 0")
     if kind not in SPECIMEN_KINDS:
         raise ValueError(f"kind {kind!r} is not one of {', '.join(SPECIMEN_KINDS)}")
     if repair not in ("pre", "post"):
@@ -515,20 +608,39 @@ def make_specimen(kind: str = "teeth_on_wax", tooth_types=None, seed: int = 0,
     labels, instances, mixed = _classify_grid(scene, grid)
 
     intensities = imaging.draw_intensities(image_rng)
+    metal_kind = "restoration" if metal is True else metal
+    if metal_kind and metal_kind not in ("restoration", "bracket"):
+        # a stream of its own: the original options keep drawing exactly what they drew
+        material_rng = np.random.default_rng(np.random.SeedSequence([seed, 7003]))
+        value_range = METAL_KINDS[metal_kind][1]
+        intensities["metal"] = (intensities["enamel"] + float(material_rng.uniform(150.0, 500.0))
+                                if value_range is None else float(material_rng.uniform(*value_range)))
+    if streak_amplitude is None:
+        streak_amplitude = 500.0
+        if metal_kind and metal_kind not in ("restoration", "bracket"):
+            # streaks grow with the metal's attenuation above enamel (composite: hardly any)
+            streak_amplitude = float(np.clip(0.1 * (intensities["metal"] - intensities["enamel"]), 0.0, 700.0))
     table = imaging.intensity_table(intensities)
     image, trab = _partial_volume(scene, grid, labels, mixed, table, supersample)
     cupping = float(image_rng.uniform(0.02, 0.08)) if cupping is None else float(cupping)
     imaging.apply_scanner(image, spacing[::-1], image_rng, psf_fwhm_mm=psf_fwhm_mm,
                           noise_sigma=noise_sigma, cupping=cupping, ring=ring,
                           trabecular_fraction=trab, trabecular_value=intensities["trabecular_bone"],
-                          metal_mask=(labels == L.METAL) if scene.metal else None)
+                          metal_mask=(labels == L.METAL) if scene.metal else None,
+                          streak_amplitude=streak_amplitude)
+    if fov_cut > 0:
+        keep = image.shape[2] - int(round(fov_cut * image.shape[2]))
+        image, labels, instances = (a[:, :, :keep].copy() for a in (image, labels, instances))
+    image = _stored_gray_values(image, gain, offset, gray_dtype)
     params = {
         "arguments": arguments,  # make_specimen(**arguments) regenerates this specimen
         "kind": kind, "tooth_types": list(tooth_types), "seed": int(seed), "subject_seed": subject_seed,
         "spacing": list(spacing), "noise_sigma": float(noise_sigma), "metal": metal, "repair": repair,
         "jaw": jaw, "contact": bool(contact), "spread": float(spread), "supersample": int(supersample),
         "psf_fwhm_mm": float(psf_fwhm_mm), "cupping": cupping, "ring": bool(ring),
-        "direction": direction.tolist(), "margin_mm": float(margin_mm), "pdl_mm": scene.pdl_mm,
+        "direction": direction.tolist(), "margin_mm": float(margin_mm), "gain": float(gain),
+        "offset": float(offset), "gray_dtype": gray_dtype, "streak_amplitude": float(streak_amplitude),
+        "fov_cut": float(fov_cut), "pdl_mm": scene.pdl_mm,
         "cortical_mm": scene.cortical_mm, "lamina_dura_mm": scene.lamina_dura_mm, "field_step_mm": scene.field_step,
         "tooth_params": [dict(s.params) for s in shapes],
     }

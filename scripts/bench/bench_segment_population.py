@@ -1,0 +1,136 @@
+"""Benchmark: segmentation of randomised phantom specimens from the image alone.
+
+N specimens per kind (teeth on wax, bone block, jaw), each with randomised scanner and specimen
+options (``dentdb.phantom.random_acquisition``: gain/offset far from HU, 12/16-bit signed or
+unsigned storage, noise 20-150, cupping, metal of several kinds, a field of view that cuts the
+specimen, anisotropic voxels). Every specimen is segmented with default parameters and no
+specimen kind (it is inferred from the image), its teeth split and its quality checked as ingest
+does. Printed: one line per specimen, then per kind the min / median Dice per class, the kind
+inference and tooth-count hits, the QC verdicts, and the specimens under a Dice minimum that QC
+did not flag (a wrong segmentation that passes QC is a bug).
+
+Seeds: specimen k of kind number j (in KINDS order) uses seed ``BENCH_SEED_BASE + 1000 j + k``.
+No test and no tuning used these seeds (tuning used seeds below 1000, the tests use 500-599).
+
+Scoring: Dice of enamel, dentine, pulp and bone (cortical + trabecular) against the truth at the
+voxel centres; voxels of a composite filling (truth ``metal``, gray value within the enamel
+range) count for neither side of the enamel score. A truth tooth counts when at least 80 mm^3 of it
+lies in the field of view.
+
+    .venv/bin/python scripts/bench/bench_segment_population.py [--n 30] [--spacing 0.2 0.4]
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from dentdb import labels as L
+from dentdb.phantom import make_specimen, random_acquisition
+from dentdb.qc import check_segmentation
+from dentdb.segment import dice, segment_volume
+from dentdb.teeth import split_teeth
+
+KINDS = ("teeth_on_wax", "bone_block", "jaw")
+BENCH_SEED_BASE = 920_000
+CLASSES = {"enamel": (L.ENAMEL,), "dentine": (L.DENTINE,), "pulp": (L.PULP,), "bone": L.BONE_CLASSES}
+#: Goals of issue 11: median and minimum Dice per class.
+MEDIAN_GOAL = {"enamel": 0.97, "dentine": 0.97, "pulp": 0.92, "bone": 0.95}
+MIN_GOAL = {"enamel": 0.90, "dentine": 0.90, "pulp": 0.80, "bone": 0.85}
+MIN_TOOTH_MM3 = 80.0
+
+
+def score(labels: np.ndarray, truth: np.ndarray, composite: bool) -> dict:
+    """Dice per class present in the truth; a composite filling is left out of the enamel score."""
+    out = {}
+    ignore = (truth == L.METAL) if composite else np.zeros(truth.shape, bool)
+    for name, codes in CLASSES.items():
+        t = np.isin(truth, codes)
+        if not t.any():
+            continue
+        s = np.isin(labels, codes)
+        if name == "enamel":
+            t, s = t & ~ignore, s & ~ignore
+        out[name] = dice(s, t)
+    return out
+
+
+def run_one(kind: str, seed: int, spacing_range) -> dict:
+    options = random_acquisition(np.random.default_rng(seed), kind, spacing_range)
+    t0 = time.perf_counter()
+    sp = make_specimen(kind, seed=seed, **options)
+    t_make = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    seg = segment_volume(sp.volume)
+    instances, teeth, _ = split_teeth(seg.labels, sp.volume, {})
+    inferred = seg.params["specimen_kind"]
+    report = check_segmentation(seg.labels, instances, teeth, sp.volume, segmentation=seg.to_record(),
+                                specimen_kind=inferred)
+    t_seg = time.perf_counter() - t0
+    ids, counts = np.unique(sp.instances[sp.instances > 0], return_counts=True)
+    n_truth = int(np.sum(counts * sp.volume.voxel_volume >= MIN_TOOTH_MM3))
+    dices = score(seg.labels, sp.labels, options["metal"] == "composite")
+    under = [n for n, d in dices.items() if d < MIN_GOAL[n]]
+    return {"kind": kind, "seed": seed, "options": options, "inferred": inferred, "dice": dices,
+            "n_teeth": len(teeth), "n_truth": n_truth, "qc": report.verdict,
+            "reasons": report.reasons, "under": under, "t_make": t_make, "t_seg": t_seg}
+
+
+def describe(options: dict) -> str:
+    sp = options["spacing"]
+    return (f"gain {options['gain']:.2f} off {options['offset']:+.0f} {options['gray_dtype']} "
+            f"noise {options['noise_sigma']:.0f} cup {options['cupping']:.2f} "
+            f"vox {sp[0]:.2f}x{sp[1]:.2f}x{sp[2]:.2f} metal {options['metal'] or '-'} "
+            f"fov_cut {options['fov_cut']:.2f}")
+
+
+def summarise(rows: list) -> None:
+    print()
+    header = f"{'kind':14s}{'N':>4s}" + "".join(f"{n + ' min/med':>17s}" for n in CLASSES)
+    print(header + f"{'kind ok':>9s}{'teeth ok':>10s}{'qc pass/warn/fail':>19s}{'under min, unflagged':>22s}")
+    for kind in KINDS:
+        mine = [r for r in rows if r["kind"] == kind]
+        if not mine:
+            continue
+        cells = []
+        for name in CLASSES:
+            values = [r["dice"][name] for r in mine if name in r["dice"]]
+            cells.append(f"{min(values):.3f}/{np.median(values):.3f}" if values else "-")
+        verdicts = [sum(r["qc"] == v for r in mine) for v in ("pass", "warn", "fail")]
+        unflagged = sum(bool(r["under"]) and r["qc"] == "pass" for r in mine)
+        print(f"{kind:14s}{len(mine):4d}" + "".join(f"{c:>17s}" for c in cells)
+              + f"{sum(r['inferred'] == kind for r in mine):>6d}/{len(mine):<2d}"
+              + f"{sum(r['n_teeth'] == r['n_truth'] for r in mine):>7d}/{len(mine):<2d}"
+              + f"{'/'.join(map(str, verdicts)):>19s}{unflagged:>22d}")
+    print("goals: median " + ", ".join(f"{n} {v}" for n, v in MEDIAN_GOAL.items())
+          + "; min " + ", ".join(f"{n} {v}" for n, v in MIN_GOAL.items()))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=30, help="specimens per kind")
+    ap.add_argument("--kinds", nargs="+", default=list(KINDS), choices=KINDS)
+    ap.add_argument("--spacing", nargs=2, type=float, default=(0.2, 0.4), metavar=("MIN", "MAX"),
+                    help="range of the voxel sizes drawn (mm)")
+    args = ap.parse_args()
+    print(f"{args.n} specimens per kind, seeds {BENCH_SEED_BASE} + 1000 * kind + k, voxels "
+          f"{args.spacing[0]}-{args.spacing[1]} mm, segmented with no specimen kind given")
+    rows = []
+    for kind in args.kinds:
+        j = KINDS.index(kind)
+        for k in range(args.n):
+            row = run_one(kind, BENCH_SEED_BASE + 1000 * j + k, tuple(args.spacing))
+            rows.append(row)
+            flag = " UNDER MIN: " + ",".join(row["under"]) if row["under"] else ""
+            print(f"{kind:13s} {row['seed']} {describe(row['options'])} -> {row['inferred']}, "
+                  + " ".join(f"{n} {d:.3f}" for n, d in row["dice"].items())
+                  + f", teeth {row['n_teeth']}/{row['n_truth']}, qc {row['qc']}{flag}"
+                  + f" ({row['t_make']:.0f}+{row['t_seg']:.0f} s)", flush=True)
+            if row["qc"] != "pass":
+                print("    " + "; ".join(row["reasons"][:4]), flush=True)
+    summarise(rows)
+
+
+if __name__ == "__main__":
+    main()
