@@ -50,6 +50,8 @@ DEFAULT_LEVELS = ((2.0, 3, 4, 15), (1.0, 2, None, 12), (0.5, 1, None, 8))
 STEP_COEFFICIENT, STEP_ROTATION, STEP_TRANSLATION, STEP_GAIN = 1e-3, 1e-4, 1e-3, 1e-4
 # The projected grid must span at least this many pixels for a distance to be in the prior's range.
 MIN_FOOTPRINT_PX = 24
+# Grid points this close to the model mask's edge are left out of the image term.
+RIM_PIXELS = 2
 # Fraction of the tooth's pixels the prior's grid must cover in the image.
 MIN_GRID_COVERAGE = 0.9
 
@@ -131,10 +133,9 @@ class ShapePrior:
         return np.column_stack([corners, np.full(4, height)]) @ self.grid.frame.T
 
     def distance_range(self, camera: Camera) -> tuple[float, float]:
-        """Working distances (mm) at which the grid, seen straight on, fits the image and spans at
-        least :data:`MIN_FOOTPRINT_PX` pixels."""
-        rows, cols = self.grid.heights.shape
-        extent = self.grid.pixel_size * np.hypot(rows - 1, cols - 1)
+        """Working distances (mm) at which the grid's longer side, seen straight on, fits the image
+        and spans at least :data:`MIN_FOOTPRINT_PX` pixels."""
+        extent = self.grid.pixel_size * (max(self.grid.heights.shape) - 1)
         focal = max(camera.fx, camera.fy)
         return float(focal * extent / min(camera.width, camera.height)), float(min(camera.fx, camera.fy) * extent
                                                                                  / MIN_FOOTPRINT_PX)
@@ -154,6 +155,7 @@ class Reconstruction:
     pose : Pose or None, tooth frame -> camera frame.
     albedo : float, image counts x mm^2.
     rendering : (rows, cols) the result rendered with the assumed reflectance and albedo.
+    depth : (rows, cols) camera z of the result (mm), NaN where it is not seen.
     residual : (rows, cols) image minus rendering, NaN off the mask.
     mask : (rows, cols) bool, the tooth's pixels.
     params : every parameter, per-level energies and iterations, timings.
@@ -167,6 +169,7 @@ class Reconstruction:
     pose: Pose | None
     albedo: float
     rendering: np.ndarray
+    depth: np.ndarray
     residual: np.ndarray
     mask: np.ndarray
     params: dict = field(default_factory=dict)
@@ -182,6 +185,19 @@ def tooth_mask(image) -> np.ndarray:
         return bright
     sizes = ndimage.sum(bright, labels, np.arange(1, count + 1))
     return ndimage.binary_fill_holes(labels == 1 + int(np.argmax(sizes)))
+
+
+def distance_from_silhouette(mask, camera: Camera, prior: ShapePrior, reflectance: Reflectance) -> float:
+    """A rough working distance: the prior's mean rendered at a nominal distance, scaled by the
+    square root of its silhouette area over the tooth's (area falls as 1 / distance^2).
+
+    The prior covers the crown above its grid's lowest heights while the image shows the whole
+    tooth, so this errs short; the solvers refine the distance by up to 25 %.
+    """
+    nominal = float(np.mean(prior.distance_range(camera)))
+    nominal = min(nominal, 2.0 * prior.distance_range(camera)[0])
+    seen = render(prior.height_map(), camera, occlusal_pose(nominal, target=prior.reference_point), reflectance)
+    return nominal * float(np.sqrt(seen.mask.sum() / max(int(np.sum(mask)), 1)))
 
 
 # ---- the pose -------------------------------------------------------------------------------------
@@ -241,14 +257,14 @@ def _registration_candidates(fixed, moving, angles_deg, shrink_factors, seed, it
 
 
 def estimate_pose(image, camera: Camera, prior: ShapePrior, distance_mm: float, reflectance: Reflectance,
-                  mask=None, angles_deg=tuple(range(0, 360, 45)), n_candidates=3, shrink_factors=(4, 2),
+                  mask=None, angles_deg=tuple(range(0, 360, 45)), n_candidates=2, shrink_factors=(4, 2),
                   iterations=60, seed=1):
     """Candidate poses of the tooth in ``image``: the prior's mean rendered at the working distance on
     the optical axis, rigidly registered (2D, mutual information) to the image from ``angles_deg``.
 
-    Returns a list of ``(Pose, metric)``, best first, at most ``n_candidates`` whose in-plane angles
-    differ by more than 20 degrees. The in-plane turn and image shift become a turn about the
-    optical axis and a lateral shift at the working distance.
+    Returns a list of ``(Pose, metric)``: the ``n_candidates`` best registrations whose in-plane
+    angles differ by more than 20 degrees, each followed by its half-turned twin. The in-plane turn
+    and image shift become a turn about the optical axis and a lateral shift at the working distance.
     """
     reference = prior.reference_point
     base = occlusal_pose(distance_mm, target=reference)
@@ -267,9 +283,11 @@ def estimate_pose(image, camera: Camera, prior: ShapePrior, distance_mm: float, 
         pixel = back @ (reference_pixel - centre - translation) + centre
         direction = camera.rays(pixel)
         shift = direction[:2] / direction[2] * distance_mm
-        poses.append((in_plane, (occlusal_pose(distance_mm, in_plane_deg=in_plane, shift_mm=shift,
-                                               target=reference), metric)))
-        if len(poses) == n_candidates:
+        # crowns are nearly symmetric under a half turn, where MI often prefers the wrong one
+        for turn in (in_plane, in_plane + 180.0):
+            poses.append((turn, (occlusal_pose(distance_mm, in_plane_deg=turn, shift_mm=shift, target=reference),
+                                 metric)))
+        if len(poses) == 2 * n_candidates:
             break
     return [candidate for _, candidate in poses]
 
@@ -293,6 +311,9 @@ class _GridImageModel:
         stack = np.concatenate([mean[None], modes])
         gradient_rows, gradient_cols = np.gradient(stack, grid.pixel_size, axis=(1, 2))
         valid = grid.mask & np.all(np.isfinite(gradient_rows[:1]) & np.isfinite(gradient_cols[:1]), axis=0)
+        # the model's rim can be the tooth's silhouette, where the image blends with the background:
+        # there a smaller (farther) tooth would always fit better
+        valid = ndimage.binary_erosion(valid, iterations=RIM_PIXELS)
         self.valid_index = np.flatnonzero(valid)
         self.valid_shape = valid
         flat = lambda a: a.reshape(len(a), -1)[:, self.valid_index]  # noqa: E731 - local reshaper
@@ -371,7 +392,7 @@ def _levenberg_marquardt(residuals, x0, lower, upper, steps, prior_weights, robu
 
 def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, reflectance: Reflectance,
               mask=None, *, n_modes=20, sd_limit=3.0, prior_weight=1.0, noise_level=0.02, robust_scale=2.0,
-              levels=DEFAULT_LEVELS, candidates=None, pose_options=None):
+              distance_sd=0.05, levels=DEFAULT_LEVELS, candidates=None, pose_options=None):
     """Coefficients, pose and albedo of ``prior`` that explain ``image`` (methods DD and AAA).
 
     Parameters
@@ -384,6 +405,10 @@ def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, refl
     prior_weight : weight of the Gaussian prior 1/2 |w|^2 against the image term.
     noise_level : image residual (fraction of the 99.5th percentile of the tooth) of unit weight.
     robust_scale : Cauchy scale in units of noise_level.
+    distance_sd : uncertainty of ``distance_mm`` as a fraction; the depth of the reference point is
+        held to it by one residual ``(depth - distance_mm) / (distance_sd distance_mm)``. The image
+        fixes the distance only weakly (a farther tooth with a brighter albedo and slightly other
+        coefficients looks almost the same), so the told distance settles that direction.
     levels : coarse-to-fine (blur px, grid stride, modes or None, iterations) per level.
     candidates : list of (Pose, metric) to start from; default :func:`estimate_pose`.
     pose_options : keyword arguments of :func:`estimate_pose`.
@@ -429,22 +454,24 @@ def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, refl
             coefficients, pose, gain = unpack(x)
             predicted, pixels = model.predict(coefficients, pose, gain)
             observed = ndimage.map_coordinates(observed_image, [pixels[:, 1], pixels[:, 0]], order=1, cval=0.0)
-            return predicted, observed
+            return predicted, observed, pose
 
         if x0 is None:
             x0 = np.zeros(n_modes + n_pose)
         nonlocal gain_reference
         if gain_reference is None:  # albedo from the mean shape: the median ratio is robust to highlights
             gain_reference = 1.0
-            predicted, observed = predicted_observed(x0)
+            predicted, observed, _ = predicted_observed(x0)
             lit = predicted > 0
             gain_reference = float(np.median(observed[lit] / predicted[lit]))
 
         def residuals(x_free):
             x = x0.copy()
             x[free] = x_free
-            predicted, observed = predicted_observed(x)
-            return (observed - predicted) / noise_level
+            predicted, observed, pose = predicted_observed(x)
+            depth = pose.apply(pivot_tooth)[2]
+            return np.append((observed - predicted) / noise_level,
+                             (depth - distance_mm) / (distance_sd * distance_mm))
 
         x_free, level_energy, level_iterations = _levenberg_marquardt(
             residuals, x0[free], lower[free], upper[free], steps[free], prior_weights[free],
@@ -470,7 +497,7 @@ def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, refl
     coefficients = x[:n_modes]
     params = {"reflectance": reflectance.params(), "distance_mm": float(distance_mm), "n_modes": n_modes,
               "sd_limit": float(sd_limit), "prior_weight": float(prior_weight), "noise_level": float(noise_level),
-              "robust_scale": float(robust_scale), "levels": [list(level) for level in levels],
+              "robust_scale": float(robust_scale), "distance_sd": float(distance_sd), "levels": [list(level) for level in levels],
               "pose_options": dict(pose_options or {}), "n_pose_candidates": len(candidates),
               "history": history, "brightness_scale": brightness_scale,
               "fd_steps": {"coefficient_sd": STEP_COEFFICIENT, "rotation_rad": STEP_ROTATION,
@@ -562,7 +589,7 @@ def reconstruct(image, camera: Camera, prior: ShapePrior | None, method: str, di
               "total_seconds": time.perf_counter() - started}
     return Reconstruction(method=method, mesh_camera=mesh_camera, mesh_tooth=mesh_tooth, height_map=hm,
                           coefficients=np.asarray(coefficients, dtype=np.float64), pose=pose, albedo=albedo,
-                          rendering=shown.image, residual=residual, mask=mask, params=params)
+                          rendering=shown.image, depth=shown.depth, residual=residual, mask=mask, params=params)
 
 
 def _with_albedo(reflectance: Reflectance, albedo: float) -> Reflectance:

@@ -1,0 +1,184 @@
+"""SSFS solvers (AAA, DD, B), the pose by mutual information, and the ``ssfs`` command line."""
+import json
+
+import numpy as np
+import pytest
+import trimesh
+from click.testing import CliRunner
+
+from shapemodel.camera import Camera, Pose, occlusal_pose
+from shapemodel.monge import HeightMap
+from shapemodel.pca import PCAShapeModel
+from shapemodel.pca2d import TwoDPCAShapeModel
+from shapemodel.reflectance import OrenNayar, OrenNayarWolff
+from shapemodel.render import read_grayscale, render, write_png16
+from shapemodel.sfs import sfs_without_prior
+from shapemodel.ssfs import ReconstructionInputError, ShapePrior, estimate_pose, fit_prior, reconstruct
+from shapemodel.ssfs_cli import ssfs
+
+CAMERA = Camera(fx=500.0, fy=500.0, cx=95.5, cy=95.5, width=192, height=192)
+DISTANCE = 35.0
+GRID_SHAPE, PIXEL = (36, 36), 0.28
+
+
+def _crowns(n, rng):
+    """Crown-like height maps: an elliptic dome with four cusps and a fissure, parameters drawn."""
+    rows, cols = np.mgrid[0:GRID_SHAPE[0], 0:GRID_SHAPE[1]]
+    u, v = (cols - 17.5) * PIXEL, (rows - 17.5) * PIXEL
+    maps = []
+    for _ in range(n):
+        width, depth = 5.4 + 0.3 * rng.standard_normal(2)
+        height = 6.0 + 0.8 * (1 - (u / width) ** 2 - (v / depth) ** 2)
+        # the cusps differ in size (mesial ones larger), as a molar's do: no symmetry of the crown
+        for cu, cv, size in ((-1.9, -1.7, 0.9), (1.9, -1.7, 0.6), (-1.9, 1.7, 0.7), (1.9, 1.7, 0.45)):
+            a, du, dv = size + 0.15 * rng.standard_normal(), *(0.3 * rng.standard_normal(2))
+            height += a * np.exp(-((u - cu - du) ** 2 + (v - cv - dv) ** 2) / 1.2)
+        height -= (0.4 + 0.1 * rng.standard_normal()) * np.exp(-(u - 0.3 * rng.standard_normal()) ** 2 / 0.3)
+        maps.append(height)
+    return np.array(maps)
+
+
+def _grid(heights):
+    return HeightMap(heights=heights, mask=np.ones(GRID_SHAPE, bool), pixel_size=PIXEL,
+                     origin=np.array([-17.5 * PIXEL] * 2), axis=np.array([0.0, 0.0, 1.0]), frame=np.eye(3))
+
+
+@pytest.fixture(scope="module")
+def priors():
+    training = _crowns(16, np.random.default_rng(0))
+    grid = _grid(training[0])
+    return {"2dpca": ShapePrior.from_model(TwoDPCAShapeModel(k=10, n_components=6).fit(training), grid),
+            "pca": ShapePrior.from_model(PCAShapeModel(n_components=6).fit(training), grid)}
+
+
+def _in_plane_deg(pose):
+    view = pose.rotation @ np.diag([1.0, -1.0, -1.0])  # undo the occlusal view: a turn about z
+    return np.rad2deg(np.arctan2(view[1, 0], view[0, 0]))
+
+
+def test_pose_alignment_recovers_in_plane_rotation_and_shift(priors):
+    prior = priors["2dpca"]
+    true = occlusal_pose(DISTANCE, in_plane_deg=130.0, shift_mm=(1.2, -0.8), target=prior.reference_point)
+    image = render(prior.height_map(), CAMERA, true, OrenNayarWolff(albedo=1000.0), supersample=2).image
+    pose, _ = estimate_pose(image / image.max(), CAMERA, prior, DISTANCE, OrenNayarWolff())[0]
+    assert abs((_in_plane_deg(pose) - 130.0 + 180) % 360 - 180) < 3.0
+    np.testing.assert_allclose(pose.apply(prior.reference_point)[:2], [1.2, -0.8], atol=0.15)
+
+
+@pytest.mark.parametrize("model_type, reflectance", [("2dpca", OrenNayarWolff(sigma=0.3, albedo=1000.0)),
+                                                     ("pca", OrenNayar(sigma=0.3, albedo=1000.0))])
+def test_ssfs_recovers_known_coefficients(priors, model_type, reflectance):
+    prior = priors[model_type]
+    true_coefficients = np.array([1.2, -0.8, 0.6, 0.4, -0.5, 0.3])
+    truth = prior.height_map(true_coefficients)
+    pose = occlusal_pose(DISTANCE, in_plane_deg=-35.0, tilt_deg=(3.0, -2.0), shift_mm=(0.8, 0.5),
+                         target=prior.reference_point)
+    image = render(truth, CAMERA, pose, reflectance, supersample=2).image
+    coefficients, found, albedo, params = fit_prior(image, CAMERA, prior, 1.06 * DISTANCE, reflectance,
+                                                    prior_weight=0.01)
+    # measured, told a distance 6 % long: coefficients within 0.10 SD, heights within 0.023 mm, albedo
+    # within 0.8 %, reference point within 0.02 mm sideways and 0.14 mm in depth
+    assert np.max(np.abs(coefficients - true_coefficients)) < 0.15
+    assert np.max(np.abs(prior.heights(coefficients) - truth.heights)) < 0.04
+    assert albedo == pytest.approx(1000.0, rel=0.02)
+    offset = found.apply(prior.reference_point) - pose.apply(prior.reference_point)
+    assert np.max(np.abs(offset[:2])) < 0.05 and abs(offset[2]) < 0.3
+    assert params["history"][-1]["level"] == 2 and params["prior_weight"] == 0.01
+
+
+def test_b_recovers_a_sphere_cap():
+    camera = Camera(fx=600.0, fy=600.0, cx=79.5, cy=79.5, width=160, height=160)
+    centre, radius = np.array([0.5, -0.3, 40.0]), 6.0
+    sphere = trimesh.creation.icosphere(subdivisions=5, radius=radius)
+    reflectance = OrenNayar(sigma=0.3, albedo=1000.0)
+    result = render(sphere, camera, Pose(np.eye(3), centre), reflectance, supersample=2)
+    cos_theta = -np.einsum("ijk,ijk->ij", result.normals, camera.rays())
+    cap = result.mask & (cos_theta > 0.5)
+    mean_z = float(np.mean(result.depth[cap]))
+    solved = sfs_without_prior(result.image, camera, cap, mean_z, OrenNayar(sigma=0.3))
+    errors = np.linalg.norm(solved.depth.points() - centre, axis=1) - radius
+    # measured 0.39 mm RMS (6.5 % of the radius) from a start 1.1 mm RMS away
+    assert np.sqrt(np.mean(errors**2)) < 0.5
+    assert solved.params["level_pixels"] == [100, 400, 1600]
+
+
+def test_reconstruct_refuses_bad_input(priors):
+    prior = priors["2dpca"]
+    image = render(prior.height_map(), CAMERA, occlusal_pose(DISTANCE, target=prior.reference_point),
+                   OrenNayarWolff(albedo=1000.0)).image
+    with pytest.raises(ReconstructionInputError, match="mask is empty"):
+        reconstruct(image, CAMERA, prior, "aaa", DISTANCE, mask=np.zeros(CAMERA.shape, bool))
+    low, high = prior.distance_range(CAMERA)
+    with pytest.raises(ReconstructionInputError, match=f"distance 500 mm is outside the prior's range {low:.1f}"):
+        reconstruct(image, CAMERA, prior, "aaa", 500.0)
+    with pytest.raises(ReconstructionInputError, match="method dd: needs a pca prior, the prior is 2dpca"):
+        reconstruct(image, CAMERA, prior, "dd", DISTANCE)
+    # a tooth twice as large as the prior's grid
+    big = render(trimesh.creation.icosphere(subdivisions=4, radius=9.0), CAMERA,
+                 Pose(np.eye(3), np.array([0.0, 0.0, 45.0])), OrenNayarWolff(albedo=1000.0)).image
+    with pytest.raises(ReconstructionInputError, match="grid covers only"):
+        reconstruct(big, CAMERA, prior, "aaa", 34.0)
+
+
+def _camera_file(path, **change):
+    fields = {**CAMERA.to_dict(), **change}
+    path.write_text(json.dumps({k: v for k, v in fields.items() if v is not None}))
+    return str(path)
+
+
+def test_cli_render_and_reconstruct(tmp_path, priors):
+    prior = priors["2dpca"]
+    prior.model.save(tmp_path / "p.prior.h5", grid=prior.grid)
+    camera = _camera_file(tmp_path / "cam.json")
+    (tmp_path / "pose.json").write_text(json.dumps({"distance_mm": DISTANCE, "in_plane_deg": 20,
+                                                    "target": prior.reference_point.tolist()}))
+    truth = prior.height_map(np.array([0.8, -0.5]))
+    mesh = trimesh.Trimesh(truth.points(), __import__("shapemodel.monge", fromlist=["x"]).height_map_to_mesh(truth).faces)
+    mesh.export(tmp_path / "tooth.stl")
+    runner = CliRunner()
+    rendered = runner.invoke(ssfs, ["render", str(tmp_path / "tooth.stl"), "--camera", camera, "--pose",
+                                    str(tmp_path / "pose.json"), "--out", str(tmp_path / "image.png")])
+    assert rendered.exit_code == 0, rendered.output
+    counts = read_grayscale(tmp_path / "image.png")
+    assert counts.max() == 60000 and counts.shape == CAMERA.shape
+
+    result = runner.invoke(ssfs, ["reconstruct", str(tmp_path / "image.png"), "--camera", camera, "--prior",
+                                  str(tmp_path / "p.prior.h5"), "--method", "aaa", "--distance-mm", "36",
+                                  "--out", str(tmp_path / "recon.stl")])
+    assert result.exit_code == 0, result.output
+    for name in ("recon.stl", "recon.tooth.stl", "recon.npz", "recon.json", "recon.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    outputs = np.load(tmp_path / "recon.npz")
+    assert np.nanmax(np.abs(outputs["heights"] - truth.heights)) < 0.1
+    summary = json.loads((tmp_path / "recon.json").read_text())
+    assert summary["params"]["method"] == "aaa" and len(summary["coefficients_sd"]) == 6
+    tooth = trimesh.load(tmp_path / "recon.tooth.stl")
+    assert np.max(np.abs(tooth.bounds - mesh.bounds)) < 0.2
+
+
+def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, priors):
+    from PIL import Image
+
+    prior = priors["2dpca"]
+    prior.model.save(tmp_path / "p.prior.h5", grid=prior.grid)
+    camera = _camera_file(tmp_path / "cam.json")
+    image = render(prior.height_map(), CAMERA, occlusal_pose(DISTANCE, target=prior.reference_point),
+                   OrenNayarWolff(albedo=1000.0)).image
+    write_png16(tmp_path / "image.png", image)
+    Image.fromarray(np.zeros(CAMERA.shape + (3,), np.uint8)).save(tmp_path / "rgb.png")
+    Image.fromarray(np.zeros(CAMERA.shape, np.uint8)).save(tmp_path / "empty.png")
+    no_fx = _camera_file(tmp_path / "no_fx.json", fx=None)
+    common = ["--prior", str(tmp_path / "p.prior.h5"), "--out", str(tmp_path / "r.stl")]
+    cases = [
+        (["rgb.png", "--camera", camera], "rgb.png: not a grayscale image"),
+        (["image.png", "--camera", no_fx], "no_fx.json: missing field fx"),
+        (["image.png", "--camera", camera, "--mask", str(tmp_path / "empty.png")], "empty.png: the mask is empty"),
+        (["image.png", "--camera", camera, "--distance-mm", "2"], "distance 2 mm is outside the prior's range"),
+    ]
+    runner = CliRunner()
+    for arguments, message in cases:
+        arguments = [str(tmp_path / arguments[0])] + arguments[1:]
+        result = runner.invoke(ssfs, ["reconstruct", *arguments, *common])
+        assert result.exit_code == 2, result.output
+        assert message in result.output and result.output.strip().count("\n") == 0, result.output
+    assert not list(tmp_path.glob("r.*"))
