@@ -1115,7 +1115,7 @@ def infer_specimen_kind(volume: Volume) -> KindInference:
         return decided("mold", "one dense material without enamel/dentine contrast")
     # tissue away from edges (partial volume at tooth and air surfaces is neither wax nor bone),
     # gray values averaged over about a millimetre so that noise cannot fake a mid-level tissue
-    inner = fg & ~dense & ~ndimage.binary_dilation(dense, iterations=2) & ~ndimage.binary_dilation(~fg, iterations=2)
+    inner = fg & ~dense & ~ndimage.binary_dilation(dense) & ~ndimage.binary_dilation(~fg)
     z_mean = ndimage.gaussian_filter(z, r["texture_mm"] / spacing)
     # the low material (wax, soft tissue) is the lower end of that tissue; bone stands above it
     low_level = float(np.percentile(z_mean[inner], 10)) if inner.any() else 0.0
