@@ -31,7 +31,7 @@ from scipy.spatial.transform import Rotation
 
 from . import labels as L
 
-__all__ = ["Cast", "CastTeeth", "ToothMotion", "CastComparison", "CastMismatch", "find_cast_teeth", "check_pair",
+__all__ = ["Cast", "CastTeeth", "ToothMotion", "CastComparison", "CastError", "CastMismatch", "find_cast_teeth", "check_pair",
            "compare", "compare_records", "expected_fdi", "fdi_tooth_type", "MOTION_COLUMNS"]
 
 # Stone above the gingival level by this much is tooth; the band below is the cervical step.
@@ -50,8 +50,13 @@ MOTION_COLUMNS = ("fdi", "tooth_type", "mesial_mm", "buccal_mm", "occlusal_mm", 
                   "tip_deg", "torque_deg", "surface_mean_mm", "surface_p95_mm", "fit_rms_mm")
 
 
-class CastMismatch(ValueError):
-    """Two casts that cannot be compared (different subjects or jaws, not casts)."""
+class CastError(ValueError):
+    """A cast whose teeth cannot be found (no stone, unknown jaw, no crowns on a gingiva)."""
+
+
+class CastMismatch(CastError):
+    """Two casts that cannot be compared (different subjects or jaws, not casts, nothing to
+    register on)."""
 
 
 # ------------------------------------------------------------------------------------------------
@@ -89,9 +94,12 @@ class Cast:
         """The cast of a stored record (its segmentation's ``STONE`` voxels)."""
         labels = record.labels()
         if labels is None:
-            raise CastMismatch(f"record {record.record_id} has no labels (not segmented)")
-        meta = record.meta
-        return cls(mask=labels == L.STONE, affine=record.volume().affine, jaw=meta.get("jaw"),
+            raise CastError(f"record {record.record_id} has no labels (not segmented)")
+        meta, g = record.meta, record.geometry
+        affine = np.eye(4)
+        affine[:3, :3] = np.asarray(g["direction"], dtype=float) * np.asarray(g["spacing"])[None, :]
+        affine[:3, 3] = g["origin"]
+        return cls(mask=labels == L.STONE, affine=affine, jaw=meta.get("jaw"),
                    subject=meta.get("subject"), repair=meta.get("repair"), record_id=record.record_id,
                    tooth_types=meta.get("tooth_types") or None, specimen_kind=meta.get("specimen_kind"))
 
@@ -237,7 +245,9 @@ def _occlusal_axis(vertices: np.ndarray, normals: np.ndarray, rng) -> tuple[np.n
 
     The most common normal direction (within 8 deg) is the axis of the base's flat faces; of its
     two signs, the bottom is the one whose faces lie in one plane (the up-facing flats are the
-    plate top, the gingiva and crown tops at many heights).
+    plate top, the gingiva and crown tops at many heights). The bottom's normal is then refined
+    by a plane fitted to its points: on a grid turned against the base, the marching-cubes
+    normals of a flat face are a staircase's, its points are not biased.
     """
     sample = rng.choice(len(normals), min(len(normals), 20000), replace=False)
     ns = normals[sample]
@@ -247,15 +257,20 @@ def _occlusal_axis(vertices: np.ndarray, normals: np.ndarray, rng) -> tuple[np.n
     best = None
     for sign in (1.0, -1.0):
         d = sign * axis
-        close = normals @ d > np.cos(np.radians(8))
-        d = normals[close].mean(axis=0)
-        d /= np.linalg.norm(d)
-        close = normals @ d > np.cos(np.radians(4))
+        close = normals @ d > np.cos(np.radians(15))
         heights = vertices[close] @ d
         spread = np.percentile(heights, 90) - np.percentile(heights, 10)
         if best is None or spread < best[0]:
-            best = (spread, d, float(np.median(heights)))
-    _, bottom_normal, bottom_level = best
+            best = (spread, d)
+    bottom_normal = best[1]
+    for _ in range(3):
+        level = np.median(vertices[normals @ bottom_normal > np.cos(np.radians(15))] @ bottom_normal)
+        flat = (normals @ bottom_normal > np.cos(np.radians(30))) & \
+            (np.abs(vertices @ bottom_normal - level) < 0.5)
+        pts = vertices[flat]
+        _, _, vt = np.linalg.svd(pts - pts.mean(axis=0), full_matrices=False)
+        bottom_normal = vt[2] * np.sign(vt[2] @ bottom_normal)
+    bottom_level = float(np.median(vertices[flat] @ bottom_normal))
     return -bottom_normal, -bottom_level
 
 
@@ -324,7 +339,7 @@ def _gingival_level(tops: np.ndarray, crown_height: float, bin_mm: float = 0.25,
             while j > 0 and empty[j - 1]:
                 j -= 1
             return float(edges[j])
-    raise CastMismatch("no step between gingiva and crowns found (is this a cast with teeth?)")
+    raise CastError("no step between gingiva and crowns found (is this a cast with teeth?)")
 
 
 def _neck_cuts(u: np.ndarray, n_teeth: int | None, bin_mm: float = 0.25,
@@ -338,6 +353,9 @@ def _neck_cuts(u: np.ndarray, n_teeth: int | None, bin_mm: float = 0.25,
     profile = ndimage.gaussian_filter1d(profile.astype(float), 0.5 / bin_mm)
     centres = 0.5 * (edges[:-1] + edges[1:])
     necks, props = find_peaks(-profile, distance=int(min_width_mm / bin_mm), prominence=0.0)
+    # no cut within a narrowest tooth's width of either end of the arch
+    inner = (centres[necks] > u.min() + min_width_mm) & (centres[necks] < u.max() - min_width_mm)
+    necks, props = necks[inner], {"prominences": props["prominences"][inner]}
     if n_teeth is not None:
         keep = np.argsort(props["prominences"])[::-1][:max(0, n_teeth - 1)]
     else:
@@ -388,15 +406,15 @@ def find_cast_teeth(cast: Cast, n_teeth: int | None = None, seed: int = 0) -> Ca
 
     Raises
     ------
-    CastMismatch
+    CastError
         No stone, an unknown jaw, or no crowns standing on the gingiva.
     """
     from skimage.segmentation import watershed
 
     if cast.jaw not in ("lower", "upper"):
-        raise CastMismatch(f"cast {cast.name}: jaw must be 'lower' or 'upper', got {cast.jaw!r}")
+        raise CastError(f"cast {cast.name}: jaw must be 'lower' or 'upper', got {cast.jaw!r}")
     if not cast.mask.any():
-        raise CastMismatch(f"cast {cast.name}: no stone in the labels")
+        raise CastError(f"cast {cast.name}: no stone in the labels")
     if n_teeth is None and cast.tooth_types:
         n_teeth = len(cast.tooth_types)
     rng = np.random.default_rng(seed)
@@ -715,17 +733,19 @@ class CastComparison:
         scale = arrow_scale or 6.0 / longest
         for m, d in moves:
             c = (m.centre - t) @ r
+            ax.text(c[0], c[1] - 2.0, f"{m.fdi}\n{round(m.rotation_deg, 1) + 0.0:+.1f}°", ha="center",
+                    va="top", fontsize=6.5)
+            if np.hypot(d[0], d[1]) < 0.02:  # below what the fits resolve: no arrow
+                continue
             ax.annotate("", xy=(c[0] + scale * d[0], c[1] + scale * d[1]), xytext=(c[0], c[1]),
                         arrowprops=dict(arrowstyle="->", color="crimson", lw=1.5))
-            ax.text(c[0], c[1] - 2.0, f"{m.fdi}\n{m.rotation_deg:+.1f}°", ha="center", va="top",
-                    fontsize=6.5)
         ax.set_aspect("equal")
         ax.invert_yaxis()  # anterior at the top of the drawing
         ax.set_xlabel("patient right  <-  lateral (mm)  ->  patient left")
         ax.set_ylabel("posterior (mm)")
-        ax.set_title(f"{self.jaw} cast {self.pre} -> {self.post}: tooth motion\n"
-                     f"registered on {self.reference} ({self.reference_detail}); "
-                     f"arrows x{scale:.1f}, labels FDI and rotation", fontsize=8)
+        ax.set_title(f"{self.jaw} cast {self.pre} -> {self.post}, registered on {self.reference}\n"
+                     f"arrows: in-plane crown motion x{scale:.1f}; labels: FDI, rotation (deg, "
+                     "mesial-in +)", fontsize=8)
         fig.tight_layout()
         fig.savefig(path, dpi=130)
         plt.close(fig)
@@ -779,26 +799,40 @@ def _base_reference(pre: CastTeeth, post: CastTeeth, init: np.ndarray, rng) -> t
 def _teeth_reference(fits: dict, centres: dict, sources: dict, target: np.ndarray,
                      target_normals: np.ndarray, tolerance_mm: float, tolerance_deg: float,
                      names: str) -> tuple[_Fit, list]:
-    """The placement most teeth agree on (RANSAC over per-tooth transforms), refitted on them."""
+    """The placement most teeth agree on, refitted on them.
+
+    RANSAC over the per-tooth fits, exhaustively: every three crown centres and where their fits
+    take them give a rigid placement (the centres span the arch, so it is steadier than any one
+    crown's rotation); a tooth agrees when its fit takes its centre within ``tolerance_mm`` of
+    where the placement does and turns it within ``tolerance_deg`` of the placement's rotation.
+    """
+    from itertools import combinations
+
+    from shapemodel.align import similarity_from_points
+
+    keys = list(fits)
+    before = np.array([centres[f] for f in keys])
+    after = np.array([_apply(fits[f].transform, centres[f]) for f in keys])
+    rotations = Rotation.from_matrix(np.array([fits[f].transform[:3, :3] for f in keys]))
     best: list = []
-    for fk in fits.values():
-        agree = []
-        for j, fj in fits.items():
-            gap = np.linalg.norm(_apply(fk.transform, centres[j]) - _apply(fj.transform, centres[j]))
-            turn = np.degrees(Rotation.from_matrix(fk.transform[:3, :3].T @ fj.transform[:3, :3]).magnitude())
-            if gap < tolerance_mm and turn < tolerance_deg:
-                agree.append(j)
+    for trio in combinations(range(len(keys)), 3):
+        guess = similarity_from_points(before[list(trio)], after[list(trio)])
+        gap = np.linalg.norm(_apply(guess, before) - after, axis=1)
+        turn = np.degrees((Rotation.from_matrix(guess[:3, :3]).inv() * rotations).magnitude())
+        agree = [keys[k] for k in np.nonzero((gap < tolerance_mm) & (turn < tolerance_deg))[0]]
         if len(agree) > len(best):
             best = agree
     if len(best) < 3:
         raise CastMismatch(f"no three teeth moved alike between {names} (nothing stable to register "
                            "on; use the base)")
     src = np.vstack([sources[f] for f in best])
-    return _icp(src, target, target_normals, fits[best[0]].transform, schedule=(1.0, 0.5)), best
+    start = similarity_from_points(np.array([centres[f] for f in best]),
+                                   np.array([_apply(fits[f].transform, centres[f]) for f in best]))
+    return _icp(src, target, target_normals, start, schedule=(1.0, 0.5)), best
 
 
 def compare(pre: Cast, post: Cast, reference: str = "auto", seed: int = 0,
-            agree_mm: float = 0.2, agree_deg: float = 1.0) -> CastComparison:
+            agree_mm: float = 0.25, agree_deg: float = 1.5) -> CastComparison:
     """Per-tooth rigid motion from a pre-repair cast to a post-repair cast of the same arch.
 
     Parameters
@@ -811,8 +845,8 @@ def compare(pre: Cast, post: Cast, reference: str = "auto", seed: int = 0,
     seed : int
         Seed of the point sampling.
     agree_mm, agree_deg : float
-        Two teeth agree when their transforms move a crown centre within ``agree_mm`` of each
-        other and differ by less than ``agree_deg``.
+        With ``"teeth"``: a tooth agrees with a placement when its fit takes its crown centre
+        within ``agree_mm`` of where the placement does and turns it within ``agree_deg`` of it.
 
     Returns
     -------
@@ -822,6 +856,8 @@ def compare(pre: Cast, post: Cast, reference: str = "auto", seed: int = 0,
     ------
     CastMismatch
         Two subjects, two jaws, not casts, or nothing stable to register on (one line).
+    CastError
+        Teeth not found on a cast.
     """
     if reference not in ("auto", "base", "teeth"):
         raise ValueError(f"reference must be 'auto', 'base' or 'teeth', got {reference!r}")
