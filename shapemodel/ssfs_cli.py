@@ -130,7 +130,7 @@ def _panel_png(image, result) -> bytes:
              (result.residual, "residual (input - rendering)", "coolwarm"), (result.depth, "depth (mm)", "viridis")]
     for axis, (values, title, cmap) in zip(axes, shown):
         if cmap == "coolwarm":
-            limit = float(np.nanpercentile(np.abs(values), 99)) if np.isfinite(values).any() else 1.0
+            limit = float(np.nanpercentile(np.abs(values), 95)) if np.isfinite(values).any() else 1.0
             artist = axis.imshow(values, cmap=cmap, vmin=-limit, vmax=limit)
         else:
             artist = axis.imshow(values, cmap=cmap)
