@@ -20,7 +20,8 @@ from .loads import build_model, parse_load
 from .materials import REGIONS, load_materials
 from .model import InvalidModel
 from .quality import check_valid
-from .results import ResultsError, febio_log_facts, read_febio_results, write_pdl_png, write_results_vtu
+from .results import (ResultsError, febio_log_facts, read_febio_results, store_results, write_pdl_png,
+                      write_results_vtu)
 from .solve import FEBioNotInstalled, SolverFailed, compare, find_febio, run_febio, solve_linear, summarize
 from .tetmesh import MeshingError, phantom_pair, phantom_surfaces, record_surfaces, tooth_model_mesh
 
@@ -174,7 +175,7 @@ def solve(feb, check, febio_exe, timeout, quiet):
         if "PDL" in model.element_sets:
             outputs.append(write_pdl_png(model, sol, f"{stem}_pdl_stress.png",
                                          title=f"{model.title}: FEBio, PDL hydrostatic stress on the root"))
-        stored = _store_febio_result(model, feb, sol, summaries["febio"])
+        stored = store_results(model, feb, sol, summaries["febio"])
         click.echo(f"FEBio finished normally ({sol.params['wall_s']} s): {log}; wrote "
                    + ", ".join(str(o) for o in outputs) + (f"; stored {stored}" if stored else ""))
     if check:
@@ -213,24 +214,6 @@ def _echo_headline(solver: str, summary: dict) -> None:
         if name in parts:
             line += f"; {name.split('_')[0]} von Mises max {parts[name]['max_von_mises_MPa']:.3g} MPa"
     click.echo(line)
-
-
-def _store_febio_result(model, feb: Path, sol, summary: dict) -> str | None:
-    """Store FEBio's results beside the FE model in the database the deck was exported from."""
-    source = model.params.get("source") or {}
-    if "db" not in source or not Path(source["db"]).is_dir():
-        return None
-    from dentdb import store
-
-    name = f"{feb.stem}_febio"
-    elems, part_of = model.all_elements()
-    store.open(source["db"], create=False).put_result("fe_result", name, {
-        "nodes": np.asarray(model.nodes, np.float64), "elements": elems.astype(np.int64),
-        "part": part_of.astype(np.int16), "displacement": sol.displacement, "stress": sol.stress,
-        "principal": sol.principal, "von_mises": sol.von_mises},
-        {"feb": str(feb.resolve()), "parts": [p.name for p in model.parts], "summary": summary,
-         "units": "mm, N, MPa", "source": source})
-    return f"fe_result/{name} in {source['db']}"
 
 
 def main() -> None:  # pragma: no cover - `python -m fea.cli`

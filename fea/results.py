@@ -96,6 +96,28 @@ def febio_log_facts(log: str | Path) -> dict:
     return facts
 
 
+def store_results(model: FEModel, deck: str | Path, solution: Solution, summary: dict) -> str | None:
+    """Store a solution beside the FE model in the database the deck was exported from
+    (``params["source"]["db"]``) as result ``fe_result/<deck stem>_<solver>``: nodes, elements,
+    part per element, displacement, stress, principal and von Mises stresses, with the summary.
+    Returns "<kind>/<name> in <db>", or None for a deck not exported from a database."""
+    source = model.params.get("source") or {}
+    if "db" not in source or not Path(source["db"]).is_dir():
+        return None
+    from dentdb import store
+
+    deck = Path(deck)
+    name = f"{deck.stem}_{str(solution.params.get('solver', 'solution')).split()[0].lower()}"
+    elems, part_of = model.all_elements()
+    store.open(source["db"], create=False).put_result("fe_result", name, {
+        "nodes": np.asarray(model.nodes, np.float64), "elements": elems.astype(np.int64),
+        "part": part_of.astype(np.int16), "displacement": solution.displacement, "stress": solution.stress,
+        "principal": solution.principal, "von_mises": solution.von_mises},
+        {"feb": str(deck.resolve()), "parts": [p.name for p in model.parts], "summary": summary,
+         "units": "mm, N, MPa", "source": source})
+    return f"fe_result/{name} in {source['db']}"
+
+
 def write_results_vtu(model: FEModel, solution: Solution, path: str | Path) -> Path:
     """VTU (ParaView) of `solution`: displacement per node; stress (6), von Mises, principal
     (3) and hydrostatic stress per element; region and material ids."""

@@ -91,6 +91,16 @@ def test_export_record_and_check(tmp_path, monkeypatch):
     estimate = np.linalg.norm(q[:3] + np.cross(q[3:], model.nodes[tooth_nodes]), axis=1).max()
     assert summary["max_displacement_mm"] == pytest.approx(estimate, rel=0.15)
     assert (tmp_path / "inc_check.vtu").exists()
+    # a solution is stored beside the FE model in the deck's database (fea solve does so with FEBio's)
+    from fea.results import store_results
+    from fea.solve import solve_linear, summarize
+
+    sol = solve_linear(model)
+    sol.params["solver"] = "FEBio"  # named as fea solve names FEBio's results
+    assert store_results(model, out, sol, summarize(model, sol)) == f"fe_result/inc_febio in {tmp_path / 'db'}"
+    arrays, attrs = store.open(tmp_path / "db").get_result("fe_result", "inc_febio")
+    assert np.array_equal(arrays["displacement"], sol.displacement) and np.array_equal(arrays["elements"], elems)
+    assert attrs["parts"] == [p.name for p in model.parts] and attrs["source"]["record"] == RECORD
 
 
 def test_pulp_fallback_is_printed_stored_and_an_error_with_strict(tmp_path):
