@@ -173,7 +173,7 @@ def cli():
 @click.option("--no-segment", is_flag=True,
               help="Skip segmentation, tooth separation and meshing.")
 @click.option("--max-voxels", type=click.IntRange(min=1), default=None,
-              help="Reject series with more voxels than this (default 512^3), before reading pixels.")
+              help="Reject series with more voxels than this (default 1024^3), before reading pixels.")
 @click.option("--param", "-p", "param_items", multiple=True, metavar="STAGE.NAME=VALUE",
               help="A stage parameter, e.g. segment.beta=0.8 or mesh.target_faces=20000 (stages: "
                    "read, segment, teeth, mesh; VALUE is JSON or text). Repeatable; all parameters "
@@ -183,15 +183,31 @@ def cli():
 @click.option("--quiet", "-q", is_flag=True, help="No progress bar and no per-series messages.")
 @click.option("--json", "as_json", is_flag=True,
               help="Print a machine-readable JSON summary on stdout instead of the summary line.")
+@click.option("--update-metadata", is_flag=True,
+              help="For series already stored, rewrite their catalogued fields from the manifest "
+                   "(nothing is recomputed).")
+@click.option("--cluster", default=None, metavar="local:N",
+              help="Run on a Dask LocalCluster of N worker processes started for this ingest.")
+@click.option("--scheduler", default=None, metavar="ADDRESS|FILE",
+              help="Run on a running Dask cluster: scheduler address (tcp://host:8786) or the file "
+                   "written by `dask scheduler --scheduler-file`. Workers must see PATHS and, "
+                   "unless --no-shared-storage, the database folder at the same paths.")
+@click.option("--no-shared-storage", is_flag=True,
+              help="With --cluster/--scheduler: workers hand each record back to this process, "
+                   "which writes it (for workers that cannot see the database folder).")
 @KEY_FILE_OPTION
 def ingest(paths, db_path, manifest, jobs, force, no_volume, no_segment, max_voxels, param_items,
-           wait_seconds, quiet, as_json, key_file):
+           wait_seconds, quiet, as_json, update_metadata, cluster, scheduler, no_shared_storage,
+           key_file):
     """Ingest every DICOM series found under PATHS (folders are walked recursively, files are
     recognised by content) as one record each.
 
-    Exit status: 0 when nothing was rejected, 1 when a series was rejected, 2 on bad arguments
-    (unreadable manifest, bad manifest row, a release as --db, a wrong key file), 3 when another
-    process is writing to the database.
+    Exit status: 0 when every series was stored whole (or was already stored), 1 when a series
+    was rejected or stored with a failed analysis stage, or no DICOM series was found; 2 on bad
+    arguments (unreadable manifest, bad manifest row, unknown parameter, a release as --db, a
+    wrong key file, an unusable --cluster/--scheduler), 3 when another process is writing to the
+    database. Series whose segmentation failed its quality checks are stored and listed
+    (`dentdb query 'qc != "pass"'`).
     """
     from .keys import KeyFileError
     from .metadata import ManifestError
@@ -209,7 +225,10 @@ def ingest(paths, db_path, manifest, jobs, force, no_volume, no_segment, max_vox
     try:
         summary = run_ingest(list(paths), database, manifest=manifest, jobs=jobs, force=force,
                              store_volume=not no_volume, segment=not no_segment, params=params,
-                             progress=not quiet and not as_json, lock_timeout=wait_seconds)
+                             progress=not quiet and not as_json, lock_timeout=wait_seconds,
+                             cluster=cluster, scheduler=scheduler,
+                             shared_storage=not no_shared_storage,
+                             update_metadata=update_metadata)
     except ManifestError as exc:
         click.echo(f"dentdb ingest: {exc}", err=True)
         sys.exit(EXIT_BAD_INPUT)
@@ -225,17 +244,67 @@ def ingest(paths, db_path, manifest, jobs, force, no_volume, no_segment, max_vox
         if not quiet:  # rejections were reported as they happened, above the progress bar
             for series, message in summary.warnings:
                 click.echo(f"warning: {series}: {message}", err=True)
-            if not (summary.stored or summary.skipped or summary.rejected):
-                click.echo(f"warning: no DICOM image series found under {', '.join(paths)}", err=True)
+        nothing = not (summary.stored or summary.skipped or summary.rejected)
+        if nothing:
+            click.echo(f"dentdb ingest: no DICOM image series found under {', '.join(paths)}",
+                       err=True)
         click.echo(summary.line())
-    sys.exit(EXIT_OK if summary.ok else EXIT_FAILED)
+    found = summary.stored or summary.skipped or summary.rejected
+    sys.exit(EXIT_OK if summary.ok and found else EXIT_FAILED)
 
 
-STAGES = ("read", "segment", "teeth", "mesh")
+@cli.command("segment", epilog=EXIT_STATUS_HELP)
+@DB_OPTION
+@click.argument("records", nargs=-1)
+@click.option("--failed", "only_failed", is_flag=True,
+              help="Every record whose analysis failed or whose quality checks failed "
+                   "(qc == \"fail\"), instead of naming RECORDS.")
+@click.option("--param", "-p", "param_items", multiple=True, metavar="STAGE.NAME=VALUE",
+              help="A segment, teeth or mesh parameter (as for ingest); the stage defaults are "
+                   "the base, not the record's earlier parameters. Repeatable.")
+@click.option("--wait", "wait_seconds", type=click.FloatRange(min=0), default=2.0, show_default=True,
+              help="Seconds to wait for another writer before giving up.")
+def segment_command(db_path, records, only_failed, param_items, wait_seconds):
+    """Re-run segmentation, tooth separation, meshing and quality checks on stored RECORDS (ids
+    or unique prefixes) from their stored volumes; each record is rewritten in one atomic step.
+
+    Exit status: 0 when every record was analysed, 1 when an analysis stage failed again (the
+    record keeps its scan and says which stage), 2 on bad arguments (no such record, a record
+    stored without its volume, an unknown parameter, a release as --db), 3 when busy.
+    """
+    from .pipeline import reanalyse_record
+
+    params = _stage_params(param_items)
+    database = open_writable(db_path, "segment")
+    if only_failed:
+        catalog = database.catalog()
+        chosen = catalog.loc[catalog["qc"] == "fail", "record_id"].tolist() if "qc" in catalog else []
+    else:
+        chosen = [resolve_record(database, r) for r in records]
+    if not chosen:
+        raise BadInput("name RECORDS to analyse, or --failed" if not only_failed else
+                       "no record failed its analysis or quality checks")
+    failed = 0
+    for record_id in chosen:
+        try:
+            outcome = reanalyse_record(database, record_id, params, lock_timeout=wait_seconds)
+        except (LookupError, ValueError) as exc:
+            raise BadInput(str(exc)) from None
+        if outcome.status == "incomplete":
+            failed += 1
+            click.echo(f"{record_id}: {outcome.failure}", err=True)
+        else:
+            reasons = database.record(record_id).meta.get("qc_reasons") or []
+            click.echo(f"{record_id}: qc {outcome.qc}" + (f" ({reasons[0]}" + (
+                f"; +{len(reasons) - 1} more)" if len(reasons) > 1 else ")") if reasons else ""))
+    if failed:
+        raise WorkFailed(f"{failed} of {len(chosen)} records failed an analysis stage again")
 
 
 def _stage_params(items) -> dict:
     """``("segment.beta=0.8", ...)`` -> ``{"segment": {"beta": 0.8}}``; a bad item is a usage error."""
+    from .params import STAGES
+
     params: dict = {}
     for item in items:
         key, sep, text = item.partition("=")

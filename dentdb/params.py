@@ -1,6 +1,9 @@
 """Parameters of a processing stage: its documented defaults, overridden by the caller's values."""
 from __future__ import annotations
 
+#: Stages of the ingest whose parameters a caller sets (``--param STAGE.NAME=VALUE``), in order.
+STAGES = ("read", "segment", "teeth", "mesh")
+
 
 def stage_params(defaults: dict, params: dict | None, stage: str) -> dict:
     """``defaults`` updated with ``params``, every name checked.

@@ -37,14 +37,12 @@ import numpy as np
 
 from . import __version__
 from . import store as _store
-from .params import json_default
+from .params import STAGES, json_default
 
 __all__ = ["ingest", "ingest_series", "analyse_volume", "reanalyse_record", "check_params",
            "IngestSummary", "IngestFailed",
            "SeriesTask", "SeriesOutcome", "Analysis", "StageFailed", "input_hash", "STAGES"]
 
-#: Stages whose parameters ``ingest(params=...)`` takes, in the order they run.
-STAGES = ("read", "segment", "teeth", "mesh")
 CATALOG_REFRESH_SECONDS = 30.0  # a long batch keeps its catalog current; the records stay the truth
 ENHANCED_CT_IMAGE_STORAGE = "1.2.840.10008.5.1.4.1.1.2.1"
 
@@ -64,6 +62,9 @@ class IngestSummary:
     incomplete : list of (series, record_id, reason)
         Stored with the scan and its metadata, but a later stage (segmentation, tooth separation,
         meshing) failed; the reason names the stage.
+    updated : list of (series, record_id, fields)
+        Stored records whose catalogued fields were rewritten from the manifest
+        (``update_metadata``), with the names of the fields that changed.
     flagged : list of (series, record_id, verdict)
         Stored, but the segmentation's quality checks warned or failed (``dentdb.qc``; the
         reasons are among the warnings and in the record's ``qc_reasons``).
@@ -78,6 +79,7 @@ class IngestSummary:
     skipped: list = field(default_factory=list)
     rejected: list = field(default_factory=list)
     incomplete: list = field(default_factory=list)
+    updated: list = field(default_factory=list)
     flagged: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
     problems: dict = field(default_factory=dict)
@@ -92,6 +94,8 @@ class IngestSummary:
         text = (f"{len(self.stored)} stored, {len(self.skipped)} skipped, "
                 f"{len(self.rejected)} rejected")
         notes = []
+        if self.updated:
+            notes.append(f"metadata of {len(self.updated)} updated from the manifest")
         if self.incomplete:
             notes.append(f"{len(self.incomplete)} stored with a failed stage")
         if self.flagged:
@@ -103,7 +107,7 @@ class IngestSummary:
     def to_dict(self) -> dict:
         return {"stored": len(self.stored), "skipped": len(self.skipped),
                 "rejected": len(self.rejected), "incomplete": len(self.incomplete),
-                "flagged": len(self.flagged),
+                "updated": len(self.updated), "flagged": len(self.flagged),
                 "records": {"stored": [{"series": s, "record_id": r} for s, r in self.stored],
                             "skipped": [{"series": s, "record_id": r} for s, r in self.skipped],
                             "rejected": [{"series": s, "reason": r,
@@ -124,7 +128,7 @@ def ingest(paths, db, manifest=None, jobs: int = 1, force: bool = False,
            store_volume: bool = True, segment: bool = True, params: dict | None = None,
            progress: bool = True, lock_timeout: float = 2.0, on_outcome=None,
            strict: bool = False, *, cluster: str | None = None, scheduler: str | None = None,
-           shared_storage: bool = True) -> IngestSummary:
+           shared_storage: bool = True, update_metadata: bool = False) -> IngestSummary:
     """Ingest every DICOM series under ``paths`` into the database ``db``.
 
     Parameters
@@ -167,6 +171,10 @@ def ingest(paths, db, manifest=None, jobs: int = 1, force: bool = False,
         record files there themselves (temp + fsync + rename). False: they hand each record back
         and this process writes it. The input folders must be visible to the workers either way;
         both are checked on every worker before any series runs.
+    update_metadata : bool
+        For series already stored: rewrite their catalogued fields from the manifest (subject,
+        age, gender, race, repair, jaw, specimen kind, tooth types) without recomputing anything.
+        Without it, a manifest that disagrees with stored records is reported as a warning.
 
     Returns
     -------
@@ -196,6 +204,7 @@ def ingest(paths, db, manifest=None, jobs: int = 1, force: bool = False,
     with database.lock(timeout=lock_timeout):
         tasks: list[SeriesTask] = []
         found = _discover(paths, progress)
+        stale: list = []  # (series, record_id, manifest row) of series already stored
         per_folder = Counter(ref.folder for ref, _ in found if ref.series_uid is not None)
         for ref, root in found:
             series = _series_name(ref, root, several_in_folder=per_folder[ref.folder] > 1)
@@ -205,6 +214,8 @@ def ingest(paths, db, manifest=None, jobs: int = 1, force: bool = False,
                    if manifest_obj else None)
             if record_id in database and not force:
                 summary.skipped.append((series, record_id))
+                if row is not None:
+                    stale.append((series, record_id, row))
                 continue
             tasks.append(SeriesTask(ref=ref, series=series,
                                     record_path=str(database.record_path(record_id)),
@@ -212,6 +223,7 @@ def ingest(paths, db, manifest=None, jobs: int = 1, force: bool = False,
                                     store_volume=store_volume, segment=segment, params=params,
                                     write_record=shared_storage or not execution.distributed))
         _reject_duplicates(tasks, summary)
+        _apply_manifest_to_stored(database, stale, update_metadata, summary)
         if manifest_obj is not None and manifest_obj.unmatched_rows():
             rows = ", ".join(str(n) for n in manifest_obj.unmatched_rows())
             summary.warnings.append((str(manifest), f"rows {rows} matched no series"))
@@ -321,6 +333,38 @@ def _append_log(database, summary: IngestSummary) -> None:
     lines.extend(f"qc {verdict}\t{s}\t{record_id}" for s, record_id, verdict in summary.flagged)
     with open(database.root / INGEST_LOG, "a", encoding="utf-8") as fh:  # a log, appended
         fh.write("\n".join(lines) + "\n")
+
+
+def _apply_manifest_to_stored(database, stale: list, update: bool, summary: IngestSummary) -> None:
+    """Compare the manifest rows of already stored series with their records: rewrite the
+    catalogued fields that differ (``update``), or say that they differ."""
+    differing = []
+    for series, record_id, row in stale:
+        changes = _manifest_changes(database.record(record_id).meta, row, database.salt)
+        if not changes:
+            continue
+        if update:
+            database.set_meta(record_id, {**database.record(record_id).meta, **changes})
+            summary.updated.append((series, record_id, sorted(changes)))
+        else:
+            differing.append(series)
+    if differing:
+        summary.warnings.append((
+            f"{len(differing)} stored series",
+            f"the manifest differs from their catalogued fields ({', '.join(differing[:3])}"
+            f"{', ...' if len(differing) > 3 else ''}): --update-metadata rewrites those fields, "
+            "--force re-ingests"))
+
+
+def _manifest_changes(meta: dict, row: dict, salt: bytes) -> dict:
+    """The catalogued fields a manifest row sets to another value than ``meta`` has."""
+    from .deid import pseudonym
+    from .metadata import SUBJECT_FIELDS
+
+    wanted = {name: row[name] for name in SUBJECT_FIELDS if row.get(name) is not None}
+    if row.get("subject"):
+        wanted["subject"] = pseudonym(str(row["subject"]), salt)
+    return {k: v for k, v in wanted.items() if _json_safe(meta.get(k)) != _json_safe(v)}
 
 
 def _reject_duplicates(tasks: list[SeriesTask], summary: IngestSummary) -> None:

@@ -42,7 +42,7 @@ from . import __version__, atomic, keys
 from .catalog import (CATALOG_EXTRA_FIELDS, catalog_row, fingerprint, fingerprints_match,
                       frame_from_rows, read_catalog, write_catalog)
 from .record import (RECORD_FORMAT_VERSION, Record, RecordContent, check_record_file, describe_h5,
-                     dumps, new_h5_file, write_record_file)
+                     dumps, new_h5_file, to_attr, write_record_file)
 
 __all__ = [
     "open",
@@ -365,6 +365,17 @@ class Database:
     def set_landmarks(self, record_id: str, landmarks: dict) -> None:
         """Replace a record's landmarks (name -> LPS xyz mm), rewriting the record atomically
         under the write lock."""
+        self._replace_attrs(record_id, "landmarks", {
+            name: np.asarray(xyz, dtype=float).reshape(3) for name, xyz in sorted(landmarks.items())})
+
+    def set_meta(self, record_id: str, meta: dict) -> None:
+        """Replace a record's catalogued fields (validated against schemas/subject.json when the
+        record is checked), rewriting the record atomically under the write lock."""
+        self._replace_attrs(record_id, "meta", {
+            key: to_attr(value) for key, value in sorted(meta.items()) if value is not None})
+
+    def _replace_attrs(self, record_id: str, group: str, attrs: dict) -> None:
+        """Rewrite a record with the attributes of one group replaced, everything else copied."""
         src = self.record_path(record_id)
         if not src.exists():
             raise KeyError(f"{self.root}: no record {record_id!r}")
@@ -373,11 +384,9 @@ class Database:
             for key, value in old.attrs.items():
                 dst.attrs[key] = value
             for name in old:
-                if name != "landmarks":
+                if name != group:
                     old.copy(old[name], dst, name=name)
-            lm = dst.create_group("landmarks")
-            for name, xyz in sorted(landmarks.items()):
-                lm.attrs[name] = np.asarray(xyz, dtype=float).reshape(3)
+            dst.create_group(group).attrs.update(attrs)
         self._catalog = None
 
     # -- catalog ------------------------------------------------------------------------------

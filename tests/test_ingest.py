@@ -197,6 +197,26 @@ def test_manifest_fields_win_and_bad_rows_are_named(tmp_path):
     assert list(upper["specimen_kind"]) == ["jaw"] and list(upper["age"]) == [31.0]
     assert db.query('specimen_kind == "jaw" and age > 35').empty
 
+    # A corrected manifest: re-ingest says the stored fields differ; --update-metadata rewrites
+    # them (subject pseudonym included) without re-reading anything.
+    corrected = tmp_path / "corrected.csv"
+    corrected.write_text("folder,subject,age,jaw\nspecimen_000,S017,41,lower\n"
+                         "specimen_001,S099,,upper\n")
+    again = ingest(tmp_path / "scans", tmp_path / "db", manifest=corrected, segment=False,
+                   progress=False)
+    assert len(again.skipped) == 2 and not again.updated
+    assert [w for s, w in again.warnings if "--update-metadata" in w], again.warnings
+    assert not [w for s, w in again.warnings if "matched no series" in w]
+    subject_018 = db.query('jaw == "upper"')["subject"].iloc[0]
+    updated = ingest(tmp_path / "scans", tmp_path / "db", manifest=corrected, segment=False,
+                     progress=False, update_metadata=True)
+    assert sorted(fields for _, _, fields in updated.updated) == [["age"], ["subject"]]
+    db = store.open(tmp_path / "db")
+    assert db.query('jaw == "lower"')["age"].iloc[0] == 41.0
+    assert db.query('jaw == "upper"')["subject"].iloc[0] != subject_018
+    assert db.query('tooth_type == "maxillary_molar"')["specimen_kind"].tolist() == ["jaw"]  # kept
+    assert "metadata of 2 updated from the manifest" in updated.line()
+
     bad = tmp_path / "bad.csv"
     bad.write_text("folder,gender\nspecimen_000,F\nspecimen_001,X\n")
     result = runner.invoke(cli, ["ingest", str(tmp_path / "scans"), "--db", str(tmp_path / "db2"),
@@ -325,11 +345,13 @@ def test_a_failed_analysis_stage_keeps_the_scan(tmp_path):
     assert rec.meta["qc"] == "fail" and rec.meta["qc_reasons"] == [f"fail: {reason}"]
     assert rec.provenance["parameters"]["mesh"] == {"structures": ["enamel", "gums"]}
     # The analysis re-run on the stored record (defaults) completes it in place.
-    outcome = reanalyse_record(tmp_path / "db", record_id[:6])
-    assert outcome.status == "stored" and outcome.qc in ("pass", "warn", "fail")
+    result = CliRunner().invoke(cli, ["segment", "--db", str(tmp_path / "db"), "--failed"])
+    assert result.exit_code == 0, result.output
+    assert result.output.startswith(f"{record_id}: qc ")
     db = store.open(tmp_path / "db")
     again = db.record(record_id)
-    assert "failed_stage" not in again.provenance and again.meta["qc"] == outcome.qc
+    assert "failed_stage" not in again.provenance
+    assert result.output.split()[2] == again.meta["qc"]
     assert again.meta["subject"] == rec.meta["subject"] and again.provenance["input_hash"] == \
         rec.provenance["input_hash"]
     assert again.labels() is not None and "tooth/1/outer" in again.mesh_names()
