@@ -1,17 +1,25 @@
 """FEBio 4.0 `.feb` writer and reader for `fea.model.FEModel`, logfile reader, VTU export.
 
 The writer produces `<febio_spec version="4.0">` with the sections in the order FEBio Studio
-writes them: Module (solid), Control (static, `<solver type="solid"/>`), Material, Mesh (Nodes,
-one Elements block per part, NodeSet, ElementSet, Surface), MeshDomains (one SolidDomain per
-part, `mat=` the material's name), Boundary (`zero displacement`), Loads (`surface_load`
-traction / pressure, `nodal_load` nodal_force, all scaled by load controller 1), LoadData (a
-linear ramp 0 -> 1 over the step), Output (plotfile + logfiles). The FEBio 4 reader is strict
-(an unknown tag or attribute is an error) and checks no connectivity, so `write_feb` calls
-`fea.model.validate` first and refuses an inconsistent model.
+writes them: Module (solid), Control (static, `time_steps` steps, `<solver type="solid">` with
+`<optimize_bw>1</optimize_bw>`), Material, Mesh (Nodes in reverse Cuthill-McKee order, one
+Elements block per part, NodeSet, ElementSet, Surface, SurfacePair), MeshDomains (one
+SolidDomain per part, `mat=` the material's name), Boundary (`zero displacement`), Loads
+(`surface_load` traction / pressure, `nodal_load` nodal_force, all scaled by load controller 1),
+Contact (`sliding-elastic`), LoadData (a linear ramp 0 -> 1), Output (plotfile variables and
+the logfiles `fea.results` reads). The FEBio 4 reader is strict (an unknown tag or attribute is
+an error) and checks no connectivity, so `write_feb` calls `fea.model.validate` first and
+refuses an inconsistent model.
+
+One step, bandwidth optimisation and the RCM numbering keep FEBio fast with its skyline solver
+(every build without MKL): its cost grows with the stiffness matrix's profile, and a tooth deck
+in the mesher's node order may not finish its first factorisation for many minutes.
 
 Units are mm, N, MPa (written into the header comment). Lists are comma-separated (FEBio
 silently drops space-separated set members). The parameters that produced the model are kept in
-a second comment (`dentdb-params: {json}`), which FEBio ignores and `read_feb` restores.
+a second comment (`dentdb-params: {json}`), which FEBio ignores and `read_feb` restores; the
+contact force our own solver applies instead of a contact is a comment inside the contact
+(`dentdb-check: {json}`).
 
 `read_feb` reads back what `write_feb` writes (and refuses tags it does not know), so tests can
 check the structure of a deck without FEBio.
