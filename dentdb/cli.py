@@ -132,9 +132,8 @@ class _LazyGroup(click.Group):
         return command
 
     def invoke(self, ctx):
+        from .errors import DatabaseBusy, FilterError, ReadOnlyError
         from .keys import KeyFileError
-        from .query import FilterError
-        from .store import DatabaseBusy, ReadOnlyError
 
         try:
             return super().invoke(ctx)

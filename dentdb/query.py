@@ -45,18 +45,12 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from .errors import FilterError
+
 __all__ = ["FilterError", "Field", "Filter", "compile_filter", "schema_fields", "as_field"]
 
 MAX_FILTER_LENGTH = 10_000
 MAX_NESTING = 64
-
-
-class FilterError(ValueError):
-    """A filter that cannot be compiled or applied; ``position`` is the 0-based character offset."""
-
-    def __init__(self, message: str, position: int | None = None):
-        super().__init__(message)
-        self.position = position
 
 
 # ----------------------------------------------------------------------------------------------

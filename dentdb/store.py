@@ -39,6 +39,7 @@ import numpy as np
 import pandas as pd
 
 from . import __version__, atomic, keys
+from .errors import DatabaseBusy, ReadOnlyError
 from .catalog import (CATALOG_EXTRA_FIELDS, catalog_row, fingerprint, fingerprints_match,
                       frame_from_rows, read_catalog, write_catalog)
 from .record import (RECORD_FORMAT_VERSION, Record, RecordContent, check_record_file, describe_h5,
@@ -66,14 +67,6 @@ __all__ = [
 SALT_BYTES = keys.KEY_BYTES
 _MARKER = {"format": "dentdb-database", "version": 1}
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
-
-
-class DatabaseBusy(RuntimeError):
-    """Another process holds the database's write lock."""
-
-
-class ReadOnlyError(PermissionError):
-    """A write asked of something that is only read (a release)."""
 
 
 def resolve_record_id(record_ids, text: str, where) -> str:
