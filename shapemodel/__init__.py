@@ -22,6 +22,8 @@ _LAZY_NAMES = {
     "surface_distances": "distances",
     "load_prior": "io", "write_prior": "io",
     "detect_landmarks": "landmarks", "read_landmarks": "landmarks", "write_landmarks": "landmarks",
+    "expected_landmarks": "landmarks", "match_names": "landmarks",
+    "MissingLandmarksWarning": "landmarks",
     "HeightMap": "monge", "height_map": "monge", "height_map_to_mesh": "monge",
     "PCAShapeModel": "pca",
     "TwoDPCAShapeModel": "pca2d", "TwoSidedTwoDPCAShapeModel": "pca2d",

@@ -40,7 +40,15 @@ from pathlib import Path
 import click
 import numpy as np
 
-from .align import GroupAlignment, align_group, apply_transform, moment_frame, transform_mesh
+from dentdb.cli import DB_PATH
+
+from .align import (
+    GroupAlignment,
+    align_group,
+    apply_transform,
+    moment_frame,
+    transform_mesh,
+)
 from .landmarks import MissingLandmarksWarning, detect_landmarks, expected_landmarks
 
 __all__ = ["align_command", "correspond_command", "heightmaps_command", "COMMANDS", "Member",
@@ -434,8 +442,8 @@ ALIGN_OPTIONS = [
 
 def _group_options():
     return [
-        click.option("--db", "db_path", required=True, type=click.Path(file_okay=False),
-                     help="Database folder."),
+        click.option("--db", "db_path", required=True, type=DB_PATH,
+                     help="Database folder, or a release file (read-only)."),
         click.option("--group", required=True,
                      help='Records whose teeth make the group (dentdb query filter), e.g. '
                           '\'tooth_type == "mandibular_molar" and repair == "pre"\'.'),

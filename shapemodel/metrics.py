@@ -1,4 +1,4 @@
-"""Evaluation of shape models (Styner et al. 2003) and a population with a known generating subspace.
+"""Evaluation of shape models and a population with a known generating subspace.
 
 For any fitted model with the :class:`shapemodel.pca.LinearShapeModel` interface:
 
@@ -10,7 +10,7 @@ For any fitted model with the :class:`shapemodel.pca.LinearShapeModel` interface
 
 The shape distance d is in the data's units (mm): for point sets (N, 3) the mean Euclidean distance
 between corresponding points, otherwise the mean absolute difference (for height maps, the mean
-height difference in mm) over the values valid in both shapes. Each curve has the Styner
+height difference in mm) over the values valid in both shapes. Each curve has the usual
 standard error: the standard deviation of the per-shape (per-sample) distances over sqrt(count - 1).
 Good models have low G (it falls as modes are added) and low S; adding modes that carry only noise
 makes samples leave the training distribution, so S(k) rises with k once the signal modes are in.
@@ -78,7 +78,7 @@ def _mode_counts(available, max_modes):
 
 
 def compactness(model) -> ModeCurve:
-    """Cumulative variance C(k) of a fitted model (mm^2); std error sqrt(2/M) lambda (Styner 2003)."""
+    """Cumulative variance C(k) of a fitted model (mm^2); std error sqrt(2/M) lambda."""
     variances = model.explained_variance_
     cumulative = np.cumsum(variances)
     std_error = np.sqrt(np.cumsum((np.sqrt(2.0 / model.n_samples_) * variances) ** 2))

@@ -22,6 +22,8 @@ import click
 import h5py
 import numpy as np
 
+from dentdb.cli import DB_PATH, BadInput
+
 from .io import GRID_KEYS, PRIOR_FORMAT, export_npz, load_prior, write_prior
 from .statismo import read_statismo, write_statismo_model
 from .training import FILL_METHODS
@@ -231,11 +233,13 @@ def export_prior(path, fmt, out) -> Path:
 
 
 def _run(action):
-    """Bad input becomes a one-line click error instead of a traceback."""
+    """Bad input becomes a one-line error with exit status 2 instead of a traceback."""
     try:
         return action()
-    except (ValueError, KeyError, OSError) as error:
-        raise click.ClickException(str(error).strip("'\"")) from error
+    except KeyError as error:  # str() of a KeyError quotes its message
+        raise BadInput(str(error.args[0]) if error.args else "missing key") from None
+    except (ValueError, OSError) as error:
+        raise BadInput(str(error)) from None
 
 
 @click.group("prior")
@@ -244,8 +248,8 @@ def prior():
 
 
 @prior.command("build")
-@click.option("--db", "db_path", required=True, type=click.Path(exists=True, file_okay=False),
-              help="database folder")
+@click.option("--db", "db_path", required=True, type=DB_PATH,
+              help="database folder, or a release file")
 @click.option("--group", default="", help="query filter selecting the member records (default: all)")
 @click.option("--method", type=click.Choice(METHODS), default="pca", show_default=True)
 @click.option("--source", default=None, help="heightmaps:NAME or points:NAME (default: the only height-map result)")
@@ -285,6 +289,8 @@ def build_command(db_path, group, method, source, n_components, k, k_rows, min_v
 @click.argument("path", type=click.Path(exists=True, dir_okay=False))
 def info_command(path):
     """Summarise a prior (or statismo) file."""
+    if not h5py.is_hdf5(path):
+        raise BadInput(f"{path}: not an HDF5 file (prior and statismo files are HDF5)")
     click.echo(_run(lambda: describe(path)))
 
 
@@ -298,8 +304,8 @@ def export_command(path, fmt, out):
 
 
 @prior.command("evaluate")
-@click.option("--db", "db_path", required=True, type=click.Path(exists=True, file_okay=False),
-              help="database folder")
+@click.option("--db", "db_path", required=True, type=DB_PATH,
+              help="database folder, or a release file")
 @click.option("--group", default="", help="query filter selecting the member records (default: all)")
 @click.option("--source", default=None, help="heightmaps:NAME or points:NAME")
 @click.option("--methods", default="pca,2dpca", show_default=True, help="comma-separated methods to compare")
@@ -307,9 +313,10 @@ def export_command(path, fmt, out):
 @click.option("--samples", "n_samples", default=200, show_default=True, help="random shapes for specificity")
 @click.option("--k", default=10, show_default=True)
 @click.option("--k-rows", default=10, show_default=True)
-@click.option("--out-dir", required=True, type=click.Path(file_okay=False))
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
+              help="folder for the figures and the metrics file")
 def evaluate_command(db_path, group, source, methods, max_modes, n_samples, k, k_rows, out_dir):
-    """Compactness, generalisation and specificity (Styner 2003) of methods side by side."""
+    """Compactness, generalisation and specificity of methods side by side."""
     from dentdb.store import open as open_database
 
     def action():

@@ -1,4 +1,4 @@
-"""PCA shape model: subspace recovery on a population with known generating fields, Styner metrics,
+"""PCA shape model: subspace recovery on a population with known generating fields, compactness / generalisation / specificity,
 SD-unit coefficients, masks, point sets."""
 import numpy as np
 import pytest
@@ -84,7 +84,7 @@ def test_n_components_by_count_and_variance_fraction(population):
 
 
 def test_generalisation_falls_and_specificity_follows_theory(population, model):
-    """Styner et al. 2003: G(k) falls to the noise floor at the true dimension (4); S(k) rises."""
+    """G(k) falls to the noise floor at the true dimension (4); S(k) rises."""
     heights, masks = population.heights[:30], population.masks[:30]
     small = PCAShapeModel().fit(heights, masks=masks)
     general = generalisation(PCAShapeModel(), heights, masks, max_modes=6)

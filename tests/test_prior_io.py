@@ -142,7 +142,7 @@ def test_prior_commands_on_a_store(tmp_path):
 
     evaluated = runner.invoke(prior, ["evaluate", "--db", str(tmp_path / "db"), "--source", "heightmaps:molars",
                                       "--methods", "pca,2dpca", "--max-modes", "3", "--samples", "40",
-                                      "--k", "8", "--out-dir", str(tmp_path / "eval")])
+                                      "--k", "8", "--out", str(tmp_path / "eval")])
     assert evaluated.exit_code == 0, evaluated.output
     metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     assert metrics["n_training"] == 10 and set(metrics["measures"]) == {"pca", "2dpca"}
