@@ -460,6 +460,14 @@ def _print_record(rec) -> None:
         if isinstance(value, dict):
             value = {k: v for k, v in value.items() if k != "reports"}  # shown with the meshes
         click.echo(f"      {stage}: {json.dumps(value, sort_keys=True)}")
+    if p.get("failed_stage"):
+        click.echo(f"    failed stage: {p['failed_stage']['stage']}: {p['failed_stage']['reason']} "
+                   "(dentdb segment re-runs it)")
+    costs = p.get("costs") or {}
+    if costs:
+        click.echo("    costs (wall s / CPU s / peak memory MB): " + "; ".join(
+            f"{stage} {c['wall_s']:.1f} / {c['cpu_s']:.1f} / {c['peak_memory_mb']:.0f}"
+            for stage, c in costs.items()))
     if rec.segmentation is not None:
         s = rec.segmentation
         classes = ", ".join(f"{code}:{mean:.0f}" for code, mean in zip(s["class_codes"], s["means"]))
