@@ -10,7 +10,7 @@ mkdir -p demo
 
 echo "== 1. synthetic CBCT specimens (DICOM + ground truth + manifest): extracted molars on wax"
 $dentdb phantom generate demo/scans --n 4 --kind teeth_on_wax --tooth mandibular_molar --seed 0
-$dentdb phantom preview demo/scans/S0000_teeth_on_wax_pre_seed0 --out demo/phantom.png
+$dentdb phantom preview "$(ls -d demo/scans/*_seed* | head -n 1)" --out demo/phantom.png
 
 echo "== 2. ingest: read, check geometry, de-identify, segment (HMRF-EM), split teeth, mesh"
 $dentdb ingest demo/scans --db demo/db --manifest demo/scans/manifest.csv --jobs 2
