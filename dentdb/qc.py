@@ -14,7 +14,9 @@ The checks are anatomical and physical, not tuned to one scanner:
 * pulp inside dentine: most of the pulp's boundary touches dentine, and the pulp is a small share
   of its tooth (real pulps are about 2-10 % of the tooth);
 * enamel is a cap on one end of each tooth (the crown), not spread along it;
-* bone present where the specimen kind has bone (bone block, jaw);
+* bone present where the specimen kind has bone (bone block, jaw), and around each root: beyond
+  the PDL and the lamina dura (0.6-1.5 mm from the root half) lies bone, not wax or soft tissue;
+* a tooth without pulp warns (unresolved at the voxel size, or misnamed);
 * class volumes consistent with the histogram: each class's share of the labels agrees with the
   weight the mixture fit gave it (a class the labels lost or invented is a misnamed class).
 """
@@ -44,8 +46,8 @@ MAX_PULP_SHARE = (0.15, 0.30)  # warn, fail: pulp volume over tooth volume
 MIN_PULP_IN_DENTINE = (0.7, 0.5)  # warn, fail: share of the pulp's boundary that touches dentine
 MIN_ENAMEL_AT_CROWN = 0.85  # share of a tooth's enamel in the crown half along its long axis
 MIN_BONE_SHARE = 0.01  # of the non-background volume, for kinds that have bone
-MIN_ROOT_IN_BONE = (0.6, 0.4)  # warn, fail: share of the 1 mm shell around a root's half that is
-# bone or PDL, for kinds that have bone (a socket holds the root)
+MIN_ROOT_IN_BONE = (0.6, 0.4)  # warn, fail: share of the shell around a root's half that is bone,
+SOCKET_SHELL_MM = (0.6, 1.5)  # for kinds that have bone; the shell lies beyond PDL and lamina dura
 MIN_PULP_SHARE = 0.002  # a tooth with (almost) no pulp: unresolved or misnamed (warn)
 # classes that segmentation trades by context, not by gray value: their label shares are compared
 # with the mixture weights as one group (dentine/cortical bone by the PDL; pulp and PDL carved out
@@ -202,24 +204,29 @@ def _check_tooth(report: QualityReport, tooth: dict, labels: np.ndarray, instanc
 
 
 def _check_socket(report, name, measures, tooth, labels, instances, geometry, axis_kji,
-                  spacing_kji, crown_cut, crown_up: bool, shell_mm: float = 1.0) -> None:
-    """The root half of a tooth in bone sits in a socket: the shell ``shell_mm`` around it is
-    bone or PDL, not wax, soft tissue outside a socket, or air (a misnamed bone class)."""
-    reach = int(np.ceil(shell_mm / float(min(geometry.spacing))))
+                  spacing_kji, crown_cut, crown_up: bool, shell_mm=SOCKET_SHELL_MM) -> None:
+    """The root half of a tooth in bone sits in a socket: beyond the PDL and the lamina dura, the
+    shell ``shell_mm`` (from, to) around it is bone, not wax, soft tissue or air (a misnamed bone
+    class)."""
+    reach = int(np.ceil(shell_mm[1] / float(min(geometry.spacing)))) + 1
     box = tuple(slice(max(lo - reach - 1, 0), hi + reach + 1) for lo, hi in tooth["bbox"])
     mine = instances[box] == tooth["index"]
-    shell = ndimage.binary_dilation(mine, iterations=reach) & (instances[box] == 0)
-    heights = ((np.argwhere(shell) + [b.start for b in box]) * spacing_kji) @ axis_kji
+    distance = ndimage.distance_transform_edt(~mine, sampling=spacing_kji)
+    shell = (distance >= shell_mm[0]) & (distance <= shell_mm[1]) & (instances[box] == 0)
+    # heights in the frame of _tooth_crop's box, where crown_cut was measured
+    crop_start = np.array([max(lo - 1, 0) for lo, _ in tooth["bbox"]])
+    heights = ((np.argwhere(shell) + [b.start for b in box] - crop_start) * spacing_kji) @ axis_kji
     root_side = heights < crown_cut if crown_up else heights > crown_cut
     around = labels[box][shell][root_side]
     if around.size < 20:
         return
-    in_socket = float(np.mean(np.isin(around, L.BONE_CLASSES + (L.SOFT_TISSUE,))))
+    in_socket = float(np.mean(np.isin(around, L.BONE_CLASSES)))
     measures["root_in_bone"] = round(in_socket, 3)
     if in_socket < MIN_ROOT_IN_BONE[0]:
         level = "fail" if in_socket < MIN_ROOT_IN_BONE[1] else "warn"
-        report.add(level, f"{name}: only {100 * in_socket:.0f} % of the tissue around its root is "
-                          "bone or PDL (a root sits in a socket)")
+        report.add(level, f"{name}: only {100 * in_socket:.0f} % of the tissue "
+                          f"{shell_mm[0]}-{shell_mm[1]} mm around its root is bone (a root sits in "
+                          "a socket)")
 
 
 def _check_bone(report: QualityReport, labels: np.ndarray, kind: str | None) -> None:

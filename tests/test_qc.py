@@ -92,3 +92,40 @@ def test_tooth_count_outside_a_dentition_fails(n_teeth):
     assert report.verdict == "fail"
     assert check_segmentation(empty, np.zeros(empty.shape, np.uint16), [], sp.volume,
                               specimen_kind="head_ct").verdict == "pass"
+
+
+def test_bone_named_wax_around_the_roots_fails():
+    """The failure with no kind given: trabecular bone labelled base (wax) or soft tissue. Bone is
+    still present (the cortex), so only the sockets tell."""
+    sp = bone_block()
+    broken = sp.labels.copy()
+    broken[sp.labels == L.TRABECULAR_BONE] = L.BASE
+    report = checked(broken)
+    assert report.verdict == "fail", report.reasons
+    assert any("around its root is bone" in r for r in report.reasons)
+    truth = checked(sp.labels)
+    assert min(t["root_in_bone"] for t in truth.measures["teeth"]) > 0.9
+
+
+def test_context_split_of_dentine_and_cortex_is_no_share_disagreement():
+    """Dentine and cortical bone are told apart by the PDL, not by gray value: the labels may move
+    voxels between them without disagreeing with the histogram fit, but not invent hard tissue."""
+    sp = bone_block()
+    counts = np.bincount(sp.labels.reshape(-1), minlength=len(L.NAMES)).astype(float)
+    codes = [c for c in range(len(counts)) if counts[c] and c not in (L.PULP, L.SOFT_TISSUE)]
+    weights = counts[codes] / counts[codes].sum()
+    moved = weights.copy()
+    d, c = codes.index(L.DENTINE), codes.index(L.CORTICAL_BONE)
+    moved[d], moved[c] = weights[d] + 0.5 * weights[c], 0.5 * weights[c]  # the fit merged them
+    assert checked(sp.labels, segmentation={"class_codes": codes, "weights": moved.tolist()}).verdict == "pass"
+    invented = sp.labels.copy()
+    invented[sp.labels == L.TRABECULAR_BONE] = L.CORTICAL_BONE
+    report = checked(invented, segmentation={"class_codes": codes, "weights": weights.tolist()})
+    assert any("dentine+cortical_bone" in r for r in report.reasons), report.reasons
+
+
+def test_tooth_without_pulp_warns():
+    sp = bone_block()
+    no_pulp = np.where(sp.labels == L.PULP, L.DENTINE, sp.labels).astype(np.uint8)
+    report = checked(no_pulp)
+    assert report.verdict == "warn" and all("pulp is 0.00 %" in r for r in report.reasons), report.reasons

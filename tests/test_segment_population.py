@@ -1,0 +1,130 @@
+"""Segmentation from the image alone (no specimen kind given) on specimens the older tests did not
+cover: randomised scanners, the seed-3 bone blocks that were labelled pulp and dentine, metal in a
+bone block, and a clinical head CT in HU. Seeds 500-599 are this file's; the population bench
+(scripts/bench/bench_segment_population.py) uses others."""
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+
+from dentdb import labels as L
+from dentdb.phantom import make_specimen, random_acquisition
+from dentdb.qc import check_segmentation
+from dentdb.segment import dice, infer_specimen_kind, segment_volume
+from dentdb.teeth import split_teeth
+from dentdb.volume import Volume
+
+GROUPS = {"enamel": (L.ENAMEL,), "dentine": (L.DENTINE,), "pulp": (L.PULP,), "bone": L.BONE_CLASSES,
+          "metal": (L.METAL,)}
+
+
+@functools.lru_cache(maxsize=None)
+def analysed(kind, seed, randomised=False, **kw):
+    """Specimen, segmentation (no kind given), teeth and QC report, computed once per session."""
+    if randomised:
+        kw = dict(random_acquisition(np.random.default_rng(seed), kind, (0.3, 0.4)), **kw)
+    sp = make_specimen(kind, seed=seed, **kw)
+    seg = segment_volume(sp.volume)
+    instances, teeth, _ = split_teeth(seg.labels, sp.volume)
+    report = check_segmentation(seg.labels, instances, teeth, sp.volume, segmentation=seg.to_record(),
+                                specimen_kind=seg.params["specimen_kind"])
+    return sp, seg, teeth, report
+
+
+def scores(labels, truth) -> dict:
+    return {name: dice(np.isin(labels, codes), np.isin(truth, codes))
+            for name, codes in GROUPS.items() if np.isin(truth, codes).any()}
+
+
+def test_seed_3_bone_block_is_named_by_anatomy():
+    """Cortical bone as bright as dentine (1644 / 1649): once labelled pulp and dentine, 4 teeth."""
+    sp, seg, teeth, report = analysed("bone_block", 3, spacing=(0.3, 0.3, 0.3))
+    inferred = seg.params["specimen_kind_inferred"]
+    assert seg.params["specimen_kind"] == "bone_block" and inferred["kind"] == "bone_block"
+    assert inferred["rule"] and inferred["dense_share"] > 0
+    got = scores(seg.labels, sp.labels)
+    # measured: enamel 0.946, dentine 0.931, pulp 0.948, bone 0.970 (before: 0.975/0.503/0.051/0.0)
+    assert got["bone"] >= 0.96 and got["dentine"] >= 0.92 and got["pulp"] >= 0.93, got
+    assert got["enamel"] >= 0.93, got
+    assert len(teeth) == 3
+    assert report.verdict != "fail", report.reasons
+    assert all(t["root_in_bone"] > 0.8 for t in report.measures["teeth"])
+
+
+def test_metal_restoration_in_a_bone_block():
+    """Once: the metal labelled enamel and the enamel dentine."""
+    sp, seg, teeth, report = analysed("bone_block", 3, spacing=(0.3, 0.3, 0.3), metal="amalgam")
+    assert seg.params["diagnostics"]["metal_found"] and seg.class_codes[-1] == L.METAL
+    got = scores(seg.labels, sp.labels)
+    # measured: metal 0.930, enamel 0.934, dentine 0.930, pulp 0.942, bone 0.971
+    assert got["metal"] >= 0.9 and got["enamel"] >= 0.92 and got["dentine"] >= 0.92, got
+    assert got["bone"] >= 0.96 and got["pulp"] >= 0.92, got
+    assert len(teeth) == 3
+
+
+@pytest.mark.parametrize("kind, seed", [("teeth_on_wax", 510), ("bone_block", 511)])
+def test_randomised_scanner_from_the_image_alone(kind, seed):
+    """Gain, offset, storage type, noise, cupping, voxels, metal and tooth types all drawn."""
+    sp, seg, teeth, report = analysed(kind, seed, randomised=True)
+    assert seg.params["specimen_kind"] == kind
+    got = scores(seg.labels, sp.labels)
+    floor = {"enamel": 0.9, "dentine": 0.9, "pulp": 0.8, "bone": 0.9}
+    low = {n: d for n, d in got.items() if n in floor and d < floor[n]}
+    # a specimen under a floor must at least be flagged
+    assert not low or report.verdict != "pass", (got, report.reasons)
+    assert got["enamel"] >= 0.85 and got["dentine"] >= 0.85, got
+
+
+@pytest.mark.parametrize("kind, seed", [("teeth_on_wax", 520), ("bone_block", 521), ("mold", 522),
+                                        ("jaw", 523)])
+def test_kind_inferred_whatever_the_gray_scale(kind, seed):
+    kw = {"tooth_types": ("mandibular_premolar", "mandibular_molar")} if kind == "mold" else {}
+    sp = make_specimen(kind, seed=seed, spacing=(0.6, 0.6, 0.6), noise_sigma=90.0, **kw)
+    for gain, offset in ((1.0, 0.0), (0.4, 3000.0), (2.5, -200.0)):
+        volume = sp.volume.with_array(gain * sp.volume.array + offset)
+        got = infer_specimen_kind(volume)
+        assert got.kind == kind, (gain, offset, got.evidence)
+
+
+def head_ct(teeth: bool = True) -> tuple[Volume, np.ndarray]:
+    """A clinical head CT in HU (2 x 2 x 3 mm, coarse to stay fast): air, scalp and brain, a skull
+    (tables and diploe), three teeth (dentine under an enamel cap)."""
+    nk, nj, ni = 50, 100, 85
+    k, j, i = np.meshgrid(np.arange(nk) * 3.0, np.arange(nj) * 2.0, np.arange(ni) * 2.0, indexing="ij")
+    r = np.sqrt(((k - 75) / 70) ** 2 + ((j - 100) / 90) ** 2 + ((i - 85) / 75) ** 2)
+    truth = np.zeros((nk, nj, ni), np.uint8)
+    truth[r < 1.0] = L.SOFT_TISSUE
+    truth[(r < 0.92) & (r > 0.80)] = L.CORTICAL_BONE  # outer and inner tables
+    truth[(r < 0.88) & (r > 0.84)] = L.TRABECULAR_BONE  # diploe
+    if teeth:
+        for centre in ((30, 30, 60), (30, 30, 85), (30, 30, 110)):
+            d = np.sqrt(((k - centre[0]) / 9) ** 2 + ((j - centre[1]) / 5) ** 2 + ((i - centre[2]) / 5) ** 2)
+            truth[d < 1.0] = L.ENAMEL
+            truth[(d < 0.7) | ((d < 1.0) & (k < centre[0]))] = L.DENTINE
+    hu = np.array([-1000.0, 0.0, 40.0, 300.0, 1500.0, 40.0, 1800.0, 2500.0, 3000.0, 0.0], np.float32)
+    image = hu[truth] + np.random.default_rng(530).normal(0.0, 15.0, truth.shape).astype(np.float32)
+    return Volume(image, (2.0, 2.0, 3.0), header={"Modality": "CT", "RescaleType": "HU"}), truth
+
+
+SOFT_MEASURED, BONE_MEASURED = 0.950, 0.864  # head_ct(): soft tissue labelled so, bone Dice
+
+
+def test_head_ct_in_hu_is_no_dentition():
+    """Once: air split in four classes, brain labelled dentine, 110 'teeth'."""
+    volume, truth = head_ct()
+    seg = segment_volume(volume)
+    assert seg.params["specimen_kind"] == "head_ct", seg.params["specimen_kind_inferred"]
+    soft = truth == L.SOFT_TISSUE
+    assert np.mean(seg.labels[truth == L.BACKGROUND] == L.BACKGROUND) > 0.999  # one air, not four
+    assert not np.isin(seg.labels[soft], (L.DENTINE, L.ENAMEL, L.PULP)).any()  # no brain "dentine"
+    # scalp voxels that touch both air and skull go to air by the partial-volume rule (a thin layer
+    # between two classes is read as their mix): the share stays below 1
+    assert np.mean(seg.labels[soft] == L.SOFT_TISSUE) > SOFT_MEASURED - 0.02
+    assert dice(np.isin(seg.labels, L.BONE_CLASSES), np.isin(truth, L.BONE_CLASSES)) > BONE_MEASURED - 0.02
+    instances, teeth, _ = split_teeth(seg.labels, volume)
+    assert len(teeth) <= 3  # once 110 "teeth"
+    report = check_segmentation(seg.labels, instances, teeth, volume, segmentation=seg.to_record(),
+                                specimen_kind="head_ct")
+    assert report.measures["n_teeth"] == len(teeth) and "bone_share" not in report.measures
