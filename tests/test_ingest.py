@@ -2,65 +2,30 @@
 manifest, lock, query/info/export, and the segmentation stage stored with its parameters."""
 from __future__ import annotations
 
-import functools
 import json
 import shutil
 
 import click
-import h5py
 import numpy as np
 import pytest
 import SimpleITK as sitk
 import trimesh
 from click.testing import CliRunner
+from support import INGEST_PHI as PHI
+from support import (
+    TOOTH_TYPES,
+    record_content,
+    small_volume,
+    tooth_specimen,
+    write_specimens,
+)
 
 import dentdb.store as store
 from dentdb.cli import cli
 from dentdb.dicom_write import write_ct_series
 from dentdb.pipeline import IngestFailed, ingest, reanalyse_record
-from dentdb.phantom.specimen import make_specimen
 from dentdb.segment import dice
 from dentdb.volume import Volume
-
-PHI = {"PatientName": "Quixotehaven^Zebulon", "PatientID": "PID-73519-XQ",
-       "PatientBirthDate": "19790315", "PatientAge": "031Y", "PatientSex": "F",
-       "EthnicGroup": "white", "InstitutionName": "Springfieldia Dental Clinic",
-       "OperatorsName": "Operatorovich^Boris", "ReferringPhysicianName": "Referrerson^Ada"}
-
-
-def rotation(angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def small_volume(seed=0, shape=(10, 12, 14), spacing=(0.3, 0.25, 0.4), angle=0.3,
-                 origin=(-4.5, 7.25, 30.0)) -> Volume:
-    """Integer CT gray values on an oblique, anisotropic grid."""
-    rng = np.random.default_rng(seed)
-    array = rng.integers(-1000, 2500, size=shape).astype(np.float32)
-    return Volume(array, spacing, origin, rotation(angle))
-
-
-@functools.lru_cache(maxsize=None)
-def tooth_specimen():
-    """A phantom molar and premolar on wax (0.5 mm voxels) with its ground truth labels."""
-    return make_specimen("teeth_on_wax", tooth_types=TOOTH_TYPES, seed=1, spacing=(0.5, 0.5, 0.5))
-
-
-TOOTH_TYPES = ("mandibular_molar", "mandibular_premolar")
-
-
-def write_specimens(root, n=3, patient=PHI, **kwargs) -> dict[str, Volume]:
-    """n small series in nested folders (one without file extensions, one RLE); name -> truth."""
-    truths = {}
-    for s in range(n):
-        name = f"specimen_{s:03d}"
-        truths[name] = small_volume(seed=s, angle=0.2 * s)
-        write_ct_series(truths[name], root / name / "ct", patient=dict(patient, PatientID=f"P{s}"),
-                        file_naming="noext" if s == 1 else "numbered",
-                        transfer_syntax="rle" if s == 2 else "explicit_le",
-                        series_description=f"specimen {s}", **kwargs)
-    return truths
 
 
 def assert_same_grid(rec: store.Record, truth: Volume):
@@ -69,21 +34,6 @@ def assert_same_grid(rec: store.Record, truth: Volume):
     np.testing.assert_allclose(vol.spacing, truth.spacing, rtol=0, atol=1e-9)
     np.testing.assert_allclose(vol.origin, truth.origin, rtol=0, atol=1e-9)
     np.testing.assert_allclose(vol.direction, truth.direction, rtol=0, atol=1e-9)
-
-
-def record_content(path) -> dict:
-    """Every dataset and attribute of a record file, except the ingest time and its costs
-    (seconds and megabytes measured while it ran)."""
-    out = {}
-    with h5py.File(path, "r") as f:
-        def visit(name, obj):
-            for key, value in obj.attrs.items():
-                if not (name == "provenance" and key in ("time", "costs")):
-                    out[f"{name}@{key}"] = value.tolist() if isinstance(value, np.ndarray) else value
-            if isinstance(obj, h5py.Dataset):
-                out[name] = obj[()].tobytes()
-        f.visititems(visit)
-    return out
 
 
 def test_ingest_stores_exact_geometry_and_is_idempotent(tmp_path):

@@ -4,84 +4,20 @@ from __future__ import annotations
 
 import json
 
-import h5py
-import numpy as np
-import pydicom
 from pydicom.uid import generate_uid
+from support import (
+    MANIFEST_SUBJECT,
+    PHI,
+    STUDY,
+    needles_of,
+    small_volume,
+    strings_in_h5,
+    tooth_specimen,
+)
 
 import dentdb.store as store
 from dentdb.dicom_write import write_ct_series
 from dentdb.pipeline import ingest
-from test_ingest import small_volume, tooth_specimen
-
-PHI = {
-    "PatientName": "Quixotehaven^Zebulon^Marmaduke",
-    "PatientID": "PID-73519-XQ",
-    "PatientBirthDate": "19790315",
-    "PatientAge": "045Y",
-    "PatientSex": "M",
-    "PatientAddress": "742 Evergreenish Terrace, Springfieldia",
-    "PatientTelephoneNumbers": "555-0199-8734",
-    "OtherPatientIDs": "MRN-99887766",
-    "InstitutionName": "Gloriosa Dental Institute",
-    "InstitutionAddress": "1 Molarstrasse, Zahnhausen",
-    "OperatorsName": "Operatorovich^Boris",
-    "ReferringPhysicianName": "Referrerson^Adalinda",
-    "PerformingPhysicianName": "Performanova^Greta",
-    "AccessionNumber": "ACC-4455667",
-    "StudyID": "STUDY-ZX81",
-    "StationName": "CBCT-ROOM-QUIXOTE",
-    "DeviceSerialNumber": "SN-00-1337-42",
-}
-STUDY = {"StudyDescription": "Quixotehaven follow-up", "StudyDate": "20240117",
-         "StudyTime": "101530", "AcquisitionDate": "20240117", "EthnicGroup": "white"}
-MANIFEST_SUBJECT = "S017-KOWALSKI"
-
-
-def needles_of(series_dirs) -> set[str]:
-    """Every identifying string of the specimens, including each raw UID in their files."""
-    needles = {MANIFEST_SUBJECT, "19790315", "1979-03-15", "20240117", "2024-01-17"}
-    for key, value in PHI.items():
-        if key not in ("PatientAge", "PatientSex"):
-            needles.add(value)
-            needles.update(part for part in value.replace(",", "^").split("^") if len(part) >= 6)
-    needles.add("Quixotehaven")
-    for folder in series_dirs:
-        for path in sorted(folder.iterdir()):
-            ds = pydicom.dcmread(path, stop_before_pixels=True)
-            for keyword in ("SOPInstanceUID", "SeriesInstanceUID", "StudyInstanceUID",
-                            "FrameOfReferenceUID"):
-                needles.add(str(ds[keyword].value))
-    return needles
-
-
-def strings_in_h5(path) -> list[str]:
-    """All names, attribute values and string dataset values of an HDF5 file, decoded."""
-    out = []
-
-    def add(value):
-        if isinstance(value, bytes):
-            out.append(value.decode("utf-8", errors="replace"))
-        elif isinstance(value, str):
-            out.append(value)
-        elif isinstance(value, np.ndarray) and value.dtype.kind in "OSU":
-            out.extend(str(v.decode("utf-8", "replace") if isinstance(v, bytes) else v)
-                       for v in value.ravel())
-
-    with h5py.File(path, "r") as f:
-        def visit(name, obj):
-            out.append(name)
-            for key, value in obj.attrs.items():
-                out.append(key)
-                add(value)
-            if isinstance(obj, h5py.Dataset) and obj.dtype.kind in "OSU":
-                add(obj[()])
-
-        for key, value in f.attrs.items():
-            out.append(key)
-            add(value)
-        f.visititems(visit)
-    return out
 
 
 def test_no_phi_anywhere_in_the_database(tmp_path):

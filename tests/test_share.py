@@ -16,6 +16,7 @@ import pandas as pd
 import pytest
 from click.testing import CliRunner
 from pydicom.uid import generate_uid
+from support import PHI, STUDY, needles_of, small_volume, strings_in_h5
 
 import dentdb.store as store
 from dentdb.cli import cli
@@ -24,8 +25,6 @@ from dentdb.metadata import hash_uid, pseudonym
 from dentdb.phantom.specimen import make_specimen
 from dentdb.pipeline import ingest
 from dentdb.share import Release, verify_release, write_release
-from test_ingest import small_volume
-from test_privacy import PHI, STUDY, needles_of, strings_in_h5
 
 LOWER = 'jaw == "lower"'
 

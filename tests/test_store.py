@@ -5,35 +5,10 @@ import time
 import h5py
 import numpy as np
 import pytest
+from support import make_content
 
 import dentdb.store as store
-from dentdb.store import DatabaseBusy, RecordContent
-
-
-def make_content(record_id="0123456789abcdef", age=23.0, seed=0, shape=(6, 7, 8)):
-    rng = np.random.default_rng(seed)
-    direction = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
-    labels = rng.integers(0, 8, size=shape).astype(np.uint8)
-    return RecordContent(
-        record_id=record_id,
-        meta={"subject": "a1b2c3d4e5f60718", "age": age, "gender": "F", "jaw": "lower",
-              "tooth_types": ["mandibular_molar", "mandibular_premolar"], "race": None},
-        provenance={"dentdb_version": "0.1.0", "input_hash": "ab" * 32,
-                    "parameters": {"read": {"max_voxels": 1000}, "segment": {"n_classes": 4}},
-                    "time": "2026-01-01T00:00:00+00:00", "series_uid_hash": record_id,
-                    "deidentification": {"profile": "PS3.15 Basic"},
-                    "source": {"Modality": "CT"}},
-        spacing=(0.2, 0.25, 0.3), origin=(-1.5, 2.0, 10.0), direction=direction, shape=shape,
-        volume=rng.normal(size=shape).astype(np.float32),
-        labels=labels, instances=(labels > 5).astype(np.uint16),
-        segmentation={"means": [0.0, 1000.0], "variances": [10.0, 20.0], "weights": [0.4, 0.6],
-                      "class_codes": [0, 7], "log_likelihood": -12.5, "n_iter": 7,
-                      "converged": True, "params": {"n_classes": 2}},
-        meshes={"structure/enamel": (rng.normal(size=(5, 3)), np.array([[0, 1, 2], [2, 3, 4]])),
-                "tooth/1/outer": (rng.normal(size=(4, 3)), np.array([[0, 1, 2], [1, 2, 3]]))},
-        teeth=[{"index": 1, "volume_mm3": 12.5, "centroid": [1.0, 2.0, 3.0]}],
-        landmarks={"cusp_mb": [1.0, 2.0, 3.5]},
-    )
+from dentdb.store import DatabaseBusy
 
 
 def test_record_roundtrip_and_layout(tmp_path):
