@@ -197,8 +197,18 @@ class CastTeeth:
         return self.vertices[sel], self.normals[sel]
 
     def base_points(self, below_mm: float = _BASE_BELOW_MM) -> tuple[np.ndarray, np.ndarray]:
-        """Gingiva and base vertices lower than ``below_mm`` under the gingival level."""
-        sel = (self.vertex_fdi == 0) & (self.heights < -below_mm)
+        """Gingiva and base vertices lower than ``below_mm`` under the gingival level, along the
+        teeth's stretch of the arch (a cast's ends are trimmed where its last teeth stand, so they
+        differ between casts of one arch), on surfaces tilted by more than 15 deg from the
+        occlusal plane."""
+        q = (self.vertices - self.frame[:3, 3]) @ self.frame[:3, :3]
+        u, _ = _arch_coordinates(q, self.curvature)
+        teeth_u = u[self.vertex_fdi > 0]
+        # flats parallel to the occlusal plane are left out: on a voxel grid aligned with them
+        # (a cast standing on the scanner's table) a whole flat is found up to half a voxel off
+        tilted = np.abs(self.normals @ self.frame[:3, 2]) < np.cos(np.radians(15))
+        sel = (self.vertex_fdi == 0) & (self.heights < -below_mm) & tilted & \
+            (u > teeth_u.min() + 1.0) & (u < teeth_u.max() - 1.0)
         return self.vertices[sel], self.normals[sel]
 
     def mesh(self, fdi: int):
@@ -342,34 +352,81 @@ def _gingival_level(tops: np.ndarray, crown_height: float, bin_mm: float = 0.25,
     raise CastError("no step between gingiva and crowns found (is this a cast with teeth?)")
 
 
-def _neck_cuts(u: np.ndarray, n_teeth: int | None, bin_mm: float = 0.25,
-               min_width_mm: float = 3.0) -> np.ndarray:
-    """Arch positions of the cuts between teeth: the deepest necks of the crown profile (voxels
-    per arc-length bin)."""
+# Typical mesio-distal crown widths (mm) by position digit, for splitting an arch whose tooth list
+# is known; only their proportions matter (they are scaled to the arch's length).
+_TYPICAL_WIDTH_MM = {"upper": {1: 8.5, 2: 6.5, 3: 7.5, 4: 7.0, 5: 6.5, 6: 10.0, 7: 9.0, 8: 8.5},
+                     "lower": {1: 5.0, 2: 5.5, 3: 7.0, 4: 7.0, 5: 7.0, 6: 11.0, 7: 10.5, 8: 10.0}}
+
+
+def _neck_cuts(u: np.ndarray, widths=None, bin_mm: float = 0.25, min_width_mm: float = 3.0) -> np.ndarray:
+    """Arch positions of the cuts between teeth, at necks (minima) of the crown profile (voxels
+    per arc-length bin).
+
+    With ``widths`` (the expected teeth's relative widths in arch order) the cuts are the necks
+    that best trade depth against widths near the expected ones (dynamic programming over the
+    candidate necks); without, every neck at least a third as deep as the typical section.
+    """
     from scipy.signal import find_peaks
 
     edges = np.arange(u.min() - 1.0, u.max() + 1.0 + bin_mm, bin_mm)
     profile, _ = np.histogram(u, edges)
     profile = ndimage.gaussian_filter1d(profile.astype(float), 0.5 / bin_mm)
     centres = 0.5 * (edges[:-1] + edges[1:])
-    necks, props = find_peaks(-profile, distance=int(min_width_mm / bin_mm), prominence=0.0)
-    # no cut within a narrowest tooth's width of either end of the arch
-    inner = (centres[necks] > u.min() + min_width_mm) & (centres[necks] < u.max() - min_width_mm)
-    necks, props = necks[inner], {"prominences": props["prominences"][inner]}
-    if n_teeth is not None:
-        keep = np.argsort(props["prominences"])[::-1][:max(0, n_teeth - 1)]
-    else:
-        # a neck is a cut when it is at least a third as deep as the typical crown section
-        keep = np.nonzero(props["prominences"] > np.median(profile[profile > 0]) / 3)[0]
-    return np.sort(centres[necks[keep]])
+    level = np.median(profile[profile > 0])
+    if widths is None:
+        necks, props = find_peaks(-profile, distance=int(min_width_mm / bin_mm), prominence=0.0)
+        inner = (centres[necks] > u.min() + min_width_mm) & (centres[necks] < u.max() - min_width_mm)
+        keep = props["prominences"][inner] > level / 3
+        return np.sort(centres[necks[inner][keep]])
+    necks, _ = find_peaks(-profile, distance=int(1.5 / bin_mm))
+    cand = centres[necks]
+    depth = profile[necks] / level
+    n_cuts = len(widths) - 1
+    if len(cand) < n_cuts:
+        raise CastError(f"the crown profile shows {len(cand) + 1} teeth at most, the manifest lists "
+                        f"{len(widths)}")
+    expected = np.asarray(widths, float) * (u.max() - u.min()) / np.sum(widths)
+    width_weight = 5.0  # a 15 % width error costs about as much as a neck a tenth of a crown deep
+
+    def width_cost(k, length):
+        return width_weight * ((length - expected[k]) / expected[k]) ** 2
+
+    # cost[k][j]: best cost with cut k (0-based) at candidate j
+    m = len(cand)
+    cost = np.full((n_cuts, m), np.inf)
+    back = np.zeros((n_cuts, m), dtype=int)
+    cost[0] = depth + width_cost(0, cand - u.min())
+    for k in range(1, n_cuts):
+        for j in range(m):
+            prev = cost[k - 1, :j] + width_cost(k, cand[j] - cand[:j])
+            if len(prev) and np.isfinite(prev).any():
+                back[k, j] = int(np.argmin(prev))
+                cost[k, j] = prev[back[k, j]] + depth[j]
+    total = cost[-1] + width_cost(n_cuts, u.max() - cand)
+    j = int(np.argmin(total))
+    chosen = [j]
+    for k in range(n_cuts - 1, 0, -1):
+        j = back[k, j]
+        chosen.append(j)
+    return np.sort(cand[chosen])
 
 
-def _number_teeth(centres_u: np.ndarray, cuts: np.ndarray, jaw: str) -> list:
-    """FDI numbers of teeth ordered along the arch (right end first), counted out from the midline
-    (the cut nearest the arch apex when within 3 mm of it, else the apex)."""
-    near = cuts[np.argmin(np.abs(cuts))] if len(cuts) and np.min(np.abs(cuts)) < 3.0 else 0.0
-    right = [k for k in range(len(centres_u)) if centres_u[k] < near]
-    left = [k for k in range(len(centres_u)) if centres_u[k] >= near]
+def _number_teeth(centres_u: np.ndarray, cuts: np.ndarray, jaw: str, sides=None) -> list:
+    """FDI numbers of teeth ordered along the arch (right end first), counted out from the midline.
+
+    The midline is the cut that leaves the manifest's count of teeth on each side (``sides``,
+    either order) when that cut lies within 6 mm of the arch apex; else the cut nearest the apex
+    when within 3 mm of it; else the apex.
+    """
+    midline = None
+    if sides is not None and sum(sides) == len(centres_u) and min(sides) > 0:
+        options = [cuts[k - 1] for k in set(sides)]
+        nearest = min(options, key=abs)
+        midline = nearest if abs(nearest) < 6.0 else None
+    if midline is None:
+        midline = cuts[np.argmin(np.abs(cuts))] if len(cuts) and np.min(np.abs(cuts)) < 3.0 else 0.0
+    right = [k for k in range(len(centres_u)) if centres_u[k] < midline]
+    left = [k for k in range(len(centres_u)) if centres_u[k] >= midline]
     fdi = [0] * len(centres_u)
     for side, members in (("right", right[::-1]), ("left", left)):
         for position, k in enumerate(members, start=1):
@@ -388,15 +445,14 @@ def _check_numbering(fdi: list, cast: Cast) -> tuple[str, bool | None]:
             f"{len(cast.tooth_types)} (positions {want[0]} and {want[1]})"), False
 
 
-def find_cast_teeth(cast: Cast, n_teeth: int | None = None, seed: int = 0) -> CastTeeth:
+def find_cast_teeth(cast: Cast, seed: int = 0) -> CastTeeth:
     """Split a cast's stone into teeth and gingiva/base and number the teeth (FDI).
 
     Parameters
     ----------
     cast : Cast
-    n_teeth : int, optional
-        Number of teeth to find; default the manifest's count when the cast has one, else as
-        many as the crown profile shows.
+        With the manifest's tooth list (``cast.tooth_types``) the arch is split into those teeth
+        by their typical widths; without, into as many as the crown profile's necks show.
     seed : int
         Seed of the normal sampling for the occlusal axis.
 
@@ -415,8 +471,6 @@ def find_cast_teeth(cast: Cast, n_teeth: int | None = None, seed: int = 0) -> Ca
         raise CastError(f"cast {cast.name}: jaw must be 'lower' or 'upper', got {cast.jaw!r}")
     if not cast.mask.any():
         raise CastError(f"cast {cast.name}: no stone in the labels")
-    if n_teeth is None and cast.tooth_types:
-        n_teeth = len(cast.tooth_types)
     rng = np.random.default_rng(seed)
     vertices, normals, faces = _surface(cast)
     occlusal, bottom = _occlusal_axis(vertices, normals, rng)
@@ -452,7 +506,11 @@ def find_cast_teeth(cast: Cast, n_teeth: int | None = None, seed: int = 0) -> Ca
     q = (centres - origin) @ rot
     tooth = q[:, 2] > _TOOTH_CUT_MM
     u, _ = _arch_coordinates(q[tooth], curvature)
-    cuts = _neck_cuts(u, n_teeth)
+    widths = None
+    if cast.tooth_types:
+        halves = expected_fdi(cast.tooth_types, cast.jaw)
+        widths = [_TYPICAL_WIDTH_MM[cast.jaw][p] for p in halves[0][::-1] + halves[1]]
+    cuts = _neck_cuts(u, widths)
     segment = np.searchsorted(cuts, u) + 1
     lo, hi = kji[tooth].min(axis=0), kji[tooth].max(axis=0) + 1
     box = tuple(slice(a, b) for a, b in zip(lo, hi))
@@ -470,7 +528,8 @@ def find_cast_teeth(cast: Cast, n_teeth: int | None = None, seed: int = 0) -> Ca
     n_found = len(cuts) + 1
     centre_u = np.array([np.median(u[segment == k]) if np.any(segment == k) else np.nan
                          for k in range(1, n_found + 1)])
-    fdi = _number_teeth(centre_u, cuts, cast.jaw)
+    sides = [len(h) for h in expected_fdi(cast.tooth_types, cast.jaw)] if cast.tooth_types else None
+    fdi = _number_teeth(centre_u, cuts, cast.jaw, sides)
     # vertices take the instance of their nearest tooth voxel
     spacing = np.linalg.norm(cast.affine[:3, :3], axis=0)
     far, nearest = ndimage.distance_transform_edt(instance_box == 0, sampling=spacing[::-1],

@@ -35,14 +35,16 @@ def random_placement(rng) -> np.ndarray:
     return m
 
 
-def numbered_right(teeth, specimen) -> bool:
-    """Every truth tooth found under its own FDI number (by crown centre: nearest truth tooth)."""
+def numbered_right(teeth, specimen, placement) -> bool:
+    """Every truth tooth found under its own FDI number: the crown centre found as ``fdi``, taken
+    back through the cast's ``placement``, is nearest the truth tooth numbered ``fdi``."""
     truth = phantom_fdi(specimen)
     if sorted(teeth.fdi) != sorted(truth.values()):
         return False
+    back = np.linalg.inv(placement)
     for f in teeth.fdi:
-        centre = teeth.tooth_points(f, 1.0)[0].mean(axis=0)
-        nearest = min(specimen.teeth, key=lambda t: np.linalg.norm(t.pose[:3, 3][:2] - centre[:2]))
+        centre = teeth.tooth_points(f, 1.0)[0].mean(axis=0) @ back[:3, :3].T + back[:3, 3]
+        nearest = min(specimen.teeth, key=lambda t: np.linalg.norm(t.pose[:3, 3] - centre))
         if truth[nearest.index] != f:
             return False
     return True
@@ -52,21 +54,32 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=20)
     parser.add_argument("--spacing", type=float, default=0.4)
-    parser.add_argument("--first", type=int, default=9000, help="first subject seed")
+    parser.add_argument("--first", type=int, default=9000, help="subject seed of pair 0")
+    parser.add_argument("--pairs", default=None,
+                        help="run only pairs START:STOP of the N (to share them between processes)")
     parser.add_argument("--json", default=None, help="write the per-tooth errors here")
+    parser.add_argument("--summarise", nargs="+", default=None,
+                        help="only print the summary of per-tooth JSON files written with --json")
     args = parser.parse_args()
-    rng = np.random.default_rng(np.random.SeedSequence([args.first, 18]))
-    trans, rots, right, rows = [], [], 0, []
+    if args.summarise:
+        rows = [r for path in args.summarise for r in json.load(open(path))]
+        summarise(rows, len({r["pair"] for r in rows}), args.spacing)
+        return
+    start, stop = (int(v) for v in args.pairs.split(":")) if args.pairs else (0, args.n)
+    rows = []
     print(f"{args.n} phantom cast pairs, {args.spacing} mm voxels")
     print("pair  subject jaw    teeth numbered reference  med_trans_mm  med_rot_deg  max_trans_mm  max_rot_deg  true_motion_mm  s")
-    for n in range(args.n):
+    for n in range(start, stop):
         t0 = time.time()
         subject_seed = args.first + n
         jaw = ("lower", "upper")[n % 2]
-        pair = make_cast_pair(subject_seed, jaw=jaw, spacing=args.spacing, placement=random_placement(rng))
+        placement = random_placement(np.random.default_rng(np.random.SeedSequence([args.first, 18, n])))
+        pair = make_cast_pair(subject_seed, jaw=jaw, spacing=args.spacing, placement=placement)
         result = compare(pair.pre, pair.post)
-        ok = numbered_right(result.pre_teeth, pair.pre_specimen)
-        right += ok
+        # the post cast's teeth are the same phantom teeth moved: numbered right when each found
+        # crown, moved back by its true motion, lands on the pre truth tooth of its number
+        ok = numbered_right(result.pre_teeth, pair.pre_specimen, np.eye(4)) and \
+            numbered_right(result.post_teeth, pair.post_specimen, placement)
         errs = []
         fdi = phantom_fdi(pair.pre_specimen)
         truth_centre = {fdi[t.index]: t for t in pair.pre_specimen.teeth}
@@ -81,20 +94,25 @@ def main() -> None:
                          "rotation_error_deg": e_r, "true_translation_mm": size[0],
                          "true_rotation_deg": size[1], "numbered_right": bool(ok)})
         e = np.array(errs)
-        trans += list(e[:, 0])
-        rots += list(e[:, 1])
         print(f"{n:4d}  {subject_seed:7d} {jaw:6s} {len(result.motions):5d} {str(ok):8s} {result.reference:9s}"
               f"  {np.median(e[:, 0]):12.3f} {np.median(e[:, 1]):12.2f} {e[:, 0].max():13.3f} {e[:, 1].max():12.2f}"
               f"  {np.median(e[:, 2]):14.2f} {time.time() - t0:4.0f}", flush=True)
-    print(f"\nover {len(trans)} teeth of {args.n} pairs at {args.spacing} mm:")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(rows, fh, indent=1)
+    summarise(rows, stop - start, args.spacing)
+
+
+def summarise(rows: list, n_pairs: int, spacing: float) -> None:
+    trans = np.array([r["translation_error_mm"] for r in rows])
+    rots = np.array([r["rotation_error_deg"] for r in rows])
+    right = len({r["pair"] for r in rows if r["numbered_right"]})
+    print(f"\nover {len(rows)} teeth of {n_pairs} pairs at {spacing} mm:")
     print(f"  median translation error {np.median(trans):.3f} mm (goal <= 0.1), 95th percentile "
           f"{np.percentile(trans, 95):.3f} mm")
     print(f"  median rotation error    {np.median(rots):.2f} deg (goal <= 1), 95th percentile "
           f"{np.percentile(rots, 95):.2f} deg")
-    print(f"  every tooth numbered right in {right} of {args.n} pairs (goal >= 19 of 20)")
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(rows, fh, indent=1)
+    print(f"  every tooth numbered right in {right} of {n_pairs} pairs (goal >= 19 of 20)")
 
 
 if __name__ == "__main__":
