@@ -7,7 +7,8 @@ The Python API a notebook uses is the one the ``dentdb`` command calls::
     db = dentdb.open("teeth.db")
     molars = db.query('tooth_type == "mandibular_molar" and repair == "pre"')
 """
-from importlib.metadata import PackageNotFoundError, version as _version
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as _version
 
 try:
     __version__ = _version("dentdb")

@@ -12,8 +12,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 
-from .metadata import (ManifestError, MetadataError, first_schema_error, parse_dicom_age,
-                       schema_properties)
+from .metadata import ManifestError, MetadataError, first_schema_error, parse_dicom_age, schema_properties
 
 __all__ = ["Manifest", "read_manifest", "ManifestError"]
 

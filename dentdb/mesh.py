@@ -20,8 +20,8 @@ from scipy.sparse import csgraph
 from skimage.measure import marching_cubes
 
 from dentdb import labels as L
-from dentdb.volume import Volume
 from dentdb.params import stage_params
+from dentdb.volume import Volume
 
 __all__ = ["build_meshes", "mesh_report", "decimate_mesh", "fraction_field", "class_means_from_labels",
            "DEFAULT_PARAMS"]

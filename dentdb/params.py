@@ -28,8 +28,9 @@ def stage_params(defaults: dict, params: dict | None, stage: str) -> dict:
 def json_default(obj):
     """``json.dumps(..., default=json_default)``: numpy arrays and scalars, sets, tuples and paths
     as JSON values, the types parameters and results carry."""
-    import numpy as np
     from pathlib import Path
+
+    import numpy as np
 
     if isinstance(obj, np.ndarray):
         return obj.tolist()

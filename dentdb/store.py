@@ -39,11 +39,27 @@ import numpy as np
 import pandas as pd
 
 from . import __version__, atomic, keys
+from .catalog import (
+    CATALOG_EXTRA_FIELDS,
+    catalog_row,
+    fingerprint,
+    fingerprints_match,
+    frame_from_rows,
+    read_catalog,
+    write_catalog,
+)
 from .errors import DatabaseBusy, ReadOnlyError
-from .catalog import (CATALOG_EXTRA_FIELDS, catalog_row, fingerprint, fingerprints_match,
-                      frame_from_rows, read_catalog, write_catalog)
-from .record import (RECORD_FORMAT_VERSION, Record, RecordContent, check_record_file, describe_h5,
-                     dumps, new_h5_file, to_attr, write_record_file)
+from .record import (
+    RECORD_FORMAT_VERSION,
+    Record,
+    RecordContent,
+    check_record_file,
+    describe_h5,
+    dumps,
+    new_h5_file,
+    to_attr,
+    write_record_file,
+)
 
 __all__ = [
     "open",

@@ -16,8 +16,8 @@ from skimage.morphology import h_maxima
 from skimage.segmentation import watershed
 
 from dentdb import labels as L
-from dentdb.volume import Volume
 from dentdb.params import stage_params
+from dentdb.volume import Volume
 
 __all__ = ["split_teeth", "DEFAULT_PARAMS"]
 

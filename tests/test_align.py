@@ -5,8 +5,14 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from dentdb.phantom import sample_tooth_params, tooth_mesh
-from shapemodel.align import (align_group, moment_frame, rigid_register, rotation_angle_deg,
-                              similarity_from_points, transform_mesh)
+from shapemodel.align import (
+    align_group,
+    moment_frame,
+    rigid_register,
+    rotation_angle_deg,
+    similarity_from_points,
+    transform_mesh,
+)
 from shapemodel.distances import surface_distances
 
 TOOTH = "mandibular_molar"
@@ -28,9 +34,11 @@ def rigid(rotation, translation):
 
 def pose_errors(estimate, truth, at):
     """Rotation error (deg) and displacement error (mm) at the point `at` of the source."""
-    rotation = lambda t: t[:3, :3] / np.cbrt(np.linalg.det(t[:3, :3]))
+    def rotation(t):
+        return t[:3, :3] / np.cbrt(np.linalg.det(t[:3, :3]))
     rotation_error = rotation_angle_deg(rotation(estimate) @ rotation(truth).T)
-    moved = lambda t: t[:3, :3] @ at + t[:3, 3]
+    def moved(t):
+        return t[:3, :3] @ at + t[:3, 3]
     return rotation_error, float(np.linalg.norm(moved(estimate) - moved(truth)))
 
 

@@ -7,12 +7,13 @@ import pytest
 import SimpleITK as sitk
 from click.testing import CliRunner
 from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
-from support import make_content
 
 import dentdb.store as store
 from dentdb import labels as L
 from dentdb.cli import cli
 from dentdb.render import LABEL_COLOURS, record_figure, scale_bar_length
+
+from support import make_content
 
 
 @pytest.fixture()

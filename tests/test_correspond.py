@@ -9,8 +9,7 @@ from scipy.spatial.transform import Rotation
 from dentdb.phantom import PARAM_TABLE, sample_tooth_params, tooth_landmarks, tooth_mesh
 from dentdb.phantom.anatomy import tooth_shape
 from shapemodel.align import apply_transform, transform_mesh
-from shapemodel.correspond import (correspond, correspond_group, thin_plate_spline,
-                                   tps_image_to_surface, transfer_points)
+from shapemodel.correspond import correspond, correspond_group, thin_plate_spline, tps_image_to_surface, transfer_points
 from shapemodel.landmarks import detect_landmarks, read_landmarks, write_landmarks
 
 MOLAR = "mandibular_molar"
@@ -189,8 +188,10 @@ def test_image_pixels_warp_onto_a_surface():
                              index[1:, 1:].ravel(), index[1:, :-1].ravel()])
     surface = trimesh.Trimesh(vertices, np.vstack([quads[:, :3], quads[:, [0, 2, 3]]]),
                               process=False)
-    to_image = lambda xy: xy * px_per_mm + shift
-    exact = lambda xy: np.column_stack([xy, k * (xy ** 2).sum(axis=1)])
+    def to_image(xy):
+        return xy * px_per_mm + shift
+    def exact(xy):
+        return np.column_stack([xy, k * (xy ** 2).sum(axis=1)])
     ticks = np.linspace(-4.5, 4.5, 7)
     control_xy = np.array([(a, b) for a in ticks for b in ticks])
     rng = np.random.default_rng(0)
@@ -209,7 +210,8 @@ def test_image_pixels_warp_onto_a_surface():
 def test_commands_store_group_results(tmp_path):
     from click.testing import CliRunner
 
-    from dentdb.store import RecordContent, open as open_database
+    from dentdb.store import RecordContent
+    from dentdb.store import open as open_database
     from shapemodel.cli import align_command, correspond_command, heightmaps_command
 
     db = open_database(tmp_path / "db")

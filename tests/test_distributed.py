@@ -12,14 +12,14 @@ import pytest
 
 distributed = pytest.importorskip("distributed")
 
-from support import INGEST_PHI as PHI  # noqa: E402
-from support import record_content, write_specimens  # noqa: E402
-
 import dentdb.store as store  # noqa: E402
 from dentdb.dicom_write import write_ct_series  # noqa: E402
 from dentdb.execution import Execution, ExecutionError, run_tasks  # noqa: E402
 from dentdb.phantom import make_specimen  # noqa: E402
 from dentdb.pipeline import ingest  # noqa: E402
+
+from support import INGEST_PHI as PHI  # noqa: E402
+from support import record_content, write_specimens  # noqa: E402
 
 
 @pytest.fixture(scope="module")

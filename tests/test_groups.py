@@ -10,12 +10,12 @@ from scipy.spatial.transform import Rotation
 
 from dentdb.phantom import sample_tooth_params, tooth_landmarks, tooth_mesh
 from dentdb.phantom.anatomy import tooth_shape
-from dentdb.store import RecordContent, open as open_database
+from dentdb.store import RecordContent
+from dentdb.store import open as open_database
 from shapemodel import cli as group_cli
 from shapemodel.align import apply_transform, rigid_register, rotation_angle_deg, transform_mesh
 from shapemodel.distances import surface_distances
-from shapemodel.landmarks import (MissingLandmarksWarning, detect_landmarks, expected_landmarks,
-                                  match_names)
+from shapemodel.landmarks import MissingLandmarksWarning, detect_landmarks, expected_landmarks, match_names
 
 MOLAR, PREMOLAR, INCISOR = "mandibular_molar", "mandibular_premolar", "mandibular_incisor"
 #: Teeth of each record, in Record.teeth order: a bone block's row plus an incisor.

@@ -11,6 +11,14 @@ import pytest
 import SimpleITK as sitk
 import trimesh
 from click.testing import CliRunner
+
+import dentdb.store as store
+from dentdb.cli import cli
+from dentdb.dicom_write import write_ct_series
+from dentdb.pipeline import IngestFailed, ingest, reanalyse_record
+from dentdb.segment import dice
+from dentdb.volume import Volume
+
 from support import INGEST_PHI as PHI
 from support import (
     TOOTH_TYPES,
@@ -19,13 +27,6 @@ from support import (
     tooth_specimen,
     write_specimens,
 )
-
-import dentdb.store as store
-from dentdb.cli import cli
-from dentdb.dicom_write import write_ct_series
-from dentdb.pipeline import IngestFailed, ingest, reanalyse_record
-from dentdb.segment import dice
-from dentdb.volume import Volume
 
 
 def assert_same_grid(rec: store.Record, truth: Volume):

@@ -8,8 +8,7 @@ from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
 from dentdb import labels as L
-from dentdb.mesh import (build_meshes, class_means_from_labels, decimate_mesh, fraction_field,
-                         mesh_report)
+from dentdb.mesh import build_meshes, class_means_from_labels, decimate_mesh, fraction_field, mesh_report
 from dentdb.phantom import make_specimen
 from dentdb.volume import Volume
 
@@ -177,9 +176,8 @@ def test_meshes_of_two_teeth_in_a_bone_block():
 
 
 def test_render_png(tmp_path):
-    from test_segment import segmented, specimen
-
     import matplotlib.image as mpimg
+    from test_segment import segmented, specimen
 
     from dentdb.render import render_record_png
 

@@ -90,7 +90,8 @@ def test_phantom_crown_heights_match_the_implicit_surface():
     # Exact heights: first sign change of the implicit surface marching down each pixel's ray
     # (0.05 mm steps), then bisection.
     uv = hm.pixel_uv().reshape(-1, 2)
-    at = lambda z: shape.outer(np.column_stack([uv, np.broadcast_to(z, len(uv))]))
+    def at(z):
+        return shape.outer(np.column_stack([uv, np.broadcast_to(z, len(uv))]))
     steps = np.arange(mesh.bounds[1, 2] + 0.5, 0.0, -0.05)
     inside = np.stack([at(z) < 0 for z in steps])
     hit = inside.any(axis=0)

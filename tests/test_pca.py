@@ -1,5 +1,5 @@
-"""PCA shape model: subspace recovery on a population with known generating fields, compactness / generalisation / specificity,
-SD-unit coefficients, masks, point sets."""
+"""PCA shape model: subspace recovery on a population with known generating fields, compactness /
+generalisation / specificity, SD-unit coefficients, masks, point sets."""
 import numpy as np
 import pytest
 from sklearn.decomposition import PCA

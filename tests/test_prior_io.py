@@ -8,8 +8,8 @@ import jsonschema
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from dentdb.schemas import load as load_schema
 
+from dentdb.schemas import load as load_schema
 from dentdb.store import RecordContent
 from dentdb.store import open as open_database
 from shapemodel import io as prior_io

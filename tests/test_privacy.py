@@ -5,6 +5,11 @@ from __future__ import annotations
 import json
 
 from pydicom.uid import generate_uid
+
+import dentdb.store as store
+from dentdb.dicom_write import write_ct_series
+from dentdb.pipeline import ingest
+
 from support import (
     MANIFEST_SUBJECT,
     PHI,
@@ -14,10 +19,6 @@ from support import (
     strings_in_h5,
     tooth_specimen,
 )
-
-import dentdb.store as store
-from dentdb.dicom_write import write_ct_series
-from dentdb.pipeline import ingest
 
 
 def test_no_phi_anywhere_in_the_database(tmp_path):

@@ -16,7 +16,6 @@ import pandas as pd
 import pytest
 from click.testing import CliRunner
 from pydicom.uid import generate_uid
-from support import PHI, STUDY, needles_of, small_volume, strings_in_h5
 
 import dentdb.store as store
 from dentdb.cli import cli
@@ -25,6 +24,8 @@ from dentdb.metadata import hash_uid, pseudonym
 from dentdb.phantom.specimen import make_specimen
 from dentdb.pipeline import ingest
 from dentdb.share import Release, verify_release, write_release
+
+from support import PHI, STUDY, needles_of, small_volume, strings_in_h5
 
 LOWER = 'jaw == "lower"'
 
@@ -147,7 +148,8 @@ def test_read_commands_work_on_a_release_and_writes_are_refused(shared, tmp_path
     folder = run("query", "--db", shared.db.root, LOWER, "--format", "csv")
     assert result.exit_code == 0 and result.stdout == folder.stdout and result.stdout.count("\n") == 4
     result = run("info", "--db", path)
-    assert result.exit_code == 0 and "3 records" in result.stdout and shared.releases["lower"].release_id in result.stdout
+    assert result.exit_code == 0 and "3 records" in result.stdout
+    assert shared.releases["lower"].release_id in result.stdout
     rid = store.open(path).record_ids()[0]
     assert run("info", "--db", path, rid[:5]).exit_code == 0
     result = run("render", "--db", path, rid[:5], "--out", tmp_path / "r.png")
@@ -206,7 +208,8 @@ def test_a_tampered_release_fails_verify(shared, tmp_path):
         Release(flipped).record(info.filename[len("records/"):-len(".h5")])
 
     # A member edited and the zip rewritten whole (valid zip CRCs), and a member added.
-    for name, change in (("edited", lambda m: m.update({"catalog.json": m["catalog.json"].replace(b"lower", b"upper")})),
+    for name, change in (("edited", lambda m: m.update(
+                             {"catalog.json": m["catalog.json"].replace(b"lower", b"upper")})),
                          ("added", lambda m: m.update({"records/extra.h5": b"not a record"}))):
         content = members(original)
         change(content)

@@ -5,10 +5,11 @@ import time
 import h5py
 import numpy as np
 import pytest
-from support import make_content
 
 import dentdb.store as store
 from dentdb.store import DatabaseBusy
+
+from support import make_content
 
 
 def test_record_roundtrip_and_layout(tmp_path):

@@ -72,7 +72,8 @@ def child(mode: str, series: Path, db: Path) -> dict:
         elapsed = time.perf_counter() - start
     else:
         # Everything ingest imports, so the timing is of the work and the baseline holds the code.
-        import dentdb.dicom, dentdb.mesh, dentdb.metadata, dentdb.segment, dentdb.teeth, tqdm  # noqa: F401,E401
+
+        import dentdb.dicom  # noqa: F401,E401
         from dentdb.metadata import _validator
         from dentdb.pipeline import ingest
 

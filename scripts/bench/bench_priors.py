@@ -96,7 +96,8 @@ def main():
     with threadpool_limits(limits=args.threads, user_api="blas"):
         for name, fit in candidates.items():
             model, seconds, peak = time_and_memory(fit, args.repeats)
-            results[name] = (model, seconds, peak, reconstruction_errors(model, train), reconstruction_errors(model, test))
+            results[name] = (model, seconds, peak, reconstruction_errors(model, train),
+                             reconstruction_errors(model, test))
         mean = train.mean(axis=0)
         offsets = np.where(masks[0], train - mean, 0.0)
         cores = {name: time_and_memory(run, args.repeats)[1:] for name, run in
