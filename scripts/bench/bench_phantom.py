@@ -4,7 +4,7 @@ The reference, measured in the same run on the same grid, is one standard-normal
 Gaussian filter (sigma 1 voxel): the cost floor of imaging any volume of that size. The ratio is
 what to compare across machines; seconds are printed for orientation.
 
-    /work/venv/bin/python scripts/bench/bench_phantom.py [--repeat 2]
+    .venv/bin/python scripts/bench/bench_phantom.py [--repeat 2]
 """
 from __future__ import annotations
 

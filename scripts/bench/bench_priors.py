@@ -7,7 +7,7 @@ and compares reconstruction errors of training and 50 held-out maps at equal num
 coefficients. Our PCA never forms the D x D covariance (thin SVD of the M x D data); ``--naive``
 also times the textbook D x D covariance eigendecomposition on a smaller grid for reference.
 
-Run: /work/venv/bin/python scripts/bench/bench_priors.py [--repeats 3] [--naive]
+Run: .venv/bin/python scripts/bench/bench_priors.py [--repeats 3] [--naive]
 """
 from __future__ import annotations
 

@@ -5,7 +5,7 @@ scikit-learn runs twice: as shipped (k-means initialisation) and started from ou
 All label maps are named the same way (class order -> dentdb codes, pulp by topology) and scored
 with Dice against the phantom truth; the meshing time (same ``build_meshes``) is added to both.
 
-    /work/venv/bin/python scripts/bench/bench_segment.py [--size 256] [--seed 0]
+    .venv/bin/python scripts/bench/bench_segment.py [--size 256] [--seed 0]
 """
 from __future__ import annotations
 
