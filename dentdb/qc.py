@@ -18,7 +18,8 @@ The checks are anatomical and physical, not tuned to one scanner:
   the PDL and the lamina dura (0.6-1.5 mm from the root half) lies bone, not wax or soft tissue;
 * a tooth without pulp warns (unresolved at the voxel size, or misnamed);
 * class volumes consistent with the histogram: each class's share of the labels agrees with the
-  weight the mixture fit gave it (a class the labels lost or invented is a misnamed class).
+  weight the mixture fit gave it (a class the labels lost or invented is a misnamed class);
+* a specimen kind inferred from the image by a narrow margin warns (it decides the classes).
 """
 from __future__ import annotations
 
@@ -54,6 +55,7 @@ MIN_PULP_SHARE = 0.002  # a tooth with (almost) no pulp: unresolved or misnamed 
 # of the dark classes)
 CONTEXT_GROUPS = ((L.DENTINE, L.CORTICAL_BONE), (L.BASE, L.SOFT_TISSUE, L.TRABECULAR_BONE, L.PULP))
 CLASS_SHARE_TOLERANCE = (0.5, 0.02)  # relative and absolute disagreement of label and mixture shares
+MIN_KIND_MARGIN = 0.1  # an inferred kind whose deciding values lie within ~10 % of a threshold
 KINDS_WITH_BONE = ("bone_block", "jaw")
 KINDS_WITHOUT_TEETH = ("head_ct",)
 
@@ -124,7 +126,19 @@ def check_segmentation(labels: np.ndarray, instances: np.ndarray, teeth: list, g
     _check_bone(report, labels, specimen_kind)
     if segmentation is not None:
         _check_class_shares(report, labels, segmentation)
+        _check_inferred_kind(report, segmentation)
     return report
+
+
+def _check_inferred_kind(report: QualityReport, segmentation: dict) -> None:
+    inferred = (segmentation.get("params") or {}).get("specimen_kind_inferred")
+    if not inferred or "margin" not in inferred:
+        return
+    report.measures["specimen_kind_margin"] = inferred["margin"]
+    if inferred["margin"] < MIN_KIND_MARGIN:
+        report.add("warn", f"specimen kind inferred as {inferred['kind']} near a decision threshold "
+                           f"({inferred.get('rule')}; margin {inferred['margin']:.2f}): give the "
+                           "kind in the manifest if it is wrong")
 
 
 def _check_tooth_count(report: QualityReport, teeth: list, kind: str | None, expected) -> None:

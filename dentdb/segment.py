@@ -998,6 +998,7 @@ KIND_RULES = {
     "mold_dense_share": 0.75,  # a cast: nearly all of the specimen is the one dense material
     "mold_dense_spread": 0.12,  # ... with no enamel/dentine contrast (10th-90th percentile span)
     "head_soft_share": 0.5,  # clinical CT: soft tissue (-250..150 HU) is most of the body
+    "head_dense_share": 0.25,  # ... and dense tissue (bone, teeth) a small part
     "bone_mid_share": 0.2,  # bone: tissue clearly above the mounting medium around the teeth
     "texture_mm": 0.6,  # Gaussian averaging of the gray values the bone test reads
     "bone_mid_step": 0.06,  # ... at least this far above the low material (10th percentile)
@@ -1082,8 +1083,9 @@ def infer_specimen_kind(volume: Volume) -> KindInference:
     Returns
     -------
     KindInference
-        The kind and the evidence (the measured values, ``rule`` naming the deciding test, and
-        the thresholds of :data:`KIND_RULES`).
+        The kind and the evidence (the measured values, ``rule`` naming the deciding test,
+        ``margin``: the smallest log ratio of a deciding value to its threshold, and the
+        thresholds of :data:`KIND_RULES`).
     """
     r = KIND_RULES
     y, spacing = _coarse(volume)
@@ -1105,14 +1107,25 @@ def infer_specimen_kind(volume: Volume) -> KindInference:
     if soft is not None:
         evidence["soft_tissue_share"] = round(float(soft.sum()) / n_fg, 4)
 
-    def decided(kind, rule):
+    def decided(kind, rule, margin):
+        # margin: how far (log ratio) the deciding values lie from their thresholds; QC warns
+        # when it is small, since a kind decided by a hair may be the wrong one
         evidence["rule"] = rule
+        evidence["margin"] = round(float(margin), 4)
         return KindInference(kind, evidence)
 
-    if calibrated and evidence["soft_tissue_share"] > r["head_soft_share"] and dense_share < 0.25:
-        return decided("head_ct", "HU-calibrated CT whose foreground is mostly soft tissue")
+    def log_ratio(value, threshold):
+        return abs(float(np.log(max(value, 1e-6) / threshold)))
+
+    if (calibrated and evidence["soft_tissue_share"] > r["head_soft_share"]
+            and dense_share < r["head_dense_share"]):
+        return decided("head_ct", "HU-calibrated CT whose foreground is mostly soft tissue",
+                       min(log_ratio(evidence["soft_tissue_share"], r["head_soft_share"]),
+                           log_ratio(dense_share, r["head_dense_share"])))
     if dense_share > r["mold_dense_share"] and dense_spread < r["mold_dense_spread"]:
-        return decided("mold", "one dense material without enamel/dentine contrast")
+        return decided("mold", "one dense material without enamel/dentine contrast",
+                       min(log_ratio(dense_share, r["mold_dense_share"]),
+                           log_ratio(dense_spread, r["mold_dense_spread"])))
     # tissue away from edges (partial volume at tooth and air surfaces is neither wax nor bone),
     # gray values averaged over about a millimetre so that noise cannot fake a mid-level tissue
     inner = fg & ~dense & ~ndimage.binary_dilation(dense) & ~ndimage.binary_dilation(~fg)
@@ -1127,10 +1140,18 @@ def infer_specimen_kind(volume: Volume) -> KindInference:
     evidence.update({"low_material_level": round(low_level, 4), "mid_share": round(mid_share, 4),
                      "enclosed_per_dense": round(enclosed_ratio, 4)})
     has_bone = mid_share > r["bone_mid_share"] or enclosed_ratio > r["bone_enclosed_ratio"]
+    bone_margins = (log_ratio(mid_share, r["bone_mid_share"]),
+                    log_ratio(enclosed_ratio, r["bone_enclosed_ratio"]))
     if not has_bone:
-        return decided("teeth_on_wax", "no tissue between the mounting medium and the teeth")
+        return decided("teeth_on_wax", "no tissue between the mounting medium and the teeth",
+                       min(bone_margins))
+    # bone: either test may have decided; the clearer one says how sure it is
+    bone_margin = max(m for m, passed in zip(bone_margins, (mid_share > r["bone_mid_share"],
+                                                            enclosed_ratio > r["bone_enclosed_ratio"]))
+                      if passed)
     solidity = _main_plane_solidity(dense, spacing)
     evidence["main_plane_solidity"] = round(solidity, 4)
+    margin = min(bone_margin, log_ratio(solidity, r["arch_solidity"]))
     if solidity < r["arch_solidity"]:
-        return decided("jaw", "bone around teeth, arch-shaped")
-    return decided("bone_block", "bone around teeth, a compact block")
+        return decided("jaw", "bone around teeth, arch-shaped", margin)
+    return decided("bone_block", "bone around teeth, a compact block", margin)

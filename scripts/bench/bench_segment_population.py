@@ -10,7 +10,8 @@ inference and tooth-count hits, the QC verdicts, and the specimens under a Dice 
 did not flag (a wrong segmentation that passes QC is a bug).
 
 Seeds: specimen k of kind number j (in KINDS order) uses seed ``BENCH_SEED_BASE + 1000 j + k``.
-No test and no tuning used these seeds (tuning used seeds below 1000, the tests use 500-599).
+No test and no tuning used these seeds (tuning used seeds below 1000, the tests use 500-599; a
+preliminary run used base 920000, before the last QC changes).
 
 Scoring: Dice of enamel, dentine, pulp and bone (cortical + trabecular) against the truth at the
 voxel centres; voxels of a composite filling (truth ``metal``, gray value within the enamel
@@ -33,7 +34,7 @@ from dentdb.segment import dice, segment_volume
 from dentdb.teeth import split_teeth
 
 KINDS = ("teeth_on_wax", "bone_block", "jaw")
-BENCH_SEED_BASE = 920_000
+BENCH_SEED_BASE = 930_000
 CLASSES = {"enamel": (L.ENAMEL,), "dentine": (L.DENTINE,), "pulp": (L.PULP,), "bone": L.BONE_CLASSES}
 #: Goals of issue 11: median and minimum Dice per class.
 MEDIAN_GOAL = {"enamel": 0.97, "dentine": 0.97, "pulp": 0.92, "bone": 0.95}
