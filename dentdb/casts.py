@@ -10,7 +10,8 @@ so teeth are found by geometry alone:
 4. the gingival level: the top of the stone columns over the ridge leaves a gap in heights between
    the gingiva and the crowns standing on it (the cervical step); stone above it is teeth;
 5. teeth split along the arch at the necks of the crown cross-section profile (interproximal
-   embrasures), refined by a watershed on the distance map so that cuts follow the contacts;
+   embrasures; with the manifest's tooth list, the necks that best fit typical crown widths),
+   refined by a watershed on the distance map so that cuts follow the contacts;
 6. FDI numbers from the arch position (midline, side from the occlusal and posterior directions
    and the jaw) counted outwards, checked against the manifest's tooth list when given.
 
@@ -31,8 +32,9 @@ from scipy.spatial.transform import Rotation
 
 from . import labels as L
 
-__all__ = ["Cast", "CastTeeth", "ToothMotion", "CastComparison", "CastError", "CastMismatch", "find_cast_teeth", "check_pair",
-           "compare", "compare_records", "expected_fdi", "fdi_tooth_type", "MOTION_COLUMNS"]
+__all__ = ["Cast", "CastTeeth", "ToothMotion", "CastComparison", "CastError", "CastMismatch",
+           "find_cast_teeth", "check_pair", "compare", "compare_records", "expected_fdi", "fdi_number",
+           "fdi_tooth_type", "positions_outward", "MOTION_COLUMNS"]
 
 # Stone above the gingival level by this much is tooth; the band below is the cervical step.
 _TOOTH_CUT_MM = 0.5
@@ -126,7 +128,13 @@ def fdi_tooth_type(fdi: int, jaw: str) -> str:
     return f"{'maxillary' if jaw == 'upper' else 'mandibular'}_{kind}"
 
 
-def _positions_outward(types) -> list:
+def fdi_number(jaw: str, side: str, position: int) -> int:
+    """FDI number of the tooth at ``position`` (1 central incisor ... 8 third molar) on the
+    patient's ``side`` ("right"/"left") of a ``jaw``."""
+    return 10 * _QUADRANT[(jaw, side)] + position
+
+
+def positions_outward(types) -> list:
     """FDI position digits of teeth listed from the midline outwards, by tooth type."""
     counts = {"incisor": 0, "canine": 2, "premolar": 3, "molar": 5}
     out = []
@@ -145,7 +153,7 @@ def expected_fdi(tooth_types, jaw: str) -> list:
     """
     types = list(tooth_types)
     half = len(types) // 2
-    return [_positions_outward(types[:half][::-1]), _positions_outward(types[half:])]
+    return [positions_outward(types[:half][::-1]), positions_outward(types[half:])]
 
 
 @dataclass
@@ -358,7 +366,8 @@ _TYPICAL_WIDTH_MM = {"upper": {1: 8.5, 2: 6.5, 3: 7.5, 4: 7.0, 5: 6.5, 6: 10.0, 
                      "lower": {1: 5.0, 2: 5.5, 3: 7.0, 4: 7.0, 5: 7.0, 6: 11.0, 7: 10.5, 8: 10.0}}
 
 
-def _neck_cuts(u: np.ndarray, widths=None, bin_mm: float = 0.25, min_width_mm: float = 3.0) -> np.ndarray:
+def _neck_cuts(u: np.ndarray, widths=None, bin_mm: float = 0.25,
+               min_width_mm: float = 3.0) -> np.ndarray:
     """Arch positions of the cuts between teeth, at necks (minima) of the crown profile (voxels
     per arc-length bin).
 
@@ -430,7 +439,7 @@ def _number_teeth(centres_u: np.ndarray, cuts: np.ndarray, jaw: str, sides=None)
     fdi = [0] * len(centres_u)
     for side, members in (("right", right[::-1]), ("left", left)):
         for position, k in enumerate(members, start=1):
-            fdi[k] = 10 * _QUADRANT[(jaw, side)] + min(position, 9)
+            fdi[k] = fdi_number(jaw, side, min(position, 9))
     return fdi
 
 
@@ -621,11 +630,6 @@ def _fit_tooth(source: np.ndarray, target: np.ndarray, target_normals: np.ndarra
             best = (score, fit)
     return best[1]
 
-
-def _frame_alignment(pre: CastTeeth, post: CastTeeth) -> np.ndarray:
-    """Pre -> post LPS transform taking one cast's arch frame onto the other's."""
-    a, b = pre.frame.copy(), post.frame.copy()
-    return b @ np.linalg.inv(a)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -923,7 +927,7 @@ def compare(pre: Cast, post: Cast, reference: str = "auto", seed: int = 0,
     check_pair(pre.catalogue(), post.catalogue())
     rng = np.random.default_rng(seed)
     pre_teeth, post_teeth = find_cast_teeth(pre, seed=seed), find_cast_teeth(post, seed=seed)
-    coarse = _frame_alignment(pre_teeth, post_teeth)
+    coarse = post_teeth.frame @ np.linalg.inv(pre_teeth.frame)  # arch frame onto arch frame
     common = [f for f in pre_teeth.fdi if f in post_teeth.fdi]
     unmatched = {"pre": [f for f in pre_teeth.fdi if f not in post_teeth.fdi],
                  "post": [f for f in post_teeth.fdi if f not in pre_teeth.fdi]}

@@ -82,7 +82,8 @@ def test_one_tooth_moved_found_through_the_cli(pre_cast, tmp_path):
             assert np.linalg.norm([row["mesial_mm"], row["buccal_mm"], row["occlusal_mm"]]) < 0.1, row
     # the moved tooth, in the arch frame: 1 mm mostly buccal, 5 deg about its long axis
     moved = table.loc[36]
-    assert np.linalg.norm(moved[["mesial_mm", "buccal_mm", "occlusal_mm"]].to_numpy(float)) == pytest.approx(1.0, abs=0.1)
+    shift = moved[["mesial_mm", "buccal_mm", "occlusal_mm"]].to_numpy(float)
+    assert np.linalg.norm(shift) == pytest.approx(1.0, abs=0.1)
     assert moved["buccal_mm"] > 0.8
     assert abs(moved["rotation_deg"]) == pytest.approx(5.0, abs=0.5)
     assert moved["surface_mean_mm"] < 0.1
@@ -98,6 +99,10 @@ def test_no_motion_is_under_the_noise_floor(pre_cast):
     assert result.reference == "teeth"
     assert int(result.reference_detail.split(" of ")[0]) >= 8, result.reference_detail
     assert len(result.motions) == 14 and not result.unmatched["pre"] and not result.unmatched["post"]
+    crown = result.pre_teeth.mesh(36)  # what would be stored as tooth/36/outer
+    truth = next(t for t in pre_cast.teeth if phantom_fdi(pre_cast)[t.index] == 36)
+    assert len(crown.faces) > 500
+    assert np.abs(truth.signed_distance("tooth", crown.vertices)).max() < 1.0
     turns = []
     for m in result.motions:
         assert np.linalg.norm(m.translation_mm) < 0.1, m

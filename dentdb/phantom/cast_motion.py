@@ -25,7 +25,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .. import labels as L
-from ..casts import _POSITION_TYPES, _QUADRANT, Cast
+from ..casts import Cast, fdi_number, positions_outward
 from .scene import PosedTooth
 from .specimen import Specimen, make_specimen
 
@@ -43,11 +43,8 @@ def phantom_fdi(specimen: Specimen) -> dict:
     for side, sign in (("right", -1.0), ("left", 1.0)):
         members = sorted((t for t in specimen.teeth if sign * t.pose[0, 3] > 0),
                          key=lambda t: abs(t.pose[0, 3]))
-        counts = {"incisor": 0, "canine": 2, "premolar": 3, "molar": 5}
-        for t in members:
-            kind = "molar" if t.tooth_type in ("third_molar", "deciduous_molar") else t.tooth_type.split("_", 1)[1]
-            counts[kind] += 1
-            out[t.index] = 10 * _QUADRANT[(jaw, side)] + counts[kind]
+        for t, position in zip(members, positions_outward([t.tooth_type for t in members])):
+            out[t.index] = fdi_number(jaw, side, position)
     return out
 
 
@@ -157,7 +154,7 @@ def _repose(specimen: Specimen, moves: dict) -> tuple[np.ndarray, dict]:
 
 def make_cast_pair(subject_seed: int, jaw: str = "lower", spacing: float = 0.4, seed: int | None = None,
                    moves: dict | None = None, rescan: bool = False, placement=None,
-                   **specimen_kwargs) -> CastPair:
+                   pre: Specimen | None = None, **specimen_kwargs) -> CastPair:
     """A pre/post pair of phantom casts of one arch with exact per-tooth motions.
 
     Parameters
@@ -177,6 +174,8 @@ def make_cast_pair(subject_seed: int, jaw: str = "lower", spacing: float = 0.4, 
         about 20 deg; only ``moves={}`` is possible then (the phantom scans only its own poses).
     placement : (4, 4) array, optional
         Rigid map of the post cast's place in the scanner (pre LPS -> post LPS); identity if None.
+    pre : Specimen, optional
+        A pre cast already made with these arguments (several pairs from one cast).
     **specimen_kwargs
         Passed to :func:`make_specimen` (noise_sigma, tooth_types, ...).
 
@@ -186,7 +185,10 @@ def make_cast_pair(subject_seed: int, jaw: str = "lower", spacing: float = 0.4, 
     """
     seed = 2 * subject_seed if seed is None else int(seed)
     common = dict(kind="mold", jaw=jaw, subject_seed=subject_seed, spacing=(spacing,) * 3, **specimen_kwargs)
-    pre = make_specimen(seed=seed, repair="pre", **common)
+    if pre is None:
+        pre = make_specimen(seed=seed, repair="pre", **common)
+    elif pre.params["kind"] != "mold" or pre.params["repair"] != "pre":
+        raise ValueError("pre must be a pre-repair phantom cast (kind 'mold')")
     place = np.eye(4) if placement is None else np.asarray(placement, dtype=float)
     fdi = phantom_fdi(pre)
     if moves is None:

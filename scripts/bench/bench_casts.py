@@ -68,7 +68,8 @@ def main() -> None:
     start, stop = (int(v) for v in args.pairs.split(":")) if args.pairs else (0, args.n)
     rows = []
     print(f"{args.n} phantom cast pairs, {args.spacing} mm voxels")
-    print("pair  subject jaw    teeth numbered reference  med_trans_mm  med_rot_deg  max_trans_mm  max_rot_deg  true_motion_mm  s")
+    print("pair  subject jaw    teeth numbered reference  med_trans_mm  med_rot_deg  max_trans_mm"
+          "  max_rot_deg  true_motion_mm  s")
     for n in range(start, stop):
         t0 = time.time()
         subject_seed = args.first + n
