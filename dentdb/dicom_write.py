@@ -273,38 +273,39 @@ def write_ct_series(
     base = _common_dataset(sop_class, study_uid, series_uid, frame_of_reference_uid,
                            series_description, stored, (slope, intercept), now)
 
+    def save(ds: Dataset, pixels: np.ndarray, index: int) -> Path:
+        _apply_keywords(ds, study)
+        _apply_keywords(ds, patient)  # last: any keyword of the defaults can be overridden
+        _encode(ds, pixels, syntax_uid)
+        path = _file_name(out_dir, file_naming, index, ds.SOPInstanceUID)
+        ds.save_as(path, enforce_file_format=True)
+        return path
+
     if enhanced:
         ds = _enhanced_dataset(base, positions, orientation, pixel_spacing, dk)
         ds.SOPInstanceUID = generate_uid(entropy_srcs=[series_uid, "enhanced", *orientation,
                                                        *(_ds(v) for v in positions[0])])
-        _apply_keywords(ds, study)
-        _apply_keywords(ds, patient)
-        _encode(ds, stored, syntax_uid)
-        path = _file_name(out_dir, file_naming, 1, ds.SOPInstanceUID)
-        ds.save_as(path, enforce_file_format=True)
-        return [path]
+        return [save(ds, stored, 1)]
+    return [save(_classic_slice(base, k, series_uid, positions[k], orientation, pixel_spacing, dk),
+                 stored[k], k + 1) for k in range(n_slices)]
 
-    paths = []
-    for k in range(n_slices):
-        ds = copy.deepcopy(base)
-        ds.ImageType = ["ORIGINAL", "PRIMARY", "AXIAL"]
-        # Derived from the geometry too, so slices written into one series by separate calls
-        # (e.g. a scout added to a stack) still get distinct instance UIDs.
-        ds.SOPInstanceUID = generate_uid(entropy_srcs=[series_uid, str(k), *orientation,
-                                                       *(_ds(v) for v in positions[k])])
-        ds.InstanceNumber = k + 1
-        ds.ImagePositionPatient = [_ds(v) for v in positions[k]]
-        ds.ImageOrientationPatient = orientation
-        ds.PixelSpacing = pixel_spacing
-        ds.SliceThickness = _ds(dk)
-        ds.SpacingBetweenSlices = _ds(dk)
-        _apply_keywords(ds, study)
-        _apply_keywords(ds, patient)
-        _encode(ds, stored[k], syntax_uid)
-        path = _file_name(out_dir, file_naming, k + 1, ds.SOPInstanceUID)
-        ds.save_as(path, enforce_file_format=True)
-        paths.append(path)
-    return paths
+
+def _classic_slice(base: Dataset, k: int, series_uid: str, position: np.ndarray,
+                   orientation: list[str], pixel_spacing: list[str], slice_spacing: float) -> Dataset:
+    """The dataset of slice ``k`` of a classic (single-frame) CT series."""
+    ds = copy.deepcopy(base)
+    ds.ImageType = ["ORIGINAL", "PRIMARY", "AXIAL"]
+    # Derived from the geometry too, so slices written into one series by separate calls
+    # (e.g. a scout added to a stack) still get distinct instance UIDs.
+    ds.SOPInstanceUID = generate_uid(entropy_srcs=[series_uid, str(k), *orientation,
+                                                   *(_ds(v) for v in position)])
+    ds.InstanceNumber = k + 1
+    ds.ImagePositionPatient = [_ds(v) for v in position]
+    ds.ImageOrientationPatient = orientation
+    ds.PixelSpacing = pixel_spacing
+    ds.SliceThickness = _ds(slice_spacing)
+    ds.SpacingBetweenSlices = _ds(slice_spacing)
+    return ds
 
 
 def _item(**keywords) -> Dataset:
