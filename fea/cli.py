@@ -185,8 +185,7 @@ def solve(feb, check, febio_exe, timeout, quiet):
             _fail(f"{feb}: {exc}")
         solutions["check"] = sol
         summaries["check"] = {**summarize(model, sol), "solver": sol.params}
-        vtu = write_results_vtu(model, sol, feb.with_name(feb.stem + "_check.vtu"))
-        click.echo(f"wrote {vtu}")
+        check_vtu = write_results_vtu(model, sol, feb.with_name(feb.stem + "_check.vtu"))
     if len(summaries) == 1:
         (name, summary), = summaries.items()
         click.echo(json.dumps(summary, indent=1))
@@ -200,6 +199,8 @@ def solve(feb, check, febio_exe, timeout, quiet):
         worst = summaries["difference"]["largest"]
         click.echo(f"FEBio vs our solve: largest difference {100 * worst['relative_difference']:.2f} % "
                    f"({worst['what']}); displacement {100 * summaries['difference']['displacement_difference_rel']:.3f} %")
+    if check:
+        click.echo(f"wrote {check_vtu}")
 
 
 def _echo_headline(solver: str, summary: dict) -> None:

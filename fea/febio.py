@@ -382,10 +382,12 @@ def _read_nodes(mesh: ET.Element) -> np.ndarray:
     ids = np.array([_number(_attr(n, "id", "node"), "node id", int) for n in node_els])
     if not np.array_equal(ids, np.arange(1, len(ids) + 1)):
         raise FebFormatError("Nodes: ids must run 1..n in increasing order")
-    nodes = np.array([_floats(n.text, f"node {n.get('id')}") for n in node_els])
-    if nodes.ndim != 2 or nodes.shape[1] != 3:
-        raise FebFormatError("Nodes: every <node> needs three coordinates x,y,z")
-    return nodes
+    coords = [_floats(n.text, f"node {n.get('id')}") for n in node_els]
+    bad = next((i for i, c in enumerate(coords) if len(c) != 3), None)
+    if bad is not None or not coords:
+        where = f" (node {bad + 1} has {len(coords[bad])})" if bad is not None else ""
+        raise FebFormatError(f"Nodes: every <node> needs three coordinates x,y,z{where}")
+    return np.array(coords)
 
 
 def _read_parts(mesh: ET.Element) -> list[Part]:

@@ -133,6 +133,7 @@ def test_reader_is_strict(tmp_path):
     (lambda t: t.replace("<time_steps>1</time_steps>", "<time_steps>ten</time_steps>"), "time_steps>: expected a number"),
     (lambda t: t[:t.index("\t<Mesh>")] + t[t.index("\t<MeshDomains>"):], "no required <Mesh>"),
     (lambda t: t.replace('<elem id="1">1,', '<elem id="1">'), "tet4 <elem> needs 4 node ids"),
+    (lambda t: t.replace('<node id="2">', '<node id="2">7,', 1), r"three coordinates x,y,z \(node 2 has 4\)"),
 ])
 def test_reader_names_file_and_missing_tag(tmp_path, edit, message):
     text = write_feb(_bar(), tmp_path / "bar.feb", node_order="given").read_text(encoding="ISO-8859-1")
