@@ -267,10 +267,6 @@ def _apply_contact(model: FEModel, tm: ToothMesh, load: LoadCase) -> dict:
         raise ValueError(f"contact load: the contact pair does not open the gap (compliance {compliance:.3g} mm/N)")
     # One-unknown linear complementarity: g = gap0 - closing_push + R compliance >= 0, R >= 0, R g = 0.
     contact = max(0.0, (closing_push - gap0) / compliance)
-    if contact == 0.0 and not load.allow_gap:
-        raise ValueError(f"contact:{load.force_N:g}N: the push closes {1e3 * closing_push:.3g} um of the "
-                         f"{1e3 * gap0:.3g} um gap, so the teeth never touch (raise the force, declare touching "
-                         "teeth with gap=0mm, or accept it with --allow-gap)")
     info = {"patches": {"push": _traction_patch(model, "push_patch", push_f, load.force_N * d)},
             "direction": d.tolist(), "contact_force_N": contact,
             "initial_gap_mm": gap0, "measured_gap_mm": measured_gap,
@@ -281,6 +277,7 @@ def _apply_contact(model: FEModel, tm: ToothMesh, load: LoadCase) -> dict:
             "contact_model": "FEBio: frictionless sliding-elastic penalty contact of the two crown patches, offset "
                              "by (measured - initial gap); our check: linear complementarity of patch-averaged "
                              "normal displacement with the initial gap, as equal and opposite tractions"}
+    check_contact_closes(load, info)
     model.surfaces["contact_a_patch"], model.surfaces["contact_b_patch"] = a_f, b_f
     model.contacts.append(ContactPair("crown_contact", "contact_a_patch", "contact_b_patch", d, contact,
                                       offset_mm=measured_gap - gap0))
@@ -290,6 +287,15 @@ def _apply_contact(model: FEModel, tm: ToothMesh, load: LoadCase) -> dict:
         info["title_note"] = (f", contact force 0 N: the push closes {1e3 * closing_push:.3g} um of the "
                               f"{1e3 * gap0:.3g} um gap")
     return info
+
+
+def check_contact_closes(load: LoadCase, info: dict) -> None:
+    """Refuse a contact load case whose push does not close the gap (contact force 0: the teeth
+    never touch, the deck would model two free teeth), unless the load case allows it."""
+    if info["contact_force_N"] == 0.0 and not load.allow_gap:
+        raise ValueError(f"contact:{load.force_N:g}N: the push closes {1e3 * info['closing_without_contact_mm']:.3g} um "
+                         f"of the {1e3 * info['initial_gap_mm']:.3g} um gap, so the teeth never touch (raise the force, "
+                         "declare touching teeth with gap=0mm, or accept it with --allow-gap)")
 
 
 def _with_loads(base: FEModel, loads: dict) -> FEModel:

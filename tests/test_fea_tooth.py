@@ -6,7 +6,7 @@ import pytest
 
 from dentdb.phantom import tooth_landmarks, tooth_mesh
 from fea.febio import read_feb, write_feb
-from fea.loads import build_model, detect_cusps, parse_load
+from fea.loads import build_model, check_contact_closes, detect_cusps, parse_load
 from fea.materials import load_materials
 from fea.model import boundary_facets
 from fea.quality import check_valid
@@ -216,10 +216,11 @@ def touching_pair():
 def test_contact_gap_the_push_cannot_close_is_refused_unless_allowed(touching_pair, tmp_path):
     """0.301 mm between the teeth; 3 N moves the pushed crown a few micrometres: the teeth never
     touch, which is an error unless allowed; the allowed deck says so and keeps the contact."""
-    with pytest.raises(ValueError, match=r"closes .* um of the 301 um gap.*--allow-gap"):
-        build_model(touching_pair, load_materials("dissertation-2014"), "contact:3N,gap=0.301mm")
     model = build_model(touching_pair, load_materials("dissertation-2014"), parse_load("contact:3N,gap=0.301mm", allow_gap=True))
     info = model.params["load"]
+    # the check build_model makes on this load case without --allow-gap
+    with pytest.raises(ValueError, match=r"closes .* um of the 301 um gap.*--allow-gap"):
+        check_contact_closes(parse_load("contact:3N,gap=0.301mm"), info)
     assert info["initial_gap_mm"] == 0.301 and info["initial_gap_source"] == "given"
     assert 0 < info["closing_without_contact_mm"] < 0.01
     assert info["contact_force_N"] == 0.0
