@@ -133,13 +133,14 @@ class _LazyGroup(click.Group):
 
     def invoke(self, ctx):
         from .errors import DatabaseBusy, FilterError, ReadOnlyError
+        from .execution import ExecutionError
         from .keys import KeyFileError
 
         try:
             return super().invoke(ctx)
         except DatabaseBusy as exc:
             raise Busy(str(exc)) from None
-        except (ReadOnlyError, FilterError, KeyFileError) as exc:
+        except (ReadOnlyError, FilterError, KeyFileError, ExecutionError) as exc:
             raise BadInput(str(exc)) from None
 
 

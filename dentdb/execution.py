@@ -18,6 +18,7 @@ kills :data:`ALLOWED_WORKER_DEATHS` workers is given up and yielded with :class:
 from __future__ import annotations
 
 import contextlib
+import functools
 import multiprocessing
 import os
 import sys
@@ -27,7 +28,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
-__all__ = ["Execution", "WorkerDied", "ExecutionError", "run_tasks", "ALLOWED_WORKER_DEATHS"]
+__all__ = ["Execution", "WorkerDied", "ExecutionError", "run_tasks", "map_ordered",
+           "ALLOWED_WORKER_DEATHS"]
 
 #: An item is given up after this many of its workers died while working on it.
 ALLOWED_WORKER_DEATHS = 3
@@ -122,6 +124,34 @@ def run_tasks(function: Callable, items: list, execution: Execution,
             yield item, result
     else:
         yield from _run_in_pool(function, items, execution.jobs)
+
+
+def map_ordered(function: Callable, arg_tuples: list, execution: Execution | None = None,
+                progress: Callable[[int, int], None] | None = None) -> list:
+    """``[function(*args) for args in arg_tuples]``, run where ``execution`` says, in input order.
+
+    For group work (one alignment or correspondence per member): the first failure is raised
+    after the batch, as it would be in a loop. ``progress(done, total)`` is called as items end.
+    """
+    execution = execution or Execution()
+    indexed = [(i, args) for i, args in enumerate(arg_tuples)]
+    results: list = [None] * len(indexed)
+    failure = None
+    for n, ((i, _), result) in enumerate(run_tasks(functools.partial(_indexed_call, function),
+                                                   indexed, execution), start=1):
+        if isinstance(result, BaseException) and failure is None:
+            failure = result
+        results[i] = result
+        if progress is not None:
+            progress(n, len(indexed))
+    if failure is not None:
+        raise failure
+    return results
+
+
+def _indexed_call(function: Callable, item: tuple):
+    """Module level, so that it pickles to worker processes with the function it calls."""
+    return function(*item[1])
 
 
 def _run_in_pool(function: Callable, items: list, jobs: int):

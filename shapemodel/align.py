@@ -11,11 +11,14 @@ Procrustes with ICP correspondences).
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
 import open3d as o3d
 import trimesh
+
+from dentdb.execution import map_ordered
 
 from .distances import MeshQuery, as_trimesh, sample_surface, surface_distances
 
@@ -487,9 +490,18 @@ def _mean_shape(reference: trimesh.Trimesh, aligned: list[trimesh.Trimesh]) -> t
     return trimesh.Trimesh(np.mean(projected, axis=0), np.asarray(reference.faces), process=False)
 
 
+def _register(mesh, reference, init=None, **kwargs):
+    """One member onto the reference (module level: it runs in worker processes too)."""
+    return rigid_register(mesh, reference, **({"init": init} if init is not None else {}), **kwargs)
+
+
+def _distances(aligned, reference, n_samples):
+    return surface_distances(aligned, reference, n_samples=n_samples)
+
+
 def align_group(meshes, reference: str = "first", max_mean_iterations: int = 5,
                 mean_tolerance_mm: float = 0.01, distance_samples: int = 5000, progress=None,
-                **register_kwargs) -> GroupAlignment:
+                execution=None, **register_kwargs) -> GroupAlignment:
     """Align every mesh of a group to the first one or to an iteratively re-estimated mean.
 
     Parameters
@@ -505,6 +517,9 @@ def align_group(meshes, reference: str = "first", max_mean_iterations: int = 5,
     progress : callable, optional
         Called as ``progress(stage, done, total)`` after each mesh of a stage ("align", "align to
         the mean (round k)", "distances"), e.g. to drive a progress bar.
+    execution : dentdb.execution.Execution, optional
+        Where the per-member registrations run (local processes, a Dask cluster); default: here.
+        Each member is one task against the group's reference; results are gathered in order.
     **register_kwargs
         Passed to `rigid_register` (init, method, scaling, max_correspondence_mm, ...).
 
@@ -519,16 +534,12 @@ def align_group(meshes, reference: str = "first", max_mean_iterations: int = 5,
         raise ValueError(f"reference: expected 'first' or 'mean', got {reference!r}")
     ref_mesh = meshes[0]
 
-    def each(stage, function, items):
-        results = []
-        for item in items:
-            results.append(function(*item))
-            if progress is not None:
-                progress(stage, len(results), len(items))
-        return results
+    def each(stage, function, arg_tuples):
+        report = (lambda done, total: progress(stage, done, total)) if progress else None
+        return map_ordered(function, arg_tuples, execution, report)
 
-    registrations = each("align", lambda m: rigid_register(m, ref_mesh, **register_kwargs),
-                         [(m,) for m in meshes])
+    registrations = each("align", functools.partial(_register, **register_kwargs),
+                         [(m, ref_mesh) for m in meshes])
     register_params = registrations[0].params if registrations else {}
     rounds = 0
     if reference == "mean" and len(meshes) > 1:
@@ -538,13 +549,12 @@ def align_group(meshes, reference: str = "first", max_mean_iterations: int = 5,
             shift = np.linalg.norm(new_ref.vertices - ref_mesh.vertices, axis=1).max()
             ref_mesh = new_ref
             registrations = each(f"align to the mean (round {rounds})",
-                                 lambda m, r: rigid_register(m, ref_mesh, init=r.transform, **kwargs),
-                                 list(zip(meshes, registrations)))
+                                 functools.partial(_register, **kwargs),
+                                 [(m, ref_mesh, r.transform) for m, r in zip(meshes, registrations)])
             if shift < mean_tolerance_mm:
                 break
-    distances = each("distances", lambda r, m: surface_distances(r.apply(m), ref_mesh,
-                                                                 n_samples=distance_samples),
-                     list(zip(registrations, meshes)))
+    distances = each("distances", functools.partial(_distances, n_samples=distance_samples),
+                     [(r.apply(m), ref_mesh) for r, m in zip(registrations, meshes)])
     residuals = {
         "fitness": np.array([r.fitness for r in registrations]),
         "inlier_rmse_mm": np.array([r.inlier_rmse for r in registrations]),

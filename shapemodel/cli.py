@@ -40,7 +40,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from dentdb.cli import DB_PATH
+from dentdb.cli import DB_PATH, BadInput
 
 from .align import (
     GroupAlignment,
@@ -244,7 +244,8 @@ def _align(db, members, meshes, name, attrs, progress, reference, init, method, 
            frame) -> tuple[np.ndarray, object]:
     group_alignment: GroupAlignment = align_group(meshes, reference=reference, init=init,
                                                   method=method, scaling=scaling,
-                                                  n_points=n_points, progress=progress)
+                                                  n_points=n_points, progress=progress,
+                                                  execution=_execution())
     to_frame = principal_frame(group_alignment.reference) if frame == "principal" else np.eye(4)
     transforms = np.einsum("ij,njk->nik", to_frame, group_alignment.transforms)
     reference_mesh = transform_mesh(group_alignment.reference, to_frame)
@@ -440,6 +441,23 @@ ALIGN_OPTIONS = [
 ]
 
 
+def _remember_execution(ctx, param, value):
+    # where the per-member tasks run: kept on the context for _execution(), not a command argument
+    if value is not None:
+        ctx.meta.setdefault("dentdb.execution", {})[param.name] = value
+    return value
+
+
+def _execution():
+    """The Execution the group command's --jobs / --cluster / --scheduler ask for."""
+    from dentdb.execution import Execution, ExecutionError
+
+    try:
+        return Execution(**click.get_current_context().meta.get("dentdb.execution", {}))
+    except ExecutionError as exc:
+        raise BadInput(str(exc)) from None
+
+
 def _group_options():
     return [
         click.option("--db", "db_path", required=True, type=DB_PATH,
@@ -454,6 +472,15 @@ def _group_options():
                      help="Mesh of each tooth: tooth/<k>/<surface>."),
         click.option("--name", required=True, help="Name of the stored result."),
         click.option("--quiet", "-q", is_flag=True, help="No progress bars."),
+        click.option("--jobs", "-j", type=click.IntRange(min=1), default=None, expose_value=False,
+                     callback=_remember_execution,
+                     help="Members processed in parallel local worker processes."),
+        click.option("--cluster", default=None, metavar="local:N", expose_value=False,
+                     callback=_remember_execution,
+                     help="Members processed on a Dask LocalCluster of N worker processes."),
+        click.option("--scheduler", default=None, metavar="ADDRESS|FILE", expose_value=False,
+                     callback=_remember_execution,
+                     help="Members processed on a running Dask cluster (address or scheduler file)."),
     ]
 
 
@@ -540,8 +567,8 @@ def correspond_command(db_path, group, tooth_type, surface, name, quiet, alignme
                                        f"name(s) shared by the whole group; need at least 4")
         try:
             result = correspond_group(reference, {n: reference_marks[n] for n in names}, aligned,
-                                      landmarks, progress=progress, n_refine=n_refine,
-                                      smoothing=smoothing)
+                                      landmarks, progress=progress, execution=_execution(),
+                                      n_refine=n_refine, smoothing=smoothing)
         except ValueError as exc:
             raise click.ClickException(str(exc)) from None
     arrays = {"points": result.vertices, "faces": result.faces, "landmark_names": np.array(names),

@@ -10,11 +10,14 @@ triangulation and vertex order.
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
 import trimesh
 from scipy.interpolate import RBFInterpolator
+
+from dentdb.execution import map_ordered
 
 from .distances import MeshQuery, as_trimesh
 from .landmarks import landmark_array, shared_names
@@ -224,24 +227,24 @@ class GroupCorrespondence:
 
 
 def correspond_group(reference_mesh: trimesh.Trimesh, reference_landmarks: dict, meshes,
-                     landmarks, progress=None, **kwargs) -> GroupCorrespondence:
+                     landmarks, progress=None, execution=None, **kwargs) -> GroupCorrespondence:
     """`correspond` the reference onto every mesh of a group (landmarks: one dict per mesh).
 
     Only landmark names present on the reference and on every mesh are used, so all shapes are
     warped by the same set of anatomical points. `progress`, when given, is called as
-    ``progress("correspond", done, total)`` after each mesh; `kwargs` go to `correspond`.
+    ``progress("correspond", done, total)`` after each mesh; `execution` (a
+    ``dentdb.execution.Execution``) says where the members run, one task each; `kwargs` go to
+    `correspond`.
     """
     meshes, landmarks = list(meshes), list(landmarks)
     if len(meshes) != len(landmarks):
         raise ValueError(f"landmarks: {len(landmarks)} landmark sets for {len(meshes)} meshes")
     names = shared_names(reference_landmarks, *landmarks)
     reference = {n: reference_landmarks[n] for n in names}
-    results = []
-    for mesh, lm in zip(meshes, landmarks):
-        results.append(correspond(reference_mesh, reference, mesh, {n: lm[n] for n in names},
-                                  **kwargs))
-        if progress is not None:
-            progress("correspond", len(results), len(meshes))
+    report = (lambda done, total: progress("correspond", done, total)) if progress else None
+    results = map_ordered(functools.partial(correspond, **kwargs),
+                          [(reference_mesh, reference, mesh, {n: lm[n] for n in names})
+                           for mesh, lm in zip(meshes, landmarks)], execution, report)
     info = [r.metadata["correspondence"] for r in results]
     params = dict(info[0]["params"]) if info else {}
     params["n_vertices"] = int(len(reference_mesh.vertices))

@@ -112,3 +112,36 @@ def test_unusable_clusters_are_one_line_errors(tmp_path):
         ingest(tmp_path / "scans", tmp_path / "db", segment=False, progress=False,
                scheduler="tcp://127.0.0.1:9")
     assert store.open(tmp_path / "db").record_ids() == []
+
+
+def test_group_alignment_and_correspondence_on_the_cluster_equal_the_local_ones(cluster):
+    """One task per member against the group's reference, gathered in order: the same transforms,
+    residuals and corresponded points as in this process."""
+    import numpy as np
+    import trimesh
+
+    from shapemodel.align import align_group
+    from shapemodel.correspond import correspond_group
+
+    rng = np.random.default_rng(0)
+    base = trimesh.creation.icosphere(subdivisions=3, radius=5.0)
+    base.vertices *= [1.0, 0.8, 0.6]  # an ellipsoid: a definite principal frame
+    meshes = []
+    for _ in range(3):
+        angle = rng.uniform(-0.4, 0.4)
+        rotation = trimesh.transformations.rotation_matrix(angle, [0, 0, 1])
+        rotation[:3, 3] = rng.uniform(-2, 2, 3)
+        member = base.copy()
+        member.vertices += rng.normal(scale=0.05, size=member.vertices.shape)
+        meshes.append(member.apply_transform(rotation))
+    on_cluster = Execution(scheduler=cluster.scheduler_address)
+    here, there = align_group(meshes), align_group(meshes, execution=on_cluster)
+    np.testing.assert_allclose(there.transforms, here.transforms, atol=1e-9)
+    np.testing.assert_allclose(there.residuals["mean_mm"], here.residuals["mean_mm"], atol=1e-9)
+    assert here.residuals["mean_mm"].max() < 0.2  # the members really were aligned
+
+    aligned = [m.copy().apply_transform(t) for m, t in zip(meshes, here.transforms)]
+    marks = {f"p{i}": v for i, v in enumerate(base.vertices[[0, 1, 2, 3, 4, 5]])}
+    local = correspond_group(aligned[0], marks, aligned, [marks] * 3)
+    remote = correspond_group(aligned[0], marks, aligned, [marks] * 3, execution=on_cluster)
+    np.testing.assert_allclose(remote.vertices, local.vertices, atol=1e-9)
