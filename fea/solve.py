@@ -406,5 +406,7 @@ def run_febio(path: str | Path, executable: str | None = None, timeout: float | 
     text = log.read_text(errors="replace") if log.exists() else ""
     if code != 0 or "N O R M A L   T E R M I N A T I O N" not in text:
         why = "killed after the timeout" if timer and code < 0 else f"exit {code}"
-        raise SolverFailed(f"FEBio failed on {path} ({why}, no NORMAL TERMINATION in {log.name}):\n" + "\n".join(tail))
+        output = "\n".join(line for line in tail if line.strip())
+        raise SolverFailed(f"FEBio failed on {path} ({why}, no NORMAL TERMINATION in {log.name})"
+                           + (f"; its last output:\n{output}" if output else ""))
     return FEBioRun(log, round(wall, 2), None if peak[0] is None else round(peak[0], 1))
