@@ -240,31 +240,43 @@ def ingest(paths, db, manifest=None, jobs: int = 1, force: bool = False,
     return summary
 
 
+#: Where each stage's parameters are defined: its function's keywords, or its DEFAULT_PARAMS.
+_STAGE_DEFAULTS = {"segment": "dentdb.segment", "teeth": "dentdb.teeth", "mesh": "dentdb.mesh"}
+
+
+def _known_params(stage: str) -> list[str]:
+    import importlib
+
+    if stage == "read":
+        from .dicom import read_series
+
+        return [name for name in inspect.signature(read_series).parameters if name != "ref"]
+    return list(importlib.import_module(_STAGE_DEFAULTS[stage]).DEFAULT_PARAMS)
+
+
 def check_params(params: dict | None) -> dict:
     """Per-stage parameters with every stage and name checked, before any series is read.
+
+    Only the stages given are looked up (a stage's module loads meshing and imaging libraries
+    that an ingest without segmentation never needs).
 
     Raises
     ------
     ValueError
         Naming the unknown stage or parameter and the known ones.
     """
-    from .dicom import read_series
-    from .mesh import DEFAULT_PARAMS as MESH_DEFAULTS
-    from .segment import DEFAULT_PARAMS as SEGMENT_DEFAULTS
-    from .teeth import DEFAULT_PARAMS as TEETH_DEFAULTS
-
-    known = {"read": [name for name in inspect.signature(read_series).parameters if name != "ref"],
-             "segment": list(SEGMENT_DEFAULTS), "teeth": list(TEETH_DEFAULTS),
-             "mesh": list(MESH_DEFAULTS)}
     checked = {stage: {} for stage in STAGES}
     for stage, values in (params or {}).items():
-        if stage not in known:
+        if stage not in STAGES:
             raise ValueError(f"params: unknown stage {stage!r}; stages: {', '.join(STAGES)}")
-        unknown = sorted(set(values or {}) - set(known[stage]))
+        if not values:
+            continue
+        known = _known_params(stage)
+        unknown = sorted(set(values) - set(known))
         if unknown:
             raise ValueError(f"params: unknown {stage} parameter {unknown[0]!r}; known: "
-                             f"{', '.join(sorted(known[stage]))}")
-        checked[stage] = dict(values or {})
+                             f"{', '.join(sorted(known))}")
+        checked[stage] = dict(values)
     return checked
 
 

@@ -71,11 +71,18 @@ def child(mode: str, series: Path, db: Path) -> dict:
         array += float(datasets[0].RescaleIntercept)
         elapsed = time.perf_counter() - start
     else:
-        # Everything ingest imports, so the timing is of the work and the baseline holds the code.
+        # Everything this ingest imports, so the timing is of the work and the baseline holds the
+        # code (the analysis modules only when it segments: without, ingest never loads them).
+        import importlib
 
-        import dentdb.dicom  # noqa: F401,E401
+        import tqdm  # noqa: F401
+
         from dentdb.metadata import _validator
         from dentdb.pipeline import ingest
+
+        for module in ["dentdb.dicom", "dentdb.deid"] + (
+                ["dentdb.segment", "dentdb.teeth", "dentdb.mesh", "dentdb.qc"] if mode == "segment" else []):
+            importlib.import_module(module)
 
         _validator("subject")
         before = _reset_peak()
@@ -129,6 +136,15 @@ def main() -> None:
                   f"peak memory above start {r['above'] / mb:.0f} MB = "
                   f"{r['above'] / volume_bytes:.2f} x volume (process peak {r['peak'] / mb:.0f} MB, "
                   f"imports {r['rss_before'] / mb:.0f} MB)")
+        # where the time went, as the record itself measured it (the last ingest: the fullest)
+        import dentdb
+
+        costs = dentdb.open(db).record(record.stem).provenance["costs"]
+        total = sum(c["wall_s"] for c in costs.values())
+        print("stages of the last ingest: " + "; ".join(
+            f"{stage} {c['wall_s']:.2f} s ({100 * c['wall_s'] / total:.0f} %), CPU {c['cpu_s']:.2f} s, "
+            f"peak {c['peak_memory_mb']:.0f} MB = {c['peak_memory_mb'] * mb / volume_bytes:.1f} x volume"
+            for stage, c in costs.items()))
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
