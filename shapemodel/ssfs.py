@@ -52,8 +52,9 @@ STEP_COEFFICIENT, STEP_ROTATION, STEP_TRANSLATION, STEP_GAIN = 1e-3, 1e-4, 1e-3,
 MIN_FOOTPRINT_PX = 24
 # Grid points this close to the model mask's edge are left out of the image term.
 RIM_PIXELS = 2
-# Fraction of the tooth's pixels the prior's grid must cover in the image.
-MIN_GRID_COVERAGE = 0.9
+# Fraction of the tooth's pixels the prior's grid must cover in the image: less than the whole
+# silhouette (roots and crown sides beside the crown grid), far more than a smaller tooth type gives.
+MIN_GRID_COVERAGE = 0.6
 
 
 class ReconstructionInputError(ValueError):

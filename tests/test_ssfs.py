@@ -113,11 +113,11 @@ def test_reconstruct_refuses_bad_input(priors):
         reconstruct(image, CAMERA, prior, "aaa", 500.0)
     with pytest.raises(ReconstructionInputError, match="method dd: needs a pca prior, the prior is 2dpca"):
         reconstruct(image, CAMERA, prior, "dd", DISTANCE)
-    # a tooth twice as large as the prior's grid
+    # a "tooth" filling four times the area of the prior's grid at the told distance
     big = render(trimesh.creation.icosphere(subdivisions=4, radius=9.0), CAMERA,
                  Pose(np.eye(3), np.array([0.0, 0.0, 45.0])), OrenNayarWolff(albedo=1000.0)).image
     with pytest.raises(ReconstructionInputError, match="grid covers only"):
-        reconstruct(big, CAMERA, prior, "aaa", 34.0)
+        reconstruct(big, CAMERA, prior, "aaa", 60.0)
 
 
 def _camera_file(path, **change):

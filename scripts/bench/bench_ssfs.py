@@ -22,7 +22,8 @@ rigid ICP registration (``shapemodel.align.rigid_register``, from the solver's p
 and from the true pose for B), over the points at or above the crown level. Time is wall time per
 tooth and method, pose estimation included.
 
-Run: ``.venv/bin/python scripts/bench/bench_ssfs.py --n-train 20 --n-test 10 --jobs 2``
+Run: ``.venv/bin/python scripts/bench/bench_ssfs.py --n-test 10 --jobs 2`` (the source's training
+counts; ``--n-train N`` for N per type).
 """
 from __future__ import annotations
 
@@ -37,6 +38,9 @@ import numpy as np
 TOOTH_TYPES = {"premolar": "mandibular_premolar", "mandibular molar": "mandibular_molar",
                "mandibular third molar": "third_molar", "maxillary molar": "maxillary_molar",
                "maxillary deciduous molar": "deciduous_molar"}
+# training teeth per type in the source (Table 6)
+SEED_TRAINING = {"premolar": 30, "mandibular molar": 30, "mandibular third molar": 100, "maxillary molar": 40,
+                 "maxillary deciduous molar": 30}
 CROWN_FRACTION = 0.55
 GRID = (48, 48)
 DISTANCE_MM = 35.0
@@ -85,7 +89,7 @@ def bench_type(label, tooth_type, n_train, n_test, seed):
     from shapemodel.camera import occlusal_pose
     from shapemodel.reflectance import OrenNayarWolff
     from shapemodel.render import render
-    from shapemodel.ssfs import reconstruct
+    from shapemodel.ssfs import ReconstructionInputError, reconstruct
 
     rng = np.random.default_rng(seed)
     meshes = [tooth_mesh(tooth_type, sample_tooth_params(tooth_type, rng), voxel_mm=VOXEL_MM)
@@ -109,7 +113,14 @@ def bench_type(label, tooth_type, n_train, n_test, seed):
                                               ("perturbed", perturbed.image, cam.with_focal_scale(1.01))):
             for method, prior in (("aaa", two_d_prior), ("dd", pca_prior), ("b", two_d_prior)):
                 started = time.perf_counter()
-                result = reconstruct(image, told_camera, prior if method != "b" else None, method, told_distance)
+                try:
+                    result = reconstruct(image, told_camera, prior if method != "b" else None, method,
+                                         told_distance)
+                except ReconstructionInputError as exc:  # counted and reported, not averaged
+                    rows.append({"type": label, "condition": condition, "method": method, "rms_mm": None,
+                                 "seconds": time.perf_counter() - started, "refused": str(exc)})
+                    print(f"{label}: {condition} {method} refused: {exc}", file=sys.stderr, flush=True)
+                    continue
                 seconds = time.perf_counter() - started
                 if method == "b":
                     mesh = trimesh.Trimesh(pose.apply_inverse(result.mesh_camera.vertices), result.mesh_camera.faces,
@@ -126,7 +137,8 @@ def bench_type(label, tooth_type, n_train, n_test, seed):
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--n-train", type=int, default=20)
+    parser.add_argument("--n-train", type=int, default=None,
+                        help="training teeth per type (default: the source's 30, 30, 100, 40, 30)")
     parser.add_argument("--n-test", type=int, default=10)
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--types", nargs="*", default=list(TOOTH_TYPES))
@@ -134,7 +146,8 @@ def main():
     args = parser.parse_args()
     with ProcessPoolExecutor(args.jobs) as pool:
         results = list(pool.map(bench_type, args.types, [TOOTH_TYPES[t] for t in args.types],
-                                [args.n_train] * len(args.types), [args.n_test] * len(args.types),
+                                [args.n_train or SEED_TRAINING[t] for t in args.types],
+                                [args.n_test] * len(args.types),
                                 range(len(args.types))))
     print(f"RMS surface error (mm) after rigid registration, mean over held-out teeth; time per tooth (s)")
     print(f"{'tooth type':28s} {'N':>7s} | {'AAA':>6s} {'DD':>6s} {'B':>6s} (clean) | {'AAA':>6s} {'DD':>6s} "
@@ -142,14 +155,19 @@ def main():
     for result in results:
         rows = result["rows"]
 
-        def mean(condition, method, key="rms_mm"):
-            return np.mean([r[key] for r in rows if r["condition"] == condition and r["method"] == method])
+        def mean(condition, method):
+            return np.mean([r["rms_mm"] for r in rows if r["condition"] == condition and r["method"] == method
+                            and r["rms_mm"] is not None])
 
         n = f"{result['n_train']}/{result['n_test']}"
         print(f"{result['type']:28s} {n:>7s} | " + " ".join(f"{mean('clean', m):6.3f}" for m in ("aaa", "dd", "b"))
               + "         | " + " ".join(f"{mean('perturbed', m):6.3f}" for m in ("aaa", "dd", "b"))
               + "             | " + " ".join(f"{np.mean([r['seconds'] for r in rows if r['method'] == m]):6.2f}"
                                              for m in ("aaa", "dd", "b")))
+        refused = [r for r in rows if r["rms_mm"] is None]
+        if refused:
+            print(f"  {result['type']}: {len(refused)} reconstructions refused (left out of the means): "
+                  + "; ".join(f"{r['condition']} {r['method']}" for r in refused))
     if args.json:
         with open(args.json, "w", encoding="utf-8") as f:
             json.dump(results, f, indent=1)
