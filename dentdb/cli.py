@@ -100,20 +100,6 @@ LAZY_COMMANDS = {
 }
 
 
-def _accept_release_files(command: click.Command) -> None:
-    """Let the ``--db`` option of a command defined elsewhere take a release file too.
-
-    Some commands declare ``--db`` as a folder-only ``click.Path``, which rejects a release file
-    before dentdb.store.open can open it read-only; every ``--db`` accepts what :data:`DB_PATH`
-    does. (A command that declares ``type=dentdb.cli.DB_PATH`` itself is left as it is.)
-    """
-    for sub in (command, *getattr(command, "commands", {}).values()):
-        for param in sub.params:
-            if "--db" in param.opts and isinstance(param.type, click.Path) \
-                    and not param.type.file_okay:
-                param.type = click.Path(exists=param.type.exists, dir_okay=True, file_okay=True)
-
-
 class _LazyGroup(click.Group):
     """A click group that imports the LAZY_COMMANDS on demand and gives every command the same
     exit status for the same kind of failure (see the module docstring)."""
@@ -128,7 +114,6 @@ class _LazyGroup(click.Group):
 
             module_name, attr = LAZY_COMMANDS[name].split(":")
             command = getattr(importlib.import_module(module_name), attr)
-            _accept_release_files(command)
         return command
 
     def invoke(self, ctx):

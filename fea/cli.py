@@ -15,20 +15,30 @@ from pathlib import Path
 import click
 import numpy as np
 
+from dentdb.cli import DB_PATH
+
 from .febio import FebFormatError, read_feb, write_feb, write_vtu
 from .loads import build_model, parse_load
 from .materials import REGIONS, load_materials
 from .model import InvalidModel
 from .quality import check_valid
-from .results import (ResultsError, febio_log_facts, read_febio_results, store_results, write_pdl_png,
-                      write_results_vtu)
+from .results import ResultsError, febio_log_facts, read_febio_results, store_results, write_pdl_png, write_results_vtu
 from .solve import FEBioNotInstalled, SolverFailed, compare, find_febio, run_febio, solve_linear, summarize
 from .tetmesh import MeshingError, phantom_pair, phantom_surfaces, record_surfaces, tooth_model_mesh
 
 
+def _bad_input(message: str) -> None:
+    """Bad arguments or input: one line, exit status 2 (the scheme of every dentdb command)."""
+    from dentdb.cli import BadInput
+
+    raise BadInput(message)
+
+
 def _fail(message: str) -> None:
-    click.echo(f"error: {message}", err=True)
-    sys.exit(1)
+    """The asked work failed (meshing, solving): one line, exit status 1."""
+    from dentdb.cli import WorkFailed
+
+    raise WorkFailed(message)
 
 
 @click.group("fea")
@@ -38,7 +48,7 @@ def fea():
 
 @fea.command("export")
 @click.argument("record", required=False)
-@click.option("--db", type=click.Path(file_okay=False), help="Database folder holding RECORD.")
+@click.option("--db", type=DB_PATH, help="Database folder (or a release file) holding RECORD.")
 @click.option("--tooth", type=int, default=1, show_default=True, help="Tooth index k of the record (meshes tooth/<k>/...).")
 @click.option("--neighbour", type=int, default=None, help="Second tooth index for the contact case (default k + 1).")
 @click.option("--phantom", "phantom_type", default=None, help="Use a phantom tooth of this type instead of a record.")
@@ -65,21 +75,21 @@ def export(record, db, tooth, neighbour, phantom_type, load_text, materials, ove
         load = parse_load(load_text, allow_gap=allow_gap)
         mats = load_materials(materials, override)
     except ValueError as exc:
-        _fail(str(exc))
+        _bad_input(str(exc))
     if pdl_layers < 2:
-        _fail(f"--pdl-layers {pdl_layers}: at least two element layers across the PDL are required")
+        _bad_input(f"--pdl-layers {pdl_layers}: at least two element layers across the PDL are required")
     if steps < 1:
-        _fail(f"--steps {steps}: at least one load step is required")
+        _bad_input(f"--steps {steps}: at least one load step is required")
     frame = None
     if phantom_type:
         try:
             teeth = phantom_pair(phantom_type, phantom_type) if load.kind == "contact" else [phantom_surfaces(phantom_type)]
         except (ValueError, KeyError) as exc:
-            _fail(f"--phantom {phantom_type}: {exc}")
+            _bad_input(f"--phantom {phantom_type}: {exc}")
         source = {"phantom": phantom_type}
     else:
         if not (db and record):
-            _fail("give --db DB RECORD (or --phantom TOOTH_TYPE)")
+            _bad_input("give --db DB RECORD (or --phantom TOOTH_TYPE)")
         from dentdb.cli import open_database, resolve_record
 
         database = open_database(db)
@@ -91,7 +101,8 @@ def export(record, db, tooth, neighbour, phantom_type, load_text, materials, ove
             if load.kind == "contact":
                 teeth.append(record_surfaces(rec, neighbour or tooth + 1, frame=frame)[0])
         except (KeyError, ValueError, FileNotFoundError) as exc:
-            _fail(f"record {record}: {exc}")
+            message = str(exc.args[0]) if exc.args else type(exc).__name__
+            _bad_input(message if message.startswith(f"record {record}") else f"record {record}: {message}")
         source = {"db": str(db), "record": record, "tooth": tooth}
     try:
         tm = tooth_model_mesh(teeth, size=size, pdl_thickness=pdl_thickness, pdl_layers=pdl_layers, pulp=pulp,
@@ -149,7 +160,7 @@ def solve(feb, check, febio_exe, timeout, quiet):
     try:
         model = read_feb(feb)
     except (FebFormatError, InvalidModel) as exc:
-        _fail(str(exc))
+        _bad_input(str(exc))
     summaries, solutions = {}, {}
     try:
         exe = find_febio(febio_exe)

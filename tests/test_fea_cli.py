@@ -115,8 +115,8 @@ def test_pulp_fallback_is_printed_stored_and_an_error_with_strict(tmp_path):
     assert {m.name for m in model.materials} == {"enamel", "dentine", "pdl", "bone"}
     res = runner.invoke(fea, args + ["--strict", "--out", str(tmp_path / "strict.feb")])
     assert res.exit_code == 1
-    (line,) = [line for line in res.output.splitlines() if line.startswith("error:")]
-    assert re.fullmatch(r"error: meshing with pulp 'void' failed \(gmsh 3D meshing failed: .*\); strict: the pulp is "
+    (line,) = [line for line in res.output.splitlines() if line.startswith("Error:")]
+    assert re.fullmatch(r"Error: meshing with pulp 'void' failed \(gmsh 3D meshing failed: .*\); strict: the pulp is "
                         r"not filled as dentine instead", line)
     assert not (tmp_path / "strict.feb").exists()
 
@@ -127,20 +127,20 @@ def test_solve_check_refuses_foreign_decks_with_one_line(tmp_path):
     foreign.write_text('<?xml version="1.0"?>\n<febio_spec version="4.0"><Module type="solid"/>'
                        '<Control><time_steps>1</time_steps><solver type="solid"/></Control></febio_spec>\n')
     res = runner.invoke(fea, ["solve", str(foreign), "--check"])
-    assert res.exit_code == 1
-    lines = [line for line in res.output.splitlines() if line.startswith("error:")]
-    assert lines == [f"error: {foreign}: <febio_spec> has no required <Material>"]
+    assert res.exit_code == 2  # bad input, as in every dentdb command
+    lines = [line for line in res.output.splitlines() if line.startswith("Error:")]
+    assert lines == [f"Error: {foreign}: <febio_spec> has no required <Material>"]
     assert "Traceback" not in res.output
     broken = tmp_path / "broken.feb"
     broken.write_text("<febio_spec version='4.0'><Mesh>")
     res = runner.invoke(fea, ["solve", str(broken), "--check"])
-    assert res.exit_code == 1 and f"error: {broken}: not well-formed XML" in res.output
+    assert res.exit_code == 2 and f"Error: {broken}: not well-formed XML" in res.output
 
 
 def test_export_refuses_bad_arguments(tmp_path):
     runner = CliRunner()
     res = runner.invoke(fea, ["export", "--phantom", "mandibular_incisor", "--load", "twist:2N", "--out", str(tmp_path / "x.feb")])
-    assert res.exit_code == 1 and "tipping:<F>N" in res.output
+    assert res.exit_code == 2 and "tipping:<F>N" in res.output
     res = runner.invoke(fea, ["export", "--load", "tipping:2N", "--out", str(tmp_path / "x.feb")])
-    assert res.exit_code == 1 and "--db DB RECORD" in res.output
+    assert res.exit_code == 2 and "--db DB RECORD" in res.output
     assert not (tmp_path / "x.feb").exists()
