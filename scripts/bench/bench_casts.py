@@ -11,6 +11,14 @@ error; then the medians over all teeth of all pairs against the goals (<= 0.1 mm
 the number of pairs with every tooth numbered right (goal >= 19 of 20).
 
     .venv/bin/python scripts/bench/bench_casts.py [--n 20] [--spacing 0.4] [--json out.json]
+    # or shared between two processes, then summarised:
+    ... --pairs 0:10 --json a.json & ... --pairs 10:20 --json b.json; ... --summarise a.json b.json
+
+Measured with the defaults (20 pairs, 0.4 mm, 280 teeth): median translation error 0.022 mm
+(95th percentile 0.058 mm), median rotation error 0.55 deg (95th percentile 1.61 deg; molars 0.33,
+premolars 0.78, canines 0.65, incisors 0.64 deg), every tooth numbered right in 20 of 20 pairs;
+true motions median 0.48 mm / 6.3 deg (up to 2.3 mm / 25.5 deg); 1-3 min a pair on a loaded
+2-core machine.
 """
 from __future__ import annotations
 
