@@ -334,6 +334,51 @@ def correspondence_schedule(target_frame: MomentFrame, max_correspondence_mm=Non
     return schedule
 
 
+def _screen(candidates, source_points, target_cloud, distance, estimation, max_iterations, score):
+    """Every candidate start through the coarsest stage on a subsample of the source, in open3d's
+    own (fast, uncounted) loop: a wrong flip is obvious there and would cost the most iterations
+    later. Returns (score, name, start, transform), unflipped candidates first."""
+    criteria = o3d.pipelines.registration.ICPConvergenceCriteria(
+        relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=max_iterations)
+    cloud = _point_cloud(source_points[:SCREEN_POINTS])
+    screened = []
+    for name, start in candidates:
+        result = o3d.pipelines.registration.registration_icp(cloud, target_cloud, distance, start,
+                                                             estimation, criteria)
+        transform = np.array(result.transformation)
+        screened.append((score(transform), name, start, transform))
+    # unflipped first, so that a flipped one screening into the same pose is the one dropped
+    screened.sort(key=lambda c: (c[1] not in UNFLIPPED, c[0]))
+    return screened
+
+
+def _distinct_survivors(screened, probe_points, distance):
+    """The screened candidates close to the best (unflipped ones always), each pose once."""
+    best = min(c[0] for c in screened)
+    survivors = []
+    for candidate in screened:
+        pose = apply_transform(candidate[3], probe_points)
+        close = candidate[0] <= CANDIDATE_KEEP_RATIO * best + 1e-9
+        if (close or candidate[1] in UNFLIPPED) and all(
+                np.abs(pose - apply_transform(s[3], probe_points)).max() > 0.1 * distance
+                for s in survivors):
+            survivors.append(candidate)
+    return survivors
+
+
+def _best_candidate(refined):
+    """The refined candidate to keep. Near-symmetric shapes (a molar turned 180 degrees about
+    its long axis) fit almost equally well flipped; the skewness-resolved axes decide unless a
+    flip fits clearly better."""
+    best = min(refined, key=lambda c: c[0])
+    unflipped = [c for c in refined if c[1] in UNFLIPPED]
+    if unflipped and best[1] not in UNFLIPPED:
+        best_unflipped = min(unflipped, key=lambda c: c[0])
+        if best[0] > (1.0 - FLIP_MARGIN) * best_unflipped[0]:
+            best = best_unflipped
+    return best
+
+
 def rigid_register(source: trimesh.Trimesh, target: trimesh.Trimesh, init="moments",
                    method: str = "point_to_plane", scaling: bool = False,
                    max_correspondence_mm=None, n_points: int = 3000, max_iterations: int = 40,
@@ -396,30 +441,10 @@ def rigid_register(source: trimesh.Trimesh, target: trimesh.Trimesh, init="momen
     def score(transform):
         return float(target_query.distance(apply_transform(transform, source_points)).mean())
 
-    # Screening: every candidate gets the coarsest stage on a subsample of the source in open3d's
-    # own (fast, uncounted) loop; only candidates close to the best go on (a wrong flip is obvious
-    # there and would cost the most iterations later).
-    screen_criteria = o3d.pipelines.registration.ICPConvergenceCriteria(
-        relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=max_iterations)
-    screen_cloud = _point_cloud(source_points[:SCREEN_POINTS])
-    screened = []
-    for name, start in _initial_candidates(init, frame_s, frame_t, scaling):
-        result = o3d.pipelines.registration.registration_icp(
-            screen_cloud, target_cloud, schedule[0], start, estimation, screen_criteria)
-        transform = np.array(result.transformation)
-        screened.append((score(transform), name, start, transform))
-    # Unflipped candidates first, so that a flipped one screening into the same pose is dropped.
-    screened.sort(key=lambda c: (c[1] not in UNFLIPPED, c[0]))
-    best_screened = min(c[0] for c in screened)
-    survivors = []
-    for candidate in screened:
-        # Candidates that screened into the same pose are one candidate.
-        pose = apply_transform(candidate[3], probe_points)
-        close = candidate[0] <= CANDIDATE_KEEP_RATIO * best_screened + 1e-9
-        if (close or candidate[1] in UNFLIPPED) and all(
-                np.abs(pose - apply_transform(s[3], probe_points)).max() > 0.1 * schedule[0]
-                for s in survivors):
-            survivors.append(candidate)
+    candidates = _initial_candidates(init, frame_s, frame_t, scaling)
+    screened = _screen(candidates, source_points, target_cloud, schedule[0], estimation,
+                       max_iterations, score)
+    survivors = _distinct_survivors(screened, probe_points, schedule[0])
     refined = []
     for _, name, start, transform in survivors:
         transform, iterations = _icp_schedule(source_cloud, target_cloud, transform, schedule,
@@ -429,15 +454,7 @@ def rigid_register(source: trimesh.Trimesh, target: trimesh.Trimesh, init="momen
                                               max_iterations, tolerance)
             iterations += more
         refined.append((score(transform), name, start, transform, iterations))
-    # Near-symmetric shapes (a molar turned 180 degrees about its long axis) fit almost equally
-    # well flipped; the skewness-resolved axes decide unless a flip fits clearly better.
-    best = min(refined, key=lambda c: c[0])
-    unflipped = [c for c in refined if c[1] in UNFLIPPED]
-    if unflipped and best[1] not in UNFLIPPED:
-        best_unflipped = min(unflipped, key=lambda c: c[0])
-        if best[0] > (1.0 - FLIP_MARGIN) * best_unflipped[0]:
-            best = best_unflipped
-    distance, name, start, transform, iterations = best
+    distance, name, start, transform, iterations = _best_candidate(refined)
     final = o3d.pipelines.registration.evaluate_registration(
         source_cloud, target_cloud, schedule[-1], transform)
     params = {"init": init if isinstance(init, str) else "given", "method": method,
