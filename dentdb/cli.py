@@ -97,6 +97,7 @@ LAZY_COMMANDS = {
     "heightmaps": "shapemodel.cli:heightmaps_command",
     "prior": "shapemodel.prior_cli:prior",
     "fea": "fea.cli:fea",
+    "casts": "dentdb.casts_cli:casts",
 }
 
 

@@ -376,7 +376,11 @@ def _manifest_changes(meta: dict, row: dict, salt: bytes) -> dict:
     wanted = {name: row[name] for name in SUBJECT_FIELDS if row.get(name) is not None}
     if row.get("subject"):
         wanted["subject"] = pseudonym(str(row["subject"]), salt)
-    return {k: v for k, v in wanted.items() if _json_safe(meta.get(k)) != _json_safe(v)}
+    changes = {k: v for k, v in wanted.items() if _json_safe(meta.get(k)) != _json_safe(v)}
+    if "specimen_kind" in changes or ("specimen_kind" in wanted and
+                                      meta.get("specimen_kind_source") != "manifest"):
+        changes.update(specimen_kind=wanted["specimen_kind"], specimen_kind_source="manifest")
+    return changes
 
 
 def _reject_duplicates(tasks: list[SeriesTask], summary: IngestSummary) -> None:
@@ -545,6 +549,9 @@ class Analysis:
         ``{"segment": ..., "teeth": ..., "mesh": ...}``: every parameter used, defaults included.
     quality : dentdb.qc.QualityReport
         The quality checks of the result.
+    fields : dict
+        The catalogued fields the analysis produced (n_teeth, qc, qc_reasons, and an inferred
+        specimen_kind with its source), for the record's metadata.
     costs : dict
         Per stage wall time, CPU time and peak memory (:func:`_measured`).
     """
@@ -556,6 +563,7 @@ class Analysis:
     meshes: dict
     params: dict
     quality: object
+    fields: dict
     costs: dict
 
 
@@ -577,8 +585,7 @@ def ingest_series(task: SeriesTask) -> SeriesOutcome:
             try:
                 analysis = analyse_volume(series.volume, meta, task.params)
                 costs.update(analysis.costs)
-                meta.update(n_teeth=len(analysis.teeth), qc=analysis.quality.verdict,
-                            qc_reasons=list(analysis.quality.reasons))
+                meta.update(analysis.fields)
             except StageFailed as exc:
                 failure = exc
                 meta.update(qc="fail", qc_reasons=[f"fail: {exc}"])
@@ -625,6 +632,8 @@ def _describe(task: SeriesTask, series) -> tuple[dict, dict, list[str]]:
         tags.update(series.subject_tags)
         subject, warnings = subject_metadata(tags, task.manifest_row, task.salt)
         meta = {**subject, **_series_meta(series, task.record_id)}
+        if "specimen_kind" in subject:
+            meta["specimen_kind_source"] = "manifest"
         meta = validate(meta, "subject", where=f"series {task.series}")
         source = scrub_header(series.header, salt=task.salt, subject_tags=series.subject_tags)
     except Exception as exc:  # noqa: BLE001 - named and reported, the batch goes on
@@ -639,9 +648,10 @@ def analyse_volume(volume, meta: dict, params: dict) -> Analysis:
     ----------
     volume : Volume
     meta : dict
-        Catalogued fields; ``specimen_kind`` picks the tissue classes and ``tooth_types`` names
-        the teeth when given (the stage parameters win over both). Without a kind, segmentation
-        infers it from the image and it is set here (the evidence is in the segment parameters,
+        Catalogued fields (read, not changed); ``specimen_kind`` picks the tissue classes and
+        ``tooth_types`` names the teeth when given (the stage parameters win over both). Without
+        a kind, segmentation infers it from the image: ``Analysis.fields`` then holds it, with
+        ``specimen_kind_source = "image"`` (the evidence is in the segment parameters,
         ``specimen_kind_inferred``).
     params : dict
         Per-stage parameters ``{"segment": ..., "teeth": ..., "mesh": ...}``.
@@ -665,9 +675,10 @@ def analyse_volume(volume, meta: dict, params: dict) -> Analysis:
         teeth_params.setdefault("tooth_types", list(meta["tooth_types"]))
     with _stage("segmentation"), _measured(costs, "segment"):
         seg = segment_volume(volume, seg_params)
+    fields: dict = {}
     if seg.params.get("specimen_kind_inferred"):
         # catalogued as the kind; seg.params["specimen_kind_inferred"] says it was inferred, and why
-        meta["specimen_kind"] = seg.params["specimen_kind"]
+        fields.update(specimen_kind=seg.params["specimen_kind"], specimen_kind_source="image")
     with _stage("tooth separation"), _measured(costs, "teeth"):
         instances, teeth, teeth_used = split_teeth(seg.labels, volume, teeth_params)
     with _stage("meshing"), _measured(costs, "mesh"):
@@ -677,11 +688,12 @@ def analyse_volume(volume, meta: dict, params: dict) -> Analysis:
                                      segmentation=seg.to_record(),
                                      specimen_kind=seg.params.get("specimen_kind"),
                                      expected_tooth_types=meta.get("tooth_types"))
+    fields.update(n_teeth=len(teeth), qc=quality.verdict, qc_reasons=list(quality.reasons))
     return Analysis(labels=seg.labels, instances=instances, segmentation=seg.to_record(),
                     teeth=_json_safe(teeth), meshes=meshes,
                     params={"segment": _json_safe(seg.params), "teeth": _json_safe(teeth_used),
                             "mesh": _json_safe(mesh_used)},
-                    quality=quality, costs=costs)
+                    quality=quality, fields=fields, costs=costs)
 
 
 def _record_content(task: SeriesTask, series, meta: dict, source: dict,
@@ -767,13 +779,14 @@ def reanalyse_record(db, record_id: str, params: dict | None = None,
         raise LookupError(f"record {record.record_id} was stored without its volume "
                           "(--no-volume): re-ingest the series to analyse it")
     meta = {k: v for k, v in record.meta.items() if k not in ANALYSIS_FIELDS}
+    if meta.get("specimen_kind_source") == "image":  # inferred before: inferred again
+        meta = {k: v for k, v in meta.items() if k not in ("specimen_kind", "specimen_kind_source")}
     costs = {k: v for k, v in (record.provenance.get("costs") or {}).items() if k == "read"}
     volume = record.volume()
     try:
         analysis, failure = analyse_volume(volume, meta, params), None
         costs.update(analysis.costs)
-        meta.update(n_teeth=len(analysis.teeth), qc=analysis.quality.verdict,
-                    qc_reasons=list(analysis.quality.reasons))
+        meta.update(analysis.fields)
     except StageFailed as exc:
         analysis, failure = None, exc
         meta.update(qc="fail", qc_reasons=[f"fail: {exc}"])

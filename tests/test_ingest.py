@@ -240,6 +240,7 @@ def test_segmented_ingest_stores_labels_meshes_and_parameters(tmp_path):
     for code in (6, 7):  # dentine, enamel
         assert dice(labels == code, specimen.labels == code) > 0.85
     assert rec.segmentation["params"]["specimen_kind"] == "teeth_on_wax"
+    assert rec.meta["specimen_kind_source"] == "manifest"
     assert rec.segmentation["converged"] and len(rec.segmentation["means"]) >= 4
     parameters = rec.provenance["parameters"]
     assert parameters["segmented"] and parameters["mesh"]["taubin_iterations"] == 6
@@ -294,6 +295,7 @@ def test_a_failed_analysis_stage_keeps_the_scan(tmp_path):
     assert rec.has_volume and rec.labels() is None and rec.mesh_names() == []
     np.testing.assert_allclose(rec.volume().array, specimen.volume.array, atol=0.5)  # DICOM integers
     assert rec.meta["qc"] == "fail" and rec.meta["qc_reasons"] == [f"fail: {reason}"]
+    assert "specimen_kind" not in rec.meta  # inferred by a failed analysis: not catalogued
     assert rec.provenance["parameters"]["mesh"] == {"structures": ["enamel", "gums"]}
     # The analysis re-run on the stored record (defaults) completes it in place.
     result = CliRunner().invoke(cli, ["segment", "--db", str(tmp_path / "db"), "--failed"])
@@ -302,6 +304,8 @@ def test_a_failed_analysis_stage_keeps_the_scan(tmp_path):
     db = store.open(tmp_path / "db")
     again = db.record(record_id)
     assert "failed_stage" not in again.provenance
+    assert again.meta["specimen_kind_source"] == "image"  # no manifest: inferred, and said so
+    assert again.meta["specimen_kind"] == again.segmentation["params"]["specimen_kind"]
     assert result.output.split()[2] == again.meta["qc"]
     assert again.meta["subject"] == rec.meta["subject"] and again.provenance["input_hash"] == \
         rec.provenance["input_hash"]
