@@ -298,3 +298,21 @@ def test_scanner_cupping_rings_streaks_psf():
     # half maximum 0.2 mm (one voxel) from the centre along a row
     profile = blurred[4, 50] / blurred[4, 50, 50]
     assert 0.3 < profile[51] < 0.7 and profile[52] < 0.15
+
+
+def test_populations_written_into_one_folder_share_its_manifest(tmp_path):
+    import csv
+
+    first = generate_population(tmp_path, 1, seed=5, kinds=("teeth_on_wax",), spacing=(0.6,) * 3)
+    second = generate_population(tmp_path, 1, seed=6, kinds=("teeth_on_wax",), spacing=(0.6,) * 3)
+    assert first == second
+    rows = list(csv.DictReader(open(second, newline="")))
+    folders = sorted(p.name for p in tmp_path.iterdir() if p.is_dir() and p.name != "truth")
+    assert sorted(r["folder"] for r in rows) == folders and len(folders) == 2
+    again = generate_population(tmp_path, 1, seed=6, kinds=("teeth_on_wax",), spacing=(0.6,) * 3)
+    assert len(list(csv.DictReader(open(again, newline="")))) == 2  # rewritten, not repeated
+    foreign = tmp_path / "other"
+    foreign.mkdir()
+    (foreign / "manifest.csv").write_text("folder,notes\nx,y\n")
+    with pytest.raises(ValueError, match="other columns than a phantom manifest"):
+        generate_population(foreign, 1, seed=7, kinds=("teeth_on_wax",), spacing=(0.6,) * 3)

@@ -48,13 +48,21 @@ def phantom():
               type=click.Choice(["explicit_le", "rle", "jpeg2000"]))
 @click.option("--no-pairs", is_flag=True, help="One series per jaw/cast subject instead of a pre/post pair.")
 def generate(out, n, seed, kinds, teeth, spacing, noise_sigma, ring, metal, enhanced, transfer_syntax, no_pairs):
-    """Write a population of DICOM series, truth files and OUT/manifest.csv."""
+    """Write a population of DICOM series, truth files and OUT/manifest.csv (a manifest already in
+    OUT keeps its rows: populations written into one folder share it)."""
+    from dentdb.cli import BadInput
+
     from .io import generate_population
 
     extra = {} if noise_sigma is None else {"noise_sigma": noise_sigma}
-    manifest = generate_population(out, n, seed=seed, kinds=kinds or SPECIMEN_KINDS, spacing=_spacing(spacing),
-                                   enhanced=enhanced, transfer_syntax=transfer_syntax, pairs=not no_pairs,
-                                   tooth_types=teeth or None, metal=_metal(metal), ring=ring, **extra)
+    try:
+        manifest = generate_population(out, n, seed=seed, kinds=kinds or SPECIMEN_KINDS,
+                                       spacing=_spacing(spacing), enhanced=enhanced,
+                                       transfer_syntax=transfer_syntax, pairs=not no_pairs,
+                                       tooth_types=teeth or None, metal=_metal(metal), ring=ring,
+                                       **extra)
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
     click.echo(f"wrote {manifest}")
 
 

@@ -14,13 +14,14 @@ The series folder name is the manifest's ``folder`` key. :func:`load_specimen` r
 from __future__ import annotations
 
 import csv
+import io
 import json
 from pathlib import Path
 
 import numpy as np
 from pydicom.uid import generate_uid
 
-from .. import __version__
+from .. import __version__, atomic
 from .anatomy import TOOTH_TYPES
 from .specimen import ARCH_TYPES, SPECIMEN_KINDS, Specimen, make_specimen
 
@@ -94,6 +95,9 @@ def write_specimen(specimen: Specimen, out_dir, enhanced: bool = False, transfer
     }
     study = {"StudyDescription": f"dentdb phantom {s['specimen_kind']}", "Manufacturer": "dentdb phantom",
              "ManufacturerModelName": "synthetic CBCT"}
+    arguments = specimen.params.get("arguments", {})
+    if arguments.get("gain", 1.0) != 1.0 or arguments.get("offset", 0.0) != 0.0:
+        study["RescaleType"] = "US"  # a scanner's own gray scale: unspecified, not Hounsfield units
     description = f"{s['specimen_kind']} {s['jaw']} {s['repair']}-repair ({', '.join(s['tooth_types'])})"
     files = write_ct_series(specimen.volume, series_dir, patient=patient, study=study,
                             series_description=description[:64], enhanced=enhanced,
@@ -232,8 +236,27 @@ def generate_population(out_dir, n: int, seed: int = 0, kinds=SPECIMEN_KINDS, sp
         written = write_specimen(specimen, out_dir, enhanced=enhanced, transfer_syntax=transfer_syntax)
         rows.append(written["row"])
     manifest = out_dir / "manifest.csv"
-    with open(manifest, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=MANIFEST_COLUMNS)
-        writer.writeheader()
-        writer.writerows(rows)
+    rows = _merged_manifest_rows(manifest, rows)
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=MANIFEST_COLUMNS)
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic.write_text(manifest, text.getvalue())
     return manifest
+
+
+def _merged_manifest_rows(manifest: Path, rows: list[dict]) -> list[dict]:
+    """A folder's manifest grows with each population written into it: the earlier rows are
+    kept, a row for a folder written again is replaced. A manifest this writer did not make (other
+    columns) is refused rather than rewritten."""
+    if not manifest.exists():
+        return rows
+    with open(manifest, newline="", encoding="utf-8") as fh:
+        reader = csv.DictReader(fh)
+        if reader.fieldnames != list(MANIFEST_COLUMNS):
+            raise ValueError(f"{manifest}: exists with other columns than a phantom manifest "
+                             f"({', '.join(reader.fieldnames or [])}); write the specimens into "
+                             "another folder")
+        earlier = list(reader)
+    new_folders = {row["folder"] for row in rows}
+    return [row for row in earlier if row["folder"] not in new_folders] + rows
