@@ -173,3 +173,20 @@ def strings_in_h5(path) -> list[str]:
     return out
 
 
+
+
+# ---- segmented phantoms, made once per session (test_segment, test_mesh) ---------------------------
+
+@functools.lru_cache(maxsize=None)
+def specimen(kind="teeth_on_wax", seed=0, **kw):
+    """A phantom specimen, generated once per test session."""
+    return make_specimen(kind, seed=seed, **kw)
+
+
+@functools.lru_cache(maxsize=None)
+def segmented(kind="teeth_on_wax", seed=0, regularization="mrf", **kw):
+    """The segmentation of :func:`specimen` with its kind given, once per test session."""
+    from dentdb.segment import segment_volume
+
+    sp = specimen(kind, seed, **kw)
+    return segment_volume(sp.volume, {"specimen_kind": kind, "regularization": regularization})

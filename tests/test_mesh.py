@@ -12,6 +12,8 @@ from dentdb.mesh import build_meshes, class_means_from_labels, decimate_mesh, fr
 from dentdb.phantom import make_specimen
 from dentdb.volume import Volume
 
+from support import segmented, specimen
+
 
 def _oblique_ball_volume(radius=2.0, n=40, spacing=(0.2, 0.25, 0.3), noise=30.0, seed=0):
     """Dentine ball with a pulp ball inside, on an oblique, anisotropic, flipped grid.
@@ -129,7 +131,6 @@ def _check_topology(params, names):
 
 
 def test_meshes_of_the_default_specimen():
-    from test_segment import segmented, specimen
 
     from dentdb.teeth import split_teeth
 
@@ -152,7 +153,6 @@ def test_meshes_of_the_default_specimen():
 
 
 def test_meshes_of_two_teeth_in_a_bone_block():
-    from test_segment import segmented, specimen
 
     from dentdb.teeth import split_teeth
 
@@ -177,7 +177,6 @@ def test_meshes_of_two_teeth_in_a_bone_block():
 
 def test_render_png(tmp_path):
     import matplotlib.image as mpimg
-    from test_segment import segmented, specimen
 
     from dentdb.render import render_record_png
 

@@ -8,9 +8,18 @@ import pytest
 from scipy import ndimage
 
 from dentdb import labels as L
-from dentdb.phantom import (PARAM_NAMES, PARAM_TABLE, generate_population, load_truth, make_specimen,
-                            sample_tooth_params, tooth_landmarks, tooth_mesh, tooth_signed_distance,
-                            write_specimen)
+from dentdb.phantom import (
+    PARAM_NAMES,
+    PARAM_TABLE,
+    generate_population,
+    load_truth,
+    make_specimen,
+    sample_tooth_params,
+    tooth_landmarks,
+    tooth_mesh,
+    tooth_signed_distance,
+    write_specimen,
+)
 from dentdb.phantom.anatomy import tooth_shape
 
 FINE = 0.05  # mm, truth grid for thickness measurements

@@ -1,31 +1,18 @@
 """Segmentation and tooth separation against the phantom's exact ground truth."""
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 import pytest
 
 from dentdb import labels as L
-from dentdb.phantom.specimen import make_specimen
 from dentdb.segment import dice, fit_histogram_mixture, segment_volume
 from dentdb.teeth import split_teeth
 from dentdb.volume import Volume
 
+from support import segmented, specimen
+
 GROUPS = {"enamel": (L.ENAMEL,), "dentine": (L.DENTINE,), "pulp": (L.PULP,), "bone": L.BONE_CLASSES,
           "base": (L.BASE,), "metal": (L.METAL,)}
-
-
-@functools.lru_cache(maxsize=None)
-def specimen(kind="teeth_on_wax", seed=0, **kw):
-    """Phantom specimens, generated once per test session (shared with test_mesh)."""
-    return make_specimen(kind, seed=seed, **kw)
-
-
-@functools.lru_cache(maxsize=None)
-def segmented(kind="teeth_on_wax", seed=0, regularization="mrf", **kw):
-    sp = specimen(kind, seed, **kw)
-    return segment_volume(sp.volume, {"specimen_kind": kind, "regularization": regularization})
 
 
 def scores(labels, truth) -> dict:
