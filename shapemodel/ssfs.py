@@ -16,9 +16,10 @@ pose (a rotation about and a shift of the tooth's reference point, the centroid 
 surface) and the albedo. The image model is evaluated at the grid points: each point is placed in
 the camera frame, its brightness predicted with its normal (from the height-map gradients) and its
 distance to the light, and compared with the image sampled (bilinearly) where the point projects.
-The energy ``sum_j cauchy((I_j - R_j) / noise_level) + prior_weight / 2 |w|^2`` (a Gaussian prior on
-the coefficients) is minimised by Levenberg-Marquardt with iteratively reweighted Cauchy weights
-(specular highlights and fillings are outliers) and finite-difference Jacobians over the few
+The energy ``sum_j rho((I_j - R_j) / noise_level) + prior_weight / 2 |w|^2`` (a Gaussian prior on
+the coefficients; rho the Geman-McClure loss, which stops counting residuals far beyond its scale:
+specular highlights and fillings are outliers) is minimised by Levenberg-Marquardt with
+iteratively reweighted residuals and finite-difference Jacobians over the few
 parameters, coarse to fine (blurred image and strided grid with the leading modes first).
 
 Before that, the pose: the prior's mean is rendered under the same camera at the working distance,
@@ -350,12 +351,14 @@ class _GridImageModel:
 
 def _levenberg_marquardt(residuals, x0, lower, upper, steps, prior_weights, robust_scale, max_iterations,
                          tolerance=1e-5):
-    """Minimise ``sum cauchy(r(x)) + 1/2 sum prior_weights x^2`` within bounds (IRLS Cauchy weights,
-    forward-difference Jacobian with ``steps``). Returns (x, energy, iterations)."""
+    """Minimise ``sum rho(r(x)) + 1/2 sum prior_weights x^2`` within bounds, rho the Geman-McClure loss
+    ``c^2 / 2 r^2 / (c^2 + r^2)`` (IRLS weights ``1 / (1 + r^2 / c^2)^2``; a redescending loss: a
+    highlight's pull fades instead of staying, as Cauchy's does), forward-difference Jacobian with
+    ``steps``. Returns (x, energy, iterations)."""
     c2 = robust_scale**2
 
     def energy(r, x):
-        return 0.5 * c2 * np.sum(np.log1p(r * r / c2)) + 0.5 * np.sum(prior_weights * x * x)
+        return 0.5 * c2 * np.sum(r * r / (c2 + r * r)) + 0.5 * np.sum(prior_weights * x * x)
 
     x = np.clip(np.asarray(x0, dtype=np.float64), lower, upper)
     r = residuals(x)
@@ -368,7 +371,7 @@ def _levenberg_marquardt(residuals, x0, lower, upper, steps, prior_weights, robu
             moved = x.copy()
             moved[i] += step if moved[i] + step <= upper[i] else -step
             jacobian[:, i] = (residuals(moved) - r) / (moved[i] - x[i])
-        weights = 1.0 / (1.0 + r * r / c2)
+        weights = 1.0 / (1.0 + r * r / c2) ** 2
         normal = jacobian.T @ (weights[:, None] * jacobian) + np.diag(prior_weights)
         gradient = jacobian.T @ (weights * r) + prior_weights * x
         improved = False
@@ -405,7 +408,7 @@ def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, refl
     n_modes : leading modes solved for (at most the model's). sd_limit : |w| bound (SD units).
     prior_weight : weight of the Gaussian prior 1/2 |w|^2 against the image term.
     noise_level : image residual (fraction of the 99.5th percentile of the tooth) of unit weight.
-    robust_scale : Cauchy scale in units of noise_level.
+    robust_scale : Geman-McClure scale in units of noise_level.
     distance_sd : uncertainty of ``distance_mm`` as a fraction; the depth of the reference point is
         held to it by one residual ``(depth - distance_mm) / (distance_sd distance_mm)``. The image
         fixes the distance only weakly (a farther tooth with a brighter albedo and slightly other

@@ -76,7 +76,7 @@ def test_ssfs_recovers_known_coefficients(priors, model_type, reflectance):
     image = render(truth, CAMERA, pose, reflectance, supersample=2).image
     coefficients, found, albedo, params = fit_prior(image, CAMERA, prior, 1.06 * DISTANCE, reflectance,
                                                     prior_weight=0.01)
-    # measured, told a distance 6 % long: coefficients within 0.10 SD, heights within 0.023 mm, albedo
+    # measured, told a distance 6 % long: coefficients within 0.11 SD, heights within 0.023 mm, albedo
     # within 0.8 %, reference point within 0.02 mm sideways and 0.14 mm in depth
     assert np.max(np.abs(coefficients - true_coefficients)) < 0.15
     assert np.max(np.abs(prior.heights(coefficients) - truth.heights)) < 0.04
