@@ -21,6 +21,7 @@ The checks are anatomical and physical, not tuned to one scanner:
   weight the mixture fit gave it (a class the labels lost or invented is a misnamed class);
 * a specimen kind inferred from the image by a narrow margin warns (it decides the classes).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -91,8 +92,16 @@ def _type_group(tooth_type: str | None) -> str | None:
     return next((group for group in TOOTH_VOLUME_MM3 if group in tooth_type), None)
 
 
-def check_segmentation(labels: np.ndarray, instances: np.ndarray, teeth: list, geometry, *, segmentation: dict | None = None, specimen_kind: str | None = None,
-                       expected_tooth_types=None) -> QualityReport:
+def check_segmentation(
+    labels: np.ndarray,
+    instances: np.ndarray,
+    teeth: list,
+    geometry,
+    *,
+    segmentation: dict | None = None,
+    specimen_kind: str | None = None,
+    expected_tooth_types=None,
+) -> QualityReport:
     """Check one scan's segmentation against anatomy.
 
     Parameters
@@ -136,9 +145,12 @@ def _check_inferred_kind(report: QualityReport, segmentation: dict) -> None:
         return
     report.measures["specimen_kind_margin"] = inferred["margin"]
     if inferred["margin"] < MIN_KIND_MARGIN:
-        report.add("warn", f"specimen kind inferred as {inferred['kind']} near a decision threshold "
-                           f"({inferred.get('rule')}; margin {inferred['margin']:.2f}): give the "
-                           "kind in the manifest if it is wrong")
+        report.add(
+            "warn",
+            f"specimen kind inferred as {inferred['kind']} near a decision threshold "
+            f"({inferred.get('rule')}; margin {inferred['margin']:.2f}): give the "
+            "kind in the manifest if it is wrong",
+        )
 
 
 def _check_tooth_count(report: QualityReport, teeth: list, kind: str | None, expected) -> None:
@@ -161,8 +173,9 @@ def _tooth_crop(tooth: dict, labels: np.ndarray, instances: np.ndarray):
     return labels[box], instances[box] == tooth["index"]
 
 
-def _check_tooth(report: QualityReport, tooth: dict, labels: np.ndarray, instances: np.ndarray,
-                 geometry, in_bone: bool = False) -> None:
+def _check_tooth(
+    report: QualityReport, tooth: dict, labels: np.ndarray, instances: np.ndarray, geometry, in_bone: bool = False
+) -> None:
     name = f"tooth {tooth['index']}" + (f" ({tooth['tooth_type']})" if tooth.get("tooth_type") else "")
     crop, mine = _tooth_crop(tooth, labels, instances)
     tooth_labels = np.where(mine, crop, 0)
@@ -173,19 +186,24 @@ def _check_tooth(report: QualityReport, tooth: dict, labels: np.ndarray, instanc
 
     low, high = TOOTH_VOLUME_MM3.get(_type_group(tooth.get("tooth_type")), ANY_TOOTH_MM3)
     if volume > high:
-        report.add("fail" if volume > 2 * high else "warn",
-                   f"{name}: {volume:.0f} mm^3, above the {high:.0f} mm^3 a tooth of its type has")
+        report.add(
+            "fail" if volume > 2 * high else "warn",
+            f"{name}: {volume:.0f} mm^3, above the {high:.0f} mm^3 a tooth of its type has",
+        )
     elif volume < low:
-        report.add("warn", f"{name}: {volume:.0f} mm^3, below {low:.0f} mm^3 (cut by the field "
-                           "of view, or not a tooth)")
+        report.add(
+            "warn", f"{name}: {volume:.0f} mm^3, below {low:.0f} mm^3 (cut by the field of view, or not a tooth)"
+        )
 
     if pulp_share > MAX_PULP_SHARE[0]:
         level = "fail" if pulp_share > MAX_PULP_SHARE[1] else "warn"
-        report.add(level, f"{name}: pulp is {100 * pulp_share:.0f} % of the tooth (real pulps: "
-                          f"2-10 %)")
+        report.add(level, f"{name}: pulp is {100 * pulp_share:.0f} % of the tooth (real pulps: 2-10 %)")
     if pulp_share < MIN_PULP_SHARE:
-        report.add("warn", f"{name}: pulp is {100 * pulp_share:.2f} % of the tooth (every tooth has "
-                           "a pulp: unresolved at this voxel size, or misnamed)")
+        report.add(
+            "warn",
+            f"{name}: pulp is {100 * pulp_share:.2f} % of the tooth (every tooth has "
+            "a pulp: unresolved at this voxel size, or misnamed)",
+        )
     if pulp.sum() >= 8:
         # the pulp's outer boundary: which labels lie just outside it
         shell = ndimage.binary_dilation(pulp) & ~pulp
@@ -194,8 +212,10 @@ def _check_tooth(report: QualityReport, tooth: dict, labels: np.ndarray, instanc
         measures["pulp_boundary_in_dentine"] = round(in_dentine, 3)
         if in_dentine < MIN_PULP_IN_DENTINE[0]:
             level = "fail" if in_dentine < MIN_PULP_IN_DENTINE[1] else "warn"
-            report.add(level, f"{name}: only {100 * in_dentine:.0f} % of the pulp's boundary is "
-                              "dentine (pulp lies inside dentine)")
+            report.add(
+                level,
+                f"{name}: only {100 * in_dentine:.0f} % of the pulp's boundary is dentine (pulp lies inside dentine)",
+            )
 
     enamel = np.argwhere(tooth_labels == L.ENAMEL)
     if len(enamel) and tooth.get("long_axis") is not None:
@@ -209,16 +229,41 @@ def _check_tooth(report: QualityReport, tooth: dict, labels: np.ndarray, instanc
         share = max(top, 1.0 - top)  # the crown end is whichever end holds the enamel
         measures["enamel_at_crown"] = round(share, 3)
         if share < MIN_ENAMEL_AT_CROWN:
-            report.add("warn", f"{name}: enamel is spread along the tooth ({100 * share:.0f} % at "
-                               "one end; a crown caps one end)")
+            report.add(
+                "warn",
+                f"{name}: enamel is spread along the tooth ({100 * share:.0f} % at one end; a crown caps one end)",
+            )
         if in_bone:
-            _check_socket(report, name, measures, tooth, labels, instances, geometry, axis_kji,
-                          spacing_kji, crown_cut, crown_up=top >= 0.5)
+            _check_socket(
+                report,
+                name,
+                measures,
+                tooth,
+                labels,
+                instances,
+                geometry,
+                axis_kji,
+                spacing_kji,
+                crown_cut,
+                crown_up=top >= 0.5,
+            )
     report.measures.setdefault("teeth", []).append({"index": tooth["index"], **measures})
 
 
-def _check_socket(report, name, measures, tooth, labels, instances, geometry, axis_kji,
-                  spacing_kji, crown_cut, crown_up: bool, shell_mm=SOCKET_SHELL_MM) -> None:
+def _check_socket(
+    report,
+    name,
+    measures,
+    tooth,
+    labels,
+    instances,
+    geometry,
+    axis_kji,
+    spacing_kji,
+    crown_cut,
+    crown_up: bool,
+    shell_mm=SOCKET_SHELL_MM,
+) -> None:
     """The root half of a tooth in bone sits in a socket: beyond the PDL and the lamina dura, the
     shell ``shell_mm`` (from, to) around it is bone, not wax, soft tissue or air (a misnamed bone
     class)."""
@@ -238,9 +283,12 @@ def _check_socket(report, name, measures, tooth, labels, instances, geometry, ax
     measures["root_in_bone"] = round(in_socket, 3)
     if in_socket < MIN_ROOT_IN_BONE[0]:
         level = "fail" if in_socket < MIN_ROOT_IN_BONE[1] else "warn"
-        report.add(level, f"{name}: only {100 * in_socket:.0f} % of the tissue "
-                          f"{shell_mm[0]}-{shell_mm[1]} mm around its root is bone (a root sits in "
-                          "a socket)")
+        report.add(
+            level,
+            f"{name}: only {100 * in_socket:.0f} % of the tissue "
+            f"{shell_mm[0]}-{shell_mm[1]} mm around its root is bone (a root sits in "
+            "a socket)",
+        )
 
 
 def _check_bone(report: QualityReport, labels: np.ndarray, kind: str | None) -> None:
@@ -251,8 +299,7 @@ def _check_bone(report: QualityReport, labels: np.ndarray, kind: str | None) -> 
     share = float(sum(counts[c] for c in L.BONE_CLASSES)) / foreground
     report.measures["bone_share"] = round(share, 4)
     if share < MIN_BONE_SHARE:
-        report.add("fail", f"a {kind} without bone: {100 * share:.1f} % of the specimen labelled "
-                           "bone")
+        report.add("fail", f"a {kind} without bone: {100 * share:.1f} % of the specimen labelled bone")
 
 
 def _check_class_shares(report: QualityReport, labels: np.ndarray, segmentation: dict) -> None:
@@ -267,8 +314,9 @@ def _check_class_shares(report: QualityReport, labels: np.ndarray, segmentation:
     groups = {}  # a class alone, or the context group it belongs to
     for code, weight in zip(codes, weights):
         group = next((g for g in CONTEXT_GROUPS if code in g), (code,))
-        members = group if len(group) == 1 else tuple(c for c in group if c in codes or c == L.PULP
-                                                      or c == L.SOFT_TISSUE)
+        members = (
+            group if len(group) == 1 else tuple(c for c in group if c in codes or c == L.PULP or c == L.SOFT_TISSUE)
+        )
         entry = groups.setdefault(members, 0.0)
         groups[members] = entry + float(weight)
     found = {}
@@ -277,6 +325,8 @@ def _check_class_shares(report: QualityReport, labels: np.ndarray, segmentation:
         name = "+".join(L.NAMES.get(c, str(c)) for c in members)
         found[name] = {"labels": round(share, 4), "mixture": round(weight, 4)}
         if abs(share - weight) > max(absolute, relative * weight):
-            report.add("warn", f"{name}: {100 * share:.1f} % of the voxels labelled, the histogram "
-                               f"fit gives {100 * weight:.1f} %")
+            report.add(
+                "warn",
+                f"{name}: {100 * share:.1f} % of the voxels labelled, the histogram fit gives {100 * weight:.1f} %",
+            )
     report.measures["class_shares"] = found

@@ -23,6 +23,7 @@ Pipeline of :func:`segment_volume`:
    a model of the blurred image (edge spread measured on the scan, pulp contrast measured in the
    chamber, the wall level of a blurred tube along thin canals); see :func:`_name_pulp`.
 """
+
 from __future__ import annotations
 
 import json
@@ -34,12 +35,22 @@ from scipy.stats import ncx2
 from skimage.segmentation import watershed
 
 from dentdb import labels as L
-from dentdb.volume import Volume
 from dentdb.params import json_default, stage_params
+from dentdb.volume import Volume
 
-__all__ = ["Segmentation", "segment_volume", "infer_specimen_kind", "KindInference", "KIND_RULES", "fit_histogram_mixture", "labels_from_classes", "dice",
-           "edge_blur_sigma", "DEFAULT_PARAMS",
-           "CLASS_SETS"]
+__all__ = [
+    "Segmentation",
+    "segment_volume",
+    "infer_specimen_kind",
+    "KindInference",
+    "KIND_RULES",
+    "fit_histogram_mixture",
+    "labels_from_classes",
+    "dice",
+    "edge_blur_sigma",
+    "DEFAULT_PARAMS",
+    "CLASS_SETS",
+]
 
 # Intensity classes of each specimen kind, darkest first. Pulp is not an intensity class: it has the
 # gray value of soft tissue and is found by topology (enclosed by the tooth).
@@ -121,13 +132,16 @@ class Segmentation:
     def to_record(self) -> dict:
         """The fit as a record stores it (``/segmentation`` attributes): everything but the labels,
         as plain JSON values."""
-        return {"means": np.asarray(self.means, float).tolist(),
-                "variances": np.asarray(self.variances, float).tolist(),
-                "weights": np.asarray(self.weights, float).tolist(),
-                "class_codes": np.asarray(self.class_codes, int).tolist(),
-                "log_likelihood": float(self.log_likelihood), "n_iter": int(self.n_iter),
-                "converged": bool(self.converged),
-                "params": json.loads(json.dumps(self.params, default=json_default))}
+        return {
+            "means": np.asarray(self.means, float).tolist(),
+            "variances": np.asarray(self.variances, float).tolist(),
+            "weights": np.asarray(self.weights, float).tolist(),
+            "class_codes": np.asarray(self.class_codes, int).tolist(),
+            "log_likelihood": float(self.log_likelihood),
+            "n_iter": int(self.n_iter),
+            "converged": bool(self.converged),
+            "params": json.loads(json.dumps(self.params, default=json_default)),
+        }
 
 
 def dice(a: np.ndarray, b: np.ndarray) -> float:
@@ -185,8 +199,11 @@ def _kmeans_1d_optimal(x: np.ndarray, w: np.ndarray, k: int) -> np.ndarray:
 def _log_gauss(x: np.ndarray, means, variances, weights) -> np.ndarray:
     """``log(w_c N(x; mu_c, var_c))`` for every class (rows) and point (columns)."""
     var = np.asarray(variances)[:, None]
-    return (np.log(np.asarray(weights))[:, None] - 0.5 * np.log(2 * np.pi * var)
-            - 0.5 * (x[None, :] - np.asarray(means)[:, None]) ** 2 / var)
+    return (
+        np.log(np.asarray(weights))[:, None]
+        - 0.5 * np.log(2 * np.pi * var)
+        - 0.5 * (x[None, :] - np.asarray(means)[:, None]) ** 2 / var
+    )
 
 
 def _log_pv(x: np.ndarray, means, variances, pairs) -> np.ndarray:
@@ -201,10 +218,17 @@ def _log_pv(x: np.ndarray, means, variances, pairs) -> np.ndarray:
     return out
 
 
-def fit_histogram_mixture(centres: np.ndarray, counts: np.ndarray, n_classes: int, *,
-                          init_means: np.ndarray | None = None, partial_volume: bool = True,
-                          max_iter: int = 300, tol: float = 1e-7,
-                          min_variance: float | None = None) -> dict:
+def fit_histogram_mixture(
+    centres: np.ndarray,
+    counts: np.ndarray,
+    n_classes: int,
+    *,
+    init_means: np.ndarray | None = None,
+    partial_volume: bool = True,
+    max_iter: int = 300,
+    tol: float = 1e-7,
+    min_variance: float | None = None,
+) -> dict:
     """EM for a 1-D Gaussian mixture on a histogram (bins weighted by their counts).
 
     With ``partial_volume`` every pair of classes also has a mixel component (a voxel holding a
@@ -238,7 +262,7 @@ def fit_histogram_mixture(centres: np.ndarray, counts: np.ndarray, n_classes: in
     counts = np.asarray(counts, float)
     n = counts.sum()
     width = float(centres[1] - centres[0]) if len(centres) > 1 else 1.0
-    floor = width ** 2 if min_variance is None else float(min_variance)
+    floor = width**2 if min_variance is None else float(min_variance)
     if init_means is None:
         # multi-start: k-means on counts favours splitting the huge air class; on damped counts
         # (sqrt, log) small classes such as enamel or pulp get their own centre. Keep the best fit.
@@ -248,10 +272,19 @@ def fit_histogram_mixture(centres: np.ndarray, counts: np.ndarray, n_classes: in
         cc = counts[:m].reshape(-1, coarse).sum(1)
         keep = cc > 0
         kk = min(n_classes, int(keep.sum()))
-        fits = [fit_histogram_mixture(centres, counts, n_classes, partial_volume=partial_volume,
-                                      init_means=_kmeans_1d_optimal(cx[keep], damp(cc[keep]), kk),
-                                      max_iter=max_iter, tol=tol, min_variance=min_variance)
-                for damp in (lambda c: c, np.sqrt, np.log1p)]
+        fits = [
+            fit_histogram_mixture(
+                centres,
+                counts,
+                n_classes,
+                partial_volume=partial_volume,
+                init_means=_kmeans_1d_optimal(cx[keep], damp(cc[keep]), kk),
+                max_iter=max_iter,
+                tol=tol,
+                min_variance=min_variance,
+            )
+            for damp in (lambda c: c, np.sqrt, np.log1p)
+        ]
         return max(fits, key=lambda f: f["log_likelihood"])
     means = np.sort(np.asarray(init_means, float))
     if len(means) != n_classes:
@@ -275,11 +308,12 @@ def fit_histogram_mixture(centres: np.ndarray, counts: np.ndarray, n_classes: in
         if it > 1:
             nk = resp_pure @ counts + 1e-12
             means = (resp_pure @ (counts * centres)) / nk
-            variances = np.maximum((resp_pure @ (counts * centres ** 2)) / nk - means ** 2, floor)
+            variances = np.maximum((resp_pure @ (counts * centres**2)) / nk - means**2, floor)
         logp = _log_gauss(centres, means, variances, weights_all[:k])
         if pairs:
-            logp = np.vstack([logp, np.log(np.maximum(weights_all[k:], 1e-300))[:, None]
-                              + _log_pv(centres, means, variances, pairs)])
+            logp = np.vstack(
+                [logp, np.log(np.maximum(weights_all[k:], 1e-300))[:, None] + _log_pv(centres, means, variances, pairs)]
+            )
         top = logp.max(0)
         lse = top + np.log(np.exp(logp - top).sum(0))
         ll = float(counts @ lse)
@@ -293,9 +327,16 @@ def fit_histogram_mixture(centres: np.ndarray, counts: np.ndarray, n_classes: in
     order = np.argsort(means)
     pure_w = weights_all[:k] / weights_all[:k].sum()
     n_free = 3 * k - 1 + len(pairs)
-    return {"means": means[order], "variances": variances[order], "weights": pure_w[order],
-            "pv_fraction": float(weights_all[k:].sum()), "log_likelihood": ll, "n_iter": it,
-            "converged": converged, "bic": -2.0 * ll + n_free * np.log(n)}
+    return {
+        "means": means[order],
+        "variances": variances[order],
+        "weights": pure_w[order],
+        "pv_fraction": float(weights_all[k:].sum()),
+        "log_likelihood": ll,
+        "n_iter": it,
+        "converged": converged,
+        "bic": -2.0 * ll + n_free * np.log(n),
+    }
 
 
 # --------------------------------------------------------------------------------------------------
@@ -332,8 +373,9 @@ def _select_mixture(centres, counts, p: dict, air_scale=None) -> tuple[dict, lis
     diag: dict = {}
 
     def fitted(k):
-        return fit_histogram_mixture(centres, counts, k, partial_volume=p["partial_volume"],
-                                     max_iter=p["max_iter"], tol=p["tol"])
+        return fit_histogram_mixture(
+            centres, counts, k, partial_volume=p["partial_volume"], max_iter=p["max_iter"], tol=p["tol"]
+        )
 
     absorb_air = p["specimen_kind"] is not None and p["class_names"] is None and air_scale is not None
 
@@ -359,9 +401,12 @@ def _select_mixture(centres, counts, p: dict, air_scale=None) -> tuple[dict, lis
         names = _names_for_count(int(p["n_classes"]))
     else:
         lo, hi = p["bic_range"]
-        fits = {k: fit_histogram_mixture(centres, counts, k, partial_volume=p["partial_volume"],
-                                      max_iter=p["max_iter"], tol=p["tol"])
-                for k in range(int(lo), int(hi) + 1)}
+        fits = {
+            k: fit_histogram_mixture(
+                centres, counts, k, partial_volume=p["partial_volume"], max_iter=p["max_iter"], tol=p["tol"]
+            )
+            for k in range(int(lo), int(hi) + 1)
+        }
         diag["bic"] = {int(k): float(f["bic"]) for k, f in fits.items()}
         # the fewest classes within a small relative margin of the best BIC: with millions of
         # voxels, cupping and texture, the raw criterion keeps splitting air and wax
@@ -390,8 +435,9 @@ def _select_mixture(centres, counts, p: dict, air_scale=None) -> tuple[dict, lis
     diag["metal_gap"] = float(gap)
     diag["metal_outlier"] = float(outlier)
     diag["metal_bic_gain"] = float(base_fit["bic"] - metal_fit["bic"])
-    has_metal = p["metal"] is True or (gap > p["metal_gap_ratio"] and outlier > p["metal_outlier_ratio"]
-                                       and metal_fit["bic"] < base_fit["bic"])
+    has_metal = p["metal"] is True or (
+        gap > p["metal_gap_ratio"] and outlier > p["metal_outlier_ratio"] and metal_fit["bic"] < base_fit["bic"]
+    )
     diag["metal_found"] = bool(has_metal)
     if has_metal:
         diag["air_classes"] = int(sum(n == "background" for n in metal_names))
@@ -432,20 +478,33 @@ def _cost_table(centres, means, variances, weights) -> np.ndarray:
     return (-_log_gauss(centres, means, variances, weights)).astype(np.float32)
 
 
-def _weighted_class_counts(flat: np.ndarray, voxels: np.ndarray, offs: np.ndarray, wts: np.ndarray,
-                           n_classes: int) -> np.ndarray:
+def _weighted_class_counts(
+    flat: np.ndarray, voxels: np.ndarray, offs: np.ndarray, wts: np.ndarray, n_classes: int
+) -> np.ndarray:
     """Neighbour-weight sum per class, shape (n_classes, len(voxels)); padding (255) is ignored."""
     nb = flat[voxels[:, None] + offs[None, :]].astype(np.int64)
     nb[nb == 255] = n_classes
     rows = np.arange(voxels.size, dtype=np.int64)[:, None] * (n_classes + 1)
-    counts = np.bincount((rows + nb).reshape(-1), weights=np.broadcast_to(wts, nb.shape).reshape(-1),
-                         minlength=voxels.size * (n_classes + 1))
+    counts = np.bincount(
+        (rows + nb).reshape(-1),
+        weights=np.broadcast_to(wts, nb.shape).reshape(-1),
+        minlength=voxels.size * (n_classes + 1),
+    )
     return counts.reshape(voxels.size, n_classes + 1)[:, :n_classes].T.astype(np.float32)
 
 
-def _icm(label_pad: np.ndarray, bin_pad: np.ndarray, cost: np.ndarray, candidates: np.ndarray,
-         colours: np.ndarray, offs: np.ndarray, wts: np.ndarray, beta: float, max_sweeps: int,
-         stop_fraction: float) -> int:
+def _icm(
+    label_pad: np.ndarray,
+    bin_pad: np.ndarray,
+    cost: np.ndarray,
+    candidates: np.ndarray,
+    colours: np.ndarray,
+    offs: np.ndarray,
+    wts: np.ndarray,
+    beta: float,
+    max_sweeps: int,
+    stop_fraction: float,
+) -> int:
     """Iterated conditional modes on the candidate voxels, in place, one colour class at a time.
 
     Voxels of one colour (parity of k, j, i) are never neighbours, so each colour update is an
@@ -483,8 +542,14 @@ def _interior_mixture(label_pad: np.ndarray, bin_pad: np.ndarray, n_classes: int
     interior = np.ones(inner.shape, bool)
     interior.reshape(-1)[_face_boundary(inner)] = False
     n_bins = len(centres)
-    hist = np.bincount(inner[interior].astype(np.int64) * n_bins + bin_pad[1:-1, 1:-1, 1:-1][interior],
-                       minlength=n_classes * n_bins).reshape(n_classes, n_bins).astype(float)
+    hist = (
+        np.bincount(
+            inner[interior].astype(np.int64) * n_bins + bin_pad[1:-1, 1:-1, 1:-1][interior],
+            minlength=n_classes * n_bins,
+        )
+        .reshape(n_classes, n_bins)
+        .astype(float)
+    )
     # median and MAD: unresolved thin structures (a canal labelled dentine) must not widen a class
     cdf = np.cumsum(hist, axis=1)
     total = np.maximum(cdf[:, -1:], 1e-12)
@@ -494,8 +559,7 @@ def _interior_mixture(label_pad: np.ndarray, bin_pad: np.ndarray, n_classes: int
     for c in range(n_classes):
         dev = np.abs(centres - means[c])
         order = np.argsort(dev)
-        mad = dev[order][np.searchsorted(np.cumsum(hist[c][order]), 0.5 * total[c, 0])
-                         .clip(0, n_bins - 1)]
+        mad = dev[order][np.searchsorted(np.cumsum(hist[c][order]), 0.5 * total[c, 0]).clip(0, n_bins - 1)]
         variances[c] = max((1.4826 * mad) ** 2, floor)
     weights = np.bincount(inner.reshape(-1), minlength=n_classes)[:n_classes].astype(float)
     return means, variances, np.maximum(weights, 1.0) / max(weights.sum(), 1.0)
@@ -518,8 +582,14 @@ def _face_boundary(cls: np.ndarray) -> np.ndarray:
     return np.flatnonzero(edge)
 
 
-def _boundary_by_mixing(cls: np.ndarray, y: np.ndarray, means: np.ndarray, passes: int,
-                        y_smooth: np.ndarray | None = None, smooth_pairs: np.ndarray | None = None) -> int:
+def _boundary_by_mixing(
+    cls: np.ndarray,
+    y: np.ndarray,
+    means: np.ndarray,
+    passes: int,
+    y_smooth: np.ndarray | None = None,
+    smooth_pairs: np.ndarray | None = None,
+) -> int:
     """Re-decide every voxel on a class boundary by its mixing fraction, in place.
 
     A boundary voxel whose 3x3x3 neighbourhood holds classes ``lo`` (darkest) to ``hi``
@@ -558,9 +628,15 @@ def _boundary_by_mixing(cls: np.ndarray, y: np.ndarray, means: np.ndarray, passe
     return total
 
 
-def _split_hard_tissue(codes: np.ndarray, y: np.ndarray, spacing_kji=(1.0, 1.0, 1.0),
-                       gap_mm: float = 1.0, gap_weight: float = 4.0,
-                       cortex_crown_mm: float = 3.0, pdl_level: float | None = None) -> int:
+def _split_hard_tissue(
+    codes: np.ndarray,
+    y: np.ndarray,
+    spacing_kji=(1.0, 1.0, 1.0),
+    gap_mm: float = 1.0,
+    gap_weight: float = 4.0,
+    cortex_crown_mm: float = 3.0,
+    pdl_level: float | None = None,
+) -> int:
     """Give dentine and cortical bone by context, in place; returns the voxels that changed.
 
     Their gray values overlap from scanner to scanner (they can be equal), so intensity order
@@ -599,9 +675,15 @@ def _split_hard_tissue(codes: np.ndarray, y: np.ndarray, spacing_kji=(1.0, 1.0, 
     # longer hands the whole cortex to the tooth)
     outside = ~region[box]
     exterior_labels, _ = ndimage.label(outside)
-    border_ids = np.unique(np.concatenate([exterior_labels[[0, -1]].ravel(),
-                                           exterior_labels[:, [0, -1]].ravel(),
-                                           exterior_labels[:, :, [0, -1]].ravel()]))
+    border_ids = np.unique(
+        np.concatenate(
+            [
+                exterior_labels[[0, -1]].ravel(),
+                exterior_labels[:, [0, -1]].ravel(),
+                exterior_labels[:, :, [0, -1]].ravel(),
+            ]
+        )
+    )
     exterior = np.isin(exterior_labels, border_ids[border_ids > 0])
     exterior = ndimage.binary_opening(exterior, iterations=2)  # not the thin PDL opening at the crest
     crown_distance = ndimage.distance_transform_edt(~enamel[box], sampling=spacing_kji)
@@ -626,12 +708,13 @@ def _split_hard_tissue(codes: np.ndarray, y: np.ndarray, spacing_kji=(1.0, 1.0, 
 
 def _ball(radius: int) -> np.ndarray:
     r = int(radius)
-    g = np.mgrid[-r:r + 1, -r:r + 1, -r:r + 1]
-    return (g ** 2).sum(0) <= r * r
+    g = np.mgrid[-r : r + 1, -r : r + 1, -r : r + 1]
+    return (g**2).sum(0) <= r * r
 
 
-def edge_blur_sigma(codes: np.ndarray, y: np.ndarray, spacing_kji, derivative_mm: float | None = None,
-                    min_voxels: int = 500) -> float | None:
+def edge_blur_sigma(
+    codes: np.ndarray, y: np.ndarray, spacing_kji, derivative_mm: float | None = None, min_voxels: int = 500
+) -> float | None:
     """Standard deviation (mm) of the scan's Gaussian edge spread, measured on the image itself.
 
     Across a planar edge between two tissues of means ``mu_a > mu_b``, the contrast fraction
@@ -648,17 +731,19 @@ def edge_blur_sigma(codes: np.ndarray, y: np.ndarray, spacing_kji, derivative_mm
     lo = ndimage.minimum_filter(codes, size=3)
     hi = ndimage.maximum_filter(codes, size=3)
     interior = lo == hi
-    means = {int(c): float(np.median(y[interior & (codes == c)]))
-             for c in np.unique(codes[interior])}
+    means = {int(c): float(np.median(y[interior & (codes == c)])) for c in np.unique(codes[interior])}
     y = y.astype(np.float32, copy=False)
     sig = s_d / spacing_kji
     smooth = ndimage.gaussian_filter(y, sig)
-    grad = np.sqrt(sum((ndimage.gaussian_filter(y, sig, order=o) / h) ** 2
-                       for o, h in zip(((1, 0, 0), (0, 1, 0), (0, 0, 1)), spacing_kji)))
+    grad = np.sqrt(
+        sum(
+            (ndimage.gaussian_filter(y, sig, order=o) / h) ** 2
+            for o, h in zip(((1, 0, 0), (0, 1, 0), (0, 0, 1)), spacing_kji)
+        )
+    )
     # edge voxels between two tissues only, as far as the 5x5x5 neighbourhood reaches (its lowest
     # and highest codes are those of the 3x3x3 one)
-    edge = (lo != hi) & (ndimage.minimum_filter(codes, size=5) == lo) & (
-        ndimage.maximum_filter(codes, size=5) == hi)
+    edge = (lo != hi) & (ndimage.minimum_filter(codes, size=5) == lo) & (ndimage.maximum_filter(codes, size=5) == hi)
     best = None
     for a, b in sorted({(int(u), int(v)) for u, v in zip(lo[edge], hi[edge])}):
         # metal edges are distorted by streaks and beam hardening
@@ -673,9 +758,8 @@ def edge_blur_sigma(codes: np.ndarray, y: np.ndarray, spacing_kji, derivative_mm
         ok = (f > 0.3) & (f < 0.7)
         if ok.sum() < min_voxels:
             continue
-        s_tot = np.median(np.exp(-0.5 * special.ndtri(f[ok]) ** 2) / np.sqrt(2 * np.pi)
-                          / (grad[sel][ok] / contrast))
-        best = (contrast, float(np.sqrt(max(s_tot ** 2 - s_d ** 2, 0.0))))
+        s_tot = np.median(np.exp(-0.5 * special.ndtri(f[ok]) ** 2) / np.sqrt(2 * np.pi) / (grad[sel][ok] / contrast))
+        best = (contrast, float(np.sqrt(max(s_tot**2 - s_d**2, 0.0))))
     return None if best is None else best[1]
 
 
@@ -699,8 +783,9 @@ def _tube_edge_level(peak: np.ndarray) -> np.ndarray:
     return ncx2.cdf(r2, 2, r2)
 
 
-def _name_pulp(codes: np.ndarray, y: np.ndarray, closing_voxels: int, sigma_mm: float | None,
-               spacing_kji, ridge_voxels: int) -> tuple[int, dict]:
+def _name_pulp(
+    codes: np.ndarray, y: np.ndarray, closing_voxels: int, sigma_mm: float | None, spacing_kji, ridge_voxels: int
+) -> tuple[int, dict]:
     """Tissue darker than dentine that is enclosed by the tooth (after sealing the apical foramen
     with a small closing) becomes pulp, in place. Returns the number of pulp voxels and diagnostics.
 
@@ -731,8 +816,7 @@ def _name_pulp(codes: np.ndarray, y: np.ndarray, closing_voxels: int, sigma_mm: 
     sealed = sub_tooth
     if closing_voxels > 0:
         # pad so the closing does not stick to the crop border
-        sealed = ndimage.binary_closing(np.pad(sub_tooth, closing_voxels + 1),
-                                        structure=_ball(closing_voxels))
+        sealed = ndimage.binary_closing(np.pad(sub_tooth, closing_voxels + 1), structure=_ball(closing_voxels))
         sealed = sealed[(slice(closing_voxels + 1, -closing_voxels - 1),) * 3] | sub_tooth
     inside = ndimage.binary_fill_holes(sealed)
     # a closed pulp needs no sealing (and a narrow one would be closed away by it)
@@ -742,8 +826,16 @@ def _name_pulp(codes: np.ndarray, y: np.ndarray, closing_voxels: int, sigma_mm: 
         return 0, diag
     pulp = ndimage.binary_propagation(core, mask=inside & dark)
     if sigma_mm is not None and sigma_mm > 0 and pulp.sum() >= 20:
-        refined = _refine_pulp(pulp, sub_codes, y[box].astype(np.float32), dark, sub_tooth,
-                               sigma_mm / np.asarray(spacing_kji, float), ridge_voxels, diag)
+        refined = _refine_pulp(
+            pulp,
+            sub_codes,
+            y[box].astype(np.float32),
+            dark,
+            sub_tooth,
+            sigma_mm / np.asarray(spacing_kji, float),
+            ridge_voxels,
+            diag,
+        )
         # dark voxels the tooth itself encloses that the model does not call pulp are the blurred
         # skin of its wall (those only the sealing encloses keep their class: PDL, bone)
         sub_codes[pulp & ~refined & ndimage.binary_fill_holes(sub_tooth)] = L.DENTINE
@@ -798,9 +890,15 @@ def _refine_pulp(pulp, codes, y, dark, tooth, sigma_vox, ridge_voxels, diag, rou
 # --------------------------------------------------------------------------------------------------
 
 
-def labels_from_classes(classes: np.ndarray, y: np.ndarray, means, variances, names: list[str],
-                        params: dict | None = None,
-                        spacing_kji=(1.0, 1.0, 1.0)) -> tuple[np.ndarray, np.ndarray, dict]:
+def labels_from_classes(
+    classes: np.ndarray,
+    y: np.ndarray,
+    means,
+    variances,
+    names: list[str],
+    params: dict | None = None,
+    spacing_kji=(1.0, 1.0, 1.0),
+) -> tuple[np.ndarray, np.ndarray, dict]:
     """Name mixture classes: ``dentdb.labels`` codes per voxel, with pulp found by topology.
 
     Parameters
@@ -831,8 +929,7 @@ def labels_from_classes(classes: np.ndarray, y: np.ndarray, means, variances, na
         # context, not gray value, tells root from socket: their means can coincide, and then the
         # fit spends the cortical class on partial-volume voxels (a narrow spurious class)
         dark = names.index("trabecular_bone") if "trabecular_bone" in names else 0
-        _split_hard_tissue(codes, y, spacing_kji,
-                           pdl_level=0.5 * (means[names.index("dentine")] + means[dark]))
+        _split_hard_tissue(codes, y, spacing_kji, pdl_level=0.5 * (means[names.index("dentine")] + means[dark]))
         # the PDL: the dark rim between a root and its socket falls in the trabecular class
         rim = ndimage.binary_dilation(codes == L.DENTINE) & (codes == L.TRABECULAR_BONE)
         codes[rim] = L.SOFT_TISSUE
@@ -841,8 +938,7 @@ def labels_from_classes(classes: np.ndarray, y: np.ndarray, means, variances, na
         sigma = edge_blur_sigma(*_tooth_crop(codes, y), spacing_kji)
     elif sigma is not None:
         sigma = float(sigma)
-    n_pulp, diag = _name_pulp(codes, y, int(p["pulp_closing_voxels"]), sigma, spacing_kji,
-                              int(p["pulp_ridge_voxels"]))
+    n_pulp, diag = _name_pulp(codes, y, int(p["pulp_closing_voxels"]), sigma, spacing_kji, int(p["pulp_ridge_voxels"]))
     diag.update({"pulp_voxels": n_pulp, "psf_sigma_mm_used": sigma})
     return codes, class_codes, diag
 
@@ -892,8 +988,7 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
             inferred = infer_specimen_kind(volume)
         p["specimen_kind"] = None if inferred is None else inferred.kind
         # how the kind was chosen shapes every label: recorded with the evidence
-        p["specimen_kind_inferred"] = None if inferred is None else {"kind": inferred.kind,
-                                                                     **inferred.evidence}
+        p["specimen_kind_inferred"] = None if inferred is None else {"kind": inferred.kind, **inferred.evidence}
     fit, names, diag = _select_mixture(centres, counts, p, _air_and_bright(y))
     means, variances, weights = fit["means"], fit["variances"], fit["weights"]
     n_classes = len(names)
@@ -920,13 +1015,23 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
             # fixed voxels take their maximum-likelihood class; candidates start from the last ICM
             fixed = inner_flat & ~free
             label_pad.reshape(-1)[fixed] = np.argmin(cost, axis=0).astype(np.uint8)[flat_bins[fixed]]
-            sweeps_done.append(_icm(label_pad, bin_pad, cost, candidates,
-                                    _parity_colour(candidates, label_pad.shape), offs, wts, beta,
-                                    int(p["icm_max_sweeps"]), float(p["icm_stop_fraction"])))
+            sweeps_done.append(
+                _icm(
+                    label_pad,
+                    bin_pad,
+                    cost,
+                    candidates,
+                    _parity_colour(candidates, label_pad.shape),
+                    offs,
+                    wts,
+                    beta,
+                    int(p["icm_max_sweeps"]),
+                    float(p["icm_stop_fraction"]),
+                )
+            )
             if em_round == int(p["hmrf_em_iter"]):
                 break
-            new_means, new_variances, new_weights = _interior_mixture(label_pad, bin_pad, n_classes,
-                                                                      centres, width ** 2)
+            new_means, new_variances, new_weights = _interior_mixture(label_pad, bin_pad, n_classes, centres, width**2)
             if np.any(np.diff(new_means) <= 0):
                 # two classes swapped (a spare class with no interior of its own): keep the fit
                 diag["hmrf_em_stopped"] = "class order changed"
@@ -952,7 +1057,8 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
         diag["partial_volume_smoothing_used"] = float(sigma)
         diag["partial_volume_smoothed_pairs"] = int(np.triu(smooth_pairs, 1).sum()) if sigma else 0
         diag["partial_volume_changed"] = _boundary_by_mixing(
-            cls, y, np.asarray(means, np.float32), int(p["partial_volume_passes"]), y_smooth, smooth_pairs)
+            cls, y, np.asarray(means, np.float32), int(p["partial_volume_passes"]), y_smooth, smooth_pairs
+        )
 
     spacing_kji = tuple(volume.spacing[::-1]) if isinstance(volume, Volume) else (1.0, 1.0, 1.0)
     codes, class_codes, pulp_diag = labels_from_classes(cls, y, means, variances, names, p, spacing_kji)
@@ -960,13 +1066,20 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
 
     diag["pv_fraction"] = float(fit["pv_fraction"])
     p_out = dict(p)
-    p_out.update({"class_names": names, "bic_range": list(p["bic_range"]),
-                  "histogram_range": [lo, hi], "diagnostics": diag})
-    return Segmentation(labels=codes, means=np.asarray(means, float),
-                        variances=np.asarray(variances, float), weights=np.asarray(weights, float),
-                        class_codes=class_codes, log_likelihood=float(fit["log_likelihood"]),
-                        n_iter=int(fit["n_iter"]),
-                        converged=bool(fit["converged"]), params=p_out)
+    p_out.update(
+        {"class_names": names, "bic_range": list(p["bic_range"]), "histogram_range": [lo, hi], "diagnostics": diag}
+    )
+    return Segmentation(
+        labels=codes,
+        means=np.asarray(means, float),
+        variances=np.asarray(variances, float),
+        weights=np.asarray(weights, float),
+        class_codes=class_codes,
+        log_likelihood=float(fit["log_likelihood"]),
+        n_iter=int(fit["n_iter"]),
+        converged=bool(fit["converged"]),
+        params=p_out,
+    )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -1099,11 +1212,16 @@ def infer_specimen_kind(volume: Volume) -> KindInference:
     dense_spread = float(np.subtract(*np.percentile(dz, [90, 10]))) if dz.size else 0.0
     calibrated = _hu_calibrated(volume.header if isinstance(volume, Volume) else {})
     soft = fg & (y >= -250.0) & (y <= 150.0) if calibrated else None
-    evidence = {"air_level": round(air, 1), "bright_level": round(bright, 1),
-                "hu_calibrated": calibrated, "foreground_share": round(float(fg.mean()), 4),
-                "dense_share": round(dense_share, 4), "dense_spread": round(dense_spread, 4),
-                "inference_spacing_mm": [round(float(s), 3) for s in spacing[::-1]],
-                "rules": dict(r)}
+    evidence = {
+        "air_level": round(air, 1),
+        "bright_level": round(bright, 1),
+        "hu_calibrated": calibrated,
+        "foreground_share": round(float(fg.mean()), 4),
+        "dense_share": round(dense_share, 4),
+        "dense_spread": round(dense_spread, 4),
+        "inference_spacing_mm": [round(float(s), 3) for s in spacing[::-1]],
+        "rules": dict(r),
+    }
     if soft is not None:
         evidence["soft_tissue_share"] = round(float(soft.sum()) / n_fg, 4)
 
@@ -1117,15 +1235,21 @@ def infer_specimen_kind(volume: Volume) -> KindInference:
     def log_ratio(value, threshold):
         return abs(float(np.log(max(value, 1e-6) / threshold)))
 
-    if (calibrated and evidence["soft_tissue_share"] > r["head_soft_share"]
-            and dense_share < r["head_dense_share"]):
-        return decided("head_ct", "HU-calibrated CT whose foreground is mostly soft tissue",
-                       min(log_ratio(evidence["soft_tissue_share"], r["head_soft_share"]),
-                           log_ratio(dense_share, r["head_dense_share"])))
+    if calibrated and evidence["soft_tissue_share"] > r["head_soft_share"] and dense_share < r["head_dense_share"]:
+        return decided(
+            "head_ct",
+            "HU-calibrated CT whose foreground is mostly soft tissue",
+            min(
+                log_ratio(evidence["soft_tissue_share"], r["head_soft_share"]),
+                log_ratio(dense_share, r["head_dense_share"]),
+            ),
+        )
     if dense_share > r["mold_dense_share"] and dense_spread < r["mold_dense_spread"]:
-        return decided("mold", "one dense material without enamel/dentine contrast",
-                       min(log_ratio(dense_share, r["mold_dense_share"]),
-                           log_ratio(dense_spread, r["mold_dense_spread"])))
+        return decided(
+            "mold",
+            "one dense material without enamel/dentine contrast",
+            min(log_ratio(dense_share, r["mold_dense_share"]), log_ratio(dense_spread, r["mold_dense_spread"])),
+        )
     # tissue away from edges (partial volume at tooth and air surfaces is neither wax nor bone),
     # gray values averaged over about a millimetre so that noise cannot fake a mid-level tissue
     inner = fg & ~dense & ~ndimage.binary_dilation(dense) & ~ndimage.binary_dilation(~fg)
@@ -1137,18 +1261,23 @@ def infer_specimen_kind(volume: Volume) -> KindInference:
     shell = ndimage.binary_closing(dense, iterations=1)
     enclosed = ndimage.binary_fill_holes(shell) & ~dense
     enclosed_ratio = float(enclosed.sum()) / max(int(dense.sum()), 1)
-    evidence.update({"low_material_level": round(low_level, 4), "mid_share": round(mid_share, 4),
-                     "enclosed_per_dense": round(enclosed_ratio, 4)})
+    evidence.update(
+        {
+            "low_material_level": round(low_level, 4),
+            "mid_share": round(mid_share, 4),
+            "enclosed_per_dense": round(enclosed_ratio, 4),
+        }
+    )
     has_bone = mid_share > r["bone_mid_share"] or enclosed_ratio > r["bone_enclosed_ratio"]
-    bone_margins = (log_ratio(mid_share, r["bone_mid_share"]),
-                    log_ratio(enclosed_ratio, r["bone_enclosed_ratio"]))
+    bone_margins = (log_ratio(mid_share, r["bone_mid_share"]), log_ratio(enclosed_ratio, r["bone_enclosed_ratio"]))
     if not has_bone:
-        return decided("teeth_on_wax", "no tissue between the mounting medium and the teeth",
-                       min(bone_margins))
+        return decided("teeth_on_wax", "no tissue between the mounting medium and the teeth", min(bone_margins))
     # bone: either test may have decided; the clearer one says how sure it is
-    bone_margin = max(m for m, passed in zip(bone_margins, (mid_share > r["bone_mid_share"],
-                                                            enclosed_ratio > r["bone_enclosed_ratio"]))
-                      if passed)
+    bone_margin = max(
+        m
+        for m, passed in zip(bone_margins, (mid_share > r["bone_mid_share"], enclosed_ratio > r["bone_enclosed_ratio"]))
+        if passed
+    )
     solidity = _main_plane_solidity(dense, spacing)
     evidence["main_plane_solidity"] = round(solidity, 4)
     margin = min(bone_margin, log_ratio(solidity, r["arch_solidity"]))

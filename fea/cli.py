@@ -6,6 +6,7 @@
 
 The lead wires `fea` into the main `dentdb` CLI (`dentdb fea ...`).
 """
+
 from __future__ import annotations
 
 import json
@@ -49,27 +50,80 @@ def fea():
 @fea.command("export")
 @click.argument("record", required=False)
 @click.option("--db", type=DB_PATH, help="Database folder (or a release file) holding RECORD.")
-@click.option("--tooth", type=int, default=1, show_default=True, help="Tooth index k of the record (meshes tooth/<k>/...).")
+@click.option(
+    "--tooth", type=int, default=1, show_default=True, help="Tooth index k of the record (meshes tooth/<k>/...)."
+)
 @click.option("--neighbour", type=int, default=None, help="Second tooth index for the contact case (default k + 1).")
 @click.option("--phantom", "phantom_type", default=None, help="Use a phantom tooth of this type instead of a record.")
-@click.option("--load", "load_text", required=True, help="tipping:<F>N | occlusal:<F>N | contact:<F>N[,gap=<g>mm] (gap default: measured on the mesh)")
+@click.option(
+    "--load",
+    "load_text",
+    required=True,
+    help="tipping:<F>N | occlusal:<F>N | contact:<F>N[,gap=<g>mm] (gap default: measured on the mesh)",
+)
 @click.option("--materials", default="dissertation-2014", show_default=True, help="Preset name or JSON/TOML file.")
-@click.option("--override", type=click.Path(exists=True, dir_okay=False), default=None, help="JSON/TOML file overriding material values.")
-@click.option("--order", type=click.Choice(["1", "2"]), default="1", show_default=True, help="1 = tet4, 2 = tet10 (tet4 locks in the near-incompressible PDL).")
+@click.option(
+    "--override",
+    type=click.Path(exists=True, dir_okay=False),
+    default=None,
+    help="JSON/TOML file overriding material values.",
+)
+@click.option(
+    "--order",
+    type=click.Choice(["1", "2"]),
+    default="1",
+    show_default=True,
+    help="1 = tet4, 2 = tet10 (tet4 locks in the near-incompressible PDL).",
+)
 @click.option("--size", type=float, default=0.6, show_default=True, help="Element size on the tooth surface (mm).")
 @click.option("--pdl-thickness", type=float, default=0.25, show_default=True, help="PDL thickness (mm).")
 @click.option("--pdl-layers", type=int, default=2, show_default=True, help="Element layers across the PDL (>= 2).")
 @click.option("--pulp", type=click.Choice(["void", "region", "dentine"]), default="void", show_default=True)
 @click.option("--cortical", type=float, default=None, help="Cortical shell thickness (mm); default one bone material.")
-@click.option("--min-dihedral", type=float, default=1.0, show_default=True, help="Refuse meshes with a smaller dihedral angle (degrees).")
-@click.option("--steps", type=int, default=1, show_default=True,
-              help="FEBio load steps (1: linear small strain needs no ramp; more ramp the load, e.g. for contact).")
-@click.option("--allow-gap", is_flag=True, help="Contact: accept a push that does not close the gap (teeth never touch).")
-@click.option("--strict", is_flag=True, help="Fail instead of falling back (a pulp that does not mesh is filled as dentine).")
+@click.option(
+    "--min-dihedral",
+    type=float,
+    default=1.0,
+    show_default=True,
+    help="Refuse meshes with a smaller dihedral angle (degrees).",
+)
+@click.option(
+    "--steps",
+    type=int,
+    default=1,
+    show_default=True,
+    help="FEBio load steps (1: linear small strain needs no ramp; more ramp the load, e.g. for contact).",
+)
+@click.option(
+    "--allow-gap", is_flag=True, help="Contact: accept a push that does not close the gap (teeth never touch)."
+)
+@click.option(
+    "--strict", is_flag=True, help="Fail instead of falling back (a pulp that does not mesh is filled as dentine)."
+)
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="Output .feb file.")
 @click.option("--vtu", is_flag=True, help="Also write <out>.vtu with region ids for ParaView.")
-def export(record, db, tooth, neighbour, phantom_type, load_text, materials, override, order, size, pdl_thickness,
-           pdl_layers, pulp, cortical, min_dihedral, steps, allow_gap, strict, out, vtu):
+def export(
+    record,
+    db,
+    tooth,
+    neighbour,
+    phantom_type,
+    load_text,
+    materials,
+    override,
+    order,
+    size,
+    pdl_thickness,
+    pdl_layers,
+    pulp,
+    cortical,
+    min_dihedral,
+    steps,
+    allow_gap,
+    strict,
+    out,
+    vtu,
+):
     """Mesh a tooth (or two for contact) with PDL and bone, apply a load, write an FEBio 4.0 deck."""
     try:
         load = parse_load(load_text, allow_gap=allow_gap)
@@ -83,7 +137,9 @@ def export(record, db, tooth, neighbour, phantom_type, load_text, materials, ove
     frame = None
     if phantom_type:
         try:
-            teeth = phantom_pair(phantom_type, phantom_type) if load.kind == "contact" else [phantom_surfaces(phantom_type)]
+            teeth = (
+                phantom_pair(phantom_type, phantom_type) if load.kind == "contact" else [phantom_surfaces(phantom_type)]
+            )
         except (ValueError, KeyError) as exc:
             _bad_input(f"--phantom {phantom_type}: {exc}")
         source = {"phantom": phantom_type}
@@ -105,8 +161,16 @@ def export(record, db, tooth, neighbour, phantom_type, load_text, materials, ove
             _bad_input(message if message.startswith(f"record {record}") else f"record {record}: {message}")
         source = {"db": str(db), "record": record, "tooth": tooth}
     try:
-        tm = tooth_model_mesh(teeth, size=size, pdl_thickness=pdl_thickness, pdl_layers=pdl_layers, pulp=pulp,
-                              cortical_thickness=cortical, frame=frame, strict=strict)
+        tm = tooth_model_mesh(
+            teeth,
+            size=size,
+            pdl_thickness=pdl_thickness,
+            pdl_layers=pdl_layers,
+            pulp=pulp,
+            cortical_thickness=cortical,
+            frame=frame,
+            strict=strict,
+        )
         check_valid(tm.quality, min_dihedral_deg=min_dihedral, min_layers=2)
     except (MeshingError, ValueError) as exc:
         _fail(str(exc))
@@ -121,31 +185,50 @@ def export(record, db, tooth, neighbour, phantom_type, load_text, materials, ove
     write_feb(model, out)
     q = tm.quality
     counts = ", ".join(f"{k} {v['elements']}" for k, v in q["regions"].items())
-    click.echo(f"wrote {out}: {len(model.nodes)} nodes, {q['elements']} {'tet4' if order == '1' else 'tet10'} elements "
-               f"({counts}); min dihedral "
-               f"{q['min_dihedral_deg']:.1f} deg, min radius ratio {q['min_radius_ratio']:.3f}, "
-               f"{q['layers_pdl']} layers across the PDL, {q['inverted']} inverted, {q['zero_volume']} zero-volume; "
-               "units mm, N, MPa")
+    click.echo(
+        f"wrote {out}: {len(model.nodes)} nodes, {q['elements']} {'tet4' if order == '1' else 'tet10'} elements "
+        f"({counts}); min dihedral "
+        f"{q['min_dihedral_deg']:.1f} deg, min radius ratio {q['min_radius_ratio']:.3f}, "
+        f"{q['layers_pdl']} layers across the PDL, {q['inverted']} inverted, {q['zero_volume']} zero-volume; "
+        "units mm, N, MPa"
+    )
     if load.kind == "contact":
         info = model.params["load"]
-        click.echo(f"contact: FEBio sliding-elastic between the crowns; our check's contact force "
-                   f"{info['contact_force_N']:.3g} N: initial gap {1e3 * info['initial_gap_mm']:.3g} um "
-                   f"({info['initial_gap_source']}), the push alone closes {1e3 * info['closing_without_contact_mm']:.3g} um")
+        click.echo(
+            f"contact: FEBio sliding-elastic between the crowns; our check's contact force "
+            f"{info['contact_force_N']:.3g} N: initial gap {1e3 * info['initial_gap_mm']:.3g} um "
+            f"({info['initial_gap_source']}), the push alone closes {1e3 * info['closing_without_contact_mm']:.3g} um"
+        )
     if vtu:
         click.echo(f"wrote {write_vtu(model, out.with_suffix('.vtu'))}")
     if db and record:
         from dentdb import store
 
         name = f"{record}_tooth{tooth}_{load.kind}{load.force_N:g}N"
-        store.open(db, create=False).put_result("fe_model", name, {
-            "nodes": tm.nodes.astype(np.float64), "tets": tm.tets.astype(np.int64), "region": tm.region.astype(np.int16)},
-            {"feb": str(out.resolve()), "regions": list(REGIONS), "params": json.loads(json.dumps(model.params, default=str))})
+        store.open(db, create=False).put_result(
+            "fe_model",
+            name,
+            {
+                "nodes": tm.nodes.astype(np.float64),
+                "tets": tm.tets.astype(np.int64),
+                "region": tm.region.astype(np.int16),
+            },
+            {
+                "feb": str(out.resolve()),
+                "regions": list(REGIONS),
+                "params": json.loads(json.dumps(model.params, default=str)),
+            },
+        )
 
 
 @fea.command("solve")
 @click.argument("feb", type=click.Path(exists=True, dir_okay=False))
-@click.option("--check", is_flag=True, help="Also solve the deck with our own linear-elastic solver; with FEBio, "
-                                            "print the largest difference between the two.")
+@click.option(
+    "--check",
+    is_flag=True,
+    help="Also solve the deck with our own linear-elastic solver; with FEBio, "
+    "print the largest difference between the two.",
+)
 @click.option("--febio", "febio_exe", default=None, help="FEBio executable (default: febio4 on PATH).")
 @click.option("--timeout", type=float, default=None, help="Stop FEBio after this many seconds.")
 @click.option("--quiet", is_flag=True, help="Do not stream FEBio's console output.")
@@ -184,11 +267,20 @@ def solve(feb, check, febio_exe, timeout, quiet):
         stem = feb.with_name(feb.stem)
         outputs = [write_results_vtu(model, sol, f"{stem}_febio.vtu")]
         if "PDL" in model.element_sets:
-            outputs.append(write_pdl_png(model, sol, f"{stem}_pdl_stress.png",
-                                         title=f"{model.title}: FEBio, PDL hydrostatic stress on the root"))
+            outputs.append(
+                write_pdl_png(
+                    model,
+                    sol,
+                    f"{stem}_pdl_stress.png",
+                    title=f"{model.title}: FEBio, PDL hydrostatic stress on the root",
+                )
+            )
         stored = store_results(model, feb, sol, summaries["febio"])
-        click.echo(f"FEBio finished normally ({sol.params['wall_s']} s): {log}; wrote "
-                   + ", ".join(str(o) for o in outputs) + (f"; stored {stored}" if stored else ""))
+        click.echo(
+            f"FEBio finished normally ({sol.params['wall_s']} s): {log}; wrote "
+            + ", ".join(str(o) for o in outputs)
+            + (f"; stored {stored}" if stored else "")
+        )
     if check:
         try:
             sol = solve_linear(model)
@@ -198,7 +290,7 @@ def solve(feb, check, febio_exe, timeout, quiet):
         summaries["check"] = {**summarize(model, sol), "solver": sol.params}
         check_vtu = write_results_vtu(model, sol, feb.with_name(feb.stem + "_check.vtu"))
     if len(summaries) == 1:
-        (name, summary), = summaries.items()
+        ((name, summary),) = summaries.items()
         click.echo(json.dumps(summary, indent=1))
     else:
         summaries["difference"] = compare(model, solutions["check"], solutions["febio"])
@@ -208,8 +300,10 @@ def solve(feb, check, febio_exe, timeout, quiet):
             _echo_headline("FEBio" if name == "febio" else "our solve", summary)
     if "difference" in summaries:
         worst = summaries["difference"]["largest"]
-        click.echo(f"FEBio vs our solve: largest difference {100 * worst['relative_difference']:.2f} % "
-                   f"({worst['what']}); displacement {100 * summaries['difference']['displacement_difference_rel']:.3f} %")
+        click.echo(
+            f"FEBio vs our solve: largest difference {100 * worst['relative_difference']:.2f} % "
+            f"({worst['what']}); displacement {100 * summaries['difference']['displacement_difference_rel']:.3f} %"
+        )
     if check:
         click.echo(f"wrote {check_vtu}")
 
@@ -219,9 +313,11 @@ def _echo_headline(solver: str, summary: dict) -> None:
     line = f"{solver}: max displacement {1e3 * summary['max_displacement_mm']:.3f} um"
     pdl = parts.get("pdl_part")
     if pdl:
-        line += (f"; PDL von Mises max {1e3 * pdl['max_von_mises_MPa']:.2f} kPa, hydrostatic "
-                 f"{1e3 * pdl['min_hydrostatic_MPa']:.2f}..{1e3 * pdl['max_hydrostatic_MPa']:.2f} kPa, principal "
-                 f"s3 min {1e3 * pdl['min_principal_MPa']:.2f} / s1 max {1e3 * pdl['max_principal_MPa']:.2f} kPa")
+        line += (
+            f"; PDL von Mises max {1e3 * pdl['max_von_mises_MPa']:.2f} kPa, hydrostatic "
+            f"{1e3 * pdl['min_hydrostatic_MPa']:.2f}..{1e3 * pdl['max_hydrostatic_MPa']:.2f} kPa, principal "
+            f"s3 min {1e3 * pdl['min_principal_MPa']:.2f} / s1 max {1e3 * pdl['max_principal_MPa']:.2f} kPa"
+        )
     for name in ("enamel_part", "dentine_part"):
         if name in parts:
             line += f"; {name.split('_')[0]} von Mises max {parts[name]['max_von_mises_MPa']:.3g} MPa"

@@ -24,6 +24,7 @@ contact force our own solver applies instead of a contact is a comment inside th
 `read_feb` reads back what `write_feb` writes (and refuses tags it does not know), so tests can
 check the structure of a deck without FEBio.
 """
+
 from __future__ import annotations
 
 import json
@@ -84,8 +85,10 @@ CONTACT_PLOT_VARIABLES = ("contact pressure", "contact gap")
 def default_logs(stem: str) -> list[LogEntry]:
     """The logfiles `fea.results` reads back: node displacement of every node and the stress
     tensor with principal stresses of every element (files beside the .feb, named after `stem`)."""
-    return [LogEntry("node", "ux;uy;uz", f"{stem}_displacement.csv"),
-            LogEntry("element", STRESS_LOG, f"{stem}_stress.csv")]
+    return [
+        LogEntry("node", "ux;uy;uz", f"{stem}_displacement.csv"),
+        LogEntry("element", STRESS_LOG, f"{stem}_stress.csv"),
+    ]
 
 
 def feb_text(model: FEModel, node_order: str = "rcm", optimize_bw: bool = True) -> str:
@@ -98,22 +101,26 @@ def feb_text(model: FEModel, node_order: str = "rcm", optimize_bw: bool = True) 
     from dentdb import __version__
 
     params = json.dumps(model.params, sort_keys=True, default=str).replace("--", "\\u002d\\u002d")
-    out = ['<?xml version="1.0" encoding="ISO-8859-1"?>',
-           f"<!-- {_comment_safe(model.title)}: written by dentdb {__version__} (fea.febio); {UNITS_COMMENT} -->",
-           f"<!-- {_PARAMS_PREFIX}{params} -->",
-           '<febio_spec version="4.0">',
-           '\t<Module type="solid"/>']
+    out = [
+        '<?xml version="1.0" encoding="ISO-8859-1"?>',
+        f"<!-- {_comment_safe(model.title)}: written by dentdb {__version__} (fea.febio); {UNITS_COMMENT} -->",
+        f"<!-- {_PARAMS_PREFIX}{params} -->",
+        '<febio_spec version="4.0">',
+        '\t<Module type="solid"/>',
+    ]
     out += _control(model, optimize_bw) + _materials(model) + _mesh(model)
     out += ["\t<MeshDomains>"]
     out += [f'\t\t<SolidDomain name="{p.name}" mat="{p.material}"/>' for p in model.parts]
     out += ["\t</MeshDomains>"] + _boundary(model) + _loads(model) + _contact(model)
-    out += ["\t<LoadData>",
-            '\t\t<load_controller id="1" name="ramp" type="loadcurve">',
-            "\t\t\t<interpolate>LINEAR</interpolate>",
-            "\t\t\t<extend>CONSTANT</extend>",
-            "\t\t\t<points><pt>0,0</pt><pt>1,1</pt></points>",
-            "\t\t</load_controller>",
-            "\t</LoadData>"]
+    out += [
+        "\t<LoadData>",
+        '\t\t<load_controller id="1" name="ramp" type="loadcurve">',
+        "\t\t\t<interpolate>LINEAR</interpolate>",
+        "\t\t\t<extend>CONSTANT</extend>",
+        "\t\t\t<points><pt>0,0</pt><pt>1,1</pt></points>",
+        "\t\t</load_controller>",
+        "\t</LoadData>",
+    ]
     out += _output(model) + ["</febio_spec>", ""]
     return "\n".join(out)
 
@@ -122,20 +129,28 @@ def _control(model: FEModel, optimize_bw: bool) -> list[str]:
     # optimize_bw: without it FEBio's skyline solver (every build without MKL) factorises the
     # stiffness in the given node order and a tooth model takes many minutes instead of seconds.
     solver = ['\t\t<solver type="solid">', f"\t\t\t<optimize_bw>{int(optimize_bw)}</optimize_bw>", "\t\t</solver>"]
-    return ["\t<Control>",
+    return (
+        [
+            "\t<Control>",
             "\t\t<analysis>STATIC</analysis>",
             f"\t\t<time_steps>{int(model.time_steps)}</time_steps>",
-            f"\t\t<step_size>{_num(1.0 / int(model.time_steps))}</step_size>"] + solver + ["\t</Control>"]
+            f"\t\t<step_size>{_num(1.0 / int(model.time_steps))}</step_size>",
+        ]
+        + solver
+        + ["\t</Control>"]
+    )
 
 
 def _materials(model: FEModel) -> list[str]:
     out = ["\t<Material>"]
     for i, m in enumerate(model.materials, start=1):
-        out += [f'\t\t<material id="{i}" name="{m.name}" type="{m.type}">',
-                f"\t\t\t<density>{_num(m.density)}</density>",
-                f"\t\t\t<E>{_num(m.E)}</E>",
-                f"\t\t\t<v>{_num(m.v)}</v>",
-                "\t\t</material>"]
+        out += [
+            f'\t\t<material id="{i}" name="{m.name}" type="{m.type}">',
+            f"\t\t\t<density>{_num(m.density)}</density>",
+            f"\t\t\t<E>{_num(m.E)}</E>",
+            f"\t\t\t<v>{_num(m.v)}</v>",
+            "\t\t</material>",
+        ]
     return out + ["\t</Material>"]
 
 
@@ -157,17 +172,23 @@ def _mesh(model: FEModel) -> list[str]:
         out += [f'\t\t\t<{ftype} id="{j + 1}">{_ids(f)}</{ftype}>' for j, f in enumerate(np.asarray(fac))]
         out.append("\t\t</Surface>")
     for c in model.contacts:
-        out += [f'\t\t<SurfacePair name="{c.name}">', f"\t\t\t<primary>{c.primary}</primary>",
-                f"\t\t\t<secondary>{c.secondary}</secondary>", "\t\t</SurfacePair>"]
+        out += [
+            f'\t\t<SurfacePair name="{c.name}">',
+            f"\t\t\t<primary>{c.primary}</primary>",
+            f"\t\t\t<secondary>{c.secondary}</secondary>",
+            "\t\t</SurfacePair>",
+        ]
     return out + ["\t</Mesh>"]
 
 
 def _boundary(model: FEModel) -> list[str]:
     out = ["\t<Boundary>"]
     for bc in model.fixed:
-        out += [f'\t\t<bc name="{bc.name}" type="zero displacement" node_set="{bc.node_set}">',
-                "\t\t\t" + "".join(f"<{d}_dof>{int(d in bc.dofs)}</{d}_dof>" for d in "xyz"),
-                "\t\t</bc>"]
+        out += [
+            f'\t\t<bc name="{bc.name}" type="zero displacement" node_set="{bc.node_set}">',
+            "\t\t\t" + "".join(f"<{d}_dof>{int(d in bc.dofs)}</{d}_dof>" for d in "xyz"),
+            "\t\t</bc>",
+        ]
     return out + ["\t</Boundary>"]
 
 
@@ -182,17 +203,24 @@ def _loads(model: FEModel) -> list[str]:
             out.append(f'\t\t\t<pressure lc="{load.load_controller}">{_num(load.value)}</pressure>')
         out.append("\t\t</surface_load>")
     for load in model.nodal_loads:
-        out += [f'\t\t<nodal_load name="{load.name}" type="nodal_force" node_set="{load.node_set}">',
-                f'\t\t\t<value lc="{load.load_controller}">{_vec(load.value)}</value>',
-                "\t\t</nodal_load>"]
+        out += [
+            f'\t\t<nodal_load name="{load.name}" type="nodal_force" node_set="{load.node_set}">',
+            f'\t\t\t<value lc="{load.load_controller}">{_vec(load.value)}</value>',
+            "\t\t</nodal_load>",
+        ]
     return out + ["\t</Loads>"]
 
 
 # Contact parameters written besides the ones a ContactPair sets: frictionless penalty contact
 # with automatic penalty scaling, two-pass (neither crown is the primary one), search radius
 # 0.1 mm, symmetric stiffness (the skyline solver of builds without MKL is symmetric only).
-_CONTACT_FIXED = (("laugon", "PENALTY"), ("auto_penalty", "1"), ("two_pass", "1"), ("search_radius", "0.1"),
-                  ("symmetric_stiffness", "1"))
+_CONTACT_FIXED = (
+    ("laugon", "PENALTY"),
+    ("auto_penalty", "1"),
+    ("two_pass", "1"),
+    ("search_radius", "0.1"),
+    ("symmetric_stiffness", "1"),
+)
 
 
 def _contact(model: FEModel) -> list[str]:
@@ -204,7 +232,8 @@ def _contact(model: FEModel) -> list[str]:
         out += [f"\t\t\t<{k}>{v}</{k}>" for k, v in _CONTACT_FIXED]
         out += [f"\t\t\t<penalty>{_num(c.penalty)}</penalty>", f"\t\t\t<offset>{_num(c.offset_mm)}</offset>"]
         # our own solve's stand-in for the contact (FEBio has no such parameter: kept in a comment)
-        out.append(f"\t\t\t<!-- {_CHECK_PREFIX}{json.dumps({'force_N': float(c.check_force_N), 'direction': [float(x) for x in c.direction]})} -->")
+        check = {"force_N": float(c.check_force_N), "direction": [float(x) for x in c.direction]}
+        out.append(f"\t\t\t<!-- {_CHECK_PREFIX}{json.dumps(check)} -->")
         out.append("\t\t</contact>")
     return out + ["\t</Contact>"]
 
@@ -317,8 +346,11 @@ def _model_from_root(root: ET.Element, path: Path) -> FEModel:
     if root.tag != "febio_spec" or root.get("version") != "4.0":
         raise FebFormatError(f"root is <{root.tag} version={root.get('version')!r}>, expected febio_spec version 4.0")
     params, title = _read_comments(path)
-    _expect(root, {"Module", "Control", "Material", "Mesh", "MeshDomains", "Boundary", "Loads", "Contact", "LoadData",
-                   "Output"}, "febio_spec")
+    _expect(
+        root,
+        {"Module", "Control", "Material", "Mesh", "MeshDomains", "Boundary", "Loads", "Contact", "LoadData", "Output"},
+        "febio_spec",
+    )
     if _child(root, "Module", "febio_spec").get("type") != "solid":
         raise FebFormatError("Module type must be 'solid'")
     time_steps = _read_control(_child(root, "Control", "febio_spec"))
@@ -327,11 +359,22 @@ def _model_from_root(root: ET.Element, path: Path) -> FEModel:
     nodes, parts, node_sets, element_sets, surfaces = _read_mesh(mesh)
     _read_domains(_child(root, "MeshDomains", "febio_spec"), parts)
     surface_loads, nodal_loads = _read_loads(root.find("Loads"))
-    return FEModel(nodes=nodes, materials=materials, parts=parts, node_sets=node_sets, surfaces=surfaces,
-                   element_sets=element_sets, fixed=_read_boundary(root.find("Boundary")),
-                   surface_loads=surface_loads, nodal_loads=nodal_loads, logs=_read_logs(root.find("Output")),
-                   contacts=_read_contacts(root.find("Contact"), mesh), time_steps=time_steps, title=title,
-                   params=params)
+    return FEModel(
+        nodes=nodes,
+        materials=materials,
+        parts=parts,
+        node_sets=node_sets,
+        surfaces=surfaces,
+        element_sets=element_sets,
+        fixed=_read_boundary(root.find("Boundary")),
+        surface_loads=surface_loads,
+        nodal_loads=nodal_loads,
+        logs=_read_logs(root.find("Output")),
+        contacts=_read_contacts(root.find("Contact"), mesh),
+        time_steps=time_steps,
+        title=title,
+        params=params,
+    )
 
 
 def _read_comments(path: Path) -> tuple[dict, str]:
@@ -343,7 +386,7 @@ def _read_comments(path: Path) -> tuple[dict, str]:
         body = chunk.split("-->", 1)[0].strip()
         if body.startswith(_PARAMS_PREFIX):
             try:
-                params = json.loads(body[len(_PARAMS_PREFIX):])
+                params = json.loads(body[len(_PARAMS_PREFIX) :])
             except ValueError:
                 raise FebFormatError("dentdb-params comment is not valid JSON") from None
         elif ": written by dentdb" in body:
@@ -355,7 +398,7 @@ def _read_control(control: ET.Element) -> int:
     _expect(control, {"analysis", "time_steps", "step_size", "solver"}, "Control")
     solver = _child(control, "solver", "Control")
     if solver.get("type") != "solid":
-        raise FebFormatError("Control needs <solver type=\"solid\"/>")
+        raise FebFormatError('Control needs <solver type="solid"/>')
     _expect(solver, {"optimize_bw"}, "solver")
     return _number(_child(control, "time_steps", "Control").text, "time_steps", int)
 
@@ -368,9 +411,15 @@ def _read_materials(section: ET.Element) -> list[Material]:
         if _number(_attr(m, "id", where), f"{where} id", int) != i:
             raise FebFormatError(f"Material: ids must run 1..N, got {m.get('id')} at position {i}")
         _expect(m, {"density", "E", "v"}, where)
-        materials.append(Material(_attr(m, "name", where), _number(_child(m, "E", where).text, f"{where} E"),
-                                  _number(_child(m, "v", where).text, f"{where} v"), _attr(m, "type", where),
-                                  _number(m.findtext("density", "1"), f"{where} density")))
+        materials.append(
+            Material(
+                _attr(m, "name", where),
+                _number(_child(m, "E", where).text, f"{where} E"),
+                _number(_child(m, "v", where).text, f"{where} v"),
+                _attr(m, "type", where),
+                _number(m.findtext("density", "1"), f"{where} density"),
+            )
+        )
     return materials
 
 
@@ -416,9 +465,13 @@ def _read_mesh(mesh: ET.Element):
     """(nodes, parts, node sets, element sets, surfaces), 0-based."""
     _expect(mesh, {"Nodes", "Elements", "NodeSet", "ElementSet", "Surface", "SurfacePair"}, "Mesh")
     nodes, parts = _read_nodes(mesh), _read_parts(mesh)
-    node_sets = {_attr(s, "name", "NodeSet"): _ints(s.text, f"NodeSet {s.get('name')}") - 1 for s in mesh.findall("NodeSet")}
-    element_sets = {_attr(s, "name", "ElementSet"): _ints(s.text, f"ElementSet {s.get('name')}") - 1
-                    for s in mesh.findall("ElementSet")}
+    node_sets = {
+        _attr(s, "name", "NodeSet"): _ints(s.text, f"NodeSet {s.get('name')}") - 1 for s in mesh.findall("NodeSet")
+    }
+    element_sets = {
+        _attr(s, "name", "ElementSet"): _ints(s.text, f"ElementSet {s.get('name')}") - 1
+        for s in mesh.findall("ElementSet")
+    }
     surfaces = {}
     for s in mesh.findall("Surface"):
         name = _attr(s, "name", "Surface")
@@ -493,8 +546,14 @@ def _read_loads(loads: ET.Element | None) -> tuple[list[SurfaceLoad], list[Nodal
             raise FebFormatError(f"{where}: type {nl.get('type')!r} not supported")
         _expect(nl, {"value"}, where)
         value = _child(nl, "value", where)
-        nodal_loads.append(NodalLoad(name, _attr(nl, "node_set", where), _floats(value.text, where),
-                                     _number(value.get("lc", "1"), f"{where} lc", int)))
+        nodal_loads.append(
+            NodalLoad(
+                name,
+                _attr(nl, "node_set", where),
+                _floats(value.text, where),
+                _number(value.get("lc", "1"), f"{where} lc", int),
+            )
+        )
     return surface_loads, nodal_loads
 
 
@@ -505,7 +564,10 @@ def _read_contacts(contact: ET.Element | None, mesh: ET.Element) -> list[Contact
     for sp in mesh.findall("SurfacePair"):
         name = _attr(sp, "name", "SurfacePair")
         _expect(sp, {"primary", "secondary"}, f"SurfacePair {name}")
-        pairs[name] = (_child(sp, "primary", f"SurfacePair {name}").text, _child(sp, "secondary", f"SurfacePair {name}").text)
+        pairs[name] = (
+            _child(sp, "primary", f"SurfacePair {name}").text,
+            _child(sp, "secondary", f"SurfacePair {name}").text,
+        )
     _expect(contact, {"contact"}, "Contact")
     contacts = []
     for c in contact.findall("contact"):
@@ -517,8 +579,11 @@ def _read_contacts(contact: ET.Element | None, mesh: ET.Element) -> list[Contact
         if pair not in pairs:
             raise FebFormatError(f"{where}: surface_pair {pair!r} names no <SurfacePair>")
         _expect(c, {k for k, _ in _CONTACT_FIXED} | {"penalty", "offset"}, where)
-        check = [x.text.strip()[len(_CHECK_PREFIX):] for x in c if not isinstance(x.tag, str)
-                 and x.text.strip().startswith(_CHECK_PREFIX)]
+        check = [
+            x.text.strip()[len(_CHECK_PREFIX) :]
+            for x in c
+            if not isinstance(x.tag, str) and x.text.strip().startswith(_CHECK_PREFIX)
+        ]
         if len(check) != 1:
             raise FebFormatError(f"{where}: no '{_CHECK_PREFIX.strip()}' comment (not written by dentdb)")
         try:
@@ -526,9 +591,16 @@ def _read_contacts(contact: ET.Element | None, mesh: ET.Element) -> list[Contact
             force, direction = float(info["force_N"]), np.array(info["direction"], float)
         except (ValueError, KeyError, TypeError):
             raise FebFormatError(f"{where}: the '{_CHECK_PREFIX.strip()}' comment is not valid") from None
-        contacts.append(ContactPair(name, *pairs[pair], direction, force,
-                                    _number(c.findtext("offset", "0"), f"{where} offset"),
-                                    _number(c.findtext("penalty", "1"), f"{where} penalty")))
+        contacts.append(
+            ContactPair(
+                name,
+                *pairs[pair],
+                direction,
+                force,
+                _number(c.findtext("offset", "0"), f"{where} offset"),
+                _number(c.findtext("penalty", "1"), f"{where} penalty"),
+            )
+        )
     return contacts
 
 
@@ -542,8 +614,14 @@ def _read_logs(output: ET.Element | None) -> list[LogEntry]:
         _expect(logfile, {"node_data", "element_data"}, "logfile")
         for entry in logfile:
             if isinstance(entry.tag, str):
-                logs.append(LogEntry(entry.tag.split("_")[0], _attr(entry, "data", entry.tag),
-                                     _attr(entry, "file", entry.tag), entry.get("elem_set")))
+                logs.append(
+                    LogEntry(
+                        entry.tag.split("_")[0],
+                        _attr(entry, "data", entry.tag),
+                        _attr(entry, "file", entry.tag),
+                        entry.get("elem_set"),
+                    )
+                )
     return logs
 
 
@@ -575,13 +653,15 @@ def write_vtu(model: FEModel, path: str | Path, point_data: dict | None = None, 
     elems, part_of = model.all_elements()
     cell_type = "tetra" if model.element_type == "tet4" else "tetra10"
     mat_index = {m.name: i + 1 for i, m in enumerate(model.materials)}
-    cells = {"region": [part_of + 1],
-             "material": [np.array([mat_index[model.parts[i].material] for i in part_of])]}
+    cells = {"region": [part_of + 1], "material": [np.array([mat_index[model.parts[i].material] for i in part_of])]}
     for k, v in (cell_data or {}).items():
         cells[k] = [np.asarray(v)]
-    mesh = meshio.Mesh(np.asarray(model.nodes, float), [(cell_type, elems)],
-                       point_data={k: np.asarray(v) for k, v in (point_data or {}).items()},
-                       cell_data=cells)
+    mesh = meshio.Mesh(
+        np.asarray(model.nodes, float),
+        [(cell_type, elems)],
+        point_data={k: np.asarray(v) for k, v in (point_data or {}).items()},
+        cell_data=cells,
+    )
     with atomic_path(path) as tmp:
         mesh.write(str(tmp), file_format="vtu")  # the temporary name has no .vtu suffix
     return Path(path)

@@ -27,6 +27,7 @@ stress singularity); the patch traction is F / (patch area) so the resultant is 
 
 The bone block's base nodes are fixed (zero displacement, all dofs).
 """
+
 from __future__ import annotations
 
 import re
@@ -35,8 +36,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .febio import default_logs
-from .model import ContactPair, FEModel, FixedBC, Material, Part, SurfaceLoad, boundary_facets
 from .materials import REGIONS
+from .model import ContactPair, FEModel, FixedBC, Material, Part, SurfaceLoad, boundary_facets
 from .tetmesh import ToothMesh, elevate_to_tet10
 
 PDL_SET = "PDL"
@@ -60,17 +61,26 @@ _NUMBER = r"([-+]?[0-9]*\.?[0-9]+(?:[eE][-+]?\d+)?)"
 
 def parse_load(text: str, allow_gap: bool = False) -> LoadCase:
     """'tipping:2N', 'occlusal:200N', 'contact:3N', 'contact:3N,gap=0mm' (units optional)."""
-    m = re.fullmatch(r"\s*(tipping|occlusal|contact)\s*:\s*" + _NUMBER + r"\s*(?:N)?\s*(?:,\s*gap\s*=\s*" + _NUMBER
-                     + r"\s*(?:mm)?\s*)?", text or "")
+    m = re.fullmatch(
+        r"\s*(tipping|occlusal|contact)\s*:\s*"
+        + _NUMBER
+        + r"\s*(?:N)?\s*(?:,\s*gap\s*=\s*"
+        + _NUMBER
+        + r"\s*(?:mm)?\s*)?",
+        text or "",
+    )
     if not m:
-        raise ValueError(f"--load {text!r}: expected tipping:<F>N, occlusal:<F>N or contact:<F>N[,gap=<g>mm] (e.g. tipping:2N)")
+        raise ValueError(
+            f"--load {text!r}: expected tipping:<F>N, occlusal:<F>N or contact:<F>N[,gap=<g>mm] (e.g. tipping:2N)"
+        )
     force = float(m.group(2))
     if force <= 0:
         raise ValueError(f"--load {text!r}: force must be positive")
     if m.group(3) is not None and m.group(1) != "contact":
         raise ValueError(f"--load {text!r}: gap= applies only to the contact load")
-    return LoadCase(m.group(1), force, initial_gap_mm=None if m.group(3) is None else float(m.group(3)),
-                    allow_gap=allow_gap)
+    return LoadCase(
+        m.group(1), force, initial_gap_mm=None if m.group(3) is None else float(m.group(3)), allow_gap=allow_gap
+    )
 
 
 def crown_facets(tm: ToothMesh, tooth: int) -> np.ndarray:
@@ -139,8 +149,14 @@ def _tooth_parts(tm: ToothMesh, materials: dict[str, Material]):
     return parts, [Material(**{**vars(materials[n]), "name": n}) for n in used], order
 
 
-def build_model(tm: ToothMesh, materials: dict[str, Material], load: LoadCase | str, order: int = 1,
-                stem: str = "model", time_steps: int = 1) -> FEModel:
+def build_model(
+    tm: ToothMesh,
+    materials: dict[str, Material],
+    load: LoadCase | str,
+    order: int = 1,
+    stem: str = "model",
+    time_steps: int = 1,
+) -> FEModel:
     """The FEBio-ready model of a tooth mesh with materials, a load case and the fixed base.
 
     Elements are grouped per region into parts (`<region>_part`, material `<region>`); the PDL
@@ -156,9 +172,14 @@ def build_model(tm: ToothMesh, materials: dict[str, Material], load: LoadCase | 
         raise ValueError(f"order={order}: expected 1 (tet4) or 2 (tet10)")
     parts, mats, perm = _tooth_parts(tm, materials)
     pdl_part = [i for i, p in enumerate(parts) if p.material == "pdl"]
-    model = FEModel(nodes=tm.nodes, materials=mats, parts=parts,
-                    node_sets={"bone_base": tm.base_nodes}, fixed=[FixedBC("fixed_base", "bone_base")],
-                    time_steps=time_steps)
+    model = FEModel(
+        nodes=tm.nodes,
+        materials=mats,
+        parts=parts,
+        node_sets={"bone_base": tm.base_nodes},
+        fixed=[FixedBC("fixed_base", "bone_base")],
+        time_steps=time_steps,
+    )
     if pdl_part:
         i = pdl_part[0]
         offsets = model.part_offsets()
@@ -166,11 +187,16 @@ def build_model(tm: ToothMesh, materials: dict[str, Material], load: LoadCase | 
     info = _apply_load(model, tm, load)
     model.title = f"dentdb tooth model ({load.kind} {load.force_N:g} N{info.pop('title_note', '')})"
     model.logs = default_logs(stem)
-    model.params = {"mesh": tm.params, "quality": tm.quality, "frame_to_lps": np.asarray(tm.frame).tolist(),
-                    "materials": {m.name: {"E_MPa": m.E, "v": m.v, "type": m.type, "source": m.source} for m in mats},
-                    "load": {"kind": load.kind, "force_N": load.force_N, **info},
-                    "element_type": "tet4" if order == 1 else "tet10", "units": "mm, N, MPa",
-                    "bc": "bone block base fixed (zero displacement x, y, z)"}
+    model.params = {
+        "mesh": tm.params,
+        "quality": tm.quality,
+        "frame_to_lps": np.asarray(tm.frame).tolist(),
+        "materials": {m.name: {"E_MPa": m.E, "v": m.v, "type": m.type, "source": m.source} for m in mats},
+        "load": {"kind": load.kind, "force_N": load.force_N, **info},
+        "element_type": "tet4" if order == 1 else "tet10",
+        "units": "mm, N, MPa",
+        "bc": "bone block base fixed (zero displacement x, y, z)",
+    }
     if order == 2:
         model = elevate_to_tet10(model)
     return model
@@ -180,8 +206,11 @@ def _traction_patch(model: FEModel, name: str, facets: np.ndarray, force: np.nda
     area, _ = _areas_normals(model.nodes, facets)
     model.surfaces[name] = facets
     model.surface_loads.append(SurfaceLoad(name, name, "traction", force / area.sum()))
-    return {"area_mm2": float(area.sum()), "force_N": force.tolist(),
-            "centre_mm": model.nodes[facets].mean(axis=(0, 1)).tolist()}
+    return {
+        "area_mm2": float(area.sum()),
+        "force_N": force.tolist(),
+        "centre_mm": model.nodes[facets].mean(axis=(0, 1)).tolist(),
+    }
 
 
 def _side_patch(tm: ToothMesh, tooth: int, towards: np.ndarray, radius: float):
@@ -201,8 +230,11 @@ def _apply_load(model: FEModel, tm: ToothMesh, load: LoadCase) -> dict:
         d[2] = 0.0
         d /= np.linalg.norm(d)
         facets, centre = _side_patch(tm, 0, -d, load.patch_radius_mm)
-        return {"patches": {"tipping": _traction_patch(model, "tipping_patch", facets, load.force_N * d)},
-                "load_point_mm": centre.tolist(), "direction": d.tolist()}
+        return {
+            "patches": {"tipping": _traction_patch(model, "tipping_patch", facets, load.force_N * d)},
+            "load_point_mm": centre.tolist(),
+            "direction": d.tolist(),
+        }
     if load.kind == "occlusal":
         facets = crown_facets(tm, 0)
         tips = detect_cusps(tm.nodes, facets, load.n_cusps, load.cusp_separation_mm)
@@ -212,8 +244,12 @@ def _apply_load(model: FEModel, tm: ToothMesh, load: LoadCase) -> dict:
         top = facets[normals[:, 2] > 0.3]
         info = {}
         for k, tip in enumerate(tips):
-            info[f"cusp{k + 1}"] = _traction_patch(model, f"cusp{k + 1}_patch", patch(tm.nodes, top, tip, load.patch_radius_mm),
-                                                   np.array([0.0, 0.0, -load.force_N / len(tips)]))
+            info[f"cusp{k + 1}"] = _traction_patch(
+                model,
+                f"cusp{k + 1}_patch",
+                patch(tm.nodes, top, tip, load.patch_radius_mm),
+                np.array([0.0, 0.0, -load.force_N / len(tips)]),
+            )
         return {"patches": info, "cusp_tips_mm": tips.tolist(), "n_cusps": len(tips)}
     if load.kind == "contact":
         return _apply_contact(model, tm, load)
@@ -267,25 +303,33 @@ def _apply_contact(model: FEModel, tm: ToothMesh, load: LoadCase) -> dict:
         raise ValueError(f"contact load: the contact pair does not open the gap (compliance {compliance:.3g} mm/N)")
     # One-unknown linear complementarity: g = gap0 - closing_push + R compliance >= 0, R >= 0, R g = 0.
     contact = max(0.0, (closing_push - gap0) / compliance)
-    info = {"patches": {"push": _traction_patch(model, "push_patch", push_f, load.force_N * d)},
-            "direction": d.tolist(), "contact_force_N": contact,
-            "initial_gap_mm": gap0, "measured_gap_mm": measured_gap,
-            "initial_gap_source": "measured on the mesh" if load.initial_gap_mm is None else "given",
-            "closing_without_contact_mm": closing_push, "contact_compliance_mm_per_N": compliance,
-            "gap_after_loading_mm": gap0 - closing_push + contact * compliance,
-            "contact_points_mm": [a_c.tolist(), b_c.tolist()], "contact_radius_mm": load.contact_radius_mm,
-            "contact_model": "FEBio: frictionless sliding-elastic penalty contact of the two crown patches, offset "
-                             "by (measured - initial gap); our check: linear complementarity of patch-averaged "
-                             "normal displacement with the initial gap, as equal and opposite tractions"}
+    info = {
+        "patches": {"push": _traction_patch(model, "push_patch", push_f, load.force_N * d)},
+        "direction": d.tolist(),
+        "contact_force_N": contact,
+        "initial_gap_mm": gap0,
+        "measured_gap_mm": measured_gap,
+        "initial_gap_source": "measured on the mesh" if load.initial_gap_mm is None else "given",
+        "closing_without_contact_mm": closing_push,
+        "contact_compliance_mm_per_N": compliance,
+        "gap_after_loading_mm": gap0 - closing_push + contact * compliance,
+        "contact_points_mm": [a_c.tolist(), b_c.tolist()],
+        "contact_radius_mm": load.contact_radius_mm,
+        "contact_model": "FEBio: frictionless sliding-elastic penalty contact of the two crown patches, offset "
+        "by (measured - initial gap); our check: linear complementarity of patch-averaged "
+        "normal displacement with the initial gap, as equal and opposite tractions",
+    }
     check_contact_closes(load, info)
     model.surfaces["contact_a_patch"], model.surfaces["contact_b_patch"] = a_f, b_f
-    model.contacts.append(ContactPair("crown_contact", "contact_a_patch", "contact_b_patch", d, contact,
-                                      offset_mm=measured_gap - gap0))
+    model.contacts.append(
+        ContactPair("crown_contact", "contact_a_patch", "contact_b_patch", d, contact, offset_mm=measured_gap - gap0)
+    )
     if contact > 0:
         info["title_note"] = f", contact force {contact:.3g} N in our check"
     else:
-        info["title_note"] = (f", contact force 0 N: the push closes {1e3 * closing_push:.3g} um of the "
-                              f"{1e3 * gap0:.3g} um gap")
+        info["title_note"] = (
+            f", contact force 0 N: the push closes {1e3 * closing_push:.3g} um of the {1e3 * gap0:.3g} um gap"
+        )
     return info
 
 
@@ -293,9 +337,11 @@ def check_contact_closes(load: LoadCase, info: dict) -> None:
     """Refuse a contact load case whose push does not close the gap (contact force 0: the teeth
     never touch, the deck would model two free teeth), unless the load case allows it."""
     if info["contact_force_N"] == 0.0 and not load.allow_gap:
-        raise ValueError(f"contact:{load.force_N:g}N: the push closes {1e3 * info['closing_without_contact_mm']:.3g} um "
-                         f"of the {1e3 * info['initial_gap_mm']:.3g} um gap, so the teeth never touch (raise the force, "
-                         "declare touching teeth with gap=0mm, or accept it with --allow-gap)")
+        raise ValueError(
+            f"contact:{load.force_N:g}N: the push closes {1e3 * info['closing_without_contact_mm']:.3g} um "
+            f"of the {1e3 * info['initial_gap_mm']:.3g} um gap, so the teeth never touch (raise the force, "
+            "declare touching teeth with gap=0mm, or accept it with --allow-gap)"
+        )
 
 
 def _with_loads(base: FEModel, loads: dict) -> FEModel:

@@ -17,12 +17,14 @@ carries a `source` string that is written into the model's parameters.
 A user file (JSON or TOML) overrides any value: either ``{"pdl": {"E": 0.5}}`` or the preset
 layout ``{"base": "literature", "materials": {"pdl": {"E": 0.5, "v": 0.45}}}``.
 """
+
 from __future__ import annotations
 
 import json
-import tomllib
 from dataclasses import replace
 from pathlib import Path
+
+import tomllib
 
 from .model import MATERIAL_TYPES, Material
 
@@ -66,7 +68,9 @@ def _materials_from(table: dict, where: str, base: dict[str, Material] | None = 
     return out
 
 
-def load_materials(preset: str | Path = "dissertation-2014", overrides: str | Path | dict | None = None) -> dict[str, Material]:
+def load_materials(
+    preset: str | Path = "dissertation-2014", overrides: str | Path | dict | None = None
+) -> dict[str, Material]:
     """Materials per region (name -> `Material`, E in MPa).
 
     `preset` is a preset name (see `preset_names()`) or a JSON/TOML file in the preset layout

@@ -15,6 +15,7 @@ tet4 corners 0..3 with positive volume ((x1-x0) x (x2-x0)) . (x3-x0) > 0; tet10 
 edge midpoints (0,1), (1,2), (2,0), (0,3), (1,3), (2,3). Surface tri3 facets wind
 counter-clockwise seen from outside the body; tri6 adds midpoints of (0,1), (1,2), (2,0).
 """
+
 from __future__ import annotations
 
 import re
@@ -182,9 +183,13 @@ def renumber_nodes(model: FEModel, order: np.ndarray) -> FEModel:
     new_id = np.empty_like(order)
     new_id[order] = np.arange(len(order))
     parts = [replace(p, elements=new_id[np.asarray(p.elements)]) for p in model.parts]
-    return replace(model, nodes=np.asarray(model.nodes)[order], parts=parts,
-                   node_sets={k: new_id[np.asarray(v)] for k, v in model.node_sets.items()},
-                   surfaces={k: new_id[np.asarray(v)] for k, v in model.surfaces.items()})
+    return replace(
+        model,
+        nodes=np.asarray(model.nodes)[order],
+        parts=parts,
+        node_sets={k: new_id[np.asarray(v)] for k, v in model.node_sets.items()},
+        surfaces={k: new_id[np.asarray(v)] for k, v in model.surfaces.items()},
+    )
 
 
 def node_graph(model: FEModel):
@@ -254,7 +259,10 @@ def _check_indices(kind: str, name: str, idx: np.ndarray, n: int) -> None:
     if not np.issubdtype(idx.dtype, np.integer):
         raise InvalidModel(f"{kind} {name!r} holds non-integer indices ({idx.dtype})")
     if idx.min() < 0 or idx.max() >= n:
-        raise InvalidModel(f"{kind} {name!r} refers to index {int(idx.max()) if idx.max() >= n else int(idx.min())}, outside 0..{n - 1}")
+        raise InvalidModel(
+            f"{kind} {name!r} refers to index "
+            f"{int(idx.max()) if idx.max() >= n else int(idx.min())}, outside 0..{n - 1}"
+        )
 
 
 def validate(model: FEModel, volume_tol: float = 0.0) -> None:
@@ -309,7 +317,10 @@ def validate(model: FEModel, volume_tol: float = 0.0) -> None:
         vol = tet_signed_volumes(nodes, el)
         bad = np.flatnonzero(vol <= volume_tol)
         if bad.size:
-            raise InvalidModel(f"part {p.name!r}: {bad.size} elements with non-positive volume (first: element {bad[0]}, volume {vol[bad[0]]:.3g} mm^3)")
+            raise InvalidModel(
+                f"part {p.name!r}: {bad.size} elements with non-positive volume "
+                f"(first: element {bad[0]}, volume {vol[bad[0]]:.3g} mm^3)"
+            )
         if p.element_type == "tet10":
             _check_tet10(p.name, nodes, el)
     etype = model.element_type
@@ -317,7 +328,10 @@ def validate(model: FEModel, volume_tol: float = 0.0) -> None:
     used = np.zeros(n, bool)
     used[elems.ravel()] = True
     if not used.all():
-        raise InvalidModel(f"{int((~used).sum())} nodes belong to no element (first: node {int(np.flatnonzero(~used)[0])}); FEBio would get a singular stiffness")
+        raise InvalidModel(
+            f"{int((~used).sum())} nodes belong to no element (first: node "
+            f"{int(np.flatnonzero(~used)[0])}); FEBio would get a singular stiffness"
+        )
     for name, idx in model.node_sets.items():
         _check_name("node set", name)
         _check_indices("node set", name, idx, n)
@@ -349,7 +363,9 @@ def validate(model: FEModel, volume_tol: float = 0.0) -> None:
         else:
             raise InvalidModel(f"load {load.name!r}: kind {load.kind!r} not 'traction' or 'pressure'")
         if load.load_controller != 1:
-            raise InvalidModel(f"load {load.name!r} uses load controller {load.load_controller}; only 1 (linear ramp) is written")
+            raise InvalidModel(
+                f"load {load.name!r} uses load controller {load.load_controller}; only 1 (linear ramp) is written"
+            )
     for load in model.nodal_loads:
         _check_name("load", load.name)
         if load.node_set not in model.node_sets:
@@ -357,7 +373,9 @@ def validate(model: FEModel, volume_tol: float = 0.0) -> None:
         if np.shape(load.value) != (3,) or not np.isfinite(load.value).all():
             raise InvalidModel(f"nodal load {load.name!r} needs a finite 3-vector (N)")
         if load.load_controller != 1:
-            raise InvalidModel(f"load {load.name!r} uses load controller {load.load_controller}; only 1 (linear ramp) is written")
+            raise InvalidModel(
+                f"load {load.name!r} uses load controller {load.load_controller}; only 1 (linear ramp) is written"
+            )
     for log in model.logs:
         if log.kind not in ("node", "element"):
             raise InvalidModel(f"log entry {log.file!r}: kind {log.kind!r} not 'node' or 'element'")
@@ -385,11 +403,14 @@ def tet10_shape_derivatives(xi) -> np.ndarray:
     (FEBio node order)."""
     r, s, t = xi
     u = 1 - r - s - t
-    return np.array([
-        [1 - 4 * u, 4 * r - 1, 0, 0, 4 * (u - r), 4 * s, -4 * s, -4 * t, 4 * t, 0],
-        [1 - 4 * u, 0, 4 * s - 1, 0, -4 * r, 4 * r, 4 * (u - s), -4 * t, 0, 4 * t],
-        [1 - 4 * u, 0, 0, 4 * t - 1, -4 * r, 0, -4 * s, 4 * (u - t), 4 * r, 4 * s],
-    ], dtype=float)
+    return np.array(
+        [
+            [1 - 4 * u, 4 * r - 1, 0, 0, 4 * (u - r), 4 * s, -4 * s, -4 * t, 4 * t, 0],
+            [1 - 4 * u, 0, 4 * s - 1, 0, -4 * r, 4 * r, 4 * (u - s), -4 * t, 0, 4 * t],
+            [1 - 4 * u, 0, 0, 4 * t - 1, -4 * r, 0, -4 * s, 4 * (u - t), 4 * r, 4 * s],
+        ],
+        dtype=float,
+    )
 
 
 def _tet10_jacobians(nodes: np.ndarray, el: np.ndarray, xi: np.ndarray) -> np.ndarray:
@@ -404,11 +425,16 @@ def _check_tet10(name: str, nodes: np.ndarray, el: np.ndarray) -> None:
         mid = nodes[el[:, 4 + j]] - 0.5 * (nodes[el[:, a]] + nodes[el[:, b]])
         off = np.linalg.norm(mid, axis=1) / np.linalg.norm(edge, axis=1)
         if (off > 0.25).any():
-            raise InvalidModel(f"part {name!r}: tet10 node {4 + j} of element {int(np.argmax(off))} is not near the middle of edge {a}-{b}")
+            raise InvalidModel(
+                f"part {name!r}: tet10 node {4 + j} of element {int(np.argmax(off))} is not near "
+                f"the middle of edge {a}-{b}"
+            )
     for xi in ((0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1), (0.25, 0.25, 0.25)):
         det = _tet10_jacobians(nodes, el, np.array(xi, float))
         if (det <= 0).any():
-            raise InvalidModel(f"part {name!r}: tet10 element {int(np.argmin(det))} has a non-positive Jacobian at {xi}")
+            raise InvalidModel(
+                f"part {name!r}: tet10 element {int(np.argmin(det))} has a non-positive Jacobian at {xi}"
+            )
 
 
 def _check_surfaces(model: FEModel, nodes: np.ndarray, elems: np.ndarray, etype: str) -> None:
@@ -421,12 +447,16 @@ def _check_surfaces(model: FEModel, nodes: np.ndarray, elems: np.ndarray, etype:
         fac = np.asarray(fac)
         k = FACET_NODES[ftype]
         if fac.ndim != 2 or fac.shape[1] != k:
-            raise InvalidModel(f"surface {name!r}: a {etype} mesh needs {ftype} facets with {k} nodes, got shape {fac.shape}")
+            raise InvalidModel(
+                f"surface {name!r}: a {etype} mesh needs {ftype} facets with {k} nodes, got shape {fac.shape}"
+            )
         _check_indices("surface", name, fac, len(nodes))
         for i, f in enumerate(fac):
             j = lookup.get(tuple(sorted(f[:3])))
             if j is None:
-                raise InvalidModel(f"surface {name!r}: facet {i} {tuple(int(x) for x in f[:3])} is not a boundary facet of the mesh")
+                raise InvalidModel(
+                    f"surface {name!r}: facet {i} {tuple(int(x) for x in f[:3])} is not a boundary facet of the mesh"
+                )
             ref = b_faces[j]
             # Same cyclic order as the outward facet means counter-clockwise seen from outside.
             shift = int(np.flatnonzero(ref == f[0])[0])
@@ -437,6 +467,8 @@ def _check_surfaces(model: FEModel, nodes: np.ndarray, elems: np.ndarray, etype:
                 edge_node = {frozenset((el[a], el[b])): el[4 + m] for m, (a, b) in enumerate(TET10_EDGES)}
                 for m, (a, b) in enumerate(TRI6_EDGES):
                     if edge_node[frozenset((f[a], f[b]))] != f[3 + m]:
-                        raise InvalidModel(f"surface {name!r}: tri6 facet {i} node {3 + m} is not the element's edge node")
+                        raise InvalidModel(
+                            f"surface {name!r}: tri6 facet {i} node {3 + m} is not the element's edge node"
+                        )
         if len(np.unique(np.sort(fac[:, :3], axis=1), axis=0)) != len(fac):
             raise InvalidModel(f"surface {name!r} repeats a facet")

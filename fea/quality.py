@@ -1,4 +1,5 @@
 """Tetrahedral mesh quality: volumes, dihedral angles, radius ratio, element layers across a shell."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -28,8 +29,10 @@ def radius_ratio(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """3 r_in / r_circ per tet: 1 for the regular tet, 0 for a degenerate one."""
     p = nodes[tets[:, :4]]
     vol = np.abs(tet_signed_volumes(nodes, tets))
-    area = sum(0.5 * np.linalg.norm(np.cross(p[:, b] - p[:, a], p[:, c] - p[:, a]), axis=1)
-               for a, b, c in ((1, 2, 3), (0, 2, 3), (0, 1, 3), (0, 1, 2)))
+    area = sum(
+        0.5 * np.linalg.norm(np.cross(p[:, b] - p[:, a], p[:, c] - p[:, a]), axis=1)
+        for a, b, c in ((1, 2, 3), (0, 2, 3), (0, 1, 3), (0, 1, 2))
+    )
     r_in = 3 * vol / np.maximum(area, 1e-300)
 
     def length(i, j):
@@ -63,7 +66,9 @@ def layers_across(tets: np.ndarray, shell: np.ndarray, inner_nodes: np.ndarray, 
     return int(dist[dst].min() - 1)
 
 
-def quality_report(nodes: np.ndarray, tets: np.ndarray, region: np.ndarray, region_names, shell: dict | None = None) -> dict:
+def quality_report(
+    nodes: np.ndarray, tets: np.ndarray, region: np.ndarray, region_names, shell: dict | None = None
+) -> dict:
     """Counts per region, inverted / zero-volume elements, dihedral angle and radius ratio
     statistics (overall and per region), and `shell` layers ({"region": name,
     "inner_nodes": ids, "outer_nodes": ids}) when given."""
@@ -71,29 +76,51 @@ def quality_report(nodes: np.ndarray, tets: np.ndarray, region: np.ndarray, regi
     scale = np.median(np.abs(vol)) if len(vol) else 1.0
     dih = dihedral_angles(nodes, tets)
     rr = radius_ratio(nodes, tets)
-    rep = {"elements": int(len(tets)), "nodes": int(len(nodes)),
-           "inverted": int((vol < 0).sum()), "zero_volume": int((np.abs(vol) <= 1e-12 * scale).sum()),
-           "min_volume_mm3": float(vol.min()), "min_dihedral_deg": float(dih.min()),
-           "max_dihedral_deg": float(dih.max()), "p1_min_dihedral_deg": float(np.percentile(dih.min(1), 1)),
-           "min_radius_ratio": float(rr.min()), "mean_radius_ratio": float(rr.mean()), "regions": {}}
+    rep = {
+        "elements": int(len(tets)),
+        "nodes": int(len(nodes)),
+        "inverted": int((vol < 0).sum()),
+        "zero_volume": int((np.abs(vol) <= 1e-12 * scale).sum()),
+        "min_volume_mm3": float(vol.min()),
+        "min_dihedral_deg": float(dih.min()),
+        "max_dihedral_deg": float(dih.max()),
+        "p1_min_dihedral_deg": float(np.percentile(dih.min(1), 1)),
+        "min_radius_ratio": float(rr.min()),
+        "mean_radius_ratio": float(rr.mean()),
+        "regions": {},
+    }
     for code in np.unique(region):
         sel = region == code
         rep["regions"][str(region_names[code])] = {
-            "elements": int(sel.sum()), "volume_mm3": float(vol[sel].sum()),
-            "min_dihedral_deg": float(dih[sel].min()), "min_radius_ratio": float(rr[sel].min())}
+            "elements": int(sel.sum()),
+            "volume_mm3": float(vol[sel].sum()),
+            "min_dihedral_deg": float(dih[sel].min()),
+            "min_radius_ratio": float(rr[sel].min()),
+        }
     if shell is not None:
         code = list(region_names).index(shell["region"])
-        rep["layers_" + shell["region"]] = layers_across(tets, region == code, shell["inner_nodes"], shell["outer_nodes"])
+        rep["layers_" + shell["region"]] = layers_across(
+            tets, region == code, shell["inner_nodes"], shell["outer_nodes"]
+        )
     return rep
 
 
-def check_valid(report: dict, min_dihedral_deg: float = 1.0, min_layers: int | None = None, shell_region: str = "pdl") -> None:
+def check_valid(
+    report: dict, min_dihedral_deg: float = 1.0, min_layers: int | None = None, shell_region: str = "pdl"
+) -> None:
     """Raise ValueError naming the failed invariant (inverted or zero-volume elements, slivers
     below `min_dihedral_deg`, fewer than `min_layers` layers across the shell)."""
     if report["inverted"] or report["zero_volume"]:
-        raise ValueError(f"mesh has {report['inverted']} inverted and {report['zero_volume']} zero-volume elements; refusing to export")
+        raise ValueError(
+            f"mesh has {report['inverted']} inverted and {report['zero_volume']} zero-volume elements; "
+            "refusing to export"
+        )
     if report["min_dihedral_deg"] < min_dihedral_deg:
-        raise ValueError(f"mesh min dihedral angle {report['min_dihedral_deg']:.2f} deg < {min_dihedral_deg} deg; refusing to export")
+        raise ValueError(
+            f"mesh min dihedral angle {report['min_dihedral_deg']:.2f} deg < {min_dihedral_deg} deg; refusing to export"
+        )
     key = "layers_" + shell_region
     if min_layers is not None and report.get(key, 0) < min_layers:
-        raise ValueError(f"mesh has {report.get(key, 0)} element layers across the {shell_region}, need >= {min_layers}")
+        raise ValueError(
+            f"mesh has {report.get(key, 0)} element layers across the {shell_region}, need >= {min_layers}"
+        )

@@ -16,6 +16,7 @@ console output; otherwise it raises `FEBioNotInstalled` saying where to get FEBi
 are read back by `fea.results.read_febio_results` into the same `Solution`; `compare` measures
 how far they are from ours.
 """
+
 from __future__ import annotations
 
 import shutil
@@ -28,7 +29,7 @@ from typing import Callable
 
 import numpy as np
 
-from .model import FEModel, TET10_EDGES, tet10_shape_derivatives, validate
+from .model import TET10_EDGES, FEModel, tet10_shape_derivatives, validate
 
 FEBIO_URL = "https://febio.org (FEBio Studio bundles the febio4 solver; put febio4 on PATH)"
 
@@ -67,7 +68,7 @@ def lame(E: float, v: float) -> tuple[float, float]:
 
 def von_mises(stress: np.ndarray) -> np.ndarray:
     sx, sy, sz, sxy, syz, sxz = stress.T
-    return np.sqrt(0.5 * ((sx - sy) ** 2 + (sy - sz) ** 2 + (sz - sx) ** 2) + 3 * (sxy ** 2 + syz ** 2 + sxz ** 2))
+    return np.sqrt(0.5 * ((sx - sy) ** 2 + (sy - sz) ** 2 + (sz - sx) ** 2) + 3 * (sxy**2 + syz**2 + sxz**2))
 
 
 def stress_tensors(stress: np.ndarray) -> np.ndarray:
@@ -123,9 +124,20 @@ def solve_linear(model: FEModel, tol: float = 1e-10, maxiter: int = 2000) -> Sol
 
     Raises `SolverFailed` when the model has no constraint, no load, or CG does not converge.
     """
-    from scipy.sparse.linalg import cg
     import pyamg
-    from skfem import Basis, BilinearForm, ElementTetP0, ElementTetP1, ElementTetP2, ElementVector, FacetBasis, LinearForm, MeshTet, asm
+    from scipy.sparse.linalg import cg
+    from skfem import (
+        Basis,
+        BilinearForm,
+        ElementTetP0,
+        ElementTetP1,
+        ElementTetP2,
+        ElementVector,
+        FacetBasis,
+        LinearForm,
+        MeshTet,
+        asm,
+    )
     from skfem.helpers import ddot, dot, sym_grad, trace
 
     validate(model)
@@ -177,13 +189,18 @@ def solve_linear(model: FEModel, tol: float = 1e-10, maxiter: int = 2000) -> Sol
             @LinearForm
             def traction(v, w, p=p):
                 return -p * dot(w.n, v)  # positive pressure pushes inward (FEBio convention)
+
         f += asm(traction, fb)
     for c in model.contacts:  # no contact here: its linear-complementarity force (see fea.loads)
         for surface, sign in ((c.primary, -1.0), (c.secondary, 1.0)):
             fac = np.asarray(model.surfaces[surface])[:, :3]
             ids = np.array([facet_key[tuple(sorted(vertex_of[fc].tolist()))] for fc in fac])
-            area = np.linalg.norm(np.cross(nodes[fac[:, 1]] - nodes[fac[:, 0]], nodes[fac[:, 2]] - nodes[fac[:, 0]]),
-                                  axis=1).sum() / 2
+            area = (
+                np.linalg.norm(
+                    np.cross(nodes[fac[:, 1]] - nodes[fac[:, 0]], nodes[fac[:, 2]] - nodes[fac[:, 0]]), axis=1
+                ).sum()
+                / 2
+            )
             tr = sign * c.check_force_N * np.asarray(c.direction, float) / area
 
             @LinearForm
@@ -211,36 +228,63 @@ def solve_linear(model: FEModel, tol: float = 1e-10, maxiter: int = 2000) -> Sol
         comp[node_dofs[:, c]] = c
         coords[node_dofs[:, c]] = nodes
     t_asm = time.perf_counter() - t0
-    ml = pyamg.smoothed_aggregation_solver(A, B=_rigid_body_modes(coords[free], comp[free]), symmetry="symmetric",
-                                           strength="symmetric", max_coarse=500, coarse_solver="splu")
+    ml = pyamg.smoothed_aggregation_solver(
+        A,
+        B=_rigid_body_modes(coords[free], comp[free]),
+        symmetry="symmetric",
+        strength="symmetric",
+        max_coarse=500,
+        coarse_solver="splu",
+    )
     iterations = []
     x, info = cg(A, b, rtol=tol, maxiter=maxiter, M=ml.aspreconditioner(), callback=lambda xk: iterations.append(1))
     residual = float(np.linalg.norm(A @ x - b) / np.linalg.norm(b))
     if info != 0 or residual > 1e3 * tol:
-        raise SolverFailed(f"CG did not converge: info={info}, relative residual {residual:.2e} after {len(iterations)} iterations")
+        raise SolverFailed(
+            f"CG did not converge: info={info}, relative residual {residual:.2e} after {len(iterations)} iterations"
+        )
     u = np.zeros(basis.N)
     u[free] = x
     displacement = u[node_dofs]
     reaction = np.where(fixed, K @ u - f, 0.0)[node_dofs]
     stress = element_stress(model, displacement)
-    return Solution(displacement, stress, von_mises(stress), reaction, params={
-        "solver": "scikit-fem + pyamg smoothed aggregation (rigid-body modes) + CG",
-        "element_type": etype, "quadrature_points": 1 if etype == "tet4" else 4, "dofs": int(basis.N),
-        "free_dofs": int(len(free)), "cg_iterations": len(iterations), "relative_residual": residual,
-        "tol": tol, "assembly_s": round(t_asm, 3), "total_s": round(time.perf_counter() - t0, 3),
-        "load_resultant_N": [float(f[node_dofs[:, c]].sum()) for c in range(3)],
-    })
+    return Solution(
+        displacement,
+        stress,
+        von_mises(stress),
+        reaction,
+        params={
+            "solver": "scikit-fem + pyamg smoothed aggregation (rigid-body modes) + CG",
+            "element_type": etype,
+            "quadrature_points": 1 if etype == "tet4" else 4,
+            "dofs": int(basis.N),
+            "free_dofs": int(len(free)),
+            "cg_iterations": len(iterations),
+            "relative_residual": residual,
+            "tol": tol,
+            "assembly_s": round(t_asm, 3),
+            "total_s": round(time.perf_counter() - t0, 3),
+            "load_resultant_N": [float(f[node_dofs[:, c]].sum()) for c in range(3)],
+        },
+    )
 
 
 def _skew(c: np.ndarray) -> np.ndarray:
     """(..., 3, 3) matrices with skew(c) @ w = c x w."""
     z = np.zeros_like(c[..., 0])
-    return np.stack([np.stack([z, -c[..., 2], c[..., 1]], -1), np.stack([c[..., 2], z, -c[..., 0]], -1),
-                     np.stack([-c[..., 1], c[..., 0], z], -1)], -2)
+    return np.stack(
+        [
+            np.stack([z, -c[..., 2], c[..., 1]], -1),
+            np.stack([c[..., 2], z, -c[..., 0]], -1),
+            np.stack([-c[..., 1], c[..., 0], z], -1),
+        ],
+        -2,
+    )
 
 
-def rigid_root_estimate(model: FEModel, root_facets: np.ndarray, pdl_E: float, pdl_v: float,
-                        thickness: float) -> np.ndarray:
+def rigid_root_estimate(
+    model: FEModel, root_facets: np.ndarray, pdl_E: float, pdl_v: float, thickness: float
+) -> np.ndarray:
     """Rigid-body motion (6,) = (translation mm, rotation rad about the origin) of a rigid tooth
     held by a thin elastic PDL on rigid bone, under the model's loads: an analytic estimate
     independent of the finite-element solution (displacement at x: q[:3] + q[3:] x x).
@@ -264,7 +308,9 @@ def rigid_root_estimate(model: FEModel, root_facets: np.ndarray, pdl_E: float, p
     for sl in model.surface_loads:
         q = nodes[np.asarray(model.surfaces[sl.surface])[:, :3]]
         c = np.cross(q[:, 1] - q[:, 0], q[:, 2] - q[:, 0]) / 2  # area-weighted outward normals
-        traction = np.broadcast_to(np.asarray(sl.value, float), c.shape) if sl.kind == "traction" else -float(sl.value) * c
+        traction = (
+            np.broadcast_to(np.asarray(sl.value, float), c.shape) if sl.kind == "traction" else -float(sl.value) * c
+        )
         force = traction * (np.linalg.norm(c, axis=1)[:, None] if sl.kind == "traction" else 1.0)
         load += np.concatenate([force.sum(axis=0), np.cross(q.mean(axis=1), force).sum(axis=0)])
     for nl in model.nodal_loads:
@@ -287,9 +333,12 @@ def summarize(model: FEModel, solution: Solution) -> dict:
         vm = solution.von_mises[start:stop]
         hyd = solution.stress[start:stop, :3].mean(axis=1)
         out["parts"][p.name] = {
-            "elements": int(stop - start), "max_displacement_mm": float(umag[np.unique(p.elements)].max()),
-            "max_von_mises_MPa": float(vm.max()), "p95_von_mises_MPa": float(np.percentile(vm, 95)),
-            "mean_hydrostatic_MPa": float(hyd.mean()), "min_hydrostatic_MPa": float(hyd.min()),
+            "elements": int(stop - start),
+            "max_displacement_mm": float(umag[np.unique(p.elements)].max()),
+            "max_von_mises_MPa": float(vm.max()),
+            "p95_von_mises_MPa": float(np.percentile(vm, 95)),
+            "mean_hydrostatic_MPa": float(hyd.mean()),
+            "min_hydrostatic_MPa": float(hyd.min()),
             "max_hydrostatic_MPa": float(hyd.max()),
             "max_principal_MPa": float(principal[start:stop, 0].max()),
             "min_principal_MPa": float(principal[start:stop, 2].min()),
@@ -313,17 +362,22 @@ def compare(model: FEModel, reference: Solution, other: Solution) -> dict:
     """
     umax = np.linalg.norm(reference.displacement, axis=1).max()
     du = np.linalg.norm(other.displacement - reference.displacement, axis=1).max()
-    out = {"max_displacement_mm": [float(umax), float(np.linalg.norm(other.displacement, axis=1).max())],
-           "displacement_difference_rel": float(du / umax), "parts": {}}
+    out = {
+        "max_displacement_mm": [float(umax), float(np.linalg.norm(other.displacement, axis=1).max())],
+        "displacement_difference_rel": float(du / umax),
+        "parts": {},
+    }
     offsets = model.part_offsets()
     pr, po = reference.principal, other.principal
     figures = {"displacement": out["displacement_difference_rel"]}
     for p, start, stop in zip(model.parts, offsets[:-1], offsets[1:]):
         vr, vo = reference.von_mises[start:stop], other.von_mises[start:stop]
-        part = {"peak_von_mises_rel": _relative(vr.max(), vo.max()),
-                "max_principal_rel": _relative(pr[start:stop, 0].max(), po[start:stop, 0].max()),
-                "min_principal_rel": _relative(pr[start:stop, 2].min(), po[start:stop, 2].min()),
-                "von_mises_elementwise_rel": float(np.abs(vo - vr).max() / vr.max())}
+        part = {
+            "peak_von_mises_rel": _relative(vr.max(), vo.max()),
+            "max_principal_rel": _relative(pr[start:stop, 0].max(), po[start:stop, 0].max()),
+            "min_principal_rel": _relative(pr[start:stop, 2].min(), po[start:stop, 2].min()),
+            "von_mises_elementwise_rel": float(np.abs(vo - vr).max() / vr.max()),
+        }
         out["parts"][p.name] = part
         figures.update({f"{p.name} {k}": v for k, v in part.items() if k != "von_mises_elementwise_rel"})
     worst = max(figures, key=figures.get)
@@ -337,8 +391,9 @@ def find_febio(executable: str | None = None) -> str:
     exe = shutil.which(executable or "febio4")
     if exe is None:
         what = f"{executable} is not an executable" if executable else "FEBio is not installed (no febio4 on PATH)"
-        raise FEBioNotInstalled(f"{what}; get FEBio from {FEBIO_URL}. "
-                                "`fea solve --check` runs the built-in linear-elastic check instead.")
+        raise FEBioNotInstalled(
+            f"{what}; get FEBio from {FEBIO_URL}. `fea solve --check` runs the built-in linear-elastic check instead."
+        )
     return exe
 
 
@@ -363,8 +418,12 @@ def _peak_memory_mb(pid: int) -> float | None:
     return None
 
 
-def run_febio(path: str | Path, executable: str | None = None, timeout: float | None = None,
-              echo: Callable[[str], None] | None = None) -> FEBioRun:
+def run_febio(
+    path: str | Path,
+    executable: str | None = None,
+    timeout: float | None = None,
+    echo: Callable[[str], None] | None = None,
+) -> FEBioRun:
     """Run FEBio (`find_febio`) on the deck, beside it; returns the `FEBioRun`.
 
     FEBio's console output is passed line by line to `echo` as it runs (its progress). Raises
@@ -376,8 +435,15 @@ def run_febio(path: str | Path, executable: str | None = None, timeout: float | 
     log = path.with_suffix(".log")
     log.unlink(missing_ok=True)  # a previous run's log must not pass for this one
     start = time.perf_counter()
-    proc = subprocess.Popen([exe, "-i", path.name, "-nosplash"], cwd=path.parent, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True, errors="replace")
+    proc = subprocess.Popen(
+        [exe, "-i", path.name, "-nosplash"],
+        cwd=path.parent,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL,
+        text=True,
+        errors="replace",
+    )
     peak = [None]
 
     def watch():  # VmHWM is the peak so far; the last sample before exit is the run's peak
@@ -407,6 +473,8 @@ def run_febio(path: str | Path, executable: str | None = None, timeout: float | 
     if code != 0 or "N O R M A L   T E R M I N A T I O N" not in text:
         why = "killed after the timeout" if timer and code < 0 else f"exit {code}"
         output = "\n".join(line for line in tail if line.strip())
-        raise SolverFailed(f"FEBio failed on {path} ({why}, no NORMAL TERMINATION in {log.name})"
-                           + (f"; its last output:\n{output}" if output else ""))
+        raise SolverFailed(
+            f"FEBio failed on {path} ({why}, no NORMAL TERMINATION in {log.name})"
+            + (f"; its last output:\n{output}" if output else "")
+        )
     return FEBioRun(log, round(wall, 2), None if peak[0] is None else round(peak[0], 1))

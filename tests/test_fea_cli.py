@@ -1,4 +1,5 @@
 """`fea export` from a stored record (rotated into LPS) and `fea solve --check`."""
+
 import json
 import re
 
@@ -28,13 +29,32 @@ def _record_db(path, rotation, shift, pulp_scale=(1.0, 1.0, 1.0)):
             m.vertices[:] = m.centroid + (m.vertices - m.centroid) * np.asarray(pulp_scale)
         meshes[f"tooth/1/{name}"] = (m.vertices @ rotation.T + shift, m.faces)
     db = store.open(path)
-    db.write_record(RecordContent(
-        record_id=RECORD,
-        meta={"subject": "a1b2c3d4e5f60718", "age": 30.0, "gender": "F", "jaw": "lower", "tooth_types": ["mandibular_incisor"]},
-        provenance={"dentdb_version": "0.1.0", "input_hash": "ab" * 32, "parameters": {}, "time": "2026-01-01T00:00:00+00:00",
-                    "deidentification": {"profile": "PS3.15 Basic"}, "series_uid_hash": RECORD},
-        spacing=(0.2, 0.2, 0.2), origin=(0, 0, 0), direction=np.eye(3), shape=(1, 1, 1), meshes=meshes,
-        teeth=[{"index": 1, "long_axis": (rotation @ [0, 0, 1.0]).tolist(), "centroid": shift.tolist()}]))
+    db.write_record(
+        RecordContent(
+            record_id=RECORD,
+            meta={
+                "subject": "a1b2c3d4e5f60718",
+                "age": 30.0,
+                "gender": "F",
+                "jaw": "lower",
+                "tooth_types": ["mandibular_incisor"],
+            },
+            provenance={
+                "dentdb_version": "0.1.0",
+                "input_hash": "ab" * 32,
+                "parameters": {},
+                "time": "2026-01-01T00:00:00+00:00",
+                "deidentification": {"profile": "PS3.15 Basic"},
+                "series_uid_hash": RECORD,
+            },
+            spacing=(0.2, 0.2, 0.2),
+            origin=(0, 0, 0),
+            direction=np.eye(3),
+            shape=(1, 1, 1),
+            meshes=meshes,
+            teeth=[{"index": 1, "long_axis": (rotation @ [0, 0, 1.0]).tolist(), "centroid": shift.tolist()}],
+        )
+    )
     return meshes
 
 
@@ -44,14 +64,33 @@ def test_export_record_and_check(tmp_path, monkeypatch):
     meshes = _record_db(tmp_path / "db", rotation, shift)
     out = tmp_path / "inc.feb"
     runner = CliRunner()
-    res = runner.invoke(fea, ["export", "--db", str(tmp_path / "db"), RECORD, "--load", "tipping:1N", "--size", "1.0",
-                              "--materials", "literature", "--out", str(out), "--vtu"])
+    res = runner.invoke(
+        fea,
+        [
+            "export",
+            "--db",
+            str(tmp_path / "db"),
+            RECORD,
+            "--load",
+            "tipping:1N",
+            "--size",
+            "1.0",
+            "--materials",
+            "literature",
+            "--out",
+            str(out),
+            "--vtu",
+        ],
+    )
     assert res.exit_code == 0, res.output
     model = read_feb(out)
     # the summary line reports the mesh's own quality report, number for number
     q = model.params["quality"]
-    m = re.search(r"wrote .*: (\d+) nodes, (\d+) tet4 elements \(.*\); min dihedral ([\d.]+) deg, min radius ratio "
-                  r"([\d.]+), (\d+) layers across the PDL, (\d+) inverted, (\d+) zero-volume", res.output)
+    m = re.search(
+        r"wrote .*: (\d+) nodes, (\d+) tet4 elements \(.*\); min dihedral ([\d.]+) deg, min radius ratio "
+        r"([\d.]+), (\d+) layers across the PDL, (\d+) inverted, (\d+) zero-volume",
+        res.output,
+    )
     assert m, res.output
     assert int(m[1]) == len(model.nodes) == q["nodes"] and int(m[2]) == q["elements"] == len(model.all_elements()[0])
     assert float(m[3]) == pytest.approx(q["min_dihedral_deg"], abs=0.05)
@@ -74,7 +113,7 @@ def test_export_record_and_check(tmp_path, monkeypatch):
     assert res.exit_code == 2 and "febio.org" in res.output
     res = runner.invoke(fea, ["solve", str(out), "--check"])
     assert res.exit_code == 0, res.output
-    summary = json.loads(res.output[res.output.index("{"):res.output.rindex("}") + 1])
+    summary = json.loads(res.output[res.output.index("{") : res.output.rindex("}") + 1])
     assert summary["units"] == {"displacement": "mm", "stress": "MPa"}
     # equilibrium: the supports carry exactly the 1 N push of the deck
     force = np.array(model.params["load"]["patches"]["tipping"]["force_N"])
@@ -109,23 +148,30 @@ def test_pulp_fallback_is_printed_stored_and_an_error_with_strict(tmp_path):
     args = ["export", "--db", str(tmp_path / "db"), RECORD, "--load", "tipping:1N", "--size", "1.0"]
     res = runner.invoke(fea, args + ["--out", str(tmp_path / "filled.feb")])
     assert res.exit_code == 0, res.output
-    assert re.search(r"warning: pulp 'void' failed \(.*\); meshed with the pulp filled as dentine \(--strict", res.output)
+    assert re.search(
+        r"warning: pulp 'void' failed \(.*\); meshed with the pulp filled as dentine \(--strict", res.output
+    )
     model = read_feb(tmp_path / "filled.feb")
     assert "pulp 'void' failed" in model.params["mesh"]["pulp_fallback"]
     assert {m.name for m in model.materials} == {"enamel", "dentine", "pdl", "bone"}
     res = runner.invoke(fea, args + ["--strict", "--out", str(tmp_path / "strict.feb")])
     assert res.exit_code == 1
     (line,) = [line for line in res.output.splitlines() if line.startswith("Error:")]
-    assert re.fullmatch(r"Error: meshing with pulp 'void' failed \(gmsh 3D meshing failed: .*\); strict: the pulp is "
-                        r"not filled as dentine instead", line)
+    assert re.fullmatch(
+        r"Error: meshing with pulp 'void' failed \(gmsh 3D meshing failed: .*\); strict: the pulp is "
+        r"not filled as dentine instead",
+        line,
+    )
     assert not (tmp_path / "strict.feb").exists()
 
 
 def test_solve_check_refuses_foreign_decks_with_one_line(tmp_path):
     runner = CliRunner()
     foreign = tmp_path / "foreign.feb"
-    foreign.write_text('<?xml version="1.0"?>\n<febio_spec version="4.0"><Module type="solid"/>'
-                       '<Control><time_steps>1</time_steps><solver type="solid"/></Control></febio_spec>\n')
+    foreign.write_text(
+        '<?xml version="1.0"?>\n<febio_spec version="4.0"><Module type="solid"/>'
+        '<Control><time_steps>1</time_steps><solver type="solid"/></Control></febio_spec>\n'
+    )
     res = runner.invoke(fea, ["solve", str(foreign), "--check"])
     assert res.exit_code == 2  # bad input, as in every dentdb command
     lines = [line for line in res.output.splitlines() if line.startswith("Error:")]
@@ -139,7 +185,9 @@ def test_solve_check_refuses_foreign_decks_with_one_line(tmp_path):
 
 def test_export_refuses_bad_arguments(tmp_path):
     runner = CliRunner()
-    res = runner.invoke(fea, ["export", "--phantom", "mandibular_incisor", "--load", "twist:2N", "--out", str(tmp_path / "x.feb")])
+    res = runner.invoke(
+        fea, ["export", "--phantom", "mandibular_incisor", "--load", "twist:2N", "--out", str(tmp_path / "x.feb")]
+    )
     assert res.exit_code == 2 and "tipping:<F>N" in res.output
     res = runner.invoke(fea, ["export", "--load", "tipping:2N", "--out", str(tmp_path / "x.feb")])
     assert res.exit_code == 2 and "--db DB RECORD" in res.output

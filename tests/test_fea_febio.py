@@ -1,12 +1,22 @@
 """FEBio 4.0 deck: writer validation, schema of what is written, and exact round trip."""
+
 import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
 
 from fea.febio import FebFormatError, default_logs, read_feb, read_logfile, write_feb
-from fea.model import (FEModel, FixedBC, InvalidModel, LogEntry, Material, NodalLoad, Part, SurfaceLoad, bandwidth,
-                       boundary_facets, rcm_order, renumber_nodes)
+from fea.model import (
+    FEModel,
+    FixedBC,
+    InvalidModel,
+    LogEntry,
+    Material,
+    NodalLoad,
+    Part,
+    SurfaceLoad,
+    boundary_facets,
+)
 from fea.tetmesh import structured_box
 
 
@@ -25,8 +35,10 @@ def _bar(order_swap=False):
         surfaces={"end": end},
         element_sets={"soft_set": np.arange(len(left), len(left) + len(right))},
         fixed=[FixedBC("fix", "base")],
-        surface_loads=[SurfaceLoad("pull", "end", "traction", np.array([0.5, 0.0, 0.0])),
-                       SurfaceLoad("push", "end", "pressure", 0.25)],
+        surface_loads=[
+            SurfaceLoad("pull", "end", "traction", np.array([0.5, 0.0, 0.0])),
+            SurfaceLoad("push", "end", "pressure", 0.25),
+        ],
         nodal_loads=[NodalLoad("poke", "tip", np.array([0.0, 0.0, -0.1]))],
         params={"case": "bar", "size_mm": 0.5},
     )
@@ -53,7 +65,9 @@ def test_round_trip_is_exact(tmp_path):
     assert back.logs == model.logs and back.params == model.params and back.time_steps == model.time_steps
 
 
-@pytest.mark.parametrize("title, kept", [("molar --- case -- 2", "molar - case - 2"), ("a----b-", "a-b"), ("plain", "plain")])
+@pytest.mark.parametrize(
+    "title, kept", [("molar --- case -- 2", "molar - case - 2"), ("a----b-", "a-b"), ("plain", "plain")]
+)
 def test_title_with_dashes_gives_valid_xml(tmp_path, title, kept):
     model = _bar()
     model.title = title
@@ -65,8 +79,17 @@ def test_title_with_dashes_gives_valid_xml(tmp_path, title, kept):
 def test_schema_of_written_deck(tmp_path):
     root = ET.parse(write_feb(_bar(), tmp_path / "bar.feb")).getroot()
     assert root.tag == "febio_spec" and root.get("version") == "4.0"
-    assert [c.tag for c in root] == ["Module", "Control", "Material", "Mesh", "MeshDomains", "Boundary",
-                                     "Loads", "LoadData", "Output"]
+    assert [c.tag for c in root] == [
+        "Module",
+        "Control",
+        "Material",
+        "Mesh",
+        "MeshDomains",
+        "Boundary",
+        "Loads",
+        "LoadData",
+        "Output",
+    ]
     assert root.find("Module").get("type") == "solid"
     assert root.find("Control/solver").get("type") == "solid"
     mats = root.findall("Material/material")
@@ -98,16 +121,19 @@ def _interior_facet(model):
     return np.array([f for f in elems[:, [0, 1, 2]].tolist() if tuple(sorted(f)) not in outer][:1])
 
 
-@pytest.mark.parametrize("breaker, message", [
-    (lambda m: m.surfaces.__setitem__("end", m.surfaces["end"][:, ::-1]), "clockwise"),
-    (lambda m: m.parts[0].elements.__setitem__((0, [1, 2]), m.parts[0].elements[0, [2, 1]]), "non-positive volume"),
-    (lambda m: m.fixed.append(FixedBC("ghost", "missing")), "not defined"),
-    (lambda m: m.parts.__setitem__(1, Part("right", "nothing", "tet4", m.parts[1].elements)), "not defined"),
-    (lambda m: m.node_sets.__setitem__("tip", np.array([10 ** 6])), "outside"),
-    (lambda m: setattr(m, "nodes", np.vstack([m.nodes, [9.0, 9.0, 9.0]])), "belong to no element"),
-    (lambda m: m.materials.__setitem__(1, Material("soft", 10.0, 0.5)), "Poisson"),
-    (lambda m: m.surfaces.__setitem__("end", _interior_facet(m)), "boundary facet"),
-])
+@pytest.mark.parametrize(
+    "breaker, message",
+    [
+        (lambda m: m.surfaces.__setitem__("end", m.surfaces["end"][:, ::-1]), "clockwise"),
+        (lambda m: m.parts[0].elements.__setitem__((0, [1, 2]), m.parts[0].elements[0, [2, 1]]), "non-positive volume"),
+        (lambda m: m.fixed.append(FixedBC("ghost", "missing")), "not defined"),
+        (lambda m: m.parts.__setitem__(1, Part("right", "nothing", "tet4", m.parts[1].elements)), "not defined"),
+        (lambda m: m.node_sets.__setitem__("tip", np.array([10**6])), "outside"),
+        (lambda m: setattr(m, "nodes", np.vstack([m.nodes, [9.0, 9.0, 9.0]])), "belong to no element"),
+        (lambda m: m.materials.__setitem__(1, Material("soft", 10.0, 0.5)), "Poisson"),
+        (lambda m: m.surfaces.__setitem__("end", _interior_facet(m)), "boundary facet"),
+    ],
+)
 def test_writer_refuses_inconsistent_models(tmp_path, breaker, message):
     model = _bar()
     breaker(model)
@@ -125,16 +151,25 @@ def test_reader_is_strict(tmp_path):
         read_feb(bad)
 
 
-@pytest.mark.parametrize("edit, message", [
-    (lambda t: t[:t.index("\t<Material>")] + t[t.index("\t<Mesh>"):], "no required <Material>"),
-    (lambda t: t.replace("<E>1000</E>", ""), "material stiff> has no required <E>"),
-    (lambda t: t.replace('<node id="1">', "<node>"), "<node> has no required attribute id="),
-    (lambda t: t.replace('\t\t<SolidDomain name="right" mat="soft"/>\n', ""), "no <SolidDomain> for Elements 'right'"),
-    (lambda t: t.replace("<time_steps>1</time_steps>", "<time_steps>ten</time_steps>"), "time_steps>: expected a number"),
-    (lambda t: t[:t.index("\t<Mesh>")] + t[t.index("\t<MeshDomains>"):], "no required <Mesh>"),
-    (lambda t: t.replace('<elem id="1">1,', '<elem id="1">'), "tet4 <elem> needs 4 node ids"),
-    (lambda t: t.replace('<node id="2">', '<node id="2">7,', 1), r"three coordinates x,y,z \(node 2 has 4\)"),
-])
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda t: t[: t.index("\t<Material>")] + t[t.index("\t<Mesh>") :], "no required <Material>"),
+        (lambda t: t.replace("<E>1000</E>", ""), "material stiff> has no required <E>"),
+        (lambda t: t.replace('<node id="1">', "<node>"), "<node> has no required attribute id="),
+        (
+            lambda t: t.replace('\t\t<SolidDomain name="right" mat="soft"/>\n', ""),
+            "no <SolidDomain> for Elements 'right'",
+        ),
+        (
+            lambda t: t.replace("<time_steps>1</time_steps>", "<time_steps>ten</time_steps>"),
+            "time_steps>: expected a number",
+        ),
+        (lambda t: t[: t.index("\t<Mesh>")] + t[t.index("\t<MeshDomains>") :], "no required <Mesh>"),
+        (lambda t: t.replace('<elem id="1">1,', '<elem id="1">'), "tet4 <elem> needs 4 node ids"),
+        (lambda t: t.replace('<node id="2">', '<node id="2">7,', 1), r"three coordinates x,y,z \(node 2 has 4\)"),
+    ],
+)
 def test_reader_names_file_and_missing_tag(tmp_path, edit, message):
     text = write_feb(_bar(), tmp_path / "bar.feb", node_order="given").read_text(encoding="ISO-8859-1")
     bad = tmp_path / "bad.feb"
@@ -155,8 +190,10 @@ def test_reader_refuses_inconsistent_deck_naming_the_file(tmp_path):
 
 def test_logfile_reader(tmp_path):
     log = tmp_path / "bar_displacement.csv"
-    log.write_text("*Step  = 0\n*Time  = 0\n*Data  = ux;uy;uz\n1,0,0,0\n2,0,0,0\n"
-                   "*Step  = 1\n*Time  = 1\n*Data  = ux;uy;uz\n1,0.5,0,-1e-3\n2,0.25,0,0\n")
+    log.write_text(
+        "*Step  = 0\n*Time  = 0\n*Data  = ux;uy;uz\n1,0,0,0\n2,0,0,0\n"
+        "*Step  = 1\n*Time  = 1\n*Data  = ux;uy;uz\n1,0.5,0,-1e-3\n2,0.25,0,0\n"
+    )
     blocks = read_logfile(log)
     assert [t for t, _ in blocks] == [0.0, 1.0]
     assert np.allclose(blocks[1][1], [[1, 0.5, 0, -1e-3], [2, 0.25, 0, 0]])

@@ -19,7 +19,7 @@ from fea.loads import build_model
 from fea.materials import load_materials
 from fea.results import read_febio_results
 from fea.solve import compare, run_febio, solve_linear
-from fea.tetmesh import phantom_pair, phantom_surfaces, tooth_model_mesh
+from fea.tetmesh import phantom_pair, tooth_model_mesh
 
 pytestmark = pytest.mark.skipif(shutil.which("febio4") is None, reason="FEBio (febio4) is not on PATH")
 

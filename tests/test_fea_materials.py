@@ -1,4 +1,5 @@
 """Material presets as data, and user overrides from JSON and TOML."""
+
 import json
 
 import pytest
@@ -33,8 +34,10 @@ def test_overrides_from_json_and_toml(tmp_path):
     assert m["dentine"].E == 17000.0 and m["cortical_bone"].E == 13700.0
 
 
-@pytest.mark.parametrize("bad, message", [({"pdl": {"E": -1}}, "E > 0"), ({"gum": {"E": 1, "v": 0.3}}, "unknown region"),
-                                          ({"pdl": {"v": 0.5}}, "v < 0.5")])
+@pytest.mark.parametrize(
+    "bad, message",
+    [({"pdl": {"E": -1}}, "E > 0"), ({"gum": {"E": 1, "v": 0.3}}, "unknown region"), ({"pdl": {"v": 0.5}}, "v < 0.5")],
+)
 def test_bad_overrides_are_refused(bad, message):
     with pytest.raises(ValueError, match=message):
         load_materials("dissertation-2014", bad)

@@ -5,6 +5,7 @@ The stored run (tests/data/febio_bar/) is a two-material bar written by `bar_mod
 by FEBio 4.11 (skyline solver); regenerate it with ``.venv/bin/python tests/test_fea_results.py``
 where febio4 is on PATH.
 """
+
 import shutil
 import subprocess
 import sys
@@ -15,17 +16,29 @@ import numpy as np
 import pytest
 
 from fea.febio import CONTACT_PLOT_VARIABLES, PLOT_VARIABLES, STRESS_LOG, default_logs, read_feb, write_feb
-from fea.model import (ContactPair, FEModel, FixedBC, Material, Part, SurfaceLoad, bandwidth, boundary_facets,
-                       rcm_order, renumber_nodes)
+from fea.model import (
+    ContactPair,
+    FEModel,
+    FixedBC,
+    Material,
+    Part,
+    SurfaceLoad,
+    bandwidth,
+    boundary_facets,
+    rcm_order,
+    renumber_nodes,
+)
 from fea.results import ResultsError, febio_log_facts, read_febio_results
 from fea.solve import SolverFailed, compare, principal_stresses, run_febio, solve_linear, summarize
 from fea.tetmesh import structured_box
 
 DATA = Path(__file__).parent / "data" / "febio_bar"
 # the stored run exists once FEBio has been built somewhere; until then its tests say so
-needs_stored_run = pytest.mark.skipif(not (DATA / "bar_stress.csv").exists(),
-                                      reason="no stored FEBio run in tests/data/febio_bar (generate it where febio4 "
-                                             "exists: .venv/bin/python tests/test_fea_results.py)")
+needs_stored_run = pytest.mark.skipif(
+    not (DATA / "bar_stress.csv").exists(),
+    reason="no stored FEBio run in tests/data/febio_bar (generate it where febio4 "
+    "exists: .venv/bin/python tests/test_fea_results.py)",
+)
 
 
 def bar_model(stem: str = "bar", cells=(8, 2, 2)) -> FEModel:
@@ -43,7 +56,8 @@ def bar_model(stem: str = "bar", cells=(8, 2, 2)) -> FEModel:
         surfaces={"end": facets[np.isclose(centre[:, 0], 8.0)]},
         fixed=[FixedBC("fix", "base")],
         surface_loads=[SurfaceLoad("pull", "end", "traction", np.array([0.01, 0.002, -0.003]))],
-        title="two-material bar (fixture)")
+        title="two-material bar (fixture)",
+    )
     model.logs = default_logs(stem)
     return model
 
@@ -98,8 +112,13 @@ def test_contact_pair_is_written_as_febio_sliding_elastic_and_read_back(tmp_path
     assert contact.findtext("offset") == "0.004" and contact.findtext("laugon") == "PENALTY"
     assert [v.get("type") for v in root.findall("Output/plotfile/var")] == list(PLOT_VARIABLES + CONTACT_PLOT_VARIABLES)
     (back,) = read_feb(path).contacts
-    assert (back.name, back.primary, back.secondary, back.check_force_N, back.offset_mm) == \
-        ("touch", "side_a", "side_b", 0.25, 0.004)
+    assert (back.name, back.primary, back.secondary, back.check_force_N, back.offset_mm) == (
+        "touch",
+        "side_a",
+        "side_b",
+        0.25,
+        0.004,
+    )
     # our solve stands in for the contact with equal and opposite forces: no net load
     sol = solve_linear(read_feb(path))
     assert np.allclose(sol.params["load_resultant_N"], [0.01 * 4, 0.002 * 4, -0.003 * 4], atol=1e-12)
@@ -111,8 +130,9 @@ def test_stored_deck_is_what_the_writer_writes_now():
     fresh = bar_model()
     order = rcm_order(fresh)
     assert np.array_equal(stored.nodes, fresh.nodes[order])
-    assert [(p.name, p.material, len(p.elements)) for p in stored.parts] == \
-        [(p.name, p.material, len(p.elements)) for p in fresh.parts]
+    assert [(p.name, p.material, len(p.elements)) for p in stored.parts] == [
+        (p.name, p.material, len(p.elements)) for p in fresh.parts
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -137,7 +157,9 @@ def test_febio_results_read_back_match_our_solve(stored_run):
     assert a["parts"].keys() == b["parts"].keys() and a["support_reaction_N"] is None
     for name in a["parts"]:
         assert a["parts"][name]["max_von_mises_MPa"] == pytest.approx(b["parts"][name]["max_von_mises_MPa"], rel=5e-3)
-        assert a["parts"][name]["min_principal_MPa"] == pytest.approx(b["parts"][name]["min_principal_MPa"], rel=5e-3, abs=1e-6)
+        assert a["parts"][name]["min_principal_MPa"] == pytest.approx(
+            b["parts"][name]["min_principal_MPa"], rel=5e-3, abs=1e-6
+        )
 
 
 @needs_stored_run
@@ -179,11 +201,14 @@ def test_results_reader_takes_the_end_of_the_load_in_node_and_element_order(tmp_
     assert back.reaction is None and back.params["solver"] == "FEBio"
 
 
-@pytest.mark.parametrize("edit, message", [
-    (lambda p: p.unlink(), "missing"),
-    (lambda p: p.write_text(p.read_text().rsplit("\n", 3)[0] + "\n"), "rows at t=1"),
-    (lambda p: p.write_text(p.read_text().replace("*Time  = 1\n", "*Time  = 0.5\n")), "t=0.5"),
-])
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda p: p.unlink(), "missing"),
+        (lambda p: p.write_text(p.read_text().rsplit("\n", 3)[0] + "\n"), "rows at t=1"),
+        (lambda p: p.write_text(p.read_text().replace("*Time  = 1\n", "*Time  = 0.5\n")), "t=0.5"),
+    ],
+)
 def test_results_reader_refuses_incomplete_output_naming_the_file(tmp_path, edit, message):
     deck, _, _ = _logs_in_febio_format(tmp_path)
     edit(tmp_path / "bar_displacement.csv")

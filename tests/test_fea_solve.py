@@ -1,4 +1,5 @@
 """Independent linear-elastic solver against analytic solutions (mm, N, MPa)."""
+
 import numpy as np
 import pytest
 
@@ -25,15 +26,27 @@ def _bar(length, width, shape, materials, split=None, traction=(1.0, 0.0, 0.0)):
     if split is None:
         parts = [Part("bar", materials[0].name, "tet4", tets)]
     else:
-        parts = [Part("near", materials[0].name, "tet4", tets[x_c < split]),
-                 Part("far", materials[1].name, "tet4", tets[x_c >= split])]
+        parts = [
+            Part("near", materials[0].name, "tet4", tets[x_c < split]),
+            Part("far", materials[1].name, "tet4", tets[x_c >= split]),
+        ]
     return FEModel(
-        nodes=nodes, materials=list(materials), parts=parts,
-        node_sets={"x0": np.flatnonzero(np.isclose(nodes[:, 0], 0.0)), "origin": _node_at(nodes, (0, 0, 0)),
-                   "y_end": _node_at(nodes, (0, width, 0)), "z_end": _node_at(nodes, (0, 0, width))},
+        nodes=nodes,
+        materials=list(materials),
+        parts=parts,
+        node_sets={
+            "x0": np.flatnonzero(np.isclose(nodes[:, 0], 0.0)),
+            "origin": _node_at(nodes, (0, 0, 0)),
+            "y_end": _node_at(nodes, (0, width, 0)),
+            "z_end": _node_at(nodes, (0, 0, width)),
+        },
         surfaces={"end": _face(nodes, facets, 0, length)},
-        fixed=[FixedBC("roll", "x0", ("x",)), FixedBC("pin", "origin", ("y", "z")),
-               FixedBC("no_spin_z", "y_end", ("z",)), FixedBC("no_spin_y", "z_end", ("y",))],
+        fixed=[
+            FixedBC("roll", "x0", ("x",)),
+            FixedBC("pin", "origin", ("y", "z")),
+            FixedBC("no_spin_z", "y_end", ("z",)),
+            FixedBC("no_spin_y", "z_end", ("y",)),
+        ],
         surface_loads=[SurfaceLoad("pull", "end", "traction", np.array(traction))],
     )
 
@@ -58,8 +71,9 @@ def test_axial_bar_stress_and_strain(order, tmp_path):
 
 def test_two_material_bar_in_series():
     E1, E2, F, A = 18600.0, 1370.0, 5.0, 1.0
-    model = _bar(8.0, 1.0, (16, 2, 2), [Material("stiff", E1, 0.0), Material("soft", E2, 0.0)], split=3.0,
-                 traction=(F / A, 0, 0))
+    model = _bar(
+        8.0, 1.0, (16, 2, 2), [Material("stiff", E1, 0.0), Material("soft", E2, 0.0)], split=3.0, traction=(F / A, 0, 0)
+    )
     sol = solve_linear(model)
     tip = np.isclose(model.nodes[:, 0], 8.0)
     expected = F * 3.0 / (A * E1) + F * 5.0 / (A * E2)
@@ -84,10 +98,15 @@ def test_patch_test_reproduces_constant_stress_on_distorted_mesh():
         name = f"face{axis}{'p' if normal > 0 else 'm'}"
         surfaces[name] = _face(nodes, facets, axis, value)
         loads.append(SurfaceLoad(name, name, "traction", sigma @ n))
-    model = FEModel(nodes=nodes, materials=[Material("m", 1000.0, 0.25)], parts=[Part("box", "m", "tet4", tets)],
-                    node_sets={"a": _node_at(nodes, (0, 0, 0)), "b": _node_at(nodes, (2, 0, 0)), "c": _node_at(nodes, (0, 1.5, 0))},
-                    surfaces=surfaces, surface_loads=loads,
-                    fixed=[FixedBC("a", "a"), FixedBC("b", "b", ("y", "z")), FixedBC("c", "c", ("z",))])
+    model = FEModel(
+        nodes=nodes,
+        materials=[Material("m", 1000.0, 0.25)],
+        parts=[Part("box", "m", "tet4", tets)],
+        node_sets={"a": _node_at(nodes, (0, 0, 0)), "b": _node_at(nodes, (2, 0, 0)), "c": _node_at(nodes, (0, 1.5, 0))},
+        surfaces=surfaces,
+        surface_loads=loads,
+        fixed=[FixedBC("a", "a"), FixedBC("b", "b", ("y", "z")), FixedBC("c", "c", ("z",))],
+    )
     sol = solve_linear(model)
     expected = np.array([sigma[0, 0], sigma[1, 1], sigma[2, 2], sigma[0, 1], sigma[1, 2], sigma[0, 2]])
     assert np.abs(sol.stress - expected).max() < 1e-6
@@ -101,16 +120,21 @@ def _cantilever_tip(shape, order):
     E, v, P, L, h = 1000.0, 0.3, 0.01, 10.0, 1.0
     nodes, tets = structured_box((L, h, h), shape)
     facets = boundary_facets(tets)
-    model = FEModel(nodes=nodes, materials=[Material("m", E, v)], parts=[Part("beam", "m", "tet4", tets)],
-                    node_sets={"clamp": np.flatnonzero(np.isclose(nodes[:, 0], 0.0))},
-                    surfaces={"tip": _face(nodes, facets, 0, L)}, fixed=[FixedBC("clamp", "clamp")],
-                    surface_loads=[SurfaceLoad("shear", "tip", "traction", np.array([0.0, 0.0, -P / h ** 2]))])
+    model = FEModel(
+        nodes=nodes,
+        materials=[Material("m", E, v)],
+        parts=[Part("beam", "m", "tet4", tets)],
+        node_sets={"clamp": np.flatnonzero(np.isclose(nodes[:, 0], 0.0))},
+        surfaces={"tip": _face(nodes, facets, 0, L)},
+        fixed=[FixedBC("clamp", "clamp")],
+        surface_loads=[SurfaceLoad("shear", "tip", "traction", np.array([0.0, 0.0, -P / h**2]))],
+    )
     if order == 2:
         model = elevate_to_tet10(model)
     sol = solve_linear(model)
     tip = np.isclose(model.nodes[:, 0], L)
-    G, I, A = E / (2 * (1 + v)), h ** 4 / 12, h ** 2
-    timoshenko = P * L ** 3 / (3 * E * I) + P * L / (5 / 6 * G * A)
+    G, second_moment, A = E / (2 * (1 + v)), h**4 / 12, h**2
+    timoshenko = P * L**3 / (3 * E * second_moment) + P * L / (5 / 6 * G * A)
     return -sol.displacement[tip, 2].mean() / timoshenko
 
 
@@ -143,4 +167,6 @@ def test_boundary_facets_owners_and_surface_edges():
 
     assert len(boundary_facets(facets, TRI6_EDGES)) == 0
     open_edges = boundary_facets(facets[1:], TRI6_EDGES)
-    assert {frozenset(e) for e in open_edges.tolist()} == {frozenset(e) for e in facets[0][[[0, 1], [1, 2], [2, 0]]].tolist()}
+    assert {frozenset(e) for e in open_edges.tolist()} == {
+        frozenset(e) for e in facets[0][[[0, 1], [1, 2], [2, 0]]].tolist()
+    }

@@ -1,4 +1,5 @@
 """Tooth models from the phantom: mesh invariants, loads, .feb export and the solved response."""
+
 from dataclasses import replace
 
 import numpy as np
@@ -115,7 +116,7 @@ def test_tipping_response(tipping, tooth):
     elems = model.part("pdl_part").elements
     centre = model.nodes[elems].mean(axis=1)
     cervical = centre[:, 2] > tooth.params["crest_z_mm"] - 2.0
-    hydro = sol.stress[start:start + len(elems), :3].mean(axis=1)
+    hydro = sol.stress[start : start + len(elems), :3].mean(axis=1)
     assert hydro[cervical & (centre[:, 1] < 0)].mean() < 0 < hydro[cervical & (centre[:, 1] > 0)].mean()
 
 
@@ -152,8 +153,10 @@ def test_tipping_matches_rigid_root_on_pdl_foundation(tipping, tooth):
     assert np.linalg.norm(sol.displacement[tip]) == pytest.approx(np.linalg.norm(estimate_tip), rel=0.15)
     # the crown's rigid rotation (least-squares fit of the crown nodes' displacement)
     x = tooth.nodes[crown]
-    design = np.concatenate([np.broadcast_to(np.eye(3), (len(x), 3, 3)),
-                             -np.cross(x[:, None, :], np.eye(3)[None]).transpose(0, 2, 1)], axis=2)
+    design = np.concatenate(
+        [np.broadcast_to(np.eye(3), (len(x), 3, 3)), -np.cross(x[:, None, :], np.eye(3)[None]).transpose(0, 2, 1)],
+        axis=2,
+    )
     fit = np.linalg.lstsq(design.reshape(-1, 6), sol.displacement[crown].ravel(), rcond=None)[0]
     assert np.linalg.norm(fit[3:]) == pytest.approx(np.linalg.norm(q[3:]), rel=0.15)
     assert np.dot(fit[3:], q[3:]) / (np.linalg.norm(fit[3:]) * np.linalg.norm(q[3:])) > 0.98
@@ -172,7 +175,7 @@ def test_tipping_matches_rigid_root_on_pdl_foundation(tipping, tooth):
     k_n = pdl.E * (1 - pdl.v) / ((1 + pdl.v) * (1 - 2 * pdl.v)) / tooth.params["pdl_thickness_mm"]
     motion = q[:3] + np.cross(q[3:], tri.mean(axis=1))
     estimate_normal = k_n * np.einsum("fi,fi->f", motion, n)  # tooth moving into the PDL compresses it
-    rms = lambda s: np.sqrt((area * s ** 2).sum() / area.sum())  # noqa: E731
+    rms = lambda s: np.sqrt((area * s**2).sum() / area.sum())  # noqa: E731
     assert rms(fe_normal) == pytest.approx(rms(estimate_normal), rel=0.15)
     assert np.corrcoef(fe_normal, estimate_normal)[0, 1] > 0.9
 
@@ -216,7 +219,9 @@ def touching_pair():
 def test_contact_gap_the_push_cannot_close_is_refused_unless_allowed(touching_pair, tmp_path):
     """0.301 mm between the teeth; 3 N moves the pushed crown a few micrometres: the teeth never
     touch, which is an error unless allowed; the allowed deck says so and keeps the contact."""
-    model = build_model(touching_pair, load_materials("dissertation-2014"), parse_load("contact:3N,gap=0.301mm", allow_gap=True))
+    model = build_model(
+        touching_pair, load_materials("dissertation-2014"), parse_load("contact:3N,gap=0.301mm", allow_gap=True)
+    )
     info = model.params["load"]
     # the check build_model makes on this load case without --allow-gap
     with pytest.raises(ValueError, match=r"closes .* um of the 301 um gap.*--allow-gap"):
@@ -261,8 +266,9 @@ def test_contact_force_closes_the_measured_gap(touching_pair):
     assert np.allclose(sol.reaction[pair.base_nodes].sum(axis=0), -10.0 * d, atol=1e-6)
     # our solve puts the contact force R on the two contact patches; without it the gap overlaps
     free = solve_linear(replace(model, contacts=[]))
-    overlap = ((free.displacement[np.unique(model.surfaces["contact_a_patch"])] @ d).mean()
-               - (free.displacement[np.unique(model.surfaces["contact_b_patch"])] @ d).mean())
+    overlap = (free.displacement[np.unique(model.surfaces["contact_a_patch"])] @ d).mean() - (
+        free.displacement[np.unique(model.surfaces["contact_b_patch"])] @ d
+    ).mean()
     assert overlap > gap0 + 1e-6
 
 
@@ -280,8 +286,9 @@ def test_region_volumes_match_the_phantom(tooth):
 def test_pulp_region_and_cortical_shell_options():
     from dentdb.phantom import tooth_mesh
 
-    mesh = tooth_model_mesh(phantom_surfaces("mandibular_incisor", voxel_mm=0.3), size=1.0, pulp="region",
-                            cortical_thickness=1.0)
+    mesh = tooth_model_mesh(
+        phantom_surfaces("mandibular_incisor", voxel_mm=0.3), size=1.0, pulp="region", cortical_thickness=1.0
+    )
     regions = mesh.quality["regions"]
     assert set(regions) == {"enamel", "dentine", "pulp", "pdl", "cortical_bone", "trabecular_bone"}
     assert "pulp_fallback" not in mesh.params

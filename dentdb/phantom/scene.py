@@ -3,6 +3,7 @@
 :class:`Scene` answers "which tissue (label code) and which tooth is at these points", the single
 question that both the voxel-centre truth labels and the partial-volume supersampling ask.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -182,8 +183,7 @@ class Scene:
                 d = np.minimum(d, np.linalg.norm(q - centre, axis=1) - radius)
             elif kind == "post":  # a cylinder along the tooth axis, half-length half[2]
                 dq = q - centre
-                d = np.minimum(d, np.maximum(np.hypot(dq[:, 0], dq[:, 1]) - radius,
-                                             np.abs(dq[:, 2]) - half[2]))
+                d = np.minimum(d, np.maximum(np.hypot(dq[:, 0], dq[:, 1]) - radius, np.abs(dq[:, 2]) - half[2]))
             elif kind == "crown":  # the enamel cap replaced (classify does it); no solid of its own
                 continue
             else:
@@ -217,7 +217,9 @@ class Scene:
         if has_bone:
             if self.gingiva_mm > 0:
                 lab[(bone_env < self.gingiva_mm) & (arch_coords[2] < 0.5)] = L.SOFT_TISSUE
-                np.minimum(clear, np.minimum(np.abs(bone_env - self.gingiva_mm), np.abs(arch_coords[2] - 0.5)), out=clear)
+                np.minimum(
+                    clear, np.minimum(np.abs(bone_env - self.gingiva_mm), np.abs(arch_coords[2] - 0.5)), out=clear
+                )
             inside = bone_env < 0
             lab[inside] = L.TRABECULAR_BONE
             lab[inside & (bone_env > -self.cortical_mm)] = L.CORTICAL_BONE
@@ -233,7 +235,7 @@ class Scene:
         x_sorted = p[x_order, 0]
         for tooth in self.teeth:
             lo, hi = tooth.aabb(margin)
-            cand = x_order[np.searchsorted(x_sorted, lo[0]):np.searchsorted(x_sorted, hi[0], side="right")]
+            cand = x_order[np.searchsorted(x_sorted, lo[0]) : np.searchsorted(x_sorted, hi[0], side="right")]
             pc = p[cand]
             sel = cand[(pc[:, 1] >= lo[1]) & (pc[:, 1] <= hi[1]) & (pc[:, 2] >= lo[2]) & (pc[:, 2] <= hi[2])]
             if len(sel) == 0:

@@ -9,6 +9,7 @@ volume.
 Teeth on the patient's right side of an arch are the left-side shapes rotated, not mirrored, so
 that every pose is a rigid transform.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -18,12 +19,28 @@ import numpy as np
 from .. import labels as L
 from ..volume import Volume
 from . import imaging
-from .anatomy import _surface_along, tooth_landmarks, tooth_mesh, tooth_shape
-from .anatomy import TOOTH_TYPES, sample_tooth_params, tooth_signed_distance
+from .anatomy import (
+    TOOTH_TYPES,
+    _surface_along,
+    sample_tooth_params,
+    tooth_landmarks,
+    tooth_mesh,
+    tooth_shape,
+    tooth_signed_distance,
+)
 from .scene import _TOOTH_CLEARANCE_MM, Arch, PosedTooth, Scene, affine_points
 
-__all__ = ["Specimen", "ToothTruth", "make_specimen", "random_acquisition", "SPECIMEN_KINDS",
-           "ARCH_TYPES", "SPECIMEN_STRUCTURES", "METAL_KINDS", "GRAY_DTYPES"]
+__all__ = [
+    "Specimen",
+    "ToothTruth",
+    "make_specimen",
+    "random_acquisition",
+    "SPECIMEN_KINDS",
+    "ARCH_TYPES",
+    "SPECIMEN_STRUCTURES",
+    "METAL_KINDS",
+    "GRAY_DTYPES",
+]
 
 SPECIMEN_KINDS = ("teeth_on_wax", "bone_block", "jaw", "mold")
 _TOOTH_STRUCTURES = ("tooth", "enamel", "dentine", "pulp", "dentine_core")
@@ -31,10 +48,24 @@ SPECIMEN_STRUCTURES = _TOOTH_STRUCTURES + ("bone", "base", "stone")
 
 # One quadrant, midline outwards; a full arch is the mirrored quadrant followed by the quadrant.
 _QUADRANT = {
-    "lower": ("mandibular_incisor", "mandibular_incisor", "mandibular_canine", "mandibular_premolar",
-              "mandibular_premolar", "mandibular_molar", "mandibular_molar"),
-    "upper": ("maxillary_incisor", "maxillary_incisor", "maxillary_canine", "maxillary_premolar",
-              "maxillary_premolar", "maxillary_molar", "maxillary_molar"),
+    "lower": (
+        "mandibular_incisor",
+        "mandibular_incisor",
+        "mandibular_canine",
+        "mandibular_premolar",
+        "mandibular_premolar",
+        "mandibular_molar",
+        "mandibular_molar",
+    ),
+    "upper": (
+        "maxillary_incisor",
+        "maxillary_incisor",
+        "maxillary_canine",
+        "maxillary_premolar",
+        "maxillary_premolar",
+        "maxillary_molar",
+        "maxillary_molar",
+    ),
 }
 ARCH_TYPES = {jaw: tuple(reversed(q)) + q for jaw, q in _QUADRANT.items()}
 _DEFAULT_TEETH = {
@@ -44,8 +75,11 @@ _DEFAULT_TEETH = {
 # Touching crowns overlap this much, giving a contact patch of a few mm^2 as between real teeth.
 _CONTACT_OVERLAP_MM = 0.15
 _SURNAMES = ("Doe", "Roe", "Smith", "Moreau", "Tanaka", "Okafor", "Garcia", "Novak", "Khan", "Silva")
-_GIVEN = {"M": ("John", "Ahmed", "Kenji", "Luis", "Piotr"), "F": ("Jane", "Amara", "Yuki", "Sofia", "Ewa"),
-          "O": ("Alex", "Sam", "Robin", "Kim", "Noor")}
+_GIVEN = {
+    "M": ("John", "Ahmed", "Kenji", "Luis", "Piotr"),
+    "F": ("Jane", "Amara", "Yuki", "Sofia", "Ewa"),
+    "O": ("Alex", "Sam", "Robin", "Kim", "Noor"),
+}
 _RACES = ("white", "black", "asian", "hispanic", "other")
 
 
@@ -78,8 +112,9 @@ class ToothTruth:
 
     def signed_distance(self, structure: str, points_lps: np.ndarray, method: str = "mesh") -> np.ndarray:
         """Signed distance (mm) from LPS points to a structure of this tooth (exact with ``"mesh"``)."""
-        return tooth_signed_distance(self.tooth_type, self.params, structure,
-                                     self.to_tooth_frame(points_lps), method=method)
+        return tooth_signed_distance(
+            self.tooth_type, self.params, structure, self.to_tooth_frame(points_lps), method=method
+        )
 
     def mesh(self, structure: str = "tooth", voxel_mm: float = 0.1):
         """Reference surface of a structure in LPS mm."""
@@ -204,8 +239,11 @@ def _row_teeth(shapes, rng, kind: str, contact: bool) -> list:
 
 
 def _root_lateral_extent(shape) -> float:
-    return max(abs(q[1]) + r + root.split for root in shape.roots
-               for q, r in ((root.start, root.r_start), (root.apex, root.r_apex)))
+    return max(
+        abs(q[1]) + r + root.split
+        for root in shape.roots
+        for q, r in ((root.start, root.r_start), (root.apex, root.r_apex))
+    )
 
 
 def _arch_teeth(shapes, subject_rng, arch: Arch, repair: str, contact: bool) -> list:
@@ -263,14 +301,12 @@ def _metal_parts(teeth: list, metal) -> list:
         t = (posterior or teeth)[0]
         p = t.shape.params
         radius = 0.3 * min(p["crown_width"], p["crown_depth"])
-        parts.append((t.index, "restoration", np.array([0.0, 0.0, p["crown_height"] - p["cusp_height"]]),
-                      None, radius))
+        parts.append((t.index, "restoration", np.array([0.0, 0.0, p["crown_height"] - p["cusp_height"]]), None, radius))
     else:
         for t in teeth:
             z = 0.55 * t.shape.params["crown_height"]
             y_surface = _surface_along(t.shape.outer, np.array([0.0, 0.0, z]), (0, 1, 0))[1]
-            parts.append((t.index, "bracket", np.array([0.0, y_surface + 0.5, z]),
-                          np.array([1.5, 0.6, 1.3]), 0.3))
+            parts.append((t.index, "bracket", np.array([0.0, y_surface + 0.5, z]), np.array([1.5, 0.6, 1.3]), 0.3))
     return parts
 
 
@@ -320,8 +356,11 @@ def _build_scene(kind, shapes, subject_rng, layout_rng, jaw, repair, contact, me
             b_hi = np.array([hi[0] + 2.5, half_y, crest])
             w_lo = np.array([b_lo[0] - 1, b_lo[1] - 1, b_lo[2] - 4])
             w_hi = np.array([b_hi[0] + 1, b_hi[1] + 1, b_lo[2] + 1])
-            scene = Scene(teeth, bone_box=((b_lo + b_hi) / 2, (b_hi - b_lo) / 2, 1.0),
-                          wax=((w_lo + w_hi) / 2, (w_hi - w_lo) / 2, 1.0))
+            scene = Scene(
+                teeth,
+                bone_box=((b_lo + b_hi) / 2, (b_hi - b_lo) / 2, 1.0),
+                wax=((w_lo + w_hi) / 2, (w_hi - w_lo) / 2, 1.0),
+            )
     else:
         curvature = subject_rng.normal(0.064 if jaw == "lower" else 0.056, 0.004)
         rotation = np.eye(3) if jaw == "lower" else _rotation((0, 1, 0), np.pi)
@@ -341,8 +380,9 @@ def _build_scene(kind, shapes, subject_rng, layout_rng, jaw, repair, contact, me
             if metal:
                 raise ValueError("metal is not available for kind='mold' (a stone cast has no metal)")
             ridge_half = 0.5 * depth + 1.5
-            scene = Scene(teeth, arch=arch,
-                          stone=((ridge_half, -10.0, 0.3, 2.5), (ridge_half + 6.0, -18.0, -8.0, 2.0), (u0, u1)))
+            scene = Scene(
+                teeth, arch=arch, stone=((ridge_half, -10.0, 0.3, 2.5), (ridge_half + 6.0, -18.0, -8.0, 2.0), (u0, u1))
+            )
     scene.metal = _metal_parts(scene.teeth, metal)
     return scene
 
@@ -388,7 +428,7 @@ def _classify_grid(scene: Scene, vol: Volume, chunk: int = 1_000_000):
     offsets = np.argwhere(np.ones((block,) * 3, dtype=bool)) - block // 2
     per = max(1, chunk // len(offsets))
     for start in range(0, len(refine), per):
-        kji = (centres[refine[start:start + per]][:, None, :] + offsets[None]).reshape(-1, 3)
+        kji = (centres[refine[start : start + per]][:, None, :] + offsets[None]).reshape(-1, 3)
         kji = kji[np.all(kji < shape_kji, axis=1)]
         lab, inst, clear = scene.classify(_voxel_lps(vol, kji[:, ::-1].astype(float)), clearance=True)
         k, j, i = kji.T
@@ -398,8 +438,15 @@ def _classify_grid(scene: Scene, vol: Volume, chunk: int = 1_000_000):
     return labels, instances, mixed
 
 
-def _partial_volume(scene: Scene, vol: Volume, labels: np.ndarray, mixed: np.ndarray, table: np.ndarray,
-                    n_sub: int, chunk: int = 2_000_000):
+def _partial_volume(
+    scene: Scene,
+    vol: Volume,
+    labels: np.ndarray,
+    mixed: np.ndarray,
+    table: np.ndarray,
+    n_sub: int,
+    chunk: int = 2_000_000,
+):
     """Class-intensity image with mixed voxels averaged over ``n_sub^3`` sub-voxel samples."""
     image = table[labels]
     trab = (labels == L.TRABECULAR_BONE).astype(np.float32)
@@ -409,7 +456,7 @@ def _partial_volume(scene: Scene, vol: Volume, labels: np.ndarray, mixed: np.nda
     offsets = imaging.subvoxel_offsets(n_sub)
     per = max(1, chunk // len(offsets))
     for start in range(0, len(kji), per):
-        block = kji[start:start + per]
+        block = kji[start : start + per]
         ijk = block[:, ::-1].astype(float)
         sub = (ijk[:, None, :] + offsets[None]).reshape(-1, 3)
         lab, _ = scene.classify(_voxel_lps(vol, sub))
@@ -421,8 +468,13 @@ def _partial_volume(scene: Scene, vol: Volume, labels: np.ndarray, mixed: np.nda
 
 
 # Integer ranges of stored gray values (12-bit as CBCT detectors give them, 16-bit containers).
-GRAY_DTYPES = {"float32": None, "int16": (-32768, 32767), "uint16": (0, 65535),
-               "int12": (-2048, 2047), "uint12": (0, 4095)}
+GRAY_DTYPES = {
+    "float32": None,
+    "int16": (-32768, 32767),
+    "uint16": (0, 65535),
+    "int12": (-2048, 2047),
+    "uint12": (0, 4095),
+}
 
 
 def _stored_gray_values(image: np.ndarray, gain: float, offset: float, gray_dtype: str) -> np.ndarray:
@@ -453,29 +505,55 @@ def random_acquisition(rng: np.random.Generator, kind: str, spacing_range=(0.2, 
     metal = False
     if kind != "mold" and rng.uniform() < 1 / 3:
         metal = str(rng.choice([m for m in METAL_KINDS if m not in ("restoration", "bracket")]))
-    options = {"gain": gain, "offset": offset, "gray_dtype": str(rng.choice(fits)),
-               "noise_sigma": float(rng.uniform(20.0, 150.0)), "cupping": float(rng.uniform(0.0, 0.12)),
-               "spacing": spacing, "metal": metal,
-               "fov_cut": float(rng.uniform(0.05, 0.15)) if rng.uniform() < 0.2 else 0.0}
+    options = {
+        "gain": gain,
+        "offset": offset,
+        "gray_dtype": str(rng.choice(fits)),
+        "noise_sigma": float(rng.uniform(20.0, 150.0)),
+        "cupping": float(rng.uniform(0.0, 0.12)),
+        "spacing": spacing,
+        "metal": metal,
+        "fov_cut": float(rng.uniform(0.05, 0.15)) if rng.uniform() < 0.2 else 0.0,
+    }
     if kind == "bone_block":
         n = int(rng.integers(1, 4))
-        options["tooth_types"] = tuple(str(t) for t in rng.choice(["mandibular_premolar", "mandibular_molar",
-                                                                   "mandibular_canine"], n))
+        options["tooth_types"] = tuple(
+            str(t) for t in rng.choice(["mandibular_premolar", "mandibular_molar", "mandibular_canine"], n)
+        )
         options["contact"] = bool(rng.uniform() < 0.3)
     elif kind == "teeth_on_wax":
-        options["tooth_types"] = (str(rng.choice(["mandibular_molar", "maxillary_molar",
-                                                 "mandibular_premolar", "maxillary_canine"])),)
+        options["tooth_types"] = (
+            str(rng.choice(["mandibular_molar", "maxillary_molar", "mandibular_premolar", "maxillary_canine"])),
+        )
     return options
 
 
-def make_specimen(kind: str = "teeth_on_wax", tooth_types=None, seed: int = 0,
-                  spacing=(0.2, 0.2, 0.2), noise_sigma: float = 60.0, metal=False, *,
-                  subject_seed: int | None = None, repair: str = "pre", jaw: str | None = None,
-                  contact: bool = False, spread: float = 1.0, tooth_params: list | None = None,
-                  supersample: int = 2, psf_fwhm_mm: float = 0.4, cupping: float | None = None,
-                  ring: bool = False, direction=None, margin_mm: float = 1.5,
-                  gain: float = 1.0, offset: float = 0.0, gray_dtype: str = "float32",
-                  streak_amplitude: float | None = None, fov_cut: float = 0.0) -> Specimen:
+def make_specimen(
+    kind: str = "teeth_on_wax",
+    tooth_types=None,
+    seed: int = 0,
+    spacing=(0.2, 0.2, 0.2),
+    noise_sigma: float = 60.0,
+    metal=False,
+    *,
+    subject_seed: int | None = None,
+    repair: str = "pre",
+    jaw: str | None = None,
+    contact: bool = False,
+    spread: float = 1.0,
+    tooth_params: list | None = None,
+    supersample: int = 2,
+    psf_fwhm_mm: float = 0.4,
+    cupping: float | None = None,
+    ring: bool = False,
+    direction=None,
+    margin_mm: float = 1.5,
+    gain: float = 1.0,
+    offset: float = 0.0,
+    gray_dtype: str = "float32",
+    streak_amplitude: float | None = None,
+    fov_cut: float = 0.0,
+) -> Specimen:
     """Generate one synthetic CBCT specimen with exact ground truth.
 
     Parameters
@@ -545,14 +623,29 @@ def make_specimen(kind: str = "teeth_on_wax", tooth_types=None, seed: int = 0,
         ``intensities``, ``subject`` (demographics + fake PHI) and ``params`` (every argument).
     """
     arguments = {
-        "kind": kind, "tooth_types": None if tooth_types is None else list(tooth_types), "seed": int(seed),
-        "spacing": [float(v) for v in spacing], "noise_sigma": float(noise_sigma), "metal": metal,
-        "subject_seed": subject_seed, "repair": repair, "jaw": jaw, "contact": bool(contact),
-        "spread": float(spread), "tooth_params": tooth_params, "supersample": int(supersample),
-        "psf_fwhm_mm": float(psf_fwhm_mm), "cupping": cupping, "ring": bool(ring),
+        "kind": kind,
+        "tooth_types": None if tooth_types is None else list(tooth_types),
+        "seed": int(seed),
+        "spacing": [float(v) for v in spacing],
+        "noise_sigma": float(noise_sigma),
+        "metal": metal,
+        "subject_seed": subject_seed,
+        "repair": repair,
+        "jaw": jaw,
+        "contact": bool(contact),
+        "spread": float(spread),
+        "tooth_params": tooth_params,
+        "supersample": int(supersample),
+        "psf_fwhm_mm": float(psf_fwhm_mm),
+        "cupping": cupping,
+        "ring": bool(ring),
         "direction": None if direction is None else np.asarray(direction, dtype=float).tolist(),
-        "margin_mm": float(margin_mm), "gain": float(gain), "offset": float(offset),
-        "gray_dtype": gray_dtype, "streak_amplitude": streak_amplitude, "fov_cut": float(fov_cut),
+        "margin_mm": float(margin_mm),
+        "gain": float(gain),
+        "offset": float(offset),
+        "gray_dtype": gray_dtype,
+        "streak_amplitude": streak_amplitude,
+        "fov_cut": float(fov_cut),
     }
     if gray_dtype not in GRAY_DTYPES:
         raise ValueError(f"gray_dtype must be one of {', '.join(GRAY_DTYPES)}, got {gray_dtype!r}")
@@ -613,8 +706,11 @@ def make_specimen(kind: str = "teeth_on_wax", tooth_types=None, seed: int = 0,
         # a stream of its own: the original options keep drawing exactly what they drew
         material_rng = np.random.default_rng(np.random.SeedSequence([seed, 7003]))
         value_range = METAL_KINDS[metal_kind][1]
-        intensities["metal"] = (intensities["enamel"] + float(material_rng.uniform(150.0, 500.0))
-                                if value_range is None else float(material_rng.uniform(*value_range)))
+        intensities["metal"] = (
+            intensities["enamel"] + float(material_rng.uniform(150.0, 500.0))
+            if value_range is None
+            else float(material_rng.uniform(*value_range))
+        )
     if streak_amplitude is None:
         streak_amplitude = 500.0
         if metal_kind and metal_kind not in ("restoration", "bracket"):
@@ -623,31 +719,59 @@ def make_specimen(kind: str = "teeth_on_wax", tooth_types=None, seed: int = 0,
     table = imaging.intensity_table(intensities)
     image, trab = _partial_volume(scene, grid, labels, mixed, table, supersample)
     cupping = float(image_rng.uniform(0.02, 0.08)) if cupping is None else float(cupping)
-    imaging.apply_scanner(image, spacing[::-1], image_rng, psf_fwhm_mm=psf_fwhm_mm,
-                          noise_sigma=noise_sigma, cupping=cupping, ring=ring,
-                          trabecular_fraction=trab, trabecular_value=intensities["trabecular_bone"],
-                          metal_mask=(labels == L.METAL) if scene.metal else None,
-                          streak_amplitude=streak_amplitude)
+    imaging.apply_scanner(
+        image,
+        spacing[::-1],
+        image_rng,
+        psf_fwhm_mm=psf_fwhm_mm,
+        noise_sigma=noise_sigma,
+        cupping=cupping,
+        ring=ring,
+        trabecular_fraction=trab,
+        trabecular_value=intensities["trabecular_bone"],
+        metal_mask=(labels == L.METAL) if scene.metal else None,
+        streak_amplitude=streak_amplitude,
+    )
     if fov_cut > 0:
         keep = image.shape[2] - int(round(fov_cut * image.shape[2]))
         image, labels, instances = (a[:, :, :keep].copy() for a in (image, labels, instances))
     image = _stored_gray_values(image, gain, offset, gray_dtype)
     params = {
         "arguments": arguments,  # make_specimen(**arguments) regenerates this specimen
-        "kind": kind, "tooth_types": list(tooth_types), "seed": int(seed), "subject_seed": subject_seed,
-        "spacing": list(spacing), "noise_sigma": float(noise_sigma), "metal": metal, "repair": repair,
-        "jaw": jaw, "contact": bool(contact), "spread": float(spread), "supersample": int(supersample),
-        "psf_fwhm_mm": float(psf_fwhm_mm), "cupping": cupping, "ring": bool(ring),
-        "direction": direction.tolist(), "margin_mm": float(margin_mm), "gain": float(gain),
-        "offset": float(offset), "gray_dtype": gray_dtype, "streak_amplitude": float(streak_amplitude),
-        "fov_cut": float(fov_cut), "pdl_mm": scene.pdl_mm,
-        "cortical_mm": scene.cortical_mm, "lamina_dura_mm": scene.lamina_dura_mm, "field_step_mm": scene.field_step,
+        "kind": kind,
+        "tooth_types": list(tooth_types),
+        "seed": int(seed),
+        "subject_seed": subject_seed,
+        "spacing": list(spacing),
+        "noise_sigma": float(noise_sigma),
+        "metal": metal,
+        "repair": repair,
+        "jaw": jaw,
+        "contact": bool(contact),
+        "spread": float(spread),
+        "supersample": int(supersample),
+        "psf_fwhm_mm": float(psf_fwhm_mm),
+        "cupping": cupping,
+        "ring": bool(ring),
+        "direction": direction.tolist(),
+        "margin_mm": float(margin_mm),
+        "gain": float(gain),
+        "offset": float(offset),
+        "gray_dtype": gray_dtype,
+        "streak_amplitude": float(streak_amplitude),
+        "fov_cut": float(fov_cut),
+        "pdl_mm": scene.pdl_mm,
+        "cortical_mm": scene.cortical_mm,
+        "lamina_dura_mm": scene.lamina_dura_mm,
+        "field_step_mm": scene.field_step,
         "tooth_params": [dict(s.params) for s in shapes],
     }
     header = {"modality": "CT", "manufacturer": "dentdb phantom", "specimen_kind": kind}
     volume = Volume(image.astype(np.float32, copy=False), spacing, origin, direction, header)
     teeth = []
     for t in scene.teeth:
-        marks = {name: t.to_lps(xyz[None])[0] for name, xyz in tooth_landmarks(t.shape.tooth_type, t.shape.params).items()}
+        marks = {
+            name: t.to_lps(xyz[None])[0] for name, xyz in tooth_landmarks(t.shape.tooth_type, t.shape.params).items()
+        }
         teeth.append(ToothTruth(t.shape.tooth_type, dict(t.shape.params), t.pose.copy(), marks, t.index))
     return Specimen(volume, labels, instances, teeth, intensities, subject, params, scene)
