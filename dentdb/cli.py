@@ -98,6 +98,7 @@ LAZY_COMMANDS = {
     "prior": "shapemodel.prior_cli:prior",
     "fea": "fea.cli:fea",
     "casts": "dentdb.casts_cli:casts",
+    "ssfs": "shapemodel.ssfs_cli:ssfs",
 }
 
 

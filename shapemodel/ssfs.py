@@ -78,7 +78,8 @@ class ShapePrior:
     def from_model(cls, model, grid) -> "ShapePrior":
         """From a fitted :class:`shapemodel.pca.LinearShapeModel` on height maps and a grid given as a
         HeightMap or a dict with ``pixel_size``, ``origin``, ``frame``."""
-        geometry = grid if isinstance(grid, dict) else {key: getattr(grid, key) for key in ("pixel_size", "origin", "frame")}
+        geometry = grid if isinstance(grid, dict) else {
+            key: getattr(grid, key) for key in ("pixel_size", "origin", "frame")}
         mean = model.mean_shape_
         if mean.ndim != 2:
             raise ReconstructionInputError(f"prior: a height-map model is needed, its shapes are {mean.shape}")
@@ -501,7 +502,8 @@ def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, refl
     coefficients = x[:n_modes]
     params = {"reflectance": reflectance.params(), "distance_mm": float(distance_mm), "n_modes": n_modes,
               "sd_limit": float(sd_limit), "prior_weight": float(prior_weight), "noise_level": float(noise_level),
-              "robust_scale": float(robust_scale), "distance_sd": float(distance_sd), "levels": [list(level) for level in levels],
+              "robust_scale": float(robust_scale), "distance_sd": float(distance_sd),
+              "levels": [list(level) for level in levels],
               "pose_options": dict(pose_options or {}), "n_pose_candidates": len(candidates),
               "history": history, "brightness_scale": brightness_scale,
               "fd_steps": {"coefficient_sd": STEP_COEFFICIENT, "rotation_rad": STEP_ROTATION,

@@ -64,7 +64,8 @@ def ssfs():
               help="Camera JSON (schemas/camera.json).")
 @click.option("--pose", "pose_path", required=True, type=click.Path(dir_okay=False),
               help='Pose JSON: {"rotation": 3x3, "translation_mm": [x, y, z]} (tooth frame -> camera) or '
-                   '{"distance_mm": D, "in_plane_deg": a, "tilt_deg": [x, y], "shift_mm": [x, y], "target": [x, y, z]}.')
+                   '{"distance_mm": D, "in_plane_deg": a, "tilt_deg": [x, y], "shift_mm": [x, y], '
+                   '"target": [x, y, z]}.')
 @click.option("--out", required=True, type=click.Path(dir_okay=False), help="16-bit PNG to write.")
 @click.option("--reflectance", "reflectance_name", type=click.Choice(sorted(REFLECTANCE_MODELS)),
               default="oren_nayar_wolff", show_default=True)

@@ -7,7 +7,7 @@ import trimesh
 from click.testing import CliRunner
 
 from shapemodel.camera import Camera, Pose, occlusal_pose
-from shapemodel.monge import HeightMap
+from shapemodel.monge import HeightMap, height_map_to_mesh
 from shapemodel.pca import PCAShapeModel
 from shapemodel.pca2d import TwoDPCAShapeModel
 from shapemodel.reflectance import OrenNayar, OrenNayarWolff
@@ -133,7 +133,7 @@ def test_cli_render_and_reconstruct(tmp_path, priors):
     (tmp_path / "pose.json").write_text(json.dumps({"distance_mm": DISTANCE, "in_plane_deg": 20,
                                                     "target": prior.reference_point.tolist()}))
     truth = prior.height_map(np.array([0.8, -0.5]))
-    mesh = trimesh.Trimesh(truth.points(), __import__("shapemodel.monge", fromlist=["x"]).height_map_to_mesh(truth).faces)
+    mesh = trimesh.Trimesh(truth.points(), height_map_to_mesh(truth).faces)
     mesh.export(tmp_path / "tooth.stl")
     runner = CliRunner()
     rendered = runner.invoke(ssfs, ["render", str(tmp_path / "tooth.stl"), "--camera", camera, "--pose",
