@@ -4,8 +4,14 @@ import pytest
 import trimesh
 
 from shapemodel.camera import Camera, Pose
-from shapemodel.reflectance import (Lambert, OrenNayar, OrenNayarWolff, fresnel_reflectance, make_reflectance,
-                                    oren_nayar_coefficients)
+from shapemodel.reflectance import (
+    Lambert,
+    OrenNayar,
+    OrenNayarWolff,
+    fresnel_reflectance,
+    make_reflectance,
+    oren_nayar_coefficients,
+)
 from shapemodel.render import render
 
 COS = np.linspace(0.05, 1.0, 40)

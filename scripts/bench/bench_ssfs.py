@@ -149,7 +149,7 @@ def main():
                                 [args.n_train or SEED_TRAINING[t] for t in args.types],
                                 [args.n_test] * len(args.types),
                                 range(len(args.types))))
-    print(f"RMS surface error (mm) after rigid registration, mean over held-out teeth; time per tooth (s)")
+    print("RMS surface error (mm) after rigid registration, mean over held-out teeth; time per tooth (s)")
     print(f"{'tooth type':28s} {'N':>7s} | {'AAA':>6s} {'DD':>6s} {'B':>6s} (clean) | {'AAA':>6s} {'DD':>6s} "
           f"{'B':>6s} (perturbed) | {'t AAA':>6s} {'t DD':>6s} {'t B':>6s}")
     for result in results:
