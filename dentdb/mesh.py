@@ -270,6 +270,8 @@ def _surface(mask: np.ndarray, offset_kji: np.ndarray, crop_labels, crop_array, 
     lps = volume.index_to_lps(kji[:, ::-1])
     mesh = trimesh.Trimesh(lps, faces, process=True)
     mesh = _clean(mesh, p)
+    if len(mesh.faces) == 0:  # only degenerate slivers: no surface to mesh (nor to smooth)
+        return None
     if p["taubin_iterations"]:
         trimesh.smoothing.filter_taubin(mesh, lamb=float(p["taubin_lambda"]), nu=float(p["taubin_nu"]),
                                         iterations=int(p["taubin_iterations"]))

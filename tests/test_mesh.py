@@ -228,3 +228,23 @@ def test_fraction_field_in_slabs_equals_the_whole_grid():
         for block_voxels in (mask[0].size, 7 * mask[0].size):  # one-slice and 7-slice slabs
             slabs = fraction_field(mask, sp.labels, array, means, sigma, block_voxels=block_voxels)
             np.testing.assert_array_equal(slabs, whole)
+
+
+def test_a_structure_of_only_degenerate_slivers_is_left_out(tmp_path):
+    """A teeth-on-wax specimen through DICOM whose segmentation leaves a pulp piece that marching
+    cubes turns into degenerate faces only: that mesh is left out, the others are built (it used
+    to stop the whole meshing stage: 'zero-size array to reduction operation maximum')."""
+    from dentdb.dicom import discover_series, read_series
+    from dentdb.dicom_write import write_ct_series
+    from dentdb.segment import segment_volume
+    from dentdb.teeth import split_teeth
+
+    sp = make_specimen("teeth_on_wax", seed=9102, spacing=(0.4, 0.4, 0.4))
+    write_ct_series(sp.volume, tmp_path / "series")
+    volume = read_series(discover_series(tmp_path / "series")[0]).volume
+    seg = segment_volume(volume, {})
+    instances, _, _ = split_teeth(seg.labels, volume)
+    meshes, params = build_meshes(seg.labels, instances, volume)
+    assert {"structure/enamel", "structure/dentine", "tooth/1/outer"} <= set(meshes)
+    assert all(len(m.faces) > 0 for m in meshes.values())
+    _check_topology(params, [n for n in meshes if n.endswith(("outer", "enamel", "dentine"))])
