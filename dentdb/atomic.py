@@ -21,21 +21,17 @@ __all__ = ["atomic_path", "write_bytes", "write_text", "fsync_dir", "temporary_n
 TEMP_SUFFIX = ".tmp"
 
 
-def fsync_dir(folder: str | os.PathLike) -> None:
-    """fsync a folder, so that a rename inside it survives a power cut."""
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _fsync_file(path: Path) -> None:
+def _fsync(path: str | os.PathLike) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+def fsync_dir(folder: str | os.PathLike) -> None:
+    """fsync a folder, so that a rename inside it survives a power cut."""
+    _fsync(folder)
 
 
 def temporary_name(final: Path) -> Path:
@@ -75,7 +71,7 @@ def atomic_path(final: str | os.PathLike,
         yield tmp
         if validate is not None:
             validate(tmp)
-        _fsync_file(tmp)
+        _fsync(tmp)
         os.replace(tmp, final)
         fsync_dir(final.parent)
     finally:
