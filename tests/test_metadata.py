@@ -57,7 +57,7 @@ def test_vocabularies_defined_once_match_the_contract():
     assert defs["race"]["enum"] == ["white", "black", "asian", "hispanic", "other", "unknown"]
     assert defs["repair"]["enum"] == ["pre", "post"]
     assert defs["jaw"]["enum"] == ["upper", "lower"]
-    assert defs["specimen_kind"]["enum"] == ["teeth_on_wax", "bone_block", "jaw", "mold"]
+    assert defs["specimen_kind"]["enum"] == ["teeth_on_wax", "bone_block", "jaw", "mold", "head_ct"]
     assert set(defs["tooth_type"]["enum"]) == {
         "maxillary_molar", "mandibular_molar", "maxillary_premolar", "mandibular_premolar",
         "maxillary_incisor", "mandibular_incisor", "maxillary_canine", "mandibular_canine",

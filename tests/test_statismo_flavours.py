@@ -278,7 +278,7 @@ def test_image_and_deformation_field_models_are_refused_in_one_line(tmp_path, re
     with pytest.raises(UnsupportedRepresenter, match=f"image.h5: not supported: {representer_name} "):
         read_statismo(path)
     result = CliRunner().invoke(prior, ["info", str(path)])
-    assert result.exit_code == 1 and result.output.count("\n") == 1
+    assert result.exit_code == 2 and result.output.count("\n") == 1
     assert result.output.startswith(f"Error: {path}: not supported: {representer_name} (datasetType IMAGE)")
 
 
@@ -336,7 +336,7 @@ def test_malformed_files_give_one_documented_line(tmp_path, problem):
     text = str(raised.value)
     assert text.startswith(f"{path}: ") and "\n" not in text and message in text, text
     result = CliRunner().invoke(prior, ["info", str(path)])
-    assert result.exit_code == 1 and result.output == f"Error: {text}\n"
+    assert result.exit_code == 2 and result.output == f"Error: {text}\n"
 
 
 def test_truncated_and_non_hdf5_files(tmp_path):
@@ -347,7 +347,9 @@ def test_truncated_and_non_hdf5_files(tmp_path):
             read_statismo(tmp_path / name)
         assert "\n" not in str(raised.value)
         result = CliRunner().invoke(prior, ["info", str(tmp_path / name)])
-        assert result.exit_code == 1 and result.output.count("\n") == 1 and "unreadable HDF5" in result.output
+        # bad input: exit 2, one line; a text file is not HDF5 at all, a truncated one is unreadable
+        said = "not an HDF5 file" if name == "text.h5" else "unreadable HDF5"
+        assert result.exit_code == 2 and result.output.count("\n") == 1 and said in result.output
 
 
 def test_random_mutations_of_the_tree_load_or_fail_in_one_line(tmp_path):
