@@ -9,6 +9,7 @@ The lead wires `fea` into the main `dentdb` CLI (`dentdb fea ...`).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 from pathlib import Path
@@ -26,6 +27,22 @@ from .quality import check_valid
 from .results import ResultsError, febio_log_facts, read_febio_results, store_results, write_pdl_png, write_results_vtu
 from .solve import FEBioNotInstalled, SolverFailed, compare, find_febio, run_febio, solve_linear, summarize
 from .tetmesh import MeshingError, phantom_pair, phantom_surfaces, record_surfaces, tooth_model_mesh
+
+
+@contextlib.contextmanager
+def _stage_bar(description: str, total: int | None = None):
+    """A progress bar on stderr (shown on a terminal only); yields the callback that advances it,
+    showing the stage it is given when that is text."""
+    from tqdm import tqdm
+
+    with tqdm(total=total, desc=description, file=sys.stderr, disable=None, leave=False) as bar:
+
+        def advance(stage=None):
+            if isinstance(stage, str):
+                bar.set_postfix_str(stage)
+            bar.update(1)
+
+        yield advance
 
 
 def _bad_input(message: str) -> None:
@@ -161,16 +178,18 @@ def export(
             _bad_input(message if message.startswith(f"record {record}") else f"record {record}: {message}")
         source = {"db": str(db), "record": record, "tooth": tooth}
     try:
-        tm = tooth_model_mesh(
-            teeth,
-            size=size,
-            pdl_thickness=pdl_thickness,
-            pdl_layers=pdl_layers,
-            pulp=pulp,
-            cortical_thickness=cortical,
-            frame=frame,
-            strict=strict,
-        )
+        with _stage_bar("meshing", total=len(teeth) + 2) as advance:
+            tm = tooth_model_mesh(
+                teeth,
+                size=size,
+                pdl_thickness=pdl_thickness,
+                pdl_layers=pdl_layers,
+                pulp=pulp,
+                cortical_thickness=cortical,
+                frame=frame,
+                strict=strict,
+                progress=advance,
+            )
         check_valid(tm.quality, min_dihedral_deg=min_dihedral, min_layers=2)
     except (MeshingError, ValueError) as exc:
         _fail(str(exc))
@@ -283,7 +302,8 @@ def solve(feb, check, febio_exe, timeout, quiet):
         )
     if check:
         try:
-            sol = solve_linear(model)
+            with _stage_bar("our solve (CG iterations)") as advance:
+                sol = solve_linear(model, progress=advance)
         except SolverFailed as exc:
             _fail(f"{feb}: {exc}")
         solutions["check"] = sol

@@ -119,10 +119,11 @@ def _rigid_body_modes(coords: np.ndarray, comp: np.ndarray) -> np.ndarray:
     return modes
 
 
-def solve_linear(model: FEModel, tol: float = 1e-10, maxiter: int = 2000) -> Solution:
+def solve_linear(model: FEModel, tol: float = 1e-10, maxiter: int = 2000, progress=None) -> Solution:
     """Small-strain linear elastic solution of `model` (see the module docstring).
 
-    Raises `SolverFailed` when the model has no constraint, no load, or CG does not converge.
+    `progress`, when given, is called after each conjugate-gradient iteration with the count so
+    far. Raises `SolverFailed` when the model has no constraint, no load, or CG does not converge.
     """
     import pyamg
     from scipy.sparse.linalg import cg
@@ -237,7 +238,13 @@ def solve_linear(model: FEModel, tol: float = 1e-10, maxiter: int = 2000) -> Sol
         coarse_solver="splu",
     )
     iterations = []
-    x, info = cg(A, b, rtol=tol, maxiter=maxiter, M=ml.aspreconditioner(), callback=lambda xk: iterations.append(1))
+
+    def step(xk):
+        iterations.append(1)
+        if progress is not None:
+            progress(len(iterations))
+
+    x, info = cg(A, b, rtol=tol, maxiter=maxiter, M=ml.aspreconditioner(), callback=step)
     residual = float(np.linalg.norm(A @ x - b) / np.linalg.norm(b))
     if info != 0 or residual > 1e3 * tol:
         raise SolverFailed(

@@ -263,7 +263,8 @@ class ToothMesh:
 def tooth_model_mesh(teeth, *, size: float = 0.6, pdl_thickness: float = 0.25, pdl_layers: int = 2,
                      crest_depth: float = 1.5, bone_margin: float = 2.5, bone_below_apex: float = 2.0,
                      bone_size: float | None = None, pulp: str = "void", cortical_thickness: float | None = None,
-                     normal_smoothing: int = 4, frame: np.ndarray | None = None, strict: bool = False) -> ToothMesh:
+                     normal_smoothing: int = 4, frame: np.ndarray | None = None, strict: bool = False,
+                     progress=None) -> ToothMesh:
     """Mesh teeth (`ToothSurfaces`, one or a list in a common frame) with PDL and bone.
 
     Parameters
@@ -281,12 +282,16 @@ def tooth_model_mesh(teeth, *, size: float = 0.6, pdl_thickness: float = 0.25, p
     cortical_thickness : if given, bone elements within this distance (mm) of the block's outer
         faces and top are "cortical_bone", the rest "trabecular_bone"; otherwise all "bone".
     frame : 4x4 model frame -> LPS recorded with the mesh (default identity).
+    progress : callable(stage), optional
+        Told the name of each meshing stage as it starts (a tooth's surfaces, the volume mesh,
+        the quality report), e.g. to drive a progress bar.
 
     See the module docstring for the route and why it was chosen.
     """
     args = dict(size=size, pdl_thickness=pdl_thickness, pdl_layers=pdl_layers, crest_depth=crest_depth,
                 bone_margin=bone_margin, bone_below_apex=bone_below_apex, bone_size=bone_size,
-                cortical_thickness=cortical_thickness, normal_smoothing=normal_smoothing, frame=frame)
+                cortical_thickness=cortical_thickness, normal_smoothing=normal_smoothing, frame=frame,
+                progress=progress or (lambda stage: None))
     teeth = [teeth] if isinstance(teeth, ToothSurfaces) else list(teeth)
     try:
         return _mesh_teeth(teeth, pulp=pulp, **args)
@@ -457,7 +462,7 @@ def _regions(nodes, kinds, vol_tets, teeth, lo, hi, cortical_thickness):
 
 
 def _mesh_teeth(teeth, *, size, pdl_thickness, pdl_layers, crest_depth, bone_margin, bone_below_apex, bone_size,
-                pulp, cortical_thickness, normal_smoothing, frame) -> ToothMesh:
+                pulp, cortical_thickness, normal_smoothing, frame, progress) -> ToothMesh:
     t_start = time.perf_counter()
     if pulp not in ("void", "region", "dentine"):
         raise ValueError(f"pulp={pulp!r}: expected 'void', 'region' or 'dentine'")
@@ -468,10 +473,12 @@ def _mesh_teeth(teeth, *, size, pdl_thickness, pdl_layers, crest_depth, bone_mar
     z_crest = min(t.cej_z for t in teeth) - crest_depth
     boundary, parts, timing = _Boundary(), [], {}
     for ti, tooth in enumerate(teeth):
+        progress(f"{tooth.name}: surfaces and PDL layers")
         t0 = time.perf_counter()
         parts.append(_add_tooth(boundary, tooth, ti, z_crest, size=size, pdl_thickness=pdl_thickness,
                                 pdl_layers=pdl_layers, normal_smoothing=normal_smoothing, pulp=pulp))
         timing[f"{tooth.name}_surfaces_s"] = round(time.perf_counter() - t0, 3)
+    progress("bone block and volume mesh")
     t0 = time.perf_counter()
     lo, hi = _add_bone(boundary, parts, z_crest, bone_margin, bone_below_apex, bone_size)
     boundary_nodes = boundary.nodes()
@@ -485,6 +492,7 @@ def _mesh_teeth(teeth, *, size, pdl_thickness, pdl_layers, crest_depth, bone_mar
     tets, region, tooth_of = np.concatenate(tets), np.concatenate(region), np.concatenate(tooth_of)
     from .quality import quality_report
 
+    progress("quality report")
     root_nodes, outer_nodes = [p.root_nodes for p in parts], [p.outer_nodes for p in parts]
     quality = quality_report(nodes, tets, region, REGIONS, shell={
         "region": "pdl", "inner_nodes": np.concatenate(root_nodes), "outer_nodes": np.concatenate(outer_nodes)})

@@ -74,7 +74,9 @@ def test_two_material_bar_in_series():
     model = _bar(
         8.0, 1.0, (16, 2, 2), [Material("stiff", E1, 0.0), Material("soft", E2, 0.0)], split=3.0, traction=(F / A, 0, 0)
     )
-    sol = solve_linear(model)
+    counted = []
+    sol = solve_linear(model, progress=counted.append)  # told each CG iteration, for a progress bar
+    assert counted == list(range(1, sol.params["cg_iterations"] + 1)) and counted
     tip = np.isclose(model.nodes[:, 0], 8.0)
     expected = F * 3.0 / (A * E1) + F * 5.0 / (A * E2)
     assert np.allclose(sol.displacement[tip, 0], expected, rtol=1e-6)

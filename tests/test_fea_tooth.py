@@ -17,9 +17,18 @@ from fea.tetmesh import REGIONS, phantom_surfaces, tooth_model_mesh
 TOOTH = "mandibular_premolar"
 
 
+STAGES_SEEN = []  # the meshing stages the module's tooth reported, for a progress bar
+
+
 @pytest.fixture(scope="module")
 def tooth():
-    return tooth_model_mesh(phantom_surfaces(TOOTH, voxel_mm=0.3), size=1.0, pdl_thickness=0.25, pdl_layers=2)
+    return tooth_model_mesh(phantom_surfaces(TOOTH, voxel_mm=0.3), size=1.0, pdl_thickness=0.25, pdl_layers=2,
+                            progress=STAGES_SEEN.append)
+
+
+def test_meshing_reports_its_stages(tooth):
+    assert STAGES_SEEN[-2:] == ["bone block and volume mesh", "quality report"]
+    assert STAGES_SEEN[0].endswith(": surfaces and PDL layers") and len(STAGES_SEEN) == 3
 
 
 @pytest.fixture(scope="module")
