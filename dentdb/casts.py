@@ -1002,4 +1002,20 @@ def compare_records(db, pre_id: str, post_id: str, reference: str = "auto", stor
     result = compare(Cast.from_record(pre_rec), Cast.from_record(post_rec), reference=reference, seed=seed)
     if store:
         result.store(db)
+        if not getattr(db, "read_only", False):  # a release's records are never rewritten
+            for record, teeth in ((pre_rec, result.pre_teeth), (post_rec, result.post_teeth)):
+                store_cast_teeth(db, record.record_id, teeth, result.jaw)
     return result
+
+
+def store_cast_teeth(db, record_id: str, teeth: CastTeeth, jaw: str) -> None:
+    """The teeth found on a cast stored with its record as ``tooth/<fdi>/outer`` meshes (LPS mm)
+    and per-tooth facts (``index`` = FDI number, ``tooth_type``), like other specimens' teeth."""
+    meshes, facts = {}, []
+    for fdi in teeth.fdi:
+        mesh = teeth.mesh(fdi)
+        meshes[f"tooth/{fdi}/outer"] = mesh
+        facts.append({"index": int(fdi), "fdi": int(fdi), "tooth_type": fdi_tooth_type(fdi, jaw),
+                      "centroid": [float(v) for v in mesh.vertices.mean(axis=0)],
+                      "source": "dentdb.casts"})
+    db.set_meshes(record_id, meshes, teeth=facts)

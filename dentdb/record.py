@@ -400,4 +400,21 @@ class Record:
             g = f["meshes"][name]
             return trimesh.Trimesh(g["vertices"][()].astype(float), g["faces"][()], process=False)
 
+    def content(self) -> RecordContent:
+        """Everything the record file holds, as the :class:`RecordContent` that writes it again
+        (volume, labels and meshes read into memory): for rewriting a record with a part changed."""
+        g = self.geometry
+        with h5py.File(self.path, "r") as f:
+            meshes = {name: (f["meshes"][name]["vertices"][()], f["meshes"][name]["faces"][()])
+                      for name in self._mesh_names}
+        volume = self._read("volume")
+        return RecordContent(
+            record_id=self.record_id, meta=dict(self.meta), provenance=dict(self.provenance),
+            spacing=g["spacing"], origin=g["origin"], direction=g["direction"], shape=g["shape"],
+            volume=None if volume is None else volume.astype(np.float32, copy=False),
+            labels=self.labels(), instances=self.instances(),
+            segmentation=None if self.segmentation is None else dict(self.segmentation),
+            meshes=meshes, teeth=list(self.teeth),
+            landmarks={k: v.tolist() for k, v in self.landmarks.items()})
+
 

@@ -383,6 +383,17 @@ class Database:
         self._replace_attrs(record_id, "meta", {
             key: to_attr(value) for key, value in sorted(meta.items()) if value is not None})
 
+    def set_meshes(self, record_id: str, meshes: dict, teeth: list | None = None) -> None:
+        """Add or replace meshes of a record (name -> trimesh or (vertices, faces), LPS mm), and
+        with ``teeth`` its per-tooth facts, rewriting the record atomically under the write lock
+        (for results made after ingest, e.g. the teeth found on a stone cast)."""
+        content = self.record(record_id).content()
+        content.meshes.update(meshes)
+        if teeth is not None:
+            content.teeth = list(teeth)
+            content.meta["n_teeth"] = len(teeth)
+        self.write_record(content, force=True)
+
     def _replace_attrs(self, record_id: str, group: str, attrs: dict) -> None:
         """Rewrite a record with the attributes of one group replaced, everything else copied."""
         src = self.record_path(record_id)

@@ -73,6 +73,12 @@ def test_one_tooth_moved_found_through_the_cli(pre_cast, tmp_path):
     assert (out / "c0ffee0000000001-lower.png").stat().st_size > 10_000
     arrays, attrs = store.open(tmp_path / "db").get_result("cast_motion", "c0ffee0000000001-lower")
     assert attrs["reference"] == "base" and list(arrays["fdi"]) == list(table.index)
+    # the teeth found on each cast are stored with its record, like other specimens' teeth
+    stored = store.open(tmp_path / "db").record("aa00000000000001")
+    assert sorted(t["index"] for t in stored.teeth) == sorted(table.index)
+    assert {f"tooth/{fdi}/outer" for fdi in table.index} <= set(stored.mesh_names())
+    assert stored.meta["n_teeth"] == len(table.index) and stored.teeth[0]["tooth_type"]
+    store.check_record_file(stored.path)
     for row in report["teeth"]:
         fdi, estimate = row["fdi"], np.array(row["transform"])
         centre = arrays["centre"][list(arrays["fdi"]).index(fdi)]

@@ -230,3 +230,23 @@ def test_volume_roundtrip_with_partial_edge_chunks(tmp_path, values):
     assert back.dtype == np.float32
     np.testing.assert_array_equal(back, volume)
     np.testing.assert_array_equal(db.record(content.record_id).labels(), content.labels)
+
+
+def test_set_meshes_rewrites_a_record_keeping_everything_else(tmp_path):
+    import trimesh
+
+    db = store.open(tmp_path / "db")
+    db.write_record(make_content())
+    before = db.record("0123456789abcdef")
+    box = trimesh.creation.box(extents=(1.0, 2.0, 3.0))
+    db.set_meshes("0123456789abcdef", {"tooth/36/outer": box},
+                  teeth=[{"index": 36, "tooth_type": "mandibular_molar"}])
+    after = db.record("0123456789abcdef")
+    assert set(after.mesh_names()) == set(before.mesh_names()) | {"tooth/36/outer"}
+    np.testing.assert_allclose(after.mesh("tooth/36/outer").vertices, box.vertices, atol=1e-6)
+    np.testing.assert_array_equal(after.volume().array, before.volume().array)
+    np.testing.assert_array_equal(after.labels(), before.labels())
+    assert after.teeth == [{"index": 36, "tooth_type": "mandibular_molar"}] and after.meta["n_teeth"] == 1
+    assert {k: v for k, v in after.meta.items() if k != "n_teeth"} == before.meta
+    assert after.provenance == before.provenance and after.segmentation == before.segmentation
+    assert db.query("n_teeth == 1")["record_id"].tolist() == ["0123456789abcdef"]
