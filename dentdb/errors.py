@@ -2,7 +2,7 @@
 line can map them to exit statuses without loading the store or the query engine."""
 from __future__ import annotations
 
-__all__ = ["DatabaseBusy", "ReadOnlyError", "FilterError"]
+__all__ = ["DatabaseBusy", "ReadOnlyError", "FilterError", "first_line"]
 
 
 class DatabaseBusy(RuntimeError):
@@ -19,3 +19,9 @@ class FilterError(ValueError):
     def __init__(self, message: str, position: int | None = None):
         super().__init__(message)
         self.position = position
+
+
+def first_line(exc: BaseException) -> str:
+    """An exception as the one line a rejection or an error message shows (its type if silent)."""
+    text = str(exc)
+    return text.splitlines()[0] if text else type(exc).__name__

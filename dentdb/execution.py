@@ -28,6 +28,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
+from .errors import first_line
+
 __all__ = ["Execution", "WorkerDied", "ExecutionError", "run_tasks", "map_ordered",
            "ALLOWED_WORKER_DEATHS"]
 
@@ -214,7 +216,7 @@ def _dask_client(execution: Execution):
     except ExecutionError:
         raise
     except Exception as exc:  # noqa: BLE001 - OSError, TimeoutError, ValueError from distributed
-        raise ExecutionError(f"scheduler {target}: unreachable ({_first_line(exc)})") from None
+        raise ExecutionError(f"scheduler {target}: unreachable ({first_line(exc)})") from None
     with client:
         yield client
 
@@ -272,11 +274,6 @@ def _check_workers(client, execution: Execution) -> None:
 def _missing_paths(paths: Iterable[str]) -> list[str]:
     """Run on a worker: which of ``paths`` it cannot see."""
     return [p for p in paths if not os.path.exists(p)]
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc)
-    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def in_worker_import() -> bool:

@@ -41,3 +41,10 @@ def json_default(obj):
     if isinstance(obj, Path):
         return str(obj)
     raise TypeError(f"{type(obj).__name__} is not JSON-serialisable")
+
+
+def json_safe(obj):
+    """``obj`` as plain JSON values (dicts, lists, numbers, strings), as it is stored."""
+    import json
+
+    return json.loads(json.dumps(obj, default=json_default))

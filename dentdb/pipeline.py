@@ -37,7 +37,8 @@ import numpy as np
 
 from . import __version__
 from . import store as _store
-from .params import STAGES, json_default
+from .errors import first_line
+from .params import STAGES, json_safe
 
 __all__ = ["ingest", "ingest_series", "analyse_volume", "reanalyse_record", "check_params",
            "IngestSummary", "IngestFailed",
@@ -376,7 +377,7 @@ def _manifest_changes(meta: dict, row: dict, salt: bytes) -> dict:
     wanted = {name: row[name] for name in SUBJECT_FIELDS if row.get(name) is not None}
     if row.get("subject"):
         wanted["subject"] = pseudonym(str(row["subject"]), salt)
-    changes = {k: v for k, v in wanted.items() if _json_safe(meta.get(k)) != _json_safe(v)}
+    changes = {k: v for k, v in wanted.items() if json_safe(meta.get(k)) != json_safe(v)}
     if "specimen_kind" in changes or ("specimen_kind" in wanted and
                                       meta.get("specimen_kind_source") != "manifest"):
         changes.update(specimen_kind=wanted["specimen_kind"], specimen_kind_source="manifest")
@@ -414,7 +415,7 @@ def _run_all(tasks: list[SeriesTask], execution, summary: IngestSummary, databas
                 result = SeriesOutcome("rejected", task.series, str(result))
             elif isinstance(result, BaseException):
                 result = SeriesOutcome("rejected", task.series,
-                                       f"worker failed: {_first_line(result)}")
+                                       f"worker failed: {first_line(result)}")
             elif result.content is not None:  # the worker handed the record back: write it here
                 result = _write_returned(task, result)
             _record_outcome(result, summary, bar, on_outcome)
@@ -429,7 +430,7 @@ def _write_returned(task: SeriesTask, outcome: SeriesOutcome) -> SeriesOutcome:
     try:
         _store.write_record_file(Path(task.record_path), outcome.content)
     except Exception as exc:  # noqa: BLE001 - named and reported, the batch goes on
-        return SeriesOutcome("rejected", task.series, f"store failed: {_first_line(exc)}",
+        return SeriesOutcome("rejected", task.series, f"store failed: {first_line(exc)}",
                              outcome.warnings)
     outcome.content = None
     return outcome
@@ -594,7 +595,7 @@ def ingest_series(task: SeriesTask) -> SeriesOutcome:
             try:
                 _store.write_record_file(Path(task.record_path), content)
             except Exception as exc:  # noqa: BLE001 - named and reported, the batch goes on
-                raise StageFailed("store", _first_line(exc)) from None
+                raise StageFailed("store", first_line(exc)) from None
     except StageFailed as exc:
         return SeriesOutcome("rejected", task.series, str(exc), warnings, problems=exc.detail)
     handed_back = None if task.write_record else content
@@ -616,7 +617,7 @@ def _read(task: SeriesTask):
     except MemoryError:
         raise StageFailed("read", "out of memory") from None
     except Exception as exc:  # noqa: BLE001 - one bad series must not stop the batch
-        raise StageFailed("read", _first_line(exc)) from None
+        raise StageFailed("read", first_line(exc)) from None
 
 
 def _describe(task: SeriesTask, series) -> tuple[dict, dict, list[str]]:
@@ -637,7 +638,7 @@ def _describe(task: SeriesTask, series) -> tuple[dict, dict, list[str]]:
         meta = validate(meta, "subject", where=f"series {task.series}")
         source = scrub_header(series.header, salt=task.salt, subject_tags=series.subject_tags)
     except Exception as exc:  # noqa: BLE001 - named and reported, the batch goes on
-        raise StageFailed("metadata", _first_line(exc)) from None
+        raise StageFailed("metadata", first_line(exc)) from None
     return meta, source, warnings
 
 
@@ -690,9 +691,9 @@ def analyse_volume(volume, meta: dict, params: dict) -> Analysis:
                                      expected_tooth_types=meta.get("tooth_types"))
     fields.update(n_teeth=len(teeth), qc=quality.verdict, qc_reasons=list(quality.reasons))
     return Analysis(labels=seg.labels, instances=instances, segmentation=seg.to_record(),
-                    teeth=_json_safe(teeth), meshes=meshes,
-                    params={"segment": _json_safe(seg.params), "teeth": _json_safe(teeth_used),
-                            "mesh": _json_safe(mesh_used)},
+                    teeth=json_safe(teeth), meshes=meshes,
+                    params={"segment": json_safe(seg.params), "teeth": json_safe(teeth_used),
+                            "mesh": json_safe(mesh_used)},
                     quality=quality, fields=fields, costs=costs)
 
 
@@ -709,7 +710,7 @@ def _record_content(task: SeriesTask, series, meta: dict, source: dict,
                   "deidentification": DEIDENTIFICATION,
                   "series_uid_hash": task.record_id, "source": source}
     if analysis is not None:
-        provenance["qc"] = _json_safe(analysis.quality.measures)
+        provenance["qc"] = json_safe(analysis.quality.measures)
     if failure is not None:
         provenance["failed_stage"] = {"stage": failure.stage, "reason": failure.reason}
         # what the failed analysis would have used, so a re-run can start from it
@@ -798,7 +799,7 @@ def reanalyse_record(db, record_id: str, params: dict | None = None,
                                   **(analysis.params if analysis is not None else
                                      {k: params[k] for k in ("segment", "teeth", "mesh")})})
     if analysis is not None:
-        provenance["qc"] = _json_safe(analysis.quality.measures)
+        provenance["qc"] = json_safe(analysis.quality.measures)
     else:
         provenance["failed_stage"] = {"stage": failure.stage, "reason": failure.reason}
     g = record.geometry
@@ -860,7 +861,7 @@ class _stage:
     def __exit__(self, kind, exc, tb):
         if exc is None or isinstance(exc, (StageFailed, KeyboardInterrupt, SystemExit)):
             return False
-        reason = "out of memory" if isinstance(exc, MemoryError) else _first_line(exc)
+        reason = "out of memory" if isinstance(exc, MemoryError) else first_line(exc)
         raise StageFailed(self.name, reason) from None
 
 
@@ -905,10 +906,3 @@ def _peak_memory_mb() -> float:
     return round(peak / (1024.0 ** 2 if sys.platform == "darwin" else 1024.0), 1)
 
 
-def _first_line(exc: BaseException) -> str:
-    text = str(exc)
-    return text.splitlines()[0] if text else type(exc).__name__
-
-
-def _json_safe(obj):
-    return json.loads(json.dumps(obj, default=json_default))

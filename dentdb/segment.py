@@ -26,7 +26,6 @@ Pipeline of :func:`segment_volume`:
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,7 +34,7 @@ from scipy.stats import ncx2
 from skimage.segmentation import watershed
 
 from dentdb import labels as L
-from dentdb.params import json_default, stage_params
+from dentdb.params import json_safe, stage_params
 from dentdb.volume import Volume
 
 __all__ = [
@@ -140,7 +139,7 @@ class Segmentation:
             "log_likelihood": float(self.log_likelihood),
             "n_iter": int(self.n_iter),
             "converged": bool(self.converged),
-            "params": json.loads(json.dumps(self.params, default=json_default)),
+            "params": json_safe(self.params),
         }
 
 
