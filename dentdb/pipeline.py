@@ -353,11 +353,12 @@ def _apply_manifest_to_stored(database, stale: list, update: bool, summary: Inge
     catalogued fields that differ (``update``), or say that they differ."""
     differing = []
     for series, record_id, row in stale:
-        changes = _manifest_changes(database.record(record_id).meta, row, database.salt)
+        meta = database.record(record_id).meta
+        changes = _manifest_changes(meta, row, database.salt)
         if not changes:
             continue
         if update:
-            database.set_meta(record_id, {**database.record(record_id).meta, **changes})
+            database.set_meta(record_id, {**meta, **changes})
             summary.updated.append((series, record_id, sorted(changes)))
         else:
             differing.append(series)
