@@ -17,6 +17,7 @@ bracket (albedo 1, r = 1); ``radiance(cos_theta, r)`` the full expression.
 """
 from __future__ import annotations
 
+import abc
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,14 +51,15 @@ def oren_nayar_coefficients(sigma) -> tuple[float, float]:
 
 
 @dataclass(frozen=True)
-class Reflectance:
+class Reflectance(abc.ABC):
     """Base: a reflectance model with an albedo (a scalar, or an image of the rendered image's shape)."""
 
     albedo: float | np.ndarray = 1.0
     name = "reflectance"
 
-    def shading(self, cos_theta) -> np.ndarray:  # pragma: no cover - every model defines it
-        raise NotImplementedError
+    @abc.abstractmethod
+    def shading(self, cos_theta) -> np.ndarray:
+        """Radiance per unit albedo and irradiance at incidence cosine ``cos_theta`` (in [0, 1])."""
 
     def radiance(self, cos_theta, distance) -> np.ndarray:
         """``albedo * shading(cos_theta) / distance^2``; zero facing away (cos <= 0)."""
