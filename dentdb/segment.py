@@ -7,7 +7,8 @@ Pipeline of :func:`segment_volume`:
    fitted in milliseconds, independent of the number of voxels. Initialised by the exact optimal
    1-D k-means of the histogram (dynamic programming), so small bright classes (enamel) are not
    swallowed by the huge air class. The number of classes comes from the specimen kind, is given,
-   or is chosen by BIC; a metal class is added when the fit says so.
+   or is chosen by BIC. Metal is found first (the outlier far above every tissue, or a small class
+   well above the enamel) and the tissues are fitted to the gray values below it.
 2. Labels: maximum likelihood per voxel (``regularization="none"``) or HMRF-EM
    (``"mrf"``): ICM under a Potts prior on the 26-neighbourhood, alternated with re-estimation of
    the mixture from the MRF posteriors. Only voxels whose label *can* change (data margin below the
@@ -64,6 +65,9 @@ CLASS_SETS = {
     "head_ct": ("background", "soft_tissue", "trabecular_bone", "cortical_bone", "dentine", "enamel"),
 }
 
+#: Specimen kinds whose scan is mostly teeth (and their bone): enamel is one of the big classes.
+DENTAL_KINDS = ("teeth_on_wax", "bone_block", "jaw")
+
 DEFAULT_PARAMS = {
     "specimen_kind": "auto",  # picks the class set; "auto": inferred from the image
     # (infer_specimen_kind) unless class_names or n_classes are given; None: n_classes or BIC
@@ -75,6 +79,9 @@ DEFAULT_PARAMS = {
     "metal": "auto",  # True, False or "auto" (extra class kept when BIC and the gap say so)
     "metal_gap_ratio": 0.6,  # metal: top gap over the gray-value range of the tissues below it
     "metal_outlier_ratio": 2.0,  # ... and over the largest gap between neighbouring tissues
+    "metal_share_ratio": 0.05,  # or metal: a top class this small against the class below it ...
+    "metal_separation_sd": 6.0,  # ... and this many of that class's SDs above it
+    "fit_tail_voxels": 25,  # the brightest voxels, left out of the mixture fit
     "n_bins": 2048,
     "max_iter": 300,
     "tol": 1e-7,  # relative change of the histogram log-likelihood
@@ -360,36 +367,40 @@ def _checked_kind(kind: str) -> str:
     return kind
 
 
-def _select_mixture(centres, counts, p: dict, air_scale=None) -> tuple[dict, list[str], dict]:
+def _select_mixture(centres, counts, p: dict, air_level=None) -> tuple[dict, list[str], dict]:
     """Fit the mixture with the class set implied by ``p``; returns (fit, names, diagnostics).
 
-    With ``air_scale = (air, bright)`` (gray values of the field-of-view border and of the
-    brightest tissue) and a specimen kind, a fit that spends a second class on air (cupping, an
-    uneven air level) is refitted with one more class, up to ``extra_air_classes`` times, and the
-    classes at air level are all named background: naming by rank alone would shift every tissue
-    name by one.
+    With ``air_level`` (gray value of the field-of-view border) and a specimen kind, a fit that
+    spends a second class on air (cupping, an uneven air level) is refitted with one more class, up
+    to ``extra_air_classes`` times, and the classes at air level are all named background: naming
+    by rank alone would shift every tissue name by one.
     """
     diag: dict = {}
+    # a handful of extreme voxels (saturated detector pixels, streak peaks) would take a class of
+    # their own: the brightest ``fit_tail_voxels`` are left out of every fit (labelled all the same)
+    cum_top = np.cumsum(counts[::-1])[::-1]
+    counts = np.where(cum_top > p["fit_tail_voxels"], counts, 0.0)
 
-    def fitted(k):
+    def fitted(k, used):
         return fit_histogram_mixture(
-            centres, counts, k, partial_volume=p["partial_volume"], max_iter=p["max_iter"], tol=p["tol"]
+            centres, used, k, partial_volume=p["partial_volume"], max_iter=p["max_iter"], tol=p["tol"]
         )
 
-    absorb_air = p["specimen_kind"] is not None and p["class_names"] is None and air_scale is not None
+    absorb_air = p["specimen_kind"] is not None and p["class_names"] is None and air_level is not None
 
-    def with_air_classes(names, n_top):
-        """Fit ``names`` plus ``n_top`` classes above them; while the fit spends more classes on
-        air than the names have, refit with as many more (the tissues keep a class each)."""
+    def with_air_classes(names, used):
+        """Fit ``names`` to the histogram ``used``; while the fit spends more classes on air than
+        the names have, refit with as many more (the tissues keep a class each)."""
         n_air = 1
-        fit = fitted(len(names) + n_top)
+        fit = fitted(len(names), used)
+        bright = _bright_level(centres, used, air_level) if absorb_air else None
         for _ in range(int(p["extra_air_classes"]) if absorb_air else 0):
-            level = (fit["means"] - air_scale[0]) / max(air_scale[1] - air_scale[0], 1e-9)
+            level = (fit["means"] - air_level) / max(bright - air_level, 1e-9)
             at_air = max(1, int(np.sum(level < KIND_RULES["foreground_level"])))
             if at_air <= n_air:
                 break
             n_air = at_air
-            fit = fitted(len(names) - 1 + n_air + n_top)
+            fit = fitted(len(names) - 1 + n_air, used)
         return fit, ["background"] * n_air + names[1:]
 
     if p["class_names"] is not None:
@@ -418,30 +429,85 @@ def _select_mixture(centres, counts, p: dict, air_scale=None) -> tuple[dict, lis
             raise ValueError(f"params['class_names']: unknown class {name!r}; use dentdb.labels names")
     if "metal" in names:
         raise ValueError("params['class_names']: leave 'metal' out; it is controlled by params['metal']")
-    base_fit, base_names = with_air_classes(names, 0)
-    diag["air_classes"] = int(sum(n == "background" for n in base_names))
     # with fewer than three tissues there is no gap pattern to call an outlier against
-    if p["metal"] is False or (p["metal"] == "auto" and len(names) < 3):
-        return base_fit, base_names, diag
-    metal_fit, metal_names = with_air_classes(names, 1)
-    # metal = an outlier: the top class of the fit with a spare class stands further above the
-    # next than any two neighbouring tissues are apart (a spare class splitting a tissue does not)
-    # and stands above the brightest tissue by a good part of the whole tissue range
-    mu = metal_fit["means"]
-    steps = np.diff(mu)
-    outlier = steps[-1] / max(steps[:-1].max(), 1e-9) if len(steps) > 1 else 0.0
-    gap = steps[-1] / max(mu[-2] - mu[0], 1e-9) if len(steps) > 1 else 0.0
-    diag["metal_gap"] = float(gap)
-    diag["metal_outlier"] = float(outlier)
-    diag["metal_bic_gain"] = float(base_fit["bic"] - metal_fit["bic"])
-    has_metal = p["metal"] is True or (
-        gap > p["metal_gap_ratio"] and outlier > p["metal_outlier_ratio"] and metal_fit["bic"] < base_fit["bic"]
-    )
-    diag["metal_found"] = bool(has_metal)
-    if has_metal:
-        diag["air_classes"] = int(sum(n == "background" for n in metal_names))
-        return metal_fit, metal_names + ["metal"], diag
-    return base_fit, base_names, diag
+    metal = p["metal"] is True or (p["metal"] == "auto" and len(names) >= 3)
+    found = _found_metal(fitted(len(names), counts), fitted(len(names) + 1, counts), p, diag) if metal else None
+    used = counts if found is None else np.where(centres < found, counts, 0.0)
+    tissue_fit, tissue_names = with_air_classes(names, used)
+    diag["air_classes"] = int(sum(n == "background" for n in tissue_names))
+    if found is None:
+        return tissue_fit, tissue_names, diag
+    return _with_metal_class(tissue_fit, centres, counts, centres < found), tissue_names + ["metal"], diag
+
+
+def _found_metal(tissue_fit: dict, extra_fit: dict, p: dict, diag: dict) -> float | None:
+    """Gray value above which voxels are metal, or None when the scan has none.
+
+    Metal shows as the top class of a fit with one class more than the tissues or, when it took a
+    tissue's class, as the top class of the tissue fit itself (a gold crown or amalgam takes the
+    enamel's, and enamel and dentine share one). That class is metal when it is an outlier far
+    above every tissue, or when it is small and well separated: a titanium post is no outlier in
+    gray value (a third above enamel) but a small class many SDs above the one under it (this test
+    only where the teeth are the specimen, :data:`DENTAL_KINDS`). The
+    tissues are then fitted to the gray values below the returned level, so neither the metal nor
+    its blurred edge costs them a class, and the air/bright scale is measured without it.
+    """
+    tests = {"metal_gap": [], "metal_outlier": [], "metal_share": [], "metal_separation": []}
+    # where teeth are the specimen, enamel is a big class; in a head CT the teeth themselves are a
+    # small bright class over the skull and would pass for a post
+    dental = p["specimen_kind"] in DENTAL_KINDS
+    found = None
+    for source, fit in (("extra class", extra_fit), ("tissue fit", tissue_fit)):
+        mu, sd, w = _without_edge_classes(fit)
+        steps = np.diff(mu)
+        gap = float(steps[-1] / max(mu[-2] - mu[0], 1e-9)) if len(steps) > 1 else 0.0
+        outlier = float(steps[-1] / max(steps[:-1].max(), 1e-9)) if len(steps) > 1 else 0.0
+        share, separation = float(w[-1] / max(w[-2], 1e-12)), float(steps[-1] / sd[-2])
+        for key, value in zip(tests, (gap, outlier, share, separation)):
+            tests[key].append(value)
+        is_outlier = gap > p["metal_gap_ratio"] and outlier > p["metal_outlier_ratio"]
+        is_small = dental and share < p["metal_share_ratio"] and separation > p["metal_separation_sd"]
+        if found is None and (is_outlier or is_small or (p["metal"] is True and source == "extra class")):
+            # 4 SD above the brightest tissue, and at most half-way up to the metal
+            found = source, float(min(mu[-2] + 4.0 * sd[-2], 0.5 * (mu[-2] + mu[-1])))
+    # per fit tested (extra class, tissue fit)
+    diag.update(tests)
+    diag["metal_found"] = found is not None
+    if found is None:
+        return None
+    diag["metal_source"], diag["metal_threshold"] = found
+    return found[1]
+
+
+def _without_edge_classes(fit: dict, min_share: float = 5e-4):
+    """Means, SDs and weights of a fit without its tiny inner classes: those with fewer than
+    ``min_share`` of the voxels sit on the metal's blurred edge and are no tissue."""
+    mu, sd, w = fit["means"], np.sqrt(fit["variances"]), fit["weights"]
+    keep = w >= min_share
+    keep[[0, -1]] = True
+    return mu[keep], sd[keep], w[keep]
+
+
+def _with_metal_class(tissue_fit: dict, centres, counts, below) -> dict:
+    """The tissue mixture (fitted below the metal threshold) plus one Gaussian class for the voxels
+    above it, as one fit: weights over all voxels, log-likelihood and BIC of the joined model."""
+    n_tissue, n_metal = float(counts[below].sum()), float(counts[~below].sum())
+    c, x = counts[~below], centres[~below]
+    mean = float(c @ x / n_metal)
+    variance = max(float(c @ (x - mean) ** 2 / n_metal), float(centres[1] - centres[0]) ** 2)
+    share = n_metal / (n_tissue + n_metal)
+    ll_metal = float(c @ _log_gauss(x, [mean], [variance], [1.0])[0])
+    ll = tissue_fit["log_likelihood"] + ll_metal + n_tissue * np.log1p(-share) + n_metal * np.log(share)
+    k = len(tissue_fit["means"]) + 1
+    n_free = 3 * k - 1 + (k - 1) * (k - 2) // 2
+    return {
+        **tissue_fit,
+        "means": np.append(tissue_fit["means"], mean),
+        "variances": np.append(tissue_fit["variances"], variance),
+        "weights": np.append(tissue_fit["weights"] * (1.0 - share), share),
+        "log_likelihood": float(ll),
+        "bic": -2.0 * ll + n_free * np.log(n_tissue + n_metal),
+    }
 
 
 # --------------------------------------------------------------------------------------------------
@@ -640,7 +706,7 @@ def _split_hard_tissue(
 
     Their gray values overlap from scanner to scanner (they can be equal), so intensity order
     alone cannot tell them apart. Every bright (dentine- or cortical-class) voxel is flooded by a
-    marker-controlled watershed from the enamel (tooth) and from the bone: the deep trabecular
+    marker-controlled watershed from the enamel or metal (tooth) and from the bone: the deep trabecular
     bone and the cortex where it faces the outside more than ``cortex_crown_mm`` from enamel. The
     elevation is the inverted, lightly smoothed image plus ``gap_weight`` times the depth of narrow
     dark gaps (black top-hat: grey closing minus image over a box ``gap_mm`` wide). The inverted
@@ -651,7 +717,8 @@ def _split_hard_tissue(
     than ``pdl_level`` (half-way from dentine to the marrow) become PDL.
     """
     hard = np.isin(codes, (L.DENTINE, L.CORTICAL_BONE))
-    enamel = codes == L.ENAMEL
+    # the crown: enamel, or metal on or in a tooth (a gold crown has no enamel left to flood from)
+    enamel = np.isin(codes, (L.ENAMEL, L.METAL))
     trabecular = codes == L.TRABECULAR_BONE
     if not (hard.any() and enamel.any() and trabecular.any()):
         return 0
@@ -988,7 +1055,7 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
         p["specimen_kind"] = None if inferred is None else inferred.kind
         # how the kind was chosen shapes every label: recorded with the evidence
         p["specimen_kind_inferred"] = None if inferred is None else {"kind": inferred.kind, **inferred.evidence}
-    fit, names, diag = _select_mixture(centres, counts, p, _air_and_bright(y))
+    fit, names, diag = _select_mixture(centres, counts, p, _air_level(y))
     means, variances, weights = fit["means"], fit["variances"], fit["weights"]
     n_classes = len(names)
     cost = _cost_table(centres, means, variances, weights)
@@ -1132,11 +1199,27 @@ def _coarse(volume) -> tuple[np.ndarray, np.ndarray]:
     return blocks.mean(axis=(1, 3, 5)), spacing * step
 
 
+def _air_level(y: np.ndarray) -> float:
+    """Gray value of air: the median of the field-of-view border."""
+    border = np.concatenate([y[[0, -1]].ravel(), y[:, [0, -1]].ravel(), y[:, :, [0, -1]].ravel()])
+    return float(np.median(border))
+
+
+def _bright_level(centres: np.ndarray, counts: np.ndarray, air: float) -> float:
+    """The brightest tissue's gray value from a histogram, as :func:`_air_and_bright` measures it."""
+    cum = np.cumsum(counts)
+    top = float(centres[np.searchsorted(cum, 0.999 * cum[-1])])
+    rough = np.where(centres > air + 0.1 * (top - air), counts, 0.0)
+    if top <= air or not rough.any():
+        return top
+    cum = np.cumsum(rough)
+    return float(centres[np.searchsorted(cum, 0.97 * cum[-1])])
+
+
 def _air_and_bright(y: np.ndarray) -> tuple[float, float]:
     """Air (median of the field-of-view border) and brightest tissue (97th percentile of what is
     clearly above air; a small metal outlier does not move it) gray values of a scan."""
-    border = np.concatenate([y[[0, -1]].ravel(), y[:, [0, -1]].ravel(), y[:, :, [0, -1]].ravel()])
-    air = float(np.median(border))
+    air = _air_level(y)
     sample = y[::2, ::2, ::2] if y.size > 8_000_000 else y
     top = float(np.percentile(sample, 99.9))
     if top <= air:

@@ -56,7 +56,7 @@ def test_dice_on_default_specimens(seed):
     assert 0.165 <= seg.params["diagnostics"]["psf_sigma_mm_used"] <= 0.19
     assert got["base"] >= 0.99, got
     diag = seg.params["diagnostics"]
-    assert not diag["metal_found"] and diag["metal_gap"] < 0.5 and diag["metal_outlier"] < 1.0
+    assert not diag["metal_found"] and max(diag["metal_gap"]) < 0.5 and max(diag["metal_outlier"]) < 1.0
     assert seg.converged and list(seg.class_codes) == [L.BACKGROUND, L.BASE, L.DENTINE, L.ENAMEL]
     # class means are fitted per scan: they land on the specimen's drawn intensities
     for name in ("background", "base", "dentine", "enamel"):
@@ -105,7 +105,7 @@ def test_metal_restoration_is_its_own_class():
     # measured: metal 0.970, enamel 0.959 (streaks), dentine 0.981, pulp 0.952
     assert got["metal"] >= 0.95, got
     assert got["enamel"] >= 0.95 and got["dentine"] >= 0.97 and got["pulp"] >= 0.94, got
-    assert seg.params["diagnostics"]["metal_gap"] > 1.0
+    assert max(seg.params["diagnostics"]["metal_gap"]) > 1.0
     # the edge spread is measured away from the streaked metal edges
     assert 0.165 <= seg.params["diagnostics"]["psf_sigma_mm_used"] <= 0.19
 

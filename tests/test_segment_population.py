@@ -64,6 +64,21 @@ def test_metal_restoration_in_a_bone_block():
     assert len(teeth) == 3
 
 
+@pytest.mark.parametrize("metal", ["gold_crown", "titanium_post"])
+def test_crown_and_post_in_a_bone_block(metal):
+    """Once: enamel 0.000, metal 0.000 (gold: dentine 0.334, bone 0.883; titanium: dentine 0.176):
+    the gold took the enamel's class, and the post, only a third brighter than enamel, took a class
+    of its own among the tissues."""
+    sp, seg, teeth, report = analysed("bone_block", 530, spacing=(0.3, 0.3, 0.3), metal=metal)
+    assert seg.params["diagnostics"]["metal_found"] and seg.class_codes[-1] == L.METAL
+    got = scores(seg.labels, sp.labels)
+    # measured: gold enamel 0.968, dentine 0.941, pulp 0.939, bone 0.971, metal 0.979;
+    # titanium 0.977 / 0.948 / 0.947 / 0.971, metal 0.911
+    assert got["enamel"] >= 0.95 and got["dentine"] >= 0.93 and got["pulp"] >= 0.92, got
+    assert got["bone"] >= 0.96 and got["metal"] >= 0.89, got
+    assert len(teeth) == 3 and report.verdict == "pass", report.reasons
+
+
 @pytest.mark.parametrize("kind, seed", [("teeth_on_wax", 510), ("bone_block", 511)])
 def test_randomised_scanner_from_the_image_alone(kind, seed):
     """Gain, offset, storage type, noise, cupping, voxels, metal and tooth types all drawn."""
