@@ -167,13 +167,17 @@ def box_surface(lo, hi, rings: list[np.ndarray], size: float) -> tuple[np.ndarra
 
 
 def mesh_volumes(nodes: np.ndarray, surfaces: list[np.ndarray], volumes: list[list[list[int]]],
-                 size: float) -> tuple[np.ndarray, list[np.ndarray]]:
+                 size: float, graded_from: list[int] | None = None,
+                 fine_size: float | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
     """gmsh 3D Delaunay (+ Netgen optimisation) of discrete volumes bounded by shared triangulations.
 
     nodes: all boundary nodes (global ids = row index); surfaces: triangle arrays (global ids);
     volumes: per volume, its surface loops (outer first, then cavities), each a list of surface
-    indices. Returns (new_nodes, tets per volume) with tets in global ids (new interior nodes
-    appended after `nodes`).
+    indices; size: the largest element size. Without `graded_from`, interior sizes follow the
+    boundary triangles'. With it (surface indices), the size is `fine_size` within `fine_size`
+    of those surfaces and grows linearly to `size` at 4 `fine_size` from them. Returns
+    (new_nodes, tets per volume) with tets in global ids (new interior nodes appended after
+    `nodes`).
     """
     gmsh = gmsh_session()
     try:
@@ -187,6 +191,17 @@ def mesh_volumes(nodes: np.ndarray, surfaces: list[np.ndarray], volumes: list[li
             tags = [gmsh.model.geo.addSurfaceLoop([b + 1 for b in loop]) for loop in loops]
             gmsh.model.geo.addVolume(tags, v)
         gmsh.model.geo.synchronize()
+        if graded_from is not None:
+            field = gmsh.model.mesh.field
+            distance = field.add("Distance")
+            field.setNumbers(distance, "SurfacesList", [s + 1 for s in graded_from])
+            threshold = field.add("Threshold")
+            for name, value in (("InField", distance), ("SizeMin", fine_size), ("SizeMax", size),
+                                ("DistMin", fine_size), ("DistMax", 4.0 * fine_size)):
+                field.setNumber(threshold, name, value)
+            field.setAsBackgroundMesh(threshold)
+            # the field alone sets the interior sizes (else the fine boundary's spread inwards)
+            gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
         for name, value in (("Mesh.MeshSizeMax", size), ("Mesh.Algorithm3D", 1), ("Mesh.Optimize", 1),
                             ("Mesh.OptimizeThreshold", 0.3), ("Mesh.OptimizeNetgen", 1)):
             gmsh.option.setNumber(name, value)

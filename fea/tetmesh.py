@@ -18,7 +18,9 @@ Tooth models (`tooth_model_mesh`, input `fea.surfaces.ToothSurfaces`) are built 
 4. The bone block (box around the roots, top face at the crest with one hole per tooth) is
    triangulated by gmsh (plane surfaces, hole boundary = the PDL's outer ring, kept exactly).
 5. gmsh's 3D Delaunay mesher fills the discrete volumes bounded by these shared triangulations
-   (tooth, optional pulp, bone), so all interfaces share nodes by construction.
+   (tooth, optional pulp, bone), so all interfaces share nodes by construction; element sizes
+   grow from the surface size to the bone size over three elements away from the tooth's
+   surfaces (`graded`), since the stiff tooth's interior needs no surface resolution.
 6. Enamel and dentine are assigned per tooth element from the enamel inside test at the element
    centroid (the enamel-dentine junction therefore follows element faces; both are stiff
    and it is not a boundary of the gmsh volumes); the cortical shell likewise by distance to
@@ -47,7 +49,7 @@ from .surfaces import ToothSurfaces, phantom_pair, phantom_surfaces, record_surf
 
 __all__ = ["MeshingError", "REGIONS", "ToothMesh", "ToothSurfaces", "elevate_to_tet10", "orient_positive",
            "phantom_pair", "phantom_surfaces", "prism_tets", "record_surfaces", "split_at_plane",
-           "structured_box", "tooth_model_mesh"]
+           "structured_box", "tooth_model_mesh", "tooth_size"]
 
 # Kuhn subdivision of the unit cube (corner index = i + 2j + 4k) into six tets along the main
 # diagonal 0-7; every cube is cut the same way, so neighbouring cubes share face diagonals.
@@ -260,10 +262,26 @@ class ToothMesh:
     quality: dict
 
 
+def tooth_size(teeth, triangles: int = 2300) -> float:
+    """The element size (mm, to 0.05 mm) that covers the teeth's outer surfaces (one or a list of
+    `ToothSurfaces`) with about `triangles` isotropic triangles: 0.6 mm for the phantom
+    mandibular premolar, 0.8 mm for the phantom molar.
+
+    Why scaled to the tooth: every tooth then gets about the same number of surface (and PDL)
+    nodes, which is what FEBio's skyline solver pays for (its work grows with the square of the
+    nodes in a cross-section); a molar at the premolar's 0.6 mm has twice the equations and
+    six times the factorisation work.
+    """
+    teeth = [teeth] if isinstance(teeth, ToothSurfaces) else list(teeth)
+    area = sum(float(t.outer.area) for t in teeth)
+    return round(np.sqrt(area / (triangles * np.sqrt(3) / 4)) / 0.05) * 0.05
+
+
 def tooth_model_mesh(teeth, *, size: float = 0.6, pdl_thickness: float = 0.25, pdl_layers: int = 2,
                      crest_depth: float = 1.5, bone_margin: float = 2.5, bone_below_apex: float = 2.0,
-                     bone_size: float | None = None, pulp: str = "void", cortical_thickness: float | None = None,
-                     normal_smoothing: int = 4, frame: np.ndarray | None = None, strict: bool = False,
+                     bone_size: float | None = None, graded: bool = True, pulp: str = "void",
+                     cortical_thickness: float | None = None, normal_smoothing: int = 4,
+                     frame: np.ndarray | None = None, strict: bool = False,
                      progress=None) -> ToothMesh:
     """Mesh teeth (`ToothSurfaces`, one or a list in a common frame) with PDL and bone.
 
@@ -275,6 +293,10 @@ def tooth_model_mesh(teeth, *, size: float = 0.6, pdl_thickness: float = 0.25, p
         below it.
     bone_margin, bone_below_apex : bone block extent beyond the PDL sideways and below (mm).
     bone_size : element size on the bone block faces and inside (default 2 * size).
+    graded : element sizes grow from `size` at the tooth's surfaces (crown, root, PDL, pulp) to
+        `bone_size` over three elements into the tooth and the bone (the stiff tooth's interior
+        needs no surface resolution, and FEBio's skyline solver pays for every node of a
+        cross-section); False keeps `size` throughout the tooth.
     pulp : "void" (a cavity), "region" (its own material) or "dentine" (filled as dentine); when
         the pulp cannot be meshed, the model is meshed with the pulp filled and
         ``params["pulp_fallback"]`` says why, unless `strict`.
@@ -289,7 +311,7 @@ def tooth_model_mesh(teeth, *, size: float = 0.6, pdl_thickness: float = 0.25, p
     See the module docstring for the route and why it was chosen.
     """
     args = dict(size=size, pdl_thickness=pdl_thickness, pdl_layers=pdl_layers, crest_depth=crest_depth,
-                bone_margin=bone_margin, bone_below_apex=bone_below_apex, bone_size=bone_size,
+                bone_margin=bone_margin, bone_below_apex=bone_below_apex, bone_size=bone_size, graded=graded,
                 cortical_thickness=cortical_thickness, normal_smoothing=normal_smoothing, frame=frame,
                 progress=progress or (lambda stage: None))
     teeth = [teeth] if isinstance(teeth, ToothSurfaces) else list(teeth)
@@ -462,7 +484,7 @@ def _regions(nodes, kinds, vol_tets, teeth, lo, hi, cortical_thickness):
 
 
 def _mesh_teeth(teeth, *, size, pdl_thickness, pdl_layers, crest_depth, bone_margin, bone_below_apex, bone_size,
-                pulp, cortical_thickness, normal_smoothing, frame, progress) -> ToothMesh:
+                graded, pulp, cortical_thickness, normal_smoothing, frame, progress) -> ToothMesh:
     t_start = time.perf_counter()
     if pulp not in ("void", "region", "dentine"):
         raise ValueError(f"pulp={pulp!r}: expected 'void', 'region' or 'dentine'")
@@ -482,7 +504,9 @@ def _mesh_teeth(teeth, *, size, pdl_thickness, pdl_layers, crest_depth, bone_mar
     t0 = time.perf_counter()
     lo, hi = _add_bone(boundary, parts, z_crest, bone_margin, bone_below_apex, bone_size)
     boundary_nodes = boundary.nodes()
-    new_nodes, vol_tets = mesh_volumes(boundary_nodes, boundary.surfaces, boundary.volumes, bone_size)
+    block = len(boundary.surfaces) - 1  # the bone block's outer faces, meshed at bone_size
+    new_nodes, vol_tets = mesh_volumes(boundary_nodes, boundary.surfaces, boundary.volumes, bone_size,
+                                       graded_from=list(range(block)) if graded else None, fine_size=size)
     nodes = np.vstack([boundary_nodes, new_nodes])
     timing["volume_mesh_s"] = round(time.perf_counter() - t0, 3)
     tets, region, tooth_of = _regions(nodes, boundary.kinds, vol_tets, teeth, lo, hi, cortical_thickness)
@@ -499,7 +523,7 @@ def _mesh_teeth(teeth, *, size, pdl_thickness, pdl_layers, crest_depth, bone_mar
     params = {"mesher": f"gmsh {gmsh_version()} (surface remeshing, discrete-volume Delaunay) + prism-layer PDL",
               "size_mm": size, "pdl_thickness_mm": pdl_thickness, "pdl_layers": pdl_layers,
               "crest_depth_mm": crest_depth, "crest_z_mm": float(z_crest), "bone_margin_mm": bone_margin,
-              "bone_below_apex_mm": bone_below_apex, "bone_size_mm": bone_size, "pulp": pulp,
+              "bone_below_apex_mm": bone_below_apex, "bone_size_mm": bone_size, "graded": graded, "pulp": pulp,
               "cortical_thickness_mm": cortical_thickness, "normal_smoothing": normal_smoothing,
               "bone_box_mm": [lo.tolist(), hi.tolist()], "teeth": [t.name for t in teeth],
               "sources": [t.source for t in teeth],

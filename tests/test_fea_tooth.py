@@ -12,7 +12,7 @@ from fea.materials import load_materials
 from fea.model import boundary_facets
 from fea.quality import check_valid
 from fea.solve import rigid_root_estimate, solve_linear
-from fea.tetmesh import REGIONS, phantom_surfaces, tooth_model_mesh
+from fea.tetmesh import REGIONS, phantom_surfaces, tooth_model_mesh, tooth_size
 
 TOOTH = "mandibular_premolar"
 
@@ -334,3 +334,24 @@ def test_pdl_stress_png_and_results_vtu(tipping, tooth, tmp_path):
     assert np.allclose(vtu.point_data["displacement"], sol.displacement)
     assert np.allclose(vtu.cell_data["hydrostatic"][0], sol.stress[:, :3].mean(axis=1))
     assert np.allclose(vtu.cell_data["principal"][0], sol.principal)
+
+
+def test_element_size_scales_with_the_tooth():
+    # the same number of surface triangles for every tooth: 0.6 mm premolar, 0.8 mm molar
+    assert tooth_size(phantom_surfaces("mandibular_premolar")) == pytest.approx(0.6)
+    assert tooth_size(phantom_surfaces("mandibular_molar")) == pytest.approx(0.8)
+    pair = [phantom_surfaces("mandibular_premolar")] * 2
+    assert tooth_size(pair) == pytest.approx(0.85)  # twice the area: sqrt(2) x 0.6
+
+
+def test_graded_interior_keeps_the_surfaces_and_the_pdl_and_drops_interior_nodes(tooth):
+    uniform = tooth_model_mesh(phantom_surfaces(TOOTH, voxel_mm=0.3), size=1.0, graded=False)
+    assert tooth.params["graded"] and not uniform.params["graded"]
+    pdl = REGIONS.index("pdl")
+    # the surfaces are meshed before the volumes: the same root surface and PDL prisms
+    assert np.array_equal(tooth.tets[tooth.region == pdl], uniform.tets[uniform.region == pdl])
+    assert [len(n) for n in tooth.root_nodes] == [len(n) for n in uniform.root_nodes]
+    tooth_regions = np.isin(tooth.region, [REGIONS.index("enamel"), REGIONS.index("dentine")])
+    uniform_regions = np.isin(uniform.region, [REGIONS.index("enamel"), REGIONS.index("dentine")])
+    assert tooth_regions.sum() < 0.8 * uniform_regions.sum()
+    check_valid(tooth.quality, min_dihedral_deg=3.0, min_layers=2)
