@@ -20,13 +20,21 @@ import numpy as np
 from dentdb.cli import DB_PATH
 
 from .febio import FebFormatError, read_feb, write_feb, write_vtu
-from .loads import build_model, parse_load
+from .loads import build_model, parse_load, ramp
 from .materials import REGIONS, load_materials
 from .model import InvalidModel
 from .quality import check_valid
-from .results import ResultsError, febio_log_facts, read_febio_results, store_results, write_pdl_png, write_results_vtu
-from .solve import FEBioNotInstalled, SolverFailed, compare, find_febio, run_febio, solve_linear, summarize
-from .tetmesh import MeshingError, phantom_pair, phantom_surfaces, record_surfaces, tooth_model_mesh
+from .results import (
+    ResultsError,
+    febio_log_facts,
+    linear_check,
+    read_febio_results,
+    store_results,
+    write_pdl_png,
+    write_results_vtu,
+)
+from .solve import FEBioNotInstalled, SolverFailed, find_febio, run_febio, solve_linear, summarize
+from .tetmesh import MeshingError, phantom_pair, phantom_surfaces, record_surfaces, tooth_model_mesh, tooth_size
 
 
 @contextlib.contextmanager
@@ -92,7 +100,17 @@ def fea():
     show_default=True,
     help="1 = tet4, 2 = tet10 (tet4 locks in the near-incompressible PDL).",
 )
-@click.option("--size", type=float, default=0.6, show_default=True, help="Element size on the tooth surface (mm).")
+@click.option(
+    "--size",
+    default="auto",
+    show_default=True,
+    help="Element size on the tooth surface (mm), or auto: scaled to the tooth (fea.tetmesh.tooth_size).",
+)
+@click.option(
+    "--uniform",
+    is_flag=True,
+    help="Keep the surface element size throughout the tooth (default: coarser inside the tooth and bone).",
+)
 @click.option("--pdl-thickness", type=float, default=0.25, show_default=True, help="PDL thickness (mm).")
 @click.option("--pdl-layers", type=int, default=2, show_default=True, help="Element layers across the PDL (>= 2).")
 @click.option("--pulp", type=click.Choice(["void", "region", "dentine"]), default="void", show_default=True)
@@ -110,6 +128,13 @@ def fea():
     default=1,
     show_default=True,
     help="FEBio load steps (1: linear small strain needs no ramp; more ramp the load, e.g. for contact).",
+)
+@click.option(
+    "--linear-check",
+    type=float,
+    default=None,
+    help="First step to this load fraction (e.g. 0.01), where fea solve --check compares FEBio's "
+    "finite-deformation solid with our linear solve; the full load follows.",
 )
 @click.option(
     "--allow-gap", is_flag=True, help="Contact: accept a push that does not close the gap (teeth never touch)."
@@ -130,12 +155,14 @@ def export(
     override,
     order,
     size,
+    uniform,
     pdl_thickness,
     pdl_layers,
     pulp,
     cortical,
     min_dihedral,
     steps,
+    linear_check,
     allow_gap,
     strict,
     out,
@@ -149,8 +176,17 @@ def export(
         _bad_input(str(exc))
     if pdl_layers < 2:
         _bad_input(f"--pdl-layers {pdl_layers}: at least two element layers across the PDL are required")
-    if steps < 1:
-        _bad_input(f"--steps {steps}: at least one load step is required")
+    try:
+        fractions = ramp(steps, linear_check)
+    except ValueError as exc:
+        _bad_input(f"--steps {steps} --linear-check {linear_check}: {exc}")
+    if size != "auto":
+        try:
+            size = float(size)
+        except ValueError:
+            _bad_input(f"--size {size}: expected a size in mm or auto")
+        if not size > 0:
+            _bad_input(f"--size {size}: expected a positive size in mm")
     frame = None
     if phantom_type:
         try:
@@ -181,7 +217,8 @@ def export(
         with _stage_bar("meshing", total=len(teeth) + 2) as advance:
             tm = tooth_model_mesh(
                 teeth,
-                size=size,
+                size=tooth_size(teeth) if size == "auto" else size,
+                graded=not uniform,
                 pdl_thickness=pdl_thickness,
                 pdl_layers=pdl_layers,
                 pulp=pulp,
@@ -197,7 +234,7 @@ def export(
         click.echo(f"warning: {tm.params['pulp_fallback']} (--strict makes this an error)", err=True)
     out = Path(out)
     try:
-        model = build_model(tm, mats, load, order=int(order), stem=out.stem, time_steps=steps)
+        model = build_model(tm, mats, load, order=int(order), stem=out.stem, load_fractions=fractions)
     except ValueError as exc:
         _fail(str(exc))
     model.params["source"] = source
@@ -313,19 +350,47 @@ def solve(feb, check, febio_exe, timeout, quiet):
         ((name, summary),) = summaries.items()
         click.echo(json.dumps(summary, indent=1))
     else:
-        summaries["difference"] = compare(model, solutions["check"], solutions["febio"])
+        try:
+            checked = linear_check(feb, model, solutions["check"])
+        except ResultsError as exc:
+            _fail(str(exc))
+        summaries["difference"] = checked["linear"]
+        summaries["difference"]["load_fraction"] = checked["load_fraction"]
+        summaries["finite_deformation_departure"] = checked["full_load"]
         click.echo(json.dumps(summaries, indent=1))
     for name, summary in summaries.items():
-        if name != "difference":
+        if name in ("check", "febio"):
             _echo_headline("FEBio" if name == "febio" else "our solve", summary)
     if "difference" in summaries:
-        worst = summaries["difference"]["largest"]
-        click.echo(
-            f"FEBio vs our solve: largest difference {100 * worst['relative_difference']:.2f} % "
-            f"({worst['what']}); displacement {100 * summaries['difference']['displacement_difference_rel']:.3f} %"
-        )
+        _echo_difference(summaries["difference"], summaries["finite_deformation_departure"])
     if check:
         click.echo(f"wrote {check_vtu}")
+
+
+def _echo_difference(linear: dict, full_load: dict) -> None:
+    """The check's verdict: FEBio vs our solve where linear theory holds (a ramp's small first
+    step scaled to the full load, or the full load itself), and FEBio's finite-deformation
+    departure from linear at the full load, flagged when it exceeds 1 %."""
+    f = linear["load_fraction"]
+    where = f"at {100 * f:g} % of the load, scaled to the full load" if f else "at the full load"
+    worst = linear["largest"]
+    click.echo(
+        f"FEBio vs our solve {where}: largest difference {100 * worst['relative_difference']:.2f} % "
+        f"({worst['what']}); displacement {100 * linear['displacement_difference_rel']:.3f} %"
+    )
+    if f:
+        big = full_load["largest"]
+        flag = "LARGE DEFORMATION: " if big["relative_difference"] > 0.01 else ""
+        click.echo(
+            f"{flag}FEBio's finite-deformation answer at the full load departs from linear theory by "
+            f"{100 * big['relative_difference']:.2f} % ({big['what']}); displacement "
+            f"{100 * full_load['displacement_difference_rel']:.3f} %"
+        )
+    elif worst["relative_difference"] > 0.01:
+        click.echo(
+            "the deck has no small first load step, so this difference may be FEBio's finite deformation rather "
+            "than a disagreement: export with --linear-check 0.01 to tell them apart"
+        )
 
 
 def _echo_headline(solver: str, summary: dict) -> None:

@@ -1,19 +1,21 @@
 """FEBio 4.0 `.feb` writer and reader for `fea.model.FEModel`, logfile reader, VTU export.
 
 The writer produces `<febio_spec version="4.0">` with the sections in the order FEBio Studio
-writes them: Module (solid), Control (static, `time_steps` steps, `<solver type="solid">` with
-`<optimize_bw>1</optimize_bw>`), Material, Mesh (Nodes in reverse Cuthill-McKee order, one
-Elements block per part, NodeSet, ElementSet, Surface, SurfacePair), MeshDomains (one
-SolidDomain per part, `mat=` the material's name), Boundary (`zero displacement`), Loads
-(`surface_load` traction / pressure, `nodal_load` nodal_force, all scaled by load controller 1),
-Contact (`sliding-elastic`), LoadData (a linear ramp 0 -> 1), Output (plotfile variables and
-the logfiles `fea.results` reads). The FEBio 4 reader is strict (an unknown tag or attribute is
-an error) and checks no connectivity, so `write_feb` calls `fea.model.validate` first and
-refuses an inconsistent model.
+writes them: Module (solid), Control (static, one time step per load fraction, `<solver
+type="solid">` with `<optimize_bw>0</optimize_bw>` and, for a ramp without contact,
+`<reform_each_time_step>0</reform_each_time_step>`), Material, Mesh (Nodes in the order of
+`fea.model.profile_order`, one Elements block per part, NodeSet, ElementSet, Surface,
+SurfacePair), MeshDomains (one SolidDomain per part, `mat=` the material's name), Boundary
+(`zero displacement`), Loads (`surface_load` traction / pressure, `nodal_load` nodal_force, all
+scaled by load controller 1), Contact (`sliding-elastic`), LoadData (the ramp: 0 at t = 0, the
+model's `load_fractions` at the end of the steps, t = 1 at the last), Output (plotfile
+variables and the logfiles `fea.results` reads). The FEBio 4 reader is strict (an unknown tag or
+attribute is an error) and checks no connectivity, so `write_feb` calls `fea.model.validate`
+first and refuses an inconsistent model.
 
-One step, bandwidth optimisation and the RCM numbering keep FEBio fast with its skyline solver
-(every build without MKL): its cost grows with the stiffness matrix's profile, and a tooth deck
-in the mesher's node order may not finish its first factorisation for many minutes.
+The node order and one factorisation per run keep FEBio fast with its skyline solver (every
+build without MKL): its cost grows with the square of the stiffness matrix's column heights, and
+a tooth deck in the mesher's node order may not finish its first factorisation for many minutes.
 
 Units are mm, N, MPa (written into the header comment). Lists are comma-separated (FEBio
 silently drops space-separated set members). The parameters that produced the model are kept in
@@ -48,6 +50,7 @@ from .model import (
     NodalLoad,
     Part,
     SurfaceLoad,
+    profile_order,
     rcm_order,
     renumber_nodes,
     validate,
@@ -91,13 +94,14 @@ def default_logs(stem: str) -> list[LogEntry]:
     ]
 
 
-def feb_text(model: FEModel, node_order: str = "rcm", optimize_bw: bool = True) -> str:
+def feb_text(model: FEModel, node_order: str = "profile", optimize_bw: bool = False) -> str:
     """The .feb document for a validated model (see `write_feb`)."""
     validate(model)
-    if node_order == "rcm":
-        model = renumber_nodes(model, rcm_order(model))
+    orders = {"profile": profile_order, "rcm": rcm_order}
+    if node_order in orders:
+        model = renumber_nodes(model, orders[node_order](model))
     elif node_order != "given":
-        raise ValueError(f"node_order={node_order!r}: expected 'rcm' or 'given'")
+        raise ValueError(f"node_order={node_order!r}: expected 'profile', 'rcm' or 'given'")
     from dentdb import __version__
 
     params = json.dumps(model.params, sort_keys=True, default=str).replace("--", "\\u002d\\u002d")
@@ -117,7 +121,7 @@ def feb_text(model: FEModel, node_order: str = "rcm", optimize_bw: bool = True) 
         '\t\t<load_controller id="1" name="ramp" type="loadcurve">',
         "\t\t\t<interpolate>LINEAR</interpolate>",
         "\t\t\t<extend>CONSTANT</extend>",
-        "\t\t\t<points><pt>0,0</pt><pt>1,1</pt></points>",
+        "\t\t\t<points>" + "".join(f"<pt>{_num(t)},{_num(f)}</pt>" for t, f in _load_points(model)) + "</points>",
         "\t\t</load_controller>",
         "\t</LoadData>",
     ]
@@ -125,10 +129,23 @@ def feb_text(model: FEModel, node_order: str = "rcm", optimize_bw: bool = True) 
     return "\n".join(out)
 
 
+def _load_points(model: FEModel) -> list[tuple[float, float]]:
+    """(time, load factor) of the ramp: 0 at t = 0, `load_fractions[k]` at the end of step k."""
+    n = model.time_steps
+    return [(0.0, 0.0)] + [((k + 1) / n, float(f)) for k, f in enumerate(model.load_fractions)]
+
+
 def _control(model: FEModel, optimize_bw: bool) -> list[str]:
-    # optimize_bw: without it FEBio's skyline solver (every build without MKL) factorises the
-    # stiffness in the given node order and a tooth model takes many minutes instead of seconds.
-    solver = ['\t\t<solver type="solid">', f"\t\t\t<optimize_bw>{int(optimize_bw)}</optimize_bw>", "\t\t</solver>"]
+    # optimize_bw off by default: FEBio's own renumbering would replace the writer's node order,
+    # which gives its skyline solver a smaller profile (fea.model.profile_order).
+    solver = ['\t\t<solver type="solid">', f"\t\t\t<optimize_bw>{int(optimize_bw)}</optimize_bw>"]
+    if model.time_steps > 1 and not model.contacts:
+        # a factorisation is nearly all of a skyline run's time: later steps start from the
+        # first step's stiffness and FEBio's quasi-Newton updates (it refactorises when they
+        # stop converging); with contact the stiffness changes as crowns touch, so each step
+        # reforms it (FEBio's default)
+        solver.append("\t\t\t<reform_each_time_step>0</reform_each_time_step>")
+    solver.append("\t\t</solver>")
     return (
         [
             "\t<Control>",
@@ -252,16 +269,17 @@ def _output(model: FEModel) -> list[str]:
     return out + ["\t</Output>"]
 
 
-def write_feb(model: FEModel, path: str | Path, node_order: str = "rcm", optimize_bw: bool = True) -> Path:
+def write_feb(model: FEModel, path: str | Path, node_order: str = "profile", optimize_bw: bool = False) -> Path:
     """Validate `model` and write it as an FEBio 4.0 deck; returns the path.
 
     Parameters
     ----------
-    node_order : "rcm" (default) writes the nodes in reverse Cuthill-McKee order
-        (`fea.model.rcm_order`), "given" in the model's order. The deck read back with
-        `read_feb` has the written numbering.
-    optimize_bw : write FEBio's ``<optimize_bw>1</optimize_bw>`` solver option (FEBio reorders
-        the equations itself as well).
+    node_order : "profile" (default) writes the nodes in the order that makes FEBio's skyline
+        factorisation cheapest (`fea.model.profile_order`), "rcm" in reverse Cuthill-McKee
+        order, "given" in the model's order. The deck read back with `read_feb` has the
+        written numbering.
+    optimize_bw : write FEBio's ``<optimize_bw>1</optimize_bw>``, so that FEBio renumbers the
+        equations itself (by its level-structure algorithm) instead of keeping the deck's order.
 
     Raises `fea.model.InvalidModel` (naming the offending set, element or facet) and writes
     nothing when the model is inconsistent.
@@ -359,6 +377,7 @@ def _model_from_root(root: ET.Element, path: Path) -> FEModel:
     nodes, parts, node_sets, element_sets, surfaces = _read_mesh(mesh)
     _read_domains(_child(root, "MeshDomains", "febio_spec"), parts)
     surface_loads, nodal_loads = _read_loads(root.find("Loads"))
+    load_fractions = _read_load_fractions(_child(root, "LoadData", "febio_spec"), time_steps)
     return FEModel(
         nodes=nodes,
         materials=materials,
@@ -371,7 +390,7 @@ def _model_from_root(root: ET.Element, path: Path) -> FEModel:
         nodal_loads=nodal_loads,
         logs=_read_logs(root.find("Output")),
         contacts=_read_contacts(root.find("Contact"), mesh),
-        time_steps=time_steps,
+        load_fractions=load_fractions,
         title=title,
         params=params,
     )
@@ -399,8 +418,21 @@ def _read_control(control: ET.Element) -> int:
     solver = _child(control, "solver", "Control")
     if solver.get("type") != "solid":
         raise FebFormatError('Control needs <solver type="solid"/>')
-    _expect(solver, {"optimize_bw"}, "solver")
+    _expect(solver, {"optimize_bw", "reform_each_time_step"}, "solver")
     return _number(_child(control, "time_steps", "Control").text, "time_steps", int)
+
+
+def _read_load_fractions(load_data: ET.Element, time_steps: int) -> tuple[float, ...]:
+    """The load factor at the end of each time step, from the ramp `feb_text` writes."""
+    _expect(load_data, {"load_controller"}, "LoadData")
+    curve = _child(load_data, "load_controller", "LoadData")
+    _expect(curve, {"interpolate", "extend", "points"}, "load_controller")
+    points = [_floats(pt.text, "load_controller pt") for pt in _child(curve, "points", "load_controller")]
+    times = [(k + 1) / time_steps for k in range(time_steps)]
+    if (len(points) != time_steps + 1 or any(len(p) != 2 for p in points) or not np.allclose(points[0], 0)
+            or not np.allclose([p[0] for p in points[1:]], times)):
+        raise FebFormatError(f"load_controller: expected the points (0,0) and one per time step at t = k/{time_steps}")
+    return tuple(float(p[1]) for p in points[1:])
 
 
 def _read_materials(section: ET.Element) -> list[Material]:

@@ -155,14 +155,14 @@ def build_model(
     load: LoadCase | str,
     order: int = 1,
     stem: str = "model",
-    time_steps: int = 1,
+    load_fractions: tuple[float, ...] = (1.0,),
 ) -> FEModel:
     """The FEBio-ready model of a tooth mesh with materials, a load case and the fixed base.
 
     Elements are grouped per region into parts (`<region>_part`, material `<region>`); the PDL
-    elements also form the element set "PDL". `order=2` gives tet10. `time_steps`: FEBio's
-    load steps (1: the linear small-strain case needs no ramp; more for a load ramp, e.g. with
-    contact).
+    elements also form the element set "PDL". `order=2` gives tet10. `load_fractions`: the load
+    factor at the end of each of FEBio's time steps ((1.0,): one step, all a linear small-strain
+    case needs; `ramp` makes others).
     """
     from .quality import check_valid
 
@@ -178,7 +178,7 @@ def build_model(
         parts=parts,
         node_sets={"bone_base": tm.base_nodes},
         fixed=[FixedBC("fixed_base", "bone_base")],
-        time_steps=time_steps,
+        load_fractions=tuple(load_fractions),
     )
     if pdl_part:
         i = pdl_part[0]
@@ -200,6 +200,24 @@ def build_model(
     if order == 2:
         model = elevate_to_tet10(model)
     return model
+
+
+def ramp(steps: int = 1, linear_check: float | None = None) -> tuple[float, ...]:
+    """Load fractions for FEBio's time steps: `steps` equal increments to the full load, after a
+    first step to `linear_check` (a small fraction, below 1 / steps) when given.
+
+    The small first step is where FEBio's finite-deformation solid and a linear small-strain
+    solve (`fea.solve.solve_linear`) must agree once scaled to the full load; the last step is
+    FEBio's finite-deformation answer at the full load (`fea.results.linear_check`).
+    """
+    if steps < 1:
+        raise ValueError(f"steps={steps}: at least one load step is required")
+    fractions = [(k + 1) / steps for k in range(steps)]
+    if linear_check is not None:
+        if not 0 < linear_check < fractions[0]:
+            raise ValueError(f"linear check at {linear_check:g} of the load: needs 0 < fraction < 1/steps")
+        fractions.insert(0, float(linear_check))
+    return tuple(fractions)
 
 
 def _traction_patch(model: FEModel, name: str, facets: np.ndarray, force: np.ndarray) -> dict:

@@ -138,9 +138,15 @@ class FEModel:
     nodal_loads: list[NodalLoad] = field(default_factory=list)
     logs: list[LogEntry] = field(default_factory=list)
     contacts: list[ContactPair] = field(default_factory=list)
-    time_steps: int = 1
+    load_fractions: tuple[float, ...] = (1.0,)
     title: str = "dentdb model"
     params: dict = field(default_factory=dict)
+
+    @property
+    def time_steps(self) -> int:
+        """FEBio time steps: one per entry of `load_fractions` (the load factor at the end of
+        each step, increasing to 1; the steps are equal in pseudo-time, ending at t = 1)."""
+        return len(self.load_fractions)
 
     @property
     def element_type(self) -> str:
@@ -210,6 +216,47 @@ def rcm_order(model: FEModel) -> np.ndarray:
     from scipy.sparse.csgraph import reverse_cuthill_mckee
 
     return np.asarray(reverse_cuthill_mckee(node_graph(model), symmetric_mode=True), dtype=np.int64)
+
+
+def skyline_cost(model: FEModel, order: np.ndarray | None = None) -> dict:
+    """What FEBio's skyline solver (every build without MKL) stores and computes for the model
+    with its nodes numbered in `order` (default: as they are) and bandwidth optimisation off:
+    equations (3 per node not held in x, y and z, in node order), the profile (entries of the
+    lower triangle under the skyline; FEBio's log calls it "nonzeroes in stiffness matrix") and
+    the factorisation's multiply-adds, estimated as the sum of squared column heights / 2 (what
+    the column-reduction LDL^T costs; its wall time follows this number).
+    """
+    n = len(model.nodes)
+    order = np.arange(n) if order is None else np.asarray(order, dtype=np.int64)
+    fixed = np.zeros(n, bool)
+    for bc in model.fixed:
+        if len(bc.dofs) == 3:
+            fixed[model.node_sets[bc.node_set]] = True
+    free = order[~fixed[order]]
+    rank = np.full(n, -1)
+    rank[free] = np.arange(len(free))
+    g = node_graph(model).tocoo()
+    keep = (rank[g.row] >= 0) & (rank[g.col] >= 0)
+    first = np.arange(len(free))
+    np.minimum.at(first, rank[g.row[keep]], rank[g.col[keep]])
+    # equation 3k + d of free node k reaches up to the first equation of its lowest neighbour
+    heights = (3 * (np.arange(len(free)) - first)[:, None] + np.arange(1, 4)).ravel().astype(float)
+    return {"equations": int(3 * len(free)), "profile": int(heights.sum()),
+            "factor_madds": float((heights**2).sum() / 2)}
+
+
+def profile_order(model: FEModel) -> np.ndarray:
+    """The node order that makes FEBio's skyline factorisation cheapest (`skyline_cost`) among
+    reverse Cuthill-McKee and sweeps along each coordinate axis, both ways.
+
+    Why sweeps: a tooth model is a tall body (crown, roots, bone block), and numbering it slab
+    by slab along its long axis keeps the front (nodes numbered but still connected to
+    unnumbered ones) at one cross-section; RCM's graph-distance fronts are curved and wider.
+    """
+    x = np.asarray(model.nodes, float)
+    candidates = [rcm_order(model)] + [np.argsort(s * x[:, a], kind="stable") for a in range(3) for s in (1, -1)]
+    costs = [skyline_cost(model, o)["factor_madds"] for o in candidates]
+    return candidates[int(np.argmin(costs))]
 
 
 def bandwidth(model: FEModel) -> tuple[int, int]:
@@ -393,8 +440,10 @@ def validate(model: FEModel, volume_tol: float = 0.0) -> None:
             raise InvalidModel(f"contact {c.name!r}: direction must be a unit 3-vector")
         if not (np.isfinite(c.check_force_N) and c.check_force_N >= 0 and np.isfinite(c.offset_mm) and c.penalty > 0):
             raise InvalidModel(f"contact {c.name!r}: needs check_force_N >= 0, a finite offset and penalty > 0")
-    if int(model.time_steps) < 1:
-        raise InvalidModel(f"time_steps={model.time_steps} must be >= 1")
+    f = np.asarray(model.load_fractions, float)
+    if f.ndim != 1 or len(f) < 1 or f[-1] != 1.0 or not (f > 0).all() or not (np.diff(f) > 0).all():
+        raise InvalidModel(f"load_fractions={tuple(model.load_fractions)}: need increasing fractions in (0, 1] "
+                           "ending at 1 (one per time step)")
 
 
 def tet10_shape_derivatives(xi) -> np.ndarray:

@@ -3,10 +3,12 @@
 `read_febio_results(deck, model)` reads the logfiles the deck asks for (`fea.febio.default_logs`:
 ``ux;uy;uz`` of every node, ``sx;sy;sz;sxy;syz;sxz;s1;s2;s3`` of every element; FEBio writes
 them beside the deck as ``*Step/*Time/*Data`` blocks of ``id,v1,v2,...`` rows, a t = 0 block
-first) and returns the state at the end of the load (t = 1) as a `fea.solve.Solution`, so
-`fea.solve.summarize` and `fea.solve.compare` treat FEBio's answer and ours alike. FEBio's
-``s1;s2;s3`` are checked against the principal stresses of its own stress tensor. Reactions are
-not read: FEBio reports none for nodes held by ``zero displacement``.
+first, then one per time step) and returns the state at the end of the load (t = 1, or another
+step's time) as a `fea.solve.Solution`, so `fea.solve.summarize` and `fea.solve.compare` treat
+FEBio's answer and ours alike. FEBio's ``s1;s2;s3`` are checked against the principal stresses
+of its own stress tensor. Reactions are not read: FEBio reports none for nodes held by ``zero
+displacement``. `linear_check` compares FEBio with our linear solve at a ramp's small first
+step and reports how far FEBio's full-load answer departs from linear.
 
 `write_pdl_png` draws the root surface (the PDL's tooth side) coloured by the stress of the PDL
 element on it, seen from the four horizontal sides; matplotlib is imported on first use.
@@ -26,8 +28,8 @@ class ResultsError(ValueError):
     """FEBio's output files are missing, incomplete or do not belong to the deck."""
 
 
-def _last_block(path: Path, count: int, what: str) -> np.ndarray:
-    """The rows (count, 1 + values) of the t = 1 block of a logfile, ordered by id 1..count."""
+def _block_at(path: Path, time: float, count: int, what: str) -> np.ndarray:
+    """The rows (count, 1 + values) of a logfile's block at `time`, ordered by id 1..count."""
     if not path.exists():
         raise ResultsError(f"{path}: missing (FEBio writes it beside the deck when the run finishes)")
     try:
@@ -36,19 +38,22 @@ def _last_block(path: Path, count: int, what: str) -> np.ndarray:
         raise ResultsError(f"{path}: not an FEBio logfile ({exc})") from None
     if not blocks:
         raise ResultsError(f"{path}: holds no *Time block")
-    time, rows = blocks[-1]
-    if not np.isclose(time, 1.0):
-        raise ResultsError(f"{path}: the last block is at t={time:g}, not at the end of the load (t=1)")
+    at = [rows for t, rows in blocks if np.isclose(t, time)]
+    if not at:
+        raise ResultsError(f"{path}: no block at t={time:g} (blocks at t = "
+                           f"{', '.join(f'{t:g}' for t, _ in blocks)}; did FEBio finish the load?)")
+    rows = at[-1]
     if rows.ndim != 2 or len(rows) != count:
-        raise ResultsError(f"{path}: {len(rows)} rows at t=1, the deck has {count} {what}")
+        raise ResultsError(f"{path}: {len(rows)} rows at t={time:g}, the deck has {count} {what}")
     rows = rows[np.argsort(rows[:, 0], kind="stable")]
     if not np.array_equal(rows[:, 0], np.arange(1, count + 1)):
         raise ResultsError(f"{path}: {what} ids do not run 1..{count}")
     return rows
 
 
-def read_febio_results(deck: str | Path, model: FEModel) -> Solution:
-    """FEBio's displacement and element stresses at t = 1 for `model` (read from `deck`)."""
+def read_febio_results(deck: str | Path, model: FEModel, time: float = 1.0) -> Solution:
+    """FEBio's displacement and element stresses at pseudo-time `time` (default t = 1, the end
+    of the load; a ramp's time step k ends at t = k / steps) for `model` (read from `deck`)."""
     deck = Path(deck)
     node_log = next((log for log in model.logs if log.kind == "node" and log.data == "ux;uy;uz"
                      and log.element_set is None), None)
@@ -58,8 +63,8 @@ def read_febio_results(deck: str | Path, model: FEModel) -> Solution:
         raise ResultsError(f"{deck}: the deck's logfiles do not record ux;uy;uz of all nodes and "
                            f"{STRESS_LOG} of all elements (re-export it with dentdb fea export)")
     n_elements = len(model.all_elements()[0])
-    u = _last_block(deck.with_name(node_log.file), len(model.nodes), "nodes")
-    s = _last_block(deck.with_name(stress_log.file), n_elements, "elements")
+    u = _block_at(deck.with_name(node_log.file), time, len(model.nodes), "nodes")
+    s = _block_at(deck.with_name(stress_log.file), time, n_elements, "elements")
     if u.shape[1] != 4 or s.shape[1] != 10:
         raise ResultsError(f"{deck}: logfile rows have {u.shape[1] - 1} / {s.shape[1] - 1} values, "
                            "expected 3 (ux;uy;uz) and 9 (sx..sxz, s1..s3)")
@@ -71,14 +76,41 @@ def read_febio_results(deck: str | Path, model: FEModel) -> Solution:
         raise ResultsError(f"{deck.with_name(stress_log.file)}: s1;s2;s3 do not match the stress tensor "
                            f"(relative {mismatch:.2g}); columns are not {STRESS_LOG}")
     return Solution(u[:, 1:4], stress, von_mises(stress), None,
-                    params={"solver": "FEBio", "logfiles": [node_log.file, stress_log.file]})
+                    params={"solver": "FEBio", "logfiles": [node_log.file, stress_log.file], "time": time})
+
+
+def linear_check(deck: str | Path, model: FEModel, ours: Solution) -> dict:
+    """FEBio against our linear small-strain solve where linear theory holds, and how far FEBio's
+    finite-deformation answer at the full load departs from it.
+
+    FEBio's solid module is always finite-deformation; our solve is linear. When the deck's
+    first time step ends at a small load fraction f < 1 (`fea.loads.ramp` with a linear check),
+    FEBio's state there, scaled by 1 / f, is compared with ours (`linear`: the check of the two
+    solvers); otherwise the full load is all there is, and `linear` is that comparison, which
+    includes any large-deformation effect. `full_load` compares FEBio's end state with ours
+    (the departure from linear theory, not a solver disagreement, when `linear` agrees).
+    Returns {"load_fraction": f or None, "linear": compare(...), "full_load": compare(...)}.
+    """
+    from .solve import compare, scaled
+
+    final = read_febio_results(deck, model)
+    out = {"load_fraction": None, "full_load": compare(model, ours, final)}
+    f = float(model.load_fractions[0])
+    if f < 1.0:
+        first = read_febio_results(deck, model, time=1.0 / model.time_steps)
+        out.update(load_fraction=f, linear=compare(model, ours, scaled(first, 1.0 / f)))
+    else:
+        out["linear"] = out["full_load"]
+    return out
 
 
 def febio_log_facts(log: str | Path) -> dict:
-    """Facts from FEBio's .log: version, equations, time steps completed, equilibrium iterations,
-    stiffness reformations and FEBio's own total elapsed time (s); a key is present only when
-    the log states it."""
-    labels = {"nr of equations": "equations", "number of time steps completed": "time_steps",
+    """Facts from FEBio's .log: version, equations, nonzeroes of the stiffness matrix (the
+    skyline solver's profile), time steps completed, equilibrium iterations, stiffness
+    reformations, FEBio's own total elapsed time and time in the linear solver (s); a key is
+    present only when the log states it."""
+    labels = {"nr of equations": "equations", "nr of nonzeroes in stiffness matrix": "nonzeroes",
+              "number of time steps completed": "time_steps",
               "total number of equilibrium iterations": "iterations",
               "total number of stiffness reformations": "reformations"}
     facts = {}
@@ -87,8 +119,9 @@ def febio_log_facts(log: str | Path) -> dict:
         low = text.lower()
         if low.startswith("version ") and "version" not in facts:
             facts["version"] = text.split()[1]
-        elif low.startswith("total elapsed time") and "(" in text:
-            facts["elapsed_s"] = float(text.rsplit("(", 1)[1].split()[0])
+        elif low.startswith(("total elapsed time", "time in linear solver .")) and "(" in text:
+            key = "elapsed_s" if low.startswith("total") else "linear_solver_s"
+            facts[key] = float(text.rsplit("(", 1)[1].split()[0])
         else:
             for label, key in labels.items():
                 if low.startswith(label) and key not in facts:

@@ -61,6 +61,14 @@ class Solution:
         return principal_stresses(self.stress)
 
 
+def scaled(solution: Solution, factor: float) -> Solution:
+    """`solution` with displacements, stresses and reactions multiplied by `factor`: the linear
+    answer at `factor` times the load (used to bring a small-load state to the full load)."""
+    return Solution(factor * solution.displacement, factor * solution.stress, abs(factor) * solution.von_mises,
+                    None if solution.reaction is None else factor * solution.reaction,
+                    params={**solution.params, "scaled_by": factor})
+
+
 def lame(E: float, v: float) -> tuple[float, float]:
     """Lamé parameters (lambda, mu) in MPa."""
     return E * v / ((1 + v) * (1 - 2 * v)), E / (2 * (1 + v))

@@ -192,3 +192,22 @@ def test_export_refuses_bad_arguments(tmp_path):
     res = runner.invoke(fea, ["export", "--load", "tipping:2N", "--out", str(tmp_path / "x.feb")])
     assert res.exit_code == 2 and "--db DB RECORD" in res.output
     assert not (tmp_path / "x.feb").exists()
+    for bad, message in (
+        (["--size", "fine"], "--size fine: expected a size in mm or auto"),
+        (["--size", "-1"], "--size -1.0: expected a positive size"),
+        (["--steps", "2", "--linear-check", "0.5"], "needs 0 < fraction < 1/steps"),
+    ):
+        res = runner.invoke(fea, ["export", "--phantom", "mandibular_incisor", "--load", "tipping:2N", *bad,
+                                  "--out", str(tmp_path / "x.feb")])
+        assert res.exit_code == 2 and message in res.output, res.output
+    assert not (tmp_path / "x.feb").exists()
+
+
+def test_export_with_a_linear_check_writes_a_small_first_step(tmp_path):
+    runner = CliRunner()
+    deck = tmp_path / "bite.feb"
+    res = runner.invoke(fea, ["export", "--phantom", "mandibular_incisor", "--load", "occlusal:200N", "--size", "1.2",
+                              "--linear-check", "0.01", "--out", str(deck)])
+    assert res.exit_code == 0, res.output
+    model = read_feb(deck)
+    assert model.load_fractions == (0.01, 1.0) and model.params["mesh"]["graded"] is True

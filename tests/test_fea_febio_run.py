@@ -49,6 +49,26 @@ def test_fea_solve_runs_febio_and_matches_our_solve(tmp_path):
     assert (tmp_path / "premolar_pdl_stress.png").stat().st_size > 10_000
 
 
+def test_fea_solve_check_compares_a_bite_where_linear_theory_holds_and_flags_large_deformation(tmp_path):
+    """200 N on a premolar strains its PDL by per cents: FEBio (finite deformation) and our linear
+    solve agree at the deck's 1 % first step scaled to the full load, not at the full load."""
+    runner = CliRunner()
+    deck = tmp_path / "bite.feb"
+    res = runner.invoke(fea, ["export", "--phantom", "mandibular_premolar", "--load", "occlusal:200N", "--size", "1.0",
+                              "--linear-check", "0.01", "--out", str(deck)])
+    assert res.exit_code == 0, res.output
+    res = runner.invoke(fea, ["solve", str(deck), "--check", "--quiet"])
+    assert res.exit_code == 0, res.output
+    report = _json(res.output)
+    linear, full = report["difference"], report["finite_deformation_departure"]
+    assert linear["load_fraction"] == 0.01 and report["febio"]["solver"]["time_steps"] == 2
+    assert report["febio"]["solver"]["reformations"] == 1  # one factorisation for both steps
+    assert linear["displacement_difference_rel"] < 0.01 and linear["parts"]["pdl_part"]["peak_von_mises_rel"] < 0.05
+    assert full["largest"]["relative_difference"] > 0.05
+    assert "FEBio vs our solve at 1 % of the load, scaled to the full load" in res.output
+    assert "LARGE DEFORMATION: FEBio's finite-deformation answer at the full load departs" in res.output
+
+
 def test_febio_contact_between_crowns_transmits_the_push(tmp_path):
     """Two touching phantom premolars, 10 N push: FEBio's sliding-elastic contact loads the
     neighbour as our linear-complementarity stand-in does (same direction, similar size)."""

@@ -1,9 +1,10 @@
-"""FEBio's results read back (on a stored real FEBio run), compared with our solve, and the
-deck options that make FEBio fast (one step, bandwidth optimisation, RCM node numbering).
+"""FEBio's results read back (on stored real FEBio runs), compared with our solve, and the
+deck options that make FEBio fast (one factorisation, the writer's node order kept).
 
-The stored run (tests/data/febio_bar/) is a two-material bar written by `bar_model` and solved
-by FEBio 4.11 (skyline solver); regenerate it with ``.venv/bin/python tests/test_fea_results.py``
-where febio4 is on PATH.
+The stored runs (tests/data/febio_bar/) are a two-material bar written by `bar_model` and
+solved by FEBio 4.11 (skyline solver): `bar` at a small load in one step, `bar_ramp` at a load
+that strains the soft half by several per cent, in two steps (1 % of the load, then all of it);
+regenerate them with ``.venv/bin/python tests/test_fea_results.py`` where febio4 is on PATH.
 """
 
 import shutil
@@ -16,19 +17,23 @@ import numpy as np
 import pytest
 
 from fea.febio import CONTACT_PLOT_VARIABLES, PLOT_VARIABLES, STRESS_LOG, default_logs, read_feb, write_feb
+from fea.loads import ramp
 from fea.model import (
     ContactPair,
     FEModel,
     FixedBC,
+    InvalidModel,
     Material,
     Part,
     SurfaceLoad,
     bandwidth,
     boundary_facets,
+    profile_order,
     rcm_order,
     renumber_nodes,
+    skyline_cost,
 )
-from fea.results import ResultsError, febio_log_facts, read_febio_results
+from fea.results import ResultsError, febio_log_facts, linear_check, read_febio_results
 from fea.solve import SolverFailed, compare, principal_stresses, run_febio, solve_linear, summarize
 from fea.tetmesh import structured_box
 
@@ -41,9 +46,10 @@ needs_stored_run = pytest.mark.skipif(
 )
 
 
-def bar_model(stem: str = "bar", cells=(8, 2, 2)) -> FEModel:
-    """An 8 x 2 x 2 mm bar, stiff half fixed at x = 0, soft half loaded at x = 8 by a small
-    oblique traction (strains ~1e-4: FEBio's St Venant-Kirchhoff answer is the linear one)."""
+def bar_model(stem: str = "bar", cells=(8, 2, 2), load: float = 1.0) -> FEModel:
+    """An 8 x 2 x 2 mm bar, stiff half fixed at x = 0, soft half loaded at x = 8 by an oblique
+    traction, `load` times a small one (at 1, strains ~1e-4: FEBio's St Venant-Kirchhoff answer
+    is the linear one)."""
     nodes, tets = structured_box((8.0, 2.0, 2.0), cells)
     facets = boundary_facets(tets)
     centre = nodes[facets].mean(axis=1)
@@ -55,31 +61,53 @@ def bar_model(stem: str = "bar", cells=(8, 2, 2)) -> FEModel:
         node_sets={"base": np.flatnonzero(np.isclose(nodes[:, 0], 0.0))},
         surfaces={"end": facets[np.isclose(centre[:, 0], 8.0)]},
         fixed=[FixedBC("fix", "base")],
-        surface_loads=[SurfaceLoad("pull", "end", "traction", np.array([0.01, 0.002, -0.003]))],
+        surface_loads=[SurfaceLoad("pull", "end", "traction", load * np.array([0.01, 0.002, -0.003]))],
         title="two-material bar (fixture)",
     )
     model.logs = default_logs(stem)
     return model
 
 
-def test_deck_asks_febio_for_one_step_bandwidth_optimisation_and_the_results_it_reads(tmp_path):
+def test_deck_asks_febio_for_one_step_in_the_written_node_order_and_the_results_it_reads(tmp_path):
     root = ET.parse(write_feb(bar_model(), tmp_path / "bar.feb")).getroot()
     assert root.findtext("Control/time_steps") == "1" and root.findtext("Control/step_size") == "1"
     solver = root.find("Control/solver")
-    assert solver.get("type") == "solid" and solver.findtext("optimize_bw") == "1"
+    # FEBio's own renumbering off: it would replace the writer's cheaper node order
+    assert solver.get("type") == "solid" and solver.findtext("optimize_bw") == "0"
     assert [c.tag for c in solver] == ["optimize_bw"]
+    assert [pt.text for pt in root.findall("LoadData/load_controller/points/pt")] == ["0,0", "1,1"]
     logs = [(e.tag, e.get("data"), e.get("elem_set")) for e in root.find("Output/logfile")]
     assert logs == [("node_data", "ux;uy;uz", None), ("element_data", STRESS_LOG, None)]
     assert [v.get("type") for v in root.findall("Output/plotfile/var")] == list(PLOT_VARIABLES)
-    off = ET.parse(write_feb(bar_model(), tmp_path / "off.feb", optimize_bw=False)).getroot()
-    assert off.findtext("Control/solver/optimize_bw") == "0"
+    on = ET.parse(write_feb(bar_model(), tmp_path / "on.feb", optimize_bw=True)).getroot()
+    assert on.findtext("Control/solver/optimize_bw") == "1"
 
 
-def test_nodes_are_written_in_reverse_cuthill_mckee_order(tmp_path):
+def test_ramp_with_a_linear_check_is_written_as_steps_of_the_load_curve_and_read_back(tmp_path):
+    assert ramp() == (1.0,) and ramp(4) == (0.25, 0.5, 0.75, 1.0)
+    assert ramp(1, linear_check=0.01) == (0.01, 1.0) and ramp(2, linear_check=0.1) == (0.1, 0.5, 1.0)
+    for bad in ({"steps": 0}, {"steps": 2, "linear_check": 0.5}, {"linear_check": 0.0}):
+        with pytest.raises(ValueError):
+            ramp(**bad)
+    model = bar_model()
+    model.load_fractions = ramp(1, linear_check=0.01)
+    root = ET.parse(write_feb(model, tmp_path / "ramp.feb")).getroot()
+    # two equal time steps; the load curve reaches 1 % of the load at the first, all at t = 1
+    assert root.findtext("Control/time_steps") == "2" and root.findtext("Control/step_size") == "0.5"
+    assert [pt.text for pt in root.findall("LoadData/load_controller/points/pt")] == ["0,0", "0.5,0.01", "1,1"]
+    # the second step starts from the first step's factorised stiffness
+    assert root.findtext("Control/solver/reform_each_time_step") == "0"
+    assert read_feb(tmp_path / "ramp.feb").load_fractions == (0.01, 1.0)
+    model.load_fractions = (0.5, 0.2, 1.0)
+    with pytest.raises(InvalidModel, match="load_fractions"):
+        write_feb(model, tmp_path / "bad.feb")
+
+
+def test_nodes_are_written_in_reverse_cuthill_mckee_order_on_request(tmp_path):
     model = bar_model(cells=(16, 4, 4))
     shuffle = np.random.default_rng(0).permutation(len(model.nodes))
     scrambled = renumber_nodes(model, shuffle)
-    back = read_feb(write_feb(scrambled, tmp_path / "bar.feb"))
+    back = read_feb(write_feb(scrambled, tmp_path / "bar.feb", node_order="rcm"))
     order = rcm_order(scrambled)
     # the same model in RCM numbering: nodes, elements, sets and surfaces follow the nodes
     assert np.array_equal(back.nodes, scrambled.nodes[order])
@@ -94,6 +122,19 @@ def test_nodes_are_written_in_reverse_cuthill_mckee_order(tmp_path):
     assert np.array_equal(given.nodes, scrambled.nodes)
     with pytest.raises(ValueError, match="permutation"):
         renumber_nodes(model, np.zeros(len(model.nodes), int))
+
+
+def test_default_node_order_is_the_cheapest_skyline_factorisation(tmp_path):
+    # the cheapest of RCM and the coordinate sweeps, far below a shuffled numbering
+    model = renumber_nodes(bar_model(cells=(16, 4, 4)), np.random.default_rng(1).permutation(17 * 25))
+    back = read_feb(write_feb(model, tmp_path / "bar.feb"))
+    cost = skyline_cost(back)
+    assert cost["equations"] == 3 * (len(model.nodes) - len(model.node_sets["base"]))
+    assert cost["factor_madds"] <= skyline_cost(model, rcm_order(model))["factor_madds"]
+    assert cost["factor_madds"] < 0.05 * skyline_cost(model)["factor_madds"]  # the shuffled numbering: 1.9 %
+    assert np.array_equal(back.nodes, model.nodes[profile_order(model)])
+    sweeps = [skyline_cost(model, np.argsort(model.nodes[:, a]))["factor_madds"] for a in range(3)]
+    assert cost["factor_madds"] <= min(sweeps) < sweeps[1]  # along the bar, not across it
 
 
 def test_contact_pair_is_written_as_febio_sliding_elastic_and_read_back(tmp_path):
@@ -128,7 +169,7 @@ def test_contact_pair_is_written_as_febio_sliding_elastic_and_read_back(tmp_path
 def test_stored_deck_is_what_the_writer_writes_now():
     stored = read_feb(DATA / "bar.feb")
     fresh = bar_model()
-    order = rcm_order(fresh)
+    order = profile_order(fresh)
     assert np.array_equal(stored.nodes, fresh.nodes[order])
     assert [(p.name, p.material, len(p.elements)) for p in stored.parts] == [
         (p.name, p.material, len(p.elements)) for p in fresh.parts
@@ -165,11 +206,36 @@ def test_febio_results_read_back_match_our_solve(stored_run):
 
 
 @needs_stored_run
-def test_febio_log_facts_of_the_stored_run():
+def test_febio_log_facts_of_the_stored_run_match_the_skyline_cost_we_estimate():
     facts = febio_log_facts(DATA / "bar.log")
     model = read_feb(DATA / "bar.feb")
-    assert facts["time_steps"] == 1 and facts["iterations"] >= 1
+    assert facts["time_steps"] == 1 and facts["iterations"] >= 1 and facts["linear_solver_s"] >= 0
     assert facts["equations"] == 3 * (len(model.nodes) - len(model.node_sets["base"]))
+    # FEBio kept the deck's node order: its skyline is the one we compute
+    cost = skyline_cost(model)
+    assert (facts["equations"], facts["nonzeroes"]) == (cost["equations"], cost["profile"])
+
+
+@needs_stored_run
+def test_stored_ramp_run_agrees_with_our_solve_at_its_small_first_step_only():
+    """FEBio (finite deformation) at 1 % of a load that strains the soft half by per cents,
+    scaled to the full load, is our linear answer; its full-load answer is not (flagged)."""
+    model = read_feb(DATA / "bar_ramp.feb")
+    assert model.load_fractions == (0.01, 1.0) and model.load_fractions == ramp_bar_model().load_fractions
+    facts = febio_log_facts(DATA / "bar_ramp.log")
+    assert facts["time_steps"] == 2 and facts["reformations"] == 1  # one factorisation for both steps
+    ours = solve_linear(model)
+    first = read_febio_results(DATA / "bar_ramp.feb", model, time=0.5)
+    assert first.params["time"] == 0.5
+    checked = linear_check(DATA / "bar_ramp.feb", model, ours)
+    assert checked["load_fraction"] == 0.01
+    # measured: 0.35 % in displacement, 0.61 % at most in the peak stresses at 1 % of the load;
+    # 25 % / 41 % at the full load (the bar bends and stretches by several per cent)
+    assert checked["linear"]["displacement_difference_rel"] < 0.01
+    assert checked["linear"]["largest"]["relative_difference"] < 0.02
+    assert checked["full_load"]["displacement_difference_rel"] > 0.1
+    # unscaled, the first step is 1 % of our answer: the scaling is what makes them agree
+    assert compare(model, ours, first)["displacement_difference_rel"] > 0.9
 
 
 def test_principal_stresses_are_ordered_eigenvalues():
@@ -208,7 +274,10 @@ def test_results_reader_takes_the_end_of_the_load_in_node_and_element_order(tmp_
     [
         (lambda p: p.unlink(), "missing"),
         (lambda p: p.write_text(p.read_text().rsplit("\n", 3)[0] + "\n"), "rows at t=1"),
-        (lambda p: p.write_text(p.read_text().replace("*Time  = 1\n", "*Time  = 0.5\n")), "t=0.5"),
+        (
+            lambda p: p.write_text(p.read_text().replace("*Time  = 1\n", "*Time  = 0.5\n")),
+            r"no block at t=1 \(blocks at t = 0, 0.5",
+        ),
     ],
 )
 def test_results_reader_refuses_incomplete_output_naming_the_file(tmp_path, edit, message):
@@ -256,11 +325,22 @@ def test_febio_solves_the_fixture_deck_as_stored(tmp_path):
     assert run.wall_s < 30
 
 
+RAMP_LOAD = 300.0  # x the small load: the soft half strains by a few per cent
+
+
+def ramp_bar_model() -> FEModel:
+    """The stored ramp run's model: the bar at `RAMP_LOAD`, 1 % of it in a first step."""
+    model = bar_model("bar_ramp", load=RAMP_LOAD)
+    model.load_fractions = ramp(1, linear_check=0.01)
+    return model
+
+
 def regenerate() -> None:
-    """Write the fixture deck and solve it with FEBio; keep the deck, the log and the logfiles."""
+    """Write the fixture decks and solve them with FEBio; keep the decks, logs and logfiles."""
     DATA.mkdir(parents=True, exist_ok=True)
-    deck = write_feb(bar_model(), DATA / "bar.feb")
-    subprocess.run(["febio4", "-i", deck.name, "-nosplash"], cwd=DATA, check=True, capture_output=True)
+    for model, name in ((bar_model(), "bar.feb"), (ramp_bar_model(), "bar_ramp.feb")):
+        deck = write_feb(model, DATA / name)
+        subprocess.run(["febio4", "-i", deck.name, "-nosplash"], cwd=DATA, check=True, capture_output=True)
     for extra in DATA.glob("*.xplt"):
         extra.unlink()
 
