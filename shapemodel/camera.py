@@ -173,6 +173,13 @@ def occlusal_pose(distance_mm, in_plane_deg=0.0, tilt_deg=(0.0, 0.0), shift_mm=(
     return Pose(rotation, placed - rotation @ np.asarray(target, dtype=np.float64))
 
 
+def in_plane_deg(pose: Pose) -> float:
+    """The turn about the optical axis (degrees, in (-180, 180]) of a pose seen along the occlusal
+    axis: :func:`occlusal_pose`'s ``in_plane_deg`` (exactly without tilt, nearly with a small one)."""
+    view = pose.rotation @ OCCLUSAL_VIEW.T
+    return float(np.rad2deg(np.arctan2(view[1, 0], view[0, 0])))
+
+
 def _read_json(path, what: str) -> dict:
     try:
         data = json.loads(Path(path).read_text(encoding="utf-8"))

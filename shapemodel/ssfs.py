@@ -24,8 +24,15 @@ parameters, coarse to fine (blurred image and strided grid with the leading mode
 
 Before that, the pose: the prior's mean is rendered under the same camera at the working distance,
 and the image is registered to it by a 2D rigid transform maximising Mattes mutual information
-(SimpleITK), from several in-plane angles; the best few registrations start the coarse level and
-the lowest energy goes on.
+(SimpleITK), from several in-plane angles. The best registrations, each also turned by a quarter,
+a half and three quarters (crowns are nearly symmetric under these turns, where registration and
+the coarse level often prefer the wrong one), start the coarse level; the few lowest coarse
+energies go through all levels and the lowest final energy wins. When a finalist turned more than
+``DISTINCT_TURN_DEG`` from the winner comes within ``POSE_MARGIN_MIN`` of its energy, the image
+does not settle the turn and the result says so (``params["pose_ambiguous"]``).
+
+The Geman-McClure scale shrinks from level to level (graduated non-convexity): the coarse levels
+see the whole tooth, the fine ones reject what the model cannot explain.
 """
 from __future__ import annotations
 
@@ -36,7 +43,7 @@ import numpy as np
 import trimesh
 from scipy import ndimage
 
-from .camera import Camera, Pose, occlusal_pose
+from .camera import Camera, Pose, in_plane_deg, occlusal_pose
 from .monge import HeightMap, height_map_to_mesh
 from .reflectance import OrenNayar, OrenNayarWolff, Reflectance
 from .render import render
@@ -56,6 +63,9 @@ RIM_PIXELS = 2
 # Fraction of the tooth's pixels the prior's grid must cover in the image: less than the whole
 # silhouette (roots and crown sides beside the crown grid), far more than a smaller tooth type gives.
 MIN_GRID_COVERAGE = 0.6
+# Pose confidence: finalists turned more than this apart are different answers; the chosen pose is
+# ambiguous when another answer's final energy is within this fraction of its own.
+DISTINCT_TURN_DEG, POSE_MARGIN_MIN = 45.0, 0.05
 
 
 class ReconstructionInputError(ValueError):
@@ -261,13 +271,14 @@ def _registration_candidates(fixed, moving, angles_deg, shrink_factors, seed, it
 
 def estimate_pose(image, camera: Camera, prior: ShapePrior, distance_mm: float, reflectance: Reflectance,
                   mask=None, angles_deg=tuple(range(0, 360, 45)), n_candidates=2, shrink_factors=(4, 2),
-                  iterations=60, seed=1):
+                  iterations=60, seed=1, turns_deg=(0.0, 90.0, 180.0, 270.0)):
     """Candidate poses of the tooth in ``image``: the prior's mean rendered at the working distance on
     the optical axis, rigidly registered (2D, mutual information) to the image from ``angles_deg``.
 
     Returns a list of ``(Pose, metric)``: the ``n_candidates`` best registrations whose in-plane
-    angles differ by more than 20 degrees, each followed by its half-turned twin. The in-plane turn
-    and image shift become a turn about the optical axis and a lateral shift at the working distance.
+    angles differ by more than 20 degrees, each turned further by every angle of ``turns_deg``
+    (0 is the registration itself). The in-plane turn and image shift become a turn about the
+    optical axis and a lateral shift at the working distance.
     """
     reference = prior.reference_point
     base = occlusal_pose(distance_mm, target=reference)
@@ -286,11 +297,12 @@ def estimate_pose(image, camera: Camera, prior: ShapePrior, distance_mm: float, 
         pixel = back @ (reference_pixel - centre - translation) + centre
         direction = camera.rays(pixel)
         shift = direction[:2] / direction[2] * distance_mm
-        # crowns are nearly symmetric under a half turn, where MI often prefers the wrong one
-        for turn in (in_plane, in_plane + 180.0):
-            poses.append((turn, (occlusal_pose(distance_mm, in_plane_deg=turn, shift_mm=shift, target=reference),
-                                 metric)))
-        if len(poses) == 2 * n_candidates:
+        # crowns are nearly symmetric under a half turn (square ones under a quarter turn too), where
+        # MI often prefers the wrong one
+        for turn in turns_deg:
+            poses.append((in_plane + turn, (occlusal_pose(distance_mm, in_plane_deg=in_plane + turn, shift_mm=shift,
+                                                          target=reference), metric)))
+        if len(poses) == len(turns_deg) * n_candidates:
             break
     return [candidate for _, candidate in poses]
 
@@ -350,6 +362,16 @@ class _GridImageModel:
             self.camera.project(points)
 
 
+def pose_margin(chosen: dict, finalists: list) -> float | None:
+    """Relative final-energy gap between the chosen pose and the best finalist turned more than
+    :data:`DISTINCT_TURN_DEG` from it, ``(E_other - E_chosen) / E_chosen``; None without one."""
+    turned = [finalist["energy"] for finalist in finalists
+              if abs((finalist["in_plane_deg"] - chosen["in_plane_deg"] + 180.0) % 360.0 - 180.0) > DISTINCT_TURN_DEG]
+    if not turned:
+        return None
+    return float((min(turned) - chosen["energy"]) / max(chosen["energy"], np.finfo(float).tiny))
+
+
 def _levenberg_marquardt(residuals, x0, lower, upper, steps, prior_weights, robust_scale, max_iterations,
                          tolerance=1e-5):
     """Minimise ``sum rho(r(x)) + 1/2 sum prior_weights x^2`` within bounds, rho the Geman-McClure loss
@@ -396,8 +418,9 @@ def _levenberg_marquardt(residuals, x0, lower, upper, steps, prior_weights, robu
 
 
 def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, reflectance: Reflectance,
-              mask=None, *, n_modes=20, sd_limit=3.0, prior_weight=1.0, noise_level=0.02, robust_scale=2.0,
-              distance_sd=0.05, levels=DEFAULT_LEVELS, candidates=None, pose_options=None):
+              mask=None, *, n_modes=20, sd_limit=3.0, prior_weight=1.0, noise_level=0.02,
+              robust_scale=(2.0, 1.0, 0.5),
+              distance_sd=0.05, levels=DEFAULT_LEVELS, candidates=None, pose_options=None, n_finalists=3):
     """Coefficients, pose and albedo of ``prior`` that explain ``image`` (methods DD and AAA).
 
     Parameters
@@ -409,7 +432,9 @@ def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, refl
     n_modes : leading modes solved for (at most the model's). sd_limit : |w| bound (SD units).
     prior_weight : weight of the Gaussian prior 1/2 |w|^2 against the image term.
     noise_level : image residual (fraction of the 99.5th percentile of the tooth) of unit weight.
-    robust_scale : Geman-McClure scale in units of noise_level.
+    robust_scale : Geman-McClure scale in units of noise_level: one for all levels or one per level.
+        Shrinking it from level to level (graduated non-convexity) lets the coarse levels see the
+        whole tooth while the fine ones reject what the model cannot explain (highlights, fillings).
     distance_sd : uncertainty of ``distance_mm`` as a fraction; the depth of the reference point is
         held to it by one residual ``(depth - distance_mm) / (distance_sd distance_mm)``. The image
         fixes the distance only weakly (a farther tooth with a brighter albedo and slightly other
@@ -417,6 +442,8 @@ def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, refl
     levels : coarse-to-fine (blur px, grid stride, modes or None, iterations) per level.
     candidates : list of (Pose, metric) to start from; default :func:`estimate_pose`.
     pose_options : keyword arguments of :func:`estimate_pose`.
+    n_finalists : the candidates with the lowest coarse-level energies that go through all levels;
+        the lowest final energy wins (the coarse level alone confuses near-symmetric turns).
 
     Returns
     -------
@@ -443,8 +470,10 @@ def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, refl
                             [STEP_GAIN]])
     prior_weights = np.concatenate([np.full(n_modes, float(prior_weight)), np.zeros(n_pose)])
 
-    def solve_level(level, base_pose, x0):
-        blur, stride, level_modes, iterations = level
+    scales = np.broadcast_to(np.asarray(robust_scale, dtype=np.float64), (len(levels),))
+
+    def solve_level(index, base_pose, x0):
+        blur, stride, level_modes, iterations = levels[index]
         active = n_modes if level_modes is None else min(int(level_modes), n_modes)
         model.select(stride)
         observed_image = ndimage.gaussian_filter(normalised, blur) if blur > 0 else normalised
@@ -480,7 +509,7 @@ def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, refl
 
         x_free, level_energy, level_iterations = _levenberg_marquardt(
             residuals, x0[free], lower[free], upper[free], steps[free], prior_weights[free],
-            robust_scale, iterations)
+            scales[index], iterations)
         x = x0.copy()
         x[free] = x_free
         coefficients, pose, gain = unpack(x)
@@ -489,22 +518,33 @@ def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, refl
         carried[n_modes:n_modes + 6] = 0.0
         return pose, carried, level_energy, level_iterations, len(model.points_index)
 
-    trials = []
-    for pose, metric in candidates:
-        trials.append((solve_level(levels[0], pose, None), metric))
-    (pose, x, level_energy, level_iterations, n_points), _ = min(trials, key=lambda trial: trial[0][2])
-    history = [{"level": 0, "energy": level_energy, "iterations": level_iterations, "points": n_points,
-                "candidates": [{"energy": trial[2], "mi_metric": metric} for trial, metric in trials]}]
-    for index, level in enumerate(levels[1:], start=1):
-        pose, x, level_energy, level_iterations, n_points = solve_level(level, pose, x)
-        history.append({"level": index, "energy": level_energy, "iterations": level_iterations,
-                        "points": n_points})
+    trials = [(solve_level(0, pose, None), metric) for pose, metric in candidates]
+    order = np.argsort([trial[2] for trial, _ in trials], kind="stable")
+    finalists = []
+    for rank in order[:max(1, int(n_finalists))]:
+        pose, x, level_energy, level_iterations, n_points = trials[rank][0]
+        history = [{"level": 0, "energy": level_energy, "iterations": level_iterations, "points": n_points}]
+        for index in range(1, len(levels)):
+            pose, x, level_energy, level_iterations, n_points = solve_level(index, pose, x)
+            history.append({"level": index, "energy": level_energy, "iterations": level_iterations,
+                            "points": n_points})
+        finalists.append({"candidate": int(rank), "pose": pose, "x": x, "energy": level_energy, "history": history,
+                          "in_plane_deg": in_plane_deg(pose)})
+    chosen = min(finalists, key=lambda finalist: finalist["energy"])
+    pose, x, history = chosen["pose"], chosen["x"], chosen["history"]
+    margin = pose_margin(chosen, finalists)
     coefficients = x[:n_modes]
     params = {"reflectance": reflectance.params(), "distance_mm": float(distance_mm), "n_modes": n_modes,
               "sd_limit": float(sd_limit), "prior_weight": float(prior_weight), "noise_level": float(noise_level),
-              "robust_scale": float(robust_scale), "distance_sd": float(distance_sd),
+              "robust_scale": [float(scale) for scale in scales], "distance_sd": float(distance_sd),
               "levels": [list(level) for level in levels],
               "pose_options": dict(pose_options or {}), "n_pose_candidates": len(candidates),
+              "candidates": [{"energy": trial[2], "mi_metric": metric} for trial, metric in trials],
+              "n_finalists": len(finalists), "chosen_candidate": chosen["candidate"],
+              "finalists": [{"candidate": f["candidate"], "energy": f["energy"],
+                             "in_plane_deg": f["in_plane_deg"]} for f in finalists],
+              "pose_margin": margin, "pose_margin_min": POSE_MARGIN_MIN,
+              "pose_ambiguous": bool(margin is not None and margin < POSE_MARGIN_MIN),
               "history": history, "brightness_scale": brightness_scale,
               "fd_steps": {"coefficient_sd": STEP_COEFFICIENT, "rotation_rad": STEP_ROTATION,
                            "translation_mm": STEP_TRANSLATION, "log_albedo": STEP_GAIN},

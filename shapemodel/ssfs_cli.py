@@ -22,7 +22,14 @@ from dentdb.cli import EXIT_STATUS_HELP, BadInput
 from .camera import CameraFileError, load_camera, load_pose
 from .reflectance import ENAMEL_INDEX, REFLECTANCE_MODELS, SALIVA_INDEX, make_reflectance
 from .render import ImageFileError, read_grayscale, render, write_png16
-from .ssfs import METHODS, ReconstructionInputError, ShapePrior, distance_from_silhouette, reconstruct
+from .ssfs import (
+    DISTINCT_TURN_DEG,
+    METHODS,
+    ReconstructionInputError,
+    ShapePrior,
+    distance_from_silhouette,
+    reconstruct,
+)
 
 INPUT_ERRORS = (CameraFileError, ImageFileError, ReconstructionInputError)
 
@@ -227,3 +234,7 @@ def reconstruct_command(image_path, camera_path, prior_path, method, distance_mm
     click.echo(f"{method}: {len(result.mesh_camera.vertices)} surface points, residual RMS "
                f"{result.params['residual_rms']:.4g} counts, {result.params['total_seconds']:.1f} s; wrote "
                + ", ".join(str(path) for path in files))
+    if result.params.get("pose_ambiguous"):
+        click.echo(f"warning: low-confidence pose: a solution turned by more than {DISTINCT_TURN_DEG:g} degrees "
+                   f"explains the image within {100 * result.params['pose_margin']:.1f} % of the energy "
+                   f"(see {Path(out).with_suffix('.json')}: params.finalists)", err=True)

@@ -6,14 +6,14 @@ import pytest
 import trimesh
 from click.testing import CliRunner
 
-from shapemodel.camera import Camera, Pose, occlusal_pose
+from shapemodel.camera import Camera, Pose, in_plane_deg, occlusal_pose
 from shapemodel.monge import HeightMap, height_map_to_mesh
 from shapemodel.pca import PCAShapeModel
 from shapemodel.pca2d import TwoDPCAShapeModel
 from shapemodel.reflectance import OrenNayar, OrenNayarWolff
 from shapemodel.render import read_grayscale, render, write_png16
 from shapemodel.sfs import sfs_without_prior
-from shapemodel.ssfs import ReconstructionInputError, ShapePrior, estimate_pose, fit_prior, reconstruct
+from shapemodel.ssfs import ReconstructionInputError, ShapePrior, estimate_pose, fit_prior, pose_margin, reconstruct
 from shapemodel.ssfs_cli import ssfs
 
 CAMERA = Camera(fx=500.0, fy=500.0, cx=95.5, cy=95.5, width=192, height=192)
@@ -51,9 +51,20 @@ def priors():
             "pca": ShapePrior.from_model(PCAShapeModel(n_components=6).fit(training), grid)}
 
 
-def _in_plane_deg(pose):
-    view = pose.rotation @ np.diag([1.0, -1.0, -1.0])  # undo the occlusal view: a turn about z
-    return np.rad2deg(np.arctan2(view[1, 0], view[0, 0]))
+def test_in_plane_deg_inverts_occlusal_pose():
+    for angle in (-170.0, -35.0, 0.0, 90.0, 130.0, 180.0):
+        assert in_plane_deg(occlusal_pose(DISTANCE, in_plane_deg=angle)) == pytest.approx(angle)
+        # a small tilt moves the turn little
+        tilted = occlusal_pose(DISTANCE, in_plane_deg=angle, tilt_deg=(4.0, -3.0))
+        assert abs((in_plane_deg(tilted) - angle + 180) % 360 - 180) < 0.5
+
+
+def test_pose_margin_compares_only_turned_finalists():
+    chosen = {"energy": 40.0, "in_plane_deg": 170.0}
+    near = {"energy": 40.5, "in_plane_deg": -175.0}  # 15 deg away: the same answer
+    turned = {"energy": 42.0, "in_plane_deg": 80.0}
+    assert pose_margin(chosen, [chosen, near, turned]) == pytest.approx(0.05)
+    assert pose_margin(chosen, [chosen, near]) is None
 
 
 def test_pose_alignment_recovers_in_plane_rotation_and_shift(priors):
@@ -61,7 +72,7 @@ def test_pose_alignment_recovers_in_plane_rotation_and_shift(priors):
     true = occlusal_pose(DISTANCE, in_plane_deg=130.0, shift_mm=(1.2, -0.8), target=prior.reference_point)
     image = render(prior.height_map(), CAMERA, true, OrenNayarWolff(albedo=1000.0), supersample=2).image
     pose, _ = estimate_pose(image / image.max(), CAMERA, prior, DISTANCE, OrenNayarWolff())[0]
-    assert abs((_in_plane_deg(pose) - 130.0 + 180) % 360 - 180) < 3.0
+    assert abs((in_plane_deg(pose) - 130.0 + 180) % 360 - 180) < 3.0
     np.testing.assert_allclose(pose.apply(prior.reference_point)[:2], [1.2, -0.8], atol=0.15)
 
 
@@ -84,6 +95,8 @@ def test_ssfs_recovers_known_coefficients(priors, model_type, reflectance):
     offset = found.apply(prior.reference_point) - pose.apply(prior.reference_point)
     assert np.max(np.abs(offset[:2])) < 0.05 and abs(offset[2]) < 0.3
     assert params["history"][-1]["level"] == 2 and params["prior_weight"] == 0.01
+    assert len(params["robust_scale"]) == 3 and params["n_finalists"] == len(params["finalists"])
+    assert not params["pose_ambiguous"]
 
 
 def test_b_recovers_a_sphere_cap():
