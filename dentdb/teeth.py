@@ -40,19 +40,31 @@ def _split_component(mask: np.ndarray, core: np.ndarray, spacing_kji: np.ndarray
     """Watershed split of one connected component (a cropped boolean mask). Returns int labels.
 
     Markers: the separate dentine cores (crowns touch enamel to enamel, so each tooth's dentine is
-    its own piece); if there is only one, the distance maxima standing ``h_mm`` above their saddle.
+    its own piece), a core with several distance maxima standing ``h_mm`` above their saddle split
+    into those; with one core or none, the maxima alone.
     """
     dist = ndimage.distance_transform_edt(mask, sampling=spacing_kji)
     if sigma > 0:
         dist = ndimage.gaussian_filter(dist, sigma) * mask
-    markers, n = ndimage.label(core & mask, structure=np.ones((3, 3, 3)))
-    if n > 1:
-        sizes = np.bincount(markers.reshape(-1))[1:]
-        big = np.nonzero(sizes >= min_core_voxels)[0] + 1
-        markers = np.where(np.isin(markers, big), np.searchsorted(big, markers) + 1, 0)
-        n = len(big)
+    peaks, n_peaks = ndimage.label(h_maxima(dist, h_mm))
+    cores, n_cores = ndimage.label(core & mask, structure=np.ones((3, 3, 3)))
+    sizes = np.bincount(cores.reshape(-1), minlength=n_cores + 1)[1:]
+    # each big core is one tooth's marker, unless two teeth's dentine fused (partial volume at a
+    # broad contact): a core holding several distance maxima gives way to those maxima
+    markers = np.zeros(mask.shape, np.int32)
+    n = 0
+    for c in np.nonzero(sizes >= min_core_voxels)[0] + 1:
+        inside = cores == c
+        ids = np.unique(peaks[inside & (peaks > 0)])
+        if len(ids) > 1:
+            for i in ids:
+                n += 1
+                markers[peaks == i] = n
+        else:
+            n += 1
+            markers[inside] = n
     if n <= 1:
-        markers, n = ndimage.label(h_maxima(dist, h_mm))
+        markers, n = peaks, n_peaks
     if n <= 1:
         return mask.astype(np.int32), 1
     return watershed(-dist, markers, mask=mask), n
