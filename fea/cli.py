@@ -380,7 +380,7 @@ def _echo_difference(linear: dict, full_load: dict) -> None:
     )
     if f:
         big = full_load["largest"]
-        flag = "LARGE DEFORMATION: " if big["relative_difference"] > 0.01 else ""
+        flag = "NONLINEAR: " if big["relative_difference"] > 0.01 else ""
         click.echo(
             f"{flag}FEBio's finite-deformation answer at the full load departs from linear theory by "
             f"{100 * big['relative_difference']:.2f} % ({big['what']}); displacement "

@@ -66,7 +66,7 @@ def test_fea_solve_check_compares_a_bite_where_linear_theory_holds_and_flags_lar
     assert linear["displacement_difference_rel"] < 0.01 and linear["parts"]["pdl_part"]["peak_von_mises_rel"] < 0.05
     assert full["largest"]["relative_difference"] > 0.05
     assert "FEBio vs our solve at 1 % of the load, scaled to the full load" in res.output
-    assert "LARGE DEFORMATION: FEBio's finite-deformation answer at the full load departs" in res.output
+    assert "NONLINEAR: FEBio's finite-deformation answer at the full load departs" in res.output
 
 
 def test_febio_contact_between_crowns_transmits_the_push(tmp_path):
