@@ -99,6 +99,21 @@ def test_ssfs_recovers_known_coefficients(priors, model_type, reflectance):
     assert not params["pose_ambiguous"]
 
 
+def test_a_crown_symmetric_under_a_quarter_turn_is_flagged_ambiguous():
+    rows, cols = np.mgrid[0:GRID_SHAPE[0], 0:GRID_SHAPE[1]]
+    u, v = (cols - 17.5) * PIXEL, (rows - 17.5) * PIXEL
+    rng = np.random.default_rng(3)
+    # domes with four equal cusps: every quarter turn of one is the same surface
+    domes = [6.0 + a * (1 - (u**2 + v**2) / 30.0) + b * sum(np.exp(-((u - cu) ** 2 + (v - cv) ** 2) / 1.2)
+                                                             for cu in (-1.9, 1.9) for cv in (-1.9, 1.9))
+             for a, b in zip(0.8 + 0.1 * rng.standard_normal(12), 0.7 + 0.1 * rng.standard_normal(12))]
+    prior = ShapePrior.from_model(PCAShapeModel(n_components=2).fit(np.array(domes)), _grid(domes[0]))
+    pose = occlusal_pose(DISTANCE, in_plane_deg=20.0, target=prior.reference_point)
+    image = render(prior.height_map(np.array([0.5, -0.5])), CAMERA, pose, OrenNayar(albedo=1000.0), supersample=2).image
+    _, _, _, params = fit_prior(image, CAMERA, prior, DISTANCE, OrenNayar())
+    assert params["pose_ambiguous"] and params["pose_margin"] < 0.05
+
+
 def test_b_recovers_a_sphere_cap():
     camera = Camera(fx=600.0, fy=600.0, cx=79.5, cy=79.5, width=160, height=160)
     centre, radius = np.array([0.5, -0.3, 40.0]), 6.0

@@ -20,9 +20,13 @@ pipeline (too slow here); the phantom's tooth frame already is the aligned frame
 The error is the RMS distance from the reconstructed surface's points to the true tooth mesh after
 rigid ICP registration (``shapemodel.align.rigid_register``, from the solver's pose for DD and AAA
 and from the true pose for B), over the points at or above the crown level. Time is wall time per
-tooth and method, pose estimation included.
+tooth and method, pose estimation included. A second block gives the perturbed column's min /
+median / max over the held-out teeth and, for DD and AAA, how many poses were turned more than
+``WRONG_TURN_DEG`` from the truth and how many results the solver flagged as ambiguous
+(``params["pose_ambiguous"]``, see :mod:`shapemodel.ssfs`). The JSON (``--json``) holds every row
+with the solver's parameters and the bench's.
 
-Run: ``.venv/bin/python scripts/bench/bench_ssfs.py --n-test 10 --jobs 2`` (the source's training
+Run: ``.venv/bin/python scripts/bench/bench_ssfs.py --n-test 10 --jobs 1`` (the source's training
 counts; ``--n-train N`` for N per type).
 """
 from __future__ import annotations
@@ -45,6 +49,14 @@ CROWN_FRACTION = 0.55
 GRID = (48, 48)
 DISTANCE_MM = 35.0
 VOXEL_MM = 0.25
+# modes kept by both priors (a fraction of the training variance) and the 2D-PCA column count K
+N_COMPONENTS, TWO_D_K = 0.98, 10
+# the perturbed image: what real images have and the solvers do not model
+PERTURBATIONS = {"noise_sd": 0.01, "specular": {"strength": 300.0, "exponent": 40.0}, "vignetting": 0.1}
+PATCH = {"radius_px": 8, "factor": 0.7}
+FOCAL_SCALE = 1.01  # the focal lengths the solvers are told, over the true ones
+# a pose turned this far from the truth counts as a wrong turn in the report
+WRONG_TURN_DEG = 45.0
 
 
 def camera():
@@ -53,7 +65,7 @@ def camera():
     return Camera(fx=500.0, fy=500.0, cx=127.5, cy=127.5, width=256, height=256, k1=0.0, k2=0.0)
 
 
-def build_priors(meshes, min_height):
+def build_priors(meshes, min_height, n_components=N_COMPONENTS):
     """PCA and 2D-PCA priors (ShapePrior) from tooth-frame meshes on one covering grid."""
     from shapemodel.monge import covering_grid, height_map, viewing_frame
     from shapemodel.pca import PCAShapeModel
@@ -65,8 +77,8 @@ def build_priors(meshes, min_height):
     maps = [height_map(m, shape=GRID, pixel_size=pixel_size, origin=origin, min_height=min_height) for m in meshes]
     heights = np.array([hm.heights for hm in maps])
     masks = np.array([hm.mask for hm in maps])
-    pca = PCAShapeModel(n_components=0.98).fit(heights, masks=masks)
-    two_d = TwoDPCAShapeModel(k=10, n_components=0.98).fit(heights, masks=masks)
+    pca = PCAShapeModel(n_components=n_components).fit(heights, masks=masks)
+    two_d = TwoDPCAShapeModel(k=TWO_D_K, n_components=n_components).fit(heights, masks=masks)
     return ShapePrior.from_model(pca, maps[0]), ShapePrior.from_model(two_d, maps[0])
 
 
@@ -80,6 +92,13 @@ def surface_error(points_mesh, truth, min_height, init):
     points = points[points[:, 2] >= min_height]
     distances = MeshQuery(truth).distance(points)
     return float(np.sqrt(np.mean(distances**2)))
+
+
+def in_plane_error(found, true) -> float:
+    """|difference| (degrees, 0-180) of the turns about the optical axis of two occlusal poses."""
+    from shapemodel.camera import in_plane_deg
+
+    return float(abs((in_plane_deg(found) - in_plane_deg(true) + 180.0) % 360.0 - 180.0))
 
 
 def bench_type(label, tooth_type, n_train, n_test, seed):
@@ -106,11 +125,9 @@ def bench_type(label, tooth_type, n_train, n_test, seed):
         tooth_pixels = np.argwhere(truth_image.mask)
         patch_centre = tooth_pixels[rng.integers(len(tooth_pixels))][::-1]
         perturbed = render(truth, cam, pose, OrenNayarWolff(sigma=0.3, albedo=1000.0), supersample=2,
-                           noise_sd=0.01, specular={"strength": 300.0, "exponent": 40.0},
-                           albedo_patch={"centre_px": patch_centre, "radius_px": 8, "factor": 0.7},
-                           vignetting=0.1, rng=rng)
+                           albedo_patch={"centre_px": patch_centre, **PATCH}, rng=rng, **PERTURBATIONS)
         for condition, image, told_camera in (("clean", truth_image.image, cam),
-                                              ("perturbed", perturbed.image, cam.with_focal_scale(1.01))):
+                                              ("perturbed", perturbed.image, cam.with_focal_scale(FOCAL_SCALE))):
             for method, prior in (("aaa", two_d_prior), ("dd", pca_prior), ("b", two_d_prior)):
                 started = time.perf_counter()
                 try:
@@ -127,12 +144,44 @@ def bench_type(label, tooth_type, n_train, n_test, seed):
                                            process=False)
                 else:
                     mesh = result.mesh_tooth
-                rows.append({"type": label, "condition": condition, "method": method,
-                             "rms_mm": surface_error(mesh, truth, min_height, "identity"), "seconds": seconds})
+                row = {"type": label, "condition": condition, "method": method,
+                       "rms_mm": surface_error(mesh, truth, min_height, "identity"), "seconds": seconds}
+                if method != "b":
+                    row.update(in_plane_error_deg=in_plane_error(result.pose, pose),
+                               pose_margin=result.params["pose_margin"],
+                               pose_ambiguous=result.params["pose_ambiguous"])
+                row["params"] = result.params
+                rows.append(row)
                 print(f"{label}: tooth {(len(rows) - 1) // 6 + 1}/{n_test} {condition} {method} "
                       f"{rows[-1]['rms_mm']:.3f} mm {seconds:.1f} s", file=sys.stderr, flush=True)
-    return {"type": label, "rows": rows, "n_train": n_train, "n_test": n_test,
-            "modes": {"pca": int(pca_prior.model.n_components_), "2dpca": int(two_d_prior.model.n_components_)}}
+    return {"type": label, "rows": rows, "n_train": n_train, "n_test": n_test, "seed": seed,
+            "modes": {"pca": int(pca_prior.model.n_components_), "2dpca": int(two_d_prior.model.n_components_)},
+            "bench_params": {"crown_fraction": CROWN_FRACTION, "min_height_mm": min_height, "grid": list(GRID),
+                             "n_components": N_COMPONENTS, "two_d_k": TWO_D_K, "distance_mm": DISTANCE_MM,
+                             "voxel_mm": VOXEL_MM, "camera": cam.to_dict(), "perturbations": PERTURBATIONS,
+                             "albedo_patch": PATCH, "focal_scale_told": FOCAL_SCALE,
+                             "reflectance": OrenNayarWolff(sigma=0.3, albedo=1000.0).params()}}
+
+
+def print_spread_and_poses(results):
+    """Per type: min / median / max of the perturbed RMS, and for AAA and DD (clean + perturbed) the
+    turns found more than 45 degrees off the true one and the results flagged ambiguous."""
+    print("\nperturbed RMS (mm) min / median / max; poses (clean + perturbed): turned > 45 deg off the truth, "
+          "flagged ambiguous, both")
+    for result in results:
+        rows = [r for r in result["rows"] if r["rms_mm"] is not None]
+        cells = []
+        for method in ("aaa", "dd", "b"):
+            values = [r["rms_mm"] for r in rows if r["condition"] == "perturbed" and r["method"] == method]
+            cells.append(f"{method.upper()} {np.min(values):.3f} / {np.median(values):.3f} / {np.max(values):.3f}")
+        poses = []
+        for method in ("aaa", "dd"):
+            fitted = [r for r in rows if r["method"] == method]
+            wrong = [r["in_plane_error_deg"] > WRONG_TURN_DEG for r in fitted]
+            flagged = [r["pose_ambiguous"] for r in fitted]
+            poses.append(f"{method.upper()} {sum(wrong)}/{sum(flagged)}/{sum(w and f for w, f in zip(wrong, flagged))}"
+                         f" of {len(fitted)}")
+        print(f"{result['type']:28s} " + "; ".join(cells) + " | " + "; ".join(poses))
 
 
 def main():
@@ -140,7 +189,7 @@ def main():
     parser.add_argument("--n-train", type=int, default=None,
                         help="training teeth per type (default: the source's 30, 30, 100, 40, 30)")
     parser.add_argument("--n-test", type=int, default=10)
-    parser.add_argument("--jobs", type=int, default=2)
+    parser.add_argument("--jobs", type=int, default=1, help="worker processes (one tooth type each)")
     parser.add_argument("--types", nargs="*", default=list(TOOTH_TYPES))
     parser.add_argument("--json", help="also write the rows to this file")
     args = parser.parse_args()
@@ -168,9 +217,12 @@ def main():
         if refused:
             print(f"  {result['type']}: {len(refused)} reconstructions refused (left out of the means): "
                   + "; ".join(f"{r['condition']} {r['method']}" for r in refused))
+    print_spread_and_poses(results)
     if args.json:
+        from dentdb.params import json_default
+
         with open(args.json, "w", encoding="utf-8") as f:
-            json.dump(results, f, indent=1)
+            json.dump(results, f, indent=1, default=json_default)
 
 
 if __name__ == "__main__":
