@@ -14,7 +14,7 @@ Tooth models (`tooth_model_mesh`, input `fea.surfaces.ToothSurfaces`) are built 
    and the PDL is conforming with exactly `pdl_layers` element layers. At 0.2 mm voxels the PDL
    is not resolved by CBCT labels; isotropic tets with two layers across 0.25 mm need edges of
    ~0.125 mm: for the phantom molar's 66 mm^3 PDL that is ~290k tets in the PDL alone, against
-   30k prism tets at the default 0.6 mm.
+   30k prism tets at 0.6 mm.
 4. The bone block (box around the roots, top face at the crest with one hole per tooth) is
    triangulated by gmsh (plane surfaces, hole boundary = the PDL's outer ring, kept exactly).
 5. gmsh's 3D Delaunay mesher fills the discrete volumes bounded by these shared triangulations
