@@ -84,10 +84,11 @@ def linear_check(deck: str | Path, model: FEModel, ours: Solution) -> dict:
     finite-deformation answer at the full load departs from it.
 
     FEBio's solid module is always finite-deformation; our solve is linear. When the deck's
-    first time step ends at a small load fraction f < 1 (`fea.loads.ramp` with a linear check),
+    first time step ends at a load fraction f < 1 (`fea.loads.ramp`, small with a linear check),
     FEBio's state there, scaled by 1 / f, is compared with ours (`linear`: the check of the two
-    solvers); otherwise the full load is all there is, and `linear` is that comparison, which
-    includes any large-deformation effect. `full_load` compares FEBio's end state with ours
+    solvers); otherwise, and with contact (not linear in the load: a gap closes), the full load
+    is all there is, and `linear` is that comparison, which includes any large-deformation
+    effect. `full_load` compares FEBio's end state with ours
     (the departure from linear theory, not a solver disagreement, when `linear` agrees).
     Returns {"load_fraction": f or None, "linear": compare(...), "full_load": compare(...)}.
     """
@@ -96,7 +97,7 @@ def linear_check(deck: str | Path, model: FEModel, ours: Solution) -> dict:
     final = read_febio_results(deck, model)
     out = {"load_fraction": None, "full_load": compare(model, ours, final)}
     f = float(model.load_fractions[0])
-    if f < 1.0:
+    if f < 1.0 and not model.contacts:
         first = read_febio_results(deck, model, time=1.0 / model.time_steps)
         out.update(load_fraction=f, linear=compare(model, ours, scaled(first, 1.0 / f)))
     else:

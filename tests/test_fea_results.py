@@ -236,6 +236,12 @@ def test_stored_ramp_run_agrees_with_our_solve_at_its_small_first_step_only():
     assert checked["full_load"]["displacement_difference_rel"] > 0.1
     # unscaled, the first step is 1 % of our answer: the scaling is what makes them agree
     assert compare(model, ours, first)["displacement_difference_rel"] > 0.9
+    # with contact the response is not linear in the load: compared at the full load only
+    facets = boundary_facets(model.all_elements()[0])
+    model.surfaces["side_a"], model.surfaces["side_b"] = facets[:2], facets[2:4]
+    model.contacts = [ContactPair("touch", "side_a", "side_b", np.array([0.0, 1.0, 0.0]), 0.0)]
+    with_contact = linear_check(DATA / "bar_ramp.feb", model, ours)
+    assert with_contact["load_fraction"] is None and with_contact["linear"] == with_contact["full_load"]
 
 
 def test_principal_stresses_are_ordered_eigenvalues():
