@@ -354,23 +354,23 @@ def solve(feb, check, febio_exe, timeout, quiet):
             checked = linear_check(feb, model, solutions["check"])
         except ResultsError as exc:
             _fail(str(exc))
-        summaries["difference"] = checked["linear"]
-        summaries["difference"]["load_fraction"] = checked["load_fraction"]
-        summaries["finite_deformation_departure"] = checked["full_load"]
+        summaries["difference"] = {**checked["linear"], "load_fraction": checked["load_fraction"]}
+        if checked["load_fraction"] is not None:
+            summaries["finite_deformation_departure"] = checked["full_load"]
         click.echo(json.dumps(summaries, indent=1))
     for name, summary in summaries.items():
         if name in ("check", "febio"):
             _echo_headline("FEBio" if name == "febio" else "our solve", summary)
     if "difference" in summaries:
-        _echo_difference(summaries["difference"], summaries["finite_deformation_departure"])
+        _echo_difference(summaries["difference"], summaries.get("finite_deformation_departure"))
     if check:
         click.echo(f"wrote {check_vtu}")
 
 
-def _echo_difference(linear: dict, full_load: dict) -> None:
+def _echo_difference(linear: dict, full_load: dict | None) -> None:
     """The check's verdict: FEBio vs our solve where linear theory holds (a ramp's small first
-    step scaled to the full load, or the full load itself), and FEBio's finite-deformation
-    departure from linear at the full load, flagged when it exceeds 1 %."""
+    step scaled to the full load, or the full load itself), and, after a small first step,
+    FEBio's finite-deformation departure from linear at the full load, flagged above 1 %."""
     f = linear["load_fraction"]
     where = f"at {100 * f:g} % of the load, scaled to the full load" if f else "at the full load"
     worst = linear["largest"]
@@ -378,7 +378,7 @@ def _echo_difference(linear: dict, full_load: dict) -> None:
         f"FEBio vs our solve {where}: largest difference {100 * worst['relative_difference']:.2f} % "
         f"({worst['what']}); displacement {100 * linear['displacement_difference_rel']:.3f} %"
     )
-    if f:
+    if full_load is not None:
         big = full_load["largest"]
         flag = "NONLINEAR: " if big["relative_difference"] > 0.01 else ""
         click.echo(
