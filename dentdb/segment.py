@@ -206,7 +206,7 @@ def _log_gauss(x: np.ndarray, means, variances, weights) -> np.ndarray:
     """``log(w_c N(x; mu_c, var_c))`` for every class (rows) and point (columns)."""
     var = np.asarray(variances)[:, None]
     return (
-        np.log(np.asarray(weights))[:, None]
+        np.log(np.maximum(np.asarray(weights, float), 1e-300))[:, None]  # an emptied class: no log(0)
         - 0.5 * np.log(2 * np.pi * var)
         - 0.5 * (x[None, :] - np.asarray(means)[:, None]) ** 2 / var
     )
@@ -1206,7 +1206,8 @@ def _air_level(y: np.ndarray) -> float:
 
 
 def _bright_level(centres: np.ndarray, counts: np.ndarray, air: float) -> float:
-    """The brightest tissue's gray value from a histogram, as :func:`_air_and_bright` measures it."""
+    """The brightest tissue's gray value from a histogram: the 97th percentile of what is clearly
+    above air (a tenth of the way up to the 99.9th percentile)."""
     cum = np.cumsum(counts)
     top = float(centres[np.searchsorted(cum, 0.999 * cum[-1])])
     rough = np.where(centres > air + 0.1 * (top - air), counts, 0.0)
@@ -1218,14 +1219,20 @@ def _bright_level(centres: np.ndarray, counts: np.ndarray, air: float) -> float:
 
 def _air_and_bright(y: np.ndarray) -> tuple[float, float]:
     """Air (median of the field-of-view border) and brightest tissue (97th percentile of what is
-    clearly above air; a small metal outlier does not move it) gray values of a scan."""
+    clearly above air, metal left out) gray values of a scan."""
     air = _air_level(y)
     sample = y[::2, ::2, ::2] if y.size > 8_000_000 else y
-    top = float(np.percentile(sample, 99.9))
-    if top <= air:
+    n_bins = DEFAULT_PARAMS["n_bins"]
+    counts, edges = np.histogram(sample, bins=n_bins)
+    centres = 0.5 * (edges[1:] + edges[:-1])
+    # a gold crown can be most of what is bright in a one-tooth specimen: the level is read below it
+    fits = [fit_histogram_mixture(centres, counts.astype(float), k) for k in (4, 5)]
+    metal = _found_metal(fits[0], fits[1], {**DEFAULT_PARAMS, "specimen_kind": None}, {})
+    if metal is not None:
+        counts = np.where(centres < metal, counts, 0)
+    if centres[np.searchsorted(np.cumsum(counts), 0.999 * counts.sum())] <= air:
         raise ValueError("nothing in the scan is brighter than the field-of-view border")
-    rough = sample[sample > air + 0.1 * (top - air)]
-    return air, float(np.percentile(rough, 97)) if rough.size else top
+    return air, _bright_level(centres, counts.astype(float), air)
 
 
 def _hu_calibrated(header: dict) -> bool:
@@ -1334,14 +1341,21 @@ def infer_specimen_kind(volume: Volume) -> KindInference:
         )
     # tissue away from edges (partial volume at tooth and air surfaces is neither wax nor bone),
     # gray values averaged over about a millimetre so that noise cannot fake a mid-level tissue
-    inner = fg & ~dense & ~ndimage.binary_dilation(dense) & ~ndimage.binary_dilation(~fg)
+    # (two averaging radii from air: at the edge of the specimen the average mixes in air)
+    margin = int(np.ceil(2.0 * r["texture_mm"] / spacing.min()))
+    inner = fg & ~dense & ~ndimage.binary_dilation(dense) & ~ndimage.binary_dilation(~fg, iterations=margin)
     z_mean = ndimage.gaussian_filter(z, r["texture_mm"] / spacing)
     # the low material (wax, soft tissue) is the lower end of that tissue; bone stands above it
     low_level = float(np.percentile(z_mean[inner], 10)) if inner.any() else 0.0
     mid = inner & (z_mean > low_level + r["bone_mid_step"])
     mid_share = float(mid.sum()) / max(int((fg & ~dense).sum()), 1)
     shell = ndimage.binary_closing(dense, iterations=1)
-    enclosed = ndimage.binary_fill_holes(shell) & ~dense
+    # enclosed within a section along any axis: a field of view that cuts the bone opens its
+    # shell to the border in 3-D, not in the sections across the cut
+    enclosed = np.zeros(shell.shape, bool)
+    for axis in range(3):
+        enclosed |= np.stack([ndimage.binary_fill_holes(sec) for sec in np.moveaxis(shell, axis, 0)], axis)
+    enclosed &= ~dense
     enclosed_ratio = float(enclosed.sum()) / max(int(dense.sum()), 1)
     evidence.update(
         {

@@ -35,34 +35,37 @@ def _check_inputs(labels: np.ndarray, volume: Volume) -> None:
         raise ValueError(f"split_teeth: labels shape {labels.shape} != volume shape {volume.shape}")
 
 
-def _split_component(mask: np.ndarray, core: np.ndarray, spacing_kji: np.ndarray, h_mm: float,
-                     sigma: float, min_core_voxels: float):
+def _split_component(mask: np.ndarray, core: np.ndarray, pulp: np.ndarray, spacing_kji: np.ndarray,
+                     h_mm: float, sigma: float, min_core_voxels: float):
     """Watershed split of one connected component (a cropped boolean mask). Returns int labels.
 
     Markers: the separate dentine cores (crowns touch enamel to enamel, so each tooth's dentine is
-    its own piece), a core with several distance maxima standing ``h_mm`` above their saddle split
-    into those; with one core or none, the maxima alone.
+    its own piece). A core whose teeth fused (partial volume at a broad contact) is split at its
+    distance maxima standing ``h_mm`` above their saddle or, for teeth as thin as incisors whose
+    saddle is shallower, at its pulp chambers when there are more of them (each tooth has its own)
+    and the distance map has as many maxima at half that depth. With one core or none, the maxima
+    alone.
     """
     dist = ndimage.distance_transform_edt(mask, sampling=spacing_kji)
     if sigma > 0:
         dist = ndimage.gaussian_filter(dist, sigma) * mask
     peaks, n_peaks = ndimage.label(h_maxima(dist, h_mm))
+    shallow = None
     cores, n_cores = ndimage.label(core & mask, structure=np.ones((3, 3, 3)))
     sizes = np.bincount(cores.reshape(-1), minlength=n_cores + 1)[1:]
-    # each big core is one tooth's marker, unless two teeth's dentine fused (partial volume at a
-    # broad contact): a core holding several distance maxima gives way to those maxima
     markers = np.zeros(mask.shape, np.int32)
     n = 0
     for c in np.nonzero(sizes >= min_core_voxels)[0] + 1:
         inside = cores == c
-        ids = np.unique(peaks[inside & (peaks > 0)])
-        if len(ids) > 1:
-            for i in ids:
-                n += 1
-                markers[peaks == i] = n
-        else:
+        parts = [peaks == i for i in np.unique(peaks[inside & (peaks > 0)])]
+        chambers = _pulp_chambers(pulp & inside, min_core_voxels)
+        if len(chambers) > max(1, len(parts)):
+            shallow = h_maxima(dist, 0.5 * h_mm) if shallow is None else shallow
+            if ndimage.label(shallow & inside)[1] >= len(chambers):
+                parts = chambers
+        for part in parts if len(parts) > 1 else [inside]:
             n += 1
-            markers[inside] = n
+            markers[part] = n
     if n <= 1:
         markers, n = peaks, n_peaks
     if n <= 1:
@@ -70,15 +73,28 @@ def _split_component(mask: np.ndarray, core: np.ndarray, spacing_kji: np.ndarray
     return watershed(-dist, markers, mask=mask), n
 
 
-def _instances(comp, core, components, spacing_kji, h_mm, sigma, vox_mm3, min_mm3, use_cores):
+def _pulp_chambers(pulp: np.ndarray, min_voxels: float, min_share: float = 0.3) -> list[np.ndarray]:
+    """The pulp pieces at least ``min_voxels`` big and ``min_share`` of the biggest (a canal cut
+    off by partial volume is no second chamber)."""
+    pieces, n = ndimage.label(pulp, structure=np.ones((3, 3, 3)))
+    if n < 2:
+        return []
+    sizes = np.bincount(pieces.reshape(-1))[1:]
+    big = np.nonzero((sizes >= min_voxels) & (sizes >= min_share * sizes.max()))[0] + 1
+    return [pieces == i for i in big]
+
+
+def _instances(comp, core, pulp, components, spacing_kji, h_mm, sigma, vox_mm3, min_mm3, use_cores):
     """Instance map of the given components, each split by :func:`_split_component`."""
     instances = np.zeros(comp.shape, np.uint16)
     next_id = 1
     for ci, sl in components:
         mask = comp[sl] == ci
         pad = 2
-        core_sl = np.pad(core[sl], pad) if use_cores else np.zeros(np.add(mask.shape, 2 * pad), bool)
-        parts, n = _split_component(np.pad(mask, pad), core_sl, spacing_kji, h_mm, sigma,
+        none = np.zeros(np.add(mask.shape, 2 * pad), bool)
+        core_sl = np.pad(core[sl], pad) if use_cores else none
+        pulp_sl = np.pad(pulp[sl], pad) if use_cores else none
+        parts, n = _split_component(np.pad(mask, pad), core_sl, pulp_sl, spacing_kji, h_mm, sigma,
                                     0.3 * min_mm3 / vox_mm3)
         parts = parts[pad:-pad, pad:-pad, pad:-pad]
         view = instances[sl]
@@ -142,7 +158,7 @@ def split_teeth(labels: np.ndarray, volume: Volume, params: dict | None = None):
     core = np.isin(labels, (L.DENTINE, L.PULP))
     use_cores = True
     while True:
-        instances, next_id = _instances(comp, core, components, spacing_kji, h_tried[-1],
+        instances, next_id = _instances(comp, core, labels == L.PULP, components, spacing_kji, h_tried[-1],
                                         float(p["smooth_distance_voxels"]), vox_mm3,
                                         float(p["min_tooth_mm3"]), use_cores)
         if expected is None or next_id - 1 >= expected or h_tried[-1] < 0.25:
