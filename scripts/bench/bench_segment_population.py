@@ -10,15 +10,16 @@ inference and tooth-count hits, the QC verdicts, and the specimens under a Dice 
 did not flag (a wrong segmentation that passes QC is a bug).
 
 Seeds: specimen k of kind number j (in KINDS order) uses seed ``BENCH_SEED_BASE + 1000 j + k``.
-No test and no tuning used these seeds (tuning used seeds below 1000, the tests use 500-599; a
-preliminary run used base 920000, before the last QC changes).
+No test and no tuning used these seeds (tuning used seeds below 1000, the tests use 500-599).
+Earlier bases were used up: 920000 by a preliminary run, and 930000, whose failures (a gold crown,
+merged molars and incisors) were examined to fix them, so its specimens are no longer unseen.
 
 Scoring: Dice of enamel, dentine, pulp and bone (cortical + trabecular) against the truth at the
 voxel centres; voxels of a composite filling (truth ``metal``, gray value within the enamel
 range) count for neither side of the enamel score. A truth tooth counts when at least 80 mm^3 of it
 lies in the field of view.
 
-    .venv/bin/python scripts/bench/bench_segment_population.py [--n 30] [--spacing 0.2 0.4]
+    .venv/bin/python scripts/bench/bench_segment_population.py [--n 30] [--spacing 0.2 0.4] [--jobs 2]
 """
 from __future__ import annotations
 
@@ -28,13 +29,14 @@ import time
 import numpy as np
 
 from dentdb import labels as L
+from dentdb.execution import Execution, run_tasks
 from dentdb.phantom import make_specimen, random_acquisition
 from dentdb.qc import check_segmentation
 from dentdb.segment import dice, segment_volume
 from dentdb.teeth import split_teeth
 
 KINDS = ("teeth_on_wax", "bone_block", "jaw")
-BENCH_SEED_BASE = 930_000
+BENCH_SEED_BASE = 940_000
 CLASSES = {"enamel": (L.ENAMEL,), "dentine": (L.DENTINE,), "pulp": (L.PULP,), "bone": L.BONE_CLASSES}
 #: Goals of issue 11: median and minimum Dice per class.
 MEDIAN_GOAL = {"enamel": 0.97, "dentine": 0.97, "pulp": 0.92, "bone": 0.95}
@@ -55,6 +57,11 @@ def score(labels: np.ndarray, truth: np.ndarray, composite: bool) -> dict:
             t, s = t & ~ignore, s & ~ignore
         out[name] = dice(s, t)
     return out
+
+
+def run_item(item: tuple) -> dict:
+    """One (kind, seed, spacing range) work item; module level, so it pickles to workers."""
+    return run_one(*item)
 
 
 def run_one(kind: str, seed: int, spacing_range) -> dict:
@@ -114,22 +121,24 @@ def main() -> None:
     ap.add_argument("--kinds", nargs="+", default=list(KINDS), choices=KINDS)
     ap.add_argument("--spacing", nargs=2, type=float, default=(0.2, 0.4), metavar=("MIN", "MAX"),
                     help="range of the voxel sizes drawn (mm)")
+    ap.add_argument("--jobs", type=int, default=1, help="specimens run at once (worker processes)")
     args = ap.parse_args()
     print(f"{args.n} specimens per kind, seeds {BENCH_SEED_BASE} + 1000 * kind + k, voxels "
           f"{args.spacing[0]}-{args.spacing[1]} mm, segmented with no specimen kind given")
+    items = [(kind, BENCH_SEED_BASE + 1000 * KINDS.index(kind) + k, tuple(args.spacing))
+             for kind in args.kinds for k in range(args.n)]
     rows = []
-    for kind in args.kinds:
-        j = KINDS.index(kind)
-        for k in range(args.n):
-            row = run_one(kind, BENCH_SEED_BASE + 1000 * j + k, tuple(args.spacing))
-            rows.append(row)
-            flag = " UNDER MIN: " + ",".join(row["under"]) if row["under"] else ""
-            print(f"{kind:13s} {row['seed']} {describe(row['options'])} -> {row['inferred']}, "
-                  + " ".join(f"{n} {d:.3f}" for n, d in row["dice"].items())
-                  + f", teeth {row['n_teeth']}/{row['n_truth']}, qc {row['qc']}{flag}"
-                  + f" ({row['t_make']:.0f}+{row['t_seg']:.0f} s)", flush=True)
-            if row["qc"] != "pass":
-                print("    " + "; ".join(row["reasons"][:4]), flush=True)
+    for _, row in run_tasks(run_item, items, Execution(jobs=args.jobs)):
+        if isinstance(row, BaseException):
+            raise row
+        rows.append(row)
+        flag = " UNDER MIN: " + ",".join(row["under"]) if row["under"] else ""
+        print(f"{row['kind']:13s} {row['seed']} {describe(row['options'])} -> {row['inferred']}, "
+              + " ".join(f"{n} {d:.3f}" for n, d in row["dice"].items())
+              + f", teeth {row['n_teeth']}/{row['n_truth']}, qc {row['qc']}{flag}"
+              + f" ({row['t_make']:.0f}+{row['t_seg']:.0f} s)", flush=True)
+        if row["qc"] != "pass":
+            print("    " + "; ".join(row["reasons"][:4]), flush=True)
     summarise(rows)
 
 
