@@ -21,7 +21,8 @@ from fea.results import read_febio_results
 from fea.solve import compare, run_febio, solve_linear
 from fea.tetmesh import phantom_pair, tooth_model_mesh
 
-pytestmark = pytest.mark.skipif(shutil.which("febio4") is None, reason="FEBio (febio4) is not on PATH")
+pytestmark = [pytest.mark.febio,
+              pytest.mark.skipif(shutil.which("febio4") is None, reason="FEBio (febio4) is not on PATH")]
 
 
 def _json(output: str) -> dict:

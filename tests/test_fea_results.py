@@ -316,7 +316,10 @@ def test_run_febio_requires_normal_termination(tmp_path):
     assert lines == ["-i bar.feb -nosplash"]  # the console output is streamed line by line
 
 
-needs_febio = pytest.mark.skipif(shutil.which("febio4") is None, reason="FEBio (febio4) is not on PATH")
+def needs_febio(test):
+    """The ``febio`` marker, and skipped (with the reason) where febio4 is not on PATH."""
+    skip = pytest.mark.skipif(shutil.which("febio4") is None, reason="FEBio (febio4) is not on PATH")
+    return pytest.mark.febio(skip(test))
 
 
 @needs_febio
