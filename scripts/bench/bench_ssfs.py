@@ -182,6 +182,18 @@ def print_spread_and_poses(results):
             poses.append(f"{method.upper()} {sum(wrong)}/{sum(flagged)}/{sum(w and f for w, f in zip(wrong, flagged))}"
                          f" of {len(fitted)}")
         print(f"{result['type']:28s} " + "; ".join(cells) + " | " + "; ".join(poses))
+    print("\nAAA - DD, paired over the same images: mean +- standard error (mm)")
+    for result in results:
+        cells = []
+        for condition in ("clean", "perturbed"):
+            by_image = {}
+            for index, r in enumerate(result["rows"]):
+                if r["condition"] == condition and r["method"] in ("aaa", "dd") and r["rms_mm"] is not None:
+                    by_image.setdefault(index // 6, {})[r["method"]] = r["rms_mm"]
+            differences = [pair["aaa"] - pair["dd"] for pair in by_image.values() if len(pair) == 2]
+            error = np.std(differences, ddof=1) / np.sqrt(len(differences)) if len(differences) > 1 else np.nan
+            cells.append(f"{condition} {np.mean(differences):+.3f} +- {error:.3f}")
+        print(f"{result['type']:28s} " + "; ".join(cells))
 
 
 def main():
