@@ -8,7 +8,9 @@ import pytest
 from scipy import ndimage
 
 from dentdb import labels as L
+from dentdb.dicom import discover_series, read_series
 from dentdb.phantom import (
+    GRAY_DTYPES,
     PARAM_NAMES,
     PARAM_TABLE,
     generate_population,
@@ -325,3 +327,19 @@ def test_populations_written_into_one_folder_share_its_manifest(tmp_path):
     (foreign / "manifest.csv").write_text("folder,notes\nx,y\n")
     with pytest.raises(ValueError, match="other columns than a phantom manifest"):
         generate_population(foreign, 1, seed=7, kinds=("teeth_on_wax",), spacing=(0.6,) * 3)
+
+
+def test_population_with_random_scanners(tmp_path):
+    """Each series its own scanner (gain/offset, storage, noise, voxels, metal), recorded in its truth."""
+    generate_population(tmp_path, 2, seed=4, kinds=("teeth_on_wax",), random_scanner=(0.5, 0.6),
+                        progress=False)
+    args = [load_truth(d)["params"]["arguments"] for d in sorted((tmp_path / "truth").iterdir())]
+    assert len(args) == 2 and len({a["gain"] for a in args}) == 2 and len({a["offset"] for a in args}) == 2
+    for a in args:
+        assert 0.3 <= a["gain"] <= 3.0 and 20.0 <= a["noise_sigma"] <= 150.0
+        assert all(0.5 <= s <= 0.6 for s in a["spacing"]) and a["gray_dtype"] in GRAY_DTYPES
+    # the series is written with the drawn gray scale: its air is far from -1000 HU unless the draw says so
+    first = sorted(p for p in tmp_path.iterdir() if p.is_dir() and p.name != "truth")[0]
+    volume = read_series(discover_series(first)[0]).volume
+    air = float(np.median(volume.array[0]))
+    assert abs(air - (args[0]["gain"] * -1000.0 + args[0]["offset"])) < 0.1 * args[0]["gain"] * 1000.0 + 50.0

@@ -6,7 +6,7 @@ from pathlib import Path
 import click
 
 from .anatomy import TOOTH_TYPES
-from .specimen import SPECIMEN_KINDS
+from .specimen import METAL_KINDS, SPECIMEN_KINDS
 
 __all__ = ["phantom"]
 
@@ -23,7 +23,22 @@ def _spacing(value: str | None):
 
 
 def _metal(value: str):
-    return {"none": False, "restoration": "restoration", "bracket": "bracket"}[value]
+    return False if value == "none" else value
+
+
+METAL_CHOICES = click.Choice(["none", *METAL_KINDS])
+
+
+def _spacing_range(value: str | None):
+    if value is None:
+        return None
+    try:
+        low, high = (float(v) for v in value.split(","))
+    except ValueError:
+        raise click.BadParameter(f"expected MIN,MAX in mm, got {value!r}") from None
+    if not 0 < low <= high:
+        raise click.BadParameter(f"expected 0 < MIN <= MAX, got {value!r}")
+    return low, high
 
 
 @click.group("phantom")
@@ -42,12 +57,17 @@ def phantom():
 @click.option("--spacing", default=None, help="Voxel size mm, 'd' or 'di,dj,dk' (default 0.2; 0.4 for arches).")
 @click.option("--noise-sigma", default=None, type=float, help="Noise SD (default: drawn from 40-80 per series).")
 @click.option("--ring", is_flag=True, help="Add ring artifacts.")
-@click.option("--metal", default="none", type=click.Choice(["none", "restoration", "bracket"]), show_default=True)
+@click.option("--metal", default="none", type=METAL_CHOICES, show_default=True)
+@click.option("--random-scanner", "random_scanner", default=None, metavar="MIN,MAX",
+              help="Each series with its own drawn scanner and specimen (gain/offset far from HU, "
+                   "12/16-bit storage, noise 20-150, cupping, metal of several kinds, a cut field of "
+                   "view, anisotropic voxels of MIN-MAX mm); overrides --spacing, --noise-sigma, --metal.")
 @click.option("--enhanced", is_flag=True, help="Enhanced CT multi-frame files.")
 @click.option("--transfer-syntax", default="explicit_le", show_default=True,
               type=click.Choice(["explicit_le", "rle", "jpeg2000"]))
 @click.option("--no-pairs", is_flag=True, help="One series per jaw/cast subject instead of a pre/post pair.")
-def generate(out, n, seed, kinds, teeth, spacing, noise_sigma, ring, metal, enhanced, transfer_syntax, no_pairs):
+def generate(out, n, seed, kinds, teeth, spacing, noise_sigma, ring, metal, random_scanner, enhanced, transfer_syntax,
+             no_pairs):
     """Write a population of DICOM series, truth files and OUT/manifest.csv (a manifest already in
     OUT keeps its rows: populations written into one folder share it)."""
     from dentdb.cli import BadInput
@@ -60,7 +80,7 @@ def generate(out, n, seed, kinds, teeth, spacing, noise_sigma, ring, metal, enha
                                        spacing=_spacing(spacing), enhanced=enhanced,
                                        transfer_syntax=transfer_syntax, pairs=not no_pairs,
                                        tooth_types=teeth or None, metal=_metal(metal), ring=ring,
-                                       **extra)
+                                       random_scanner=_spacing_range(random_scanner), **extra)
     except ValueError as exc:
         raise BadInput(str(exc)) from None
     click.echo(f"wrote {manifest}")
@@ -73,7 +93,7 @@ def generate(out, n, seed, kinds, teeth, spacing, noise_sigma, ring, metal, enha
 @click.option("--tooth", "teeth", multiple=True, type=click.Choice(TOOTH_TYPES), help="Repeatable.")
 @click.option("--seed", default=0, show_default=True, type=int)
 @click.option("--spacing", default="0.2", show_default=True)
-@click.option("--metal", default="none", type=click.Choice(["none", "restoration", "bracket"]), show_default=True)
+@click.option("--metal", default="none", type=METAL_CHOICES, show_default=True)
 @click.option("--ring", is_flag=True, help="Add ring artifacts.")
 def preview(specimen_dir, out_png, kind, teeth, seed, spacing, metal, ring):
     """PNG of an axial and a sagittal slice with the truth labels outlined.

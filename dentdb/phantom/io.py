@@ -23,7 +23,7 @@ from pydicom.uid import generate_uid
 
 from .. import __version__, atomic
 from .anatomy import TOOTH_TYPES
-from .specimen import ARCH_TYPES, SPECIMEN_KINDS, Specimen, make_specimen
+from .specimen import ARCH_TYPES, SPECIMEN_KINDS, Specimen, make_specimen, random_acquisition
 
 __all__ = ["write_specimen", "generate_population", "load_truth", "load_specimen", "MANIFEST_COLUMNS"]
 
@@ -166,7 +166,8 @@ def _population_teeth(kind: str, jaw: str, rng: np.random.Generator) -> tuple:
 
 def generate_population(out_dir, n: int, seed: int = 0, kinds=SPECIMEN_KINDS, spacing=None,
                         enhanced: bool = False, transfer_syntax: str = "explicit_le", pairs: bool = True,
-                        progress: bool = True, tooth_types=None, **specimen_kwargs) -> Path:
+                        progress: bool = True, tooth_types=None, random_scanner=None,
+                        **specimen_kwargs) -> Path:
     """Write a population of specimens and its ``manifest.csv``.
 
     Parameters
@@ -190,6 +191,12 @@ def generate_population(out_dir, n: int, seed: int = 0, kinds=SPECIMEN_KINDS, sp
         Show a tqdm progress bar.
     tooth_types : sequence of str, optional
         The same teeth for every specimen instead of kind-dependent random ones.
+    random_scanner : (min_mm, max_mm), optional
+        Each series drawn with its own scanner and specimen options
+        (:func:`~dentdb.phantom.specimen.random_acquisition`: gain and offset far from HU, 12/16-bit
+        storage, noise 20-150, cupping, metal of several kinds, a field of view that cuts the
+        specimen, anisotropic voxels within this range in mm); they override ``spacing`` and
+        ``specimen_kwargs``, the population's tooth types are kept.
     **specimen_kwargs
         Passed to :func:`~dentdb.phantom.specimen.make_specimen` (metal, ring, ...). Without
         ``noise_sigma`` each series draws its noise level from U(40, 80).
@@ -226,6 +233,9 @@ def generate_population(out_dir, n: int, seed: int = 0, kinds=SPECIMEN_KINDS, sp
             if "noise_sigma" not in specimen_kwargs:
                 # scanners and protocols differ: each series gets its own noise level
                 job["noise_sigma"] = float(rng.uniform(40.0, 80.0))
+            if random_scanner is not None:
+                drawn = random_acquisition(np.random.default_rng([seed, 7004, s, r]), kind, tuple(random_scanner))
+                job.update({k: v for k, v in drawn.items() if k not in ("tooth_types", "contact")})
             jobs.append(job)
     rows = []
     for job in tqdm(jobs, desc="phantom specimens", unit="series", disable=not progress):
