@@ -99,6 +99,20 @@ def test_ssfs_recovers_known_coefficients(priors, model_type, reflectance):
     assert not params["pose_ambiguous"]
 
 
+def test_ssfs_rejects_a_specular_highlight(priors):
+    prior = priors["2dpca"]
+    truth = prior.height_map(np.array([1.2, -0.8, 0.6, 0.4, -0.5, 0.3]))
+    pose = occlusal_pose(DISTANCE, in_plane_deg=-35.0, tilt_deg=(3.0, -2.0), shift_mm=(0.8, 0.5),
+                         target=prior.reference_point)
+    image = render(truth, CAMERA, pose, OrenNayarWolff(albedo=1000.0), supersample=2,
+                   specular={"strength": 300.0, "exponent": 40.0}).image
+    coefficients, _, albedo, _ = fit_prior(image, CAMERA, prior, DISTANCE, OrenNayarWolff(), prior_weight=0.01)
+    # measured: heights 0.007 mm RMS, albedo 2 % low, with the scale shrinking 2 -> 1 -> 0.5 noise
+    # levels; 0.018 mm and 4 % with the coarse level's scale kept throughout
+    assert np.sqrt(np.nanmean((prior.heights(coefficients) - truth.heights) ** 2)) < 0.011
+    assert albedo == pytest.approx(1000.0, rel=0.03)
+
+
 def test_a_crown_symmetric_under_a_quarter_turn_is_flagged_ambiguous():
     rows, cols = np.mgrid[0:GRID_SHAPE[0], 0:GRID_SHAPE[1]]
     u, v = (cols - 17.5) * PIXEL, (rows - 17.5) * PIXEL
