@@ -419,8 +419,8 @@ def _levenberg_marquardt(residuals, x0, lower, upper, steps, prior_weights, robu
 
 def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, reflectance: Reflectance,
               mask=None, *, n_modes=20, sd_limit=3.0, prior_weight=1.0, noise_level=0.02,
-              robust_scale=(2.0, 1.0, 0.5),
-              distance_sd=0.05, levels=DEFAULT_LEVELS, candidates=None, pose_options=None, n_finalists=3):
+              robust_scale=(2.0, 1.0, 0.5), distance_sd=0.05, levels=DEFAULT_LEVELS, candidates=None,
+              pose_options=None, n_finalists=3):
     """Coefficients, pose and albedo of ``prior`` that explain ``image`` (methods DD and AAA).
 
     Parameters
@@ -450,6 +450,10 @@ def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, refl
     coefficients (k,), pose (Pose), albedo (image counts x mm^2), params (dict)
     """
     started = time.perf_counter()
+    scales = np.atleast_1d(np.asarray(robust_scale, dtype=np.float64))
+    if len(scales) not in (1, len(levels)):
+        raise ValueError(f"robust_scale: one value or one per level ({len(levels)}), got {len(scales)}")
+    scales = np.broadcast_to(scales, (len(levels),))
     image = np.asarray(image, dtype=np.float64)
     mask = tooth_mask(image) if mask is None else np.asarray(mask, dtype=bool)
     brightness_scale = float(np.percentile(image[mask], 99.5))
@@ -470,7 +474,6 @@ def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, refl
                             [STEP_GAIN]])
     prior_weights = np.concatenate([np.full(n_modes, float(prior_weight)), np.zeros(n_pose)])
 
-    scales = np.broadcast_to(np.asarray(robust_scale, dtype=np.float64), (len(levels),))
 
     def solve_level(index, base_pose, x0):
         blur, stride, level_modes, iterations = levels[index]

@@ -97,6 +97,8 @@ def test_ssfs_recovers_known_coefficients(priors, model_type, reflectance):
     assert params["history"][-1]["level"] == 2 and params["prior_weight"] == 0.01
     assert len(params["robust_scale"]) == 3 and params["n_finalists"] == len(params["finalists"])
     assert not params["pose_ambiguous"]
+    with pytest.raises(ValueError, match=r"robust_scale: one value or one per level \(3\), got 2"):
+        fit_prior(image, CAMERA, prior, DISTANCE, reflectance, robust_scale=(2.0, 1.0))
 
 
 def test_ssfs_rejects_a_specular_highlight(priors):
