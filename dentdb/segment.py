@@ -65,6 +65,9 @@ CLASS_SETS = {
     "head_ct": ("background", "soft_tissue", "trabecular_bone", "cortical_bone", "dentine", "enamel"),
 }
 
+#: A mixture class with fewer voxels than this share is no tissue (e.g. the blurred edge of metal).
+EDGE_CLASS_SHARE = 5e-4
+
 #: Specimen kinds whose scan is mostly teeth (and their bone): enamel is one of the big classes.
 DENTAL_KINDS = ("teeth_on_wax", "bone_block", "jaw")
 
@@ -77,7 +80,8 @@ DEFAULT_PARAMS = {
     "bic_tolerance": 1e-3,  # relative BIC margin within which fewer classes are preferred
     "extra_air_classes": 2,  # with a kind: classes added when the fit puts a tissue class on air
     "metal": "auto",  # True, False or "auto" (extra class kept when BIC and the gap say so)
-    "metal_gap_ratio": 0.6,  # metal: top gap over the gray-value range of the tissues below it
+    "metal_gap_ratio": 0.85,  # metal: top gap over the gray-value range of the tissues below it (enamel
+    # stands up to ~0.7 of it above dentine; amalgam and gold 1-3)
     "metal_outlier_ratio": 2.0,  # ... and over the largest gap between neighbouring tissues
     "metal_share_ratio": 0.05,  # or metal: a top class this small against the class below it ...
     "metal_separation_sd": 6.0,  # ... and this many of that class's SDs above it
@@ -234,6 +238,7 @@ def fit_histogram_mixture(
     max_iter: int = 300,
     tol: float = 1e-7,
     min_variance: float | None = None,
+    min_inner_weight: float = 0.0,
 ) -> dict:
     """EM for a 1-D Gaussian mixture on a histogram (bins weighted by their counts).
 
@@ -257,6 +262,9 @@ def fit_histogram_mixture(
         Stop after ``max_iter`` iterations or when the relative log-likelihood gain < ``tol``.
     min_variance : float, optional
         Variance floor (default: the squared bin width), keeps a class from collapsing on a bin.
+    min_inner_weight : float
+        Of the multi-start fits, those whose classes below the top one all hold at least this share
+        of the voxels are preferred (where every tissue is known to be a big class).
 
     Returns
     -------
@@ -291,7 +299,11 @@ def fit_histogram_mixture(
             )
             for damp in (lambda c: c, np.sqrt, np.log1p)
         ]
-        return max(fits, key=lambda f: f["log_likelihood"])
+        # a start that spends an inner class on a few stray voxels (a spike, the blurred edge of
+        # metal) loses to one whose classes all hold tissue, whatever their likelihoods; a small top
+        # class may be metal (a titanium post)
+        tissue = [f for f in fits if f["weights"][:-1].min() >= min_inner_weight]
+        return max(tissue or fits, key=lambda f: f["log_likelihood"])
     means = np.sort(np.asarray(init_means, float))
     if len(means) != n_classes:
         raise ValueError(f"n_classes={n_classes}: the histogram supports only {len(means)} classes")
@@ -381,9 +393,13 @@ def _select_mixture(centres, counts, p: dict, air_level=None) -> tuple[dict, lis
     cum_top = np.cumsum(counts[::-1])[::-1]
     counts = np.where(cum_top > p["fit_tail_voxels"], counts, 0.0)
 
+    # in a dental specimen every tissue is a big class; in a head CT the teeth are a few voxels
+    min_inner = EDGE_CLASS_SHARE if p["specimen_kind"] in DENTAL_KINDS else 0.0
+
     def fitted(k, used):
         return fit_histogram_mixture(
-            centres, used, k, partial_volume=p["partial_volume"], max_iter=p["max_iter"], tol=p["tol"]
+            centres, used, k, partial_volume=p["partial_volume"], max_iter=p["max_iter"], tol=p["tol"],
+            min_inner_weight=min_inner,
         )
 
     absorb_air = p["specimen_kind"] is not None and p["class_names"] is None and air_level is not None
@@ -434,6 +450,14 @@ def _select_mixture(centres, counts, p: dict, air_level=None) -> tuple[dict, lis
     found = _found_metal(fitted(len(names), counts), fitted(len(names) + 1, counts), p, diag) if metal else None
     used = counts if found is None else np.where(centres < found, counts, 0.0)
     tissue_fit, tissue_names = with_air_classes(names, used)
+    for _ in range(3 if found is not None else 0):
+        # a top class this small is the metal's blurred edge left under the threshold: cut below it
+        if tissue_fit["weights"][-1] >= EDGE_CLASS_SHARE:
+            break
+        found = float(tissue_fit["means"][-1] - 3.0 * np.sqrt(tissue_fit["variances"][-1]))
+        diag["metal_threshold"] = found
+        used = np.where(centres < found, counts, 0.0)
+        tissue_fit, tissue_names = with_air_classes(names, used)
     diag["air_classes"] = int(sum(n == "background" for n in tissue_names))
     if found is None:
         return tissue_fit, tissue_names, diag
@@ -479,7 +503,7 @@ def _found_metal(tissue_fit: dict, extra_fit: dict, p: dict, diag: dict) -> floa
     return found[1]
 
 
-def _without_edge_classes(fit: dict, min_share: float = 5e-4):
+def _without_edge_classes(fit: dict, min_share: float = EDGE_CLASS_SHARE):
     """Means, SDs and weights of a fit without its tiny inner classes: those with fewer than
     ``min_share`` of the voxels sit on the metal's blurred edge and are no tissue."""
     mu, sd, w = fit["means"], np.sqrt(fit["variances"]), fit["weights"]
