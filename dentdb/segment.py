@@ -396,11 +396,18 @@ def _select_mixture(centres, counts, p: dict, air_level=None) -> tuple[dict, lis
     # in a dental specimen every tissue is a big class; in a head CT the teeth are a few voxels
     min_inner = EDGE_CLASS_SHARE if p["specimen_kind"] in DENTAL_KINDS else 0.0
 
+    whole_scan_fits: dict = {}  # the metal tests' fits of the whole histogram, reused when no metal
+
     def fitted(k, used):
-        return fit_histogram_mixture(
+        if used is counts and k in whole_scan_fits:
+            return whole_scan_fits[k]
+        fit = fit_histogram_mixture(
             centres, used, k, partial_volume=p["partial_volume"], max_iter=p["max_iter"], tol=p["tol"],
             min_inner_weight=min_inner,
         )
+        if used is counts:
+            whole_scan_fits[k] = fit
+        return fit
 
     absorb_air = p["specimen_kind"] is not None and p["class_names"] is None and air_level is not None
 
