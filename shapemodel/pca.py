@@ -178,6 +178,8 @@ class LinearShapeModel(TransformerMixin, BaseEstimator):
 
         The class is ``cls`` or one of its subclasses; ``source`` names the prior in error messages.
         """
+        from . import pca2d  # noqa: F401 - defines the 2D-PCA model types, which a fresh process lacks
+
         model_type = prior["model_type"]
         classes = {model_class.model_type: model_class for model_class in _with_subclasses(cls)}
         if model_type not in classes:

@@ -2,6 +2,8 @@
 and the `prior` command group on a real store."""
 import inspect
 import json
+import subprocess
+import sys
 
 import h5py
 import jsonschema
@@ -63,6 +65,19 @@ def test_round_trip_through_the_plain_loader(tmp_path, population, model):
         np.testing.assert_array_equal(loaded.features(population.heights), model.features(population.heights))
     with pytest.raises(TypeError, match="not a"):
         (PCAShapeModel if model.model_type != "pca" else TwoDPCAShapeModel).load(path)
+
+
+@pytest.mark.parametrize("model", [TwoDPCAShapeModel(k=6), TwoSidedTwoDPCAShapeModel(k=6, k_rows=5)],
+                         ids=lambda m: m.model_type)
+def test_2d_pca_prior_loads_in_a_fresh_process(tmp_path, population, model):
+    """A process that never imported shapemodel.pca2d (``dentdb ssfs reconstruct --method aaa`` on a
+    ``dentdb prior build --method 2dpca`` file) loads the 2D-PCA model, not only PCA ones."""
+    path = model.fit(population.heights, masks=population.masks).save(tmp_path / "p.h5", grid=_grid())
+    code = ("import sys; from shapemodel.pca import LinearShapeModel; "
+            "print(LinearShapeModel.load(sys.argv[1]).model_type)")
+    done = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, check=False)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == model.model_type
 
 
 def test_loader_runs_with_numpy_and_h5py_only(tmp_path, population):
