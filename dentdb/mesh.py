@@ -58,10 +58,9 @@ def class_means_from_labels(labels: np.ndarray, array: np.ndarray) -> tuple[np.n
     deviation based noise sigma of the interiors (robust to partial volume at edges).
     """
     # statistics inside the bounding box of the non-air labels (plus some air) are enough
-    idx = np.nonzero(labels != L.BACKGROUND)
-    if idx[0].size:
-        box = tuple(slice(max(0, int(a.min()) - 4), int(a.max()) + 5) for a in idx)
-        labels, array = labels[box], array[box]
+    found = _bounding_box(labels != L.BACKGROUND, 4)
+    if found is not None:
+        labels, array = labels[found[0]], array[found[0]]
     lo = ndimage.minimum_filter(labels, size=3)
     hi = ndimage.maximum_filter(labels, size=3)
     interior = lo == hi
@@ -280,13 +279,18 @@ def _surface(mask: np.ndarray, offset_kji: np.ndarray, crop_labels, crop_array, 
     return mesh
 
 
-def _crop(mask: np.ndarray, margin: int):
-    idx = np.nonzero(mask)
-    if idx[0].size == 0:
-        return None
-    lo = np.array([max(0, int(a.min()) - margin) for a in idx])
-    hi = np.array([min(s, int(a.max()) + margin + 1) for a, s in zip(idx, mask.shape)])
-    return tuple(slice(a, b) for a, b in zip(lo, hi)), lo
+def _bounding_box(mask: np.ndarray, margin: int):
+    """(slices, lower corner) of the box around the True voxels grown by ``margin`` (clipped to
+    the grid), or None when there are none. From the mask's projections on each axis: index
+    arrays of every True voxel would cost 24 bytes per voxel of a volume-wide structure."""
+    box, lo = [], []
+    for axis in range(mask.ndim):
+        hit = np.flatnonzero(mask.any(axis=tuple(a for a in range(mask.ndim) if a != axis)))
+        if hit.size == 0:
+            return None
+        lo.append(max(0, int(hit[0]) - margin))
+        box.append(slice(lo[-1], min(mask.shape[axis], int(hit[-1]) + margin + 1)))
+    return tuple(box), np.array(lo)
 
 
 def _mesh_jobs(labels: np.ndarray, instances, p: dict, margin: int):
@@ -349,7 +353,7 @@ def build_meshes(labels: np.ndarray, instances: np.ndarray, volume: Volume, para
 
     meshes, reports, done = {}, {}, {}
     for name, region_lo, mask in _mesh_jobs(labels, instances, p, margin):
-        crop = _crop(mask, margin)
+        crop = _bounding_box(mask, margin)
         if crop is None:
             continue
         box, lo = crop
@@ -365,8 +369,11 @@ def build_meshes(labels: np.ndarray, instances: np.ndarray, volume: Volume, para
                         volume, p)
         if mesh is None or len(mesh.faces) == 0:
             continue
-        meshes[name] = mesh
         reports[name] = mesh_report(mesh)
+        # the report's derived arrays (edges, adjacency, triangles) stay in trimesh's cache at
+        # several times the mesh's own size; only vertices and faces are kept
+        mesh._cache.clear()
+        meshes[name] = mesh
         done[key] = name
     p_out = dict(p, structures=list(p["structures"]), reports=reports, noise_sigma=sigma)
     return meshes, p_out
