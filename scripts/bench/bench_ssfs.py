@@ -1,12 +1,26 @@
 """Table 6 of the source, measured: RMS surface error (mm) of SSFS per tooth type and method.
 
 For each tooth type, phantom teeth (``dentdb.phantom.anatomy``) are drawn from the type's parameter
-distribution. The first ``--n-train`` become the priors, built DIRECTLY from the phantom meshes:
-tooth-frame meshes -> Monge height maps of the crown (``shapemodel.monge.height_map`` on one
-``covering_grid``, the part above ``CROWN_FRACTION`` of the mean crown height) -> ``PCAShapeModel``
-(DD) and ``TwoDPCAShapeModel`` (AAA). This skips the ingest -> align -> correspond -> heightmaps
-pipeline (too slow here); the phantom's tooth frame already is the aligned frame. The next
-``--n-test`` teeth, which no prior saw, are imaged:
+distribution. The priors come from one of two sources (``--priors``):
+
+- ``direct`` (default): the first ``--n-train`` teeth become the priors, built DIRECTLY from the
+  phantom meshes: tooth-frame meshes -> Monge height maps of the crown (``shapemodel.monge.height_map``
+  on one ``covering_grid``, the part above ``CROWN_FRACTION`` of the mean crown height) ->
+  ``PCAShapeModel`` (DD) and ``TwoDPCAShapeModel`` (AAA). This skips the ingest -> align ->
+  correspond -> heightmaps pipeline; the phantom's tooth frame already is the aligned frame.
+- ``pipeline``: the priors are built by dentdb's own commands, as a user would, in a temporary
+  database folder: ``dentdb phantom generate --kind teeth_on_wax --tooth T`` (``--n-train``
+  specimens, default ``PIPELINE_MAX_TRAINING`` or the source's count if smaller) -> ``dentdb
+  ingest`` (segmentation, tooth separation, meshing) -> ``dentdb align`` -> ``dentdb correspond``
+  -> ``dentdb heightmaps`` -> ``dentdb prior build`` (``pca`` and ``2dpca``), the group being the
+  type's teeth whose segmentation did not fail its quality checks. The priors then live in the
+  group's aligned frame (origin at the reference tooth's centroid, z occlusal): each held-out tooth
+  is rigidly registered to the alignment's reference mesh (``rigid_register``, moment start) to be
+  imaged in that frame, and the crown level for ``heightmaps --min-height`` is that of the mean
+  phantom tooth of the type registered the same way. The held-out teeth and their poses are the
+  ones ``direct`` draws with the source's training count, so the two modes see the same teeth.
+
+The next ``--n-test`` teeth, which no prior saw, are imaged:
 
 - each held-out MESH is ray-cast at twice the resolution and block-averaged (``render(...,
   supersample=2)``), never through the solvers' grid image model;
@@ -17,9 +31,10 @@ pipeline (too slow here); the phantom's tooth frame already is the aligned frame
   (0.3 x the albedo at normal incidence, exponent 40), an albedo patch (radius 8 px, albedo x 0.7) on the tooth, 10 %
   vignetting, and the solver is told focal lengths 1 % too long.
 
-The error is the RMS distance from the reconstructed surface's points to the true tooth mesh after
-rigid ICP registration (``shapemodel.align.rigid_register``, from the solver's pose for DD and AAA
-and from the true pose for B), over the points at or above the crown level. Time is wall time per
+The error is the RMS distance from the reconstructed surface's points (moved back into the tooth's
+own frame in ``pipeline`` mode) to the true tooth mesh after rigid ICP registration
+(``shapemodel.align.rigid_register``, from the solver's pose for DD and AAA and from the true pose
+for B), over the points at or above the crown level of the tooth frame. Time is wall time per
 tooth and method, pose estimation included. A second block gives the perturbed column's min /
 median / max over the held-out teeth and, for DD and AAA, how many poses were turned more than
 ``WRONG_TURN_DEG`` from the truth and how many results the solver flagged as ambiguous
@@ -27,15 +42,18 @@ median / max over the held-out teeth and, for DD and AAA, how many poses were tu
 with the solver's parameters and the bench's.
 
 Run: ``.venv/bin/python scripts/bench/bench_ssfs.py --n-test 10 --jobs 1`` (the source's training
-counts; ``--n-train N`` for N per type).
+counts; ``--n-train N`` for N per type); ``--priors pipeline`` for priors built by dentdb's commands.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
+import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 import numpy as np
 
@@ -45,6 +63,9 @@ TOOTH_TYPES = {"premolar": "mandibular_premolar", "mandibular molar": "mandibula
 # training teeth per type in the source (Table 6)
 SEED_TRAINING = {"premolar": 30, "mandibular molar": 30, "mandibular third molar": 100, "maxillary molar": 40,
                  "maxillary deciduous molar": 30}
+# --priors pipeline: phantom generate + ingest take ~5 s per training tooth (on 2 cores), so the
+# source's 100 third molars alone would take ~8 min; at most this many per type
+PIPELINE_MAX_TRAINING = 30
 CROWN_FRACTION = 0.55
 GRID = (48, 48)
 DISTANCE_MM = 35.0
@@ -82,6 +103,88 @@ def build_priors(meshes, min_height, n_components=N_COMPONENTS):
     return ShapePrior.from_model(pca, maps[0]), ShapePrior.from_model(two_d, maps[0])
 
 
+def dentdb_command(args, log):
+    """Run ``dentdb ARGS`` as a user would and append what it did to `log`.
+
+    Exit 1 (a series rejected or a member left out, the rest used) is recorded with its warnings;
+    a worse exit raises.
+    """
+    started = time.perf_counter()
+    done = subprocess.run([str(Path(sys.executable).with_name("dentdb")), *map(str, args)], capture_output=True,
+                          text=True)
+    log.append({"command": ["dentdb", *map(str, args)], "exit": done.returncode,
+                "seconds": time.perf_counter() - started, "stdout": done.stdout.strip(),
+                "warnings": [line for line in done.stderr.splitlines() if line.startswith("warning")]})
+    if done.returncode not in (0, 1):
+        raise RuntimeError(f"dentdb {args[0]} exited {done.returncode}: {done.stderr.strip()}")
+    return done.stdout
+
+
+def into_aligned_frame(mesh, reference):
+    """Rigid registration (moment start) of a tooth-frame mesh onto the alignment's reference mesh."""
+    from shapemodel.align import rigid_register
+
+    return rigid_register(mesh, reference, init="moments")
+
+
+def pipeline_priors(tooth_type, n_train, seed, min_height, folder):
+    """PCA and 2D-PCA priors built by dentdb's commands from `n_train` phantom specimens in `folder`.
+
+    Parameters
+    ----------
+    tooth_type : str
+        Phantom tooth type of every specimen (one tooth on wax each).
+    n_train : int
+        Specimens generated; the group is those of the type whose segmentation did not fail QC.
+    seed : int
+        ``phantom generate --seed`` (its shape streams are not the bench's ``default_rng(seed)``).
+    min_height : float
+        Crown level (mm) in the tooth frame; mapped into the aligned frame with the mean tooth.
+    folder : Path
+        Empty folder for the specimens, the database and the prior files.
+
+    Returns
+    -------
+    (pca_prior, two_d_prior, reference, info)
+        ``reference``: the alignment's reference mesh (aligned frame); ``info``: the commands run,
+        the crown level in the aligned frame, the mean tooth's registration and the group's size.
+    """
+    import trimesh
+
+    import dentdb
+    from dentdb.phantom.anatomy import PARAM_TABLE, tooth_mesh
+    from shapemodel.ssfs import ShapePrior
+
+    scans, db_path = folder / "scans", folder / "train.db"
+    group = f'tooth_type == "{tooth_type}" and qc != "fail"'
+    log = []
+    dentdb_command(["phantom", "generate", scans, "--n", n_train, "--kind", "teeth_on_wax", "--tooth", tooth_type,
+                    "--seed", seed], log)
+    dentdb_command(["ingest", scans, "--db", db_path, "--manifest", scans / "manifest.csv", "--quiet"], log)
+    dentdb_command(["align", "--db", db_path, "--group", group, "--name", "train", "--quiet"], log)
+    dentdb_command(["correspond", "--db", db_path, "--group", group, "--name", "train", "--alignment", "train",
+                    "--quiet"], log)
+    arrays, _ = dentdb.open(db_path).get_result("alignment", "train")
+    reference = trimesh.Trimesh(arrays["reference_vertices"], arrays["reference_faces"], process=False)
+    # the crown level of the mean tooth's axis, moved into the aligned frame like a held-out tooth
+    mean_params = {name: mean for name, (mean, _) in PARAM_TABLE[tooth_type].items()}
+    mean_tooth = tooth_mesh(tooth_type, mean_params, voxel_mm=VOXEL_MM)
+    registration = into_aligned_frame(mean_tooth, reference)
+    level = float((registration.transform @ [0.0, 0.0, min_height, 1.0])[2])
+    dentdb_command(["heightmaps", "--db", db_path, "--group", group, "--name", "crowns", "--alignment", "train",
+                    "--shape", f"{GRID[0]}x{GRID[1]}", "--min-height", f"{level:.4f}", "--quiet"], log)
+    priors = {}
+    for method in ("pca", "2dpca"):
+        out = folder / f"{method}.prior.h5"
+        dentdb_command(["prior", "build", "--db", db_path, "--source", "heightmaps:crowns", "--method", method,
+                        "--n-components", N_COMPONENTS, "--k", TWO_D_K, "--out", out], log)
+        priors[method] = ShapePrior.load(out)
+    info = {"commands": log, "min_height_aligned_mm": level, "n_group": int(priors["pca"].model.n_samples_),
+            "mean_tooth_registration_mm": registration.mean_distance,
+            "mean_tooth_candidate": registration.init_candidate}
+    return priors["pca"], priors["2dpca"], reference, info
+
+
 def surface_error(points_mesh, truth, min_height, init):
     """RMS (mm) from the reconstruction's points to the true mesh after rigid ICP, crown points only."""
     from shapemodel.align import rigid_register
@@ -101,30 +204,54 @@ def in_plane_error(found, true) -> float:
     return float(abs((in_plane_deg(found) - in_plane_deg(true) + 180.0) % 360.0 - 180.0))
 
 
-def bench_type(label, tooth_type, n_train, n_test, seed):
+def bench_type(label, tooth_type, n_train, n_test, seed, priors="direct"):
     import trimesh
 
     from dentdb.phantom.anatomy import PARAM_TABLE, sample_tooth_params, tooth_mesh
+    from shapemodel.align import transform_mesh
     from shapemodel.camera import occlusal_pose
     from shapemodel.reflectance import OrenNayarWolff
     from shapemodel.render import render
     from shapemodel.ssfs import ReconstructionInputError, reconstruct
 
     rng = np.random.default_rng(seed)
-    meshes = [tooth_mesh(tooth_type, sample_tooth_params(tooth_type, rng), voxel_mm=VOXEL_MM)
-              for _ in range(n_train + n_test)]
     min_height = CROWN_FRACTION * PARAM_TABLE[tooth_type]["crown_height"][0]
-    pca_prior, two_d_prior = build_priors(meshes[:n_train], min_height)
+    pipeline = None
+    if priors == "direct":
+        meshes = [tooth_mesh(tooth_type, sample_tooth_params(tooth_type, rng), voxel_mm=VOXEL_MM)
+                  for _ in range(n_train + n_test)]
+        tests = meshes[n_train:]
+        pca_prior, two_d_prior = build_priors(meshes[:n_train], min_height)
+        to_prior = [np.eye(4)] * n_test
+    else:
+        # the held-out teeth (and, the stream being the same, the poses) of direct mode at the source's count
+        for _ in range(SEED_TRAINING[label]):
+            sample_tooth_params(tooth_type, rng)
+        tests = [tooth_mesh(tooth_type, sample_tooth_params(tooth_type, rng), voxel_mm=VOXEL_MM) for _ in range(n_test)]
+        started = time.perf_counter()
+        with tempfile.TemporaryDirectory(prefix="bench-ssfs-") as folder:
+            pca_prior, two_d_prior, reference, pipeline = pipeline_priors(tooth_type, n_train, seed, min_height,
+                                                                          Path(folder))
+        pipeline["seconds"] = time.perf_counter() - started
+        registrations = [into_aligned_frame(truth, reference) for truth in tests]
+        to_prior = [r.transform for r in registrations]
+        pipeline["test_registration_mm"] = [r.mean_distance for r in registrations]
+        print(f"{label}: pipeline priors from {pipeline['n_group']} of {n_train} specimens in "
+              f"{pipeline['seconds']:.0f} s; crown level {pipeline['min_height_aligned_mm']:.2f} mm in the aligned "
+              f"frame; held-out teeth registered within {np.max(pipeline['test_registration_mm']):.3f} mm (max mean "
+              f"distance)", file=sys.stderr, flush=True)
     cam = camera()
     rows = []
-    for truth in meshes[n_train:]:
+    for truth, transform in zip(tests, to_prior):
+        seen = transform_mesh(truth, transform)  # the tooth in the prior's frame
+        back = np.linalg.inv(transform)
         pose = occlusal_pose(DISTANCE_MM, in_plane_deg=rng.uniform(0, 360), tilt_deg=rng.uniform(-5, 5, 2),
                              shift_mm=rng.uniform(-1.5, 1.5, 2), target=two_d_prior.reference_point)
         told_distance = DISTANCE_MM * (1 + rng.uniform(-0.05, 0.05))
-        truth_image = render(truth, cam, pose, OrenNayarWolff(sigma=0.3, albedo=1000.0), supersample=2)
+        truth_image = render(seen, cam, pose, OrenNayarWolff(sigma=0.3, albedo=1000.0), supersample=2)
         tooth_pixels = np.argwhere(truth_image.mask)
         patch_centre = tooth_pixels[rng.integers(len(tooth_pixels))][::-1]
-        perturbed = render(truth, cam, pose, OrenNayarWolff(sigma=0.3, albedo=1000.0), supersample=2,
+        perturbed = render(seen, cam, pose, OrenNayarWolff(sigma=0.3, albedo=1000.0), supersample=2,
                            albedo_patch={"centre_px": patch_centre, **PATCH}, rng=rng, **PERTURBATIONS)
         for condition, image, told_camera in (("clean", truth_image.image, cam),
                                               ("perturbed", perturbed.image, cam.with_focal_scale(FOCAL_SCALE))):
@@ -144,6 +271,7 @@ def bench_type(label, tooth_type, n_train, n_test, seed):
                                            process=False)
                 else:
                     mesh = result.mesh_tooth
+                mesh = transform_mesh(mesh, back)  # into the tooth's own frame, where the crown level is
                 row = {"type": label, "condition": condition, "method": method,
                        "rms_mm": surface_error(mesh, truth, min_height, "identity"), "seconds": seconds}
                 if method != "b":
@@ -154,7 +282,8 @@ def bench_type(label, tooth_type, n_train, n_test, seed):
                 rows.append(row)
                 print(f"{label}: tooth {(len(rows) - 1) // 6 + 1}/{n_test} {condition} {method} "
                       f"{rows[-1]['rms_mm']:.3f} mm {seconds:.1f} s", file=sys.stderr, flush=True)
-    return {"type": label, "rows": rows, "n_train": n_train, "n_test": n_test, "seed": seed,
+    return {"type": label, "rows": rows, "n_train": n_train, "n_test": n_test, "seed": seed, "priors": priors,
+            "pipeline": pipeline,
             "modes": {"pca": int(pca_prior.model.n_components_), "2dpca": int(two_d_prior.model.n_components_)},
             "bench_params": {"crown_fraction": CROWN_FRACTION, "min_height_mm": min_height, "grid": list(GRID),
                              "n_components": N_COMPONENTS, "two_d_k": TWO_D_K, "distance_mm": DISTANCE_MM,
@@ -196,21 +325,40 @@ def print_spread_and_poses(results):
         print(f"{result['type']:28s} " + "; ".join(cells))
 
 
+def print_pipeline(results):
+    """Per type: the group the pipeline priors were built from, their modes and the frames' fit."""
+    print("\npipeline priors: members (QC not failed) of specimens, modes PCA / 2D-PCA, crown level in the aligned "
+          "frame, build time; held-out teeth's registration to the reference (mean distance, max)")
+    for result in results:
+        info = result["pipeline"]
+        print(f"{result['type']:28s} {info['n_group']}/{result['n_train']}, modes {result['modes']['pca']} / "
+              f"{result['modes']['2dpca']}, level {info['min_height_aligned_mm']:.2f} mm, {info['seconds']:.0f} s; "
+              f"registration {np.mean(info['test_registration_mm']):.3f} mm, max "
+              f"{np.max(info['test_registration_mm']):.3f} mm")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--priors", choices=("direct", "pipeline"), default="direct",
+                        help="priors from the phantom meshes directly, or built by phantom generate -> ingest -> "
+                             "align -> correspond -> heightmaps -> prior build")
     parser.add_argument("--n-train", type=int, default=None,
-                        help="training teeth per type (default: the source's 30, 30, 100, 40, 30)")
+                        help="training teeth per type (default: the source's 30, 30, 100, 40, 30; with --priors "
+                             f"pipeline at most {PIPELINE_MAX_TRAINING})")
     parser.add_argument("--n-test", type=int, default=10)
     parser.add_argument("--jobs", type=int, default=1, help="worker processes (one tooth type each)")
     parser.add_argument("--types", nargs="*", default=list(TOOTH_TYPES))
     parser.add_argument("--json", help="also write the rows to this file")
     args = parser.parse_args()
+    limit = PIPELINE_MAX_TRAINING if args.priors == "pipeline" else None
+    n_train = [args.n_train or min(SEED_TRAINING[t], limit or SEED_TRAINING[t]) for t in args.types]
     with ProcessPoolExecutor(args.jobs) as pool:
-        results = list(pool.map(bench_type, args.types, [TOOTH_TYPES[t] for t in args.types],
-                                [args.n_train or SEED_TRAINING[t] for t in args.types],
-                                [args.n_test] * len(args.types),
-                                range(len(args.types))))
-    print("RMS surface error (mm) after rigid registration, mean over held-out teeth; time per tooth (s)")
+        results = list(pool.map(bench_type, args.types, [TOOTH_TYPES[t] for t in args.types], n_train,
+                                # a type's seed is its place in TOOTH_TYPES: a --types subset draws the same teeth
+                                [args.n_test] * len(args.types), [list(TOOTH_TYPES).index(t) for t in args.types],
+                                [args.priors] * len(args.types)))
+    print(f"RMS surface error (mm) after rigid registration, mean over held-out teeth; time per tooth (s); "
+          f"priors: {args.priors}")
     print(f"{'tooth type':28s} {'N':>7s} | {'AAA':>6s} {'DD':>6s} {'B':>6s} (clean) | {'AAA':>6s} {'DD':>6s} "
           f"{'B':>6s} (perturbed) | {'t AAA':>6s} {'t DD':>6s} {'t B':>6s}")
     for result in results:
@@ -230,6 +378,8 @@ def main():
             print(f"  {result['type']}: {len(refused)} reconstructions refused (left out of the means): "
                   + "; ".join(f"{r['condition']} {r['method']}" for r in refused))
     print_spread_and_poses(results)
+    if args.priors == "pipeline":
+        print_pipeline(results)
     if args.json:
         from dentdb.params import json_default
 
