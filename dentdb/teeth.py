@@ -84,16 +84,17 @@ def _pulp_chambers(pulp: np.ndarray, min_voxels: float, min_share: float = 0.3) 
     return [pieces == i for i in big]
 
 
-def _instances(comp, core, pulp, components, spacing_kji, h_mm, sigma, vox_mm3, min_mm3, use_cores):
-    """Instance map of the given components, each split by :func:`_split_component`."""
+def _instances(comp, labels, components, spacing_kji, h_mm, sigma, vox_mm3, min_mm3, use_cores):
+    """Instance map of the given components, each split by :func:`_split_component`; the
+    dentine cores and pulp are taken from ``labels`` on each component's crop only."""
     instances = np.zeros(comp.shape, np.uint16)
     next_id = 1
     for ci, sl in components:
         mask = comp[sl] == ci
         pad = 2
         none = np.zeros(np.add(mask.shape, 2 * pad), bool)
-        core_sl = np.pad(core[sl], pad) if use_cores else none
-        pulp_sl = np.pad(pulp[sl], pad) if use_cores else none
+        core_sl = np.pad(np.isin(labels[sl], (L.DENTINE, L.PULP)), pad) if use_cores else none
+        pulp_sl = np.pad(labels[sl] == L.PULP, pad) if use_cores else none
         parts, n = _split_component(np.pad(mask, pad), core_sl, pulp_sl, spacing_kji, h_mm, sigma,
                                     0.3 * min_mm3 / vox_mm3)
         parts = parts[pad:-pad, pad:-pad, pad:-pad]
@@ -105,6 +106,20 @@ def _instances(comp, core, pulp, components, spacing_kji, h_mm, sigma, vox_mm3, 
             view[sel] = next_id
             next_id += 1
     return instances, next_id
+
+
+#: Slices renumbered at a time by :func:`split_teeth` (bounds the temporary to a thin slab).
+_REMAP_SLICES = 16
+
+
+def _components(tooth: np.ndarray) -> np.ndarray:
+    """26-connected components of the tooth voxels, as uint16 while their count fits (half the
+    bytes of scipy's int32 map; the numbering is the same either way)."""
+    structure = np.ones((3, 3, 3))
+    try:
+        return ndimage.label(tooth, structure=structure, output=np.uint16)[0]
+    except RuntimeError:  # more than 65535 components (noise specks): scipy's int32 map
+        return ndimage.label(tooth, structure=structure)[0]
 
 
 def _long_axis(points_lps: np.ndarray, crown_lps: np.ndarray | None) -> np.ndarray:
@@ -148,17 +163,15 @@ def split_teeth(labels: np.ndarray, volume: Volume, params: dict | None = None):
     _check_inputs(labels, volume)
     spacing_kji = np.asarray(volume.spacing[::-1])
     vox_mm3 = volume.voxel_volume
-    tooth = np.isin(labels, L.TOOTH_CLASSES + (L.METAL,))  # a filling or bracket belongs to its tooth
-    comp, _ = ndimage.label(tooth, structure=np.ones((3, 3, 3)))
+    comp = _components(np.isin(labels, L.TOOTH_CLASSES + (L.METAL,)))  # a filling or bracket belongs to its tooth
     components = [(ci, sl) for ci, sl in enumerate(ndimage.find_objects(comp), start=1)
                   if sl is not None and np.sum(comp[sl] == ci) * vox_mm3 >= p["min_tooth_mm3"]]
     # with the manifest's tooth count, lower the saddle depth until broad contacts split too
     h_tried = [float(p["h_maximum_mm"])]
     expected = len(p["tooth_types"]) if p["tooth_types"] is not None else None
-    core = np.isin(labels, (L.DENTINE, L.PULP))
     use_cores = True
     while True:
-        instances, next_id = _instances(comp, core, labels == L.PULP, components, spacing_kji, h_tried[-1],
+        instances, next_id = _instances(comp, labels, components, spacing_kji, h_tried[-1],
                                         float(p["smooth_distance_voxels"]), vox_mm3,
                                         float(p["min_tooth_mm3"]), use_cores)
         if expected is None or next_id - 1 >= expected or h_tried[-1] < 0.25:
@@ -195,4 +208,6 @@ def split_teeth(labels: np.ndarray, volume: Volume, params: dict | None = None):
                       "volume_mm3": t["volume_mm3"], "centroid": [float(v) for v in t["centroid"]],
                       "long_axis": [float(v) for v in t["long_axis"]],
                       "tooth_type": types[new - 1] if types_match else None})
-    return remap[instances], teeth, p_out
+    for k0 in range(0, len(instances), _REMAP_SLICES):  # in place, slab by slab: no second map
+        instances[k0:k0 + _REMAP_SLICES] = remap[instances[k0:k0 + _REMAP_SLICES]]
+    return instances, teeth, p_out
