@@ -129,17 +129,23 @@ def _volume_chunks(shape: tuple) -> tuple:
     return (min(shape[0], 8), min(shape[1], 128), min(shape[2], 128))
 
 
-def _volume_on_disk(array: np.ndarray) -> np.ndarray:
-    """The gray values as stored: int16 when every value is an integer in its range (CT with
-    slope 1: fewer bytes to compress, read back exactly as float32), else float32."""
-    if array.dtype.kind in "fiu" and array.size:
-        info = np.iinfo(np.int16)
-        low, high = array.min(), array.max()  # NaN propagates and fails the range test
-        if info.min <= low and high <= info.max:
-            packed = array.astype(np.int16)
-            if np.array_equal(packed, array):
-                return packed
-    return np.asarray(array, dtype=np.float32)
+#: Slices of a grid checked at a time by :func:`_volume_dtype` (bounds its temporaries).
+_CHECK_SLICES = 16
+
+
+def _volume_dtype(array: np.ndarray) -> np.dtype:
+    """The gray values' type on disk: int16 when every value is an integer in its range (CT with
+    slope 1: fewer bytes to compress, read back exactly as float32), else float32. Checked slab
+    by slab, so no volume-sized int16 copy or comparison mask is ever made."""
+    if array.dtype.kind not in "fiu" or not array.size:
+        return np.dtype(np.float32)
+    info = np.iinfo(np.int16)
+    for k0 in range(0, len(array), _CHECK_SLICES):
+        slab = array[k0:k0 + _CHECK_SLICES]
+        low, high = slab.min(), slab.max()  # NaN propagates and fails the range test
+        if not (info.min <= low and high <= info.max and np.array_equal(slab.astype(np.int16), slab)):
+            return np.dtype(np.float32)
+    return np.dtype(np.int16)
 
 
 def _shuffled_deflate(chunk: np.ndarray, level: int) -> bytes:
@@ -148,32 +154,36 @@ def _shuffled_deflate(chunk: np.ndarray, level: int) -> bytes:
     return zlib.compress(np.ascontiguousarray(raw.T).tobytes(), level)
 
 
-def _write_grid_dataset(f: h5py.File, name: str, data: np.ndarray, level: int) -> None:
-    """A chunked, shuffled, gzip-compressed 3-D dataset; chunks compressed on all cores.
+def _write_grid_dataset(f: h5py.File, name: str, data: np.ndarray, dtype: np.dtype,
+                        level: int) -> None:
+    """A chunked, shuffled, gzip-compressed 3-D dataset of ``dtype``; chunks compressed on all
+    cores, each converted from ``data`` on its own (no converted copy of the whole grid).
 
     HDF5 compresses chunk by chunk in one thread. zlib releases the GIL, so compressing the chunks
     in a thread pool and handing them to HDF5 already filtered (direct chunk write) gives the same
     file, readable by any HDF5 reader, in a fraction of the time.
     """
     chunks = _volume_chunks(data.shape)
-    ds = f.create_dataset(name, shape=data.shape, dtype=data.dtype, chunks=chunks,
+    ds = f.create_dataset(name, shape=data.shape, dtype=dtype, chunks=chunks,
                           compression="gzip", compression_opts=level, shuffle=True)
     origins = [(k, j, i) for k in range(0, data.shape[0], chunks[0])
                for j in range(0, data.shape[1], chunks[1])
                for i in range(0, data.shape[2], chunks[2])]
 
     def compress(origin):
-        block = data[tuple(slice(o, o + c) for o, c in zip(origin, chunks))]
+        block = np.asarray(data[tuple(slice(o, o + c) for o, c in zip(origin, chunks))], dtype)
         if block.shape != chunks:  # edge chunks are stored full size
-            full = np.zeros(chunks, dtype=data.dtype)
+            full = np.zeros(chunks, dtype=dtype)
             full[tuple(slice(0, n) for n in block.shape)] = block
             block = full
         return origin, _shuffled_deflate(block, level)
 
     workers = min(4, os.cpu_count() or 1)
+    batch = 16 * workers  # chunks in flight: compressed ones wait for HDF5 in memory
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        for origin, payload in pool.map(compress, origins):
-            ds.id.write_direct_chunk(origin, payload)
+        for start in range(0, len(origins), batch):
+            for origin, payload in pool.map(compress, origins[start:start + batch]):
+                ds.id.write_direct_chunk(origin, payload)
 
 
 def write_record_file(path: Path, content: RecordContent) -> Path:
@@ -220,9 +230,9 @@ def write_record_file(path: Path, content: RecordContent) -> Path:
             if tuple(array.shape) != shape:
                 raise ValueError(f"record {content.record_id}: {name} has shape {array.shape}, "
                                  f"the grid is {shape}")
-            data = (_volume_on_disk(array) if name == "volume" else
-                    np.asarray(array, dtype=np.uint8 if name == "labels" else np.uint16))
-            _write_grid_dataset(f, name, data, level)
+            dtype = (_volume_dtype(array) if name == "volume" else
+                     np.dtype(np.uint8 if name == "labels" else np.uint16))
+            _write_grid_dataset(f, name, array, dtype, level)
 
         if content.segmentation is not None:
             seg = f.create_group("segmentation")
@@ -361,18 +371,19 @@ class Record:
     def has_volume(self) -> bool:
         return "volume" in self._datasets
 
-    def _read(self, name: str) -> np.ndarray | None:
+    def _read(self, name: str, dtype=None) -> np.ndarray | None:
+        """Dataset ``name`` whole, converted to ``dtype`` by HDF5 as it is read (no copy of the
+        stored type alongside), or None when the record has no such dataset."""
         if name not in self._datasets:
             return None
         with h5py.File(self.path, "r") as f:
-            return f[name][()]
+            return f[name][()] if dtype is None else f[name].astype(dtype)[()]
 
     def volume(self) -> Volume:
         """The gray-value volume with its geometry (LPS mm)."""
-        array = self._read("volume")
+        array = self._read("volume", np.float32)  # int16 on disk when the values are integers
         if array is None:
             raise LookupError(f"record {self.record_id} was stored without its volume (--no-volume)")
-        array = array.astype(np.float32, copy=False)  # int16 on disk when the values are integers
         g = self.geometry
         header = dict(self.provenance.get("source", {}) or {})
         return Volume(array, g["spacing"], g["origin"], g["direction"], header)
@@ -407,11 +418,11 @@ class Record:
         with h5py.File(self.path, "r") as f:
             meshes = {name: (f["meshes"][name]["vertices"][()], f["meshes"][name]["faces"][()])
                       for name in self._mesh_names}
-        volume = self._read("volume")
+        volume = self._read("volume", np.float32)
         return RecordContent(
             record_id=self.record_id, meta=dict(self.meta), provenance=dict(self.provenance),
             spacing=g["spacing"], origin=g["origin"], direction=g["direction"], shape=g["shape"],
-            volume=None if volume is None else volume.astype(np.float32, copy=False),
+            volume=volume,
             labels=self.labels(), instances=self.instances(),
             segmentation=None if self.segmentation is None else dict(self.segmentation),
             meshes=meshes, teeth=list(self.teeth),

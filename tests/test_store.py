@@ -212,15 +212,19 @@ def test_metadata_outside_the_vocabulary_is_refused(tmp_path):
     assert len(db) == 0
 
 
-@pytest.mark.parametrize("values", ["integers", "fractions"])
+@pytest.mark.parametrize("values", ["integers", "fractions", "one fraction in the last slab"])
 def test_volume_roundtrip_with_partial_edge_chunks(tmp_path, values):
+    """int16 on disk only when every value is an integer: the check goes slab by slab (no
+    volume-sized copy), so one fraction in the last slices still keeps float32."""
     db = store.open(tmp_path / "db")
-    shape = (11, 130, 20)  # chunks (8, 128, 128): partial chunks along k and j
+    shape = (37, 130, 20)  # chunks (8, 128, 128): partial chunks along k and j
     content = make_content(shape=shape)
     rng = np.random.default_rng(3)
     volume = rng.integers(-1024, 3000, size=shape).astype(np.float32)
     if values == "fractions":
         volume += 0.25
+    elif values == "one fraction in the last slab":
+        volume[-1, -1, -1] += 0.5
     content.volume = volume
     db.write_record(content)
     with h5py.File(db.record_path(content.record_id)) as f:
