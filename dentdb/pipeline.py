@@ -685,7 +685,7 @@ def analyse_volume(volume, meta: dict, params: dict) -> Analysis:
         instances, teeth, teeth_used = split_teeth(seg.labels, volume, teeth_params)
     with _stage("meshing"), _measured(costs, "mesh"):
         meshes, mesh_used = build_meshes(seg.labels, instances, volume, params.get("mesh"))
-    with _stage("quality checks"):
+    with _stage("quality checks"), _measured(costs, "qc"):
         quality = check_segmentation(seg.labels, instances, teeth, volume,
                                      segmentation=seg.to_record(),
                                      specimen_kind=seg.params.get("specimen_kind"),
@@ -869,13 +869,15 @@ class _stage:
 class _measured:
     """``with _measured(costs, "segment"):`` adds the block's wall time, CPU time and peak resident
     memory (MB; the process's high-water mark, reset at the start where Linux allows it) to
-    ``costs["segment"]``."""
+    ``costs["segment"]``, with the resident memory at its start (``start_memory_mb``, where Linux
+    tells it): the difference is what the stage itself added."""
 
     def __init__(self, costs: dict, name: str):
         self.costs, self.name = costs, name
 
     def __enter__(self):
         _reset_peak_memory()
+        self.start_mb = _status_mb("VmRSS")
         self.wall, self.cpu = time.perf_counter(), time.process_time()
         return self
 
@@ -883,6 +885,8 @@ class _measured:
         self.costs[self.name] = {"wall_s": round(time.perf_counter() - self.wall, 3),
                                  "cpu_s": round(time.process_time() - self.cpu, 3),
                                  "peak_memory_mb": _peak_memory_mb()}
+        if self.start_mb is not None:
+            self.costs[self.name]["start_memory_mb"] = self.start_mb
         return False
 
 
@@ -894,14 +898,22 @@ def _reset_peak_memory() -> None:
         pass
 
 
-def _peak_memory_mb() -> float:
+def _status_mb(field: str) -> float | None:
+    """A memory field of /proc/self/status (Linux) in MB, or None where there is none."""
     try:
         with open("/proc/self/status") as fh:
             for line in fh:
-                if line.startswith("VmHWM:"):
+                if line.startswith(field + ":"):
                     return round(int(line.split()[1]) / 1024.0, 1)
     except OSError:
         pass
+    return None
+
+
+def _peak_memory_mb() -> float:
+    peak = _status_mb("VmHWM")
+    if peak is not None:
+        return peak
     # elsewhere: the peak since the process started (kB on Linux, bytes on macOS)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return round(peak / (1024.0 ** 2 if sys.platform == "darwin" else 1024.0), 1)
