@@ -12,6 +12,8 @@ volume-preserving filter, optionally decimated (open3d quadric), and checked.
 """
 from __future__ import annotations
 
+import gc
+
 import numpy as np
 import open3d as o3d
 import trimesh
@@ -367,6 +369,9 @@ def build_meshes(labels: np.ndarray, instances: np.ndarray, volume: Volume, para
             continue
         mesh = _surface(mask[box], lo.astype(float), labels[whole], array[whole], means, sigma,
                         volume, p)
+        # the intermediate meshes (marching cubes output, split parts, pre-decimation) hold
+        # reference cycles through trimesh's caches: free them now, not at some later collection
+        gc.collect()
         if mesh is None or len(mesh.faces) == 0:
             continue
         reports[name] = mesh_report(mesh)
