@@ -8,7 +8,10 @@ Each measurement runs in a fresh subprocess so that peak memory (``ru_maxrss``) 
   atomically, catalog), with ``--no-segment`` and, with ``--segment``, the full pipeline.
 
 Prints times, the ratio ingest time / bare time, and the peak resident memory the work adds (peak
-RSS minus the RSS after imports, Linux ``/proc/self/clear_refs``) over the float32 volume size.
+RSS minus the RSS after imports, Linux ``/proc/self/clear_refs``) over the float32 volume size. The
+ingest resets the high-water mark at each stage it measures, so its peak is the highest of the
+stages' peaks (in the record's costs) and the mark left at the end. Per stage: its time, its peak
+and what it added to the resident memory it started with.
 
 Usage: ``python scripts/bench/bench_ingest.py [--size 256] [--repeat 2] [--segment]``
 """
@@ -70,6 +73,7 @@ def child(mode: str, series: Path, db: Path) -> dict:
         array *= float(datasets[0].RescaleSlope)
         array += float(datasets[0].RescaleIntercept)
         elapsed = time.perf_counter() - start
+        peak = _status_kb("VmHWM") * 1024
     else:
         # Everything this ingest imports, so the timing is of the work and the baseline holds the
         # code (the analysis modules only when it segments: without, ingest never loads them).
@@ -77,6 +81,7 @@ def child(mode: str, series: Path, db: Path) -> dict:
 
         import tqdm  # noqa: F401
 
+        import dentdb
         from dentdb.metadata import _validator
         from dentdb.pipeline import ingest
 
@@ -90,7 +95,10 @@ def child(mode: str, series: Path, db: Path) -> dict:
         summary = ingest(series, db, segment=mode == "segment", progress=False, force=True)
         elapsed = time.perf_counter() - start
         assert summary.ok and len(summary.stored) == 1, summary.rejected
-    return {"seconds": elapsed, "rss_before": before, "peak": _status_kb("VmHWM") * 1024}
+        end_peak = _status_kb("VmHWM") * 1024
+        costs = dentdb.open(db).record(summary.stored[0][1]).provenance["costs"]
+        peak = max([end_peak] + [c["peak_memory_mb"] * 1024 ** 2 for c in costs.values()])
+    return {"seconds": elapsed, "rss_before": before, "peak": peak}
 
 
 def measure(mode: str, series: Path, db: Path, repeat: int) -> dict:
@@ -141,10 +149,13 @@ def main() -> None:
 
         costs = dentdb.open(db).record(record.stem).provenance["costs"]
         total = sum(c["wall_s"] for c in costs.values())
-        print("stages of the last ingest: " + "; ".join(
-            f"{stage} {c['wall_s']:.2f} s ({100 * c['wall_s'] / total:.0f} %), CPU {c['cpu_s']:.2f} s, "
-            f"peak {c['peak_memory_mb']:.0f} MB = {c['peak_memory_mb'] * mb / volume_bytes:.1f} x volume"
-            for stage, c in costs.items()))
+        print("stages of the last ingest (peak resident memory; what the stage added to the memory "
+              "it started with):")
+        for stage, c in costs.items():
+            added = (c["peak_memory_mb"] - c["start_memory_mb"]) * mb
+            print(f"  {stage}: {c['wall_s']:.2f} s ({100 * c['wall_s'] / total:.0f} %), CPU "
+                  f"{c['cpu_s']:.2f} s, peak {c['peak_memory_mb']:.0f} MB, added {added / mb:.0f} MB "
+                  f"= {added / volume_bytes:.1f} x volume")
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
