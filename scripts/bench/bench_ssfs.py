@@ -186,13 +186,16 @@ def pipeline_priors(tooth_type, n_train, seed, min_height, folder):
 
 
 def surface_error(points_mesh, truth, min_height, init):
-    """RMS (mm) from the reconstruction's points to the true mesh after rigid ICP, crown points only."""
+    """RMS (mm) from the reconstruction's points to the true mesh after rigid ICP, crown points only; None
+    when no point lies at or above the crown level (a surface ICP moved wholly below it)."""
     from shapemodel.align import rigid_register
     from shapemodel.distances import MeshQuery
 
     registration = rigid_register(points_mesh, truth, init=init, max_iterations=30)
     points = np.asarray(points_mesh.vertices) @ registration.transform[:3, :3].T + registration.transform[:3, 3]
     points = points[points[:, 2] >= min_height]
+    if not len(points):
+        return None
     distances = MeshQuery(truth).distance(points)
     return float(np.sqrt(np.mean(distances**2)))
 
@@ -274,6 +277,8 @@ def bench_type(label, tooth_type, n_train, n_test, seed, priors="direct"):
                 mesh = transform_mesh(mesh, back)  # into the tooth's own frame, where the crown level is
                 row = {"type": label, "condition": condition, "method": method,
                        "rms_mm": surface_error(mesh, truth, min_height, "identity"), "seconds": seconds}
+                if row["rms_mm"] is None:  # counted and reported like a refusal, not averaged
+                    row["refused"] = "no reconstructed point at or above the crown level after ICP"
                 if method != "b":
                     row.update(in_plane_error_deg=in_plane_error(result.pose, pose),
                                pose_margin=result.params["pose_margin"],
@@ -281,7 +286,8 @@ def bench_type(label, tooth_type, n_train, n_test, seed, priors="direct"):
                 row["params"] = result.params
                 rows.append(row)
                 print(f"{label}: tooth {(len(rows) - 1) // 6 + 1}/{n_test} {condition} {method} "
-                      f"{rows[-1]['rms_mm']:.3f} mm {seconds:.1f} s", file=sys.stderr, flush=True)
+                      f"{row['rms_mm'] if row['rms_mm'] is None else round(row['rms_mm'], 3)} mm {seconds:.1f} s",
+                      file=sys.stderr, flush=True)
     return {"type": label, "rows": rows, "n_train": n_train, "n_test": n_test, "seed": seed, "priors": priors,
             "pipeline": pipeline,
             "modes": {"pca": int(pca_prior.model.n_components_), "2dpca": int(two_d_prior.model.n_components_)},
@@ -375,7 +381,8 @@ def main():
                                              for m in ("aaa", "dd", "b")))
         refused = [r for r in rows if r["rms_mm"] is None]
         if refused:
-            print(f"  {result['type']}: {len(refused)} reconstructions refused (left out of the means): "
+            print(f"  {result['type']}: {len(refused)} reconstructions refused or with no crown point "
+                  f"(left out of the means): "
                   + "; ".join(f"{r['condition']} {r['method']}" for r in refused))
     print_spread_and_poses(results)
     if args.priors == "pipeline":
