@@ -211,14 +211,25 @@ def mesh_report(mesh: trimesh.Trimesh) -> dict:
     }
 
 
+def _volume_uncached(mesh: trimesh.Trimesh) -> float:
+    """Absolute enclosed volume, with the arrays computing it (triangles, mass properties) not
+    kept in the mesh's cache."""
+    volume = abs(mesh.volume)
+    mesh._cache.clear()
+    return volume
+
+
 def _clean(mesh: trimesh.Trimesh, p: dict) -> trimesh.Trimesh:
     """Drop debris, close holes, make winding consistent and outward."""
     mesh.update_faces(mesh.nondegenerate_faces())
     mesh.remove_unreferenced_vertices()
     parts = mesh.split(only_watertight=False)
+    # every mesh here sits in a reference cycle (trimesh's visuals point back to it) and lives on
+    # till the next collection: drop the derived arrays its split and each part's volume cached
+    mesh._cache.clear()
     if len(parts) > 1:
         with np.errstate(invalid="ignore", divide="ignore"):  # degenerate slivers have no centroid
-            sizes = np.array([abs(part.volume) for part in parts])
+            sizes = np.array([_volume_uncached(part) for part in parts])
         keep = sizes >= max(float(p["min_component_mm3"]), float(p["keep_fraction"]) * sizes.max())
         mesh = trimesh.util.concatenate([part for part, k in zip(parts, keep) if k])
     if not mesh.is_watertight:
