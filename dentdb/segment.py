@@ -86,6 +86,10 @@ DEFAULT_PARAMS = {
     "metal_share_ratio": 0.05,  # or metal: a top class this small against the class below it ...
     "metal_separation_sd": 6.0,  # ... and this many of that class's SDs above it
     "fit_tail_voxels": 25,  # the brightest voxels, left out of the mixture fit
+    "enamel_dentine_ratio": (1.1, 2.0),  # with metal: enamel over dentine gray level above air; out
+    # of this range there is no enamel class (a gold crown left none) and the fit is redone without
+    "min_tissue_share": 0.02,  # dental kinds: a fit whose inner class holds less of the specimen
+    # (the voxels above air) is passed over for one whose classes all hold tissue
     "n_bins": 2048,
     "max_iter": 300,
     "tol": 1e-7,  # relative change of the histogram log-likelihood
@@ -238,7 +242,7 @@ def fit_histogram_mixture(
     max_iter: int = 300,
     tol: float = 1e-7,
     min_variance: float | None = None,
-    min_inner_weight: float = 0.0,
+    min_inner_share: float = 0.0,
 ) -> dict:
     """EM for a 1-D Gaussian mixture on a histogram (bins weighted by their counts).
 
@@ -262,9 +266,10 @@ def fit_histogram_mixture(
         Stop after ``max_iter`` iterations or when the relative log-likelihood gain < ``tol``.
     min_variance : float, optional
         Variance floor (default: the squared bin width), keeps a class from collapsing on a bin.
-    min_inner_weight : float
-        Of the multi-start fits, those whose classes below the top one all hold at least this share
-        of the voxels are preferred (where every tissue is known to be a big class).
+    min_inner_share : float
+        Of the multi-start fits, those whose classes between the lowest and the top one all hold at
+        least this share of the voxels above the lowest class are preferred (where every tissue is
+        known to be a big class).
 
     Returns
     -------
@@ -300,9 +305,10 @@ def fit_histogram_mixture(
             for damp in (lambda c: c, np.sqrt, np.log1p)
         ]
         # a start that spends an inner class on a few stray voxels (a spike, the blurred edge of
-        # metal) loses to one whose classes all hold tissue, whatever their likelihoods; a small top
-        # class may be metal (a titanium post)
-        tissue = [f for f in fits if f["weights"][:-1].min() >= min_inner_weight]
+        # metal, the streaked lower end of the enamel) loses to one whose classes all hold tissue,
+        # whatever their likelihoods; a small top class may be metal (a titanium post)
+        w = [f["weights"] for f in fits]
+        tissue = [f for f, wf in zip(fits, w) if len(wf) < 3 or (wf[1:-1] / wf[1:].sum()).min() >= min_inner_share]
         return max(tissue or fits, key=lambda f: f["log_likelihood"])
     means = np.sort(np.asarray(init_means, float))
     if len(means) != n_classes:
@@ -393,8 +399,9 @@ def _select_mixture(centres, counts, p: dict, air_level=None) -> tuple[dict, lis
     cum_top = np.cumsum(counts[::-1])[::-1]
     counts = np.where(cum_top > p["fit_tail_voxels"], counts, 0.0)
 
-    # in a dental specimen every tissue is a big class; in a head CT the teeth are a few voxels
-    min_inner = EDGE_CLASS_SHARE if p["specimen_kind"] in DENTAL_KINDS else 0.0
+    # in a dental specimen every tissue is a good part of the specimen; in a head CT the teeth are
+    # a few voxels
+    min_inner = p["min_tissue_share"] if p["specimen_kind"] in DENTAL_KINDS else 0.0
 
     whole_scan_fits: dict = {}  # the metal tests' fits of the whole histogram, reused when no metal
 
@@ -403,7 +410,7 @@ def _select_mixture(centres, counts, p: dict, air_level=None) -> tuple[dict, lis
             return whole_scan_fits[k]
         fit = fit_histogram_mixture(
             centres, used, k, partial_volume=p["partial_volume"], max_iter=p["max_iter"], tol=p["tol"],
-            min_inner_weight=min_inner,
+            min_inner_share=min_inner,
         )
         if used is counts:
             whole_scan_fits[k] = fit
@@ -461,10 +468,24 @@ def _select_mixture(centres, counts, p: dict, air_level=None) -> tuple[dict, lis
         # a top class this small is the metal's blurred edge left under the threshold: cut below it
         if tissue_fit["weights"][-1] >= EDGE_CLASS_SHARE:
             break
-        found = float(tissue_fit["means"][-1] - 3.0 * np.sqrt(tissue_fit["variances"][-1]))
+        found = float(0.5 * (tissue_fit["means"][-2] + tissue_fit["means"][-1]))
         diag["metal_threshold"] = found
         used = np.where(centres < found, counts, 0.0)
         tissue_fit, tissue_names = with_air_classes(names, used)
+    if found is not None and p["specimen_kind"] in DENTAL_KINDS and {"dentine", "enamel"} <= set(names):
+        # a gold crown replaces the enamel: with no enamel left the fit splits another tissue and
+        # the names above it shift. Enamel stands 1.2-1.7 times as far above air as dentine does;
+        # a "pair" outside the ratio range is one tissue split, or dentine over a split wax:
+        # fit without enamel
+        mu = tissue_fit["means"]
+        air = mu[0]
+        ratio = (mu[tissue_names.index("enamel")] - air) / max(mu[tissue_names.index("dentine")] - air, 1e-9)
+        diag["enamel_dentine_ratio"] = float(ratio)
+        low, high = p["enamel_dentine_ratio"]
+        if not low <= ratio <= high:
+            names = [n for n in names if n != "enamel"]
+            tissue_fit, tissue_names = with_air_classes(names, used)
+            diag["enamel_absent"] = True
     diag["air_classes"] = int(sum(n == "background" for n in tissue_names))
     if found is None:
         return tissue_fit, tissue_names, diag
