@@ -13,8 +13,8 @@ Seeds: specimen k of kind number j (in KINDS order) uses seed ``BENCH_SEED_BASE 
 No test and no tuning used these seeds (tuning used seeds below 1000, the tests use 500-599).
 Earlier bases were used up: 920000 by a preliminary run; 930000, whose failures (a gold crown,
 merged molars and incisors) were examined to fix them, so its specimens are no longer unseen; and
-940000, run before the last changes (metal gap, stray-voxel classes; those were found on tuning
-seeds 600-630, but a new base keeps the run clean).
+940000 and 950000, run before the last changes (metal gap, stray-voxel classes, a crown with no
+enamel left), some of whose failures were examined.
 
 Scoring: Dice of enamel, dentine, pulp and bone (cortical + trabecular) against the truth at the
 voxel centres; voxels of a composite filling (truth ``metal``, gray value within the enamel
@@ -38,7 +38,7 @@ from dentdb.segment import dice, segment_volume
 from dentdb.teeth import split_teeth
 
 KINDS = ("teeth_on_wax", "bone_block", "jaw")
-BENCH_SEED_BASE = 950_000
+BENCH_SEED_BASE = 960_000
 CLASSES = {"enamel": (L.ENAMEL,), "dentine": (L.DENTINE,), "pulp": (L.PULP,), "bone": L.BONE_CLASSES}
 #: Goals of issue 11: median and minimum Dice per class.
 MEDIAN_GOAL = {"enamel": 0.97, "dentine": 0.97, "pulp": 0.92, "bone": 0.95}
