@@ -79,7 +79,7 @@ DEFAULT_PARAMS = {
     "bic_range": (2, 8),
     "bic_tolerance": 1e-3,  # relative BIC margin within which fewer classes are preferred
     "extra_air_classes": 2,  # with a kind: classes added when the fit puts a tissue class on air
-    "metal": "auto",  # True, False or "auto" (extra class kept when BIC and the gap say so)
+    "metal": "auto",  # True, False or "auto" (a metal class when the tests below find one)
     "metal_gap_ratio": 0.85,  # metal: top gap over the gray-value range of the tissues below it (enamel
     # stands up to ~0.7 of it above dentine; amalgam and gold 1-3)
     "metal_outlier_ratio": 2.0,  # ... and over the largest gap between neighbouring tissues
@@ -500,9 +500,9 @@ def _found_metal(tissue_fit: dict, extra_fit: dict, p: dict, diag: dict) -> floa
     enamel's, and enamel and dentine share one). That class is metal when it is an outlier far
     above every tissue, or when it is small and well separated: a titanium post is no outlier in
     gray value (a third above enamel) but a small class many SDs above the one under it (this test
-    only where the teeth are the specimen, :data:`DENTAL_KINDS`). The
-    tissues are then fitted to the gray values below the returned level, so neither the metal nor
-    its blurred edge costs them a class, and the air/bright scale is measured without it.
+    only where the teeth are the specimen, :data:`DENTAL_KINDS`). The tissues are then fitted to
+    the gray values below the returned level, so neither the metal nor its blurred edge costs them
+    a class, and the air/bright scale is measured without it.
     """
     tests = {"metal_gap": [], "metal_outlier": [], "metal_share": [], "metal_separation": []}
     # where teeth are the specimen, enamel is a big class; in a head CT the teeth themselves are a
