@@ -263,3 +263,29 @@ def test_tooth_components_are_scipys_numbering_in_the_smallest_type():
         comp = _components(tooth)
         assert comp.dtype == dtype
         np.testing.assert_array_equal(comp, ndimage.label(tooth, structure=np.ones((3, 3, 3)))[0])
+
+
+def _fused_pair(radius_mm: float, centres_mm: float, pulp_radius_mm: float, spacing: float = 0.2):
+    """Two dentine balls whose centres lie ``centres_mm`` apart (fused at a broad neck), each with
+    a pulp ball at its centre when ``pulp_radius_mm`` > 0."""
+    n, m = (int(np.ceil((extent + 4.0) / spacing)) for extent in (2 * radius_mm + centres_mm, 2 * radius_mm))
+    k, j, i = np.meshgrid(*(np.arange(s) * spacing for s in (m, m, n)), indexing="ij")
+    labels = np.zeros((m, m, n), np.uint8)
+    centres = [n * spacing / 2 + d for d in (-centres_mm / 2, centres_mm / 2)]
+    r = [np.sqrt((k - m * spacing / 2) ** 2 + (j - m * spacing / 2) ** 2 + (i - x) ** 2) for x in centres]
+    labels[(r[0] < radius_mm) | (r[1] < radius_mm)] = L.DENTINE
+    labels[(r[0] < pulp_radius_mm) | (r[1] < pulp_radius_mm)] = L.PULP
+    return labels, Volume(np.zeros(labels.shape, np.float32), (spacing,) * 3)
+
+
+def test_two_teeth_fused_at_a_shallow_saddle_split_at_their_pulp_chambers():
+    """Once: two incisors fused at the midline were one tooth (their saddle is shallower than the
+    1 mm the distance maxima need); each tooth has its own pulp chamber."""
+    from dentdb.teeth import split_teeth
+
+    labels, volume = _fused_pair(3.0, 4.2, 1.0)
+    _, teeth, _ = split_teeth(labels, volume)
+    assert len(teeth) == 2 and abs(teeth[0]["volume_mm3"] - teeth[1]["volume_mm3"]) < 2.0
+    # without the chambers the same shape stays one tooth: the chambers did the split
+    labels_without_pulp, _ = _fused_pair(3.0, 4.2, 0.0)
+    assert len(split_teeth(labels_without_pulp, volume)[1]) == 1
