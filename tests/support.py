@@ -4,10 +4,12 @@ imports another."""
 from __future__ import annotations
 
 import functools
+import shutil
 
 import h5py
 import numpy as np
 import pydicom
+import pytest
 
 from dentdb.dicom_write import write_ct_series
 from dentdb.phantom.specimen import make_specimen
@@ -190,3 +192,15 @@ def segmented(kind="teeth_on_wax", seed=0, regularization="mrf", **kw):
 
     sp = specimen(kind, seed, **kw)
     return segment_volume(sp.volume, {"specimen_kind": kind, "regularization": regularization})
+
+
+#: Tests that run FEBio: the ``febio`` marker, and skipped (with the reason) where febio4 is not on PATH.
+NEEDS_FEBIO = [pytest.mark.febio,
+               pytest.mark.skipif(shutil.which("febio4") is None, reason="FEBio (febio4) is not on PATH")]
+
+
+def needs_febio(test):
+    """Decorator: :data:`NEEDS_FEBIO` on one test."""
+    for mark in NEEDS_FEBIO:
+        test = mark(test)
+    return test

@@ -6,7 +6,6 @@ on a stored FEBio run (tests/test_fea_results.py) and the PNG / VTU writers
 (tests/test_fea_tooth.py).
 """
 import json
-import shutil
 
 import meshio
 import numpy as np
@@ -21,8 +20,9 @@ from fea.results import read_febio_results
 from fea.solve import compare, run_febio, solve_linear
 from fea.tetmesh import phantom_pair, tooth_model_mesh
 
-pytestmark = [pytest.mark.febio,
-              pytest.mark.skipif(shutil.which("febio4") is None, reason="FEBio (febio4) is not on PATH")]
+from support import NEEDS_FEBIO
+
+pytestmark = NEEDS_FEBIO
 
 
 def _json(output: str) -> dict:

@@ -37,6 +37,8 @@ from fea.results import ResultsError, febio_log_facts, linear_check, read_febio_
 from fea.solve import SolverFailed, compare, principal_stresses, run_febio, solve_linear, summarize
 from fea.tetmesh import structured_box
 
+from support import needs_febio
+
 DATA = Path(__file__).parent / "data" / "febio_bar"
 # the stored run exists once FEBio has been built somewhere; until then its tests say so
 needs_stored_run = pytest.mark.skipif(
@@ -314,12 +316,6 @@ def test_run_febio_requires_normal_termination(tmp_path):
     with pytest.raises(SolverFailed, match="no NORMAL TERMINATION in bar.log"):
         run_febio(deck, shutil.which("echo"), echo=lines.append)
     assert lines == ["-i bar.feb -nosplash"]  # the console output is streamed line by line
-
-
-def needs_febio(test):
-    """The ``febio`` marker, and skipped (with the reason) where febio4 is not on PATH."""
-    skip = pytest.mark.skipif(shutil.which("febio4") is None, reason="FEBio (febio4) is not on PATH")
-    return pytest.mark.febio(skip(test))
 
 
 @needs_febio
