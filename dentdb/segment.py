@@ -596,18 +596,23 @@ def _cost_table(centres, means, variances, weights) -> np.ndarray:
 
 
 def _weighted_class_counts(
-    flat: np.ndarray, voxels: np.ndarray, offs: np.ndarray, wts: np.ndarray, n_classes: int
+    flat: np.ndarray, voxels: np.ndarray, offs: np.ndarray, wts: np.ndarray, n_classes: int, chunk: int = 1 << 18
 ) -> np.ndarray:
     """Neighbour-weight sum per class, shape (n_classes, len(voxels)); padding (255) is ignored."""
-    nb = flat[voxels[:, None] + offs[None, :]].astype(np.int64)
-    nb[nb == 255] = n_classes
-    rows = np.arange(voxels.size, dtype=np.int64)[:, None] * (n_classes + 1)
-    counts = np.bincount(
-        (rows + nb).reshape(-1),
-        weights=np.broadcast_to(wts, nb.shape).reshape(-1),
-        minlength=voxels.size * (n_classes + 1),
-    )
-    return counts.reshape(voxels.size, n_classes + 1)[:, :n_classes].T.astype(np.float32)
+    out = np.empty((n_classes, voxels.size), np.float32)
+    # in chunks: the (voxels x neighbours) int64 index arrays would otherwise outweigh the volume
+    for start in range(0, voxels.size, chunk):
+        part = voxels[start : start + chunk]
+        nb = flat[part[:, None] + offs[None, :]].astype(np.int64)
+        nb[nb == 255] = n_classes
+        nb += np.arange(part.size, dtype=np.int64)[:, None] * (n_classes + 1)
+        counts = np.bincount(
+            nb.reshape(-1),
+            weights=np.broadcast_to(wts, nb.shape).reshape(-1),
+            minlength=part.size * (n_classes + 1),
+        )
+        out[:, start : start + part.size] = counts.reshape(part.size, n_classes + 1)[:, :n_classes].T
+    return out
 
 
 def _icm(
@@ -632,14 +637,16 @@ def _icm(
     bins_flat = bin_pad.reshape(-1)
     n_classes = cost.shape[0]
     groups = [candidates[colours == c] for c in range(8)]
-    data = [cost[:, bins_flat[g]] for g in groups]
+    del colours
+    # bins (uint16) rather than the (classes x voxels) float32 data costs: looked up each sweep
+    group_bins = [bins_flat[g] for g in groups]
     sweeps = 0
     for sweeps in range(1, max_sweeps + 1):
         changed = 0
-        for g, d in zip(groups, data):
+        for g, b in zip(groups, group_bins):
             if g.size == 0:
                 continue
-            energy = d - beta * _weighted_class_counts(flat, g, offs, wts, n_classes)
+            energy = cost[:, b] - beta * _weighted_class_counts(flat, g, offs, wts, n_classes)
             new = np.argmin(energy, axis=0).astype(np.uint8)
             changed += int(np.count_nonzero(new != flat[g]))
             flat[g] = new
@@ -656,17 +663,18 @@ def _interior_mixture(label_pad: np.ndarray, bin_pad: np.ndarray, n_classes: int
     MRF has already absorbed the noisy voxels, so interior statistics are not truncated.
     """
     inner = label_pad[1:-1, 1:-1, 1:-1]
-    interior = np.ones(inner.shape, bool)
-    interior.reshape(-1)[_face_boundary(inner)] = False
+    inner_bins = bin_pad[1:-1, 1:-1, 1:-1]
+    interior = ~_face_boundary_mask(inner)
     n_bins = len(centres)
-    hist = (
-        np.bincount(
-            inner[interior].astype(np.int64) * n_bins + bin_pad[1:-1, 1:-1, 1:-1][interior],
+    hist = np.zeros(n_classes * n_bins, np.int64)
+    step = max(1, (1 << 22) // max(1, inner[0].size))
+    for k in range(0, inner.shape[0], step):  # slabs: no int64 copy of the whole volume
+        sel = interior[k : k + step]
+        hist += np.bincount(
+            inner[k : k + step][sel].astype(np.int64) * n_bins + inner_bins[k : k + step][sel],
             minlength=n_classes * n_bins,
         )
-        .reshape(n_classes, n_bins)
-        .astype(float)
-    )
+    hist = hist.reshape(n_classes, n_bins).astype(float)
     # median and MAD: unresolved thin structures (a canal labelled dentine) must not widen a class
     cdf = np.cumsum(hist, axis=1)
     total = np.maximum(cdf[:, -1:], 1e-12)
@@ -678,7 +686,7 @@ def _interior_mixture(label_pad: np.ndarray, bin_pad: np.ndarray, n_classes: int
         order = np.argsort(dev)
         mad = dev[order][np.searchsorted(np.cumsum(hist[c][order]), 0.5 * total[c, 0]).clip(0, n_bins - 1)]
         variances[c] = max((1.4826 * mad) ** 2, floor)
-    weights = np.bincount(inner.reshape(-1), minlength=n_classes)[:n_classes].astype(float)
+    weights = _chunked_bincount(inner, n_classes + 1)[:n_classes].astype(float)
     return means, variances, np.maximum(weights, 1.0) / max(weights.sum(), 1.0)
 
 
@@ -688,6 +696,11 @@ def _interior_mixture(label_pad: np.ndarray, bin_pad: np.ndarray, n_classes: int
 
 def _face_boundary(cls: np.ndarray) -> np.ndarray:
     """Flat indices of voxels with a face neighbour of another class (cheaper than 3x3x3 filters)."""
+    return np.flatnonzero(_face_boundary_mask(cls))
+
+
+def _face_boundary_mask(cls: np.ndarray) -> np.ndarray:
+    """Voxels with a face neighbour of another class, as a boolean array."""
     edge = np.zeros(cls.shape, bool)
     for axis in range(3):
         head = [slice(None)] * 3
@@ -696,7 +709,7 @@ def _face_boundary(cls: np.ndarray) -> np.ndarray:
         diff = cls[tuple(head)] != cls[tuple(tail)]
         edge[tuple(head)] |= diff
         edge[tuple(tail)] |= diff
-    return np.flatnonzero(edge)
+    return edge
 
 
 def _boundary_by_mixing(
@@ -718,31 +731,48 @@ def _boundary_by_mixing(
     marked in the boolean class-by-class table ``smooth_pairs`` (low contrast to the noise) read
     that denoised image instead. Returns the voxels changed.
     """
-    pad = np.pad(cls, 1, mode="edge")
-    flat = pad.reshape(-1)
-    offs, _ = _neighbour_offsets(pad.shape, 26)
-    nk, nj, ni = cls.shape
+    if not cls.flags.c_contiguous:
+        raise ValueError("_boundary_by_mixing: cls must be C-contiguous (it is changed in place)")
+    flat = cls.reshape(-1)
     rim = _face_boundary(cls)
-    k, rem = np.divmod(rim, nj * ni)
-    j, i = np.divmod(rem, ni)
-    rim_pad = ((k + 1) * (nj + 2) + (j + 1)) * (ni + 2) + (i + 1)
     y_rim = y.reshape(-1)[rim]
     ys_rim = None if y_smooth is None else y_smooth.reshape(-1)[rim]
     mid_table = 0.5 * (means[:, None] + means[None, :])
     total = 0
     for _ in range(passes):
-        nb = flat[rim_pad[:, None] + offs[None, :]]
-        lo = np.minimum(nb.min(1), flat[rim_pad])
-        hi = np.maximum(nb.max(1), flat[rim_pad])
+        # lowest and highest class of the 3x3x3 neighbourhood (edge-replicated at the border),
+        # uint8 filters of the whole array: far less memory than gathering 26 neighbours per voxel
+        lo = ndimage.minimum_filter(cls, size=3, mode="nearest").reshape(-1)[rim]
+        hi = ndimage.maximum_filter(cls, size=3, mode="nearest").reshape(-1)[rim]
         y_read = y_rim if ys_rim is None else np.where(smooth_pairs[lo, hi], ys_rim, y_rim)
         new = np.where(y_read >= mid_table[lo, hi], hi, lo).astype(cls.dtype)
-        changed = new != flat[rim_pad]
+        changed = new != flat[rim]
         total += int(changed.sum())
-        flat[rim_pad] = new
+        flat[rim] = new
         if not changed.any():
             break
-    cls[...] = pad[1:-1, 1:-1, 1:-1]
     return total
+
+
+def _farther_than(mask: np.ndarray, spacing_kji, distance_mm: float, slab: int = 32) -> np.ndarray:
+    """Voxels farther than ``distance_mm`` from every voxel of ``mask`` (Euclidean, voxel centres).
+
+    The distance transform runs on slabs along the first axis with a halo that reaches past
+    ``distance_mm``, so its float64 distances and int32 feature indices never cover the whole
+    volume; within the halo every nearer mask voxel is seen, so the answer is that of one
+    whole-volume transform.
+    """
+    halo = int(np.ceil(distance_mm / float(spacing_kji[0]))) + 1
+    out = np.ones(mask.shape, bool)
+    if not mask.any():
+        return out
+    for k in range(0, mask.shape[0], slab):
+        a, b = max(0, k - halo), min(mask.shape[0], k + slab + halo)
+        part = mask[a:b]
+        if part.any():
+            distance = ndimage.distance_transform_edt(~part, sampling=spacing_kji)
+            out[k : k + slab] = distance[k - a : k - a + min(slab, mask.shape[0] - k)] > distance_mm
+    return out
 
 
 def _split_hard_tissue(
@@ -785,14 +815,17 @@ def _split_hard_tissue(
     # nor are pulp chambers labelled trabecular: keep only the big pieces of bone core
     core, n_core = ndimage.label(ndimage.binary_erosion(trabecular[box], iterations=2))
     if n_core:
-        sizes = np.bincount(core.reshape(-1))[1:]
-        big = np.nonzero(sizes >= 0.2 * sizes.max())[0] + 1
-        markers[np.isin(core, big)] = 2
+        sizes = _chunked_bincount(core, n_core + 1)[1:]
+        big = np.zeros(n_core + 1, bool)  # a lookup table: np.isin would sort int64 copies
+        big[1:] = sizes >= 0.2 * sizes.max()
+        markers[big[core]] = 2
+    del core
     # and the cortex where it faces the outside far from any crown: a root never does, and then
     # the bone's own flood reaches the cortex as early as the crown's (one weak spot of the PDL no
     # longer hands the whole cortex to the tooth)
     outside = ~region[box]
-    exterior_labels, _ = ndimage.label(outside)
+    exterior_labels, n_exterior = ndimage.label(outside)
+    del outside
     border_ids = np.unique(
         np.concatenate(
             [
@@ -802,23 +835,35 @@ def _split_hard_tissue(
             ]
         )
     )
-    exterior = np.isin(exterior_labels, border_ids[border_ids > 0])
+    on_border = np.zeros(n_exterior + 1, bool)
+    on_border[border_ids[border_ids > 0]] = True
+    exterior = on_border[exterior_labels]
+    del exterior_labels
     exterior = ndimage.binary_opening(exterior, iterations=2)  # not the thin PDL opening at the crest
-    crown_distance = ndimage.distance_transform_edt(~enamel[box], sampling=spacing_kji)
     facing_out = sub_hard & ndimage.binary_dilation(exterior, iterations=2)
-    markers[facing_out & (crown_distance > cortex_crown_mm) & (markers == 0)] = 2
+    del exterior
+    far_from_crown = _farther_than(enamel[box], spacing_kji, cortex_crown_mm)
+    markers[facing_out & far_from_crown & (markers == 0)] = 2
+    del facing_out, far_from_crown
     if not ((markers == 1).any() and (markers == 2).any()):
         return 0
-    smooth = ndimage.gaussian_filter(y[box].astype(np.float32), 0.5)
+    smooth = ndimage.gaussian_filter(np.asarray(y[box], np.float32), 0.5)
     width = np.maximum(3, 2 * np.round(0.5 * gap_mm / np.asarray(spacing_kji, float)).astype(int) + 1)
-    gaps = ndimage.grey_closing(smooth, size=tuple(int(w) for w in width)) - smooth
-    flood = watershed(gap_weight * gaps - smooth, markers, mask=region[box])
+    # the elevation gap_weight * (closing - smooth) - smooth, built in one float32 array
+    elevation = ndimage.grey_closing(smooth, size=tuple(int(w) for w in width))
+    elevation -= smooth
+    elevation *= gap_weight
+    elevation -= smooth
+    below_pdl = None if pdl_level is None else smooth < pdl_level
+    del smooth
+    flood = watershed(elevation, markers, mask=region[box]).astype(np.uint8)
+    del elevation, markers
     new = np.where(flood == 1, L.DENTINE, np.where(flood == 2, L.CORTICAL_BONE, sub_codes))
-    if pdl_level is not None:
+    if below_pdl is not None:
         # the crown's flood also takes the blurred PDL next to the root where the fit spent the
         # cortical class on it (it is brighter than the marrow): there the root surface is where
         # the image crosses half-way to the dark side (dentine-class voxels were decided so)
-        new[(flood == 1) & (sub_codes == L.CORTICAL_BONE) & (smooth < pdl_level)] = L.SOFT_TISSUE
+        new[(flood == 1) & (sub_codes == L.CORTICAL_BONE) & below_pdl] = L.SOFT_TISSUE
     changed = sub_hard & (new != sub_codes)
     sub_codes[changed] = new[changed]
     return int(changed.sum())
@@ -986,16 +1031,21 @@ def _refine_pulp(pulp, codes, y, dark, tooth, sigma_vox, ridge_voxels, diag, rou
         blurred = ndimage.gaussian_filter(pulp.astype(np.float32), sigma_vox)
         deep = blurred >= 0.95
         if deep.sum() >= 20:
-            contrast = float(np.median((predicted - y)[deep] / blurred[deep]))
+            contrast = float(np.median((predicted[deep] - y[deep]) / blurred[deep]))
         else:  # no unblurred pulp voxel: least squares over the whole pulp neighbourhood
             near = blurred > 0.05
-            contrast = float((blurred[near] * (predicted - y)[near]).sum() / (blurred[near] ** 2).sum())
+            contrast = float((blurred[near] * (predicted[near] - y[near])).sum() / (blurred[near] ** 2).sum())
         if not contrast > 0:
             break
-        signal = np.where(allowed, (predicted - y) / contrast, 0.0).astype(np.float32)
+        signal = np.subtract(predicted, y, dtype=np.float32)
+        signal /= contrast
+        signal[~allowed] = 0.0
         peak = ndimage.maximum_filter(signal, size=ridge_voxels)
-        # a ridge must stand clear of the noise to count as a canal
-        candidate = allowed & (signal >= _tube_edge_level(peak)) & (peak >= 4.0 * noise / contrast)
+        # a ridge must stand clear of the noise to count as a canal; the tube level (float64, costly)
+        # only where that holds
+        candidate = allowed & (peak >= 4.0 * noise / contrast)
+        candidate[candidate] = signal[candidate] >= _tube_edge_level(peak[candidate])
+        del peak
         grown = ndimage.binary_propagation(seed & candidate, mask=candidate)
         if not grown.any():
             break
@@ -1061,6 +1111,105 @@ def labels_from_classes(
     return codes, class_codes, diag
 
 
+def _bin_index(y: np.ndarray, lo: float, width: float, n_bins: int, slab_voxels: int = 1 << 22) -> np.ndarray:
+    """Histogram bin (uint16) of every voxel, computed slab by slab (no float copies of the volume)."""
+    out = np.empty(y.shape, np.uint16)
+    step = max(1, slab_voxels // max(1, y[0].size))
+    for k in range(0, y.shape[0], step):
+        out[k : k + step] = np.minimum(((y[k : k + step] - lo) / width).astype(np.int32), n_bins - 1)
+    return out
+
+
+def _chunked_bincount(values: np.ndarray, minlength: int, chunk: int = 1 << 22) -> np.ndarray:
+    """``np.bincount`` of a large small-integer array without its int64 copy of the whole array."""
+    flat = values.reshape(-1)
+    counts = np.zeros(minlength, np.int64)
+    for start in range(0, flat.size, chunk):
+        part = np.bincount(flat[start : start + chunk], minlength=minlength)
+        counts[: part.size] += part[:minlength]
+    return counts
+
+
+def _potts_labels(bin_idx: np.ndarray, mixture, centres, width: float, p: dict, diag: dict):
+    """HMRF-EM: ICM labels under the Potts prior alternated with re-estimation of the mixture.
+
+    Returns the labels (uint8, class indices) and the final (means, variances, weights).
+    """
+    means, variances, weights = mixture
+    n_classes = len(means)
+    cost = _cost_table(centres, means, variances, weights)
+    beta = float(p["beta"])
+    label_pad = np.pad(np.argmin(cost, axis=0).astype(np.uint8)[bin_idx], 1, constant_values=255)
+    bin_pad = np.pad(bin_idx, 1)
+    inner = (slice(1, -1),) * 3
+    offs, wts = _neighbour_offsets(label_pad.shape, int(p["neighbourhood"]))
+    # int32 flat indices where they fit: the candidate lists are the MRF's largest arrays
+    index_dtype = np.int32 if label_pad.size < np.iinfo(np.int32).max else np.int64
+    sweeps_done = []
+    max_gain = beta * float(wts.sum())
+    for em_round in range(int(p["hmrf_em_iter"]) + 1):
+        # a voxel whose best class beats the second by more than any prior gain cannot change
+        srt = np.sort(cost, axis=0)
+        free_bin = (srt[1] - srt[0]) < max_gain
+        free = free_bin[bin_pad]
+        free[0], free[-1], free[:, 0], free[:, -1], free[:, :, 0], free[:, :, -1] = (False,) * 6
+        candidates = np.flatnonzero(free).astype(index_dtype)
+        # fixed voxels take their maximum-likelihood class; candidates start from the last ICM
+        ml_class = np.argmin(cost, axis=0).astype(np.uint8)
+        fixed = ~free[inner]
+        del free
+        np.copyto(label_pad[inner], ml_class[bin_idx], where=fixed)
+        del fixed
+        sweeps_done.append(
+            _icm(
+                label_pad,
+                bin_pad,
+                cost,
+                candidates,
+                _parity_colour(candidates, label_pad.shape),
+                offs,
+                wts,
+                beta,
+                int(p["icm_max_sweeps"]),
+                float(p["icm_stop_fraction"]),
+            )
+        )
+        if em_round == int(p["hmrf_em_iter"]):
+            break
+        new_means, new_variances, new_weights = _interior_mixture(label_pad, bin_pad, n_classes, centres, width**2)
+        if np.any(np.diff(new_means) <= 0):
+            # two classes swapped (a spare class with no interior of its own): keep the fit
+            diag["hmrf_em_stopped"] = "class order changed"
+            break
+        means, variances, weights = new_means, new_variances, new_weights
+        cost = _cost_table(centres, means, variances, weights)
+    diag["icm_sweeps"] = sweeps_done
+    diag["mrf_candidates_last"] = int(candidates.size)
+    return np.ascontiguousarray(label_pad[inner]), (means, variances, weights)
+
+
+def _partial_volume_boundaries(cls: np.ndarray, y: np.ndarray, means, variances, p: dict, diag: dict) -> None:
+    """The boundary rule of :func:`_boundary_by_mixing` on the labels, in place, with its diagnostics.
+
+    Boundary voxels are decided on a lightly denoised image where noise rivals the contrast: with
+    "auto" only between such classes (dentine / cortical bone), since smoothing moves the mid-level
+    of a sharp edge (bone / air) by the blur of the curved profile.
+    """
+    sigma = p["partial_volume_smoothing"]
+    mu = np.asarray(means, float)
+    smooth_pairs = np.ones((len(mu), len(mu)), bool)
+    if sigma == "auto":
+        noise = float(np.sqrt(np.min(variances)))
+        smooth_pairs = np.abs(mu[:, None] - mu[None, :]) <= 8.0 * noise
+        sigma = 0.7 if smooth_pairs[~np.eye(len(mu), dtype=bool)].any() else 0.0
+    y_smooth = ndimage.gaussian_filter(y, float(sigma)) if sigma else None
+    diag["partial_volume_smoothing_used"] = float(sigma)
+    diag["partial_volume_smoothed_pairs"] = int(np.triu(smooth_pairs, 1).sum()) if sigma else 0
+    diag["partial_volume_changed"] = _boundary_by_mixing(
+        cls, y, np.asarray(means, np.float32), int(p["partial_volume_passes"]), y_smooth, smooth_pairs
+    )
+
+
 def _volume_array(volume) -> np.ndarray:
     arr = volume.array if isinstance(volume, Volume) else np.asarray(volume)
     if arr.ndim != 3:
@@ -1096,8 +1245,8 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
     if hi <= lo:
         raise ValueError("segment_volume: the volume is constant, nothing to segment")
     width = (hi - lo) / n_bins
-    bin_idx = np.minimum(((y - lo) / width).astype(np.int32), n_bins - 1).astype(np.uint16)
-    counts = np.bincount(bin_idx.reshape(-1), minlength=n_bins).astype(float)
+    bin_idx = _bin_index(y, lo, width, n_bins)
+    counts = _chunked_bincount(bin_idx, n_bins).astype(float)
     centres = lo + (np.arange(n_bins) + 0.5) * width
 
     if p["specimen_kind"] == "auto":
@@ -1109,74 +1258,13 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
         p["specimen_kind_inferred"] = None if inferred is None else {"kind": inferred.kind, **inferred.evidence}
     fit, names, diag = _select_mixture(centres, counts, p, _air_level(y))
     means, variances, weights = fit["means"], fit["variances"], fit["weights"]
-    n_classes = len(names)
-    cost = _cost_table(centres, means, variances, weights)
-    cls = np.argmin(cost, axis=0).astype(np.uint8)[bin_idx]
-
     if p["regularization"] == "mrf":
-        beta = float(p["beta"])
-        label_pad = np.pad(cls, 1, constant_values=255)
-        bin_pad = np.pad(bin_idx, 1)
-        offs, wts = _neighbour_offsets(label_pad.shape, int(p["neighbourhood"]))
-        inner = np.zeros(label_pad.shape, bool)
-        inner[1:-1, 1:-1, 1:-1] = True
-        inner_flat = inner.reshape(-1)
-        sweeps_done = []
-        max_gain = beta * float(wts.sum())
-        for em_round in range(int(p["hmrf_em_iter"]) + 1):
-            # a voxel whose best class beats the second by more than any prior gain cannot change
-            srt = np.sort(cost, axis=0)
-            margin = srt[1] - srt[0]
-            flat_bins = bin_pad.reshape(-1)
-            free = inner_flat & (margin[flat_bins] < max_gain)
-            candidates = np.nonzero(free)[0]
-            # fixed voxels take their maximum-likelihood class; candidates start from the last ICM
-            fixed = inner_flat & ~free
-            label_pad.reshape(-1)[fixed] = np.argmin(cost, axis=0).astype(np.uint8)[flat_bins[fixed]]
-            sweeps_done.append(
-                _icm(
-                    label_pad,
-                    bin_pad,
-                    cost,
-                    candidates,
-                    _parity_colour(candidates, label_pad.shape),
-                    offs,
-                    wts,
-                    beta,
-                    int(p["icm_max_sweeps"]),
-                    float(p["icm_stop_fraction"]),
-                )
-            )
-            if em_round == int(p["hmrf_em_iter"]):
-                break
-            new_means, new_variances, new_weights = _interior_mixture(label_pad, bin_pad, n_classes, centres, width**2)
-            if np.any(np.diff(new_means) <= 0):
-                # two classes swapped (a spare class with no interior of its own): keep the fit
-                diag["hmrf_em_stopped"] = "class order changed"
-                break
-            means, variances, weights = new_means, new_variances, new_weights
-            cost = _cost_table(centres, means, variances, weights)
-        cls = label_pad[1:-1, 1:-1, 1:-1].copy()
-        diag["icm_sweeps"] = sweeps_done
-        diag["mrf_candidates_last"] = int(candidates.size)
-
+        cls, (means, variances, weights) = _potts_labels(bin_idx, (means, variances, weights), centres, width, p, diag)
+    else:
+        cls = np.argmin(_cost_table(centres, means, variances, weights), axis=0).astype(np.uint8)[bin_idx]
+    del bin_idx
     if p["partial_volume"]:
-        # decide boundary voxels on a lightly denoised image where noise rivals the contrast: with
-        # "auto" only between such classes (dentine / cortical bone), since smoothing moves the
-        # mid-level of a sharp edge (bone / air) by the blur of the curved profile
-        sigma = p["partial_volume_smoothing"]
-        mu = np.asarray(means, float)
-        smooth_pairs = np.ones((len(mu), len(mu)), bool)
-        if sigma == "auto":
-            noise = float(np.sqrt(np.min(variances)))
-            smooth_pairs = np.abs(mu[:, None] - mu[None, :]) <= 8.0 * noise
-            sigma = 0.7 if smooth_pairs[~np.eye(len(mu), dtype=bool)].any() else 0.0
-        y_smooth = ndimage.gaussian_filter(y, float(sigma)) if sigma else None
-        diag["partial_volume_smoothing_used"] = float(sigma)
-        diag["partial_volume_smoothed_pairs"] = int(np.triu(smooth_pairs, 1).sum()) if sigma else 0
-        diag["partial_volume_changed"] = _boundary_by_mixing(
-            cls, y, np.asarray(means, np.float32), int(p["partial_volume_passes"]), y_smooth, smooth_pairs
-        )
+        _partial_volume_boundaries(cls, y, means, variances, p, diag)
 
     spacing_kji = tuple(volume.spacing[::-1]) if isinstance(volume, Volume) else (1.0, 1.0, 1.0)
     codes, class_codes, pulp_diag = labels_from_classes(cls, y, means, variances, names, p, spacing_kji)
