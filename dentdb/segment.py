@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage, special
+from scipy.spatial import cKDTree
 from scipy.stats import ncx2
 from skimage.segmentation import watershed
 
@@ -754,24 +755,33 @@ def _boundary_by_mixing(
     return total
 
 
-def _farther_than(mask: np.ndarray, spacing_kji, distance_mm: float, slab: int = 32) -> np.ndarray:
-    """Voxels farther than ``distance_mm`` from every voxel of ``mask`` (Euclidean, voxel centres).
+def _farther_than(mask: np.ndarray, query: np.ndarray, spacing_kji, distance_mm: float) -> np.ndarray:
+    """The ``query`` voxels farther than ``distance_mm`` from every voxel of ``mask``, as a mask.
 
-    The distance transform runs on slabs along the first axis with a halo that reaches past
-    ``distance_mm``, so its float64 distances and int32 feature indices never cover the whole
-    volume; within the halo every nearer mask voxel is seen, so the answer is that of one
-    whole-volume transform.
+    Distances between voxel centres, computed as ``scipy.ndimage.distance_transform_edt`` computes
+    them, but from a k-d tree of the mask's face-boundary voxels (the nearest mask voxel to a voxel
+    outside the mask always is one) queried at the query voxels only: no float64 distances and
+    int32 feature indices over the whole volume.
     """
-    halo = int(np.ceil(distance_mm / float(spacing_kji[0]))) + 1
-    out = np.ones(mask.shape, bool)
-    if not mask.any():
+    out = np.zeros(mask.shape, bool)
+    surface = mask & ~ndimage.binary_erosion(mask, border_value=1)
+    if not surface.any():
+        out[query] = True
         return out
-    for k in range(0, mask.shape[0], slab):
-        a, b = max(0, k - halo), min(mask.shape[0], k + slab + halo)
-        part = mask[a:b]
-        if part.any():
-            distance = ndimage.distance_transform_edt(~part, sampling=spacing_kji)
-            out[k : k + slab] = distance[k - a : k - a + min(slab, mask.shape[0] - k)] > distance_mm
+    q = np.argwhere(query & ~mask)  # mask voxels themselves are at distance 0
+    if q.size == 0:
+        return out
+    h = np.asarray(spacing_kji, float)
+    points = np.argwhere(surface)
+    tree = cKDTree(points * h)
+    _, nearest = tree.query(q * h, distance_upper_bound=distance_mm * (1 + 1e-9) + 1e-9)
+    far = nearest == len(points)
+    near = ~far
+    # the exact distance the way the distance transform rounds it (the tree's differs in the last
+    # bit, which decides voxels at exactly distance_mm: on a grid there are many)
+    delta = ((points[nearest[near]] - q[near]) * h) ** 2
+    far[near] = np.sqrt((delta[:, 0] + delta[:, 1]) + delta[:, 2]) > distance_mm
+    out[tuple(q[far].T)] = True
     return out
 
 
@@ -842,9 +852,8 @@ def _split_hard_tissue(
     exterior = ndimage.binary_opening(exterior, iterations=2)  # not the thin PDL opening at the crest
     facing_out = sub_hard & ndimage.binary_dilation(exterior, iterations=2)
     del exterior
-    far_from_crown = _farther_than(enamel[box], spacing_kji, cortex_crown_mm)
-    markers[facing_out & far_from_crown & (markers == 0)] = 2
-    del facing_out, far_from_crown
+    markers[_farther_than(enamel[box], facing_out & (markers == 0), spacing_kji, cortex_crown_mm)] = 2
+    del facing_out
     if not ((markers == 1).any() and (markers == 2).any()):
         return 0
     smooth = ndimage.gaussian_filter(np.asarray(y[box], np.float32), 0.5)
