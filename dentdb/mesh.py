@@ -19,6 +19,7 @@ import open3d as o3d
 import trimesh
 from scipy import ndimage, sparse
 from scipy.sparse import csgraph
+from scipy.spatial import cKDTree
 from skimage.measure import marching_cubes
 
 from dentdb import labels as L
@@ -80,13 +81,42 @@ def class_means_from_labels(labels: np.ndarray, array: np.ndarray) -> tuple[np.n
     return means, float(np.median(sigmas))
 
 
-#: Voxels per block of :func:`fraction_field` (its distance maps cost ~90 bytes per voxel).
-FIELD_BLOCK_VOXELS = 2 ** 23
+def _band_partners(mask: np.ndarray, band_voxels: int):
+    """Voxels within ``band_voxels`` of the other side of ``mask``'s boundary, the nearest voxel
+    across (``across``) and that one's nearest voxel back on the first side (``back``), as index
+    tuples; distances Euclidean in voxels (those of ``ndimage.distance_transform_edt``).
+
+    The nearest voxel of a side to a voxel off it always has a face neighbour off that side, so
+    k-d trees of the two sides' boundary voxels find them: memory grows with the surface.
+    """
+    cube = ndimage.generate_binary_structure(3, 3)
+    cross = ndimage.generate_binary_structure(3, 1)
+    # candidates: within band_voxels of the other side along every axis (a superset of the band)
+    candidates = [mask & ~ndimage.binary_erosion(mask, cube, iterations=band_voxels, border_value=1),
+                  ~mask & ~ndimage.binary_erosion(~mask, cube, iterations=band_voxels, border_value=1)]
+    sides = [np.argwhere(mask & ndimage.binary_dilation(~mask, cross)),
+             np.argwhere(~mask & ndimage.binary_dilation(mask, cross))]
+    trees = [cKDTree(points) for points in sides]
+
+    def nearest(points: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest voxel of ``side`` (0 = mask, 1 = outside) and its squared distance (exact)."""
+        _, index = trees[side].query(points)
+        found = sides[side][index]
+        return found, ((found - points) ** 2).sum(axis=1)
+
+    parts = []
+    for own in (0, 1):
+        points = np.argwhere(candidates[own])
+        across, d2 = nearest(points, 1 - own)
+        keep = d2 <= band_voxels ** 2
+        points, across = points[keep], across[keep]
+        parts.append((points, across, nearest(across, own)[0]))
+    return tuple(tuple(np.concatenate([part[i] for part in parts]).T) for i in range(3))
 
 
 def fraction_field(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, means: np.ndarray,
                    noise_sigma: float, band_voxels: int = 2, min_contrast_sigma: float = 4.0,
-                   label_margin: float = 0.05, block_voxels: int = FIELD_BLOCK_VOXELS) -> np.ndarray:
+                   label_margin: float = 0.05) -> np.ndarray:
     """Partial-volume fraction of ``mask`` per voxel, float32 in [0, 1] (see module docstring).
 
     ``labels`` and ``array`` are the label codes and gray values on the same (cropped) grid;
@@ -96,62 +126,33 @@ def fraction_field(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, mean
     the two (beyond either mean by 3 noise sigmas), it keeps the mask value. Fractions are kept
     ``label_margin`` on the mask's side of 0.5, so the surface never cuts off a labelled voxel.
 
-    Grids larger than ``block_voxels`` are done in slabs of slices with a halo of
-    ``2 * band_voxels + 3`` slices: every voxel a band voxel's fraction reads (its nearest voxel
-    across the boundary, and that one's nearest back) lies within ``2 * band_voxels`` of it, so a
-    slab gives the whole grid's values; only where two boundary voxels are exactly equally near
-    may the distance transform pick the other one (an equally valid mix partner).
+    The voxel across the boundary is the nearest voxel of the other side (Euclidean, in voxels),
+    found with k-d trees of the two sides' boundary voxels, which hold every such nearest voxel:
+    memory grows with the surface, not the grid. Where two are exactly equally near, either is
+    an equally valid mix partner.
     """
     field = mask.astype(np.float32)
-    if mask.all() or not mask.any():
+    if band_voxels < 1 or mask.all() or not mask.any():
         return field
-    n_slices, plane = mask.shape[0], max(int(np.prod(mask.shape[1:])), 1)
-    step = max(1, int(block_voxels) // plane)
-    if step >= n_slices:
-        return _fraction_block(field, mask, labels, array, means, noise_sigma, band_voxels,
-                               min_contrast_sigma, label_margin)
-    halo = 2 * int(band_voxels) + 3
-    for k0 in range(0, n_slices, step):
-        a, b = max(0, k0 - halo), min(n_slices, k0 + step + halo)
-        block = _fraction_block(field[a:b].copy(), mask[a:b], labels[a:b], array[a:b], means,
-                                noise_sigma, band_voxels, min_contrast_sigma, label_margin)
-        stop = min(k0 + step, n_slices)
-        field[k0:stop] = block[k0 - a:stop - a]
-    return field
-
-
-def _fraction_block(field, mask, labels, array, means, noise_sigma, band_voxels,
-                    min_contrast_sigma, label_margin) -> np.ndarray:
-    """:func:`fraction_field` on one grid (``field`` = the mask as float32, filled in place)."""
-    if mask.all() or not mask.any():
-        return field
-    dist_in, near_out = ndimage.distance_transform_edt(mask, return_indices=True)
-    dist_out, near_in = ndimage.distance_transform_edt(~mask, return_indices=True)
-    band = np.maximum(dist_in, dist_out) <= band_voxels
+    b, across, back = _band_partners(mask, band_voxels)
     # the two tissues of the mix: the voxel's own, and that across the nearest boundary. A voxel
     # is a two-tissue mix only if its own tissue is also the one that borders the mask there
     # (pulp | thin dentine | air: the air voxel is no pulp-air mix).
-    b = np.array(np.nonzero(band))
-    inside = mask[tuple(b)]
-    across = np.where(inside, near_out[(slice(None),) + tuple(b)], near_in[(slice(None),) + tuple(b)])
-    back = np.where(inside, near_in[(slice(None),) + tuple(across)],
-                    near_out[(slice(None),) + tuple(across)])
-    own_label = labels[tuple(b)]
-    consistent = own_label == labels[tuple(back)]
-    mu_own, mu_across = means[own_label], means[labels[tuple(across)]]
+    inside = mask[b]
+    own_label = labels[b]
+    consistent = own_label == labels[back]
+    mu_own, mu_across = means[own_label], means[labels[across]]
     mu_in = np.where(inside, mu_own, mu_across)
     mu_out = np.where(inside, mu_across, mu_own)
-    y = array[tuple(b)]
+    y = array[b]
     contrast = mu_in - mu_out
     tol = 3.0 * noise_sigma
     usable = (consistent & np.isfinite(contrast) & (np.abs(contrast) > min_contrast_sigma * noise_sigma)
               & (y >= np.minimum(mu_in, mu_out) - tol) & (y <= np.maximum(mu_in, mu_out) + tol))
-    b = tuple(b)
     frac = (y - mu_out) / np.where(usable, contrast, 1.0)
     # keep the surface on the labels' side of every voxel centre: a canal thinner than the blur
     # never reaches half intensity, yet the segmentation found it
-    inside_b = mask[b]
-    frac = np.where(inside_b, np.clip(frac, 0.5 + label_margin, 1.0), np.clip(frac, 0.0, 0.5 - label_margin))
+    frac = np.where(inside, np.clip(frac, 0.5 + label_margin, 1.0), np.clip(frac, 0.0, 0.5 - label_margin))
     field[b] = np.where(usable, frac, field[b])
     return field
 

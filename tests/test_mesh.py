@@ -215,19 +215,32 @@ def test_render_command_reads_a_stored_record(tmp_path):
     assert out.stat().st_size > 10_000
 
 
-def test_fraction_field_in_slabs_equals_the_whole_grid():
-    """The sub-voxel field is computed in slabs of slices on large grids (bounded memory); the
-    halo makes every slab's values those of the whole grid."""
+def test_fraction_field_partners_are_the_distance_transforms_nearest_voxels():
+    """The sub-voxel field's band and mix partners come from k-d trees of the boundary voxels
+    (memory grows with the surface): the band is exactly that of whole-grid distance transforms,
+    and every partner across and back is exactly as near as theirs."""
+    from dentdb.mesh import _band_partners
+
     sp = make_specimen("bone_block", seed=21, spacing=(0.5, 0.5, 0.5))
     array = sp.volume.array.astype(np.float32)
     means, sigma = class_means_from_labels(sp.labels, array)
     for codes in (L.BONE_CLASSES, (L.ENAMEL,), (L.PULP,)):
         mask = np.isin(sp.labels, codes)
-        whole = fraction_field(mask, sp.labels, array, means, sigma, block_voxels=mask.size)
-        assert 0 < np.count_nonzero((whole > 0) & (whole < 1))  # a real partial-volume band
-        for block_voxels in (mask[0].size, 7 * mask[0].size):  # one-slice and 7-slice slabs
-            slabs = fraction_field(mask, sp.labels, array, means, sigma, block_voxels=block_voxels)
-            np.testing.assert_array_equal(slabs, whole)
+        dist_in = ndimage.distance_transform_edt(mask)
+        dist_out = ndimage.distance_transform_edt(~mask)
+        edt_band = np.maximum(dist_in, dist_out) <= 2
+        b, across, back = _band_partners(mask, 2)
+        band = np.zeros(mask.shape, bool)
+        band[b] = True
+        np.testing.assert_array_equal(band, edt_band)
+        d_across = np.sqrt(((np.array(across) - np.array(b)) ** 2).sum(axis=0))
+        np.testing.assert_allclose(d_across, np.maximum(dist_in, dist_out)[b])
+        assert (mask[across] != mask[b]).all() and (mask[back] == mask[b]).all()
+        d_back = np.sqrt(((np.array(back) - np.array(across)) ** 2).sum(axis=0))
+        np.testing.assert_allclose(d_back, np.maximum(dist_in, dist_out)[across])
+        field = fraction_field(mask, sp.labels, array, means, sigma, band_voxels=2)
+        partial = (field > 0) & (field < 1)
+        assert partial.any() and band[partial].all()  # a real partial-volume band, and only there
 
 
 def test_a_structure_of_only_degenerate_slivers_is_left_out(tmp_path):
