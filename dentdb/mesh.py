@@ -23,6 +23,7 @@ from scipy.spatial import cKDTree
 from skimage.measure import marching_cubes
 
 from dentdb import labels as L
+from dentdb.arrays import bincount
 from dentdb.params import stage_params
 from dentdb.volume import Volume
 
@@ -259,7 +260,7 @@ def _surface(mask: np.ndarray, offset_kji: np.ndarray, crop_labels, crop_array, 
     min_voxels = float(p["min_component_mm3"]) / volume.voxel_volume
     pieces, n_pieces = ndimage.label(mask)
     if n_pieces > 1:
-        sizes = np.bincount(pieces.reshape(-1))
+        sizes = bincount(pieces, n_pieces + 1)
         keep = sizes >= max(min_voxels, float(p["keep_fraction"]) * sizes[1:].max())
         keep[0] = False
         mask = keep[pieces]

@@ -36,6 +36,7 @@ from scipy.stats import ncx2
 from skimage.segmentation import watershed
 
 from dentdb import labels as L
+from dentdb.arrays import bincount
 from dentdb.params import json_safe, stage_params
 from dentdb.volume import Volume
 
@@ -687,7 +688,7 @@ def _interior_mixture(label_pad: np.ndarray, bin_pad: np.ndarray, n_classes: int
         order = np.argsort(dev)
         mad = dev[order][np.searchsorted(np.cumsum(hist[c][order]), 0.5 * total[c, 0]).clip(0, n_bins - 1)]
         variances[c] = max((1.4826 * mad) ** 2, floor)
-    weights = _chunked_bincount(inner, n_classes + 1)[:n_classes].astype(float)
+    weights = bincount(inner, n_classes + 1)[:n_classes].astype(float)
     return means, variances, np.maximum(weights, 1.0) / max(weights.sum(), 1.0)
 
 
@@ -825,7 +826,7 @@ def _split_hard_tissue(
     # nor are pulp chambers labelled trabecular: keep only the big pieces of bone core
     core, n_core = ndimage.label(ndimage.binary_erosion(trabecular[box], iterations=2))
     if n_core:
-        sizes = _chunked_bincount(core, n_core + 1)[1:]
+        sizes = bincount(core, n_core + 1)[1:]
         big = np.zeros(n_core + 1, bool)  # a lookup table: np.isin would sort int64 copies
         big[1:] = sizes >= 0.2 * sizes.max()
         markers[big[core]] = 2
@@ -1129,16 +1130,6 @@ def _bin_index(y: np.ndarray, lo: float, width: float, n_bins: int, slab_voxels:
     return out
 
 
-def _chunked_bincount(values: np.ndarray, minlength: int, chunk: int = 1 << 22) -> np.ndarray:
-    """``np.bincount`` of a large small-integer array without its int64 copy of the whole array."""
-    flat = values.reshape(-1)
-    counts = np.zeros(minlength, np.int64)
-    for start in range(0, flat.size, chunk):
-        part = np.bincount(flat[start : start + chunk], minlength=minlength)
-        counts[: part.size] += part[:minlength]
-    return counts
-
-
 def _potts_labels(bin_idx: np.ndarray, mixture, centres, width: float, p: dict, diag: dict):
     """HMRF-EM: ICM labels under the Potts prior alternated with re-estimation of the mixture.
 
@@ -1255,7 +1246,7 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
         raise ValueError("segment_volume: the volume is constant, nothing to segment")
     width = (hi - lo) / n_bins
     bin_idx = _bin_index(y, lo, width, n_bins)
-    counts = _chunked_bincount(bin_idx, n_bins).astype(float)
+    counts = bincount(bin_idx, n_bins).astype(float)
     centres = lo + (np.arange(n_bins) + 0.5) * width
 
     if p["specimen_kind"] == "auto":
