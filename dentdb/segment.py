@@ -907,18 +907,19 @@ def edge_blur_sigma(
     means = {int(c): float(np.median(y[interior & (codes == c)])) for c in np.unique(codes[interior])}
     y = y.astype(np.float32, copy=False)
     sig = s_d / spacing_kji
-    smooth = ndimage.gaussian_filter(y, sig)
-    grad = np.sqrt(
-        sum(
-            (ndimage.gaussian_filter(y, sig, order=o) / h) ** 2
-            for o, h in zip(((1, 0, 0), (0, 1, 0), (0, 0, 1)), spacing_kji)
-        )
-    )
     # edge voxels between two tissues only, as far as the 5x5x5 neighbourhood reaches (its lowest
     # and highest codes are those of the 3x3x3 one)
     edge = (lo != hi) & (ndimage.minimum_filter(codes, size=5) == lo) & (ndimage.maximum_filter(codes, size=5) == hi)
+    lo_edge, hi_edge = lo[edge], hi[edge]
+    del lo, hi
+    # the filtered image and its gradient magnitude only at the edge voxels (no float64 volumes)
+    smooth_edge = ndimage.gaussian_filter(y, sig)[edge]
+    grad_edge = np.zeros(smooth_edge.size)
+    for order, h in zip(((1, 0, 0), (0, 1, 0), (0, 0, 1)), spacing_kji):
+        grad_edge += (ndimage.gaussian_filter(y, sig, order=order)[edge] / h) ** 2
+    grad_edge = np.sqrt(grad_edge)
     best = None
-    for a, b in sorted({(int(u), int(v)) for u, v in zip(lo[edge], hi[edge])}):
+    for a, b in sorted({(int(u), int(v)) for u, v in zip(lo_edge, hi_edge)}):
         # metal edges are distorted by streaks and beam hardening
         if a not in means or b not in means or L.METAL in (a, b):
             continue
@@ -926,12 +927,12 @@ def edge_blur_sigma(
         contrast = mu_a - mu_b
         if contrast <= 0 or (best is not None and contrast <= best[0]):
             continue
-        sel = edge & (lo == a) & (hi == b)
-        f = (smooth[sel] - mu_b) / contrast
+        sel = (lo_edge == a) & (hi_edge == b)
+        f = (smooth_edge[sel] - mu_b) / contrast
         ok = (f > 0.3) & (f < 0.7)
         if ok.sum() < min_voxels:
             continue
-        s_tot = np.median(np.exp(-0.5 * special.ndtri(f[ok]) ** 2) / np.sqrt(2 * np.pi) / (grad[sel][ok] / contrast))
+        s_tot = np.median(np.exp(-0.5 * special.ndtri(f[ok]) ** 2) / np.sqrt(2 * np.pi) / (grad_edge[sel][ok] / contrast))
         best = (contrast, float(np.sqrt(max(s_tot**2 - s_d**2, 0.0))))
     return None if best is None else best[1]
 
@@ -1002,7 +1003,7 @@ def _name_pulp(
         refined = _refine_pulp(
             pulp,
             sub_codes,
-            y[box].astype(np.float32),
+            np.asarray(y[box], np.float32),
             dark,
             sub_tooth,
             sigma_mm / np.asarray(spacing_kji, float),
