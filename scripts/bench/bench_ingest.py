@@ -13,6 +13,9 @@ ingest resets the high-water mark at each stage it measures, so its peak is the 
 stages' peaks (in the record's costs) and the mark left at the end. Per stage: its time, its peak
 and what it added to the resident memory it started with.
 
+With ``--segment`` it also times scikit-learn's ``GaussianMixture`` fitted alone on every voxel
+with the classes the ingest's segmentation used, and prints the whole ingest's time over it.
+
 Usage: ``python scripts/bench/bench_ingest.py [--size 256] [--repeat 2] [--segment]``
 """
 from __future__ import annotations
@@ -63,7 +66,21 @@ def _reset_peak() -> int:
 
 def child(mode: str, series: Path, db: Path) -> dict:
     """One measurement in this process: wall time, RSS before the work and peak RSS during it."""
-    if mode == "bare":
+    if mode.startswith("gmm"):
+        # scikit-learn's GaussianMixture fitted on every voxel, the classes the ingest used: what a
+        # plain EM segmentation costs before any labelling, meshing or storing
+        from sklearn.mixture import GaussianMixture
+
+        from dentdb.dicom import discover_series, read_series
+
+        volume = read_series(discover_series([series])[0]).volume
+        x = volume.array.reshape(-1, 1).astype(np.float64)
+        before = _reset_peak()
+        start = time.perf_counter()
+        GaussianMixture(n_components=int(mode.split(":")[1]), random_state=0).fit(x)
+        elapsed = time.perf_counter() - start
+        peak = _status_kb("VmHWM") * 1024
+    elif mode == "bare":
         import pydicom
 
         before = _reset_peak()
@@ -147,7 +164,14 @@ def main() -> None:
         # where the time went, as the record itself measured it (the last ingest: the fullest)
         import dentdb
 
-        costs = dentdb.open(db).record(record.stem).provenance["costs"]
+        stored = dentdb.open(db).record(record.stem)
+        costs = stored.provenance["costs"]
+        if args.segment:
+            n_classes = len(stored.provenance["parameters"]["segment"]["class_names"])
+            gmm = measure(f"gmm:{n_classes}", series, db, 1)
+            print(f"scikit-learn GaussianMixture({n_classes}) fit alone on the same voxels: "
+                  f"{gmm['seconds']:.2f} s; ingest with segmentation / that fit = "
+                  f"{results['segment']['seconds'] / gmm['seconds']:.2f}")
         total = sum(c["wall_s"] for c in costs.values())
         print("stages of the last ingest (peak resident memory; what the stage added to the memory "
               "it started with):")
