@@ -865,9 +865,12 @@ def _split_hard_tissue(
     elevation *= gap_weight
     elevation -= smooth
     below_pdl = None if pdl_level is None else smooth < pdl_level
-    del smooth
-    flood = watershed(elevation, markers, mask=region[box]).astype(np.uint8)
-    del elevation, markers
+    del smooth, enamel, trabecular
+    # handed over with no other reference: skimage's float64 and masked int32 copies then replace
+    # the float32 elevation and the markers instead of adding to them
+    handed_over = [markers, elevation]
+    del markers, elevation
+    flood = watershed(handed_over.pop(), handed_over.pop(), mask=region[box]).astype(np.uint8)
     new = np.where(flood == 1, L.DENTINE, np.where(flood == 2, L.CORTICAL_BONE, sub_codes))
     if below_pdl is not None:
         # the crown's flood also takes the blurred PDL next to the root where the fit spent the
@@ -932,7 +935,8 @@ def edge_blur_sigma(
         ok = (f > 0.3) & (f < 0.7)
         if ok.sum() < min_voxels:
             continue
-        s_tot = np.median(np.exp(-0.5 * special.ndtri(f[ok]) ** 2) / np.sqrt(2 * np.pi) / (grad_edge[sel][ok] / contrast))
+        density = np.exp(-0.5 * special.ndtri(f[ok]) ** 2) / np.sqrt(2 * np.pi)
+        s_tot = np.median(density / (grad_edge[sel][ok] / contrast))
         best = (contrast, float(np.sqrt(max(s_tot**2 - s_d**2, 0.0))))
     return None if best is None else best[1]
 
