@@ -1035,9 +1035,11 @@ def _refine_pulp(pulp, codes, y, dark, tooth, sigma_vox, ridge_voxels, diag, rou
     if not dentine.any():
         return pulp
     noise = 1.4826 * float(np.median(np.abs(y[dentine] - table[L.DENTINE])))
+    del lo, hi, interior, dentine
     background = codes.copy()
     background[pulp | dark] = L.DENTINE
     predicted = ndimage.gaussian_filter(table[background], sigma_vox)  # the scan without pulp
+    del background
     # not within two voxels of the outside: the partial-volume skin of a root is dark too
     outside = ~ndimage.binary_fill_holes(tooth | pulp)
     allowed = ~ndimage.binary_dilation(outside, iterations=2) & (dark | (codes == L.DENTINE))
@@ -1050,6 +1052,7 @@ def _refine_pulp(pulp, codes, y, dark, tooth, sigma_vox, ridge_voxels, diag, rou
         else:  # no unblurred pulp voxel: least squares over the whole pulp neighbourhood
             near = blurred > 0.05
             contrast = float((blurred[near] * (predicted[near] - y[near])).sum() / (blurred[near] ** 2).sum())
+        del blurred
         if not contrast > 0:
             break
         signal = np.subtract(predicted, y, dtype=np.float32)
