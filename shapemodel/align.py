@@ -7,7 +7,10 @@ a uniform scale on closest-point correspondences. Among the initial candidates t
 smallest mean surface distance after refinement wins, so the choice does not depend on luck.
 
 A group is aligned to its first member, or to a mean shape re-estimated a few times (generalised
-Procrustes with ICP correspondences).
+Procrustes with ICP correspondences). Fitting one member to another cannot tell a tooth from the same
+tooth turned a quarter or half turn about its long axis when the two differ (a crown deeper than wide
+against one wider than deep, splayed roots against parallel ones), so every member's turn is then
+chosen against the group's mean shape, which no single member's oddities dominate.
 """
 from __future__ import annotations
 
@@ -35,6 +38,14 @@ UNFLIPPED = ("moments+1+1+1", "centroids", "identity", "given")
 FLIP_MARGIN = 0.1
 #: Source samples used to screen the initial candidates (the samples are in random order).
 SCREEN_POINTS = 500
+#: Quarter turn about the first (long) principal axis: the second and third axes swapped. Near-equal
+#: second and third variances (a crown about as wide as deep) leave them in either order.
+QUARTER_TURN = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+#: Rounds of re-choosing each group member's turn against the mean shape (`align_group`).
+MAX_TURN_ROUNDS = 3
+#: Source samples and leading `SCHEDULE_FRACTIONS` stages of those turn choices: a wrong turn is
+#: off by far more than the finer stages resolve, and the turned members are re-registered in full.
+TURN_POINTS, TURN_STAGES = 1000, 3
 
 
 # ----------------------------------------------------------------------------------------------
@@ -248,14 +259,26 @@ def _sample_with_normals(mesh: trimesh.Trimesh, query: MeshQuery, n_points: int,
     return points, query.face_normals[faces]
 
 
-def _initial_candidates(init, frame_s: MomentFrame, frame_t: MomentFrame,
-                        scaling: bool) -> list[tuple[str, np.ndarray]]:
-    """Initial transforms to refine: user matrix, identity, or moment matches (+ centroid shift)."""
+def _turn_about_axis(frame: MomentFrame, quarters: int) -> np.ndarray:
+    """4x4 turn by `quarters` quarter turns about the frame's first axis through its centroid."""
+    turn = np.eye(4)
+    turn[:3, :3] = np.linalg.matrix_power(QUARTER_TURN, quarters % 4)
+    return frame.matrix @ turn @ np.linalg.inv(frame.matrix)
+
+
+def _initial_candidates(init, frame_s: MomentFrame, frame_t: MomentFrame, scaling: bool,
+                        turns: bool) -> list[tuple[str, np.ndarray]]:
+    """Initial transforms to refine: user matrix (and its quarter turns about the target's long
+    axis when `turns`), identity, or moment matches (sign flips and quarter turns) + centroid
+    shift."""
     if isinstance(init, np.ndarray) or (isinstance(init, (list, tuple)) and len(init) == 4):
         matrix = np.asarray(init, dtype=np.float64)
         if matrix.shape != (4, 4):
             raise ValueError(f"init: a matrix must be 4x4, got shape {matrix.shape}")
-        return [("given", matrix)]
+        if not turns:
+            return [("given", matrix)]
+        return [("given", matrix)] + [(f"given+{90 * q}deg", _turn_about_axis(frame_t, q) @ matrix)
+                                      for q in (1, 2, 3)]
     if init == "identity":
         return [("identity", np.eye(4))]
     if init != "moments":
@@ -263,11 +286,12 @@ def _initial_candidates(init, frame_s: MomentFrame, frame_t: MomentFrame,
     scale = frame_t.rms_radius / frame_s.rms_radius if scaling else 1.0
     to_source_frame = np.linalg.inv(frame_s.matrix)
     candidates = []
-    for flip in AXIS_FLIPS:
-        linear = np.eye(4)
-        linear[:3, :3] = scale * np.diag(flip)
-        name = "moments" + "".join("+1" if f > 0 else "-1" for f in flip)
-        candidates.append((name, frame_t.matrix @ linear @ to_source_frame))
+    for quarter, suffix in ((np.eye(3), ""), (QUARTER_TURN, "+90deg")):
+        for flip in AXIS_FLIPS:
+            linear = np.eye(4)
+            linear[:3, :3] = scale * quarter @ np.diag(flip)
+            name = "moments" + "".join("+1" if f > 0 else "-1" for f in flip) + suffix
+            candidates.append((name, frame_t.matrix @ linear @ to_source_frame))
     # Shapes already in a common orientation (e.g. tooth frames) only need their centroids matched;
     # near-equal principal variances make the moment axes unreliable there.
     shift = np.eye(4)
@@ -366,15 +390,15 @@ def _distinct_survivors(screened, probe_points, distance):
     return survivors
 
 
-def _best_candidate(refined):
+def _best_candidate(refined, flip_margin):
     """The refined candidate to keep. Near-symmetric shapes (a molar turned 180 degrees about
     its long axis) fit almost equally well flipped; the skewness-resolved axes decide unless a
-    flip fits clearly better."""
+    flip fits clearly better (by `flip_margin`, relative)."""
     best = min(refined, key=lambda c: c[0])
     unflipped = [c for c in refined if c[1] in UNFLIPPED]
     if unflipped and best[1] not in UNFLIPPED:
         best_unflipped = min(unflipped, key=lambda c: c[0])
-        if best[0] > (1.0 - FLIP_MARGIN) * best_unflipped[0]:
+        if best[0] > (1.0 - flip_margin) * best_unflipped[0]:
             best = best_unflipped
     return best
 
@@ -382,7 +406,8 @@ def _best_candidate(refined):
 def rigid_register(source: trimesh.Trimesh, target: trimesh.Trimesh, init="moments",
                    method: str = "point_to_plane", scaling: bool = False,
                    max_correspondence_mm=None, n_points: int = 3000, max_iterations: int = 40,
-                   tolerance: float = 1e-3, seed: int = 0) -> Registration:
+                   tolerance: float = 1e-3, seed: int = 0, turns: bool = False,
+                   flip_margin: float = FLIP_MARGIN) -> Registration:
     """Register `source` onto `target` by ICP with a moment-based start.
 
     Parameters
@@ -390,10 +415,11 @@ def rigid_register(source: trimesh.Trimesh, target: trimesh.Trimesh, init="momen
     source, target : trimesh.Trimesh
         Surfaces in mm (any common frame, e.g. LPS).
     init : {"moments", "identity"} or (4, 4) array
-        ``"moments"`` tries the four proper sign patterns of the matched principal axes plus a
-        centroid-only shift and keeps the candidate with the smallest mean surface distance after
-        refinement; a candidate with flipped axis signs must beat the skewness-resolved ones by
-        `FLIP_MARGIN` (near-symmetric shapes). ``"identity"`` is plain ICP from the current pose.
+        ``"moments"`` tries the four proper sign patterns of the matched principal axes, each also
+        a quarter turn about the first axis (second and third axes swapped), plus a centroid-only
+        shift and keeps the candidate with the smallest mean surface distance after refinement; a
+        candidate with flipped or swapped axes must beat the skewness-resolved ones by
+        `flip_margin` (near-symmetric shapes). ``"identity"`` is plain ICP from the current pose.
     method : {"point_to_plane", "point_to_point"}
         open3d transformation estimation.
     scaling : bool
@@ -412,6 +438,12 @@ def rigid_register(source: trimesh.Trimesh, target: trimesh.Trimesh, init="momen
         stage's correspondence distance.
     seed : int
         Seed of the surface sampling.
+    turns : bool
+        With a given matrix: also try it followed by one, two and three quarter turns about the
+        target's first principal axis (through its centroid).
+    flip_margin : float
+        Relative margin by which a flipped, swapped or turned candidate must fit better than the
+        skewness-resolved (or given) one to win; 0 keeps the best fit.
 
     Returns
     -------
@@ -426,7 +458,8 @@ def rigid_register(source: trimesh.Trimesh, target: trimesh.Trimesh, init="momen
     if n_points < 10:
         raise ValueError(f"n_points: need at least 10 samples, got {n_points}")
     use_moments = isinstance(init, str) and init == "moments"
-    frame_t = moment_frame(target) if use_moments or max_correspondence_mm is None else None
+    frame_t = (moment_frame(target) if use_moments or turns or max_correspondence_mm is None
+               else None)
     frame_s = moment_frame(source) if use_moments else None
     schedule = correspondence_schedule(frame_t, max_correspondence_mm)
     source_points = sample_surface(source, n_points, seed)
@@ -441,7 +474,7 @@ def rigid_register(source: trimesh.Trimesh, target: trimesh.Trimesh, init="momen
     def score(transform):
         return float(target_query.distance(apply_transform(transform, source_points)).mean())
 
-    candidates = _initial_candidates(init, frame_s, frame_t, scaling)
+    candidates = _initial_candidates(init, frame_s, frame_t, scaling, turns)
     screened = _screen(candidates, source_points, target_cloud, schedule[0], estimation,
                        max_iterations, score)
     survivors = _distinct_survivors(screened, probe_points, schedule[0])
@@ -454,13 +487,14 @@ def rigid_register(source: trimesh.Trimesh, target: trimesh.Trimesh, init="momen
                                               max_iterations, tolerance)
             iterations += more
         refined.append((score(transform), name, start, transform, iterations))
-    distance, name, start, transform, iterations = _best_candidate(refined)
+    distance, name, start, transform, iterations = _best_candidate(refined, flip_margin)
     final = o3d.pipelines.registration.evaluate_registration(
         source_cloud, target_cloud, schedule[-1], transform)
     params = {"init": init if isinstance(init, str) else "given", "method": method,
               "scaling": bool(scaling), "max_correspondence_mm": list(schedule),
               "n_points": int(n_points), "max_iterations": int(max_iterations),
-              "tolerance": float(tolerance), "seed": int(seed)}
+              "tolerance": float(tolerance), "seed": int(seed), "turns": bool(turns),
+              "flip_margin": float(flip_margin)}
     return Registration(transform=transform, scale=transform_scale(transform),
                         fitness=float(final.fitness), inlier_rmse=float(final.inlier_rmse),
                         mean_distance=distance, iterations=int(iterations), init_transform=start,
@@ -480,8 +514,9 @@ class GroupAlignment:
     reference : trimesh.Trimesh
         The first mesh, or the re-estimated mean shape (with the first mesh's triangulation).
     residuals : dict of (n,) ndarrays
-        Per mesh after alignment: ``fitness``, ``inlier_rmse_mm``, and the symmetric surface
-        distances to the reference ``mean_mm``, ``rms_mm``, ``hausdorff_mm``.
+        Per mesh after alignment: ``fitness``, ``inlier_rmse_mm``, the symmetric surface
+        distances to the reference ``mean_mm``, ``rms_mm``, ``hausdorff_mm``, and ``turned``
+        (the mean shape turned it from its pairwise fit, see `align_group`'s `choose_turns`).
     iterations : int
         Mean re-estimation rounds (0 with ``reference="first"``).
     registrations : list of Registration
@@ -516,9 +551,50 @@ def _distances(aligned, reference, n_samples):
     return surface_distances(aligned, reference, n_samples=n_samples)
 
 
+def _choose_turns(meshes, registrations, reference, each, register_kwargs):
+    """Every member's quarter turn about the long axis chosen against the group's mean shape.
+
+    Each round builds the mean of the group as aligned and re-registers every member to it from
+    its pose and that pose's three quarter turns (coarsely: `TURN_POINTS`, `TURN_STAGES`; the
+    best fit wins, no margin), until no member turns or `MAX_TURN_ROUNDS`. A member whose pose
+    relative to the first member ends up turned (more than 45 degrees from where the pairwise fit
+    put it) is re-registered onto `reference` from the new pose; the others keep their
+    registration.
+
+    Returns
+    -------
+    (registrations, turned)
+        The registrations onto `reference`, and per member whether it was turned.
+    """
+    kwargs = {k: v for k, v in register_kwargs.items() if k != "init"}
+    transforms = [r.transform for r in registrations]
+    coarse = {**kwargs, "n_points": min(kwargs.get("n_points", TURN_POINTS), TURN_POINTS),
+              "turns": True, "flip_margin": 0.0}
+    for rounds in range(1, MAX_TURN_ROUNDS + 1):
+        mean = _mean_shape(reference, [transform_mesh(m, t) for m, t in zip(meshes, transforms)])
+        coarse["max_correspondence_mm"] = correspondence_schedule(
+            moment_frame(mean), kwargs.get("max_correspondence_mm"))[:TURN_STAGES]
+        to_mean = each(f"turns against the mean (round {rounds})",
+                       functools.partial(_register, **coarse),
+                       [(m, mean, t) for m, t in zip(meshes, transforms)])
+        transforms = [r.transform for r in to_mean]
+        if all(r.init_candidate == "given" for r in to_mean):
+            break
+    # the first member's pose against the mean is the reference's: relative to it, every member
+    relative = [np.linalg.solve(transforms[0], t) for t in transforms]
+    turned = [k > 0 and rotation_angle_deg(t[:3, :3] @ r.transform[:3, :3].T) > 45.0
+              for k, (t, r) in enumerate(zip(relative, registrations))]
+    if any(turned):
+        again = each("align the turned members", functools.partial(_register, **kwargs),
+                     [(m, reference, t) for m, t, x in zip(meshes, relative, turned) if x])
+        again = iter(again)
+        registrations = [next(again) if x else r for r, x in zip(registrations, turned)]
+    return registrations, turned
+
+
 def align_group(meshes, reference: str = "first", max_mean_iterations: int = 5,
                 mean_tolerance_mm: float = 0.01, distance_samples: int = 5000, progress=None,
-                execution=None, **register_kwargs) -> GroupAlignment:
+                execution=None, choose_turns: bool = True, **register_kwargs) -> GroupAlignment:
     """Align every mesh of a group to the first one or to an iteratively re-estimated mean.
 
     Parameters
@@ -529,6 +605,11 @@ def align_group(meshes, reference: str = "first", max_mean_iterations: int = 5,
         vertices averaged over closest points on the aligned shapes) replaces the reference and
         every mesh is re-registered from its previous transform, until the mean moves less than
         `mean_tolerance_mm` (max vertex displacement) or `max_mean_iterations` rounds.
+    choose_turns : bool
+        With three members or more, after the alignment to the first mesh, re-choose each
+        member's quarter turn about the long axis against the group's mean shape
+        (`_choose_turns`): a fit to the first member alone mixes turns when that member is
+        atypical.
     distance_samples : int
         Surface samples per mesh for the residual distances.
     progress : callable, optional
@@ -558,6 +639,10 @@ def align_group(meshes, reference: str = "first", max_mean_iterations: int = 5,
     registrations = each("align", functools.partial(_register, **register_kwargs),
                          [(m, ref_mesh) for m in meshes])
     register_params = registrations[0].params if registrations else {}
+    turned = [False] * len(meshes)
+    if choose_turns and len(meshes) > 2:
+        registrations, turned = _choose_turns(meshes, registrations, ref_mesh, each,
+                                              register_kwargs)
     rounds = 0
     if reference == "mean" and len(meshes) > 1:
         kwargs = {k: v for k, v in register_kwargs.items() if k != "init"}
@@ -577,8 +662,10 @@ def align_group(meshes, reference: str = "first", max_mean_iterations: int = 5,
         "inlier_rmse_mm": np.array([r.inlier_rmse for r in registrations]),
         "mean_mm": np.array([d.mean for d in distances]),
         "rms_mm": np.array([d.rms for d in distances]),
-        "hausdorff_mm": np.array([d.hausdorff for d in distances])}
+        "hausdorff_mm": np.array([d.hausdorff for d in distances]),
+        "turned": np.array(turned)}
     params = {"reference": reference, "max_mean_iterations": int(max_mean_iterations),
+              "choose_turns": bool(choose_turns),
               "mean_tolerance_mm": float(mean_tolerance_mm),
               "distance_samples": int(distance_samples),
               "register": register_params}

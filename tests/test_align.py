@@ -191,3 +191,48 @@ def test_near_symmetric_tooth_keeps_its_skewness_resolved_axes():
     registration = rigid_register(member, mean)
     tooth_frame_error = rotation_angle_deg((registration.transform @ pose)[:3, :3])
     assert tooth_frame_error < 8.0, (tooth_frame_error, registration.init_candidate)
+
+
+def test_turns_recover_a_start_a_quarter_turn_off(molar):
+    # ICP from a start turned 90 degrees about the long axis stays in that local minimum; with
+    # `turns` the start's quarter turns are tried too and the right one fits best.
+    source, target = molar
+    truth = rigid(Rotation.from_euler("xz", [20.0, 70.0], degrees=True).as_matrix(), [4.0, 1.0, -2.0])
+    moved_target = transform_mesh(target, truth)
+    frame = moment_frame(moved_target)
+    quarter = Rotation.from_rotvec(np.radians(90.0) * frame.axes[:, 0]).as_matrix()
+    start = rigid(quarter, frame.centroid - quarter @ frame.centroid) @ truth
+    centroid = moment_frame(source).centroid
+    plain = rigid_register(source, moved_target, init=start)
+    assert pose_errors(plain.transform, truth, centroid)[0] > 45.0
+    turned = rigid_register(source, moved_target, init=start, turns=True, flip_margin=0.0)
+    rotation_error, translation_error = pose_errors(turned.transform, truth, centroid)
+    assert rotation_error < 0.5 and translation_error < 0.05, turned.init_candidate
+    assert turned.init_candidate.startswith("given+") and turned.params["turns"] is True
+
+
+def test_group_turns_are_chosen_against_the_mean():
+    # The first member's crown is deeper than wide and its roots splay; a member wider than deep
+    # with parallel roots fits it best a quarter turn off. Against the group's mean (five more
+    # ordinary molars) its own turn fits best.
+    first = {"crown_depth": 10.94, "crown_width": 10.52, "root_divergence": 19.89}
+    odd = {"crown_depth": 9.31, "crown_width": 11.3, "root_divergence": 1.79}
+    rng = np.random.default_rng(0)
+    params = [first, odd] + [sample_tooth_params(TOOTH, rng, spread=0.5) for _ in range(5)]
+    meshes, poses = [], []
+    for p in params:
+        pose = rigid(Rotation.from_euler("zx", [rng.uniform(0, 360), rng.normal(0, 4)], degrees=True).as_matrix(),
+                     rng.uniform(-10, 10, 3))
+        meshes.append(transform_mesh(tooth_mesh(TOOTH, p, voxel_mm=0.6), pose))
+        poses.append(pose)
+
+    def turns_deg(group):
+        relative = [np.linalg.inv(poses[0]) @ t @ p for t, p in zip(group.transforms, poses)]
+        return np.array([abs(np.degrees(np.arctan2(r[1, 0], r[0, 0]))) for r in relative])
+
+    pairwise = align_group(meshes, n_points=800, choose_turns=False)
+    assert turns_deg(pairwise)[1] > 45.0  # the failure the turn choice is there for
+    chosen = align_group(meshes, n_points=800)
+    assert (turns_deg(chosen) < 10.0).all(), turns_deg(chosen)
+    assert chosen.residuals["turned"].tolist() == [False, True] + [False] * 5
+    assert chosen.params["choose_turns"] is True
