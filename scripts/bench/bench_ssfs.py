@@ -42,7 +42,8 @@ median / max over the held-out teeth and, for DD and AAA, how many poses were tu
 with the solver's parameters and the bench's.
 
 Run: ``.venv/bin/python scripts/bench/bench_ssfs.py --n-test 10 --jobs 1`` (the source's training
-counts; ``--n-train N`` for N per type); ``--priors pipeline`` for priors built by dentdb's commands.
+counts; ``--n-train N`` for N per type); ``--priors pipeline`` for priors built by dentdb's commands,
+``--cache DIR`` to keep their specimens and ingested databases for the next run.
 """
 from __future__ import annotations
 
@@ -141,7 +142,8 @@ def pipeline_priors(tooth_type, n_train, seed, min_height, folder):
     min_height : float
         Crown level (mm) in the tooth frame; mapped into the aligned frame with the mean tooth.
     folder : Path
-        Empty folder for the specimens, the database and the prior files.
+        Folder for the specimens, the database and the prior files: empty, or one this function filled
+        before with the same `n_train` and `seed` (its specimens and ingested database are reused).
 
     Returns
     -------
@@ -158,9 +160,19 @@ def pipeline_priors(tooth_type, n_train, seed, min_height, folder):
     scans, db_path = folder / "scans", folder / "train.db"
     group = f'tooth_type == "{tooth_type}" and qc != "fail"'
     log = []
-    dentdb_command(["phantom", "generate", scans, "--n", n_train, "--kind", "teeth_on_wax", "--tooth", tooth_type,
-                    "--seed", seed], log)
-    dentdb_command(["ingest", scans, "--db", db_path, "--manifest", scans / "manifest.csv", "--quiet"], log)
+    # generate + ingest take most of the build; a kept folder (--cache) reuses them for the same specimens
+    ingested = folder / "ingested.json"
+    if ingested.exists():
+        cached = json.loads(ingested.read_text())
+        if (cached["n_train"], cached["seed"]) != (n_train, seed):
+            raise RuntimeError(f"{folder}: cached specimens are n_train={cached['n_train']} seed={cached['seed']}, "
+                               f"not {n_train} / {seed}; use another --cache folder")
+        log.extend(cached["commands"])
+    else:
+        dentdb_command(["phantom", "generate", scans, "--n", n_train, "--kind", "teeth_on_wax", "--tooth",
+                        tooth_type, "--seed", seed], log)
+        dentdb_command(["ingest", scans, "--db", db_path, "--manifest", scans / "manifest.csv", "--quiet"], log)
+        ingested.write_text(json.dumps({"n_train": n_train, "seed": seed, "commands": log}))
     dentdb_command(["align", "--db", db_path, "--group", group, "--name", "train", "--quiet"], log)
     dentdb_command(["correspond", "--db", db_path, "--group", group, "--name", "train", "--alignment", "train",
                     "--quiet"], log)
@@ -207,7 +219,7 @@ def in_plane_error(found, true) -> float:
     return float(abs((in_plane_deg(found) - in_plane_deg(true) + 180.0) % 360.0 - 180.0))
 
 
-def bench_type(label, tooth_type, n_train, n_test, seed, priors="direct"):
+def bench_type(label, tooth_type, n_train, n_test, seed, priors="direct", cache=None):
     import trimesh
 
     from dentdb.phantom.anatomy import PARAM_TABLE, sample_tooth_params, tooth_mesh
@@ -232,9 +244,15 @@ def bench_type(label, tooth_type, n_train, n_test, seed, priors="direct"):
             sample_tooth_params(tooth_type, rng)
         tests = [tooth_mesh(tooth_type, sample_tooth_params(tooth_type, rng), voxel_mm=VOXEL_MM) for _ in range(n_test)]
         started = time.perf_counter()
-        with tempfile.TemporaryDirectory(prefix="bench-ssfs-") as folder:
+        if cache is None:
+            with tempfile.TemporaryDirectory(prefix="bench-ssfs-") as folder:
+                pca_prior, two_d_prior, reference, pipeline = pipeline_priors(tooth_type, n_train, seed, min_height,
+                                                                              Path(folder))
+        else:
+            folder = Path(cache) / tooth_type
+            folder.mkdir(parents=True, exist_ok=True)
             pca_prior, two_d_prior, reference, pipeline = pipeline_priors(tooth_type, n_train, seed, min_height,
-                                                                          Path(folder))
+                                                                          folder)
         pipeline["seconds"] = time.perf_counter() - started
         registrations = [into_aligned_frame(truth, reference) for truth in tests]
         to_prior = [r.transform for r in registrations]
@@ -354,6 +372,9 @@ def main():
     parser.add_argument("--n-test", type=int, default=10)
     parser.add_argument("--jobs", type=int, default=1, help="worker processes (one tooth type each)")
     parser.add_argument("--types", nargs="*", default=list(TOOTH_TYPES))
+    parser.add_argument("--cache", default=None,
+                        help="with --priors pipeline: keep each type's phantom specimens and ingested database in "
+                             "CACHE/<tooth type>/ and reuse them on the next run (align and what follows re-run)")
     parser.add_argument("--json", help="also write the rows to this file")
     args = parser.parse_args()
     limit = PIPELINE_MAX_TRAINING if args.priors == "pipeline" else None
@@ -362,7 +383,7 @@ def main():
         results = list(pool.map(bench_type, args.types, [TOOTH_TYPES[t] for t in args.types], n_train,
                                 # a type's seed is its place in TOOTH_TYPES: a --types subset draws the same teeth
                                 [args.n_test] * len(args.types), [list(TOOTH_TYPES).index(t) for t in args.types],
-                                [args.priors] * len(args.types)))
+                                [args.priors] * len(args.types), [args.cache] * len(args.types)))
     print(f"RMS surface error (mm) after rigid registration, mean over held-out teeth; time per tooth (s); "
           f"priors: {args.priors}")
     print(f"{'tooth type':28s} {'N':>7s} | {'AAA':>6s} {'DD':>6s} {'B':>6s} (clean) | {'AAA':>6s} {'DD':>6s} "
