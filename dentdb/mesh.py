@@ -100,17 +100,20 @@ def _band_partners(mask: np.ndarray, band_voxels: int):
     trees = [cKDTree(points) for points in sides]
 
     def nearest(points: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray]:
-        """Nearest voxel of ``side`` (0 = mask, 1 = outside) and its squared distance (exact)."""
-        _, index = trees[side].query(points)
-        found = sides[side][index]
-        return found, ((found - points) ** 2).sum(axis=1)
+        """Nearest voxel of ``side`` (0 = mask, 1 = outside) within ``band_voxels``, and whether
+        there is one. The tree's threads split the points: the answer does not depend on them."""
+        _, index = trees[side].query(points, distance_upper_bound=band_voxels + 1e-6, workers=-1)
+        found = index < len(sides[side])
+        return sides[side][np.where(found, index, 0)], found
 
     parts = []
     for own in (0, 1):
         points = np.argwhere(candidates[own])
-        across, d2 = nearest(points, 1 - own)
-        keep = d2 <= band_voxels ** 2
+        across, found = nearest(points, 1 - own)
+        # exact integer distances decide the band's edge (voxels at sqrt(5) > 2 are out)
+        keep = found & (((across - points) ** 2).sum(axis=1) <= band_voxels ** 2)
         points, across = points[keep], across[keep]
+        # the way back is never longer than the way across: always found
         parts.append((points, across, nearest(across, own)[0]))
     return tuple(tuple(np.concatenate([part[i] for part in parts]).T) for i in range(3))
 
@@ -383,8 +386,10 @@ def build_meshes(labels: np.ndarray, instances: np.ndarray, volume: Volume, para
         mesh = _surface(mask[box], lo.astype(float), labels[whole], array[whole], means, sigma,
                         volume, p)
         # the intermediate meshes (marching cubes output, split parts, pre-decimation) hold
-        # reference cycles through trimesh's caches: free them now, not at some later collection
-        gc.collect()
+        # reference cycles through trimesh's caches: free those of a volume-wide structure now,
+        # not at some later collection (a full collection costs ~0.3 s: not after every tooth)
+        if name.startswith("structure/"):
+            gc.collect()
         if mesh is None or len(mesh.faces) == 0:
             continue
         reports[name] = mesh_report(mesh)
