@@ -123,7 +123,9 @@ def measure(mode: str, series: Path, db: Path, repeat: int) -> dict:
     runs = []
     for _ in range(repeat):
         out = subprocess.run([sys.executable, __file__, "--child", mode, str(series), str(db)],
-                             check=True, capture_output=True, text=True)
+                             capture_output=True, text=True)
+        if out.returncode:
+            raise RuntimeError(f"{mode} measurement of {series} failed:\n{out.stderr[-3000:]}")
         runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
     best = min(runs, key=lambda r: r["peak"] - r["rss_before"])
     return {"seconds": min(r["seconds"] for r in runs), "rss_before": best["rss_before"],
