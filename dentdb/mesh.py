@@ -206,9 +206,7 @@ def mesh_report(mesh: trimesh.Trimesh) -> dict:
         "edge_manifold": bool(np.all(edge_use <= 2)),
         "vertex_manifold": bool(np.all(fans[used] == 1)),
         "euler_number": int(mesh.euler_number),
-        "n_components": int(csgraph.connected_components(
-            sparse.coo_matrix((np.ones(len(mesh.face_adjacency)), tuple(np.asarray(mesh.face_adjacency).T)),
-                              shape=(n_faces, n_faces)), directed=False)[0]),
+        "n_components": _face_components(np.asarray(mesh.faces))[0],
         "volume": float(mesh.volume),
         "area": float(mesh.area),
         "n_vertices": int(len(mesh.vertices)),
@@ -216,27 +214,50 @@ def mesh_report(mesh: trimesh.Trimesh) -> dict:
     }
 
 
-def _volume_uncached(mesh: trimesh.Trimesh) -> float:
-    """Absolute enclosed volume, with the arrays computing it (triangles, mass properties) not
-    kept in the mesh's cache."""
-    volume = abs(mesh.volume)
-    mesh._cache.clear()
-    return volume
+def _face_components(faces: np.ndarray) -> tuple[int, np.ndarray]:
+    """Connected components of faces joined across edges that exactly two faces share (trimesh's
+    ``face_adjacency``), from sorted edge keys: no face-adjacency arrays or submeshes.
+
+    Returns the number of components and the component of every face.
+    """
+    n_faces = len(faces)
+    n_vertices = int(faces.max()) + 1
+    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1).astype(np.int64)
+    _, edge_id, uses = np.unique(edges[:, 0] * n_vertices + edges[:, 1], return_inverse=True,
+                                 return_counts=True)
+    shared = uses[edge_id] == 2
+    # a graph of faces and edges: a face links to each of its edges that joins it to one other face
+    face_of = np.repeat(np.arange(n_faces), 3)[shared]
+    size = n_faces + len(uses)
+    graph = sparse.coo_matrix((np.ones(len(face_of), np.int8), (face_of, n_faces + edge_id[shared])),
+                              shape=(size, size))
+    _, comp = csgraph.connected_components(graph, directed=False)
+    comp = comp[:n_faces]
+    # renumber 0..n-1 over the faces alone (edge nodes with no shared use are components too)
+    labels, comp = np.unique(comp, return_inverse=True)
+    return len(labels), comp
+
+
+def _component_volumes(mesh: trimesh.Trimesh, comp: np.ndarray, n: int) -> np.ndarray:
+    """Absolute enclosed volume of each face component (divergence theorem, per face)."""
+    tri = np.asarray(mesh.vertices)[np.asarray(mesh.faces)]
+    signed = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])) / 6.0
+    return np.abs(np.bincount(comp, weights=signed, minlength=n))
 
 
 def _clean(mesh: trimesh.Trimesh, p: dict) -> trimesh.Trimesh:
     """Drop debris, close holes, make winding consistent and outward."""
     mesh.update_faces(mesh.nondegenerate_faces())
     mesh.remove_unreferenced_vertices()
-    parts = mesh.split(only_watertight=False)
-    # every mesh here sits in a reference cycle (trimesh's visuals point back to it) and lives on
-    # till the next collection: drop the derived arrays its split and each part's volume cached
-    mesh._cache.clear()
-    if len(parts) > 1:
-        with np.errstate(invalid="ignore", divide="ignore"):  # degenerate slivers have no centroid
-            sizes = np.array([_volume_uncached(part) for part in parts])
+    if len(mesh.faces) == 0:
+        return mesh
+    n_parts, part = _face_components(np.asarray(mesh.faces))
+    if n_parts > 1:
+        # components kept in place (no submeshes): their faces stay in order
+        sizes = _component_volumes(mesh, part, n_parts)
         keep = sizes >= max(float(p["min_component_mm3"]), float(p["keep_fraction"]) * sizes.max())
-        mesh = trimesh.util.concatenate([part for part, k in zip(parts, keep) if k])
+        mesh.update_faces(keep[part])
+        mesh.remove_unreferenced_vertices()
     if not mesh.is_watertight:
         trimesh.repair.fill_holes(mesh)
     # marching cubes winds every shell (outer surfaces and cavities) the same way round already;
