@@ -41,6 +41,11 @@ SCREEN_POINTS = 500
 #: Quarter turn about the first (long) principal axis: the second and third axes swapped. Near-equal
 #: second and third variances (a crown about as wide as deep) leave them in either order.
 QUARTER_TURN = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+#: The first two axes swapped (the third reversed: a proper rotation), tried when either shape's
+#: first two variances are within VARIANCE_TIE: a deciduous molar's splayed roots make its
+#: mesiodistal extent about as large as its long axis, in either order.
+SWAP_FIRST = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+VARIANCE_TIE = 1.5
 #: Rounds of re-choosing each group member's turn against the mean shape (`align_group`).
 MAX_TURN_ROUNDS = 3
 #: Source samples and leading `SCHEDULE_FRACTIONS` stages of those turn choices: a wrong turn is
@@ -269,8 +274,8 @@ def _turn_about_axis(frame: MomentFrame, quarters: int) -> np.ndarray:
 def _initial_candidates(init, frame_s: MomentFrame, frame_t: MomentFrame, scaling: bool,
                         turns: bool) -> list[tuple[str, np.ndarray]]:
     """Initial transforms to refine: user matrix (and its quarter turns about the target's long
-    axis when `turns`), identity, or moment matches (sign flips and quarter turns) + centroid
-    shift."""
+    axis when `turns`), identity, or moment matches (sign flips, quarter turns, first two axes
+    swapped when their variances tie) + centroid shift."""
     if isinstance(init, np.ndarray) or (isinstance(init, (list, tuple)) and len(init) == 4):
         matrix = np.asarray(init, dtype=np.float64)
         if matrix.shape != (4, 4):
@@ -286,7 +291,10 @@ def _initial_candidates(init, frame_s: MomentFrame, frame_t: MomentFrame, scalin
     scale = frame_t.rms_radius / frame_s.rms_radius if scaling else 1.0
     to_source_frame = np.linalg.inv(frame_s.matrix)
     candidates = []
-    for quarter, suffix in ((np.eye(3), ""), (QUARTER_TURN, "+90deg")):
+    orders = [(np.eye(3), ""), (QUARTER_TURN, "+90deg")]
+    if any(f.variances[0] < VARIANCE_TIE * f.variances[1] for f in (frame_s, frame_t)):
+        orders += [(SWAP_FIRST, "+swap"), (QUARTER_TURN @ SWAP_FIRST, "+swap+90deg")]
+    for quarter, suffix in orders:
         for flip in AXIS_FLIPS:
             linear = np.eye(4)
             linear[:3, :3] = scale * quarter @ np.diag(flip)
@@ -416,8 +424,9 @@ def rigid_register(source: trimesh.Trimesh, target: trimesh.Trimesh, init="momen
         Surfaces in mm (any common frame, e.g. LPS).
     init : {"moments", "identity"} or (4, 4) array
         ``"moments"`` tries the four proper sign patterns of the matched principal axes, each also
-        a quarter turn about the first axis (second and third axes swapped), plus a centroid-only
-        shift and keeps the candidate with the smallest mean surface distance after refinement; a
+        a quarter turn about the first axis (second and third axes swapped) and, when either
+        shape's first two variances are within `VARIANCE_TIE`, with the first two axes swapped,
+        plus a centroid-only shift and keeps the candidate with the smallest mean surface distance after refinement; a
         candidate with flipped or swapped axes must beat the skewness-resolved ones by
         `flip_margin` (near-symmetric shapes). ``"identity"`` is plain ICP from the current pose.
     method : {"point_to_plane", "point_to_point"}

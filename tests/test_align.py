@@ -236,3 +236,21 @@ def test_group_turns_are_chosen_against_the_mean():
     assert (turns_deg(chosen) < 10.0).all(), turns_deg(chosen)
     assert chosen.residuals["turned"].tolist() == [False, True] + [False] * 5
     assert chosen.params["choose_turns"] is True
+
+
+def test_moment_start_swaps_long_axes_of_near_isotropic_teeth():
+    # A deciduous molar's splayed roots make its mesiodistal extent rival its long axis: here the
+    # long axis is the source's first principal axis and the target's second.
+    source_params = {"crown_depth": 7.53, "crown_height": 5.33, "crown_width": 8.74, "cusp_height": 1.75,
+                     "enamel_thickness": 0.88, "pulp_scale": 1.09, "root_divergence": 26.64, "root_length": 10.45}
+    target_params = {"crown_depth": 8.9, "crown_height": 5.15, "crown_width": 9.91, "cusp_height": 1.33,
+                     "enamel_thickness": 0.82, "pulp_scale": 1.32, "root_divergence": 24.33, "root_length": 9.17}
+    target = tooth_mesh("deciduous_molar", target_params, voxel_mm=0.4)
+    pose = rigid(Rotation.from_euler("xz", [90.0, 40.0], degrees=True).as_matrix(), [3.0, -2.0, 5.0])
+    source = transform_mesh(tooth_mesh("deciduous_molar", source_params, voxel_mm=0.4), pose)
+    assert abs(moment_frame(source).axes[:, 0] @ pose[:3, 2]) > 0.9
+    assert abs(moment_frame(target).axes[2, 1]) > 0.9
+    registration = rigid_register(source, target, n_points=1500)
+    tooth_frame_error = rotation_angle_deg((registration.transform @ pose)[:3, :3])
+    assert tooth_frame_error < 10.0, (tooth_frame_error, registration.init_candidate)
+    assert "+swap" in registration.init_candidate
