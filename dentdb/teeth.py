@@ -4,9 +4,11 @@ Teeth are the connected components of enamel + dentine + pulp (+ metal: fillings
 that touch (an approximal contact, or two crowns fused by partial volume) form one component; such
 a component is split by a marker-controlled watershed on its distance transform. Markers are the
 separate dentine cores (crowns touch enamel to enamel, so each tooth's dentine is its own piece);
-failing that, the distance maxima standing at least ``h_maximum_mm`` above the saddle between them
-(every tooth body is a distance maximum, a contact a neck). When the manifest gives the tooth
-count, the saddle depth is lowered (x0.7 steps) until broad contacts split as well.
+a core fused at a contact (the thin approximal enamel blurs into dentine) is split at the maxima
+of its own distance map, whose neck at the contact is thin; failing that, the distance maxima of
+the whole tooth standing at least ``h_maximum_mm`` above the saddle between them (every tooth body
+is a distance maximum, a contact a neck). When the manifest gives the tooth count, the saddle depth
+is lowered (x0.7 steps) until broad contacts split as well.
 """
 from __future__ import annotations
 
@@ -29,6 +31,11 @@ DEFAULT_PARAMS = {
     "order_axis": None,  # LPS axis index (0, 1, 2) to order instances by; None -> largest spread
 }
 
+#: Saddle depth of the dentine core's maxima as a share of ``h_maximum_mm`` (:func:`_core_maxima`):
+#: the core's neck at a contact is deep but its bodies are thinner than the whole tooth's (measured
+#: on the spent bench jaws, seeds 962000-962029: 26 of 30 counts right at 0.7, 22 at 1.0).
+CORE_H_SHARE = 0.7
+
 
 def _check_inputs(labels: np.ndarray, volume: Volume) -> None:
     if labels.shape != volume.shape:
@@ -40,24 +47,27 @@ def _split_component(mask: np.ndarray, core: np.ndarray, pulp: np.ndarray, spaci
     """Watershed split of one connected component (a cropped boolean mask). Returns int labels.
 
     Markers: the separate dentine cores (crowns touch enamel to enamel, so each tooth's dentine is
-    its own piece). A core whose teeth fused (partial volume at a broad contact) is split at its
-    distance maxima standing ``h_mm`` above their saddle or, for teeth as thin as incisors whose
-    saddle is shallower, at its pulp chambers when there are more of them (each tooth has its own)
-    and the distance map has as many maxima at half that depth. With one core or none, the maxima
-    alone.
+    its own piece). A core whose teeth fused (partial volume at a contact) is split at the maxima
+    of the core's own distance map standing ``CORE_H_SHARE * h_mm`` above their saddle
+    (:func:`_core_maxima`) or, for teeth as thin as incisors whose saddle is shallower, at its pulp
+    chambers when there are more of them (each tooth has its own) and the whole tooth's distance
+    map has as many maxima at half ``h_mm``. With one core or none, the whole tooth's maxima
+    standing ``h_mm`` above their saddle.
     """
     dist = ndimage.distance_transform_edt(mask, sampling=spacing_kji)
     if sigma > 0:
         dist = ndimage.gaussian_filter(dist, sigma) * mask
     peaks, n_peaks = ndimage.label(h_maxima(dist, h_mm))
     shallow = None
-    cores, n_cores = ndimage.label(core & mask, structure=np.ones((3, 3, 3)))
+    core = core & mask
+    cores, n_cores = ndimage.label(core, structure=np.ones((3, 3, 3)))
     sizes = np.bincount(cores.reshape(-1), minlength=n_cores + 1)[1:]
+    core_peaks = _core_maxima(core, spacing_kji, CORE_H_SHARE * h_mm, sigma) if n_cores else None
     markers = np.zeros(mask.shape, np.int32)
     n = 0
     for c in np.nonzero(sizes >= min_core_voxels)[0] + 1:
         inside = cores == c
-        parts = [peaks == i for i in np.unique(peaks[inside & (peaks > 0)])]
+        parts = [core_peaks == i for i in np.unique(core_peaks[inside & (core_peaks > 0)])]
         chambers = _pulp_chambers(pulp & inside, min_core_voxels)
         if len(chambers) > max(1, len(parts)):
             shallow = h_maxima(dist, 0.5 * h_mm) if shallow is None else shallow
@@ -71,6 +81,19 @@ def _split_component(mask: np.ndarray, core: np.ndarray, pulp: np.ndarray, spaci
     if n <= 1:
         return mask.astype(np.int32), 1
     return watershed(-dist, markers, mask=mask), n
+
+
+def _core_maxima(core: np.ndarray, spacing_kji: np.ndarray, h_mm: float, sigma: float) -> np.ndarray:
+    """Labelled maxima of the dentine core's own distance map standing ``h_mm`` above their saddle.
+
+    Thin approximal enamel blurs into dentine, so the cores of neighbouring teeth fuse at their
+    contact; a fused core is still a tooth body per tooth joined by a thin bridge, a far deeper
+    saddle in the core's distance map than in the whole tooth's, where the enamel widens the neck.
+    """
+    dist = ndimage.distance_transform_edt(core, sampling=spacing_kji)
+    if sigma > 0:
+        dist = ndimage.gaussian_filter(dist, sigma) * core
+    return ndimage.label(h_maxima(dist, h_mm))[0]
 
 
 def _pulp_chambers(pulp: np.ndarray, min_voxels: float, min_share: float = 0.3) -> list[np.ndarray]:
