@@ -8,8 +8,10 @@ them in its summary.
 
 The checks are anatomical and physical, not tuned to one scanner:
 
-* tooth count: 1-32 where the specimen has teeth (not for head CT), and equal to the manifest's
-  tooth list when it gives one;
+* tooth count: 1-32 where the specimen has teeth (not for head CT), at least
+  ``MIN_TEETH_IN_ARCH`` in a jaw (an arch, even one cut by the field of view, holds many: one or
+  two "teeth" there are tooth tissue misnamed or lost), and equal to the manifest's tooth list
+  when it gives one;
 * tooth volumes plausible for their type (a tooth cut by the field of view is smaller: warn);
 * pulp inside dentine: most of the pulp's boundary touches dentine, and the pulp is a small share
   of its tooth (real pulps are about 2-10 % of the tooth);
@@ -59,6 +61,8 @@ CLASS_SHARE_TOLERANCE = (0.5, 0.02)  # relative and absolute disagreement of lab
 MIN_KIND_MARGIN = 0.1  # an inferred kind whose deciding values lie within ~10 % of a threshold
 KINDS_WITH_BONE = ("bone_block", "jaw")
 KINDS_WITHOUT_TEETH = ("head_ct",)
+KINDS_WITH_ARCH = ("jaw",)
+MIN_TEETH_IN_ARCH = 4  # fail below: the fewest teeth of an arch
 
 
 @dataclass
@@ -162,6 +166,9 @@ def _check_tooth_count(report: QualityReport, teeth: list, kind: str | None, exp
         report.add("fail", "no tooth found")
     elif n > 32:
         report.add("fail", f"{n} teeth found (at most 32 in a dentition)")
+    if 0 < n < MIN_TEETH_IN_ARCH and kind in KINDS_WITH_ARCH:
+        found = "1 tooth" if n == 1 else f"{n} teeth"
+        report.add("fail", f"{found} found in a {kind} (an arch holds at least {MIN_TEETH_IN_ARCH})")
     if expected is not None and len(expected) != n:
         report.add("warn", f"{n} teeth found, the manifest lists {len(expected)}")
 

@@ -129,3 +129,15 @@ def test_tooth_without_pulp_warns():
     no_pulp = np.where(sp.labels == L.PULP, L.DENTINE, sp.labels).astype(np.uint8)
     report = checked(no_pulp)
     assert report.verdict == "warn" and all("pulp is 0.00 %" in r for r in report.reasons), report.reasons
+
+
+def test_one_tooth_in_a_jaw_fails():
+    """Once: a jaw whose amalgam filling cost it its enamel and dentine kept one 'tooth' of 14, and
+    QC only warned (about its pulp). An arch holds many teeth; in a bone block one is fine."""
+    sp = bone_block()
+    one = np.where(np.isin(sp.instances, (2, 3)), L.TRABECULAR_BONE, sp.labels).astype(np.uint8)
+    report = checked(one, kind="jaw")
+    assert report.measures["n_teeth"] == 1
+    assert report.verdict == "fail" and any("1 tooth found in a jaw" in r for r in report.reasons), report.reasons
+    block = checked(one, kind="bone_block")
+    assert not any("found in a" in r for r in block.reasons), block.reasons
