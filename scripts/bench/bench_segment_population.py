@@ -10,11 +10,13 @@ inference and tooth-count hits, the QC verdicts, and the specimens under a Dice 
 did not flag (a wrong segmentation that passes QC is a bug).
 
 Seeds: specimen k of kind number j (in KINDS order) uses seed ``BENCH_SEED_BASE + 1000 j + k``.
-No test and no tuning used these seeds (tuning used seeds below 1000, the tests use 500-599).
+No test and no tuning used these seeds (tuning used seeds below 1000, the tests use 500-599 and
+one spent jaw, 962008).
 Earlier bases were used up: 920000 by a preliminary run; 930000, whose failures (a gold crown,
 merged molars and incisors) were examined to fix them, so its specimens are no longer unseen; and
 940000 and 950000, run before the last changes (metal gap, stray-voxel classes, a crown with no
-enamel left), some of whose failures were examined.
+enamel left), some of whose failures were examined; 960000, whose jaws (merged and wrongly split
+teeth, an amalgam jaw with one tooth) were examined to fix the tooth separation and its check.
 
 Scoring: Dice of enamel, dentine, pulp and bone (cortical + trabecular) against the truth at the
 voxel centres; voxels of a composite filling (truth ``metal``, gray value within the enamel
@@ -22,10 +24,12 @@ range) count for neither side of the enamel score. A truth tooth counts when at 
 lies in the field of view.
 
     .venv/bin/python scripts/bench/bench_segment_population.py [--n 30] [--spacing 0.2 0.4] [--jobs 2]
+        [--kinds jaw] [--seed-base 970000] [--json rows.json]
 """
 from __future__ import annotations
 
 import argparse
+import json
 import time
 
 import numpy as np
@@ -38,7 +42,7 @@ from dentdb.segment import dice, segment_volume
 from dentdb.teeth import split_teeth
 
 KINDS = ("teeth_on_wax", "bone_block", "jaw")
-BENCH_SEED_BASE = 960_000
+BENCH_SEED_BASE = 970_000
 CLASSES = {"enamel": (L.ENAMEL,), "dentine": (L.DENTINE,), "pulp": (L.PULP,), "bone": L.BONE_CLASSES}
 #: Goals of issue 11: median and minimum Dice per class.
 MEDIAN_GOAL = {"enamel": 0.97, "dentine": 0.97, "pulp": 0.92, "bone": 0.95}
@@ -124,10 +128,13 @@ def main() -> None:
     ap.add_argument("--spacing", nargs=2, type=float, default=(0.2, 0.4), metavar=("MIN", "MAX"),
                     help="range of the voxel sizes drawn (mm)")
     ap.add_argument("--jobs", type=int, default=1, help="specimens run at once (worker processes)")
+    ap.add_argument("--seed-base", type=int, default=BENCH_SEED_BASE,
+                    help="seed of specimen 0 of the first kind (a base nobody has looked at yet)")
+    ap.add_argument("--json", help="write the per-specimen rows to this file")
     args = ap.parse_args()
-    print(f"{args.n} specimens per kind, seeds {BENCH_SEED_BASE} + 1000 * kind + k, voxels "
+    print(f"{args.n} specimens per kind, seeds {args.seed_base} + 1000 * kind + k, voxels "
           f"{args.spacing[0]}-{args.spacing[1]} mm, segmented with no specimen kind given")
-    items = [(kind, BENCH_SEED_BASE + 1000 * KINDS.index(kind) + k, tuple(args.spacing))
+    items = [(kind, args.seed_base + 1000 * KINDS.index(kind) + k, tuple(args.spacing))
              for kind in args.kinds for k in range(args.n)]
     rows = []
     for _, row in run_tasks(run_item, items, Execution(jobs=args.jobs)):
@@ -142,6 +149,9 @@ def main() -> None:
         if row["qc"] != "pass":
             print("    " + "; ".join(row["reasons"][:4]), flush=True)
     summarise(rows)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(sorted(rows, key=lambda r: r["seed"]), f, indent=1, default=float)
 
 
 if __name__ == "__main__":
