@@ -11,7 +11,8 @@ could not be used, with the reason):
 
 - ``alignment/NAME``: ``transforms`` (M, 4, 4) record LPS -> aligned frame,
   ``reference_vertices``/``reference_faces``, residuals ``fitness``, ``inlier_rmse_mm``,
-  ``mean_mm``, ``rms_mm``, ``hausdorff_mm`` (M,).
+  ``mean_mm``, ``rms_mm``, ``hausdorff_mm`` (M,), and ``turned`` (M,): members whose quarter
+  turn about the long axis the group's mean shape changed from their fit to the reference.
 - ``correspondence/NAME``: ``points`` (M, N, 3) in the aligned frame, ``faces`` (F, 3),
   ``landmark_names`` (L,), ``landmarks`` (M, L, 3) aligned-frame landmarks used,
   ``projection_mean_mm``, ``projection_max_mm``.
