@@ -44,6 +44,7 @@ import numpy as np
 from dentdb.cli import DB_PATH, BadInput
 
 from .align import (
+    VARIANCE_TIE,
     GroupAlignment,
     align_group,
     apply_transform,
@@ -221,8 +222,13 @@ def principal_frame(mesh) -> np.ndarray:
     """4x4 map from a mesh's coordinates to its principal frame (see the module docstring)."""
     frame = moment_frame(mesh)
     # Principal axes point towards positive skewness; a tooth's long tail is its roots, so the
-    # occlusal direction is minus the first axis.
-    z, x = -frame.axes[:, 0], frame.axes[:, 1]
+    # occlusal direction is minus the long axis: the first axis, or the second when their
+    # variances are within VARIANCE_TIE and the second is the more skewed (a deciduous molar's
+    # splayed roots make its mesiodistal extent rival its height; its roots still skew it most)
+    long = 0
+    if frame.variances[1] * VARIANCE_TIE >= frame.variances[0] and abs(frame.skewness[1]) > abs(frame.skewness[0]):
+        long = 1
+    z, x = -frame.axes[:, long], frame.axes[:, 1 - long]
     rotation = np.column_stack([x, np.cross(z, x), z])
     to_frame = np.eye(4)
     to_frame[:3, :3] = rotation.T

@@ -258,3 +258,16 @@ def test_group_names_follow_the_reference_not_the_frame():
     assert list(matched) == list(turned) == expected_landmarks(MOLAR)
     for name in cusps + ["apex_mesial", "apex_distal"]:
         assert np.linalg.norm(matched[name] - truth[name]) < 0.2, name
+
+
+def test_principal_frame_finds_the_occlusal_axis_of_deciduous_molars():
+    """The aligned frame's z is occlusal for every phantom tooth type, deciduous molars included:
+    their splayed roots make the mesiodistal extent rival the height (the first principal axis
+    lies mesiodistal in about a third of them), but the roots still skew the long axis most."""
+    rng = np.random.default_rng(123)
+    for tooth_type, n in (("deciduous_molar", 8), ("mandibular_molar", 3), ("mandibular_premolar", 2)):
+        for _ in range(n):
+            mesh = tooth_mesh(tooth_type, sample_tooth_params(tooth_type, rng), voxel_mm=0.2)
+            # the tooth frame's +z (occlusal) seen in the principal frame
+            z_in_frame = group_cli.principal_frame(mesh)[:3, :3] @ np.array([0.0, 0.0, 1.0])
+            assert np.degrees(np.arccos(np.clip(z_in_frame[2], -1.0, 1.0))) < 25.0, tooth_type
