@@ -18,6 +18,7 @@ from skimage.morphology import h_maxima
 from skimage.segmentation import watershed
 
 from dentdb import labels as L
+from dentdb.arrays import bincount
 from dentdb.params import stage_params
 from dentdb.volume import Volume
 
@@ -54,20 +55,23 @@ def _split_component(mask: np.ndarray, core: np.ndarray, pulp: np.ndarray, spaci
     map has as many maxima at half ``h_mm``. With one core or none, the whole tooth's maxima
     standing ``h_mm`` above their saddle.
     """
-    dist = ndimage.distance_transform_edt(mask, sampling=spacing_kji)
-    if sigma > 0:
-        dist = ndimage.gaussian_filter(dist, sigma) * mask
-    peaks, n_peaks = ndimage.label(h_maxima(dist, h_mm))
-    shallow = None
     core = core & mask
     cores, n_cores = ndimage.label(core, structure=np.ones((3, 3, 3)))
-    sizes = np.bincount(cores.reshape(-1), minlength=n_cores + 1)[1:]
+    sizes = bincount(cores, n_cores + 1)[1:]
+    # the core's maxima first: its distance map is gone before the whole tooth's is made
     core_peaks = _core_maxima(core, spacing_kji, CORE_H_SHARE * h_mm, sigma) if n_cores else None
+    dist = ndimage.distance_transform_edt(mask, sampling=spacing_kji)
+    if sigma > 0:
+        dist = ndimage.gaussian_filter(dist, sigma)
+        dist *= mask
+    peaks, n_peaks = ndimage.label(h_maxima(dist, h_mm))
+    shallow = None
     markers = np.zeros(mask.shape, np.int32)
     n = 0
     for c in np.nonzero(sizes >= min_core_voxels)[0] + 1:
         inside = cores == c
-        parts = [core_peaks == i for i in np.unique(core_peaks[inside & (core_peaks > 0)])]
+        # the core's maxima as their labels, not one box-sized mask each; pulp chambers as masks
+        parts = list(np.unique(core_peaks[inside & (core_peaks > 0)]))
         chambers = _pulp_chambers(pulp & inside, min_core_voxels)
         if len(chambers) > max(1, len(parts)):
             shallow = h_maxima(dist, 0.5 * h_mm) if shallow is None else shallow
@@ -75,12 +79,17 @@ def _split_component(mask: np.ndarray, core: np.ndarray, pulp: np.ndarray, spaci
                 parts = chambers
         for part in parts if len(parts) > 1 else [inside]:
             n += 1
-            markers[part] = n
+            markers[part if isinstance(part, np.ndarray) else core_peaks == part] = n
     if n <= 1:
         markers, n = peaks, n_peaks
     if n <= 1:
         return mask.astype(np.int32), 1
-    return watershed(-dist, markers, mask=mask), n
+    del cores, core_peaks, peaks, shallow
+    np.negative(dist, out=dist)
+    # handed over with no other reference: skimage's float64 copy replaces it instead of adding to it
+    handed_over = [markers, dist]
+    del markers, dist
+    return watershed(handed_over.pop(), handed_over.pop(), mask=mask), n
 
 
 def _core_maxima(core: np.ndarray, spacing_kji: np.ndarray, h_mm: float, sigma: float) -> np.ndarray:
