@@ -6,19 +6,22 @@ mtime) so that a reader sees which rows are stale and rebuilds only those.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import h5py
 import numpy as np
-import pandas as pd
 
 from .record import Record, dumps, new_h5_file
 
-__all__ = ["catalog_row", "frame_from_rows", "write_catalog", "read_catalog", "fingerprint",
-           "fingerprints_match", "CATALOG_FORMAT_VERSION", "CATALOG_EXTRA_FIELDS"]
+if TYPE_CHECKING:  # pandas is imported when a catalogue is built, not to open a record
+    import pandas as pd
 
-CATALOG_FORMAT_VERSION = 1
+__all__ = ["catalog_row", "frame_from_rows", "write_catalog", "read_catalog", "fingerprint",
+           "record_fingerprints", "fingerprints_match", "CATALOG_FORMAT_VERSION", "CATALOG_EXTRA_FIELDS"]
+
+CATALOG_FORMAT_VERSION = 2  # 2: text columns dictionary-encoded
 # Catalog columns every record has, whatever its metadata; subject fields come after these.
 _BASE_COLUMNS = ("record_id",)
 # Catalog columns beyond schemas/subject.json (filter kinds for dentdb.query).
@@ -64,44 +67,48 @@ def _catalog_columns(rows: list[dict]) -> list[str]:
     return columns
 
 
-def _encode_column(values: list) -> tuple[str, np.ndarray]:
-    """(kind, array) of one catalog column as stored in catalog.h5."""
+def _encode_column(values: list) -> tuple[str, dict[str, np.ndarray]]:
+    """(kind, arrays) of one catalog column as stored in catalog.h5.
+
+    Numbers and flags are one array (``values``). Text is dictionary-encoded, as columnar formats
+    do: ``codes`` (int32, one per row) index the distinct values, stored as one UTF-8 byte string
+    (``text``) cut at ``offsets``. Catalog text repeats a lot (vocabularies, spacings, tooth lists)
+    and numbers read far faster than 10,000 variable-length strings.
+    """
     kind = _column_kind(values)
-    if kind == "str":
-        return kind, np.array(["" if v is None else v for v in values], dtype=h5py.string_dtype())
-    if kind == "json":
-        return kind, np.array([dumps(v) for v in values], dtype=h5py.string_dtype())
+    if kind in ("str", "json"):
+        texts = ["" if v is None else v for v in values] if kind == "str" else [dumps(v) for v in values]
+        distinct: dict[str, int] = {}
+        codes = np.array([distinct.setdefault(t, len(distinct)) for t in texts], dtype=np.int32)
+        encoded = [t.encode("utf-8") for t in distinct]
+        offsets = np.cumsum([0] + [len(b) for b in encoded], dtype=np.int64)
+        return kind, {"codes": codes, "text": np.frombuffer(b"".join(encoded), np.uint8),
+                      "offsets": offsets}
     if kind == "float":
-        return kind, np.array([np.nan if v is None else v for v in values], dtype=float)
-    return kind, np.array(values, dtype=np.int64 if kind == "int" else bool)
+        return kind, {"values": np.array([np.nan if v is None else v for v in values], dtype=float)}
+    return kind, {"values": np.array(values, dtype=np.int64 if kind == "int" else bool)}
 
 
-def _decode_column(kind: str, values: np.ndarray):
+def _decode_column(kind: str, arrays: dict[str, np.ndarray]):
     """A stored catalog column as DataFrame cells: None for missing text, tuples for lists."""
     if kind not in ("str", "json"):
-        return values
-    # Catalog text repeats a lot (vocabularies, spacings, tooth lists): decode each value once.
-    decoded: dict = {b"": None, "": None} if kind == "str" else {}
-    out = []
-    for v in values:
-        cell = decoded.get(v, _MISSING)
-        if cell is _MISSING:
-            text = v.decode("utf-8") if isinstance(v, bytes) else v
-            cell = decoded[v] = text if kind == "str" else _from_json_cell(text)
-        out.append(cell)
-    return out
-
-
-_MISSING = object()
+        return arrays["values"]
+    raw, offsets = arrays["text"].tobytes(), arrays["offsets"]
+    cells = np.empty(len(offsets) - 1, dtype=object)  # filled one by one: a tuple is one cell
+    for index, (a, b) in enumerate(zip(offsets[:-1], offsets[1:])):
+        text = raw[a:b].decode("utf-8")
+        cells[index] = (text or None) if kind == "str" else _from_json_cell(text)
+    return cells[arrays["codes"]]
 
 
 def frame_from_rows(rows: list[dict]) -> pd.DataFrame:
     """The catalog frame of ``rows``, with exactly the cell types a catalog read from disk has."""
+    import pandas as pd
+
     columns = _catalog_columns(rows)
     data = {}
     for name in columns:
-        kind, values = _encode_column([row.get(name) for row in rows])
-        data[name] = _decode_column(kind, values.astype(object) if kind in ("str", "json") else values)
+        data[name] = _decode_column(*_encode_column([row.get(name) for row in rows]))
     return pd.DataFrame(data, columns=columns)
 
 
@@ -112,10 +119,13 @@ def write_catalog(path: Path, rows: list[dict], fingerprints: dict[str, tuple]) 
         f.attrs["format_version"] = CATALOG_FORMAT_VERSION
         f.attrs["columns"] = dumps(columns)
         cols = f.create_group("columns")
+        compression = "gzip" if len(rows) > 1000 else None
         for name in columns:
-            kind, data = _encode_column([row.get(name) for row in rows])
-            ds = cols.create_dataset(name, data=data, compression="gzip" if len(rows) > 1000 else None)
-            ds.attrs["kind"] = kind
+            kind, arrays = _encode_column([row.get(name) for row in rows])
+            column = cols.create_group(name)
+            column.attrs["kind"] = kind
+            for part, values in arrays.items():
+                column.create_dataset(part, data=values, compression=compression if values.size else None)
         ids = [row["record_id"] for row in rows]
         fp = np.array([fingerprints[i] for i in ids], dtype=np.int64).reshape(len(ids), 3)
         f.create_dataset("fingerprints", data=fp)
@@ -128,11 +138,16 @@ def read_catalog(path: Path) -> tuple[list[str], pd.DataFrame, np.ndarray] | Non
             if f.attrs.get("format_version") != CATALOG_FORMAT_VERSION:
                 return None
             columns = json.loads(f.attrs["columns"])
-            data = {name: _decode_column(f["columns"][name].attrs["kind"], f["columns"][name][()])
-                    for name in columns}
+            data = {}
+            for name in columns:
+                column = f["columns"][name]
+                data[name] = _decode_column(column.attrs["kind"],
+                                            {part: column[part][()] for part in column})
             fp = f["fingerprints"][()]
     except (OSError, KeyError, ValueError):
         return None
+    import pandas as pd
+
     frame = pd.DataFrame(data, columns=columns)
     return list(frame["record_id"]), frame, fp
 
@@ -154,3 +169,22 @@ def fingerprint(path: Path) -> tuple[int, int, int]:
     """(inode, size, mtime) of a record file: changes whenever the file is replaced."""
     st = path.stat()
     return (st.st_ino, st.st_size, st.st_mtime_ns)
+
+
+def record_fingerprints(folder: Path) -> dict[str, tuple[int, int, int]]:
+    """Record id -> :func:`fingerprint` of every record file (``<id>.h5``, no hidden or temporary
+    files) in ``folder``; one directory scan, no path objects (a catalogue of 10,000 records is
+    checked on every query)."""
+    fingerprints: dict[str, tuple[int, int, int]] = {}
+    if not os.path.isdir(folder):  # a database folder whose first record is not written yet
+        return fingerprints
+    with os.scandir(folder) as entries:
+        for entry in entries:
+            name = entry.name
+            if name.endswith(".h5") and not name.startswith("."):
+                try:
+                    st = entry.stat()
+                except FileNotFoundError:  # replaced or removed during the scan
+                    continue
+                fingerprints[name[:-3]] = (st.st_ino, st.st_size, st.st_mtime_ns)
+    return fingerprints

@@ -119,8 +119,7 @@ class _LazyGroup(click.Group):
         return command
 
     def invoke(self, ctx):
-        from .errors import DatabaseBusy, FilterError, ReadOnlyError
-        from .execution import ExecutionError
+        from .errors import DatabaseBusy, ExecutionError, FilterError, ReadOnlyError
         from .keys import KeyFileError
 
         try:

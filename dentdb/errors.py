@@ -2,7 +2,7 @@
 line can map them to exit statuses without loading the store or the query engine."""
 from __future__ import annotations
 
-__all__ = ["DatabaseBusy", "ReadOnlyError", "FilterError", "first_line"]
+__all__ = ["DatabaseBusy", "ReadOnlyError", "FilterError", "ExecutionError", "first_line"]
 
 
 class DatabaseBusy(RuntimeError):
@@ -19,6 +19,11 @@ class FilterError(ValueError):
     def __init__(self, message: str, position: int | None = None):
         super().__init__(message)
         self.position = position
+
+
+class ExecutionError(ValueError):
+    """The chosen execution cannot be used (unreachable scheduler, missing scheduler file, workers
+    that cannot see the data, a malformed ``--cluster``): raised before any item runs."""
 
 
 def first_line(exc: BaseException) -> str:

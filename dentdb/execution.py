@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
-from .errors import first_line
+from .errors import ExecutionError, first_line
 
 __all__ = ["Execution", "WorkerDied", "ExecutionError", "run_tasks", "map_ordered",
            "ALLOWED_WORKER_DEATHS"]
@@ -36,11 +36,6 @@ __all__ = ["Execution", "WorkerDied", "ExecutionError", "run_tasks", "map_ordere
 #: An item is given up after this many of its workers died while working on it.
 ALLOWED_WORKER_DEATHS = 3
 CONNECT_TIMEOUT_S = 5  # seconds to reach a scheduler before saying it is unreachable
-
-
-class ExecutionError(ValueError):
-    """The chosen execution cannot be used (unreachable scheduler, missing scheduler file, workers
-    that cannot see the data, a malformed ``--cluster``): raised before any item runs."""
 
 
 class WorkerDied(RuntimeError):

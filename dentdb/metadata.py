@@ -21,9 +21,6 @@ import difflib
 import re
 from functools import lru_cache
 
-from jsonschema import Draft202012Validator
-from referencing import Registry, Resource
-
 from dentdb import schemas
 
 from .deid import dicom_text, hash_uid, pseudonym
@@ -47,8 +44,12 @@ class ManifestError(ValueError):
 # ----------------------------------------------------------------------------------------------
 
 @lru_cache(maxsize=None)
-def _validator(name: str) -> Draft202012Validator:
+def _validator(name: str):
     """Validator for ``schemas/<name>.json`` with the sibling schemas registered for ``$ref``."""
+    # imported here: a query reads the schemas' fields, only manifests and records are validated
+    from jsonschema import Draft202012Validator
+    from referencing import Registry, Resource
+
     resources = [
         (schemas.load(n)["$id"], Resource.from_contents(schemas.load(n)))
         for n in ("subject", "manifest")

@@ -48,16 +48,18 @@ import zipfile
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Iterator
+from typing import TYPE_CHECKING, Iterator
 
 import h5py
-import pandas as pd
 
 from . import __version__, atomic
 from .catalog import catalog_row, fingerprint, frame_from_rows
 from .params import json_default
 from .record import Record, check_record_file, dumps, new_h5_file
 from .store import ReadOnlyError, ResultStore, filter_catalog, resolve_record_id
+
+if TYPE_CHECKING:  # pandas is imported when a catalogue is built, not to open a record
+    import pandas as pd
 
 __all__ = ["Release", "write_release", "verify_release", "ReleaseSummary", "VerifyReport",
            "is_release", "RELEASE_FORMAT", "RELEASE_FORMAT_VERSION"]

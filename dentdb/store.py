@@ -32,20 +32,19 @@ import re
 import time
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Iterator
+from typing import TYPE_CHECKING, Iterator
 
 import h5py
 import numpy as np
-import pandas as pd
 
 from . import __version__, atomic, keys
 from .catalog import (
     CATALOG_EXTRA_FIELDS,
     catalog_row,
-    fingerprint,
     fingerprints_match,
     frame_from_rows,
     read_catalog,
+    record_fingerprints,
     write_catalog,
 )
 from .errors import DatabaseBusy, ReadOnlyError
@@ -60,6 +59,9 @@ from .record import (
     to_attr,
     write_record_file,
 )
+
+if TYPE_CHECKING:  # pandas is imported when a catalogue is built, not to open a record
+    import pandas as pd
 
 __all__ = [
     "open",
@@ -425,7 +427,7 @@ class Database:
             True: write the catalog file (caller holds the lock). None: write it only if it was
             stale and the lock is free. False: never write.
         """
-        current = {p.stem: fingerprint(p) for p in self.records_dir.glob("[!.]*.h5")}
+        current = record_fingerprints(self.records_dir)
         cached = read_catalog(self.catalog_path)
         unchanged = fingerprints_match(cached[0], cached[2], current) if cached else np.zeros(0, bool)
         if cached is not None and len(cached[0]) == len(current) and unchanged.all():

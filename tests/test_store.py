@@ -113,6 +113,29 @@ def test_catalog_rebuilt_from_records(tmp_path):
     assert not stray.exists()
 
 
+def test_catalog_file_keeps_every_cell(tmp_path):
+    """Text columns are dictionary-encoded on disk: read back, every cell is what the rows held
+    (missing text missing, tuples for lists, non-ASCII text), with and without compression."""
+    from dentdb.catalog import frame_from_rows, read_catalog, write_catalog
+
+    for n in (0, 3, 1500):
+        rows = [{"record_id": f"{i:016x}", "race": [None, "hispanic", "Zoë"][i % 3],
+                 "tooth_types": [("mandibular_molar",), (), ("third_molar", "mandibular_molar")][i % 3],
+                 "age": [12.5, None, 70.0][i % 3], "n_meshes": i, "has_volume": bool(i % 2),
+                 "mixed": [True, None, "x"][i % 3]} for i in range(n)]
+        path = tmp_path / f"catalog_{n}.h5"
+        write_catalog(path, rows, {row["record_id"]: (i, 1, 2) for i, row in enumerate(rows)})
+        ids, frame, fingerprints = read_catalog(path)
+        assert ids == [row["record_id"] for row in rows]
+        assert frame.equals(frame_from_rows(rows))
+        assert fingerprints.shape == (n, 3)
+        if n:
+            assert frame["race"].isna()[0] and list(frame["race"][1:3]) == ["hispanic", "Zoë"]
+            assert list(frame["tooth_types"][:3]) == [("mandibular_molar",), (), ("third_molar", "mandibular_molar")]
+            assert list(frame["mixed"][:3]) == [True, None, "x"]
+            assert np.isnan(frame["age"][1]) and frame["n_meshes"].iloc[-1] == n - 1
+
+
 def test_results_roundtrip(tmp_path):
     db = store.open(tmp_path / "db")
     arrays = {"mean": np.linspace(0, 1, 5000).reshape(50, 100), "modes/0": np.arange(3),

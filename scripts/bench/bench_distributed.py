@@ -12,8 +12,8 @@ Part 2 (``--records``, default 10,000): a catalogue of that many real record fil
 ``dentdb.record.write_record_file`` with geometry, metadata and provenance but no volume, the way
 ``--no-volume`` ingests store them; subjects drawn at random from the schema's vocabularies).
 Prints the time of: the first catalogue build, ``dentdb query`` with a three-term filter,
-``dentdb info`` and ``dentdb info RECORD`` (each a fresh CLI process), and opening one record.
-Goal: query, info and opening a record each under 1 s.
+``dentdb info`` and ``dentdb info RECORD`` (each a fresh CLI process: wall and CPU time), and
+opening one record. Goal: query, info and opening a record each under 1 s.
 
 Usage: python scripts/bench/bench_distributed.py [--specimens 8] [--records 10000] [--skip-ingest]
 """
@@ -125,13 +125,17 @@ def write_catalogue(db, n: int, seed: int = 0) -> None:
             print(f"  {i + 1} records written", flush=True)
 
 
-def cli_time(*args) -> float:
+def cli_time(*args) -> tuple[float, float]:
+    """(wall, CPU) seconds of one ``dentdb ARGS`` process: on a shared machine the CPU time (user +
+    system) is what the command costs, the wall time what other work left of it."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     dentdb_command = Path(sys.executable).with_name("dentdb")  # the console script of this venv
     done = subprocess.run([str(dentdb_command), *args], capture_output=True, text=True)
     elapsed = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     assert done.returncode == 0, done.stderr
-    return elapsed
+    return elapsed, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
 def bench_catalogue(n: int) -> None:
@@ -153,9 +157,10 @@ def bench_catalogue(n: int) -> None:
         record = dentdb.open(db.root).record(f"{n // 2:016x}")
         _ = record.meta
         t_open = time.perf_counter() - start
-        print(f"dentdb query (3 terms) {t_query:.2f} s | dentdb info {t_info:.2f} s | "
-              f"dentdb info RECORD {t_record:.2f} s (each a fresh process, imports included) | "
-              f"open one record in Python {t_open * 1000:.0f} ms   (goal: each < 1 s)")
+        print(f"dentdb query (3 terms) {t_query[0]:.2f} s (CPU {t_query[1]:.2f} s) | dentdb info "
+              f"{t_info[0]:.2f} s (CPU {t_info[1]:.2f} s) | dentdb info RECORD {t_record[0]:.2f} s (CPU "
+              f"{t_record[1]:.2f} s) (each a fresh process, imports included) | open one record in Python "
+              f"{t_open * 1000:.0f} ms   (goal: each < 1 s)")
 
 
 def main() -> None:
