@@ -31,10 +31,11 @@ The next ``--n-test`` teeth, which no prior saw, are imaged:
   (0.3 x the albedo at normal incidence, exponent 40), an albedo patch (radius 8 px, albedo x 0.7) on the tooth, 10 %
   vignetting, and the solver is told focal lengths 1 % too long.
 
-The error is the RMS distance from the reconstructed surface's points (moved back into the tooth's
-own frame in ``pipeline`` mode) to the true tooth mesh after rigid ICP registration
-(``shapemodel.align.rigid_register``, from the solver's pose for DD and AAA and from the true pose
-for B), over the points at or above the crown level of the tooth frame. Time is wall time per
+The error is the RMS distance from the reconstructed surface's points to the true tooth mesh after
+rigid ICP registration (``shapemodel.align.rigid_register``), over the points at or above the crown
+level of the tooth frame. The reconstructed surface is the one each method puts in front of the camera
+(``mesh_camera``), moved by the TRUE pose into the tooth's own frame for the ICP: a pose the solver got
+wrong costs exactly what it costs that surface. Time is wall time per
 tooth and method, pose estimation included. A second block gives the perturbed column's min /
 median / max over the held-out teeth and, for DD and AAA, how many poses were turned more than
 ``WRONG_TURN_DEG`` from the truth and how many results the solver flagged as ambiguous
@@ -122,10 +123,12 @@ def dentdb_command(args, log):
 
 
 def into_aligned_frame(mesh, reference):
-    """Rigid registration (moment start) of a tooth-frame mesh onto the alignment's reference mesh."""
+    """Rigid registration (moment start) of a tooth-frame mesh onto the alignment's reference mesh; the
+    best-fitting turn or flip wins (a near-square crown fits a quarter turn almost as well, and the
+    skewness-resolved start is no better a guess for a tooth than the fit)."""
     from shapemodel.align import rigid_register
 
-    return rigid_register(mesh, reference, init="moments")
+    return rigid_register(mesh, reference, init="moments", flip_margin=0.0)
 
 
 def pipeline_priors(tooth_type, n_train, seed, min_height, folder):
@@ -287,12 +290,11 @@ def bench_type(label, tooth_type, n_train, n_test, seed, priors="direct", cache=
                     print(f"{label}: {condition} {method} refused: {exc}", file=sys.stderr, flush=True)
                     continue
                 seconds = time.perf_counter() - started
-                if method == "b":
-                    mesh = trimesh.Trimesh(pose.apply_inverse(result.mesh_camera.vertices), result.mesh_camera.faces,
-                                           process=False)
-                else:
-                    mesh = result.mesh_tooth
-                mesh = transform_mesh(mesh, back)  # into the tooth's own frame, where the crown level is
+                # the surface the solver puts in front of the camera, moved by the TRUE pose into the tooth's
+                # own frame (where the crown level is): a wrong pose costs what it costs that surface, and the
+                # held-out tooth's registration into the prior's frame plays no part in the error
+                mesh = transform_mesh(trimesh.Trimesh(pose.apply_inverse(result.mesh_camera.vertices),
+                                                      result.mesh_camera.faces, process=False), back)
                 row = {"type": label, "condition": condition, "method": method,
                        "rms_mm": surface_error(mesh, truth, min_height, "identity"), "seconds": seconds}
                 if row["rms_mm"] is None:  # counted and reported like a refusal, not averaged
