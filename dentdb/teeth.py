@@ -14,11 +14,10 @@ from __future__ import annotations
 
 import numpy as np
 from scipy import ndimage
-from skimage.morphology import h_maxima
 from skimage.segmentation import watershed
 
 from dentdb import labels as L
-from dentdb.arrays import bincount
+from dentdb.arrays import bincount, euclidean_distance, h_maxima
 from dentdb.params import stage_params
 from dentdb.volume import Volume
 
@@ -56,17 +55,15 @@ def _split_component(mask: np.ndarray, core: np.ndarray, pulp: np.ndarray, spaci
     standing ``h_mm`` above their saddle.
     """
     core = core & mask
-    cores, n_cores = ndimage.label(core, structure=np.ones((3, 3, 3)))
+    cores, n_cores = _label26(core)
     sizes = bincount(cores, n_cores + 1)[1:]
     # the core's maxima first: its distance map is gone before the whole tooth's is made
     core_peaks = _core_maxima(core, spacing_kji, CORE_H_SHARE * h_mm, sigma) if n_cores else None
-    dist = ndimage.distance_transform_edt(mask, sampling=spacing_kji)
-    if sigma > 0:
-        dist = ndimage.gaussian_filter(dist, sigma)
-        dist *= mask
-    peaks, n_peaks = ndimage.label(h_maxima(dist, h_mm))
+    del core
+    dist = _smoothed_distance(mask, spacing_kji, sigma)
     shallow = None
-    markers = np.zeros(mask.shape, np.int32)
+    # uint16 like the instance map, whose ids bound the teeth of a scan
+    markers = np.zeros(mask.shape, np.uint16)
     n = 0
     for c in np.nonzero(sizes >= min_core_voxels)[0] + 1:
         inside = cores == c
@@ -80,11 +77,11 @@ def _split_component(mask: np.ndarray, core: np.ndarray, pulp: np.ndarray, spaci
         for part in parts if len(parts) > 1 else [inside]:
             n += 1
             markers[part if isinstance(part, np.ndarray) else core_peaks == part] = n
+    del cores, core_peaks, shallow
     if n <= 1:
-        markers, n = peaks, n_peaks
+        markers, n = _label26(h_maxima(dist, h_mm))
     if n <= 1:
-        return mask.astype(np.int32), 1
-    del cores, core_peaks, peaks, shallow
+        return mask.astype(np.uint8), 1
     np.negative(dist, out=dist)
     # handed over with no other reference: skimage's float64 copy replaces it instead of adding to it
     handed_over = [markers, dist]
@@ -99,19 +96,26 @@ def _core_maxima(core: np.ndarray, spacing_kji: np.ndarray, h_mm: float, sigma: 
     contact; a fused core is still a tooth body per tooth joined by a thin bridge, a far deeper
     saddle in the core's distance map than in the whole tooth's, where the enamel widens the neck.
     """
-    dist = ndimage.distance_transform_edt(core, sampling=spacing_kji)
+    return _label26(h_maxima(_smoothed_distance(core, spacing_kji, sigma), h_mm))[0]
+
+
+def _smoothed_distance(mask: np.ndarray, spacing_kji: np.ndarray, sigma: float) -> np.ndarray:
+    """Distance (mm) of the mask's voxels to its outside, Gaussian-smoothed (``sigma`` voxels, in
+    place) and zero outside the mask."""
+    dist = euclidean_distance(mask, spacing_kji)
     if sigma > 0:
-        dist = ndimage.gaussian_filter(dist, sigma) * core
-    return ndimage.label(h_maxima(dist, h_mm))[0]
+        ndimage.gaussian_filter(dist, sigma, output=dist)
+        dist *= mask
+    return dist
 
 
 def _pulp_chambers(pulp: np.ndarray, min_voxels: float, min_share: float = 0.3) -> list[np.ndarray]:
     """The pulp pieces at least ``min_voxels`` big and ``min_share`` of the biggest (a canal cut
     off by partial volume is no second chamber)."""
-    pieces, n = ndimage.label(pulp, structure=np.ones((3, 3, 3)))
+    pieces, n = _label26(pulp)
     if n < 2:
         return []
-    sizes = np.bincount(pieces.reshape(-1))[1:]
+    sizes = bincount(pieces, n + 1)[1:]
     big = np.nonzero((sizes >= min_voxels) & (sizes >= min_share * sizes.max()))[0] + 1
     return [pieces == i for i in big]
 
@@ -144,14 +148,14 @@ def _instances(comp, labels, components, spacing_kji, h_mm, sigma, vox_mm3, min_
 _REMAP_SLICES = 16
 
 
-def _components(tooth: np.ndarray) -> np.ndarray:
-    """26-connected components of the tooth voxels, as uint16 while their count fits (half the
-    bytes of scipy's int32 map; the numbering is the same either way)."""
+def _label26(mask: np.ndarray) -> tuple[np.ndarray, int]:
+    """26-connected components of the mask and their count, as uint16 while the count fits (half
+    the bytes of scipy's int32 map; the numbering is the same either way)."""
     structure = np.ones((3, 3, 3))
     try:
-        return ndimage.label(tooth, structure=structure, output=np.uint16)[0]
+        return ndimage.label(mask, structure=structure, output=np.uint16)
     except RuntimeError:  # more than 65535 components (noise specks): scipy's int32 map
-        return ndimage.label(tooth, structure=structure)[0]
+        return ndimage.label(mask, structure=structure)
 
 
 def _long_axis(points_lps: np.ndarray, crown_lps: np.ndarray | None) -> np.ndarray:
@@ -195,7 +199,7 @@ def split_teeth(labels: np.ndarray, volume: Volume, params: dict | None = None):
     _check_inputs(labels, volume)
     spacing_kji = np.asarray(volume.spacing[::-1])
     vox_mm3 = volume.voxel_volume
-    comp = _components(np.isin(labels, L.TOOTH_CLASSES + (L.METAL,)))  # a filling or bracket belongs to its tooth
+    comp = _label26(np.isin(labels, L.TOOTH_CLASSES + (L.METAL,)))[0]  # a filling or bracket belongs to its tooth
     components = [(ci, sl) for ci, sl in enumerate(ndimage.find_objects(comp), start=1)
                   if sl is not None and np.sum(comp[sl] == ci) * vox_mm3 >= p["min_tooth_mm3"]]
     # with the manifest's tooth count, lower the saddle depth until broad contacts split too
