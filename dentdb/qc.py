@@ -16,6 +16,8 @@ The checks are anatomical and physical, not tuned to one scanner:
 * pulp inside dentine: most of the pulp's boundary touches dentine, and the pulp is a small share
   of its tooth (real pulps are about 2-10 % of the tooth);
 * enamel is a cap on one end of each tooth (the crown), not spread along it;
+* one pulp chamber per tooth: two chamber-sized pulp pieces side by side in the crown half of one
+  instance are two teeth merged at their contact (or a fused tooth, a rare anomaly): warn;
 * bone present where the specimen kind has bone (bone block, jaw), and around each root: beyond
   the PDL and the lamina dura (0.6-1.5 mm from the root half) lies bone, not wax or soft tissue;
 * a tooth without pulp warns (unresolved at the voxel size, or misnamed);
@@ -53,6 +55,14 @@ MIN_BONE_SHARE = 0.01  # of the non-background volume, for kinds that have bone
 MIN_ROOT_IN_BONE = (0.6, 0.4)  # warn, fail: share of the shell around a root's half that is bone,
 SOCKET_SHELL_MM = (0.6, 1.5)  # for kinds that have bone; the shell lies beyond PDL and lamina dura
 MIN_PULP_SHARE = 0.002  # a tooth with (almost) no pulp: unresolved or misnamed (warn)
+#: A pulp piece counts as a chamber when it lies in the crown half of the tooth (the chamber sits in
+#: the crown's cervical third, the canals in the roots), holds at least 2 mm^3 (the smallest
+#: chamber, a mandibular incisor's, is roughly 1 mm mesiodistally, 2-3 mm labiolingually and a few
+#: mm high; specks below that are noise) and at least 0.3 of the biggest piece (a horn or canal cut
+#: off by partial volume is far smaller than its chamber; the share split_teeth's chamber markers
+#: use).
+MIN_CHAMBER_MM3 = 2.0
+MIN_CHAMBER_SHARE = 0.3
 # classes that segmentation trades by context, not by gray value: their label shares are compared
 # with the mixture weights as one group (dentine/cortical bone by the PDL; pulp and PDL carved out
 # of the dark classes)
@@ -240,6 +250,8 @@ def _check_tooth(
                 "warn",
                 f"{name}: enamel is spread along the tooth ({100 * share:.0f} % at one end; a crown caps one end)",
             )
+        _check_pulp_chambers(report, name, measures, pulp, geometry, axis_kji, spacing_kji, crown_cut,
+                             crown_up=top >= 0.5)
         if in_bone:
             _check_socket(
                 report,
@@ -255,6 +267,36 @@ def _check_tooth(
                 crown_up=top >= 0.5,
             )
     report.measures.setdefault("teeth", []).append({"index": tooth["index"], **measures})
+
+
+def _check_pulp_chambers(
+    report, name, measures, pulp, geometry, axis_kji, spacing_kji, crown_cut, crown_up: bool
+) -> None:
+    """A tooth has one pulp chamber. Two chamber-sized pulp pieces side by side in the crown half
+    of one instance are the chambers of two teeth merged at their contact (their dentine fused by
+    partial volume, so no split found them), or, rarely, a fused tooth (a developmental anomaly):
+    warn, with the pieces' distance across the long axis (about one crown width for two teeth)."""
+    pieces, n = ndimage.label(pulp, structure=np.ones((3, 3, 3)))
+    if n == 0:
+        measures["pulp_chambers"] = 0
+        return
+    sizes_mm3 = np.bincount(pieces.reshape(-1))[1:] * geometry.voxel_volume
+    centres = np.asarray(ndimage.center_of_mass(pulp, pieces, range(1, n + 1))) * spacing_kji
+    heights = centres @ axis_kji
+    in_crown = heights >= crown_cut if crown_up else heights <= crown_cut
+    chamber = in_crown & (sizes_mm3 >= MIN_CHAMBER_MM3) & (sizes_mm3 >= MIN_CHAMBER_SHARE * sizes_mm3.max())
+    measures["pulp_chambers"] = int(chamber.sum())
+    if chamber.sum() < 2:
+        return
+    across = centres[chamber] - np.outer(heights[chamber], axis_kji)  # positions across the long axis
+    apart = max(float(np.linalg.norm(a - b)) for k, a in enumerate(across) for b in across[:k])
+    measures["pulp_chambers_apart_mm"] = round(apart, 1)
+    volumes = ", ".join(f"{v:.0f}" for v in sorted(sizes_mm3[chamber], reverse=True))
+    report.add(
+        "warn",
+        f"{name}: {int(chamber.sum())} pulp chambers ({volumes} mm^3, {apart:.1f} mm apart across the "
+        "long axis) where a tooth has one: two teeth merged into one instance at their contact?",
+    )
 
 
 def _check_socket(

@@ -4,6 +4,7 @@ import functools
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from dentdb import labels as L
 from dentdb.phantom import make_specimen
@@ -141,3 +142,25 @@ def test_one_tooth_in_a_jaw_fails():
     assert report.verdict == "fail" and any("1 tooth found in a jaw" in r for r in report.reasons), report.reasons
     block = checked(one, kind="bone_block")
     assert not any("found in a" in r for r in block.reasons), block.reasons
+
+
+def test_two_teeth_in_one_instance_warn_by_their_pulp_chambers():
+    """The failure of bench jaws 972001 and 972017: two incisors whose crowns touch left as one
+    instance, one tooth short and no check failed. Each tooth has one pulp chamber, so the merged
+    instance holds two side by side, a crown width apart; each tooth alone holds one."""
+    sp = make_specimen("bone_block", tooth_types=("mandibular_incisor", "mandibular_incisor"), seed=22,
+                       spacing=(0.4, 0.4, 0.4), contact=True)
+    instances, teeth, _ = split_teeth(sp.labels, sp.volume)
+    apart = check_segmentation(sp.labels, instances, teeth, sp.volume, specimen_kind="bone_block")
+    assert apart.verdict == "pass", apart.reasons
+    assert [t["pulp_chambers"] for t in apart.measures["teeth"]] == [1, 1]
+
+    merged = (instances > 0).astype(np.uint16)
+    box = ndimage.find_objects(merged)[0]
+    one = dict(teeth[0], bbox=[[s.start, s.stop] for s in box], volume_mm3=sum(t["volume_mm3"] for t in teeth))
+    report = check_segmentation(sp.labels, merged, [one], sp.volume, specimen_kind="bone_block")
+    assert report.verdict == "warn", report.reasons
+    assert report.measures["teeth"][0]["pulp_chambers"] == 2
+    # the chambers lie about one incisor crown width (5.4 mm mean) apart
+    assert 4.0 < report.measures["teeth"][0]["pulp_chambers_apart_mm"] < 7.0
+    assert any("2 pulp chambers" in r and "two teeth merged" in r for r in report.reasons), report.reasons

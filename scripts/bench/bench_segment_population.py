@@ -6,8 +6,9 @@ unsigned storage, noise 20-150, cupping, metal of several kinds, a field of view
 specimen, anisotropic voxels). Every specimen is segmented with default parameters and no
 specimen kind (it is inferred from the image), its teeth split and its quality checked as ingest
 does. Printed: one line per specimen, then per kind the min / median Dice per class, the kind
-inference and tooth-count hits, the QC verdicts, and the specimens under a Dice minimum that QC
-did not flag (a wrong segmentation that passes QC is a bug).
+inference and tooth-count hits, the QC verdicts, the specimens under a Dice minimum that QC did
+not flag and those whose tooth count is wrong that QC passed (a wrong segmentation that passes QC
+is a bug).
 
 Seeds: specimen k of kind number j (in KINDS order) uses seed ``BENCH_SEED_BASE + 1000 j + k``.
 No test and no tuning used these seeds (tuning used seeds below 1000, the tests use 500-599 and
@@ -102,7 +103,8 @@ def describe(options: dict) -> str:
 def summarise(rows: list) -> None:
     print()
     header = f"{'kind':14s}{'N':>4s}" + "".join(f"{n + ' min/med':>17s}" for n in CLASSES)
-    print(header + f"{'kind ok':>9s}{'teeth ok':>10s}{'qc pass/warn/fail':>19s}{'under min, unflagged':>22s}")
+    print(header + f"{'kind ok':>9s}{'teeth ok':>10s}{'qc pass/warn/fail':>19s}{'under min, unflagged':>22s}"
+          + f"{'count off, passed':>19s}")
     for kind in KINDS:
         mine = [r for r in rows if r["kind"] == kind]
         if not mine:
@@ -113,10 +115,11 @@ def summarise(rows: list) -> None:
             cells.append(f"{min(values):.3f}/{np.median(values):.3f}" if values else "-")
         verdicts = [sum(r["qc"] == v for r in mine) for v in ("pass", "warn", "fail")]
         unflagged = sum(bool(r["under"]) and r["qc"] == "pass" for r in mine)
+        miscounted = sum(r["n_teeth"] != r["n_truth"] and r["qc"] == "pass" for r in mine)
         print(f"{kind:14s}{len(mine):4d}" + "".join(f"{c:>17s}" for c in cells)
               + f"{sum(r['inferred'] == kind for r in mine):>6d}/{len(mine):<2d}"
               + f"{sum(r['n_teeth'] == r['n_truth'] for r in mine):>7d}/{len(mine):<2d}"
-              + f"{'/'.join(map(str, verdicts)):>19s}{unflagged:>22d}")
+              + f"{'/'.join(map(str, verdicts)):>19s}{unflagged:>22d}{miscounted:>19d}")
     print("goals: median " + ", ".join(f"{n} {v}" for n, v in MEDIAN_GOAL.items())
           + "; min " + ", ".join(f"{n} {v}" for n, v in MIN_GOAL.items()))
 
