@@ -76,7 +76,8 @@ def h_maxima(image: np.ndarray, h: float) -> np.ndarray:
     fully connected like skimage's 3x3x3 footprint, without its padded internal copies) floods from
     the marker with a queue, the marker and mask as ITK images, its output and about 4 bytes a voxel.
     The marker (``image - h`` less skimage's rounding allowance) and the residue test are skimage's
-    own arithmetic, slab by slab.
+    own arithmetic, slab by slab. Once ITK has its copy of the image, the image is read from that
+    copy: a caller that passes its only reference (a temporary) has its array freed meanwhile.
 
     Parameters
     ----------
@@ -94,14 +95,17 @@ def h_maxima(image: np.ndarray, h: float) -> np.ndarray:
     maxima = np.zeros(image.shape, np.uint8)
     if h > np.ptp(image):
         return maxima
+    mask_image = sitk.GetImageFromArray(image)
+    del image
+    image = sitk.GetArrayViewFromImage(mask_image)
     allowance = 2 * np.finfo(image.dtype).resolution
     marker = np.empty_like(image)
     for slab in _slabs(image.shape):
         marker[slab] = image[slab] - h - allowance * np.abs(image[slab])
     marker_image = sitk.GetImageFromArray(marker)
     del marker
-    reconstructed = sitk.ReconstructionByDilation(marker_image, sitk.GetImageFromArray(image),
-                                                  fullyConnected=True, useInternalCopy=False)
+    reconstructed = sitk.ReconstructionByDilation(marker_image, mask_image, fullyConnected=True,
+                                                  useInternalCopy=False)
     del marker_image
     reconstructed_values = sitk.GetArrayViewFromImage(reconstructed)
     for slab in _slabs(image.shape):

@@ -42,9 +42,12 @@ def _check_inputs(labels: np.ndarray, volume: Volume) -> None:
         raise ValueError(f"split_teeth: labels shape {labels.shape} != volume shape {volume.shape}")
 
 
-def _split_component(mask: np.ndarray, core: np.ndarray, pulp: np.ndarray, spacing_kji: np.ndarray,
-                     h_mm: float, sigma: float, min_core_voxels: float):
+def _split_component(mask: np.ndarray, tissue: np.ndarray | None, spacing_kji: np.ndarray, h_mm: float,
+                     sigma: float, min_core_voxels: float):
     """Watershed split of one connected component (a cropped boolean mask). Returns int labels.
+
+    ``tissue`` is the ``dentdb.labels`` crop (None: no cores, saddles only); a caller that passes it
+    as a temporary has it freed once the cores and pulp are taken from it.
 
     Markers: the separate dentine cores (crowns touch enamel to enamel, so each tooth's dentine is
     its own piece). A core whose teeth fused (partial volume at a contact) is split at the maxima
@@ -54,7 +57,12 @@ def _split_component(mask: np.ndarray, core: np.ndarray, pulp: np.ndarray, spaci
     map has as many maxima at half ``h_mm``. With one core or none, the whole tooth's maxima
     standing ``h_mm`` above their saddle.
     """
-    core = core & mask
+    if tissue is None:
+        core = pulp = np.zeros(mask.shape, bool)
+    else:
+        core = np.isin(tissue, (L.DENTINE, L.PULP)) & mask
+        pulp = tissue == L.PULP
+    del tissue
     cores, n_cores = _label26(core)
     sizes = bincount(cores, n_cores + 1)[1:]
     # the core's maxima first: its distance map is gone before the whole tooth's is made
@@ -77,7 +85,7 @@ def _split_component(mask: np.ndarray, core: np.ndarray, pulp: np.ndarray, spaci
         for part in parts if len(parts) > 1 else [inside]:
             n += 1
             markers[part if isinstance(part, np.ndarray) else core_peaks == part] = n
-    del cores, core_peaks, shallow
+    del cores, core_peaks, shallow, pulp
     if n <= 1:
         markers, n = _label26(h_maxima(dist, h_mm))
     if n <= 1:
@@ -128,11 +136,9 @@ def _instances(comp, labels, components, spacing_kji, h_mm, sigma, vox_mm3, min_
     for ci, sl in components:
         mask = comp[sl] == ci
         pad = 2
-        none = np.zeros(np.add(mask.shape, 2 * pad), bool)
-        core_sl = np.pad(np.isin(labels[sl], (L.DENTINE, L.PULP)), pad) if use_cores else none
-        pulp_sl = np.pad(labels[sl] == L.PULP, pad) if use_cores else none
-        parts, n = _split_component(np.pad(mask, pad), core_sl, pulp_sl, spacing_kji, h_mm, sigma,
-                                    0.3 * min_mm3 / vox_mm3)
+        # the crops as temporaries: _split_component frees them when it is done with them
+        parts, n = _split_component(np.pad(mask, pad), np.pad(labels[sl], pad) if use_cores else None,
+                                    spacing_kji, h_mm, sigma, 0.3 * min_mm3 / vox_mm3)
         parts = parts[pad:-pad, pad:-pad, pad:-pad]
         view = instances[sl]
         for part in range(1, n + 1):
