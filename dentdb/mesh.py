@@ -12,6 +12,7 @@ volume-preserving filter, optionally decimated (open3d quadric), and checked.
 """
 from __future__ import annotations
 
+import contextlib
 import gc
 
 import numpy as np
@@ -188,7 +189,7 @@ def mesh_report(mesh: trimesh.Trimesh) -> dict:
     Returns watertight (every edge in exactly two faces, winding consistent), winding_consistent,
     edge_manifold (no edge in more than two faces), vertex_manifold (the faces round every
     vertex form one fan), euler_number, n_components, volume (mm^3), area (mm^2), n_vertices,
-    n_faces.
+    n_faces. Each check's derived arrays are released before the next (:func:`_released`).
     """
     n_faces = len(mesh.faces)
     if n_faces == 0:
@@ -196,75 +197,111 @@ def mesh_report(mesh: trimesh.Trimesh) -> dict:
                 "vertex_manifold": False, "euler_number": 0, "n_components": 0, "volume": 0.0,
                 "area": 0.0, "n_vertices": int(len(mesh.vertices)), "n_faces": 0}
     edges = np.sort(np.asarray(mesh.edges), axis=1).astype(np.int64)
-    edge_use = np.unique(edges[:, 0] * len(mesh.vertices) + edges[:, 1], return_counts=True)[1]
-    fans = _fans_per_vertex(mesh)
+    edge_manifold = bool(np.all(np.unique(edges[:, 0] * len(mesh.vertices) + edges[:, 1],
+                                          return_counts=True)[1] <= 2))
+    del edges
+    with _released(mesh):
+        fans = _fans_per_vertex(mesh)
     used = np.zeros(len(mesh.vertices), bool)
     used[np.asarray(mesh.faces).reshape(-1)] = True
+    vertex_manifold = bool(np.all(fans[used] == 1))
+    del fans, used
+    with _released(mesh):
+        watertight, winding_consistent = bool(mesh.is_watertight), bool(mesh.is_winding_consistent)
+    with _released(mesh):
+        euler_number = int(mesh.euler_number)
+    with _released(mesh):
+        volume, area = float(mesh.volume), float(mesh.area)
     return {
-        "watertight": bool(mesh.is_watertight),
-        "winding_consistent": bool(mesh.is_winding_consistent),
-        "edge_manifold": bool(np.all(edge_use <= 2)),
-        "vertex_manifold": bool(np.all(fans[used] == 1)),
-        "euler_number": int(mesh.euler_number),
+        "watertight": watertight,
+        "winding_consistent": winding_consistent,
+        "edge_manifold": edge_manifold,
+        "vertex_manifold": vertex_manifold,
+        "euler_number": euler_number,
         "n_components": _face_components(np.asarray(mesh.faces))[0],
-        "volume": float(mesh.volume),
-        "area": float(mesh.area),
+        "volume": volume,
+        "area": area,
         "n_vertices": int(len(mesh.vertices)),
         "n_faces": int(n_faces),
     }
+
+
+@contextlib.contextmanager
+def _released(mesh: trimesh.Trimesh):
+    """Drop the derived arrays trimesh caches on ``mesh`` (edges, adjacency, triangles, mass
+    properties) when the block ends: they stay referenced until some later access notices a change,
+    and for a volume-wide structure those of a few checks together are many times the mesh's own
+    vertices and faces."""
+    try:
+        yield mesh
+    finally:
+        mesh._cache.clear()
 
 
 def _face_components(faces: np.ndarray) -> tuple[int, np.ndarray]:
     """Connected components of faces joined across edges that exactly two faces share (trimesh's
     ``face_adjacency``), from sorted edge keys: no face-adjacency arrays or submeshes.
 
-    Returns the number of components and the component of every face.
+    Returns the number of components and the component of every face, numbered in the order of
+    each component's first face.
     """
     n_faces = len(faces)
     n_vertices = int(faces.max()) + 1
-    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1).astype(np.int64)
-    _, edge_id, uses = np.unique(edges[:, 0] * n_vertices + edges[:, 1], return_inverse=True,
-                                 return_counts=True)
-    shared = uses[edge_id] == 2
-    # a graph of faces and edges: a face links to each of its edges that joins it to one other face
-    face_of = np.repeat(np.arange(n_faces), 3)[shared]
-    size = n_faces + len(uses)
-    graph = sparse.coo_matrix((np.ones(len(face_of), np.int8), (face_of, n_faces + edge_id[shared])),
-                              shape=(size, size))
-    _, comp = csgraph.connected_components(graph, directed=False)
-    comp = comp[:n_faces]
-    # renumber 0..n-1 over the faces alone (edge nodes with no shared use are components too)
-    labels, comp = np.unique(comp, return_inverse=True)
-    return len(labels), comp
+    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    keys = edges[:, 0].astype(np.int64) * n_vertices + edges[:, 1]
+    del edges
+    order = np.argsort(keys, kind="stable")  # edge slot 3 f + c of face f
+    keys = keys[order]
+    starts = np.flatnonzero(np.concatenate([[True], keys[1:] != keys[:-1]]))
+    uses = np.diff(np.append(starts, len(keys)))
+    del keys
+    shared = starts[uses == 2]  # an edge of exactly two faces joins them
+    graph = sparse.coo_matrix((np.ones(len(shared), np.int8), (order[shared] // 3, order[shared + 1] // 3)),
+                              shape=(n_faces, n_faces))
+    # scipy numbers components in the order of their lowest node: here, their first face
+    return csgraph.connected_components(graph, directed=False)
 
 
-def _component_volumes(mesh: trimesh.Trimesh, comp: np.ndarray, n: int) -> np.ndarray:
-    """Absolute enclosed volume of each face component (divergence theorem, per face)."""
-    tri = np.asarray(mesh.vertices)[np.asarray(mesh.faces)]
-    signed = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])) / 6.0
-    return np.abs(np.bincount(comp, weights=signed, minlength=n))
+#: Faces per block of the signed-volume sums: a triangle's corners as float64 are 72 bytes a face.
+VOLUME_BLOCK_FACES = 1 << 18
+
+
+def _signed_volumes(mesh: trimesh.Trimesh) -> np.ndarray:
+    """Signed volume (mm^3) of the tetrahedron of every face with the origin, in blocks of faces
+    (the divergence theorem: their sum over a closed surface is the volume it encloses)."""
+    vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    signed = np.empty(len(faces))
+    for start in range(0, len(faces), VOLUME_BLOCK_FACES):
+        tri = vertices[faces[start:start + VOLUME_BLOCK_FACES]]
+        signed[start:start + len(tri)] = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])) / 6.0
+    return signed
 
 
 def _clean(mesh: trimesh.Trimesh, p: dict) -> trimesh.Trimesh:
     """Drop debris, close holes, make winding consistent and outward."""
-    mesh.update_faces(mesh.nondegenerate_faces())
-    mesh.remove_unreferenced_vertices()
+    with _released(mesh):
+        mesh.update_faces(mesh.nondegenerate_faces())
+        mesh.remove_unreferenced_vertices()
     if len(mesh.faces) == 0:
         return mesh
     n_parts, part = _face_components(np.asarray(mesh.faces))
     if n_parts > 1:
         # components kept in place (no submeshes): their faces stay in order
-        sizes = _component_volumes(mesh, part, n_parts)
+        sizes = np.abs(np.bincount(part, weights=_signed_volumes(mesh), minlength=n_parts))  # enclosed volumes
         keep = sizes >= max(float(p["min_component_mm3"]), float(p["keep_fraction"]) * sizes.max())
-        mesh.update_faces(keep[part])
-        mesh.remove_unreferenced_vertices()
-    if not mesh.is_watertight:
-        trimesh.repair.fill_holes(mesh)
+        with _released(mesh):
+            mesh.update_faces(keep[part])
+            mesh.remove_unreferenced_vertices()
+    del part
+    with _released(mesh):
+        if not mesh.is_watertight:
+            trimesh.repair.fill_holes(mesh)
     # marching cubes winds every shell (outer surfaces and cavities) the same way round already;
     # repair only if that failed, then make the total enclosed volume positive (normals outward)
-    if not mesh.is_winding_consistent:
-        trimesh.repair.fix_winding(mesh)
-    if mesh.volume < 0:
+    with _released(mesh):
+        if not mesh.is_winding_consistent:
+            trimesh.repair.fix_winding(mesh)
+    if _signed_volumes(mesh).sum() < 0:
         mesh.invert()
     return mesh
 
@@ -413,10 +450,7 @@ def build_meshes(labels: np.ndarray, instances: np.ndarray, volume: Volume, para
             gc.collect()
         if mesh is None or len(mesh.faces) == 0:
             continue
-        reports[name] = mesh_report(mesh)
-        # the report's derived arrays (edges, adjacency, triangles) stay in trimesh's cache at
-        # several times the mesh's own size; only vertices and faces are kept
-        mesh._cache.clear()
+        reports[name] = mesh_report(mesh)  # which leaves only the vertices and faces cached
         meshes[name] = mesh
         done[key] = name
     p_out = dict(p, structures=list(p["structures"]), reports=reports, noise_sigma=sigma)
