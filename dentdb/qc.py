@@ -18,6 +18,9 @@ The checks are anatomical and physical, not tuned to one scanner:
 * enamel is a cap on one end of each tooth (the crown), not spread along it;
 * one pulp chamber per tooth: two chamber-sized pulp pieces side by side in the crown half of one
   instance are two teeth merged at their contact (or a fused tooth, a rare anomaly): warn;
+* no tooth-wide space between neighbouring teeth in bone (a jaw, or a block cut from one): in an
+  arch crowns touch or stand a narrow diastema apart, so a space of ``MIN_MISSING_TOOTH_GAP_MM``
+  between neighbours holds a missing tooth (extracted, or lost in segmentation): warn;
 * bone present where the specimen kind has bone (bone block, jaw), and around each root: beyond
   the PDL and the lamina dura (0.6-1.5 mm from the root half) lies bone, not wax or soft tissue;
 * a tooth without pulp warns (unresolved at the voxel size, or misnamed);
@@ -32,6 +35,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
+from scipy.sparse.csgraph import minimum_spanning_tree
+from scipy.spatial import cKDTree
 
 from . import labels as L
 
@@ -73,6 +78,12 @@ KINDS_WITH_BONE = ("bone_block", "jaw")
 KINDS_WITHOUT_TEETH = ("head_ct",)
 KINDS_WITH_ARCH = ("jaw",)
 MIN_TEETH_IN_ARCH = 4  # fail below: the fewest teeth of an arch
+#: Neighbouring crowns of an arch touch at their contact points; a space (diastema) over 2 mm is
+#: uncommon. The space a missing tooth leaves is its crown's width, at least 5.0 mm (a mandibular
+#: central incisor, mesiodistally, after Wheeler's tables), narrowed where rotated or displaced
+#: neighbours reach into it (10 degrees of rotation of a 6 mm deep incisor crown: 0.5 mm a side):
+#: above 3 mm, the limit taken.
+MIN_MISSING_TOOTH_GAP_MM = 3.0
 
 
 @dataclass
@@ -146,6 +157,8 @@ def check_segmentation(
     _check_tooth_count(report, teeth, specimen_kind, expected_tooth_types)
     for tooth in teeth:
         _check_tooth(report, tooth, labels, instances, geometry, specimen_kind in KINDS_WITH_BONE)
+    if specimen_kind in KINDS_WITH_BONE:  # teeth in bone stand in a row along the alveolar process
+        _check_arch_gaps(report, instances, teeth, geometry)
     _check_bone(report, labels, specimen_kind)
     if segmentation is not None:
         _check_class_shares(report, labels, segmentation)
@@ -181,6 +194,45 @@ def _check_tooth_count(report: QualityReport, teeth: list, kind: str | None, exp
         report.add("fail", f"{found} found in a {kind} (an arch holds at least {MIN_TEETH_IN_ARCH})")
     if expected is not None and len(expected) != n:
         report.add("warn", f"{n} teeth found, the manifest lists {len(expected)}")
+
+
+def _check_arch_gaps(report: QualityReport, instances: np.ndarray, teeth: list, geometry) -> None:
+    """Neighbours along the arch are the edges of the minimum spanning tree of the tooth centres (an
+    arch's teeth form a chain); the gap between two neighbours is the shortest distance between
+    their surfaces. A space of ``MIN_MISSING_TOOTH_GAP_MM`` or more holds a missing tooth."""
+    low = ANY_TOOTH_MM3[0]  # debris and slivers cut by the field of view are no neighbours
+    whole = [t for t in teeth if np.sum(instances[_box(t)] == t["index"]) * geometry.voxel_volume >= low]
+    if len(whole) < 2:
+        return
+    spacing_kji = np.asarray(geometry.spacing[::-1])
+    surfaces, centres = [], []
+    for tooth in whole:
+        box = _box(tooth)
+        mine = instances[box] == tooth["index"]
+        offset = np.array([b.start for b in box])
+        centres.append((np.argwhere(mine).mean(0) + offset) * spacing_kji)
+        surface = mine & ~ndimage.binary_erosion(mine)
+        surfaces.append((np.argwhere(surface) + offset) * spacing_kji)
+    centres = np.asarray(centres)
+    between = np.linalg.norm(centres[:, None] - centres[None], axis=-1)
+    chain = minimum_spanning_tree(between).tocoo()
+    gaps = []
+    for a, b in zip(chain.row, chain.col):
+        gap = float(cKDTree(surfaces[a]).query(surfaces[b], k=1)[0].min())
+        gaps.append(gap)
+        if gap >= MIN_MISSING_TOOTH_GAP_MM:
+            first, second = sorted((whole[a]["index"], whole[b]["index"]))
+            report.add(
+                "warn",
+                f"a {gap:.1f} mm space between neighbouring teeth {first} and {second} (in an arch "
+                "crowns touch, a diastema is rarely over 2 mm): a missing tooth, extracted or lost in "
+                "segmentation?",
+            )
+    report.measures["largest_arch_gap_mm"] = round(max(gaps), 2)
+
+
+def _box(tooth: dict) -> tuple:
+    return tuple(slice(lo, hi) for lo, hi in tooth["bbox"])
 
 
 def _tooth_crop(tooth: dict, labels: np.ndarray, instances: np.ndarray):

@@ -164,3 +164,17 @@ def test_two_teeth_in_one_instance_warn_by_their_pulp_chambers():
     # the chambers lie about one incisor crown width (5.4 mm mean) apart
     assert 4.0 < report.measures["teeth"][0]["pulp_chambers_apart_mm"] < 7.0
     assert any("2 pulp chambers" in r and "two teeth merged" in r for r in report.reasons), report.reasons
+
+
+def test_a_tooth_lost_from_the_row_leaves_a_space_that_warns():
+    """A tooth lost in segmentation (named bone) leaves its neighbours a crown width apart; in the
+    truth they stand 0.3-1.1 mm apart."""
+    sp = bone_block()
+    assert checked(sp.labels).measures["largest_arch_gap_mm"] < 1.5
+    lost = np.where(sp.instances == 2, L.TRABECULAR_BONE, sp.labels).astype(np.uint8)
+    report = checked(lost)
+    assert report.measures["n_teeth"] == 2
+    # the lost tooth is a premolar, 7.0 mm wide mesiodistally (mean)
+    assert report.measures["largest_arch_gap_mm"] > 5.0
+    assert report.verdict == "warn", report.reasons
+    assert any("space between neighbouring teeth 1 and 2" in r for r in report.reasons), report.reasons
