@@ -134,12 +134,13 @@ def _instances(comp, labels, components, spacing_kji, h_mm, sigma, vox_mm3, min_
     instances = np.zeros(comp.shape, np.uint16)
     next_id = 1
     for ci, sl in components:
-        mask = comp[sl] == ci
         pad = 2
-        # the crops as temporaries: _split_component frees them when it is done with them
-        parts, n = _split_component(np.pad(mask, pad), np.pad(labels[sl], pad) if use_cores else None,
+        padded = np.pad(comp[sl] == ci, pad)
+        # the label crop as a temporary: _split_component frees it once it has the cores and pulp
+        parts, n = _split_component(padded, np.pad(labels[sl], pad) if use_cores else None,
                                     spacing_kji, h_mm, sigma, 0.3 * min_mm3 / vox_mm3)
-        parts = parts[pad:-pad, pad:-pad, pad:-pad]
+        inner = (slice(pad, -pad),) * 3
+        parts, mask = parts[inner], padded[inner]  # views: no unpadded copy of the mask alongside
         view = instances[sl]
         for part in range(1, n + 1):
             sel = (parts == part) & mask
@@ -162,6 +163,11 @@ def _label26(mask: np.ndarray) -> tuple[np.ndarray, int]:
         return ndimage.label(mask, structure=structure, output=np.uint16)
     except RuntimeError:  # more than 65535 components (noise specks): scipy's int32 map
         return ndimage.label(mask, structure=structure)
+
+
+def _components(tooth: np.ndarray) -> np.ndarray:
+    """The component map of the tooth voxels (:func:`_label26`)."""
+    return _label26(tooth)[0]
 
 
 def _long_axis(points_lps: np.ndarray, crown_lps: np.ndarray | None) -> np.ndarray:
@@ -205,7 +211,7 @@ def split_teeth(labels: np.ndarray, volume: Volume, params: dict | None = None):
     _check_inputs(labels, volume)
     spacing_kji = np.asarray(volume.spacing[::-1])
     vox_mm3 = volume.voxel_volume
-    comp = _label26(np.isin(labels, L.TOOTH_CLASSES + (L.METAL,)))[0]  # a filling or bracket belongs to its tooth
+    comp = _components(np.isin(labels, L.TOOTH_CLASSES + (L.METAL,)))  # a filling or bracket belongs to its tooth
     components = [(ci, sl) for ci, sl in enumerate(ndimage.find_objects(comp), start=1)
                   if sl is not None and np.sum(comp[sl] == ci) * vox_mm3 >= p["min_tooth_mm3"]]
     # with the manifest's tooth count, lower the saddle depth until broad contacts split too
