@@ -83,21 +83,23 @@ def class_means_from_labels(labels: np.ndarray, array: np.ndarray) -> tuple[np.n
     return means, float(np.median(sigmas))
 
 
+#: Band voxels handled at a time by :func:`_band_partners` and :func:`fraction_field` (their per
+#: voxel float64 temporaries then stay a few tens of MB, whatever the surface).
+BAND_BLOCK_VOXELS = 1 << 19
+
+
 def _band_partners(mask: np.ndarray, band_voxels: int):
     """Voxels within ``band_voxels`` of the other side of ``mask``'s boundary, the nearest voxel
-    across (``across``) and that one's nearest voxel back on the first side (``back``), as index
-    tuples; distances Euclidean in voxels (those of ``ndimage.distance_transform_edt``).
+    across (``across``) and that one's nearest voxel back on the first side (``back``), as int32
+    index tuples; distances Euclidean in voxels (those of ``ndimage.distance_transform_edt``).
 
     The nearest voxel of a side to a voxel off it always has a face neighbour off that side, so
     k-d trees of the two sides' boundary voxels find them: memory grows with the surface.
     """
     cube = ndimage.generate_binary_structure(3, 3)
     cross = ndimage.generate_binary_structure(3, 1)
-    # candidates: within band_voxels of the other side along every axis (a superset of the band)
-    candidates = [mask & ~ndimage.binary_erosion(mask, cube, iterations=band_voxels, border_value=1),
-                  ~mask & ~ndimage.binary_erosion(~mask, cube, iterations=band_voxels, border_value=1)]
-    sides = [np.argwhere(mask & ndimage.binary_dilation(~mask, cross)),
-             np.argwhere(~mask & ndimage.binary_dilation(mask, cross))]
+    sides = [np.argwhere(mask & ndimage.binary_dilation(~mask, cross)).astype(np.int32),
+             np.argwhere(~mask & ndimage.binary_dilation(mask, cross)).astype(np.int32)]
     trees = [cKDTree(points) for points in sides]
 
     def nearest(points: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray]:
@@ -109,13 +111,19 @@ def _band_partners(mask: np.ndarray, band_voxels: int):
 
     parts = []
     for own in (0, 1):
-        points = np.argwhere(candidates[own])
-        across, found = nearest(points, 1 - own)
-        # exact integer distances decide the band's edge (voxels at sqrt(5) > 2 are out)
-        keep = found & (((across - points) ** 2).sum(axis=1) <= band_voxels ** 2)
-        points, across = points[keep], across[keep]
-        # the way back is never longer than the way across: always found
-        parts.append((points, across, nearest(across, own)[0]))
+        # candidates: within band_voxels of the other side along every axis (a superset of the band)
+        own_side = mask if own == 0 else ~mask
+        candidates = np.argwhere(own_side & ~ndimage.binary_erosion(own_side, cube, iterations=band_voxels,
+                                                                      border_value=1)).astype(np.int32)
+        del own_side
+        for start in range(0, len(candidates), BAND_BLOCK_VOXELS):
+            points = candidates[start:start + BAND_BLOCK_VOXELS]
+            across, found = nearest(points, 1 - own)
+            # exact integer distances decide the band's edge (voxels at sqrt(5) > 2 are out)
+            keep = found & (((across - points) ** 2).sum(axis=1) <= band_voxels ** 2)
+            points, across = points[keep], across[keep]
+            # the way back is never longer than the way across: always found
+            parts.append((points, across, nearest(across, own)[0]))
     return tuple(tuple(np.concatenate([part[i] for part in parts]).T) for i in range(3))
 
 
@@ -139,89 +147,112 @@ def fraction_field(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, mean
     field = mask.astype(np.float32)
     if band_voxels < 1 or mask.all() or not mask.any():
         return field
-    b, across, back = _band_partners(mask, band_voxels)
-    # the two tissues of the mix: the voxel's own, and that across the nearest boundary. A voxel
-    # is a two-tissue mix only if its own tissue is also the one that borders the mask there
-    # (pulp | thin dentine | air: the air voxel is no pulp-air mix).
-    inside = mask[b]
-    own_label = labels[b]
-    consistent = own_label == labels[back]
-    mu_own, mu_across = means[own_label], means[labels[across]]
-    mu_in = np.where(inside, mu_own, mu_across)
-    mu_out = np.where(inside, mu_across, mu_own)
-    y = array[b]
-    contrast = mu_in - mu_out
+    band, across_all, back_all = _band_partners(mask, band_voxels)
     tol = 3.0 * noise_sigma
-    usable = (consistent & np.isfinite(contrast) & (np.abs(contrast) > min_contrast_sigma * noise_sigma)
-              & (y >= np.minimum(mu_in, mu_out) - tol) & (y <= np.maximum(mu_in, mu_out) + tol))
-    frac = (y - mu_out) / np.where(usable, contrast, 1.0)
-    # keep the surface on the labels' side of every voxel centre: a canal thinner than the blur
-    # never reaches half intensity, yet the segmentation found it
-    frac = np.where(inside, np.clip(frac, 0.5 + label_margin, 1.0), np.clip(frac, 0.0, 0.5 - label_margin))
-    field[b] = np.where(usable, frac, field[b])
+    for start in range(0, len(band[0]), BAND_BLOCK_VOXELS):  # each band voxel is written once
+        block = slice(start, start + BAND_BLOCK_VOXELS)
+        b, across, back = (tuple(axis[block] for axis in index) for index in (band, across_all, back_all))
+        # the two tissues of the mix: the voxel's own, and that across the nearest boundary. A voxel
+        # is a two-tissue mix only if its own tissue is also the one that borders the mask there
+        # (pulp | thin dentine | air: the air voxel is no pulp-air mix).
+        inside = mask[b]
+        own_label = labels[b]
+        consistent = own_label == labels[back]
+        mu_own, mu_across = means[own_label], means[labels[across]]
+        mu_in = np.where(inside, mu_own, mu_across)
+        mu_out = np.where(inside, mu_across, mu_own)
+        y = array[b]
+        contrast = mu_in - mu_out
+        usable = (consistent & np.isfinite(contrast) & (np.abs(contrast) > min_contrast_sigma * noise_sigma)
+                  & (y >= np.minimum(mu_in, mu_out) - tol) & (y <= np.maximum(mu_in, mu_out) + tol))
+        frac = (y - mu_out) / np.where(usable, contrast, 1.0)
+        # keep the surface on the labels' side of every voxel centre: a canal thinner than the blur
+        # never reaches half intensity, yet the segmentation found it
+        frac = np.where(inside, np.clip(frac, 0.5 + label_margin, 1.0), np.clip(frac, 0.0, 0.5 - label_margin))
+        field[b] = np.where(usable, frac, field[b])
     return field
 
 
-def _fans_per_vertex(mesh: trimesh.Trimesh) -> np.ndarray:
-    """Number of separate face fans around each vertex (1 everywhere on a manifold surface)."""
-    faces = np.asarray(mesh.faces)
-    n_faces = len(faces)
-    adj = np.asarray(mesh.face_adjacency)
-    shared = np.asarray(mesh.face_adjacency_edges)
-    rows, cols = [], []
-    for side in (0, 1):  # each shared-edge vertex links the two faces' corners at that vertex
-        v = shared[:, side]
-        corner_f = np.argmax(faces[adj[:, 0]] == v[:, None], axis=1)
-        corner_g = np.argmax(faces[adj[:, 1]] == v[:, None], axis=1)
-        rows.append(adj[:, 0] * 3 + corner_f)
-        cols.append(adj[:, 1] * 3 + corner_g)
-    rows, cols = np.concatenate(rows), np.concatenate(cols)
-    graph = sparse.coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(3 * n_faces, 3 * n_faces))
-    _, comp = csgraph.connected_components(graph, directed=False)
+def _edge_runs(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The faces' edges grouped by the vertex pair they join, from one sort of int64 keys.
+
+    Edge slot ``3 f + c`` of face ``f`` runs from its corner ``c`` to corner ``c + 1`` (mod 3).
+    Returns the slots in key order (stable: slots of one edge in ascending order), where each run of
+    equal edges starts in that order, and each run's length (the faces using that edge).
+    """
+    n_vertices = int(faces.max()) + 1
+    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    keys = edges[:, 0].astype(np.int64) * n_vertices + edges[:, 1]
+    del edges
+    order = np.argsort(keys, kind="stable")
+    keys = keys[order]
+    starts = np.flatnonzero(np.concatenate([[True], keys[1:] != keys[:-1]]))
+    return order, starts, np.diff(np.append(starts, len(keys)))
+
+
+def _next_corner(slot: np.ndarray) -> np.ndarray:
+    """The slot (corner) after ``slot`` in its face: an edge slot's end vertex is there."""
+    return slot - slot % 3 + (slot % 3 + 1) % 3
+
+
+def _fans_per_vertex(faces: np.ndarray, n_vertices: int, first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """Number of separate face fans around each vertex (1 everywhere on a manifold surface).
+
+    ``first`` and ``second`` are the two edge slots of every edge that exactly two faces share.
+    Across such an edge the two faces' corners at each of its vertices belong to one fan; the
+    fans are the connected components of the corners so linked.
+    """
+    flat = faces.reshape(-1)
+    first_end, second_end = _next_corner(first), _next_corner(second)
+    # corner of the second face at the first slot's start vertex, and at its end vertex
+    at_start = np.where(flat[second] == flat[first], second, second_end)
+    at_end = np.where(flat[second] == flat[first_end], second, second_end)
+    n_corners = len(flat)
+    graph = sparse.coo_matrix((np.ones(2 * len(first), np.int8),
+                               (np.concatenate([first, first_end]), np.concatenate([at_start, at_end]))),
+                              shape=(n_corners, n_corners))
+    _, fan = csgraph.connected_components(graph, directed=False)
     # distinct (vertex, fan) pairs, as one int64 key each (np.unique on rows is far slower)
-    keys = np.unique(faces.reshape(-1).astype(np.int64) * (3 * n_faces) + comp)
-    return np.bincount(keys // (3 * n_faces), minlength=len(mesh.vertices))
+    keys = np.unique(flat.astype(np.int64) * n_corners + fan)
+    return np.bincount(keys // n_corners, minlength=n_vertices)
 
 
 def mesh_report(mesh: trimesh.Trimesh) -> dict:
     """Checked (not assumed) topology and size of a mesh.
 
-    Returns watertight (every edge in exactly two faces, winding consistent), winding_consistent,
+    Returns watertight (every edge in exactly two faces), winding_consistent (the two faces of
+    every edge shared by two run along it in opposite directions),
     edge_manifold (no edge in more than two faces), vertex_manifold (the faces round every
-    vertex form one fan), euler_number, n_components, volume (mm^3), area (mm^2), n_vertices,
-    n_faces. Each check's derived arrays are released before the next (:func:`_released`).
+    vertex form one fan), euler_number (referenced vertices - edges + faces), n_components,
+    volume (mm^3), area (mm^2), n_vertices, n_faces. From one sort of the edges
+    (:func:`_edge_runs`) and blocks of faces: no adjacency arrays cached on the mesh.
     """
-    n_faces = len(mesh.faces)
+    faces = np.asarray(mesh.faces)
+    n_faces, n_vertices = len(faces), len(mesh.vertices)
     if n_faces == 0:
         return {"watertight": False, "winding_consistent": False, "edge_manifold": False,
                 "vertex_manifold": False, "euler_number": 0, "n_components": 0, "volume": 0.0,
-                "area": 0.0, "n_vertices": int(len(mesh.vertices)), "n_faces": 0}
-    edges = np.sort(np.asarray(mesh.edges), axis=1).astype(np.int64)
-    edge_manifold = bool(np.all(np.unique(edges[:, 0] * len(mesh.vertices) + edges[:, 1],
-                                          return_counts=True)[1] <= 2))
-    del edges
-    with _released(mesh):
-        fans = _fans_per_vertex(mesh)
-    used = np.zeros(len(mesh.vertices), bool)
-    used[np.asarray(mesh.faces).reshape(-1)] = True
-    vertex_manifold = bool(np.all(fans[used] == 1))
-    del fans, used
-    with _released(mesh):
-        watertight, winding_consistent = bool(mesh.is_watertight), bool(mesh.is_winding_consistent)
-    with _released(mesh):
-        euler_number = int(mesh.euler_number)
-    with _released(mesh):
-        volume, area = float(mesh.volume), float(mesh.area)
+                "area": 0.0, "n_vertices": int(n_vertices), "n_faces": 0}
+    order, starts, uses = _edge_runs(faces)
+    paired = starts[uses == 2]
+    first, second = order[paired], order[paired + 1]
+    del order, paired
+    flat = faces.reshape(-1)
+    winding_consistent = bool(np.all(flat[_next_corner(first)] == flat[second]))
+    used = np.zeros(n_vertices, bool)
+    used[flat] = True
+    fans = _fans_per_vertex(faces, n_vertices, first, second)
+    volumes, areas = _face_measures(mesh)
     return {
-        "watertight": watertight,
+        "watertight": bool(np.all(uses == 2)),
         "winding_consistent": winding_consistent,
-        "edge_manifold": edge_manifold,
-        "vertex_manifold": vertex_manifold,
-        "euler_number": euler_number,
-        "n_components": _face_components(np.asarray(mesh.faces))[0],
-        "volume": volume,
-        "area": area,
-        "n_vertices": int(len(mesh.vertices)),
+        "edge_manifold": bool(np.all(uses <= 2)),
+        "vertex_manifold": bool(np.all(fans[used] == 1)),
+        "euler_number": int(used.sum()) - len(starts) + n_faces,
+        "n_components": _face_components(faces)[0],
+        "volume": float(volumes.sum()),
+        "area": float(areas.sum()),
+        "n_vertices": int(n_vertices),
         "n_faces": int(n_faces),
     }
 
@@ -240,41 +271,35 @@ def _released(mesh: trimesh.Trimesh):
 
 def _face_components(faces: np.ndarray) -> tuple[int, np.ndarray]:
     """Connected components of faces joined across edges that exactly two faces share (trimesh's
-    ``face_adjacency``), from sorted edge keys: no face-adjacency arrays or submeshes.
+    ``face_adjacency``), from sorted edge keys (:func:`_edge_runs`): no adjacency arrays or
+    submeshes.
 
     Returns the number of components and the component of every face, numbered in the order of
     each component's first face.
     """
-    n_faces = len(faces)
-    n_vertices = int(faces.max()) + 1
-    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    keys = edges[:, 0].astype(np.int64) * n_vertices + edges[:, 1]
-    del edges
-    order = np.argsort(keys, kind="stable")  # edge slot 3 f + c of face f
-    keys = keys[order]
-    starts = np.flatnonzero(np.concatenate([[True], keys[1:] != keys[:-1]]))
-    uses = np.diff(np.append(starts, len(keys)))
-    del keys
-    shared = starts[uses == 2]  # an edge of exactly two faces joins them
-    graph = sparse.coo_matrix((np.ones(len(shared), np.int8), (order[shared] // 3, order[shared + 1] // 3)),
-                              shape=(n_faces, n_faces))
+    order, starts, uses = _edge_runs(faces)
+    paired = starts[uses == 2]  # an edge of exactly two faces joins them
+    graph = sparse.coo_matrix((np.ones(len(paired), np.int8), (order[paired] // 3, order[paired + 1] // 3)),
+                              shape=(len(faces), len(faces)))
     # scipy numbers components in the order of their lowest node: here, their first face
     return csgraph.connected_components(graph, directed=False)
 
 
-#: Faces per block of the signed-volume sums: a triangle's corners as float64 are 72 bytes a face.
-VOLUME_BLOCK_FACES = 1 << 18
+#: Faces per block of the volume and area sums: a triangle's corners as float64 are 72 bytes a face.
+MEASURE_BLOCK_FACES = 1 << 18
 
 
-def _signed_volumes(mesh: trimesh.Trimesh) -> np.ndarray:
-    """Signed volume (mm^3) of the tetrahedron of every face with the origin, in blocks of faces
-    (the divergence theorem: their sum over a closed surface is the volume it encloses)."""
+def _face_measures(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
+    """Per face: the signed volume (mm^3) of its tetrahedron with the origin (their sum over a closed
+    surface is the volume it encloses: the divergence theorem) and its area (mm^2), in blocks."""
     vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    signed = np.empty(len(faces))
-    for start in range(0, len(faces), VOLUME_BLOCK_FACES):
-        tri = vertices[faces[start:start + VOLUME_BLOCK_FACES]]
-        signed[start:start + len(tri)] = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])) / 6.0
-    return signed
+    volumes, areas = np.empty(len(faces)), np.empty(len(faces))
+    for start in range(0, len(faces), MEASURE_BLOCK_FACES):
+        tri = vertices[faces[start:start + MEASURE_BLOCK_FACES]]
+        block = slice(start, start + len(tri))
+        volumes[block] = np.einsum("ij,ij->i", tri[:, 0], np.cross(tri[:, 1], tri[:, 2])) / 6.0
+        areas[block] = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    return volumes, areas
 
 
 def _clean(mesh: trimesh.Trimesh, p: dict) -> trimesh.Trimesh:
@@ -287,7 +312,7 @@ def _clean(mesh: trimesh.Trimesh, p: dict) -> trimesh.Trimesh:
     n_parts, part = _face_components(np.asarray(mesh.faces))
     if n_parts > 1:
         # components kept in place (no submeshes): their faces stay in order
-        sizes = np.abs(np.bincount(part, weights=_signed_volumes(mesh), minlength=n_parts))  # enclosed volumes
+        sizes = np.abs(np.bincount(part, weights=_face_measures(mesh)[0], minlength=n_parts))  # enclosed volumes
         keep = sizes >= max(float(p["min_component_mm3"]), float(p["keep_fraction"]) * sizes.max())
         with _released(mesh):
             mesh.update_faces(keep[part])
@@ -301,7 +326,7 @@ def _clean(mesh: trimesh.Trimesh, p: dict) -> trimesh.Trimesh:
     with _released(mesh):
         if not mesh.is_winding_consistent:
             trimesh.repair.fix_winding(mesh)
-    if _signed_volumes(mesh).sum() < 0:
+    if _face_measures(mesh)[0].sum() < 0:
         mesh.invert()
     return mesh
 
@@ -325,6 +350,7 @@ def _surface(mask: np.ndarray, offset_kji: np.ndarray, crop_labels, crop_array, 
         keep = sizes >= max(min_voxels, float(p["keep_fraction"]) * sizes[1:].max())
         keep[0] = False
         mask = keep[pieces]
+    del pieces
     if p["subvoxel"]:
         field = fraction_field(mask, crop_labels, crop_array, means, sigma,
                                int(p["band_voxels"]), float(p["min_contrast_sigma"]),
@@ -341,15 +367,18 @@ def _surface(mask: np.ndarray, offset_kji: np.ndarray, crop_labels, crop_array, 
     if field.max() <= 0.5:
         return None
     verts, faces, _, _ = marching_cubes(field, level=0.5, allow_degenerate=False)
-    kji = verts - 1.0 + offset_kji
-    lps = volume.index_to_lps(kji[:, ::-1])
+    del field, mask  # a structure's are volume-sized: gone before the mesh is cleaned
+    lps = volume.index_to_lps((verts - 1.0 + offset_kji)[:, ::-1])
+    del verts
     mesh = trimesh.Trimesh(lps, faces, process=True)
+    del lps, faces
     mesh = _clean(mesh, p)
     if len(mesh.faces) == 0:  # only degenerate slivers: no surface to mesh (nor to smooth)
         return None
     if p["taubin_iterations"]:
-        trimesh.smoothing.filter_taubin(mesh, lamb=float(p["taubin_lambda"]), nu=float(p["taubin_nu"]),
-                                        iterations=int(p["taubin_iterations"]))
+        with _released(mesh):  # its Laplacian and vertex adjacency
+            trimesh.smoothing.filter_taubin(mesh, lamb=float(p["taubin_lambda"]), nu=float(p["taubin_nu"]),
+                                            iterations=int(p["taubin_iterations"]))
     if p["target_faces"] and len(mesh.faces) > int(p["target_faces"]):
         mesh = _clean(decimate_mesh(mesh, int(p["target_faces"])), p)
     return mesh
