@@ -33,9 +33,13 @@ The next ``--n-test`` teeth, which no prior saw, are imaged:
 
 The error is the RMS distance from the reconstructed surface's points to the true tooth mesh after
 rigid ICP registration (``shapemodel.align.rigid_register``), over the points at or above the crown
-level of the tooth frame. The reconstructed surface is the one each method puts in front of the camera
-(``mesh_camera``), moved by the TRUE pose into the tooth's own frame for the ICP: a pose the solver got
-wrong costs exactly what it costs that surface. Time is wall time per
+level of the tooth frame. The registration is the better of two ICP starts (the row's
+``registration_start``): the surface each method puts in front of the camera (``mesh_camera``) moved
+by the TRUE pose into the tooth's frame, and, for DD and AAA, the surface in the prior's frame
+(``mesh_tooth``) moved there as the held-out tooth was moved into the prior's frame. Either start
+alone would let a rigid misplacement decide the error: a surface a few mm off along the optical axis
+(a wrong working distance) is beyond ICP's reach from the first, a held-out tooth registered into
+the prior's frame a quarter turn off puts the second a quarter turn off. Time is wall time per
 tooth and method, pose estimation included. A second block gives the perturbed column's min /
 median / max over the held-out teeth and, for DD and AAA, how many poses were turned more than
 ``WRONG_TURN_DEG`` from the truth and how many results the solver flagged as ambiguous
@@ -200,19 +204,29 @@ def pipeline_priors(tooth_type, n_train, seed, min_height, folder):
     return priors["pca"], priors["2dpca"], reference, info
 
 
-def surface_error(points_mesh, truth, min_height, init):
-    """RMS (mm) from the reconstruction's points to the true mesh after rigid ICP, crown points only; None
-    when no point lies at or above the crown level (a surface ICP moved wholly below it)."""
+def surface_error(placements, truth, min_height):
+    """RMS (mm) from the reconstruction's points to the true mesh after rigid ICP, crown points only, the
+    placement the best registration started from, and the RMS from every start; the best is (None, None)
+    when no point lies at or above the crown level from any start (a surface ICP moved wholly below it).
+
+    ``placements`` maps a name to the reconstructed surface placed in the tooth's frame one way; each is
+    the same surface moved rigidly, and the registration is the best ICP over those starts (ICP from one
+    start alone misses a surface placed a few mm off, or a quarter turn off, by a pose the error should
+    not judge: the table is the shape's error after rigid registration).
+    """
     from shapemodel.align import rigid_register
     from shapemodel.distances import MeshQuery
 
-    registration = rigid_register(points_mesh, truth, init=init, max_iterations=30)
-    points = np.asarray(points_mesh.vertices) @ registration.transform[:3, :3].T + registration.transform[:3, 3]
-    points = points[points[:, 2] >= min_height]
-    if not len(points):
-        return None
-    distances = MeshQuery(truth).distance(points)
-    return float(np.sqrt(np.mean(distances**2)))
+    query = MeshQuery(truth)
+    by_start = {}
+    for name, mesh in placements.items():
+        registration = rigid_register(mesh, truth, init="identity", max_iterations=30)
+        points = np.asarray(mesh.vertices) @ registration.transform[:3, :3].T + registration.transform[:3, 3]
+        points = points[points[:, 2] >= min_height]
+        by_start[name] = float(np.sqrt(np.mean(query.distance(points) ** 2))) if len(points) else None
+    found = {name: rms for name, rms in by_start.items() if rms is not None}
+    best = min(found, key=found.get) if found else None
+    return (found[best] if best else None), best, by_start
 
 
 def in_plane_error(found, true) -> float:
@@ -290,13 +304,16 @@ def bench_type(label, tooth_type, n_train, n_test, seed, priors="direct", cache=
                     print(f"{label}: {condition} {method} refused: {exc}", file=sys.stderr, flush=True)
                     continue
                 seconds = time.perf_counter() - started
-                # the surface the solver puts in front of the camera, moved by the TRUE pose into the tooth's
-                # own frame (where the crown level is): a wrong pose costs what it costs that surface, and the
-                # held-out tooth's registration into the prior's frame plays no part in the error
-                mesh = transform_mesh(trimesh.Trimesh(pose.apply_inverse(result.mesh_camera.vertices),
-                                                      result.mesh_camera.faces, process=False), back)
-                row = {"type": label, "condition": condition, "method": method,
-                       "rms_mm": surface_error(mesh, truth, min_height, "identity"), "seconds": seconds}
+                # into the tooth's own frame (where the crown level is): the surface the solver puts in front
+                # of the camera moved by the TRUE pose and, with a prior, its surface in the prior's frame
+                # (placed by the solver's own pose)
+                placements = {"true pose": transform_mesh(trimesh.Trimesh(
+                    pose.apply_inverse(result.mesh_camera.vertices), result.mesh_camera.faces, process=False), back)}
+                if method != "b":
+                    placements["solver pose"] = transform_mesh(result.mesh_tooth, back)
+                rms, start, by_start = surface_error(placements, truth, min_height)
+                row = {"type": label, "condition": condition, "method": method, "rms_mm": rms,
+                       "registration_start": start, "rms_mm_by_start": by_start, "seconds": seconds}
                 if row["rms_mm"] is None:  # counted and reported like a refusal, not averaged
                     row["refused"] = "no reconstructed point at or above the crown level after ICP"
                 if method != "b":
