@@ -39,6 +39,7 @@ from scipy.sparse.csgraph import minimum_spanning_tree
 from scipy.spatial import cKDTree
 
 from . import labels as L
+from .teeth import crown_half, pulp_chambers
 
 __all__ = ["QualityReport", "check_segmentation", "TOOTH_VOLUME_MM3", "VERDICTS"]
 
@@ -60,14 +61,6 @@ MIN_BONE_SHARE = 0.01  # of the non-background volume, for kinds that have bone
 MIN_ROOT_IN_BONE = (0.6, 0.4)  # warn, fail: share of the shell around a root's half that is bone,
 SOCKET_SHELL_MM = (0.6, 1.5)  # for kinds that have bone; the shell lies beyond PDL and lamina dura
 MIN_PULP_SHARE = 0.002  # a tooth with (almost) no pulp: unresolved or misnamed (warn)
-#: A pulp piece counts as a chamber when it lies in the crown half of the tooth (the chamber sits in
-#: the crown's cervical third, the canals in the roots), holds at least 2 mm^3 (the smallest
-#: chamber, a mandibular incisor's, is roughly 1 mm mesiodistally, 2-3 mm labiolingually and a few
-#: mm high; specks below that are noise) and at least 0.3 of the biggest piece (a horn or canal cut
-#: off by partial volume is far smaller than its chamber; the share split_teeth's chamber markers
-#: use).
-MIN_CHAMBER_MM3 = 2.0
-MIN_CHAMBER_SHARE = 0.3
 # classes that segmentation trades by context, not by gray value: their label shares are compared
 # with the mixture weights as one group (dentine/cortical bone by the PDL; pulp and PDL carved out
 # of the dark classes)
@@ -291,9 +284,8 @@ def _check_tooth(
         # heights (mm) along the long axis, in the crop's (k, j, i) index frame
         axis_kji = (geometry.direction.T @ np.asarray(tooth["long_axis"], float))[::-1]
         spacing_kji = np.asarray(geometry.spacing[::-1])
-        heights = (np.argwhere(mine) * spacing_kji) @ axis_kji
         enamel_heights = (enamel * spacing_kji) @ axis_kji
-        crown_cut = 0.5 * (heights.min() + heights.max())
+        crown_cut, crown_up = crown_half(mine, tooth_labels == L.ENAMEL, spacing_kji, axis_kji)
         top = float(np.mean(enamel_heights >= crown_cut))
         share = max(top, 1.0 - top)  # the crown end is whichever end holds the enamel
         measures["enamel_at_crown"] = round(share, 3)
@@ -303,7 +295,7 @@ def _check_tooth(
                 f"{name}: enamel is spread along the tooth ({100 * share:.0f} % at one end; a crown caps one end)",
             )
         _check_pulp_chambers(report, name, measures, pulp, geometry, axis_kji, spacing_kji, crown_cut,
-                             crown_up=top >= 0.5)
+                             crown_up=crown_up)
         if in_bone:
             _check_socket(
                 report,
@@ -316,7 +308,7 @@ def _check_tooth(
                 axis_kji,
                 spacing_kji,
                 crown_cut,
-                crown_up=top >= 0.5,
+                crown_up=crown_up,
             )
     report.measures.setdefault("teeth", []).append({"index": tooth["index"], **measures})
 
@@ -325,22 +317,17 @@ def _check_pulp_chambers(
     report, name, measures, pulp, geometry, axis_kji, spacing_kji, crown_cut, crown_up: bool
 ) -> None:
     """A tooth has one pulp chamber. Two chamber-sized pulp pieces side by side in the crown half
-    of one instance are the chambers of two teeth merged at their contact (their dentine fused by
-    partial volume, so no split found them), or, rarely, a fused tooth (a developmental anomaly):
-    warn, with the pieces' distance across the long axis (about one crown width for two teeth)."""
-    pieces, n = ndimage.label(pulp, structure=np.ones((3, 3, 3)))
-    if n == 0:
-        measures["pulp_chambers"] = 0
-        return
-    sizes_mm3 = np.bincount(pieces.reshape(-1))[1:] * geometry.voxel_volume
-    centres = np.asarray(ndimage.center_of_mass(pulp, pieces, range(1, n + 1))) * spacing_kji
-    heights = centres @ axis_kji
-    in_crown = heights >= crown_cut if crown_up else heights <= crown_cut
-    chamber = in_crown & (sizes_mm3 >= MIN_CHAMBER_MM3) & (sizes_mm3 >= MIN_CHAMBER_SHARE * sizes_mm3.max())
+    of one instance (:func:`dentdb.teeth.pulp_chambers`, the rule by which tooth separation splits
+    such an instance) are the chambers of two teeth merged at their contact that no split found, or,
+    rarely, a fused tooth (a developmental anomaly): warn, with the pieces' distance across the long
+    axis (about one crown width for two teeth)."""
+    _, chamber, centres, sizes_mm3 = pulp_chambers(pulp, spacing_kji, axis_kji, crown_cut, crown_up,
+                                                   geometry.voxel_volume)
     measures["pulp_chambers"] = int(chamber.sum())
     if chamber.sum() < 2:
         return
-    across = centres[chamber] - np.outer(heights[chamber], axis_kji)  # positions across the long axis
+    heights = centres[chamber] @ axis_kji
+    across = centres[chamber] - np.outer(heights, axis_kji)  # positions across the long axis
     apart = max(float(np.linalg.norm(a - b)) for k, a in enumerate(across) for b in across[:k])
     measures["pulp_chambers_apart_mm"] = round(apart, 1)
     volumes = ", ".join(f"{v:.0f}" for v in sorted(sizes_mm3[chamber], reverse=True))

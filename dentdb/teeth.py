@@ -8,7 +8,9 @@ a core fused at a contact (the thin approximal enamel blurs into dentine) is spl
 of its own distance map, whose neck at the contact is thin; failing that, the distance maxima of
 the whole tooth standing at least ``h_maximum_mm`` above the saddle between them (every tooth body
 is a distance maximum, a contact a neck). When the manifest gives the tooth count, the saddle depth
-is lowered (x0.7 steps) until broad contacts split as well.
+is lowered (x0.7 steps) until broad contacts split as well. Last, an instance that still holds two
+pulp chambers in its crown half (:func:`pulp_chambers`: a tooth has one) is split again from them:
+thin incisors in contact fuse into one crown whose distance map has a single maximum.
 """
 from __future__ import annotations
 
@@ -21,7 +23,7 @@ from dentdb.arrays import bincount, euclidean_distance, h_maxima
 from dentdb.params import stage_params
 from dentdb.volume import Volume
 
-__all__ = ["split_teeth", "DEFAULT_PARAMS"]
+__all__ = ["split_teeth", "pulp_chambers", "crown_half", "DEFAULT_PARAMS", "MIN_CHAMBER_MM3", "MIN_CHAMBER_SHARE"]
 
 DEFAULT_PARAMS = {
     "min_tooth_mm3": 5.0,  # components smaller than this are debris, not teeth
@@ -29,12 +31,20 @@ DEFAULT_PARAMS = {
     "smooth_distance_voxels": 1.0,  # Gaussian sigma on the distance map before finding maxima
     "tooth_types": None,  # list of tooth types (manifest): the expected count, assigned in order
     "order_axis": None,  # LPS axis index (0, 1, 2) to order instances by; None -> largest spread
+    "split_at_pulp_chambers": True,  # split again an instance holding two pulp chambers in its crown
 }
 
 #: Saddle depth of the dentine core's maxima as a share of ``h_maximum_mm`` (:func:`_core_maxima`):
 #: the core's neck at a contact is deep but its bodies are thinner than the whole tooth's (measured
 #: on the spent bench jaws, seeds 962000-962029: 26 of 30 counts right at 0.7, 22 at 1.0).
 CORE_H_SHARE = 0.7
+#: A pulp piece counts as a chamber when it lies in the crown half of the tooth (the chamber sits in
+#: the crown's cervical third, the canals in the roots), holds at least 2 mm^3 (the smallest
+#: chamber, a mandibular incisor's, is roughly 1 mm mesiodistally, 2-3 mm labiolingually and a few
+#: mm high; specks below that are noise) and at least 0.3 of the tooth's biggest piece (a horn or
+#: canal cut off by partial volume is far smaller than its chamber).
+MIN_CHAMBER_MM3 = 2.0
+MIN_CHAMBER_SHARE = 0.3
 
 
 def _check_inputs(labels: np.ndarray, volume: Volume) -> None:
@@ -151,6 +161,92 @@ def _instances(comp, labels, components, spacing_kji, h_mm, sigma, vox_mm3, min_
     return instances, next_id
 
 
+def pulp_chambers(pulp: np.ndarray, spacing_kji: np.ndarray, axis_kji: np.ndarray, crown_cut_mm: float,
+                  crown_up: bool, voxel_mm3: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The pulp chambers among the pulp pieces of one tooth (see :data:`MIN_CHAMBER_MM3`).
+
+    Parameters
+    ----------
+    pulp : ndarray of bool
+        The tooth's pulp voxels on a crop (``k, j, i``).
+    spacing_kji : (3,) array
+        Voxel size (mm) along k, j, i.
+    axis_kji : (3,) array
+        Unit long axis in the crop's (k, j, i) mm frame.
+    crown_cut_mm : float
+        Height along `axis_kji` of the boundary between crown and root halves.
+    crown_up : bool
+        Whether the crown half lies above `crown_cut_mm`.
+    voxel_mm3 : float
+
+    Returns
+    -------
+    pieces : ndarray
+        The 26-connected pulp pieces, labelled 1..n.
+    chamber : (n,) bool
+        Which pieces are chambers.
+    centres_mm : (n, 3) ndarray
+        Piece centroids (mm, k j i frame of the crop).
+    sizes_mm3 : (n,) ndarray
+    """
+    pieces, n = _label26(pulp)
+    if n == 0:
+        return pieces, np.zeros(0, bool), np.zeros((0, 3)), np.zeros(0)
+    sizes_mm3 = bincount(pieces, n + 1)[1:] * voxel_mm3
+    centres = np.asarray(ndimage.center_of_mass(pulp, pieces, range(1, n + 1))) * spacing_kji
+    heights = centres @ axis_kji
+    in_crown = heights >= crown_cut_mm if crown_up else heights <= crown_cut_mm
+    chamber = in_crown & (sizes_mm3 >= MIN_CHAMBER_MM3) & (sizes_mm3 >= MIN_CHAMBER_SHARE * sizes_mm3.max())
+    return pieces, chamber, centres, sizes_mm3
+
+
+def crown_half(mine: np.ndarray, enamel: np.ndarray, spacing_kji: np.ndarray, axis_kji: np.ndarray):
+    """(cut height, crown up) of a tooth's crown half: the mid-height of its voxels along the long
+    axis, the crown being whichever end holds most of its enamel."""
+    heights = (np.argwhere(mine) * spacing_kji) @ axis_kji
+    cut = 0.5 * (heights.min() + heights.max())
+    enamel_heights = (np.argwhere(enamel) * spacing_kji) @ axis_kji
+    return cut, bool(np.mean(enamel_heights >= cut) >= 0.5)
+
+
+def _split_at_chambers(instances: np.ndarray, next_id: int, labels: np.ndarray, spacing_kji: np.ndarray,
+                       vox_mm3: float, min_mm3: float) -> tuple[int, int]:
+    """Split again, in place, every instance holding two or more pulp chambers in its crown half
+    (:func:`pulp_chambers`), by a watershed on its distance map from the chambers; a split leaving a
+    part under ``min_mm3`` is not made. Returns the next free id and the number of new instances."""
+    added = 0
+    for k, sl in enumerate(ndimage.find_objects(instances, max_label=next_id - 1), start=1):
+        if sl is None:
+            continue
+        mine = instances[sl] == k
+        tissue = labels[sl]
+        enamel = mine & (tissue == L.ENAMEL)
+        if not enamel.any():
+            continue  # no crown to find the crown half by
+        points = np.argwhere(mine) * spacing_kji
+        axis = _long_axis(points, np.argwhere(enamel) * spacing_kji)
+        del points
+        cut, up = crown_half(mine, enamel, spacing_kji, axis)
+        pieces, chamber, _, _ = pulp_chambers(mine & (tissue == L.PULP), spacing_kji, axis, cut, up, vox_mm3)
+        if chamber.sum() < 2:
+            continue
+        markers = np.zeros(mine.shape, np.uint16)
+        for n, piece in enumerate(np.flatnonzero(chamber) + 1, start=1):
+            markers[pieces == piece] = n
+        dist = euclidean_distance(mine, spacing_kji)
+        np.negative(dist, out=dist)
+        parts = watershed(dist, markers, mask=mine)
+        sizes = bincount(parts, int(chamber.sum()) + 1)[1:] * vox_mm3
+        if sizes.min() < min_mm3:
+            continue
+        view = instances[sl]
+        for part in range(2, len(sizes) + 1):
+            view[parts == part] = next_id
+            next_id += 1
+            added += 1
+    return next_id, added
+
+
 #: Slices renumbered at a time by :func:`split_teeth` (bounds the temporary to a thin slab).
 _REMAP_SLICES = 16
 
@@ -171,7 +267,8 @@ def _components(tooth: np.ndarray) -> np.ndarray:
 
 
 def _long_axis(points_lps: np.ndarray, crown_lps: np.ndarray | None) -> np.ndarray:
-    """Unit principal axis of the points, pointing from the roots to the crown (enamel side)."""
+    """Unit principal axis of the points, pointing from the roots to the crown (enamel side); any
+    Cartesian frame in mm (LPS, or a crop's k, j, i scaled by the spacing)."""
     centred = points_lps - points_lps.mean(0)
     _, _, vt = np.linalg.svd(centred[:: max(1, len(centred) // 200000)], full_matrices=False)
     axis = vt[0]
@@ -204,7 +301,8 @@ def split_teeth(labels: np.ndarray, volume: Volume, params: dict | None = None):
         ``params["tooth_types"]`` when given and its length matches the teeth found, else None).
     params : dict
         The parameters used, defaults included, plus ``h_maximum_mm_used`` (the saddle depth that
-        split the teeth) and ``tooth_count_matches_types``.
+        split the teeth), ``tooth_count_matches_types`` and ``split_at_pulp_chambers_added`` (the
+        instances the pulp-chamber pass added).
     """
     p = stage_params(DEFAULT_PARAMS, params, "split_teeth")
     labels = np.asarray(labels)
@@ -226,6 +324,10 @@ def split_teeth(labels: np.ndarray, volume: Volume, params: dict | None = None):
             break
         use_cores = False  # the dentine cores did not tell the teeth apart: saddles only
         h_tried.append(h_tried[-1] * 0.7)
+    split_at_chambers = 0
+    if p["split_at_pulp_chambers"]:
+        next_id, split_at_chambers = _split_at_chambers(instances, next_id, labels, spacing_kji, vox_mm3,
+                                                        float(p["min_tooth_mm3"]))
 
     # describe, then order the instances along the arch (largest centroid spread) for stable ids
     info = []
@@ -249,7 +351,8 @@ def split_teeth(labels: np.ndarray, volume: Volume, params: dict | None = None):
     remap = np.zeros(next_id, np.uint16)
     teeth = []
     p_out = dict(p, tooth_types=list(types) if types is not None else None, h_maximum_mm_used=h_tried[-1],
-                 tooth_count_matches_types=types_match if types is not None else None)
+                 tooth_count_matches_types=types_match if types is not None else None,
+                 split_at_pulp_chambers_added=split_at_chambers)
     for new, t in enumerate(info, start=1):
         remap[t["old"]] = new
         teeth.append({"index": new, "bbox": t["bbox"], "n_voxels": t["n_voxels"],
