@@ -16,6 +16,7 @@ Prints the time of: the first catalogue build, ``dentdb query`` with a three-ter
 opening one record. Goal: query, info and opening a record each under 1 s.
 
 Usage: python scripts/bench/bench_distributed.py [--specimens 8] [--records 10000] [--skip-ingest]
+       [--keep-catalogue DIR]
 """
 from __future__ import annotations
 
@@ -138,29 +139,42 @@ def cli_time(*args) -> tuple[float, float]:
     return elapsed, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
-def bench_catalogue(n: int) -> None:
+def time_catalogue(db, n: int) -> None:
+    """The three CLI commands and one record's opening on the database folder ``db``."""
     import dentdb
 
+    query = 'gender == "F" and 18 <= age <= 40 and tooth_type == "mandibular_molar"'
+    record_id = sorted(dentdb.open(db).record_ids())[n // 2]
+    t_query = cli_time("query", "--db", str(db), query)
+    t_info = cli_time("info", "--db", str(db))
+    t_record = cli_time("info", "--db", str(db), record_id)
+    start = time.perf_counter()
+    record = dentdb.open(db).record(record_id)
+    _ = record.meta
+    t_open = time.perf_counter() - start
+    print(f"dentdb query (3 terms) {t_query[0]:.2f} s (CPU {t_query[1]:.2f} s) | dentdb info "
+          f"{t_info[0]:.2f} s (CPU {t_info[1]:.2f} s) | dentdb info RECORD {t_record[0]:.2f} s (CPU "
+          f"{t_record[1]:.2f} s) (each a fresh process, imports included) | open one record in Python "
+          f"{t_open * 1000:.0f} ms   (goal: each < 1 s)")
+
+
+def bench_catalogue(n: int, kept: Path | None) -> None:
+    import dentdb
+
+    if kept is not None and (kept / "records").is_dir():
+        print(f"{kept}: the catalogue written by an earlier run ({len(dentdb.open(kept))} records)")
+        dentdb.open(kept).refresh_catalog(write=True)
+        time_catalogue(kept, len(dentdb.open(kept)))
+        return
     with tempfile.TemporaryDirectory() as tmp:
-        db = dentdb.open(Path(tmp) / "db")
+        db = dentdb.open(kept if kept is not None else Path(tmp) / "db")
         start = time.perf_counter()
         write_catalogue(db, n)
         print(f"{n} record files written in {time.perf_counter() - start:.1f} s")
         start = time.perf_counter()
         dentdb.open(db.root).refresh_catalog(write=True)
         print(f"first catalogue build: {time.perf_counter() - start:.2f} s")
-        query = 'gender == "F" and 18 <= age <= 40 and tooth_type == "mandibular_molar"'
-        t_query = cli_time("query", "--db", str(db.root), query)
-        t_info = cli_time("info", "--db", str(db.root))
-        t_record = cli_time("info", "--db", str(db.root), f"{n // 2:016x}")
-        start = time.perf_counter()
-        record = dentdb.open(db.root).record(f"{n // 2:016x}")
-        _ = record.meta
-        t_open = time.perf_counter() - start
-        print(f"dentdb query (3 terms) {t_query[0]:.2f} s (CPU {t_query[1]:.2f} s) | dentdb info "
-              f"{t_info[0]:.2f} s (CPU {t_info[1]:.2f} s) | dentdb info RECORD {t_record[0]:.2f} s (CPU "
-              f"{t_record[1]:.2f} s) (each a fresh process, imports included) | open one record in Python "
-              f"{t_open * 1000:.0f} ms   (goal: each < 1 s)")
+        time_catalogue(db.root, n)
 
 
 def main() -> None:
@@ -168,10 +182,13 @@ def main() -> None:
     parser.add_argument("--specimens", type=int, default=8)
     parser.add_argument("--records", type=int, default=10_000)
     parser.add_argument("--skip-ingest", action="store_true")
+    parser.add_argument("--keep-catalogue", type=Path, default=None,
+                        help="write the catalogue's records into this folder and keep it; a folder an "
+                             "earlier run filled is timed as it is (writing 10,000 records takes minutes)")
     args = parser.parse_args()
     if not args.skip_ingest:
         bench_ingest(args.specimens)
-    bench_catalogue(args.records)
+    bench_catalogue(args.records, args.keep_catalogue)
 
 
 if __name__ == "__main__":
