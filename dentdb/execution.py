@@ -188,8 +188,16 @@ def _dask_client(execution: Execution):
     from distributed import Client, LocalCluster
 
     if execution.cluster is not None:
+        # Dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536, which hands every large
+        # temporary back to the kernel to be faulted in again (segmentation ran 1.8x slower so),
+        # and with one BLAS/OpenMP thread: unset, the workers allocate and thread as --jobs
+        # processes do.
         with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_WORKER_DEATHS - 1,
-                              "distributed.logging.distributed": "error"}):
+                              "distributed.logging.distributed": "error",
+                              "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+                              "distributed.nanny.pre-spawn-environ.OMP_NUM_THREADS": None,
+                              "distributed.nanny.pre-spawn-environ.MKL_NUM_THREADS": None,
+                              "distributed.nanny.pre-spawn-environ.OPENBLAS_NUM_THREADS": None}):
             cluster = LocalCluster(n_workers=execution.local_workers(), threads_per_worker=1,
                                    processes=True, dashboard_address=_dashboard_address(),
                                    silence_logs=40)
