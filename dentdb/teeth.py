@@ -31,7 +31,7 @@ DEFAULT_PARAMS = {
     "smooth_distance_voxels": 1.0,  # Gaussian sigma on the distance map before finding maxima
     "tooth_types": None,  # list of tooth types (manifest): the expected count, assigned in order
     "order_axis": None,  # LPS axis index (0, 1, 2) to order instances by; None -> largest spread
-    "split_at_pulp_chambers": True,  # split again an instance holding two pulp chambers in its crown
+    "split_at_pulp_chambers": True,  # split an instance with two pulp chambers in its crown half again
 }
 
 #: Saddle depth of the dentine core's maxima as a share of ``h_maximum_mm`` (:func:`_core_maxima`):
