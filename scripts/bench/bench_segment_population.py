@@ -20,7 +20,8 @@ enamel left), some of whose failures were examined; 960000, whose jaws (merged a
 teeth, an amalgam jaw with one tooth) were examined to fix the tooth separation and its check;
 970000, whose jaws 972001 and 972017 (two incisors as one instance) were examined to make the pulp
 chamber check and split; 990000 and 1010000 (and upper jaws from 995000), on which those checks'
-false positives were counted.
+false positives were counted; 1040000, run once after them (jaws only) and its failures only
+reported.
 
 Scoring: Dice of enamel, dentine, pulp and bone (cortical + trabecular) against the truth at the
 voxel centres; voxels of a composite filling (truth ``metal``, gray value within the enamel
@@ -28,7 +29,7 @@ range) count for neither side of the enamel score. A truth tooth counts when at 
 lies in the field of view.
 
     .venv/bin/python scripts/bench/bench_segment_population.py [--n 30] [--spacing 0.2 0.4] [--jobs 2]
-        [--kinds jaw] [--seed-base 1040000] [--json rows.json]
+        [--kinds jaw] [--seed-base 1050000] [--json rows.json]
 """
 from __future__ import annotations
 
@@ -46,7 +47,7 @@ from dentdb.segment import dice, segment_volume
 from dentdb.teeth import split_teeth
 
 KINDS = ("teeth_on_wax", "bone_block", "jaw")
-BENCH_SEED_BASE = 1_040_000
+BENCH_SEED_BASE = 1_050_000
 CLASSES = {"enamel": (L.ENAMEL,), "dentine": (L.DENTINE,), "pulp": (L.PULP,), "bone": L.BONE_CLASSES}
 #: Goals of issue 11: median and minimum Dice per class.
 MEDIAN_GOAL = {"enamel": 0.97, "dentine": 0.97, "pulp": 0.92, "bone": 0.95}
