@@ -73,7 +73,7 @@ KINDS_WITH_ARCH = ("jaw",)
 MIN_TEETH_IN_ARCH = 4  # fail below: the fewest teeth of an arch
 #: Neighbouring crowns of an arch touch at their contact points; a space (diastema) over 2 mm is
 #: uncommon. The space a missing tooth leaves is its crown's width, at least 5.0 mm (a mandibular
-#: central incisor, mesiodistally, after Wheeler's tables), narrowed where rotated or displaced
+#: central incisor, mesiodistally), narrowed where rotated or displaced
 #: neighbours reach into it (10 degrees of rotation of a 6 mm deep incisor crown: 0.5 mm a side):
 #: above 3 mm, the limit taken.
 MIN_MISSING_TOOTH_GAP_MM = 3.0

@@ -10,7 +10,8 @@ Tooth models (`tooth_model_mesh`, input `fea.surfaces.ToothSurfaces`) are built 
    the free crown surface, below it the root surface facing the PDL.
 3. The PDL is built geometrically as an offset of the root surface: `pdl_layers` layers of
    prisms along smoothed outward normals (total thickness `pdl_thickness`), split into tets by
-   the vertex-index rule of Dompierre et al. (1999), so neighbouring prisms share face diagonals
+   the vertex-index rule (each quadrilateral face cut by the diagonal from its lowest-numbered
+   vertex), so neighbouring prisms share face diagonals
    and the PDL is conforming with exactly `pdl_layers` element layers. At 0.2 mm voxels the PDL
    is not resolved by CBCT labels; isotropic tets with two layers across 0.25 mm need edges of
    ~0.125 mm: for the phantom molar's 66 mm^3 PDL that is ~290k tets in the PDL alone, against
