@@ -173,21 +173,24 @@ def fraction_field(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, mean
     return field
 
 
-def _edge_runs(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _edge_pairs(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The faces' edges grouped by the vertex pair they join, from one sort of int64 keys.
 
     Edge slot ``3 f + c`` of face ``f`` runs from its corner ``c`` to corner ``c + 1`` (mod 3).
-    Returns the slots in key order (stable: slots of one edge in ascending order), where each run of
-    equal edges starts in that order, and each run's length (the faces using that edge).
+    Returns, for every edge that exactly two faces share, its two slots (``first`` the lower), and
+    for every distinct edge the number of faces using it.
     """
     n_vertices = int(faces.max()) + 1
     edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
     keys = edges[:, 0].astype(np.int64) * n_vertices + edges[:, 1]
     del edges
-    order = np.argsort(keys, kind="stable")
+    order = np.argsort(keys, kind="stable")  # the slots of one edge in ascending order
     keys = keys[order]
     starts = np.flatnonzero(np.concatenate([[True], keys[1:] != keys[:-1]]))
-    return order, starts, np.diff(np.append(starts, len(keys)))
+    del keys
+    uses = np.diff(np.append(starts, len(order)))
+    paired = starts[uses == 2]
+    return order[paired], order[paired + 1], uses
 
 
 def _next_corner(slot: np.ndarray) -> np.ndarray:
@@ -225,7 +228,7 @@ def mesh_report(mesh: trimesh.Trimesh) -> dict:
     edge_manifold (no edge in more than two faces), vertex_manifold (the faces round every
     vertex form one fan), euler_number (referenced vertices - edges + faces), n_components,
     volume (mm^3), area (mm^2), n_vertices, n_faces. From one sort of the edges
-    (:func:`_edge_runs`) and blocks of faces: no adjacency arrays cached on the mesh.
+    (:func:`_edge_pairs`) and blocks of faces: no adjacency arrays cached on the mesh.
     """
     faces = np.asarray(mesh.faces)
     n_faces, n_vertices = len(faces), len(mesh.vertices)
@@ -233,10 +236,7 @@ def mesh_report(mesh: trimesh.Trimesh) -> dict:
         return {"watertight": False, "winding_consistent": False, "edge_manifold": False,
                 "vertex_manifold": False, "euler_number": 0, "n_components": 0, "volume": 0.0,
                 "area": 0.0, "n_vertices": int(n_vertices), "n_faces": 0}
-    order, starts, uses = _edge_runs(faces)
-    paired = starts[uses == 2]
-    first, second = order[paired], order[paired + 1]
-    del order, paired
+    first, second, uses = _edge_pairs(faces)
     flat = faces.reshape(-1)
     winding_consistent = bool(np.all(flat[_next_corner(first)] == flat[second]))
     used = np.zeros(n_vertices, bool)
@@ -248,8 +248,8 @@ def mesh_report(mesh: trimesh.Trimesh) -> dict:
         "winding_consistent": winding_consistent,
         "edge_manifold": bool(np.all(uses <= 2)),
         "vertex_manifold": bool(np.all(fans[used] == 1)),
-        "euler_number": int(used.sum()) - len(starts) + n_faces,
-        "n_components": _face_components(faces)[0],
+        "euler_number": int(used.sum()) - len(uses) + n_faces,
+        "n_components": _face_components(n_faces, first, second)[0],
         "volume": float(volumes.sum()),
         "area": float(areas.sum()),
         "n_vertices": int(n_vertices),
@@ -269,18 +269,16 @@ def _released(mesh: trimesh.Trimesh):
         mesh._cache.clear()
 
 
-def _face_components(faces: np.ndarray) -> tuple[int, np.ndarray]:
+def _face_components(n_faces: int, first: np.ndarray, second: np.ndarray) -> tuple[int, np.ndarray]:
     """Connected components of faces joined across edges that exactly two faces share (trimesh's
-    ``face_adjacency``), from sorted edge keys (:func:`_edge_runs`): no adjacency arrays or
-    submeshes.
+    ``face_adjacency``), given those edges' two slots (:func:`_edge_pairs`): no adjacency arrays
+    or submeshes.
 
     Returns the number of components and the component of every face, numbered in the order of
     each component's first face.
     """
-    order, starts, uses = _edge_runs(faces)
-    paired = starts[uses == 2]  # an edge of exactly two faces joins them
-    graph = sparse.coo_matrix((np.ones(len(paired), np.int8), (order[paired] // 3, order[paired + 1] // 3)),
-                              shape=(len(faces), len(faces)))
+    graph = sparse.coo_matrix((np.ones(len(first), np.int8), (first // 3, second // 3)),
+                              shape=(n_faces, n_faces))
     # scipy numbers components in the order of their lowest node: here, their first face
     return csgraph.connected_components(graph, directed=False)
 
@@ -309,7 +307,7 @@ def _clean(mesh: trimesh.Trimesh, p: dict) -> trimesh.Trimesh:
         mesh.remove_unreferenced_vertices()
     if len(mesh.faces) == 0:
         return mesh
-    n_parts, part = _face_components(np.asarray(mesh.faces))
+    n_parts, part = _face_components(len(mesh.faces), *_edge_pairs(np.asarray(mesh.faces))[:2])
     if n_parts > 1:
         # components kept in place (no submeshes): their faces stay in order
         sizes = np.abs(np.bincount(part, weights=_face_measures(mesh)[0], minlength=n_parts))  # enclosed volumes

@@ -127,7 +127,7 @@ def _smoothed_distance(mask: np.ndarray, spacing_kji: np.ndarray, sigma: float) 
     return dist
 
 
-def _pulp_chambers(pulp: np.ndarray, min_voxels: float, min_share: float = 0.3) -> list[np.ndarray]:
+def _pulp_chambers(pulp: np.ndarray, min_voxels: float, min_share: float = MIN_CHAMBER_SHARE) -> list[np.ndarray]:
     """The pulp pieces at least ``min_voxels`` big and ``min_share`` of the biggest (a canal cut
     off by partial volume is no second chamber)."""
     pieces, n = _label26(pulp)
@@ -261,11 +261,6 @@ def _label26(mask: np.ndarray) -> tuple[np.ndarray, int]:
         return ndimage.label(mask, structure=structure)
 
 
-def _components(tooth: np.ndarray) -> np.ndarray:
-    """The component map of the tooth voxels (:func:`_label26`)."""
-    return _label26(tooth)[0]
-
-
 def _long_axis(points_lps: np.ndarray, crown_lps: np.ndarray | None) -> np.ndarray:
     """Unit principal axis of the points, pointing from the roots to the crown (enamel side); any
     Cartesian frame in mm (LPS, or a crop's k, j, i scaled by the spacing)."""
@@ -309,7 +304,7 @@ def split_teeth(labels: np.ndarray, volume: Volume, params: dict | None = None):
     _check_inputs(labels, volume)
     spacing_kji = np.asarray(volume.spacing[::-1])
     vox_mm3 = volume.voxel_volume
-    comp = _components(np.isin(labels, L.TOOTH_CLASSES + (L.METAL,)))  # a filling or bracket belongs to its tooth
+    comp = _label26(np.isin(labels, L.TOOTH_CLASSES + (L.METAL,)))[0]  # a filling or bracket belongs to its tooth
     components = [(ci, sl) for ci, sl in enumerate(ndimage.find_objects(comp), start=1)
                   if sl is not None and np.sum(comp[sl] == ci) * vox_mm3 >= p["min_tooth_mm3"]]
     # with the manifest's tooth count, lower the saddle depth until broad contacts split too

@@ -266,14 +266,14 @@ def test_a_structure_of_only_degenerate_slivers_is_left_out(tmp_path):
 def test_tooth_components_are_scipys_numbering_in_the_smallest_type():
     """split_teeth labels its components as uint16 while their count fits (half the memory of
     scipy's int32 map) and falls back to int32 past 65535 specks; the numbering is scipy's."""
-    from dentdb.teeth import _components
+    from dentdb.teeth import _label26
 
     rng = np.random.default_rng(3)
     few = rng.random((20, 30, 40)) < 0.05
     specks = np.zeros((2, 600, 600), bool)
     specks[0, ::2, ::2] = True  # 90000 isolated voxels
     for tooth, dtype in ((few, np.uint16), (specks, np.int32)):
-        comp = _components(tooth)
+        comp, _ = _label26(tooth)
         assert comp.dtype == dtype
         np.testing.assert_array_equal(comp, ndimage.label(tooth, structure=np.ones((3, 3, 3)))[0])
 
