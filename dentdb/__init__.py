@@ -7,13 +7,9 @@ The Python API a notebook uses is the one the ``dentdb`` command calls::
     db = dentdb.open("teeth.db")
     molars = db.query('tooth_type == "mandibular_molar" and repair == "pre"')
 """
-from importlib.metadata import PackageNotFoundError
-from importlib.metadata import version as _version
-
-try:
-    __version__ = _version("dentdb")
-except PackageNotFoundError:  # running from a source tree that was not installed
-    __version__ = "0.0.0+unknown"
+# The one place the version is written (pyproject.toml reads it from here): a literal, because
+# asking importlib.metadata for it costs every command a twentieth of a second.
+__version__ = "0.1.0"
 
 __all__ = ["Database", "Record", "Volume", "__version__", "ingest", "open"]
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -15,10 +16,10 @@ import numpy as np
 
 from .record import Record, dumps, new_h5_file
 
-if TYPE_CHECKING:  # pandas is imported when a catalogue is built, not to open a record
+if TYPE_CHECKING:  # pandas is imported only when a DataFrame is asked for
     import pandas as pd
 
-__all__ = ["catalog_row", "frame_from_rows", "write_catalog", "read_catalog", "fingerprint",
+__all__ = ["CatalogTable", "catalog_row", "write_catalog", "read_catalog", "fingerprint",
            "record_fingerprints", "fingerprints_match", "CATALOG_FORMAT_VERSION", "CATALOG_EXTRA_FIELDS"]
 
 CATALOG_FORMAT_VERSION = 2  # 2: text columns dictionary-encoded
@@ -90,7 +91,7 @@ def _encode_column(values: list) -> tuple[str, dict[str, np.ndarray]]:
 
 
 def _decode_column(kind: str, arrays: dict[str, np.ndarray]):
-    """A stored catalog column as DataFrame cells: None for missing text, tuples for lists."""
+    """A stored catalog column as table cells: None for missing text, tuples for lists."""
     if kind not in ("str", "json"):
         return arrays["values"]
     raw, offsets = arrays["text"].tobytes(), arrays["offsets"]
@@ -101,15 +102,72 @@ def _decode_column(kind: str, arrays: dict[str, np.ndarray]):
     return cells[arrays["codes"]]
 
 
-def frame_from_rows(rows: list[dict]) -> pd.DataFrame:
-    """The catalog frame of ``rows``, with exactly the cell types a catalog read from disk has."""
-    import pandas as pd
+class CatalogTable(Mapping):
+    """The catalogue as columns: name -> 1-D numpy array, one row per record, in record-id order.
 
-    columns = _catalog_columns(rows)
-    data = {}
-    for name in columns:
-        data[name] = _decode_column(*_encode_column([row.get(name) for row in rows]))
-    return pd.DataFrame(data, columns=columns)
+    Numbers and flags are numeric arrays; text, lists (as tuples) and mixed cells are object
+    arrays with None where a value is missing. A mapping of columns is what
+    :meth:`dentdb.query.Filter.mask` filters, so the command line answers without pandas (whose
+    import alone takes longer than a query); :meth:`to_frame` gives the DataFrame.
+    """
+
+    def __init__(self, columns: Mapping[str, np.ndarray]):
+        self._columns = {name: np.asarray(values) for name, values in columns.items()}
+        for values in self._columns.values():
+            values.flags.writeable = False  # the store hands out its cached table: never changed
+        lengths = {len(v) for v in self._columns.values()}
+        if len(lengths) > 1:
+            raise ValueError(f"catalogue columns of different lengths {sorted(lengths)}")
+        self._n = lengths.pop() if lengths else 0
+
+    @classmethod
+    def from_rows(cls, rows: list[dict], columns: list[str] | None = None) -> CatalogTable:
+        """The table of ``rows`` (dicts), with exactly the cells a catalogue read from disk has;
+        ``columns`` fixes the columns and their order (a column no row has is all missing)."""
+        names = _catalog_columns(rows) if columns is None else list(columns)
+        return cls({name: _decode_column(*_encode_column([row.get(name) for row in rows]))
+                    for name in names})
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self._columns[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._columns)
+
+    def __len__(self) -> int:
+        """The number of columns (a Mapping's length); ``n_rows`` is the number of records."""
+        return len(self._columns)
+
+    @property
+    def n_rows(self) -> int:
+        return self._n
+
+    @property
+    def columns(self) -> list[str]:
+        return list(self._columns)
+
+    def take(self, rows: np.ndarray) -> CatalogTable:
+        """The rows selected by a boolean mask or an index array, in that order."""
+        return CatalogTable({name: values[rows] for name, values in self._columns.items()})
+
+    def select(self, columns: list[str]) -> CatalogTable:
+        """These columns only, in this order."""
+        return CatalogTable({name: self._columns[name] for name in columns})
+
+    def rows(self) -> list[dict]:
+        """One dict per row; missing cells are None, numbers plain Python numbers."""
+        cells = [[None if _missing_cell(v) else v for v in values.tolist()]
+                 for values in self._columns.values()]
+        return [dict(zip(self._columns, row)) for row in zip(*cells)]
+
+    def to_frame(self) -> pd.DataFrame:
+        import pandas as pd
+
+        return pd.DataFrame(self._columns, columns=self.columns)
+
+
+def _missing_cell(value) -> bool:
+    return value is None or (isinstance(value, float) and value != value)
 
 
 def write_catalog(path: Path, rows: list[dict], fingerprints: dict[str, tuple]) -> None:
@@ -131,8 +189,8 @@ def write_catalog(path: Path, rows: list[dict], fingerprints: dict[str, tuple]) 
         f.create_dataset("fingerprints", data=fp)
 
 
-def read_catalog(path: Path) -> tuple[list[str], pd.DataFrame, np.ndarray] | None:
-    """(record ids, catalog frame, fingerprints (n, 3)), or None when missing or unreadable."""
+def read_catalog(path: Path) -> tuple[list[str], CatalogTable, np.ndarray] | None:
+    """(record ids, catalogue table, fingerprints (n, 3)), or None when missing or unreadable."""
     try:
         with h5py.File(path, "r") as f:
             if f.attrs.get("format_version") != CATALOG_FORMAT_VERSION:
@@ -146,10 +204,8 @@ def read_catalog(path: Path) -> tuple[list[str], pd.DataFrame, np.ndarray] | Non
             fp = f["fingerprints"][()]
     except (OSError, KeyError, ValueError):
         return None
-    import pandas as pd
-
-    frame = pd.DataFrame(data, columns=columns)
-    return list(frame["record_id"]), frame, fp
+    table = CatalogTable(data)
+    return table["record_id"].tolist(), table, fp
 
 
 def fingerprints_match(ids: list[str], stored: np.ndarray, current: dict[str, tuple]) -> np.ndarray:

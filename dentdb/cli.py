@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import sys
+from collections import Counter
 from pathlib import Path
 
 import click
@@ -263,8 +264,9 @@ def segment_command(db_path, records, only_failed, param_items, wait_seconds):
     params = _stage_params(param_items)
     database = open_writable(db_path, "segment")
     if only_failed:
-        catalog = database.catalog()
-        chosen = catalog.loc[catalog["qc"] == "fail", "record_id"].tolist() if "qc" in catalog else []
+        catalog = database.catalog(as_frame=False)
+        chosen = ([rid for rid, qc in zip(catalog["record_id"], catalog["qc"]) if qc == "fail"]
+                  if "qc" in catalog else [])
     else:
         chosen = [resolve_record(database, r) for r in records]
     if not chosen:
@@ -347,33 +349,56 @@ def query(db_path, filter_text, fmt, columns, out):
 
     db = open_database(db_path)
     try:
-        frame = db.query(filter_text)
+        table = db.query(filter_text, as_frame=False)  # numpy columns: no pandas import
     except FilterError as exc:
         raise BadInput(f"FILTER: {exc}") from None
     if columns:
         wanted = [c.strip() for c in columns.split(",") if c.strip()]
-        unknown = [c for c in wanted if c not in frame.columns]
+        unknown = [c for c in wanted if c not in table]
         if unknown:
             raise BadInput(f"--columns: unknown column(s) {', '.join(unknown)}; "
-                           f"known: {', '.join(frame.columns)}")
-        frame = frame[wanted]
+                           f"known: {', '.join(table.columns)}")
+        table = table.select(wanted)
     if fmt == "json":
         from .params import json_default
 
-        rows = [{k: (None if v is None or (isinstance(v, float) and v != v) else
-                     list(v) if isinstance(v, tuple) else v) for k, v in row.items()}
-                for row in frame.to_dict("records")]
+        rows = [{k: list(v) if isinstance(v, tuple) else v for k, v in row.items()}
+                for row in table.rows()]
         text = json.dumps(rows, indent=2, default=json_default) + "\n"
     elif fmt == "csv":
-        text = frame.map(_cell_text).to_csv(index=False) if len(frame.columns) else ""
+        text = _csv_text(table) if table.columns else ""
     else:
-        text = ("no matching records" if frame.empty
-                else frame.map(_cell_text).to_string(index=False)) + "\n"
+        text = ("no matching records" if table.n_rows == 0 else _aligned_text(table)) + "\n"
     if out is None:
         click.echo(text, nl=False)
     else:
         atomic.write_text(out, text)
-        click.echo(f"{out}: {len(frame)} record(s)", err=True)
+        click.echo(f"{out}: {table.n_rows} record(s)", err=True)
+
+
+def _text_columns(table) -> list[list[str]]:
+    """Each column of a catalogue table as its header followed by its cells as text."""
+    return [[name] + [_cell_text(v) for v in table[name].tolist()] for name in table.columns]
+
+
+def _csv_text(table) -> str:
+    import csv
+    import io
+
+    buffer = io.StringIO()
+    csv.writer(buffer, lineterminator="\n").writerows(zip(*_text_columns(table)))
+    return buffer.getvalue()
+
+
+def _aligned_text(table) -> str:
+    """The table as aligned columns: numbers right-aligned, text left-aligned."""
+    texts = _text_columns(table)
+    widths = [max(map(len, column)) for column in texts]
+    numeric = [table[name].dtype.kind in "biuf" for name in table.columns]
+    lines = ["  ".join(cell.rjust(w) if right else cell.ljust(w)
+                       for cell, w, right in zip(row, widths, numeric)).rstrip()
+             for row in zip(*texts)]
+    return "\n".join(lines)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -391,29 +416,31 @@ def info(db_path, record):
     if record:
         _print_record(db.record(resolve_record(db, record)))
         return
-    frame = db.catalog()
+    from .query import is_missing
+
+    table = db.catalog(as_frame=False)  # numpy columns: no pandas import
     if db.read_only:
         m = db.manifest
         contents = ", ".join(f"{k} {'yes' if v else 'no'}" for k, v in sorted(m["contents"].items()))
-        click.echo(f"release {db.root}: {len(frame)} records (read-only; release {m['release_id']}, "
-                   f"dentdb {m['dentdb_version']}, created {m['created']}, filter {m['filter']!r}, "
-                   f"{contents})")
+        click.echo(f"release {db.root}: {table.n_rows} records (read-only; release "
+                   f"{m['release_id']}, dentdb {m['dentdb_version']}, created {m['created']}, "
+                   f"filter {m['filter']!r}, {contents})")
     else:
-        click.echo(f"database {db.root}: {len(frame)} records")
+        click.echo(f"database {db.root}: {table.n_rows} records")
     click.echo("  records by:")
     for name in GROUP_FIELDS:
-        if name in frame:
-            counts = frame[name].map(lambda v: "unknown" if v is None or v != v else v).value_counts()
+        if name in table:
+            counts = Counter("unknown" if is_missing(v) else v for v in table[name].tolist())
             click.echo(f"    {name}: " + ", ".join(f"{k} {n}" for k, n in sorted(counts.items())))
     for column in ("has_volume", "has_labels"):
-        if column in frame:
-            click.echo(f"    {column}: {int(frame[column].sum())}")
-    if "tooth_types" in frame:
+        if column in table:
+            click.echo(f"    {column}: {int(np.sum(table[column]))}")
+    if "tooth_types" in table:
         # A record holds several teeth: these count teeth (one per listed type), not records.
-        listed = frame["tooth_types"].map(lambda v: list(v) if isinstance(v, (list, tuple)) else [])
-        counts = listed.explode().dropna().value_counts()
-        n_with = int((listed.map(len) > 0).sum())
-        click.echo(f"  teeth by type ({int(counts.sum())} teeth in {n_with} records): "
+        listed = [list(v) if isinstance(v, (list, tuple)) else [] for v in table["tooth_types"]]
+        counts = Counter(t for types in listed for t in types)
+        n_with = sum(1 for types in listed if types)
+        click.echo(f"  teeth by type ({sum(counts.values())} teeth in {n_with} records): "
                    + (", ".join(f"{k} {n}" for k, n in sorted(counts.items())) or "none"))
     for kind in db.results.kinds():
         click.echo(f"  results/{kind}: {len(db.list_results(kind))}"

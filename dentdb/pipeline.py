@@ -886,6 +886,10 @@ class _measured:
                                  "cpu_s": round(time.process_time() - self.cpu, 3),
                                  "peak_memory_mb": _peak_memory_mb()}
         if self.start_mb is not None:
+            # Linux sums per-thread RSS counters lazily: a stage that frees memory can read a
+            # high-water mark a few pages below the resident memory its start read.
+            self.costs[self.name]["peak_memory_mb"] = max(self.costs[self.name]["peak_memory_mb"],
+                                                          self.start_mb)
             self.costs[self.name]["start_memory_mb"] = self.start_mb
         return False
 

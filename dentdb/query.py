@@ -3,7 +3,7 @@
 A database is shared between researchers, so a filter is data, never code: the text is tokenised
 and parsed here into a tree of comparisons, every field name is checked against the schema and
 every value against the field's type and vocabulary, and the tree is evaluated with vectorised
-numpy/pandas operations over the catalog columns.
+numpy operations over the catalog columns (pandas is not needed to filter).
 
 Grammar (keywords are case-insensitive)::
 
@@ -39,15 +39,14 @@ from __future__ import annotations
 
 import difflib
 import re
-from collections.abc import Mapping
+from collections.abc import Hashable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
-import pandas as pd
 
 from .errors import FilterError
 
-__all__ = ["FilterError", "Field", "Filter", "compile_filter", "schema_fields", "as_field"]
+__all__ = ["FilterError", "Field", "Filter", "compile_filter", "schema_fields", "as_field", "is_missing"]
 
 MAX_FILTER_LENGTH = 10_000
 MAX_NESTING = 64
@@ -394,59 +393,116 @@ class _Parser:
 # Evaluation
 # ----------------------------------------------------------------------------------------------
 
+def is_missing(value) -> bool:
+    """A missing catalog cell: None, NaN, or pandas' NA / NaT in a user's DataFrame."""
+    if value is None:
+        return True
+    if isinstance(value, (float, np.floating)):
+        return bool(np.isnan(value))
+    return type(value).__name__ in ("NAType", "NaTType")
+
+
+def _cells(column, n: int) -> np.ndarray:
+    """A table column as a 1-D numpy array (object dtype for text and lists)."""
+    if hasattr(column, "to_numpy"):  # a pandas Series: positions, whatever its index
+        column = column.to_numpy()
+    if isinstance(column, np.ndarray) and column.ndim == 1:
+        return column
+    cells = np.empty(n, dtype=object)  # filled one by one: a list is one cell, not a row of cells
+    for index, value in enumerate(column):
+        cells[index] = value
+    return cells
+
+
+def _hits(cells: np.ndarray, values: tuple) -> np.ndarray:
+    """Per cell: is it one of ``values``? (Unhashable cells, e.g. lists, never are.)"""
+    wanted = set(values)
+    if cells.dtype != object:
+        return np.isin(cells, list(wanted))
+    out = np.zeros(len(cells), dtype=bool)
+    for index, value in enumerate(cells):
+        try:
+            out[index] = value in wanted
+        except TypeError:
+            pass
+    return out
+
+
 class _Columns:
-    """Catalog columns converted once per ``mask`` call (a field used twice is converted once)."""
+    """Catalog columns converted once per ``mask`` call (a field used twice is converted once).
+
+    Plain numpy: the command line filters a catalogue without importing pandas.
+    """
 
     def __init__(self, table):
         self.table = table
-        if isinstance(table, pd.DataFrame) or (isinstance(table, np.ndarray) and table.dtype.names):
-            self.n = len(table)
-            self.names = set(table.columns if isinstance(table, pd.DataFrame) else table.dtype.names)
-        elif isinstance(table, Mapping):
+        if isinstance(table, np.ndarray) and table.dtype.names:
+            self.n, self.names = len(table), set(table.dtype.names)
+        elif isinstance(table, Mapping):  # a dict of columns or a dentdb CatalogTable
             self.names = set(table)
             self.n = len(next(iter(table.values()))) if table else 0
+        elif hasattr(table, "columns") and hasattr(table, "__len__"):  # a DataFrame
+            self.n, self.names = len(table), set(table.columns)
         else:
             raise FilterError(f"filter: cannot filter a {type(table).__name__}; "
                               "give a DataFrame, a structured array or a dict of columns")
         self.cache = {}
 
-    def series(self, name: str) -> pd.Series | None:
-        """The column as a Series with a 0..n-1 index, or None when the table lacks it."""
-        if name not in self.names:
-            return None
-        column = self.table[name]
-        if isinstance(column, pd.Series):
-            return column.reset_index(drop=True)
-        return pd.Series(np.asarray(column) if not isinstance(column, list) else column,
-                         dtype=object if isinstance(column, list) else None)
-
-    def numbers(self, name: str) -> np.ndarray:
-        key = ("num", name)
-        if key not in self.cache:
-            s = self.series(name)
-            self.cache[key] = (np.full(self.n, np.nan) if s is None else
-                               pd.to_numeric(s, errors="coerce").to_numpy(dtype=float, na_value=np.nan))
-        return self.cache[key]
-
-    def values(self, name: str) -> pd.Series:
+    def values(self, name: str) -> np.ndarray:
+        """The column's cells (all None when the table lacks it)."""
         key = ("val", name)
         if key not in self.cache:
-            s = self.series(name)
-            self.cache[key] = pd.Series([None] * self.n, dtype=object) if s is None else s
+            self.cache[key] = (np.full(self.n, None, dtype=object) if name not in self.names
+                               else _cells(self.table[name], self.n))
         return self.cache[key]
 
-    def members(self, name: str) -> tuple[np.ndarray, pd.Series, np.ndarray]:
-        """(row of each list item, the items, rows whose list is missing) of a list column."""
-        key = ("list", name)
+    def missing(self, name: str) -> np.ndarray:
+        key = ("missing", name)
         if key not in self.cache:
-            s = self.values(name)
-            missing = s.isna().to_numpy(dtype=bool)
-            first = s[~missing].iloc[0] if (~missing).any() else None
-            if isinstance(first, str):  # "a;b" as the CSV and some catalogs write lists
-                s = s.str.split(";")
-            items = s.explode()
-            self.cache[key] = (items.index.to_numpy(), items, missing)
+            cells = self.values(name)
+            self.cache[key] = (np.isnan(cells) if cells.dtype.kind in "fc" else
+                               np.zeros(self.n, bool) if cells.dtype != object else
+                               np.fromiter(map(is_missing, cells), bool, self.n))
         return self.cache[key]
+
+    def numbers(self, name: str) -> np.ndarray:
+        """The column as floats, NaN where missing or not a number."""
+        key = ("num", name)
+        if key not in self.cache:
+            cells = self.values(name)
+            if cells.dtype.kind in "biuf":
+                numbers = cells.astype(float)
+            else:
+                numbers = np.full(self.n, np.nan)
+                for index, value in enumerate(cells):
+                    if isinstance(value, (int, float, np.number, str)) and not is_missing(value):
+                        try:
+                            numbers[index] = float(value)
+                        except ValueError:
+                            pass
+            self.cache[key] = numbers
+        return self.cache[key]
+
+    def contains_any(self, name: str, values: tuple) -> np.ndarray:
+        """Per row of a list column: does its list hold one of ``values``? (False where missing.)"""
+        missing, wanted, memo = self.missing(name), set(values), {}
+        hit = np.zeros(self.n, dtype=bool)
+        for index, value in enumerate(self.values(name)):
+            if missing[index]:
+                continue
+            try:  # catalogue lists repeat (tuples of tooth types): each distinct one is read once
+                hit[index] = memo[value]
+            except KeyError:
+                hit[index] = memo[value] = _listed(value, wanted)
+            except TypeError:  # an unhashable cell (a list in a user's table)
+                hit[index] = _listed(value, wanted)
+        return hit
+
+
+def _listed(value, wanted: set) -> bool:
+    listed = (value.split(";") if isinstance(value, str)  # "a;b" as CSV files write lists
+              else value if isinstance(value, (list, tuple, np.ndarray)) else (value,))
+    return any(isinstance(item, Hashable) and item in wanted for item in listed)
 
 
 def _evaluate(node: tuple, cols: _Columns) -> np.ndarray:
@@ -462,8 +518,7 @@ def _evaluate(node: tuple, cols: _Columns) -> np.ndarray:
     if kind == "cmp":
         _, field, op, value = node
         if value is None:
-            missing = (cols.members(field.name)[2] if field.is_list
-                       else cols.values(field.name).isna().to_numpy(dtype=bool))
+            missing = cols.missing(field.name)
             return missing if op == "==" else ~missing
         if field.is_list:
             return _contains(cols, field, (value,), negate=(op == "!="))
@@ -473,7 +528,7 @@ def _evaluate(node: tuple, cols: _Columns) -> np.ndarray:
                 result = {"==": np.equal, "!=": np.not_equal, "<": np.less, "<=": np.less_equal,
                           ">": np.greater, ">=": np.greater_equal}[op](x, value)
             return result & ~np.isnan(x) if op == "!=" else result
-        return _isin(cols.values(field.name), (value,), negate=(op == "!="))
+        return _isin(cols, field, (value,), negate=(op == "!="))
     if kind == "in":
         _, field, values, negate = node
         if field.is_list:
@@ -482,20 +537,18 @@ def _evaluate(node: tuple, cols: _Columns) -> np.ndarray:
             x = cols.numbers(field.name)
             hit = np.isin(x, np.asarray(values, dtype=float))
             return (~hit & ~np.isnan(x)) if negate else hit
-        return _isin(cols.values(field.name), values, negate)
+        return _isin(cols, field, values, negate)
     raise AssertionError(f"unknown filter node {kind}")
 
 
-def _isin(series: pd.Series, values: tuple, negate: bool) -> np.ndarray:
-    hit = series.isin(values).to_numpy(dtype=bool)
-    return (~hit & series.notna().to_numpy(dtype=bool)) if negate else hit
+def _isin(cols: _Columns, field: Field, values: tuple, negate: bool) -> np.ndarray:
+    hit = _hits(cols.values(field.name), values)
+    return (~hit & ~cols.missing(field.name)) if negate else hit
 
 
 def _contains(cols: _Columns, field: Field, values: tuple, negate: bool) -> np.ndarray:
-    rows, items, missing = cols.members(field.name)
-    hit = np.zeros(cols.n, dtype=bool)
-    hit[rows[items.isin(values).to_numpy(dtype=bool)]] = True
-    return (~hit & ~missing) if negate else hit
+    hit = cols.contains_any(field.name, values)
+    return (~hit & ~cols.missing(field.name)) if negate else hit
 
 
 # ----------------------------------------------------------------------------------------------
@@ -532,7 +585,7 @@ class Filter:
             return np.zeros(0, dtype=bool)
         return _evaluate(self.tree, cols)
 
-    def select(self, table: pd.DataFrame) -> pd.DataFrame:
+    def select(self, table):
         """The rows of a DataFrame the filter selects."""
         return table[self.mask(table)]
 

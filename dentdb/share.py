@@ -53,7 +53,7 @@ from typing import TYPE_CHECKING, Iterator
 import h5py
 
 from . import __version__, atomic
-from .catalog import catalog_row, fingerprint, frame_from_rows
+from .catalog import CatalogTable, catalog_row, fingerprint
 from .params import json_default
 from .record import Record, check_record_file, dumps, new_h5_file
 from .store import ReadOnlyError, ResultStore, filter_catalog, resolve_record_id
@@ -436,20 +436,21 @@ class Release:
         return target
 
     # -- catalog ------------------------------------------------------------------------------
-    def catalog(self) -> pd.DataFrame:
+    def catalog(self, as_frame: bool = True) -> pd.DataFrame | CatalogTable:
         """The catalogue rows of the release's records, as a database's catalog() gives them
         (with the source's columns: those none of the records has a value for are empty)."""
-        return frame_from_rows(self._rows).reindex(columns=self._columns)
+        table = CatalogTable.from_rows(self._rows, columns=self._columns)
+        return table.to_frame() if as_frame else table
 
-    def refresh_catalog(self, write: bool | None = None) -> pd.DataFrame:
+    def refresh_catalog(self, write: bool | None = None, as_frame: bool = True):
         """The catalogue (a release's never goes stale); ``write=True`` is refused."""
         if write:
             self._refuse("its catalogue is never rewritten")
-        return self.catalog()
+        return self.catalog(as_frame=as_frame)
 
-    def query(self, filter_text: str = "") -> pd.DataFrame:
+    def query(self, filter_text: str = "", as_frame: bool = True) -> pd.DataFrame | CatalogTable:
         """Catalogue rows matching ``filter_text`` (see :func:`dentdb.store.filter_catalog`)."""
-        return filter_catalog(self.catalog(), filter_text)
+        return filter_catalog(self.catalog(as_frame=as_frame), filter_text)
 
     # -- group results ------------------------------------------------------------------------
     def put_result(self, kind: str, name: str, arrays: dict, attrs: dict | None = None) -> Path:

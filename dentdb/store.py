@@ -40,9 +40,9 @@ import numpy as np
 from . import __version__, atomic, keys
 from .catalog import (
     CATALOG_EXTRA_FIELDS,
+    CatalogTable,
     catalog_row,
     fingerprints_match,
-    frame_from_rows,
     read_catalog,
     record_fingerprints,
     write_catalog,
@@ -60,7 +60,7 @@ from .record import (
     write_record_file,
 )
 
-if TYPE_CHECKING:  # pandas is imported when a catalogue is built, not to open a record
+if TYPE_CHECKING:  # pandas is imported only when a DataFrame is asked for
     import pandas as pd
 
 __all__ = [
@@ -108,8 +108,9 @@ def resolve_record_id(record_ids, text: str, where) -> str:
                    f"{' ...' if len(matches) > 5 else ''}")
 
 
-def filter_catalog(frame: pd.DataFrame, filter_text: str = "") -> pd.DataFrame:
-    """Rows of a catalog frame matching ``filter_text`` (dentdb.query grammar; empty = all rows).
+def filter_catalog(table: CatalogTable | pd.DataFrame, filter_text: str = ""):
+    """Rows of a catalogue (a :class:`~dentdb.catalog.CatalogTable` or a DataFrame) matching
+    ``filter_text`` (dentdb.query grammar; empty = all rows), of the same type.
 
     Raises
     ------
@@ -119,7 +120,9 @@ def filter_catalog(frame: pd.DataFrame, filter_text: str = "") -> pd.DataFrame:
     from .query import compile_filter, schema_fields
 
     compiled = compile_filter(filter_text, schema_fields(extra=CATALOG_EXTRA_FIELDS))
-    return frame[compiled.mask(frame)].reset_index(drop=True)
+    if isinstance(table, CatalogTable):
+        return table.take(compiled.mask(table))
+    return table[compiled.mask(table)].reset_index(drop=True)
 
 
 # --------------------------------------------------------------------------------------------
@@ -173,7 +176,7 @@ class Database:
         self.results_dir = self.results.folder
         self.catalog_path = self.root / "catalog.h5"
         self._salt: bytes | None = None
-        self._catalog: pd.DataFrame | None = None
+        self._catalog: CatalogTable | None = None
         self._lock_fd: int | None = None
 
     def __repr__(self) -> str:
@@ -412,58 +415,67 @@ class Database:
         self._catalog = None
 
     # -- catalog ------------------------------------------------------------------------------
-    def catalog(self) -> pd.DataFrame:
-        """The catalog as a DataFrame, one row per record, rebuilt from records that changed."""
-        if self._catalog is None:
-            self._catalog = self.refresh_catalog(write=None)
-        return self._catalog.copy()
+    def catalog(self, as_frame: bool = True) -> pd.DataFrame | CatalogTable:
+        """The catalog, one row per record, rebuilt from records that changed.
 
-    def refresh_catalog(self, write: bool | None = True) -> pd.DataFrame:
-        """Bring the catalog up to date with ``records/``.
+        Parameters
+        ----------
+        as_frame : bool
+            True: a pandas DataFrame. False: a :class:`~dentdb.catalog.CatalogTable` of numpy
+            columns (what the command line uses: no pandas import).
+        """
+        if self._catalog is None:
+            self._catalog = self._refreshed(write=None)
+        return self._catalog.to_frame() if as_frame else self._catalog
+
+    def refresh_catalog(self, write: bool | None = True, as_frame: bool = True):
+        """Bring the catalog up to date with ``records/`` and return it (see :meth:`catalog`).
 
         Parameters
         ----------
         write : bool or None
             True: write the catalog file (caller holds the lock). None: write it only if it was
             stale and the lock is free. False: never write.
+        as_frame : bool
+            A DataFrame (True) or a :class:`~dentdb.catalog.CatalogTable` (False).
         """
+        self._catalog = self._refreshed(write)
+        return self._catalog.to_frame() if as_frame else self._catalog
+
+    def _refreshed(self, write: bool | None) -> CatalogTable:
         current = record_fingerprints(self.records_dir)
         cached = read_catalog(self.catalog_path)
         unchanged = fingerprints_match(cached[0], cached[2], current) if cached else np.zeros(0, bool)
         if cached is not None and len(cached[0]) == len(current) and unchanged.all():
-            frame = cached[1]
-        else:
-            kept_rows: dict[str, dict] = {}
-            if cached is not None:
-                ids, old_frame, _ = cached
-                old_rows = old_frame.to_dict("records")
-                for index in np.flatnonzero(unchanged):
-                    kept_rows[ids[index]] = {k: (None if _is_missing(v) else v)
-                                             for k, v in old_rows[index].items()}
-            rows = []
-            for rid in sorted(current):
-                if rid in kept_rows:
-                    rows.append(kept_rows[rid])
-                    continue
-                try:
-                    rows.append(catalog_row(Record(self.records_dir / f"{rid}.h5")))
-                except FileNotFoundError:  # removed meanwhile by a forced re-ingest's replace
-                    current.pop(rid)
-            frame = frame_from_rows(rows)
-            if write is None:
-                try:
-                    with self.lock():
-                        write_catalog(self.catalog_path, rows, current)
-                except DatabaseBusy:
-                    pass  # the writer holding the lock refreshes it when done
-            elif write:
-                write_catalog(self.catalog_path, rows, current)
-        self._catalog = frame
-        return frame.copy()
+            return cached[1]
+        kept_rows: dict[str, dict] = {}
+        if cached is not None:
+            ids, old_table, _ = cached
+            old_rows = old_table.rows()
+            for index in np.flatnonzero(unchanged):
+                kept_rows[ids[index]] = old_rows[index]
+        rows = []
+        for rid in sorted(current):
+            if rid in kept_rows:
+                rows.append(kept_rows[rid])
+                continue
+            try:
+                rows.append(catalog_row(Record(self.records_dir / f"{rid}.h5")))
+            except FileNotFoundError:  # removed meanwhile by a forced re-ingest's replace
+                current.pop(rid)
+        if write is None:
+            try:
+                with self.lock():
+                    write_catalog(self.catalog_path, rows, current)
+            except DatabaseBusy:
+                pass  # the writer holding the lock refreshes it when done
+        elif write:
+            write_catalog(self.catalog_path, rows, current)
+        return CatalogTable.from_rows(rows)
 
-    def query(self, filter_text: str = "") -> pd.DataFrame:
-        """Catalog rows matching ``filter_text`` (see :func:`filter_catalog`)."""
-        return filter_catalog(self.catalog(), filter_text)
+    def query(self, filter_text: str = "", as_frame: bool = True) -> pd.DataFrame | CatalogTable:
+        """Catalog rows matching ``filter_text`` (see :func:`filter_catalog` and :meth:`catalog`)."""
+        return filter_catalog(self.catalog(as_frame=as_frame), filter_text)
 
     # -- group results ------------------------------------------------------------------------
     def put_result(self, kind: str, name: str, arrays: dict, attrs: dict | None = None) -> Path:
@@ -578,10 +590,6 @@ class ResultStore:
         if not self.folder.is_dir():
             return []
         return sorted(p.name for p in self.folder.iterdir() if p.is_dir() and _SAFE_NAME.match(p.name))
-
-
-def _is_missing(v) -> bool:
-    return v is None or (isinstance(v, float) and np.isnan(v))
 
 
 def now() -> str:

@@ -116,7 +116,7 @@ def test_catalog_rebuilt_from_records(tmp_path):
 def test_catalog_file_keeps_every_cell(tmp_path):
     """Text columns are dictionary-encoded on disk: read back, every cell is what the rows held
     (missing text missing, tuples for lists, non-ASCII text), with and without compression."""
-    from dentdb.catalog import frame_from_rows, read_catalog, write_catalog
+    from dentdb.catalog import CatalogTable, read_catalog, write_catalog
 
     for n in (0, 3, 1500):
         rows = [{"record_id": f"{i:016x}", "race": [None, "hispanic", "Zoë"][i % 3],
@@ -125,15 +125,18 @@ def test_catalog_file_keeps_every_cell(tmp_path):
                  "mixed": [True, None, "x"][i % 3]} for i in range(n)]
         path = tmp_path / f"catalog_{n}.h5"
         write_catalog(path, rows, {row["record_id"]: (i, 1, 2) for i, row in enumerate(rows)})
-        ids, frame, fingerprints = read_catalog(path)
+        ids, table, fingerprints = read_catalog(path)
         assert ids == [row["record_id"] for row in rows]
-        assert frame.equals(frame_from_rows(rows))
+        assert table.n_rows == n and table.rows() == CatalogTable.from_rows(rows).rows()
+        frame = table.to_frame()
+        assert frame.equals(CatalogTable.from_rows(rows).to_frame())
         assert fingerprints.shape == (n, 3)
         if n:
             assert frame["race"].isna()[0] and list(frame["race"][1:3]) == ["hispanic", "Zoë"]
             assert list(frame["tooth_types"][:3]) == [("mandibular_molar",), (), ("third_molar", "mandibular_molar")]
             assert list(frame["mixed"][:3]) == [True, None, "x"]
             assert np.isnan(frame["age"][1]) and frame["n_meshes"].iloc[-1] == n - 1
+            assert table.rows()[1]["age"] is None and table.rows()[0]["race"] is None
 
 
 def test_results_roundtrip(tmp_path):

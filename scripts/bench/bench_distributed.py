@@ -1,6 +1,7 @@
 """Benchmark: ingest on a Dask LocalCluster against local processes, and a 10,000-record catalogue.
 
-Part 1 (``--specimens``, default 8): phantom specimens (teeth on wax, 0.4 mm voxels) ingested
+Part 1 (``--specimens``, default 8): phantom specimens (teeth on wax, ``--spacing`` mm voxels,
+default 0.4; at 0.3 mm each takes several times longer, so worker and cluster start weigh less) ingested
 with segmentation and meshing three ways in one run, each into a fresh database with the same salt:
 ``jobs=1``, ``jobs=2`` and ``cluster="local:2"`` (a LocalCluster of two single-threaded worker
 processes, its start included in the time). Prints each wall time and the ratios; goal:
@@ -15,8 +16,8 @@ Prints the time of: the first catalogue build, ``dentdb query`` with a three-ter
 ``dentdb info`` and ``dentdb info RECORD`` (each a fresh CLI process: wall and CPU time), and
 opening one record. Goal: query, info and opening a record each under 1 s.
 
-Usage: python scripts/bench/bench_distributed.py [--specimens 8] [--records 10000] [--skip-ingest]
-       [--keep-catalogue DIR]
+Usage: python scripts/bench/bench_distributed.py [--specimens 8] [--spacing 0.4] [--records 10000]
+       [--skip-ingest] [--skip-catalogue] [--keep-catalogue DIR]
 """
 from __future__ import annotations
 
@@ -33,13 +34,13 @@ from pathlib import Path
 import numpy as np
 
 
-def write_population(folder: Path, n: int) -> int:
+def write_population(folder: Path, n: int, spacing: float) -> int:
     from dentdb.dicom_write import write_ct_series
     from dentdb.phantom import make_specimen
 
     voxels = 0
     for s in range(n):
-        sp = make_specimen("teeth_on_wax", seed=9100 + s, spacing=(0.4, 0.4, 0.4))
+        sp = make_specimen("teeth_on_wax", seed=9100 + s, spacing=(spacing,) * 3)
         write_ct_series(sp.volume, folder / f"specimen_{s:02d}")
         voxels = max(voxels, sp.volume.array.size)
     return voxels
@@ -67,13 +68,14 @@ class PeakMemory:
         self._thread.join()
 
 
-def bench_ingest(n: int) -> None:
+def bench_ingest(n: int, spacing: float) -> None:
     import dentdb
     from dentdb.pipeline import ingest
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        max_voxels = write_population(tmp / "scans", n)
+        max_voxels = write_population(tmp / "scans", n, spacing)
+        print(f"{n} specimens at {spacing} mm, the largest {max_voxels / 1e6:.1f} M voxels", flush=True)
         first = dentdb.open(tmp / "db_jobs1")
         times = {}
         for name, kwargs in [("jobs=1", {"jobs": 1}), ("jobs=2", {"jobs": 2}),
@@ -180,15 +182,18 @@ def bench_catalogue(n: int, kept: Path | None) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--specimens", type=int, default=8)
+    parser.add_argument("--spacing", type=float, default=0.4, help="voxel size of the specimens (mm)")
     parser.add_argument("--records", type=int, default=10_000)
     parser.add_argument("--skip-ingest", action="store_true")
+    parser.add_argument("--skip-catalogue", action="store_true")
     parser.add_argument("--keep-catalogue", type=Path, default=None,
                         help="write the catalogue's records into this folder and keep it; a folder an "
                              "earlier run filled is timed as it is (writing 10,000 records takes minutes)")
     args = parser.parse_args()
     if not args.skip_ingest:
-        bench_ingest(args.specimens)
-    bench_catalogue(args.records, args.keep_catalogue)
+        bench_ingest(args.specimens, args.spacing)
+    if not args.skip_catalogue:
+        bench_catalogue(args.records, args.keep_catalogue)
 
 
 if __name__ == "__main__":
