@@ -191,9 +191,11 @@ def _dask_client(execution: Execution):
         # Dask's nannies start workers with MALLOC_TRIM_THRESHOLD_=65536, which hands every large
         # temporary back to the kernel to be faulted in again (segmentation ran 1.8x slower so),
         # and with one BLAS/OpenMP thread: unset, the workers allocate and thread as --jobs
-        # processes do.
+        # processes do. The workers' statistical profiler (a stack sample every 10 ms) cost the
+        # series 13-19 % more CPU than in a --jobs process; it is off.
         with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_WORKER_DEATHS - 1,
                               "distributed.logging.distributed": "error",
+                              "distributed.worker.profile.enabled": False,
                               "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
                               "distributed.nanny.pre-spawn-environ.OMP_NUM_THREADS": None,
                               "distributed.nanny.pre-spawn-environ.MKL_NUM_THREADS": None,
