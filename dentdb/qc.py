@@ -39,6 +39,7 @@ from scipy.sparse.csgraph import minimum_spanning_tree
 from scipy.spatial import cKDTree
 
 from . import labels as L
+from .arrays import bincount
 from .teeth import crown_half, pulp_chambers
 
 __all__ = ["QualityReport", "check_segmentation", "TOOTH_VOLUME_MM3", "VERDICTS"]
@@ -382,7 +383,7 @@ def _check_socket(
 def _check_bone(report: QualityReport, labels: np.ndarray, kind: str | None) -> None:
     if kind not in KINDS_WITH_BONE:
         return
-    counts = np.bincount(labels.reshape(-1), minlength=len(L.NAMES))
+    counts = bincount(labels, max(L.NAMES) + 1)  # in chunks: np.bincount copies to int64
     foreground = max(float(counts.sum() - counts[L.BACKGROUND]), 1.0)
     share = float(sum(counts[c] for c in L.BONE_CLASSES)) / foreground
     report.measures["bone_share"] = round(share, 4)
@@ -395,7 +396,7 @@ def _check_class_shares(report: QualityReport, labels: np.ndarray, segmentation:
     weights = np.asarray(segmentation.get("weights", []), float)
     if not codes or len(codes) != len(weights):
         return
-    counts = np.bincount(labels.reshape(-1), minlength=max(max(codes), len(L.NAMES)) + 1).astype(float)
+    counts = bincount(labels, max(max(codes), max(L.NAMES)) + 1).astype(float)
     shares = counts / max(counts.sum(), 1.0)
     relative, absolute = CLASS_SHARE_TOLERANCE
     weights = weights / max(weights.sum(), 1e-12)
