@@ -4,8 +4,9 @@ from __future__ import annotations
 import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage
+from skimage.segmentation import watershed as skimage_watershed
 
-__all__ = ["bincount", "euclidean_distance", "h_maxima"]
+__all__ = ["bincount", "bounding_box", "euclidean_distance", "h_maxima", "watershed"]
 
 #: Voxels a slab of :func:`euclidean_distance` and :func:`h_maxima` holds (8 MB per float64 temporary).
 _SLAB_VOXELS = 1 << 20
@@ -23,6 +24,23 @@ def bincount(values: np.ndarray, minlength: int, chunk: int = 1 << 22) -> np.nda
         part = np.bincount(flat[start : start + chunk], minlength=minlength)
         counts += part[:minlength]
     return counts
+
+
+def bounding_box(mask: np.ndarray, margin: int = 0) -> tuple[slice, ...] | None:
+    """Slices of the smallest box holding every nonzero voxel of ``mask`` and ``margin`` voxels
+    around it (within the array), or None when there is none.
+
+    Read from the projections of the mask on its axes: ``np.nonzero`` would hold an int64 index
+    per axis and nonzero voxel.
+    """
+    mask = np.asarray(mask, bool)
+    if not mask.any():
+        return None
+    box = []
+    for axis in range(mask.ndim):
+        present = np.flatnonzero(mask.any(axis=tuple(a for a in range(mask.ndim) if a != axis)))
+        box.append(slice(max(0, int(present[0]) - margin), min(mask.shape[axis], int(present[-1]) + 1 + margin)))
+    return tuple(box)
 
 
 def _slabs(shape: tuple[int, ...]):
@@ -111,3 +129,56 @@ def h_maxima(image: np.ndarray, h: float) -> np.ndarray:
     for slab in _slabs(image.shape):
         maxima[slab] = (image[slab] - reconstructed_values[slab]) >= h
     return maxima
+
+
+def watershed(image: np.ndarray, markers: np.ndarray, mask: np.ndarray, connectivity: int = 1) -> np.ndarray:
+    """``skimage.segmentation.watershed(image, markers, connectivity, mask=mask)``, same labels, in
+    less memory: only the markers that can flood anything are put on skimage's heap.
+
+    skimage pushes every marker voxel on its heap (with its flat int64 index: about 50 bytes a
+    marker) although a marker whose neighbours (in ``connectivity``, inside the mask) are all
+    markers labels nothing when popped. Such enclosed markers are left out of the markers and of
+    the mask and get their labels back afterwards. Why the flood is unchanged: every neighbour of
+    an enclosed marker is a marker, which skips it whether it is labelled or outside the mask, and
+    popping it pushes nothing and draws no age; so every other voxel is labelled by the same
+    sequence of pops. One caveat: markers all enter the heap at age 0, and skimage pops markers of
+    equal image value in the order of its heap's layout, which fewer markers change. Where the
+    remaining markers' values are distinct the labels are skimage's bit for bit.
+
+    Parameters
+    ----------
+    image : ndarray
+        Elevation (skimage converts it to float64).
+    markers : ndarray of int
+        Labels to flood from, 0 elsewhere; the result has their dtype (skimage >= 0.21), so uint8
+        markers give a uint8 result.
+    mask : ndarray of bool
+        The voxels to label.
+
+    A caller that passes its only references to the arrays lets their copies replace them.
+    connectivity : int
+        As skimage's (1: face neighbours).
+
+    Returns
+    -------
+    ndarray, dtype of ``markers``
+        0 outside the mask (and where no marker's flood reaches).
+    """
+    mask = np.asarray(mask, bool)
+    seeds = markers * mask  # skimage drops the markers outside the mask too
+    del markers
+    open_voxels = mask & (seeds == 0)
+    footprint = ndimage.generate_binary_structure(mask.ndim, connectivity)
+    enclosed = (seeds != 0) & ~ndimage.binary_dilation(open_voxels, footprint)
+    del open_voxels
+    enclosed_labels = seeds[enclosed]
+    seeds[enclosed] = 0
+    flood_mask = mask & ~enclosed
+    del mask
+    # handed over with no other reference: skimage's float64, masked and int8 copies then replace
+    # the image, the markers and the mask instead of adding to them
+    handed_over = [flood_mask, seeds, image]
+    del flood_mask, seeds, image
+    flood = skimage_watershed(handed_over.pop(), handed_over.pop(), connectivity, mask=handed_over.pop())
+    flood[enclosed] = enclosed_labels
+    return flood
