@@ -29,7 +29,11 @@ a half and three quarters (crowns are nearly symmetric under these turns, where 
 the coarse level often prefer the wrong one), start the coarse level; the few lowest coarse
 energies go through all levels and the lowest final energy wins. When a finalist turned more than
 ``DISTINCT_TURN_DEG`` from the winner comes within ``POSE_MARGIN_MIN`` of its energy, the image
-does not settle the turn and the result says so (``params["pose_ambiguous"]``).
+does not settle the turn and the result says so (``params["pose_ambiguous"]``). That alone need not
+matter: a crown symmetric under the turn is the same surface either way. When a turned finalist
+within ``ALTERNATIVE_ENERGY_SHARE`` of the winner's energy puts a surface more than
+``SURFACE_DISAGREEMENT_MM`` (RMS of nearest-point distances, camera frame) from the winner's, the
+image does not settle the surface either, and the result may be wrong: ``params["surface_ambiguous"]``.
 
 The Geman-McClure scale shrinks from level to level (graduated non-convexity): the coarse levels
 see the whole tooth, the fine ones reject what the model cannot explain.
@@ -42,6 +46,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from .camera import Camera, Pose, in_plane_deg, occlusal_pose
 from .monge import HeightMap, height_map_to_mesh
@@ -66,6 +71,10 @@ MIN_GRID_COVERAGE = 0.6
 # Pose confidence: finalists turned more than this apart are different answers; the chosen pose is
 # ambiguous when another answer's final energy is within this fraction of its own.
 DISTINCT_TURN_DEG, POSE_MARGIN_MIN = 45.0, 0.05
+# Surface confidence: a turned finalist within this fraction of the chosen energy whose camera-frame
+# surface lies farther than this (the accuracy the solvers aim at) from the chosen one is another
+# answer the image allows.
+ALTERNATIVE_ENERGY_SHARE, SURFACE_DISAGREEMENT_MM = 0.25, 0.2
 
 
 class ReconstructionInputError(ValueError):
@@ -372,6 +381,30 @@ def pose_margin(chosen: dict, finalists: list) -> float | None:
     return float((min(turned) - chosen["energy"]) / max(chosen["energy"], np.finfo(float).tiny))
 
 
+def surface_disagreement_mm(points: np.ndarray, other: np.ndarray) -> float:
+    """RMS (mm) of the distances from each point of either set to the nearest point of the other."""
+    there = cKDTree(other).query(points)[0]
+    back = cKDTree(points).query(other)[0]
+    return float(np.sqrt((np.sum(there**2) + np.sum(back**2)) / (len(there) + len(back))))
+
+
+def turned_alternatives(chosen: dict, finalists: list) -> list[dict]:
+    """The finalists turned more than :data:`DISTINCT_TURN_DEG` from the chosen one whose final
+    energy is within :data:`ALTERNATIVE_ENERGY_SHARE` of its own, each with its energy gap (a
+    fraction of the chosen energy) and :func:`surface_disagreement_mm` from the chosen surface
+    (finalists carry their camera-frame ``points``)."""
+    alternatives = []
+    for finalist in finalists:
+        turn = abs((finalist["in_plane_deg"] - chosen["in_plane_deg"] + 180.0) % 360.0 - 180.0)
+        gap = (finalist["energy"] - chosen["energy"]) / max(chosen["energy"], np.finfo(float).tiny)
+        if turn > DISTINCT_TURN_DEG and gap <= ALTERNATIVE_ENERGY_SHARE:
+            alternatives.append({"candidate": finalist["candidate"], "in_plane_deg": finalist["in_plane_deg"],
+                                 "turn_deg": float(turn), "energy_gap": float(gap),
+                                 "surface_disagreement_mm": surface_disagreement_mm(chosen["points"],
+                                                                                    finalist["points"])})
+    return alternatives
+
+
 def _levenberg_marquardt(residuals, x0, lower, upper, steps, prior_weights, robust_scale, max_iterations,
                          tolerance=1e-5):
     """Minimise ``sum rho(r(x)) + 1/2 sum prior_weights x^2`` within bounds, rho the Geman-McClure loss
@@ -532,10 +565,11 @@ def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, refl
             history.append({"level": index, "energy": level_energy, "iterations": level_iterations,
                             "points": n_points})
         finalists.append({"candidate": int(rank), "pose": pose, "x": x, "energy": level_energy, "history": history,
-                          "in_plane_deg": in_plane_deg(pose)})
+                          "in_plane_deg": in_plane_deg(pose), "points": model.geometry(x[:n_modes], pose)[0]})
     chosen = min(finalists, key=lambda finalist: finalist["energy"])
     pose, x, history = chosen["pose"], chosen["x"], chosen["history"]
     margin = pose_margin(chosen, finalists)
+    alternatives = turned_alternatives(chosen, finalists)
     coefficients = x[:n_modes]
     params = {"reflectance": reflectance.params(), "distance_mm": float(distance_mm), "n_modes": n_modes,
               "sd_limit": float(sd_limit), "prior_weight": float(prior_weight), "noise_level": float(noise_level),
@@ -548,6 +582,10 @@ def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, refl
                              "in_plane_deg": f["in_plane_deg"]} for f in finalists],
               "pose_margin": margin, "pose_margin_min": POSE_MARGIN_MIN,
               "pose_ambiguous": bool(margin is not None and margin < POSE_MARGIN_MIN),
+              "alternatives": alternatives, "alternative_energy_share": ALTERNATIVE_ENERGY_SHARE,
+              "surface_disagreement_mm": SURFACE_DISAGREEMENT_MM,
+              "surface_ambiguous": any(a["surface_disagreement_mm"] > SURFACE_DISAGREEMENT_MM
+                                       for a in alternatives),
               "history": history, "brightness_scale": brightness_scale,
               "fd_steps": {"coefficient_sd": STEP_COEFFICIENT, "rotation_rad": STEP_ROTATION,
                            "translation_mm": STEP_TRANSLATION, "log_albedo": STEP_GAIN},

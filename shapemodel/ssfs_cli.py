@@ -234,7 +234,13 @@ def reconstruct_command(image_path, camera_path, prior_path, method, distance_mm
     click.echo(f"{method}: {len(result.mesh_camera.vertices)} surface points, residual RMS "
                f"{result.params['residual_rms']:.4g} counts, {result.params['total_seconds']:.1f} s; wrote "
                + ", ".join(str(path) for path in files))
-    if result.params.get("pose_ambiguous"):
+    if result.params.get("surface_ambiguous"):
+        worst = max(result.params["alternatives"], key=lambda a: a["surface_disagreement_mm"])
+        click.echo(f"warning: the surface may be wrong: a solution turned by {worst['turn_deg']:.0f} degrees "
+                   f"explains the image within {100 * worst['energy_gap']:.1f} % of the energy with a "
+                   f"surface {worst['surface_disagreement_mm']:.2f} mm away (see "
+                   f"{Path(out).with_suffix('.json')}: params.alternatives)", err=True)
+    elif result.params.get("pose_ambiguous"):
         click.echo(f"warning: low-confidence pose: a solution turned by more than {DISTINCT_TURN_DEG:g} degrees "
                    f"explains the image within {100 * result.params['pose_margin']:.1f} % of the energy "
                    f"(see {Path(out).with_suffix('.json')}: params.finalists)", err=True)

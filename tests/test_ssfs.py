@@ -13,7 +13,16 @@ from shapemodel.pca2d import TwoDPCAShapeModel
 from shapemodel.reflectance import OrenNayar, OrenNayarWolff
 from shapemodel.render import read_grayscale, render, write_png16
 from shapemodel.sfs import sfs_without_prior
-from shapemodel.ssfs import ReconstructionInputError, ShapePrior, estimate_pose, fit_prior, pose_margin, reconstruct
+from shapemodel.ssfs import (
+    ReconstructionInputError,
+    ShapePrior,
+    estimate_pose,
+    fit_prior,
+    pose_margin,
+    reconstruct,
+    surface_disagreement_mm,
+    turned_alternatives,
+)
 from shapemodel.ssfs_cli import ssfs
 
 CAMERA = Camera(fx=500.0, fy=500.0, cx=95.5, cy=95.5, width=192, height=192)
@@ -65,6 +74,22 @@ def test_pose_margin_compares_only_turned_finalists():
     turned = {"energy": 42.0, "in_plane_deg": 80.0}
     assert pose_margin(chosen, [chosen, near, turned]) == pytest.approx(0.05)
     assert pose_margin(chosen, [chosen, near]) is None
+
+
+def test_turned_alternatives_measure_how_far_their_surfaces_lie():
+    rng = np.random.default_rng(0)
+    surface = rng.uniform(-4.0, 4.0, (400, 3))
+    assert surface_disagreement_mm(surface, surface) == 0.0
+    assert surface_disagreement_mm(surface, surface + [0.0, 0.0, 0.3]) == pytest.approx(0.3, abs=0.05)
+    chosen = {"candidate": 0, "energy": 40.0, "in_plane_deg": 10.0, "points": surface}
+    same_turned = {"candidate": 1, "energy": 44.0, "in_plane_deg": 100.0, "points": surface[::-1]}
+    other = {"candidate": 2, "energy": 48.0, "in_plane_deg": -170.0, "points": surface + [0.0, 0.0, 0.5]}
+    far = {"candidate": 3, "energy": 60.0, "in_plane_deg": 190.0, "points": surface + 1.0}  # 50 % worse
+    near = {"candidate": 4, "energy": 40.1, "in_plane_deg": 30.0, "points": surface + 1.0}  # not turned
+    found = turned_alternatives(chosen, [chosen, same_turned, other, far, near])
+    assert [a["candidate"] for a in found] == [1, 2]
+    assert found[0]["surface_disagreement_mm"] == 0.0 and found[0]["turn_deg"] == pytest.approx(90.0)
+    assert found[1]["surface_disagreement_mm"] > 0.2 and found[1]["energy_gap"] == pytest.approx(0.2)
 
 
 def test_pose_alignment_recovers_in_plane_rotation_and_shift(priors):
@@ -128,6 +153,9 @@ def test_a_crown_symmetric_under_a_quarter_turn_is_flagged_ambiguous():
     image = render(prior.height_map(np.array([0.5, -0.5])), CAMERA, pose, OrenNayar(albedo=1000.0), supersample=2).image
     _, _, _, params = fit_prior(image, CAMERA, prior, DISTANCE, OrenNayar())
     assert params["pose_ambiguous"] and params["pose_margin"] < 0.05
+    # ... but every quarter turn of it is the same surface: that is settled
+    assert params["alternatives"] and not params["surface_ambiguous"]
+    assert max(a["surface_disagreement_mm"] for a in params["alternatives"]) < 0.05
 
 
 def test_b_recovers_a_sphere_cap():

@@ -84,6 +84,7 @@ PATCH = {"radius_px": 8, "factor": 0.7}
 FOCAL_SCALE = 1.01  # the focal lengths the solvers are told, over the true ones
 # a pose turned this far from the truth counts as a wrong turn in the report
 WRONG_TURN_DEG = 45.0
+SURFACE_OFF_MM = 0.2  # the RMS goal: a surface placed farther off than this by the solver's own pose
 
 
 def camera():
@@ -319,7 +320,8 @@ def bench_type(label, tooth_type, n_train, n_test, seed, priors="direct", cache=
                 if method != "b":
                     row.update(in_plane_error_deg=in_plane_error(result.pose, pose),
                                pose_margin=result.params["pose_margin"],
-                               pose_ambiguous=result.params["pose_ambiguous"])
+                               pose_ambiguous=result.params["pose_ambiguous"],
+                               surface_ambiguous=result.params["surface_ambiguous"])
                 row["params"] = result.params
                 rows.append(row)
                 print(f"{label}: tooth {(len(rows) - 1) // 6 + 1}/{n_test} {condition} {method} "
@@ -339,7 +341,8 @@ def print_spread_and_poses(results):
     """Per type: min / median / max of the perturbed RMS, and for AAA and DD (clean + perturbed) the
     turns found more than 45 degrees off the true one and the results flagged ambiguous."""
     print("\nperturbed RMS (mm) min / median / max; poses (clean + perturbed): turned > 45 deg off the truth, "
-          "flagged ambiguous, both")
+          f"flagged ambiguous, both; surfaces: placed by the solver's pose > {SURFACE_OFF_MM} mm off, flagged "
+          "surface-ambiguous, both")
     for result in results:
         rows = [r for r in result["rows"] if r["rms_mm"] is not None]
         cells = []
@@ -353,6 +356,10 @@ def print_spread_and_poses(results):
             flagged = [r["pose_ambiguous"] for r in fitted]
             poses.append(f"{method.upper()} {sum(wrong)}/{sum(flagged)}/{sum(w and f for w, f in zip(wrong, flagged))}"
                          f" of {len(fitted)}")
+            # the result as the solver places it: off when its own pose puts it farther than the goal
+            off = [r["rms_mm_by_start"].get("solver pose", 0.0) > SURFACE_OFF_MM for r in fitted]
+            doubted = [r.get("surface_ambiguous", False) for r in fitted]
+            poses.append(f"surfaces {sum(off)}/{sum(doubted)}/{sum(o and d for o, d in zip(off, doubted))}")
         print(f"{result['type']:28s} " + "; ".join(cells) + " | " + "; ".join(poses))
     print("\nAAA - DD, paired over the same images: mean +- standard error (mm)")
     for result in results:
