@@ -33,10 +33,9 @@ import numpy as np
 from scipy import ndimage, special
 from scipy.spatial import cKDTree
 from scipy.stats import ncx2
-from skimage.segmentation import watershed
 
 from dentdb import labels as L
-from dentdb.arrays import bincount
+from dentdb.arrays import bincount, bounding_box, watershed
 from dentdb.params import json_safe, stage_params
 from dentdb.volume import Volume
 
@@ -809,22 +808,25 @@ def _split_hard_tissue(
     which the inverted image alone would let it cross. Tooth-flooded cortical-class voxels darker
     than ``pdl_level`` (half-way from dentine to the marrow) become PDL.
     """
-    hard = np.isin(codes, (L.DENTINE, L.CORTICAL_BONE))
-    # the crown: enamel, or metal on or in a tooth (a gold crown has no enamel left to flood from)
-    enamel = np.isin(codes, (L.ENAMEL, L.METAL))
-    trabecular = codes == L.TRABECULAR_BONE
-    if not (hard.any() and enamel.any() and trabecular.any()):
+    # the masks are built on the box of the hard tissue and bone only
+    in_region = np.zeros(256, bool)  # a lookup table by code
+    in_region[[L.DENTINE, L.CORTICAL_BONE, L.ENAMEL, L.METAL, L.TRABECULAR_BONE]] = True
+    box = bounding_box(in_region[codes], margin=1)
+    if box is None:
         return 0
-    region = hard | enamel | trabecular
-    idx = np.nonzero(region)
-    box = tuple(slice(max(0, int(a.min()) - 1), int(a.max()) + 2) for a in idx)
     sub_codes = codes[box]
-    sub_hard = hard[box]
-    markers = np.zeros(sub_codes.shape, np.int32)
-    markers[ndimage.binary_erosion(enamel[box])] = 1
+    sub_hard = np.isin(sub_codes, (L.DENTINE, L.CORTICAL_BONE))
+    # the crown: enamel, or metal on or in a tooth (a gold crown has no enamel left to flood from)
+    enamel = np.isin(sub_codes, (L.ENAMEL, L.METAL))
+    trabecular = sub_codes == L.TRABECULAR_BONE
+    if not (sub_hard.any() and enamel.any() and trabecular.any()):
+        return 0
+    region = sub_hard | enamel | trabecular
+    markers = np.zeros(sub_codes.shape, np.uint8)
+    markers[ndimage.binary_erosion(enamel)] = 1
     # thin "trabecular" rims (partial volume in the PDL, around the pulp) are no bone markers
     # nor are pulp chambers labelled trabecular: keep only the big pieces of bone core
-    core, n_core = ndimage.label(ndimage.binary_erosion(trabecular[box], iterations=2))
+    core, n_core = ndimage.label(ndimage.binary_erosion(trabecular, iterations=2))
     if n_core:
         sizes = bincount(core, n_core + 1)[1:]
         big = np.zeros(n_core + 1, bool)  # a lookup table: np.isin would sort int64 copies
@@ -834,7 +836,7 @@ def _split_hard_tissue(
     # and the cortex where it faces the outside far from any crown: a root never does, and then
     # the bone's own flood reaches the cortex as early as the crown's (one weak spot of the PDL no
     # longer hands the whole cortex to the tooth)
-    outside = ~region[box]
+    outside = ~region
     exterior_labels, n_exterior = ndimage.label(outside)
     del outside
     border_ids = np.unique(
@@ -853,7 +855,7 @@ def _split_hard_tissue(
     exterior = ndimage.binary_opening(exterior, iterations=2)  # not the thin PDL opening at the crest
     facing_out = sub_hard & ndimage.binary_dilation(exterior, iterations=2)
     del exterior
-    markers[_farther_than(enamel[box], facing_out & (markers == 0), spacing_kji, cortex_crown_mm)] = 2
+    markers[_farther_than(enamel, facing_out & (markers == 0), spacing_kji, cortex_crown_mm)] = 2
     del facing_out
     if not ((markers == 1).any() and (markers == 2).any()):
         return 0
@@ -866,11 +868,11 @@ def _split_hard_tissue(
     elevation -= smooth
     below_pdl = None if pdl_level is None else smooth < pdl_level
     del smooth, enamel, trabecular
-    # handed over with no other reference: skimage's float64 and masked int32 copies then replace
-    # the float32 elevation and the markers instead of adding to them
-    handed_over = [markers, elevation]
-    del markers, elevation
-    flood = watershed(handed_over.pop(), handed_over.pop(), mask=region[box]).astype(np.uint8)
+    # handed over with no other reference: the watershed's copies (float64 for the float32
+    # elevation) then replace the arrays instead of adding to them
+    handed_over = [region, markers, elevation]
+    del region, markers, elevation
+    flood = watershed(handed_over.pop(), handed_over.pop(), handed_over.pop())
     new = np.where(flood == 1, L.DENTINE, np.where(flood == 2, L.CORTICAL_BONE, sub_codes))
     if below_pdl is not None:
         # the crown's flood also takes the blurred PDL next to the root where the fit spent the
