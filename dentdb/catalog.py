@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Any
 import h5py
 import numpy as np
 
+from .query import is_missing
 from .record import Record, dumps, new_h5_file
 
 if TYPE_CHECKING:  # pandas is imported only when a DataFrame is asked for
@@ -112,9 +113,11 @@ class CatalogTable(Mapping):
     """
 
     def __init__(self, columns: Mapping[str, np.ndarray]):
-        self._columns = {name: np.asarray(values) for name, values in columns.items()}
+        # read-only views: the store hands out its cached table, which nobody may change (the
+        # arrays handed in stay as writable as they were)
+        self._columns = {name: np.asarray(values).view() for name, values in columns.items()}
         for values in self._columns.values():
-            values.flags.writeable = False  # the store hands out its cached table: never changed
+            values.flags.writeable = False
         lengths = {len(v) for v in self._columns.values()}
         if len(lengths) > 1:
             raise ValueError(f"catalogue columns of different lengths {sorted(lengths)}")
@@ -156,7 +159,7 @@ class CatalogTable(Mapping):
 
     def rows(self) -> list[dict]:
         """One dict per row; missing cells are None, numbers plain Python numbers."""
-        cells = [[None if _missing_cell(v) else v for v in values.tolist()]
+        cells = [[None if is_missing(v) else v for v in values.tolist()]
                  for values in self._columns.values()]
         return [dict(zip(self._columns, row)) for row in zip(*cells)]
 
@@ -164,10 +167,6 @@ class CatalogTable(Mapping):
         import pandas as pd
 
         return pd.DataFrame(self._columns, columns=self.columns)
-
-
-def _missing_cell(value) -> bool:
-    return value is None or (isinstance(value, float) and value != value)
 
 
 def write_catalog(path: Path, rows: list[dict], fingerprints: dict[str, tuple]) -> None:

@@ -21,7 +21,10 @@ teeth, an amalgam jaw with one tooth) were examined to fix the tooth separation 
 970000, whose jaws 972001 and 972017 (two incisors as one instance) were examined to make the pulp
 chamber check and split; 990000 and 1010000 (and upper jaws from 995000), on which those checks'
 false positives were counted; 1040000, run once after them (jaws only) and its failures only
-reported.
+reported; 1060000, run once with ``--calibrated`` after the head CT rule learnt that a head is big
+(every teeth-on-wax specimen in a calibrated CT had been inferred a head: wax is as dense as soft
+tissue), its failures only reported; 1070000-1070004 made specimens for an identity check of tooth
+separation (not scored).
 
 Scoring: Dice of enamel, dentine, pulp and bone (cortical + trabecular) against the truth at the
 voxel centres; voxels of a composite filling (truth ``metal``, gray value within the enamel
@@ -29,7 +32,7 @@ range) count for neither side of the enamel score. A truth tooth counts when at 
 lies in the field of view.
 
     .venv/bin/python scripts/bench/bench_segment_population.py [--n 30] [--spacing 0.2 0.4] [--jobs 2]
-        [--kinds jaw] [--seed-base 1050000] [--json rows.json]
+        [--kinds jaw] [--seed-base 1050000] [--calibrated] [--json rows.json]
 """
 from __future__ import annotations
 
@@ -75,10 +78,14 @@ def run_item(item: tuple) -> dict:
     return run_one(*item)
 
 
-def run_one(kind: str, seed: int, spacing_range) -> dict:
+def run_one(kind: str, seed: int, spacing_range, calibrated: bool = False) -> dict:
     options = random_acquisition(np.random.default_rng(seed), kind, spacing_range)
+    if calibrated:  # a CT calibrated to Hounsfield units: the phantom's own gray scale
+        options.update(gain=1.0, offset=0.0)
     t0 = time.perf_counter()
     sp = make_specimen(kind, seed=seed, **options)
+    # the header `dentdb phantom generate` writes: RescaleType HU unless gain or offset moved the scale
+    sp.volume.header.update(Modality="CT", RescaleType="HU" if calibrated else "US")
     t_make = time.perf_counter() - t0
     t0 = time.perf_counter()
     seg = segment_volume(sp.volume)
@@ -138,10 +145,13 @@ def main() -> None:
     ap.add_argument("--seed-base", type=int, default=BENCH_SEED_BASE,
                     help="seed of specimen 0 of the first kind (a base nobody has looked at yet)")
     ap.add_argument("--json", help="write the per-specimen rows to this file")
+    ap.add_argument("--calibrated", action="store_true",
+                    help="scanners calibrated to Hounsfield units (gain 1, offset 0, header RescaleType HU)")
     args = ap.parse_args()
     print(f"{args.n} specimens per kind, seeds {args.seed_base} + 1000 * kind + k, voxels "
-          f"{args.spacing[0]}-{args.spacing[1]} mm, segmented with no specimen kind given")
-    items = [(kind, args.seed_base + 1000 * KINDS.index(kind) + k, tuple(args.spacing))
+          f"{args.spacing[0]}-{args.spacing[1]} mm, segmented with no specimen kind given"
+          + (", scanners calibrated to HU" if args.calibrated else ""))
+    items = [(kind, args.seed_base + 1000 * KINDS.index(kind) + k, tuple(args.spacing), args.calibrated)
              for kind in args.kinds for k in range(args.n)]
     rows = []
     for _, row in run_tasks(run_item, items, Execution(jobs=args.jobs)):
