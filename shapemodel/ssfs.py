@@ -73,8 +73,11 @@ MIN_GRID_COVERAGE = 0.6
 DISTINCT_TURN_DEG, POSE_MARGIN_MIN = 45.0, 0.05
 # Surface confidence: a turned finalist within this fraction of the chosen energy whose camera-frame
 # surface lies farther than this (the accuracy the solvers aim at) from the chosen one is another
-# answer the image allows.
-ALTERNATIVE_ENERGY_SHARE, SURFACE_DISAGREEMENT_MM = 0.25, 0.2
+# answer the image allows. On the bench's mandibular and third molars (AAA and DD, 80 images) a
+# turned alternative's surface nearly always lies 0.3-3.7 mm away; flagging those within 25 % of
+# the energy caught all 9 surfaces placed more than 0.2 mm off and 46 of the 71 others, within 5 %
+# (the pose margin's limit) 5 of the 9 and 16 of the 71.
+ALTERNATIVE_ENERGY_SHARE, SURFACE_DISAGREEMENT_MM = 0.05, 0.2
 
 
 class ReconstructionInputError(ValueError):

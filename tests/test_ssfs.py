@@ -82,14 +82,14 @@ def test_turned_alternatives_measure_how_far_their_surfaces_lie():
     assert surface_disagreement_mm(surface, surface) == 0.0
     assert surface_disagreement_mm(surface, surface + [0.0, 0.0, 0.3]) == pytest.approx(0.3, abs=0.05)
     chosen = {"candidate": 0, "energy": 40.0, "in_plane_deg": 10.0, "points": surface}
-    same_turned = {"candidate": 1, "energy": 44.0, "in_plane_deg": 100.0, "points": surface[::-1]}
-    other = {"candidate": 2, "energy": 48.0, "in_plane_deg": -170.0, "points": surface + [0.0, 0.0, 0.5]}
-    far = {"candidate": 3, "energy": 60.0, "in_plane_deg": 190.0, "points": surface + 1.0}  # 50 % worse
+    same_turned = {"candidate": 1, "energy": 40.8, "in_plane_deg": 100.0, "points": surface[::-1]}
+    other = {"candidate": 2, "energy": 41.6, "in_plane_deg": -170.0, "points": surface + [0.0, 0.0, 0.5]}
+    far = {"candidate": 3, "energy": 44.0, "in_plane_deg": 190.0, "points": surface + 1.0}  # 10 % worse
     near = {"candidate": 4, "energy": 40.1, "in_plane_deg": 30.0, "points": surface + 1.0}  # not turned
     found = turned_alternatives(chosen, [chosen, same_turned, other, far, near])
     assert [a["candidate"] for a in found] == [1, 2]
     assert found[0]["surface_disagreement_mm"] == 0.0 and found[0]["turn_deg"] == pytest.approx(90.0)
-    assert found[1]["surface_disagreement_mm"] > 0.2 and found[1]["energy_gap"] == pytest.approx(0.2)
+    assert found[1]["surface_disagreement_mm"] > 0.2 and found[1]["energy_gap"] == pytest.approx(0.04)
 
 
 def test_pose_alignment_recovers_in_plane_rotation_and_shift(priors):
