@@ -1005,6 +1005,7 @@ def _name_pulp(
     if not core.any():
         return 0, diag
     pulp = ndimage.binary_propagation(core, mask=inside & dark)
+    del core, inside, sealed
     if sigma_mm is not None and sigma_mm > 0 and pulp.sum() >= 20:
         refined = _refine_pulp(
             pulp,
@@ -1040,14 +1041,15 @@ def _refine_pulp(pulp, codes, y, dark, tooth, sigma_vox, ridge_voxels, diag, rou
     del lo, hi, interior, dentine
     background = codes.copy()
     background[pulp | dark] = L.DENTINE
-    predicted = ndimage.gaussian_filter(table[background], sigma_vox)  # the scan without pulp
+    predicted = table[background]  # the scan without pulp, blurred in place below
     del background
+    ndimage.gaussian_filter(predicted, sigma_vox, output=predicted)
     # not within two voxels of the outside: the partial-volume skin of a root is dark too
     outside = ~ndimage.binary_fill_holes(tooth | pulp)
     allowed = ~ndimage.binary_dilation(outside, iterations=2) & (dark | (codes == L.DENTINE))
     seed = pulp.copy()
     for _ in range(rounds):
-        blurred = ndimage.gaussian_filter(pulp.astype(np.float32), sigma_vox)
+        blurred = ndimage.gaussian_filter(pulp, sigma_vox, output=np.float32)  # no float copy of the mask
         deep = blurred >= 0.95
         if deep.sum() >= 20:
             contrast = float(np.median((predicted[deep] - y[deep]) / blurred[deep]))
@@ -1113,6 +1115,7 @@ def labels_from_classes(
     p = dict(DEFAULT_PARAMS, **(params or {}))
     class_codes = np.array([L.CODES.get(n, L.SOFT_TISSUE) for n in names], np.uint8)
     codes = class_codes[classes]
+    del classes  # a caller that hands over its only reference has it freed here
     if "cortical_bone" in names and "dentine" in names:
         # context, not gray value, tells root from socket: their means can coincide, and then the
         # fit spends the cortical class on partial-volume voxels (a narrow spurious class)
@@ -1277,7 +1280,9 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
         _partial_volume_boundaries(cls, y, means, variances, p, diag)
 
     spacing_kji = tuple(volume.spacing[::-1]) if isinstance(volume, Volume) else (1.0, 1.0, 1.0)
-    codes, class_codes, pulp_diag = labels_from_classes(cls, y, means, variances, names, p, spacing_kji)
+    handed_over = [cls]  # freed once named, not held through the naming's peaks
+    del cls
+    codes, class_codes, pulp_diag = labels_from_classes(handed_over.pop(), y, means, variances, names, p, spacing_kji)
     diag.update(pulp_diag)
 
     diag["pv_fraction"] = float(fit["pv_fraction"])
