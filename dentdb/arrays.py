@@ -175,10 +175,12 @@ def watershed(image: np.ndarray, markers: np.ndarray, mask: np.ndarray, connecti
     seeds[enclosed] = 0
     flood_mask = mask & ~enclosed
     del mask
+    enclosed_bits = np.packbits(enclosed)  # an eighth of the mask through skimage's peak
+    del enclosed
     # handed over with no other reference: skimage's float64, masked and int8 copies then replace
     # the image, the markers and the mask instead of adding to them
     handed_over = [flood_mask, seeds, image]
     del flood_mask, seeds, image
     flood = skimage_watershed(handed_over.pop(), handed_over.pop(), connectivity, mask=handed_over.pop())
-    flood[enclosed] = enclosed_labels
+    flood[np.unpackbits(enclosed_bits, count=flood.size).reshape(flood.shape).view(bool)] = enclosed_labels
     return flood

@@ -854,7 +854,7 @@ def _split_hard_tissue(
     del exterior_labels
     exterior = ndimage.binary_opening(exterior, iterations=2)  # not the thin PDL opening at the crest
     facing_out = sub_hard & ndimage.binary_dilation(exterior, iterations=2)
-    del exterior
+    del exterior, sub_hard  # read again from the codes after the watershed's peak
     markers[_farther_than(enamel, facing_out & (markers == 0), spacing_kji, cortex_crown_mm)] = 2
     del facing_out
     if not ((markers == 1).any() and (markers == 2).any()):
@@ -866,7 +866,8 @@ def _split_hard_tissue(
     elevation -= smooth
     elevation *= gap_weight
     elevation -= smooth
-    below_pdl = None if pdl_level is None else smooth < pdl_level
+    # kept as bits through the watershed's peak (an eighth of a boolean mask)
+    below_pdl_bits = None if pdl_level is None else np.packbits(smooth < pdl_level)
     del smooth, enamel, trabecular
     # handed over with no other reference: the watershed's copies (float64 for the float32
     # elevation) then replace the arrays instead of adding to them
@@ -874,12 +875,13 @@ def _split_hard_tissue(
     del region, markers, elevation
     flood = watershed(handed_over.pop(), handed_over.pop(), handed_over.pop())
     new = np.where(flood == 1, L.DENTINE, np.where(flood == 2, L.CORTICAL_BONE, sub_codes))
-    if below_pdl is not None:
+    if below_pdl_bits is not None:
         # the crown's flood also takes the blurred PDL next to the root where the fit spent the
         # cortical class on it (it is brighter than the marrow): there the root surface is where
         # the image crosses half-way to the dark side (dentine-class voxels were decided so)
+        below_pdl = np.unpackbits(below_pdl_bits, count=flood.size).reshape(flood.shape).view(bool)
         new[(flood == 1) & (sub_codes == L.CORTICAL_BONE) & below_pdl] = L.SOFT_TISSUE
-    changed = sub_hard & (new != sub_codes)
+    changed = np.isin(sub_codes, (L.DENTINE, L.CORTICAL_BONE)) & (new != sub_codes)
     sub_codes[changed] = new[changed]
     return int(changed.sum())
 
