@@ -1335,6 +1335,8 @@ KIND_RULES = {
     "mold_dense_spread": 0.12,  # ... with no enamel/dentine contrast (10th-90th percentile span)
     "head_soft_share": 0.5,  # clinical CT: soft tissue (-250..150 HU) is most of the body
     "head_dense_share": 0.25,  # ... and dense tissue (bone, teeth) a small part
+    "head_min_extent_mm": 100.0,  # ... and a head is big: teeth on wax (wax is soft-tissue dense)
+    # or a bone block in a calibrated CT span a few centimetres (the middle of the three extents)
     "bone_mid_share": 0.2,  # bone: tissue clearly above the mounting medium around the teeth
     "texture_mm": 0.6,  # Gaussian averaging of the gray values the bone test reads
     "bone_mid_step": 0.06,  # ... at least this far above the low material (10th percentile)
@@ -1416,6 +1418,18 @@ def _main_plane_solidity(mask: np.ndarray, spacing, pixel_mm: float = 1.0) -> fl
     return float(image.sum()) / max(float(hull.sum()), 1.0)
 
 
+def _extents_mm(mask: np.ndarray, spacing) -> list[float]:
+    """The mask's extents (mm) along the grid axes, smallest first: the 0.5th to 99.5th percentile
+    of its voxel positions (a few stray voxels at the border do not stretch them)."""
+    extents = []
+    for axis in range(3):
+        counts = mask.sum(axis=tuple(a for a in range(3) if a != axis))
+        cumulative = np.cumsum(counts) / max(int(counts.sum()), 1)
+        first, last = np.searchsorted(cumulative, [0.005, 0.995])
+        extents.append(round(float((last - first + 1) * spacing[axis]), 1))
+    return sorted(extents)
+
+
 def infer_specimen_kind(volume: Volume) -> KindInference:
     """The specimen kind a scan shows, from its gray values and their layout alone.
 
@@ -1424,7 +1438,8 @@ def infer_specimen_kind(volume: Volume) -> KindInference:
     (1, the 97th percentile of the foreground, robust to a small metal outlier). Then, in order:
 
     * ``head_ct``: HU-calibrated CT (header RescaleType HU) whose foreground is mostly soft
-      tissue (-250 to 150 HU) and in which dense tissue is a small share;
+      tissue (-250 to 150 HU), in which dense tissue is a small share, and whose foreground spans
+      a head (at least 100 mm along two axes; wax has soft tissue's density);
     * ``mold``: nearly all of the foreground is one dense material with no enamel/dentine contrast
       (a narrow spread of the dense gray values);
     * bone (``bone_block`` or ``jaw``): a substantial share of the non-dense tissue lies clearly
@@ -1470,6 +1485,7 @@ def infer_specimen_kind(volume: Volume) -> KindInference:
     }
     if soft is not None:
         evidence["soft_tissue_share"] = round(float(soft.sum()) / n_fg, 4)
+        evidence["foreground_extent_mm"] = _extents_mm(fg, spacing)
 
     def decided(kind, rule, margin):
         # margin: how far (log ratio) the deciding values lie from their thresholds; QC warns
@@ -1481,13 +1497,16 @@ def infer_specimen_kind(volume: Volume) -> KindInference:
     def log_ratio(value, threshold):
         return abs(float(np.log(max(value, 1e-6) / threshold)))
 
-    if calibrated and evidence["soft_tissue_share"] > r["head_soft_share"] and dense_share < r["head_dense_share"]:
+    if (calibrated and evidence["soft_tissue_share"] > r["head_soft_share"]
+            and dense_share < r["head_dense_share"]
+            and evidence["foreground_extent_mm"][1] > r["head_min_extent_mm"]):
         return decided(
             "head_ct",
-            "HU-calibrated CT whose foreground is mostly soft tissue",
+            "HU-calibrated CT whose head-sized foreground is mostly soft tissue",
             min(
                 log_ratio(evidence["soft_tissue_share"], r["head_soft_share"]),
                 log_ratio(dense_share, r["head_dense_share"]),
+                log_ratio(evidence["foreground_extent_mm"][1], r["head_min_extent_mm"]),
             ),
         )
     if dense_share > r["mold_dense_share"] and dense_spread < r["mold_dense_spread"]:

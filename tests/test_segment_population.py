@@ -143,3 +143,16 @@ def test_head_ct_in_hu_is_no_dentition():
     report = check_segmentation(seg.labels, instances, teeth, volume, segmentation=seg.to_record(),
                                 specimen_kind="head_ct")
     assert report.measures["n_teeth"] == len(teeth) and "bone_share" not in report.measures
+
+
+@pytest.mark.parametrize("kind, seed", [("teeth_on_wax", 524), ("bone_block", 525), ("jaw", 526),
+                                        ("mold", 527)])
+def test_a_calibrated_header_does_not_make_a_specimen_a_head(kind, seed):
+    """Once: every teeth-on-wax specimen read from DICOM (RescaleType HU) was inferred head_ct, its
+    wax read as soft tissue. A header saying HU must leave a specimen's kind as the image gives it."""
+    sp = make_specimen(kind, seed=seed, spacing=(0.5, 0.5, 0.5))
+    plain = infer_specimen_kind(Volume(sp.volume.array, sp.volume.spacing))
+    calibrated = infer_specimen_kind(Volume(sp.volume.array, sp.volume.spacing,
+                                            header={"Modality": "CT", "RescaleType": "HU"}))
+    assert calibrated.kind == plain.kind != "head_ct", calibrated.evidence
+    assert calibrated.evidence["foreground_extent_mm"][1] < 100.0
