@@ -192,10 +192,17 @@ def _dask_client(execution: Execution):
         # temporary back to the kernel to be faulted in again (segmentation ran 1.8x slower so),
         # and with one BLAS/OpenMP thread: unset, the workers allocate and thread as --jobs
         # processes do. The workers' statistical profiler (a stack sample every 10 ms) cost the
-        # series 13-19 % more CPU than in a --jobs process; it is off.
+        # series 13-19 % more CPU than in a --jobs process; it is off. The event loop's health
+        # tick (every 20 ms), the system monitor and the memory monitor (every 0.5 s and 0.1 s) wake
+        # a thread that takes the GIL from the series' own: every 1-2 s is enough for batch work
+        # (8 bone blocks: 1.19x the --jobs 2 time with them as they were, 1.06x so).
         with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_WORKER_DEATHS - 1,
                               "distributed.logging.distributed": "error",
                               "distributed.worker.profile.enabled": False,
+                              "distributed.admin.tick.interval": "1s",
+                              "distributed.admin.system-monitor.interval": "2s",
+                              "distributed.admin.system-monitor.gil.enabled": False,
+                              "distributed.worker.memory.monitor-interval": "1s",
                               "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
                               "distributed.nanny.pre-spawn-environ.OMP_NUM_THREADS": None,
                               "distributed.nanny.pre-spawn-environ.MKL_NUM_THREADS": None,

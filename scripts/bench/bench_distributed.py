@@ -1,7 +1,8 @@
 """Benchmark: ingest on a Dask LocalCluster against local processes, and a 10,000-record catalogue.
 
-Part 1 (``--specimens``, default 8): phantom specimens (teeth on wax, ``--spacing`` mm voxels,
-default 0.4; at 0.3 mm each takes several times longer, so worker and cluster start weigh less) ingested
+Part 1 (``--specimens``, default 8): phantom specimens (``--kind``, default teeth on wax, about 4 s
+of work each at the default ``--spacing`` of 0.4 mm; bone blocks at 0.3 mm take 15-30 s, against
+which the workers' and the cluster's start weigh less) ingested
 with segmentation and meshing three ways in one run, each into a fresh database with the same salt:
 ``jobs=1``, ``jobs=2`` and ``cluster="local:2"`` (a LocalCluster of two single-threaded worker
 processes, its start included in the time). Prints each wall time and the ratios; goal:
@@ -16,7 +17,7 @@ Prints the time of: the first catalogue build, ``dentdb query`` with a three-ter
 ``dentdb info`` and ``dentdb info RECORD`` (each a fresh CLI process: wall and CPU time), and
 opening one record. Goal: query, info and opening a record each under 1 s.
 
-Usage: python scripts/bench/bench_distributed.py [--specimens 8] [--spacing 0.4] [--records 10000]
+Usage: python scripts/bench/bench_distributed.py [--specimens 8] [--kind teeth_on_wax] [--spacing 0.4] [--records 10000]
        [--skip-ingest] [--skip-catalogue] [--keep-catalogue DIR]
 """
 from __future__ import annotations
@@ -34,13 +35,13 @@ from pathlib import Path
 import numpy as np
 
 
-def write_population(folder: Path, n: int, spacing: float) -> int:
+def write_population(folder: Path, n: int, spacing: float, kind: str) -> int:
     from dentdb.dicom_write import write_ct_series
     from dentdb.phantom import make_specimen
 
     voxels = 0
     for s in range(n):
-        sp = make_specimen("teeth_on_wax", seed=9100 + s, spacing=(spacing,) * 3)
+        sp = make_specimen(kind, seed=9100 + s, spacing=(spacing,) * 3)
         write_ct_series(sp.volume, folder / f"specimen_{s:02d}")
         voxels = max(voxels, sp.volume.array.size)
     return voxels
@@ -68,14 +69,14 @@ class PeakMemory:
         self._thread.join()
 
 
-def bench_ingest(n: int, spacing: float) -> None:
+def bench_ingest(n: int, spacing: float, kind: str) -> None:
     import dentdb
     from dentdb.pipeline import ingest
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        max_voxels = write_population(tmp / "scans", n, spacing)
-        print(f"{n} specimens at {spacing} mm, the largest {max_voxels / 1e6:.1f} M voxels", flush=True)
+        max_voxels = write_population(tmp / "scans", n, spacing, kind)
+        print(f"{n} {kind} specimens at {spacing} mm, the largest {max_voxels / 1e6:.1f} M voxels", flush=True)
         first = dentdb.open(tmp / "db_jobs1")
         times = {}
         for name, kwargs in [("jobs=1", {"jobs": 1}), ("jobs=2", {"jobs": 2}),
@@ -183,6 +184,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--specimens", type=int, default=8)
     parser.add_argument("--spacing", type=float, default=0.4, help="voxel size of the specimens (mm)")
+    parser.add_argument("--kind", default="teeth_on_wax", help="phantom specimen kind")
     parser.add_argument("--records", type=int, default=10_000)
     parser.add_argument("--skip-ingest", action="store_true")
     parser.add_argument("--skip-catalogue", action="store_true")
@@ -191,7 +193,7 @@ def main() -> None:
                              "earlier run filled is timed as it is (writing 10,000 records takes minutes)")
     args = parser.parse_args()
     if not args.skip_ingest:
-        bench_ingest(args.specimens, args.spacing)
+        bench_ingest(args.specimens, args.spacing, args.kind)
     if not args.skip_catalogue:
         bench_catalogue(args.records, args.keep_catalogue)
 
