@@ -1,14 +1,15 @@
 """Benchmark: ingest on a Dask LocalCluster against local processes, and a 10,000-record catalogue.
 
-Part 1 (``--specimens``, default 8): phantom specimens (``--kind``, default teeth on wax, about 4 s
-of work each at the default ``--spacing`` of 0.4 mm; bone blocks at 0.3 mm take 15-30 s, against
-which the workers' and the cluster's start weigh less) ingested
-with segmentation and meshing three ways in one run, each into a fresh database with the same salt:
-``jobs=1``, ``jobs=2`` and ``cluster="local:2"`` (a LocalCluster of two single-threaded worker
-processes, its start included in the time). Prints each wall time and the ratios; goal:
-LocalCluster(2) within 10 % of jobs=2, both at least 1.7x faster than jobs=1. It also prints the
-coordinating process's peak resident memory during the LocalCluster ingest (workers write the
-records) against the size of one volume (float32).
+Part 1 (``--specimens``, default 8): phantom specimens (``--kind``, default teeth on wax, about
+2.5 s of work each at the default ``--spacing`` of 0.4 mm; bone blocks at 0.25-0.3 mm take 10-20 s,
+against which the workers' and the cluster's start weigh less) ingested with segmentation and
+meshing three ways, each into a fresh database with the same salt and in a fresh process (imports
+before the clock starts): ``jobs=1``, ``jobs=2`` and ``cluster="local:2"`` (a LocalCluster of two
+single-threaded worker processes, its start included in the time). Prints each wall time and the
+ratios; goal: LocalCluster(2) within 10 % of jobs=2, both at least 1.7x faster than jobs=1. It also
+prints each coordinating process's resident memory after its imports and its peak (sampled every
+20 ms): during the LocalCluster ingest the workers write the records, and the coordinator's growth
+should stay below the size of one volume (float32).
 
 Part 2 (``--records``, default 10,000): a catalogue of that many real record files (written by
 ``dentdb.record.write_record_file`` with geometry, metadata and provenance but no volume, the way
@@ -69,9 +70,41 @@ class PeakMemory:
         self._thread.join()
 
 
-def bench_ingest(n: int, spacing: float, kind: str) -> None:
-    import dentdb
+MODES = {"jobs=1": {"jobs": 1}, "jobs=2": {"jobs": 2}, "LocalCluster(2)": {"cluster": "local:2"}}
+
+
+def child(mode: str, scans: Path, db: Path) -> None:
+    """One ingest in this fresh process; prints its wall time and the coordinator's resident memory
+    after the imports and at its peak (sampled), as JSON."""
+    # everything the coordinator imports, before the baseline: its growth is then its data
+    import importlib
+    import json
+
+    import distributed  # noqa: F401
+    import distributed.deploy  # noqa: F401
+    import tqdm  # noqa: F401
+
+    from dentdb.metadata import _validator
     from dentdb.pipeline import ingest
+
+    for module in ("dentdb.dicom", "dentdb.deid", "dentdb.store", "dentdb.execution", "dentdb.catalog"):
+        importlib.import_module(module)
+    _validator("subject")
+
+    with open("/proc/self/statm") as fh:
+        before = int(fh.read().split()[1]) * resource.getpagesize()
+    with PeakMemory() as memory:
+        start = time.perf_counter()
+        summary = ingest(scans, db, progress=False, **MODES[mode])
+        seconds = time.perf_counter() - start
+    print(json.dumps({"seconds": seconds, "before": before, "peak": memory.peak, "stored": len(summary.stored),
+                      "line": summary.line()}))
+
+
+def bench_ingest(n: int, spacing: float, kind: str) -> None:
+    import json
+
+    import dentdb
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -79,25 +112,29 @@ def bench_ingest(n: int, spacing: float, kind: str) -> None:
         print(f"{n} {kind} specimens at {spacing} mm, the largest {max_voxels / 1e6:.1f} M voxels", flush=True)
         first = dentdb.open(tmp / "db_jobs1")
         times = {}
-        for name, kwargs in [("jobs=1", {"jobs": 1}), ("jobs=2", {"jobs": 2}),
-                             ("LocalCluster(2)", {"cluster": "local:2"})]:
+        for name in MODES:
             db = tmp / f"db_{name}"
             if not db.exists():
                 db.mkdir()
                 shutil.copy(first.root / "salt", db / "salt")
-            with PeakMemory() as memory:
-                start = time.perf_counter()
-                summary = ingest(tmp / "scans", db, progress=False, **kwargs)
-                times[name] = time.perf_counter() - start
-            assert len(summary.stored) == n, summary.line()
-            print(f"{name:16s} {times[name]:7.1f} s   {summary.line()}   coordinator peak RSS "
-                  f"{memory.peak / 2**20:6.0f} MB", flush=True)
+            # each mode in a fresh process: what one ingest leaves in its process does not count
+            # towards the next one's memory
+            done = subprocess.run([sys.executable, __file__, "--child", name, str(tmp / "scans"), str(db)],
+                                  capture_output=True, text=True)
+            if done.returncode:
+                raise RuntimeError(f"{name} failed:\n{done.stderr[-3000:]}")
+            result = json.loads(done.stdout.strip().splitlines()[-1])
+            assert result["stored"] == n, result["line"]
+            times[name] = result["seconds"]
+            print(f"{name:16s} {times[name]:7.1f} s   {result['line']}   coordinator RSS after imports "
+                  f"{result['before'] / 2**20:5.0f} MB, peak {result['peak'] / 2**20:5.0f} MB (+"
+                  f"{(result['peak'] - result['before']) / 2**20:.0f} MB)", flush=True)
         volume_mb = max_voxels * 4 / 2**20
         print(f"LocalCluster(2) / jobs=2 = {times['LocalCluster(2)'] / times['jobs=2']:.2f} "
               f"(goal <= 1.10);  jobs=1 / jobs=2 = {times['jobs=1'] / times['jobs=2']:.2f}, "
               f"jobs=1 / LocalCluster(2) = {times['jobs=1'] / times['LocalCluster(2)']:.2f} "
-              f"(goal >= 1.7);  one volume = {volume_mb:.1f} MB float32 (these specimens are "
-              "small: the coordinator's memory is its imports, not the volumes)")
+              f"(goal >= 1.7);  one volume = {volume_mb:.1f} MB float32 (goal: the LocalCluster "
+              "coordinator's growth above its imports below that)")
 
 
 def write_catalogue(db, n: int, seed: int = 0) -> None:
@@ -188,10 +225,14 @@ def main() -> None:
     parser.add_argument("--records", type=int, default=10_000)
     parser.add_argument("--skip-ingest", action="store_true")
     parser.add_argument("--skip-catalogue", action="store_true")
+    parser.add_argument("--child", nargs=3, metavar=("MODE", "SCANS", "DB"), help=argparse.SUPPRESS)
     parser.add_argument("--keep-catalogue", type=Path, default=None,
                         help="write the catalogue's records into this folder and keep it; a folder an "
                              "earlier run filled is timed as it is (writing 10,000 records takes minutes)")
     args = parser.parse_args()
+    if args.child:
+        child(args.child[0], Path(args.child[1]), Path(args.child[2]))
+        return
     if not args.skip_ingest:
         bench_ingest(args.specimens, args.spacing, args.kind)
     if not args.skip_catalogue:
