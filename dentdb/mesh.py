@@ -24,7 +24,7 @@ from scipy.spatial import cKDTree
 from skimage.measure import marching_cubes
 
 from dentdb import labels as L
-from dentdb.arrays import bincount
+from dentdb.arrays import bincount, bounding_box
 from dentdb.params import stage_params
 from dentdb.volume import Volume
 
@@ -63,9 +63,9 @@ def class_means_from_labels(labels: np.ndarray, array: np.ndarray) -> tuple[np.n
     deviation based noise sigma of the interiors (robust to partial volume at edges).
     """
     # statistics inside the bounding box of the non-air labels (plus some air) are enough
-    found = _bounding_box(labels != L.BACKGROUND, 4)
+    found = bounding_box(labels != L.BACKGROUND, 4)
     if found is not None:
-        labels, array = labels[found[0]], array[found[0]]
+        labels, array = labels[found], array[found]
     lo = ndimage.minimum_filter(labels, size=3)
     hi = ndimage.maximum_filter(labels, size=3)
     interior = lo == hi
@@ -382,20 +382,6 @@ def _surface(mask: np.ndarray, offset_kji: np.ndarray, crop_labels, crop_array, 
     return mesh
 
 
-def _bounding_box(mask: np.ndarray, margin: int):
-    """(slices, lower corner) of the box around the True voxels grown by ``margin`` (clipped to
-    the grid), or None when there are none. From the mask's projections on each axis: index
-    arrays of every True voxel would cost 24 bytes per voxel of a volume-wide structure."""
-    box, lo = [], []
-    for axis in range(mask.ndim):
-        hit = np.flatnonzero(mask.any(axis=tuple(a for a in range(mask.ndim) if a != axis)))
-        if hit.size == 0:
-            return None
-        lo.append(max(0, int(hit[0]) - margin))
-        box.append(slice(lo[-1], min(mask.shape[axis], int(hit[-1]) + margin + 1)))
-    return tuple(box), np.array(lo)
-
-
 def _mesh_jobs(labels: np.ndarray, instances, p: dict, margin: int):
     """(mesh name, region origin kji, mask on the region), one at a time: a structure's mask
     covers the volume, a tooth's masks only its bounding box plus ``margin``, so no more than one
@@ -456,11 +442,10 @@ def build_meshes(labels: np.ndarray, instances: np.ndarray, volume: Volume, para
 
     meshes, reports, done = {}, {}, {}
     for name, region_lo, mask in _mesh_jobs(labels, instances, p, margin):
-        crop = _bounding_box(mask, margin)
-        if crop is None:
+        box = bounding_box(mask, margin)
+        if box is None:
             continue
-        box, lo = crop
-        lo = lo + region_lo
+        lo = np.array([b.start for b in box]) + region_lo
         whole = tuple(slice(a, a + (s.stop - s.start)) for a, s in zip(lo, box))
         # a structure of a one-tooth specimen is that tooth's part: mesh each distinct mask once
         key = (tuple(lo), hash(np.packbits(mask[box]).tobytes()))
