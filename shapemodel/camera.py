@@ -180,6 +180,11 @@ def in_plane_deg(pose: Pose) -> float:
     return float(np.rad2deg(np.arctan2(view[1, 0], view[0, 0])))
 
 
+def turn_between_deg(a: float, b: float) -> float:
+    """The turn (degrees, 0-180) between two in-plane angles given in degrees."""
+    return float(abs((a - b + 180.0) % 360.0 - 180.0))
+
+
 def _read_json(path, what: str) -> dict:
     try:
         data = json.loads(Path(path).read_text(encoding="utf-8"))

@@ -48,7 +48,7 @@ import trimesh
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from .camera import Camera, Pose, in_plane_deg, occlusal_pose
+from .camera import Camera, Pose, in_plane_deg, occlusal_pose, turn_between_deg
 from .monge import HeightMap, height_map_to_mesh
 from .reflectance import OrenNayar, OrenNayarWolff, Reflectance
 from .render import render
@@ -303,7 +303,7 @@ def estimate_pose(image, camera: Camera, prior: ShapePrior, distance_mm: float, 
     for metric, angle, centre, translation in _registration_candidates(fixed, moving, angles_deg,
                                                                        shrink_factors, seed, iterations):
         in_plane = -np.rad2deg(angle)
-        if any(abs((in_plane - other + 180) % 360 - 180) < 20 for other, _ in poses):
+        if any(turn_between_deg(in_plane, other) < 20 for other, _ in poses):
             continue
         back = np.array([[np.cos(angle), np.sin(angle)], [-np.sin(angle), np.cos(angle)]])  # R(-angle)
         pixel = back @ (reference_pixel - centre - translation) + centre
@@ -378,7 +378,7 @@ def pose_margin(chosen: dict, finalists: list) -> float | None:
     """Relative final-energy gap between the chosen pose and the best finalist turned more than
     :data:`DISTINCT_TURN_DEG` from it, ``(E_other - E_chosen) / E_chosen``; None without one."""
     turned = [finalist["energy"] for finalist in finalists
-              if abs((finalist["in_plane_deg"] - chosen["in_plane_deg"] + 180.0) % 360.0 - 180.0) > DISTINCT_TURN_DEG]
+              if turn_between_deg(finalist["in_plane_deg"], chosen["in_plane_deg"]) > DISTINCT_TURN_DEG]
     if not turned:
         return None
     return float((min(turned) - chosen["energy"]) / max(chosen["energy"], np.finfo(float).tiny))
@@ -398,7 +398,7 @@ def turned_alternatives(chosen: dict, finalists: list) -> list[dict]:
     (finalists carry their camera-frame ``points``)."""
     alternatives = []
     for finalist in finalists:
-        turn = abs((finalist["in_plane_deg"] - chosen["in_plane_deg"] + 180.0) % 360.0 - 180.0)
+        turn = turn_between_deg(finalist["in_plane_deg"], chosen["in_plane_deg"])
         gap = (finalist["energy"] - chosen["energy"]) / max(chosen["energy"], np.finfo(float).tiny)
         if turn > DISTINCT_TURN_DEG and gap <= ALTERNATIVE_ENERGY_SHARE:
             alternatives.append({"candidate": finalist["candidate"], "in_plane_deg": finalist["in_plane_deg"],

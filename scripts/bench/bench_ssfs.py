@@ -232,9 +232,9 @@ def surface_error(placements, truth, min_height):
 
 def in_plane_error(found, true) -> float:
     """|difference| (degrees, 0-180) of the turns about the optical axis of two occlusal poses."""
-    from shapemodel.camera import in_plane_deg
+    from shapemodel.camera import in_plane_deg, turn_between_deg
 
-    return float(abs((in_plane_deg(found) - in_plane_deg(true) + 180.0) % 360.0 - 180.0))
+    return turn_between_deg(in_plane_deg(found), in_plane_deg(true))
 
 
 def bench_type(label, tooth_type, n_train, n_test, seed, priors="direct", cache=None):
