@@ -143,7 +143,8 @@ def watershed(image: np.ndarray, markers: np.ndarray, mask: np.ndarray, connecti
     popping it pushes nothing and draws no age; so every other voxel is labelled by the same
     sequence of pops. One caveat: markers all enter the heap at age 0, and skimage pops markers of
     equal image value in the order of its heap's layout, which fewer markers change. Where the
-    remaining markers' values are distinct the labels are skimage's bit for bit.
+    remaining markers' values are distinct the labels are skimage's bit for bit. A caller that
+    passes its only references to the arrays lets their copies replace them.
 
     Parameters
     ----------
@@ -154,8 +155,6 @@ def watershed(image: np.ndarray, markers: np.ndarray, mask: np.ndarray, connecti
         markers give a uint8 result.
     mask : ndarray of bool
         The voxels to label.
-
-    A caller that passes its only references to the arrays lets their copies replace them.
     connectivity : int
         As skimage's (1: face neighbours).
 
