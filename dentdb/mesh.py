@@ -25,6 +25,7 @@ from skimage.measure import marching_cubes
 
 from dentdb import labels as L
 from dentdb.arrays import bincount, bounding_box
+from dentdb.memory import release_freed_memory
 from dentdb.params import stage_params
 from dentdb.volume import Volume
 
@@ -56,29 +57,90 @@ STRUCTURE_CODES = {
 }
 
 
+#: Gray values per label code that :func:`class_means_from_labels` takes its median from: a code
+#: with more interior voxels is sampled every n-th voxel (in array order), so the median's own
+#: standard error stays below 0.1 % of the noise sigma while a volume-wide class costs 8 MB.
+CLASS_SAMPLE_VOXELS = 1 << 21
+#: Voxels of a volume-sized array that one slab of :func:`_slabs` holds (4 MB as float32).
+_SLAB_VOXELS = 1 << 20
+
+
+def _slabs(shape: tuple[int, ...]):
+    """Slices of the first axis of an array of ``shape``, each about ``_SLAB_VOXELS`` voxels."""
+    step = max(1, _SLAB_VOXELS // max(1, int(np.prod(shape[1:]))))
+    return [slice(start, min(shape[0], start + step)) for start in range(0, shape[0], step)]
+
+
+def _voxels(mask: np.ndarray) -> np.ndarray:
+    """``np.argwhere(mask)`` as int32, slab by slab: no int64 index array of all the voxels."""
+    parts = [np.zeros((0, mask.ndim), np.int32)]
+    for slab in _slabs(mask.shape):
+        part = np.argwhere(mask[slab]).astype(np.int32)
+        part[:, 0] += slab.start
+        parts.append(part)
+    return np.concatenate(parts)
+
+
+def _interior_slabs(labels: np.ndarray):
+    """(slab, interior) pairs: slabs of the first axis and, on each, the voxels whose 3x3x3
+    neighbourhood is all their own label (edges reflected as ``ndimage`` does: a slab is filtered
+    with one slice of its neighbours on either side, so the result is that of the whole array)."""
+    for slab in _slabs(labels.shape):
+        lo, hi = max(0, slab.start - 1), min(len(labels), slab.stop + 1)
+        halo = labels[lo:hi]
+        inner = slice(slab.start - lo, slab.stop - lo)
+        interior = ndimage.minimum_filter(halo, size=3)[inner] == ndimage.maximum_filter(halo, size=3)[inner]
+        yield slab, interior
+
+
+def _class_samples(labels: np.ndarray, array: np.ndarray, interior_only: bool):
+    """(code, gray values as float32) of each label code present, of its interior voxels or of
+    all, every n-th voxel of a code with more than :data:`CLASS_SAMPLE_VOXELS`: two passes over
+    slabs, counting then taking, so no volume-sized selection is ever made."""
+    def pieces():  # the interiors are filtered again for the second pass rather than kept
+        return _interior_slabs(labels) if interior_only else ((slab, None) for slab in _slabs(labels.shape))
+
+    counts = np.zeros(256, np.int64)
+    for slab, interior in pieces():
+        counts += bincount(labels[slab] if interior is None else labels[slab][interior], 256)
+    steps = np.maximum(1, -(-counts // CLASS_SAMPLE_VOXELS))
+    seen = np.zeros(256, np.int64)
+    samples: dict = {int(code): [] for code in np.flatnonzero(counts)}
+    for slab, interior in pieces():
+        codes, values = labels[slab], array[slab]
+        if interior is not None:
+            codes, values = codes[interior], values[interior]
+        for code in np.unique(codes):
+            mine = values[codes == code]
+            # global ranks of these voxels among the code's: every steps[code]-th is taken
+            first = (-seen[code]) % steps[code]
+            # a copy when strided: a view would keep all of ``mine`` alive
+            samples[int(code)].append(np.ascontiguousarray(mine[first::steps[code]], dtype=np.float32))
+            seen[code] += len(mine)
+    for code in list(samples):  # one code's values joined at a time, its pieces then freed
+        yield code, np.concatenate(samples.pop(code))
+
+
 def class_means_from_labels(labels: np.ndarray, array: np.ndarray) -> tuple[np.ndarray, float]:
     """Median gray value of each label's interior voxels (3x3x3 all that label), and noise sigma.
 
     Returns an array indexed by label code (NaN for absent codes) and the median absolute
-    deviation based noise sigma of the interiors (robust to partial volume at edges).
+    deviation based noise sigma of the interiors (robust to partial volume at edges). A code with
+    more than :data:`CLASS_SAMPLE_VOXELS` interior voxels is sampled evenly (every n-th voxel).
     """
     # statistics inside the bounding box of the non-air labels (plus some air) are enough
     found = bounding_box(labels != L.BACKGROUND, 4)
     if found is not None:
         labels, array = labels[found], array[found]
-    lo = ndimage.minimum_filter(labels, size=3)
-    hi = ndimage.maximum_filter(labels, size=3)
-    interior = lo == hi
     means = np.full(256, np.nan)
     sigmas = []
-    for code in np.unique(labels[interior]):
-        vals = array[interior & (labels == code)]
-        med = float(np.median(vals))
+    for code, values in _class_samples(labels, array, interior_only=True):
+        med = float(np.median(values))
         means[code] = med
-        sigmas.append(1.4826 * float(np.median(np.abs(vals - med))))
+        sigmas.append(1.4826 * float(np.median(np.abs(values - med))))
     if not sigmas:  # everything is a boundary: fall back to all voxels
-        for code in np.unique(labels):
-            means[code] = float(np.median(array[labels == code]))
+        for code, values in _class_samples(labels, array, interior_only=False):
+            means[code] = float(np.median(values))
         sigmas = [float(np.std(array))]
     return means, float(np.median(sigmas))
 
@@ -89,17 +151,19 @@ BAND_BLOCK_VOXELS = 1 << 19
 
 
 def _band_partners(mask: np.ndarray, band_voxels: int):
-    """Voxels within ``band_voxels`` of the other side of ``mask``'s boundary, the nearest voxel
-    across (``across``) and that one's nearest voxel back on the first side (``back``), as int32
-    index tuples; distances Euclidean in voxels (those of ``ndimage.distance_transform_edt``).
+    """Blocks of (``points``, ``across``, ``back``): the voxels within ``band_voxels`` of the other
+    side of ``mask``'s boundary, the nearest voxel across and that one's nearest voxel back on the
+    first side, as int32 index tuples; distances Euclidean in voxels (those of
+    ``ndimage.distance_transform_edt``). Every band voxel is in exactly one block.
 
     The nearest voxel of a side to a voxel off it always has a face neighbour off that side, so
-    k-d trees of the two sides' boundary voxels find them: memory grows with the surface.
+    k-d trees of the two sides' boundary voxels find them: memory grows with the surface, and the
+    blocks are handed out as they are found (none of them is kept here).
     """
     cube = ndimage.generate_binary_structure(3, 3)
     cross = ndimage.generate_binary_structure(3, 1)
-    sides = [np.argwhere(mask & ndimage.binary_dilation(~mask, cross)).astype(np.int32),
-             np.argwhere(~mask & ndimage.binary_dilation(mask, cross)).astype(np.int32)]
+    sides = [_voxels(mask & ndimage.binary_dilation(~mask, cross)),
+             _voxels(~mask & ndimage.binary_dilation(mask, cross))]
     trees = [cKDTree(points) for points in sides]
 
     def nearest(points: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray]:
@@ -109,12 +173,11 @@ def _band_partners(mask: np.ndarray, band_voxels: int):
         found = index < len(sides[side])
         return sides[side][np.where(found, index, 0)], found
 
-    parts = []
     for own in (0, 1):
         # candidates: within band_voxels of the other side along every axis (a superset of the band)
         own_side = mask if own == 0 else ~mask
-        candidates = np.argwhere(own_side & ~ndimage.binary_erosion(own_side, cube, iterations=band_voxels,
-                                                                      border_value=1)).astype(np.int32)
+        candidates = _voxels(own_side & ~ndimage.binary_erosion(own_side, cube, iterations=band_voxels,
+                                                                  border_value=1))
         del own_side
         for start in range(0, len(candidates), BAND_BLOCK_VOXELS):
             points = candidates[start:start + BAND_BLOCK_VOXELS]
@@ -123,8 +186,7 @@ def _band_partners(mask: np.ndarray, band_voxels: int):
             keep = found & (((across - points) ** 2).sum(axis=1) <= band_voxels ** 2)
             points, across = points[keep], across[keep]
             # the way back is never longer than the way across: always found
-            parts.append((points, across, nearest(across, own)[0]))
-    return tuple(tuple(np.concatenate([part[i] for part in parts]).T) for i in range(3))
+            yield tuple(points.T), tuple(across.T), tuple(nearest(across, own)[0].T)
 
 
 def fraction_field(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, means: np.ndarray,
@@ -147,11 +209,9 @@ def fraction_field(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, mean
     field = mask.astype(np.float32)
     if band_voxels < 1 or mask.all() or not mask.any():
         return field
-    band, across_all, back_all = _band_partners(mask, band_voxels)
     tol = 3.0 * noise_sigma
-    for start in range(0, len(band[0]), BAND_BLOCK_VOXELS):  # each band voxel is written once
-        block = slice(start, start + BAND_BLOCK_VOXELS)
-        b, across, back = (tuple(axis[block] for axis in index) for index in (band, across_all, back_all))
+    # each band voxel is in one block and written once, from the mask, labels and gray values only
+    for b, across, back in _band_partners(mask, band_voxels):
         # the two tissues of the mix: the voxel's own, and that across the nearest boundary. A voxel
         # is a two-tissue mix only if its own tissue is also the one that borders the mask there
         # (pulp | thin dentine | air: the air voxel is no pulp-air mix).
@@ -181,9 +241,17 @@ def _edge_pairs(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     for every distinct edge the number of faces using it.
     """
     n_vertices = int(faces.max()) + 1
-    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    keys = edges[:, 0].astype(np.int64) * n_vertices + edges[:, 1]
-    del edges
+    # key of slot 3 f + c: its lower vertex times the vertex count plus its higher one, one
+    # corner column at a time (a (3 F, 2) array of vertex pairs and its sorted copy would be
+    # four times the keys)
+    keys = np.empty(3 * len(faces), np.int64)
+    for c in range(3):
+        start, end = faces[:, c].astype(np.int64), faces[:, (c + 1) % 3].astype(np.int64)
+        low = np.minimum(start, end)
+        np.maximum(start, end, out=end)
+        low *= n_vertices
+        np.add(low, end, out=keys[c::3])
+    del start, end, low
     order = np.argsort(keys, kind="stable")  # the slots of one edge in ascending order
     keys = keys[order]
     starts = np.flatnonzero(np.concatenate([[True], keys[1:] != keys[:-1]]))
@@ -196,6 +264,14 @@ def _edge_pairs(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def _next_corner(slot: np.ndarray) -> np.ndarray:
     """The slot (corner) after ``slot`` in its face: an edge slot's end vertex is there."""
     return slot - slot % 3 + (slot % 3 + 1) % 3
+
+
+def _winding_consistent(faces: np.ndarray, first: np.ndarray, second: np.ndarray) -> bool:
+    """Whether the two faces of every edge that exactly two share (slots ``first`` and ``second``,
+    :func:`_edge_pairs`) run along it in opposite directions: the first slot's end vertex is
+    where the second starts."""
+    flat = faces.reshape(-1)
+    return bool(np.all(flat[_next_corner(first)] == flat[second]))
 
 
 def _fans_per_vertex(faces: np.ndarray, n_vertices: int, first: np.ndarray, second: np.ndarray) -> np.ndarray:
@@ -238,7 +314,7 @@ def mesh_report(mesh: trimesh.Trimesh) -> dict:
                 "area": 0.0, "n_vertices": int(n_vertices), "n_faces": 0}
     first, second, uses = _edge_pairs(faces)
     flat = faces.reshape(-1)
-    winding_consistent = bool(np.all(flat[_next_corner(first)] == flat[second]))
+    winding_consistent = _winding_consistent(faces, first, second)
     used = np.zeros(n_vertices, bool)
     used[flat] = True
     fans = _fans_per_vertex(faces, n_vertices, first, second)
@@ -316,14 +392,19 @@ def _clean(mesh: trimesh.Trimesh, p: dict) -> trimesh.Trimesh:
             mesh.update_faces(keep[part])
             mesh.remove_unreferenced_vertices()
     del part
-    with _released(mesh):
-        if not mesh.is_watertight:
+    # the checks from one sort of the edges each (trimesh's is_watertight caches six arrays of
+    # edges and groups, several times the mesh)
+    first, second, uses = _edge_pairs(np.asarray(mesh.faces))
+    if not np.all(uses == 2):
+        with _released(mesh):
             trimesh.repair.fill_holes(mesh)
+        first, second, _ = _edge_pairs(np.asarray(mesh.faces))
     # marching cubes winds every shell (outer surfaces and cavities) the same way round already;
     # repair only if that failed, then make the total enclosed volume positive (normals outward)
-    with _released(mesh):
-        if not mesh.is_winding_consistent:
+    if not _winding_consistent(np.asarray(mesh.faces), first, second):
+        with _released(mesh):
             trimesh.repair.fix_winding(mesh)
+    del first, second, uses
     if _face_measures(mesh)[0].sum() < 0:
         mesh.invert()
     return mesh
@@ -382,13 +463,21 @@ def _surface(mask: np.ndarray, offset_kji: np.ndarray, crop_labels, crop_array, 
     return mesh
 
 
+def _of_codes(labels: np.ndarray, codes) -> np.ndarray:
+    """Mask of the uint8 ``labels`` holding any of ``codes``, by a lookup table (``np.isin``
+    holds two more bytes a voxel meanwhile)."""
+    table = np.zeros(256, bool)
+    table[list(codes)] = True
+    return table[labels]
+
+
 def _mesh_jobs(labels: np.ndarray, instances, p: dict, margin: int):
     """(mesh name, region origin kji, mask on the region), one at a time: a structure's mask
     covers the volume, a tooth's masks only its bounding box plus ``margin``, so no more than one
     volume-sized mask is alive at once whatever the number of teeth."""
     origin = np.zeros(3, int)
     for s in p["structures"]:
-        yield f"structure/{s}", origin, np.isin(labels, STRUCTURE_CODES[s])
+        yield f"structure/{s}", origin, _of_codes(labels, STRUCTURE_CODES[s])
     if not p["per_tooth"] or instances is None:
         return
     instances = np.asarray(instances)
@@ -400,7 +489,7 @@ def _mesh_jobs(labels: np.ndarray, instances, p: dict, margin: int):
         mine = instances[grown] == k
         yield f"tooth/{k}/outer", region_lo, mine
         for part in ("enamel", "dentine", "pulp"):
-            yield f"tooth/{k}/{part}", region_lo, mine & np.isin(labels[grown], STRUCTURE_CODES[part])
+            yield f"tooth/{k}/{part}", region_lo, mine & _of_codes(labels[grown], STRUCTURE_CODES[part])
 
 
 def build_meshes(labels: np.ndarray, instances: np.ndarray, volume: Volume, params: dict | None = None):
@@ -457,9 +546,11 @@ def build_meshes(labels: np.ndarray, instances: np.ndarray, volume: Volume, para
                         volume, p)
         # the intermediate meshes (marching cubes output, split parts, pre-decimation) hold
         # reference cycles through trimesh's caches: free those of a volume-wide structure now,
-        # not at some later collection (a full collection costs ~0.3 s: not after every tooth)
+        # not at some later collection (a full collection costs ~0.3 s: not after every tooth),
+        # and hand the freed temporaries back before the next structure adds its own
         if name.startswith("structure/"):
             gc.collect()
+            release_freed_memory()
         if mesh is None or len(mesh.faces) == 0:
             continue
         reports[name] = mesh_report(mesh)  # which leaves only the vertices and faces cached

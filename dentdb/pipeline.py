@@ -26,7 +26,6 @@ import hashlib
 import inspect
 import json
 import os
-import resource
 import sys
 import time
 from collections import Counter
@@ -38,6 +37,7 @@ import numpy as np
 from . import __version__
 from . import store as _store
 from .errors import first_line
+from .memory import peak_memory_mb, release_freed_memory, reset_peak_memory, status_mb
 from .params import STAGES, json_safe
 
 __all__ = ["ingest", "ingest_series", "analyse_volume", "reanalyse_record", "check_params",
@@ -876,15 +876,17 @@ class _measured:
         self.costs, self.name = costs, name
 
     def __enter__(self):
-        _reset_peak_memory()
-        self.start_mb = _status_mb("VmRSS")
+        # what earlier stages freed is handed back first: it would count as this stage's
+        release_freed_memory()
+        reset_peak_memory()
+        self.start_mb = status_mb("VmRSS")
         self.wall, self.cpu = time.perf_counter(), time.process_time()
         return self
 
     def __exit__(self, kind, exc, tb):
         self.costs[self.name] = {"wall_s": round(time.perf_counter() - self.wall, 3),
                                  "cpu_s": round(time.process_time() - self.cpu, 3),
-                                 "peak_memory_mb": _peak_memory_mb()}
+                                 "peak_memory_mb": peak_memory_mb()}
         if self.start_mb is not None:
             # Linux sums per-thread RSS counters lazily: a stage that frees memory can read a
             # high-water mark a few pages below the resident memory its start read.
@@ -892,34 +894,5 @@ class _measured:
                                                           self.start_mb)
             self.costs[self.name]["start_memory_mb"] = self.start_mb
         return False
-
-
-def _reset_peak_memory() -> None:
-    try:  # Linux >= 4.0: "5" resets the high-water mark VmHWM of this process
-        with open("/proc/self/clear_refs", "w") as fh:
-            fh.write("5")
-    except OSError:
-        pass
-
-
-def _status_mb(field: str) -> float | None:
-    """A memory field of /proc/self/status (Linux) in MB, or None where there is none."""
-    try:
-        with open("/proc/self/status") as fh:
-            for line in fh:
-                if line.startswith(field + ":"):
-                    return round(int(line.split()[1]) / 1024.0, 1)
-    except OSError:
-        pass
-    return None
-
-
-def _peak_memory_mb() -> float:
-    peak = _status_mb("VmHWM")
-    if peak is not None:
-        return peak
-    # elsewhere: the peak since the process started (kB on Linux, bytes on macOS)
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return round(peak / (1024.0 ** 2 if sys.platform == "darwin" else 1024.0), 1)
 
 

@@ -229,7 +229,9 @@ def test_fraction_field_partners_are_the_distance_transforms_nearest_voxels():
         dist_in = ndimage.distance_transform_edt(mask)
         dist_out = ndimage.distance_transform_edt(~mask)
         edt_band = np.maximum(dist_in, dist_out) <= 2
-        b, across, back = _band_partners(mask, 2)
+        blocks = list(_band_partners(mask, 2))
+        b, across, back = (tuple(np.concatenate([block[i][axis] for block in blocks]) for axis in range(3))
+                           for i in range(3))
         band = np.zeros(mask.shape, bool)
         band[b] = True
         np.testing.assert_array_equal(band, edt_band)

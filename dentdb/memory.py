@@ -1,0 +1,71 @@
+"""This process's resident memory: its high-water mark, and handing freed memory back.
+
+A stage measured with these (:class:`dentdb.pipeline` records each stage's peak) sees the memory the
+operating system counts against the process, which is what runs out on a user's machine.
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import functools
+import resource
+import sys
+
+__all__ = ["release_freed_memory", "reset_peak_memory", "status_mb", "peak_memory_mb"]
+
+
+@functools.lru_cache(maxsize=1)
+def _malloc_trim():
+    """glibc's ``malloc_trim``, or None where the C library has none (musl, macOS, Windows)."""
+    name = ctypes.util.find_library("c")
+    if name is None:
+        return None
+    try:
+        return ctypes.CDLL(name).malloc_trim
+    except (OSError, AttributeError):
+        return None
+
+
+def release_freed_memory() -> None:
+    """Hand memory that the C heap holds freed back to the operating system (glibc only).
+
+    numpy's arrays below glibc's mmap threshold, which grows up to 32 MB after a larger block is
+    freed, come from the heap, and glibc keeps freed heap pages resident: after a volume-wide
+    step, hundreds of MB of freed temporaries stay counted against the process until the next
+    step happens to reuse them, and add to that step's own peak.
+    """
+    trim = _malloc_trim()
+    if trim is not None:
+        trim(0)
+
+
+def reset_peak_memory() -> None:
+    """Reset the high-water mark VmHWM (Linux >= 4.0); elsewhere nothing."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+    except OSError:
+        pass
+
+
+def status_mb(field: str) -> float | None:
+    """A memory field of /proc/self/status (Linux) in MB, or None where there is none."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith(field + ":"):
+                    return round(int(line.split()[1]) / 1024.0, 1)
+    except OSError:
+        pass
+    return None
+
+
+def peak_memory_mb() -> float:
+    """Peak resident memory (MB) since the last :func:`reset_peak_memory` (Linux), or since the
+    process started."""
+    peak = status_mb("VmHWM")
+    if peak is not None:
+        return peak
+    # elsewhere: the peak since the process started (kB on Linux, bytes on macOS)
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return round(peak / (1024.0 ** 2 if sys.platform == "darwin" else 1024.0), 1)
