@@ -30,7 +30,7 @@ from dentdb.params import stage_params
 from dentdb.volume import Volume
 
 __all__ = ["build_meshes", "mesh_report", "decimate_mesh", "fraction_field", "class_means_from_labels",
-           "DEFAULT_PARAMS"]
+           "taubin_smooth", "DEFAULT_PARAMS"]
 
 DEFAULT_PARAMS = {
     "subvoxel": True,  # fraction field from gray values (False: lightly smoothed binary mask)
@@ -71,26 +71,35 @@ def _slabs(shape: tuple[int, ...]):
     return [slice(start, min(shape[0], start + step)) for start in range(0, shape[0], step)]
 
 
-def _voxels(mask: np.ndarray) -> np.ndarray:
-    """``np.argwhere(mask)`` as int32, slab by slab: no int64 index array of all the voxels."""
+def _slab_results(array: np.ndarray, halo: int, local):
+    """(slab, ``local(block)`` on that slab) for slabs of the first axis, ``block`` being the slab
+    with ``halo`` slices of its neighbours on either side (fewer at the array's ends).
+
+    ``local`` must be a neighbourhood operation reaching at most ``halo`` voxels (a 3x3x3 filter:
+    1; ``n`` iterations of a 3x3x3 erosion: ``n``) that treats the array's ends as its own
+    border handling does: the slab's result is then that of the whole array, while each
+    temporary is one slab's.
+    """
+    for slab in _slabs(array.shape):
+        lo, hi = max(0, slab.start - halo), min(len(array), slab.stop + halo)
+        yield slab, local(array[lo:hi])[slab.start - lo:slab.stop - lo]
+
+
+def _voxels(mask: np.ndarray, halo: int = 0, local=None) -> np.ndarray:
+    """``np.argwhere(mask)``, or ``np.argwhere(local(mask))`` for a neighbourhood operation
+    ``local`` reaching ``halo`` voxels (:func:`_slab_results`), as int32 and slab by slab: no int64
+    index array of all the voxels, no volume-sized temporaries of ``local``."""
     parts = [np.zeros((0, mask.ndim), np.int32)]
-    for slab in _slabs(mask.shape):
-        part = np.argwhere(mask[slab]).astype(np.int32)
+    for slab, selected in _slab_results(mask, halo, local or (lambda block: block)):
+        part = np.argwhere(selected).astype(np.int32)
         part[:, 0] += slab.start
         parts.append(part)
     return np.concatenate(parts)
 
 
-def _interior_slabs(labels: np.ndarray):
-    """(slab, interior) pairs: slabs of the first axis and, on each, the voxels whose 3x3x3
-    neighbourhood is all their own label (edges reflected as ``ndimage`` does: a slab is filtered
-    with one slice of its neighbours on either side, so the result is that of the whole array)."""
-    for slab in _slabs(labels.shape):
-        lo, hi = max(0, slab.start - 1), min(len(labels), slab.stop + 1)
-        halo = labels[lo:hi]
-        inner = slice(slab.start - lo, slab.stop - lo)
-        interior = ndimage.minimum_filter(halo, size=3)[inner] == ndimage.maximum_filter(halo, size=3)[inner]
-        yield slab, interior
+def _interior(labels: np.ndarray) -> np.ndarray:
+    """The voxels whose 3x3x3 neighbourhood is all their own label (edges reflected)."""
+    return ndimage.minimum_filter(labels, size=3) == ndimage.maximum_filter(labels, size=3)
 
 
 def _class_samples(labels: np.ndarray, array: np.ndarray, interior_only: bool):
@@ -98,7 +107,7 @@ def _class_samples(labels: np.ndarray, array: np.ndarray, interior_only: bool):
     all, every n-th voxel of a code with more than :data:`CLASS_SAMPLE_VOXELS`: two passes over
     slabs, counting then taking, so no volume-sized selection is ever made."""
     def pieces():  # the interiors are filtered again for the second pass rather than kept
-        return _interior_slabs(labels) if interior_only else ((slab, None) for slab in _slabs(labels.shape))
+        return _slab_results(labels, 1, _interior) if interior_only else ((slab, None) for slab in _slabs(labels.shape))
 
     counts = np.zeros(256, np.int64)
     for slab, interior in pieces():
@@ -146,8 +155,8 @@ def class_means_from_labels(labels: np.ndarray, array: np.ndarray) -> tuple[np.n
 
 
 #: Band voxels handled at a time by :func:`_band_partners` and :func:`fraction_field` (their per
-#: voxel float64 temporaries then stay a few tens of MB, whatever the surface).
-BAND_BLOCK_VOXELS = 1 << 19
+#: voxel float64 temporaries, about ten, then stay near 10 MB whatever the surface).
+BAND_BLOCK_VOXELS = 1 << 17
 
 
 def _band_partners(mask: np.ndarray, band_voxels: int):
@@ -162,8 +171,19 @@ def _band_partners(mask: np.ndarray, band_voxels: int):
     """
     cube = ndimage.generate_binary_structure(3, 3)
     cross = ndimage.generate_binary_structure(3, 1)
-    sides = [_voxels(mask & ndimage.binary_dilation(~mask, cross)),
-             _voxels(~mask & ndimage.binary_dilation(mask, cross))]
+
+    def side(block, own):
+        return block if own == 0 else ~block
+
+    def boundary(block, own):  # the side's voxels with a face neighbour on the other side
+        return side(block, own) & ndimage.binary_dilation(side(block, 1 - own), cross)
+
+    def candidates(block, own):  # the side's voxels within band_voxels of the other along every axis
+        own_side = side(block, own)
+        return own_side & ~ndimage.binary_erosion(own_side, cube, iterations=band_voxels, border_value=1)
+
+    # slab by slab: the dilations and erosions of a volume-wide mask hold slab-sized temporaries
+    sides = [_voxels(mask, 1, lambda block, own=own: boundary(block, own)) for own in (0, 1)]
     trees = [cKDTree(points) for points in sides]
 
     def nearest(points: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray]:
@@ -174,13 +194,10 @@ def _band_partners(mask: np.ndarray, band_voxels: int):
         return sides[side][np.where(found, index, 0)], found
 
     for own in (0, 1):
-        # candidates: within band_voxels of the other side along every axis (a superset of the band)
-        own_side = mask if own == 0 else ~mask
-        candidates = _voxels(own_side & ~ndimage.binary_erosion(own_side, cube, iterations=band_voxels,
-                                                                  border_value=1))
-        del own_side
-        for start in range(0, len(candidates), BAND_BLOCK_VOXELS):
-            points = candidates[start:start + BAND_BLOCK_VOXELS]
+        # a superset of the band, refined by the trees
+        near = _voxels(mask, band_voxels, lambda block, own=own: candidates(block, own))
+        for start in range(0, len(near), BAND_BLOCK_VOXELS):
+            points = near[start:start + BAND_BLOCK_VOXELS]
             across, found = nearest(points, 1 - own)
             # exact integer distances decide the band's edge (voxels at sqrt(5) > 2 are out)
             keep = found & (((across - points) ** 2).sum(axis=1) <= band_voxels ** 2)
@@ -191,8 +208,10 @@ def _band_partners(mask: np.ndarray, band_voxels: int):
 
 def fraction_field(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, means: np.ndarray,
                    noise_sigma: float, band_voxels: int = 2, min_contrast_sigma: float = 4.0,
-                   label_margin: float = 0.05) -> np.ndarray:
-    """Partial-volume fraction of ``mask`` per voxel, float32 in [0, 1] (see module docstring).
+                   label_margin: float = 0.05, out: np.ndarray | None = None) -> np.ndarray:
+    """Partial-volume fraction of ``mask`` per voxel, float32 in [0, 1] (see module docstring),
+    written into ``out`` (a float32 array of the mask's shape, e.g. the inside of a padded one)
+    when given.
 
     ``labels`` and ``array`` are the label codes and gray values on the same (cropped) grid;
     ``means`` the gray value per label code. Within ``band_voxels`` of the mask boundary a voxel
@@ -206,7 +225,10 @@ def fraction_field(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, mean
     memory grows with the surface, not the grid. Where two are exactly equally near, either is
     an equally valid mix partner.
     """
-    field = mask.astype(np.float32)
+    if out is None:
+        out = np.empty(mask.shape, np.float32)
+    field = out
+    field[...] = mask
     if band_voxels < 1 or mask.all() or not mask.any():
         return field
     tol = 3.0 * noise_sigma
@@ -252,8 +274,10 @@ def _edge_pairs(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         low *= n_vertices
         np.add(low, end, out=keys[c::3])
     del start, end, low
-    order = np.argsort(keys, kind="stable")  # the slots of one edge in ascending order
-    keys = keys[order]
+    # the slots of one edge in ascending order, as int32 (3 F slots fit), and the keys sorted in
+    # place along with them (the same stable order)
+    order = np.argsort(keys, kind="stable").astype(np.int32)
+    keys.sort(kind="stable")
     starts = np.flatnonzero(np.concatenate([[True], keys[1:] != keys[:-1]]))
     del keys
     uses = np.diff(np.append(starts, len(order)))
@@ -286,14 +310,35 @@ def _fans_per_vertex(faces: np.ndarray, n_vertices: int, first: np.ndarray, seco
     # corner of the second face at the first slot's start vertex, and at its end vertex
     at_start = np.where(flat[second] == flat[first], second, second_end)
     at_end = np.where(flat[second] == flat[first_end], second, second_end)
-    n_corners = len(flat)
-    graph = sparse.coo_matrix((np.ones(2 * len(first), np.int8),
-                               (np.concatenate([first, first_end]), np.concatenate([at_start, at_end]))),
-                              shape=(n_corners, n_corners))
-    _, fan = csgraph.connected_components(graph, directed=False)
-    # distinct (vertex, fan) pairs, as one int64 key each (np.unique on rows is far slower)
-    keys = np.unique(flat.astype(np.int64) * n_corners + fan)
-    return np.bincount(keys // n_corners, minlength=n_vertices)
+    links = np.concatenate([first, first_end]), np.concatenate([at_start, at_end])
+    del first_end, second_end, at_start, at_end
+    # links join corners at one vertex only: each fan's root corner names its vertex
+    return np.bincount(flat[_link_roots(len(flat), *links)], minlength=n_vertices)
+
+
+def _link_roots(n_nodes: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The lowest node of each connected component of nodes ``0 .. n_nodes - 1`` joined by the
+    links ``a[i] -- b[i]``, as int32 node ids.
+
+    Hooking and pointer jumping on one int32 array: every round links each link's larger root to
+    the smaller, then points every node straight at its root, so rounds grow with the logarithm
+    of the longest chain (a scipy graph of the links would hold float64 weights, an index copy
+    and its transpose: several times this).
+    """
+    root = np.arange(n_nodes, dtype=np.int32)
+    while True:
+        root_a, root_b = root[a], root[b]
+        if np.array_equal(root_a, root_b):
+            break
+        lower = np.minimum(root_a, root_b)
+        np.minimum.at(root, root_a, lower)
+        np.minimum.at(root, root_b, lower)
+        while True:  # every node to its root: a root is the lowest node it has reached
+            jumped = root[root]
+            if np.array_equal(jumped, root):
+                break
+            root = jumped
+    return np.flatnonzero(root == np.arange(n_nodes, dtype=np.int32))
 
 
 def mesh_report(mesh: trimesh.Trimesh) -> dict:
@@ -360,7 +405,7 @@ def _face_components(n_faces: int, first: np.ndarray, second: np.ndarray) -> tup
 
 
 #: Faces per block of the volume and area sums: a triangle's corners as float64 are 72 bytes a face.
-MEASURE_BLOCK_FACES = 1 << 18
+MEASURE_BLOCK_FACES = 1 << 16
 
 
 def _face_measures(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
@@ -376,10 +421,22 @@ def _face_measures(mesh: trimesh.Trimesh) -> tuple[np.ndarray, np.ndarray]:
     return volumes, areas
 
 
+def _nondegenerate_faces(mesh: trimesh.Trimesh) -> np.ndarray:
+    """``mesh.nondegenerate_faces()`` (trimesh's test: both sides of the triangle's oriented box
+    longer than ``trimesh.tol.merge``) in blocks of faces: trimesh's builds every triangle's
+    corners and cross product at once and caches them on the mesh."""
+    vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    keep = np.empty(len(faces), bool)
+    for start in range(0, len(faces), MEASURE_BLOCK_FACES):
+        block = slice(start, start + MEASURE_BLOCK_FACES)
+        keep[block] = trimesh.triangles.nondegenerate(vertices[faces[block]], height=trimesh.tol.merge)
+    return keep
+
+
 def _clean(mesh: trimesh.Trimesh, p: dict) -> trimesh.Trimesh:
     """Drop debris, close holes, make winding consistent and outward."""
     with _released(mesh):
-        mesh.update_faces(mesh.nondegenerate_faces())
+        mesh.update_faces(_nondegenerate_faces(mesh))
         mesh.remove_unreferenced_vertices()
     if len(mesh.faces) == 0:
         return mesh
@@ -410,6 +467,50 @@ def _clean(mesh: trimesh.Trimesh, p: dict) -> trimesh.Trimesh:
     return mesh
 
 
+def taubin_smooth(mesh: trimesh.Trimesh, lamb: float, nu: float, iterations: int) -> trimesh.Trimesh:
+    """Taubin's volume-preserving smoothing of ``mesh``, in place: ``trimesh.smoothing.filter_taubin``
+    with its default equal-weight Laplacian (to rounding), in less memory.
+
+    Each step moves every vertex by ``lamb`` (even steps, shrinking) or ``-nu`` (odd steps,
+    inflating) times the offset from it to the mean of its neighbours, the ends of the edges that
+    leave it in its faces (on a closed surface, every neighbour once). The neighbour sums are
+    ``np.bincount``s over the faces' int32 edge slots: trimesh's builds its Laplacian from the
+    int64 edge list and vertex adjacency it caches on the mesh, three times the memory.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+    lamb, nu : float
+        Shrink and inflate factors (``0 < lamb < nu``).
+    iterations : int
+        Steps, shrink and inflate each counting one (as trimesh counts them).
+
+    Returns
+    -------
+    trimesh.Trimesh
+        ``mesh``, its vertices moved. A vertex in no face stays where it is.
+    """
+    faces = np.asarray(mesh.faces)
+    starts = faces.reshape(-1).astype(np.int32)
+    ends = np.empty_like(starts)
+    for c in range(3):
+        ends[c::3] = faces[:, (c + 1) % 3]
+    vertices = np.array(mesh.vertices, dtype=np.float64)
+    degree = np.bincount(starts, minlength=len(vertices)).astype(np.float64)
+    lonely = degree == 0
+    degree[lonely] = 1.0
+    offset = np.empty_like(vertices)
+    for step in range(iterations):
+        for axis in range(3):
+            offset[:, axis] = np.bincount(starts, weights=vertices[ends, axis], minlength=len(vertices))
+        offset /= degree[:, None]
+        offset -= vertices
+        offset[lonely] = 0.0
+        vertices += (lamb if step % 2 == 0 else -nu) * offset
+    mesh.vertices = vertices
+    return mesh
+
+
 def decimate_mesh(mesh: trimesh.Trimesh, target_faces: int) -> trimesh.Trimesh:
     """Quadric-error decimation (open3d) to about ``target_faces`` faces."""
     o3 = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(mesh.vertices)),
@@ -423,30 +524,35 @@ def _surface(mask: np.ndarray, offset_kji: np.ndarray, crop_labels, crop_array, 
     """Mesh of one mask given on a crop whose voxel [0,0,0] is ``offset_kji`` of the volume."""
     # debris (single partial-volume voxels, noise specks) would become hundreds of tiny shells
     min_voxels = float(p["min_component_mm3"]) / volume.voxel_volume
-    pieces, n_pieces = ndimage.label(mask)
+    try:  # uint16 while the pieces fit: half of scipy's int32 map, the same numbering
+        pieces, n_pieces = ndimage.label(mask, output=np.uint16)
+    except RuntimeError:  # more than 65535 pieces
+        pieces, n_pieces = ndimage.label(mask)
     if n_pieces > 1:
         sizes = bincount(pieces, n_pieces + 1)
         keep = sizes >= max(min_voxels, float(p["keep_fraction"]) * sizes[1:].max())
         keep[0] = False
         mask = keep[pieces]
     del pieces
+    # the field is built inside a zero frame, which closes surfaces cut by the crop or volume
+    # border (padding it afterwards would hold two copies)
+    padded = np.zeros(tuple(n + 2 for n in mask.shape), np.float32)
+    field = padded[1:-1, 1:-1, 1:-1]
     if p["subvoxel"]:
-        field = fraction_field(mask, crop_labels, crop_array, means, sigma,
-                               int(p["band_voxels"]), float(p["min_contrast_sigma"]),
-                               float(p["label_margin"]))
+        fraction_field(mask, crop_labels, crop_array, means, sigma, int(p["band_voxels"]),
+                       float(p["min_contrast_sigma"]), float(p["label_margin"]), out=field)
     else:
-        field = mask.astype(np.float32)
+        field[...] = mask
     sigma_field = p["field_smoothing_voxels"]
     if sigma_field == "auto":
         sigma_field = 0.0 if p["subvoxel"] else 0.5
     if sigma_field:
-        field = ndimage.gaussian_filter(field, float(sigma_field))
-    # zero padding closes surfaces cut by the crop or volume border
-    field = np.pad(field, 1)
-    if field.max() <= 0.5:
+        ndimage.gaussian_filter(field, float(sigma_field), output=field)
+    del field
+    if padded.max() <= 0.5:
         return None
-    verts, faces, _, _ = marching_cubes(field, level=0.5, allow_degenerate=False)
-    del field, mask  # a structure's are volume-sized: gone before the mesh is cleaned
+    verts, faces, _, _ = marching_cubes(padded, level=0.5, allow_degenerate=False)
+    del padded, mask  # a structure's are volume-sized: gone before the mesh is cleaned
     lps = volume.index_to_lps((verts - 1.0 + offset_kji)[:, ::-1])
     del verts
     mesh = trimesh.Trimesh(lps, faces, process=True)
@@ -455,9 +561,7 @@ def _surface(mask: np.ndarray, offset_kji: np.ndarray, crop_labels, crop_array, 
     if len(mesh.faces) == 0:  # only degenerate slivers: no surface to mesh (nor to smooth)
         return None
     if p["taubin_iterations"]:
-        with _released(mesh):  # its Laplacian and vertex adjacency
-            trimesh.smoothing.filter_taubin(mesh, lamb=float(p["taubin_lambda"]), nu=float(p["taubin_nu"]),
-                                            iterations=int(p["taubin_iterations"]))
+        taubin_smooth(mesh, float(p["taubin_lambda"]), float(p["taubin_nu"]), int(p["taubin_iterations"]))
     if p["target_faces"] and len(mesh.faces) > int(p["target_faces"]):
         mesh = _clean(decimate_mesh(mesh, int(p["target_faces"])), p)
     return mesh

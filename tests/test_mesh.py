@@ -8,7 +8,9 @@ from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
 from dentdb import labels as L
-from dentdb.mesh import build_meshes, class_means_from_labels, decimate_mesh, fraction_field, mesh_report
+from dentdb import mesh as mesh_module
+from dentdb.mesh import (build_meshes, class_means_from_labels, decimate_mesh, fraction_field, mesh_report,
+                         taubin_smooth)
 from dentdb.phantom import make_specimen
 from dentdb.volume import Volume
 
@@ -85,6 +87,52 @@ def test_decimation_and_reports():
     assert not bad["watertight"] and bad["euler_number"] == 1
     small = decimate_mesh(pulp, 400)
     assert len(small.faces) <= 400
+
+
+def test_a_vertex_where_two_surfaces_touch_is_no_manifold_vertex():
+    """Two closed boxes sharing one corner: every edge in two faces, yet the shared vertex has two
+    fans of faces; split, each box alone is manifold everywhere."""
+    first = trimesh.creation.box()
+    second = trimesh.creation.box()
+    second.apply_translation([1.0, 1.0, 1.0])  # its corner (-0.5, -0.5, -0.5) onto (0.5, 0.5, 0.5)
+    touching = trimesh.util.concatenate([first, second])
+    touching.merge_vertices()
+    assert len(touching.vertices) == 15
+    rep = mesh_report(touching)
+    assert rep["watertight"] and rep["edge_manifold"] and not rep["vertex_manifold"]
+    assert rep["n_components"] == 2
+    assert mesh_report(first)["vertex_manifold"]
+
+
+def test_taubin_smoothing_is_trimeshs_filter():
+    """dentdb's Taubin smoothing (neighbour sums by bincount) moves every vertex as trimesh's
+    filter_taubin with its equal-weight Laplacian, to rounding."""
+    rng = np.random.default_rng(4)
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    sphere.vertices = sphere.vertices + rng.normal(0, 0.02, sphere.vertices.shape)
+    ours, theirs = sphere.copy(), sphere.copy()
+    taubin_smooth(ours, 0.5, 0.52, 10)
+    trimesh.smoothing.filter_taubin(theirs, lamb=0.5, nu=0.52, iterations=10)
+    assert np.abs(ours.vertices - sphere.vertices).max() > 0.01  # it did smooth
+    np.testing.assert_allclose(ours.vertices, theirs.vertices, atol=1e-12)
+
+
+def test_class_means_sample_a_large_class_evenly(monkeypatch):
+    """A class with more interior voxels than CLASS_SAMPLE_VOXELS has its median taken from every
+    n-th voxel: within a small share of the noise of the exact median; classes under it exact."""
+    sp = make_specimen("bone_block", seed=21, spacing=(0.5, 0.5, 0.5))
+    array = sp.volume.array.astype(np.float32)
+    exact, exact_sigma = class_means_from_labels(sp.labels, array)
+    counts = np.bincount(sp.labels.ravel(), minlength=256)
+    monkeypatch.setattr(mesh_module, "CLASS_SAMPLE_VOXELS", int(np.sort(counts)[-3]) // 4)
+    sampled, sigma = class_means_from_labels(sp.labels, array)
+    present = np.isfinite(exact)
+    np.testing.assert_array_equal(np.isfinite(sampled), present)
+    assert not np.array_equal(sampled[present], exact[present])  # the large classes were sampled
+    assert np.abs(sampled[present] - exact[present]).max() <= 0.05 * exact_sigma
+    assert abs(sigma - exact_sigma) <= 0.05 * exact_sigma
+    small = counts < mesh_module.CLASS_SAMPLE_VOXELS
+    np.testing.assert_array_equal(sampled[small & present], exact[small & present])
 
 
 def test_bad_inputs_name_the_problem():
