@@ -9,8 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from dentdb import labels as L
 from dentdb import mesh as mesh_module
-from dentdb.mesh import (build_meshes, class_means_from_labels, decimate_mesh, fraction_field, mesh_report,
-                         taubin_smooth)
+from dentdb.mesh import build_meshes, class_means_from_labels, decimate_mesh, fraction_field, mesh_report, taubin_smooth
 from dentdb.phantom import make_specimen
 from dentdb.volume import Volume
 
