@@ -231,7 +231,7 @@ def ingest(paths, db, manifest=None, jobs: int = 1, force: bool = False,
         try:
             _run_all(tasks, execution, summary, database, progress, on_outcome)
         finally:
-            database.refresh_catalog(write=True)
+            database.refresh_catalog(write=True, as_frame=False)
             _append_log(database, summary)
     for part in (summary.stored, summary.rejected, summary.incomplete, summary.flagged):
         part.sort(key=lambda s: s[0])
@@ -421,7 +421,7 @@ def _run_all(tasks: list[SeriesTask], execution, summary: IngestSummary, databas
                 result = _write_returned(task, result)
             _record_outcome(result, summary, bar, on_outcome)
             if time.monotonic() - last_refresh > CATALOG_REFRESH_SECONDS:
-                database.refresh_catalog(write=True)
+                database.refresh_catalog(write=True, as_frame=False)
                 last_refresh = time.monotonic()
     finally:
         bar.close()
@@ -814,7 +814,7 @@ def reanalyse_record(db, record_id: str, params: dict | None = None,
         landmarks=dict(record.landmarks))
     with database.lock(timeout=lock_timeout):
         database.write_record(content, force=True)
-        database.refresh_catalog(write=True)
+        database.refresh_catalog(write=True, as_frame=False)
     if failure is not None:
         return SeriesOutcome("incomplete", record.record_id, record.record_id, failure=str(failure))
     return SeriesOutcome("stored", record.record_id, record.record_id, qc=meta["qc"])

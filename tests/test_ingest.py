@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 
 import click
 import numpy as np
@@ -209,6 +211,28 @@ def test_query_info_and_errors_through_the_cli(tmp_path):
     assert result.exit_code != 0 and "no record 'zzz'" in result.output
     result = runner.invoke(cli, ["query", "--db", str(tmp_path / "nowhere")])
     assert result.exit_code != 0 and "no dentdb database" in result.output
+
+
+def test_ingest_query_and_info_never_load_pandas(tmp_path):
+    """The coordinator of a batch and the catalogue commands work on numpy alone: importing pandas
+    costs ~30 MB and ~0.3 s a command (it was the coordinator's whole growth over a batch). Run in a
+    fresh interpreter, whose modules are then looked at."""
+    write_specimens(tmp_path / "scans", n=2)
+    db = str(tmp_path / "db")
+    script = "\n".join([
+        "import sys",
+        "from click.testing import CliRunner",
+        "from dentdb.cli import cli",
+        f"for args in (['ingest', {str(tmp_path / 'scans')!r}, '--db', {db!r}, '--no-segment', '--quiet', "
+        "'--jobs', '2'], ['query', '--db', " + repr(db) + ", 'gender == \"F\"'], ['info', '--db', " + repr(db) + "]):",
+        "    result = CliRunner().invoke(cli, args)",
+        "    assert result.exit_code == 0, result.output",
+        "print('pandas loaded' if 'pandas' in sys.modules else 'no pandas')",
+    ])
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip().splitlines()[-1] == "no pandas"
+    assert len(store.open(db).record_ids()) == 2
 
 
 def test_second_writer_fails_clearly(tmp_path):
