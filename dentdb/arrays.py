@@ -3,16 +3,14 @@ from __future__ import annotations
 
 import numpy as np
 import SimpleITK as sitk
-from scipy import ndimage
-from skimage.segmentation import watershed as skimage_watershed
 
 __all__ = ["bincount", "bounding_box", "euclidean_distance", "h_maxima", "watershed"]
 
-#: Voxels a slab of :func:`euclidean_distance` and :func:`h_maxima` holds (8 MB per float64 temporary).
+#: Voxels a slab of :func:`h_maxima` and :func:`_levels_by_rank` holds (8 MB per float64 temporary).
 _SLAB_VOXELS = 1 << 20
 
 
-def bincount(values: np.ndarray, minlength: int, chunk: int = 1 << 22) -> np.ndarray:
+def bincount(values: np.ndarray, minlength: int, chunk: int = 1 << 20) -> np.ndarray:
     """``np.bincount(values.ravel(), minlength=minlength)[:minlength]`` in chunks.
 
     ``np.bincount`` first converts its input to int64: 8 bytes a voxel for a uint8 or int32
@@ -50,56 +48,57 @@ def _slabs(shape: tuple[int, ...]):
 
 
 def euclidean_distance(mask: np.ndarray, sampling) -> np.ndarray:
-    """``scipy.ndimage.distance_transform_edt(mask, sampling=sampling)``, bit for bit, in less memory.
+    """Distance (in the units of ``sampling``) of every nonzero voxel of ``mask`` to the nearest zero
+    voxel, 0 on the zero voxels: ``scipy.ndimage.distance_transform_edt(mask, sampling=sampling)``
+    to float32 precision (within 1e-5 of it, relative), as float32, in a third of its memory.
 
-    scipy turns its int32 feature transform (12 bytes a voxel in 3-D) into distances with three
-    more full-size arrays (the offsets, as int32 and as float64: 49 bytes a voxel at its peak).
-    Here the same arithmetic (offset times spacing, squared, summed over the axes in order, square
-    root) runs slab by slab: the feature transform, the float64 result and one slab's temporaries.
+    scipy's int32 feature transform alone is 12 bytes a voxel in 3-D, its float64 distances 8 more.
+    ITK's exact Euclidean distance (SimpleITK ``SignedMaurerDistanceMap``, float32) holds the mask
+    (1 byte a voxel), its own float32 copy and the float32 result. It measures the distance to the
+    contour of the object it is given: given the zero voxels, to those with a nonzero voxel among
+    their 26 neighbours, and the nearest zero voxel of a nonzero voxel is always one of those (a
+    zero voxel whose neighbours are all zero has one a step nearer). The zero voxels' own
+    (negative) distances are set to 0.
 
     Parameters
     ----------
     mask : ndarray of bool
-        Nonzero voxels get their distance to the nearest zero voxel.
+        Nonzero voxels get their distance to the nearest zero voxel (there must be one).
     sampling : sequence of float
         Voxel size along each axis, in the order of the array's axes.
 
     Returns
     -------
-    ndarray of float64
+    ndarray of float32
     """
-    sampling = np.asarray(sampling, dtype=np.float64)
-    nearest = ndimage.distance_transform_edt(mask, sampling=sampling, return_distances=False,
-                                             return_indices=True)
-    distance = np.empty(mask.shape, np.float64)
-    for slab in _slabs(mask.shape):
-        squared = None
-        for axis in range(mask.ndim):
-            position = np.arange(mask.shape[axis], dtype=np.int32)[slab if axis == 0 else slice(None)]
-            position = position.reshape((-1,) + (1,) * (mask.ndim - 1 - axis))
-            offset = (nearest[axis, slab] - position).astype(np.float64)
-            offset *= sampling[axis]
-            offset *= offset
-            squared = offset if squared is None else np.add(squared, offset, out=squared)
-        np.sqrt(squared, out=distance[slab])
+    zeros = sitk.GetImageFromArray(np.logical_not(mask).view(np.uint8))
+    zeros.SetSpacing([float(s) for s in np.asarray(sampling, float)[::-1]])  # ITK's axes: x first
+    signed = sitk.SignedMaurerDistanceMap(zeros, insideIsPositive=False, squaredDistance=False,
+                                          useImageSpacing=True, backgroundValue=0)
+    del zeros
+    distance = sitk.GetArrayFromImage(signed)
+    del signed
+    np.maximum(distance, 0, out=distance)
     return distance
 
 
 def h_maxima(image: np.ndarray, h: float) -> np.ndarray:
-    """``skimage.morphology.h_maxima(image, h)`` of a float64 image, bit for bit, in less memory.
+    """``skimage.morphology.h_maxima(image, h)`` of a float32 or float64 image, bit for bit, in less
+    memory.
 
     skimage's grayscale reconstruction sorts marker and mask stacked (argsort and rank order: about
     100 bytes a voxel at its peak). Reconstruction by dilation only takes maxima and minima of
     marker and mask values, so any correct algorithm gives the same values: here ITK's (SimpleITK,
     fully connected like skimage's 3x3x3 footprint, without its padded internal copies) floods from
-    the marker with a queue, the marker and mask as ITK images, its output and about 4 bytes a voxel.
-    The marker (``image - h`` less skimage's rounding allowance) and the residue test are skimage's
-    own arithmetic, slab by slab. Once ITK has its copy of the image, the image is read from that
-    copy: a caller that passes its only reference (a temporary) has its array freed meanwhile.
+    the marker with a queue, the marker and mask as ITK images of the image's dtype, its output and
+    about 4 bytes a voxel. The marker (``image - h`` less skimage's rounding allowance for the
+    dtype) and the residue test are skimage's own arithmetic, slab by slab. Once ITK has its copy
+    of the image, the image is read from that copy: a caller that passes its only reference (a
+    temporary) has its array freed meanwhile.
 
     Parameters
     ----------
-    image : ndarray of float64
+    image : ndarray of float32 or float64
     h : float
         Minimal height of the maxima above their saddle (> 0).
 
@@ -108,8 +107,8 @@ def h_maxima(image: np.ndarray, h: float) -> np.ndarray:
     ndarray of uint8
         1 on the maxima of height >= ``h`` and the global maxima, as skimage's.
     """
-    if image.dtype != np.float64:
-        raise TypeError(f"h_maxima: float64 image expected, got {image.dtype}")
+    if image.dtype not in (np.float32, np.float64):
+        raise TypeError(f"h_maxima: float32 or float64 image expected, got {image.dtype}")
     maxima = np.zeros(image.shape, np.uint8)
     if h > np.ptp(image):
         return maxima
@@ -131,55 +130,72 @@ def h_maxima(image: np.ndarray, h: float) -> np.ndarray:
     return maxima
 
 
-def watershed(image: np.ndarray, markers: np.ndarray, mask: np.ndarray, connectivity: int = 1) -> np.ndarray:
-    """``skimage.segmentation.watershed(image, markers, connectivity, mask=mask)``, same labels, in
-    less memory: only the markers that can flood anything are put on skimage's heap.
+#: Levels of the quantised image :func:`watershed` floods; the top one is the outside of the mask's.
+_WATERSHED_TOP_LEVEL = np.iinfo(np.uint16).max
 
-    skimage pushes every marker voxel on its heap (with its flat int64 index: about 50 bytes a
-    marker) although a marker whose neighbours (in ``connectivity``, inside the mask) are all
-    markers labels nothing when popped. Such enclosed markers are left out of the markers and of
-    the mask and get their labels back afterwards. Why the flood is unchanged: every neighbour of
-    an enclosed marker is a marker, which skips it whether it is labelled or outside the mask, and
-    popping it pushes nothing and draws no age; so every other voxel is labelled by the same
-    sequence of pops. One caveat: markers all enter the heap at age 0, and skimage pops markers of
-    equal image value in the order of its heap's layout, which fewer markers change. Where the
-    remaining markers' values are distinct the labels are skimage's bit for bit. A caller that
-    passes its only references to the arrays lets their copies replace them.
+
+def _levels_by_rank(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """``image`` as uint16 levels preserving its order over the mask: each distinct value in the
+    mask its own level when there are at most ``_WATERSHED_TOP_LEVEL`` of them, else bins of about
+    equal voxel counts (a bright outlier, metal, does not squeeze the tissue into a few levels);
+    ``_WATERSHED_TOP_LEVEL`` outside the mask."""
+    values = np.sort(image[mask])
+    distinct = values[np.concatenate(([True], values[1:] != values[:-1]))]
+    if distinct.size <= _WATERSHED_TOP_LEVEL:
+        edges = distinct[1:]
+    else:
+        edges = np.unique(values[(np.arange(1, _WATERSHED_TOP_LEVEL) * values.size) // _WATERSHED_TOP_LEVEL])
+    del values, distinct
+    levels = np.full(image.shape, _WATERSHED_TOP_LEVEL, np.uint16)
+    for slab in _slabs(image.shape):
+        inside = mask[slab]
+        levels[slab][inside] = np.searchsorted(edges, image[slab][inside], side="right")
+    return levels
+
+
+def watershed(image: np.ndarray, markers: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Marker-controlled watershed of ``image`` from ``markers`` within ``mask`` (face neighbours),
+    as ``skimage.segmentation.watershed(image, markers, mask=mask)`` floods, in far less memory.
+
+    skimage floods a float64 copy of the image, padded: 16 bytes a voxel of the array (the mask
+    may be a small part of it). Here ITK's flood (SimpleITK ``MorphologicalWatershedFromMarkers``,
+    a queue per level) runs on the image as uint16 levels in the order of its values
+    (:func:`_levels_by_rank`; ITK keeps a queue of about 0.5 kB per distinct value waiting, more
+    than skimage's copies on a float image with millions of them): 2 bytes a voxel, its status 1,
+    markers and output in the markers' dtype. The mask is emulated by the markers: the outside is
+    a marker of its own at the top level, so it floods only once every level inside has, and then
+    only into the pieces of the mask no marker reaches, which are reset to 0 as skimage leaves them.
+    Both floods label a voxel when they reach it, lowest level first and in order of arrival at one
+    level; they differ in when a voxel lower than the one that reached it floods on (skimage: at
+    once; ITK: after the others waiting at that level) and so, rarely, in which of two labels
+    meeting there wins, as they do where rank bins merge values.
 
     Parameters
     ----------
     image : ndarray
-        Elevation (skimage converts it to float64).
-    markers : ndarray of int
-        Labels to flood from, 0 elsewhere; the result has their dtype (skimage >= 0.21), so uint8
-        markers give a uint8 result.
+        Elevation.
+    markers : ndarray of unsigned int
+        Labels to flood from (below the dtype's maximum), 0 elsewhere; those outside the mask are
+        dropped, as skimage drops them.
     mask : ndarray of bool
         The voxels to label.
-    connectivity : int
-        As skimage's (1: face neighbours).
 
     Returns
     -------
     ndarray, dtype of ``markers``
-        0 outside the mask (and where no marker's flood reaches).
+        0 outside the mask and where no marker's flood reaches.
     """
     mask = np.asarray(mask, bool)
-    seeds = markers * mask  # skimage drops the markers outside the mask too
-    del markers
-    open_voxels = mask & (seeds == 0)
-    footprint = ndimage.generate_binary_structure(mask.ndim, connectivity)
-    enclosed = (seeds != 0) & ~ndimage.binary_dilation(open_voxels, footprint)
-    del open_voxels
-    enclosed_labels = seeds[enclosed]
-    seeds[enclosed] = 0
-    flood_mask = mask & ~enclosed
-    del mask
-    enclosed_bits = np.packbits(enclosed)  # an eighth of the mask through skimage's peak
-    del enclosed
-    # handed over with no other reference: skimage's float64, masked and int8 copies then replace
-    # the image, the markers and the mask instead of adding to them
-    handed_over = [flood_mask, seeds, image]
-    del flood_mask, seeds, image
-    flood = skimage_watershed(handed_over.pop(), handed_over.pop(), connectivity, mask=handed_over.pop())
-    flood[np.unpackbits(enclosed_bits, count=flood.size).reshape(flood.shape).view(bool)] = enclosed_labels
+    outside_label = np.iinfo(markers.dtype).max
+    if markers.max(initial=0) == outside_label:
+        raise ValueError(f"watershed: marker label {outside_label} is taken by the outside of the mask")
+    levels = sitk.GetImageFromArray(_levels_by_rank(image, mask))
+    del image  # a caller that passes its only references has the arrays freed as they are used
+    seeds = sitk.GetImageFromArray(np.where(mask, markers, outside_label).astype(markers.dtype, copy=False))
+    del mask, markers
+    flooded = sitk.MorphologicalWatershedFromMarkers(levels, seeds, markWatershedLine=False, fullyConnected=False)
+    del levels, seeds
+    flood = sitk.GetArrayFromImage(flooded)
+    del flooded
+    flood[flood == outside_label] = 0
     return flood

@@ -869,8 +869,7 @@ def _split_hard_tissue(
     # kept as bits through the watershed's peak (an eighth of a boolean mask)
     below_pdl_bits = None if pdl_level is None else np.packbits(smooth < pdl_level)
     del smooth, enamel, trabecular
-    # handed over with no other reference: the watershed's copies (float64 for the float32
-    # elevation) then replace the arrays instead of adding to them
+    # handed over with no other reference: the watershed frees each once it has its own copy
     handed_over = [region, markers, elevation]
     del region, markers, elevation
     flood = watershed(handed_over.pop(), handed_over.pop(), handed_over.pop())

@@ -16,10 +16,9 @@ from __future__ import annotations
 
 import numpy as np
 from scipy import ndimage
-from skimage.segmentation import watershed
 
 from dentdb import labels as L
-from dentdb.arrays import bincount, euclidean_distance, h_maxima
+from dentdb.arrays import bincount, euclidean_distance, h_maxima, watershed
 from dentdb.params import stage_params
 from dentdb.volume import Volume
 
@@ -101,10 +100,10 @@ def _split_component(mask: np.ndarray, tissue: np.ndarray | None, spacing_kji: n
     if n <= 1:
         return mask.astype(np.uint8), 1
     np.negative(dist, out=dist)
-    # handed over with no other reference: skimage's float64 copy replaces it instead of adding to it
+    # handed over with no other reference: the watershed frees each once it has its own copy
     handed_over = [markers, dist]
     del markers, dist
-    return watershed(handed_over.pop(), handed_over.pop(), mask=mask), n
+    return watershed(handed_over.pop(), handed_over.pop(), mask), n
 
 
 def _core_maxima(core: np.ndarray, spacing_kji: np.ndarray, h_mm: float, sigma: float) -> np.ndarray:
@@ -235,7 +234,7 @@ def _split_at_chambers(instances: np.ndarray, next_id: int, labels: np.ndarray, 
             markers[pieces == piece] = n
         dist = euclidean_distance(mine, spacing_kji)
         np.negative(dist, out=dist)
-        parts = watershed(dist, markers, mask=mine)
+        parts = watershed(dist, markers, mine)
         sizes = bincount(parts, int(chamber.sum()) + 1)[1:] * vox_mm3
         if sizes.min() < min_mm3:
             continue

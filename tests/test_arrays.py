@@ -1,5 +1,6 @@
-"""dentdb.arrays.watershed, which hands skimage only the markers that can flood anything, labels
-every voxel as skimage's watershed does (the dentine/cortical-bone split depends on it)."""
+"""dentdb.arrays.watershed, ITK's flood of the image as uint16 levels by rank with the mask as a
+marker of its own, labels as skimage's watershed does (the dentine/cortical-bone split and tooth
+separation depend on it); dentdb.arrays.bounding_box."""
 import numpy as np
 import pytest
 from scipy import ndimage
@@ -38,12 +39,11 @@ def _markers(rng, shape, mask, configuration):
 
 
 @pytest.mark.parametrize("shape", [(18, 21, 23), (40, 37)])
-@pytest.mark.parametrize("connectivity", [1, 2])
 @pytest.mark.parametrize("configuration", ["blobs", "touching", "sparse", "outside_mask", "everything"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
 @pytest.mark.parametrize("confined", [False, True])
-def test_watershed_is_skimages(shape, connectivity, configuration, seed, confined):
-    rng = np.random.default_rng([seed, len(shape), connectivity])
+def test_watershed_is_skimages(shape, configuration, seed, confined):
+    rng = np.random.default_rng([seed, len(shape)])
     image = _distinct_values(rng, shape)
     mask = _blobs(rng, shape, 0.45)
     if confined:  # the mask in a box off the array's centre
@@ -51,34 +51,51 @@ def test_watershed_is_skimages(shape, connectivity, configuration, seed, confine
         inside[tuple(slice(2, int(0.7 * n)) for n in shape)] = True
         mask &= inside
     markers = _markers(rng, shape, mask, configuration)
-    expected = skimage_watershed(image, markers, connectivity, mask=mask)
-    found = arrays.watershed(image.copy(), markers, mask, connectivity)
+    expected = skimage_watershed(image, markers, mask=mask)
+    found = arrays.watershed(image, markers, mask)
     assert found.dtype == markers.dtype
     assert np.array_equal(found, expected)
 
 
-def test_watershed_leaves_enclosed_markers_off_the_heap(monkeypatch):
-    """The trimming is exercised: skimage is handed exactly the markers that have an unmarked
-    neighbour in the mask, here fewer than half of them, and a mask without the others (else it
-    would flood them, pushing them on its heap after all)."""
-    rng = np.random.default_rng(5)
-    shape = (18, 21, 23)
-    image = _distinct_values(rng, shape)
-    mask = _blobs(rng, shape, 0.45)
-    markers = _markers(rng, shape, mask, "blobs")
-    handed = {}
+def test_watershed_leaves_pieces_without_a_marker_unlabelled():
+    """The outside's own marker floods the mask's pieces no marker reaches (it floods last) and
+    they end up 0, as skimage leaves them; a uint16 label map keeps its dtype."""
+    image = np.linspace(0.0, 1.0, 12 * 14 * 16, dtype=np.float32).reshape(12, 14, 16)
+    mask = np.zeros(image.shape, bool)
+    mask[1:6, 1:13, 1:15] = True
+    mask[7:11, 1:13, 1:15] = True  # a second piece, no marker in it
+    markers = np.zeros(image.shape, np.uint16)
+    markers[2, 2, 2], markers[4, 10, 12] = 1, 300
+    found = arrays.watershed(image, markers, mask)
+    assert found.dtype == np.uint16
+    assert np.array_equal(found, skimage_watershed(image, markers, mask=mask))
+    assert set(np.unique(found[1:6, 1:13, 1:15])) == {1, 300} and not found[6:].any()
 
-    def recording_watershed(image, markers, connectivity, mask):
-        handed["markers"], handed["mask"] = markers.copy(), mask.copy()
-        return skimage_watershed(image, markers, connectivity, mask=mask)
 
-    monkeypatch.setattr(arrays, "skimage_watershed", recording_watershed)
-    arrays.watershed(image, markers, mask)
-    seeds = (markers != 0) & mask
-    flooding = seeds & ndimage.binary_dilation(mask & ~seeds)
-    assert np.array_equal(handed["markers"] != 0, flooding)
-    assert np.array_equal(handed["mask"], mask & ~(seeds & ~flooding))
-    assert flooding.sum() < seeds.sum() / 2
+def test_watershed_levels_keep_the_order_in_bins_of_equal_counts():
+    """More distinct values than uint16 levels: bins of about equal voxel counts, in the values'
+    order, whatever the outliers; few distinct values: each its own level."""
+    rng = np.random.default_rng(7)
+    image = rng.normal(size=(100, 100, 40)).astype(np.float32)
+    mask = rng.random(image.shape) < 0.9
+    image[0, 0, 0], mask[0, 0, 0] = 1e9, True  # metal: one bright voxel must not squeeze the rest
+    levels = arrays._levels_by_rank(image, mask)
+    assert np.all(levels[~mask] == arrays._WATERSHED_TOP_LEVEL)
+    order = np.argsort(image[mask], kind="stable")
+    assert np.all(np.diff(levels[mask][order].astype(int)) >= 0)
+    counts = np.bincount(levels[mask])
+    # (a few float32 draws coincide: equal values share a level)
+    assert counts.size > 0.99 * arrays._WATERSHED_TOP_LEVEL and counts.max() <= 2 * mask.sum() / counts.size
+    few = np.round(image, 1)
+    few_levels = arrays._levels_by_rank(few, mask)[mask]
+    assert np.array_equal(np.unique(few_levels), np.arange(np.unique(few[mask]).size))
+
+
+def test_watershed_refuses_the_outsides_label():
+    markers = np.zeros((4, 5, 6), np.uint8)
+    markers[1, 1, 1] = 255
+    with pytest.raises(ValueError, match="255"):
+        arrays.watershed(np.zeros(markers.shape, np.float32), markers, np.ones(markers.shape, bool))
 
 
 def test_bounding_box_is_the_nonzero_extent():
