@@ -16,11 +16,13 @@ pose (a rotation about and a shift of the tooth's reference point, the centroid 
 surface) and the albedo. The image model is evaluated at the grid points: each point is placed in
 the camera frame, its brightness predicted with its normal (from the height-map gradients) and its
 distance to the light, and compared with the image sampled (bilinearly) where the point projects.
-The energy ``sum_j rho((I_j - R_j) / noise_level) + prior_weight / 2 |w|^2`` (a Gaussian prior on
-the coefficients; rho the Geman-McClure loss, which stops counting residuals far beyond its scale:
-specular highlights and fillings are outliers) is minimised by Levenberg-Marquardt with
+The energy ``sum_j rho((I_j - R_j) / noise_level) + prior_weight / 2 |w|^2 + 1/2 ((Z - D) /
+(distance_sd D))^2`` (Gaussian priors on the coefficients and on the depth Z of the reference point
+about the told distance D; rho the Geman-McClure loss, which stops counting residuals far beyond
+its scale: specular highlights and fillings are outliers) is minimised by Levenberg-Marquardt with
 iteratively reweighted residuals and finite-difference Jacobians over the few
-parameters, coarse to fine (blurred image and strided grid with the leading modes first).
+parameters, coarse to fine (blurred image and strided grid with the leading modes first, the depth
+held at D on the coarsest level).
 
 Before that, the pose: the prior's mean is rendered under the same camera at the working distance,
 and the image is registered to it by a 2D rigid transform maximising Mattes mutual information
@@ -34,6 +36,10 @@ matter: a crown symmetric under the turn is the same surface either way. When a 
 within ``ALTERNATIVE_ENERGY_SHARE`` of the winner's energy puts a surface more than
 ``SURFACE_DISAGREEMENT_MM`` (RMS of nearest-point distances, camera frame) from the winner's, the
 image does not settle the surface either, and the result may be wrong: ``params["surface_ambiguous"]``.
+A result whose reference point lies more than ``DISTANCE_TOLERANCE_SD`` standard deviations of the
+told distance's error from it (+-10 % by default) contradicts it: ``params["distance_outside_told"]``.
+Within that, the camera-frame surface shares the told distance's error along the lines of sight:
+the image fixes the depth only through the sizes the prior allows.
 
 The Geman-McClure scale shrinks from level to level (graduated non-convexity): the coarse levels
 see the whole tooth, the fine ones reject what the model cannot explain.
@@ -63,6 +69,9 @@ DEFAULT_LEVELS = ((2.0, 3, 4, 15), (1.0, 2, None, 12), (0.5, 1, None, 8))
 STEP_COEFFICIENT, STEP_ROTATION, STEP_TRANSLATION, STEP_GAIN = 1e-3, 1e-4, 1e-3, 1e-4
 # The projected grid must span at least this many pixels for a distance to be in the prior's range.
 MIN_FOOTPRINT_PX = 24
+# Standard deviation (a fraction) of the working distance :func:`distance_from_silhouette` estimates:
+# 13-31 % short on 36 phantom images (pipeline priors of three types, validation seeds).
+SILHOUETTE_DISTANCE_SD = 0.25
 # Grid points this close to the model mask's edge are left out of the image term.
 RIM_PIXELS = 2
 # Fraction of the tooth's pixels the prior's grid must cover in the image: less than the whole
@@ -78,6 +87,10 @@ DISTINCT_TURN_DEG, POSE_MARGIN_MIN = 45.0, 0.05
 # the energy caught all 9 surfaces placed more than 0.2 mm off and 46 of the 71 others, within 5 %
 # (the pose margin's limit) 5 of the 9 and 16 of the 71.
 ALTERNATIVE_ENERGY_SHARE, SURFACE_DISAGREEMENT_MM = 0.05, 0.2
+# A result placing the prior's reference point more than this many standard deviations of the told
+# distance's error (``distance_sd``) from it contradicts what was told, and one of the two is wrong
+# (``params["distance_outside_told"]``); with the default 5 %, the +-10 % the distance is known to.
+DISTANCE_TOLERANCE_SD = 2.0
 
 
 class ReconstructionInputError(ValueError):
@@ -217,7 +230,8 @@ def distance_from_silhouette(mask, camera: Camera, prior: ShapePrior, reflectanc
     square root of its silhouette area over the tooth's (area falls as 1 / distance^2).
 
     The prior covers the crown above its grid's lowest heights while the image shows the whole
-    tooth, so this errs short; the solvers refine the distance by up to 25 %.
+    tooth, so this errs short (13-31 % measured): a start for the depth, not a told distance
+    (:data:`SILHOUETTE_DISTANCE_SD`).
     """
     nominal = float(np.mean(prior.distance_range(camera)))
     nominal = min(nominal, 2.0 * prior.distance_range(camera)[0])
@@ -409,15 +423,18 @@ def turned_alternatives(chosen: dict, finalists: list) -> list[dict]:
 
 
 def _levenberg_marquardt(residuals, x0, lower, upper, steps, prior_weights, robust_scale, max_iterations,
-                         tolerance=1e-5):
+                         tolerance=1e-5, n_plain=0):
     """Minimise ``sum rho(r(x)) + 1/2 sum prior_weights x^2`` within bounds, rho the Geman-McClure loss
     ``c^2 / 2 r^2 / (c^2 + r^2)`` (IRLS weights ``1 / (1 + r^2 / c^2)^2``; a redescending loss: a
     highlight's pull fades instead of staying, as Cauchy's does), forward-difference Jacobian with
-    ``steps``. Returns (x, energy, iterations)."""
+    ``steps``. The last ``n_plain`` residuals are no measurements that can be outliers but priors
+    (a told distance): they count plainly, ``r^2 / 2``. Returns (x, energy, iterations)."""
     c2 = robust_scale**2
 
     def energy(r, x):
-        return 0.5 * c2 * np.sum(r * r / (c2 + r * r)) + 0.5 * np.sum(prior_weights * x * x)
+        robust, plain = r[:len(r) - n_plain], r[len(r) - n_plain:]
+        return (0.5 * c2 * np.sum(robust * robust / (c2 + robust * robust)) + 0.5 * np.sum(plain * plain)
+                + 0.5 * np.sum(prior_weights * x * x))
 
     x = np.clip(np.asarray(x0, dtype=np.float64), lower, upper)
     r = residuals(x)
@@ -431,6 +448,7 @@ def _levenberg_marquardt(residuals, x0, lower, upper, steps, prior_weights, robu
             moved[i] += step if moved[i] + step <= upper[i] else -step
             jacobian[:, i] = (residuals(moved) - r) / (moved[i] - x[i])
         weights = 1.0 / (1.0 + r * r / c2) ** 2
+        weights[len(r) - n_plain:] = 1.0
         normal = jacobian.T @ (weights[:, None] * jacobian) + np.diag(prior_weights)
         gradient = jacobian.T @ (weights * r) + prior_weights * x
         improved = False
@@ -455,8 +473,8 @@ def _levenberg_marquardt(residuals, x0, lower, upper, steps, prior_weights, robu
 
 def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, reflectance: Reflectance,
               mask=None, *, n_modes=20, sd_limit=3.0, prior_weight=1.0, noise_level=0.02,
-              robust_scale=(2.0, 1.0, 0.5), distance_sd=0.05, levels=DEFAULT_LEVELS, candidates=None,
-              pose_options=None, n_finalists=3):
+              robust_scale=(2.0, 1.0, 0.5), distance_sd=0.05, hold_distance_levels=1, levels=DEFAULT_LEVELS,
+              candidates=None, pose_options=None, n_finalists=3):
     """Coefficients, pose and albedo of ``prior`` that explain ``image`` (methods DD and AAA).
 
     Parameters
@@ -472,9 +490,14 @@ def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, refl
         Shrinking it from level to level (graduated non-convexity) lets the coarse levels see the
         whole tooth while the fine ones reject what the model cannot explain (highlights, fillings).
     distance_sd : uncertainty of ``distance_mm`` as a fraction; the depth of the reference point is
-        held to it by one residual ``(depth - distance_mm) / (distance_sd distance_mm)``. The image
-        fixes the distance only weakly (a farther tooth with a brighter albedo and slightly other
-        coefficients looks almost the same), so the told distance settles that direction.
+        held to it by one residual ``(depth - distance_mm) / (distance_sd distance_mm)``, counted as a
+        Gaussian prior (squared, not robustly: a told distance is no outlier to be rejected). The
+        image fixes the distance only weakly (a farther tooth with a brighter albedo and slightly
+        other coefficients looks almost the same), so the told distance settles that direction.
+    hold_distance_levels : the leading levels that hold the depth at ``distance_mm``. The blurred
+        coarse image cannot tell a nearer tooth from a smaller one, while its broad robust scale
+        still counts highlights, which a nearer, tilted tooth explains: left free there, the depth
+        ran off to where the finer levels no longer find their way back.
     levels : coarse-to-fine (blur px, grid stride, modes or None, iterations) per level.
     candidates : list of (Pose, metric) to start from; default :func:`estimate_pose`.
     pose_options : keyword arguments of :func:`estimate_pose`.
@@ -518,6 +541,8 @@ def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, refl
         observed_image = ndimage.gaussian_filter(normalised, blur) if blur > 0 else normalised
         pivot = base_pose.apply(pivot_tooth)
         free = np.concatenate([np.arange(active), n_modes + np.arange(n_pose)])
+        if index < hold_distance_levels:  # the depth of the reference point stays the told distance
+            free = free[free != n_modes + 5]
 
         def unpack(x):
             pose = base_pose.perturbed(x[n_modes:n_modes + 3], x[n_modes + 3:n_modes + 6], pivot=pivot)
@@ -548,7 +573,7 @@ def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, refl
 
         x_free, level_energy, level_iterations = _levenberg_marquardt(
             residuals, x0[free], lower[free], upper[free], steps[free], prior_weights[free],
-            scales[index], iterations)
+            scales[index], iterations, n_plain=1)
         x = x0.copy()
         x[free] = x_free
         coefficients, pose, gain = unpack(x)
@@ -572,11 +597,16 @@ def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, refl
     chosen = min(finalists, key=lambda finalist: finalist["energy"])
     pose, x, history = chosen["pose"], chosen["x"], chosen["history"]
     margin = pose_margin(chosen, finalists)
+    solved_distance = float(pose.apply(pivot_tooth)[2])
+    departure = (solved_distance - distance_mm) / distance_mm
     alternatives = turned_alternatives(chosen, finalists)
     coefficients = x[:n_modes]
     params = {"reflectance": reflectance.params(), "distance_mm": float(distance_mm), "n_modes": n_modes,
               "sd_limit": float(sd_limit), "prior_weight": float(prior_weight), "noise_level": float(noise_level),
               "robust_scale": [float(scale) for scale in scales], "distance_sd": float(distance_sd),
+              "hold_distance_levels": int(hold_distance_levels), "solved_distance_mm": solved_distance,
+              "distance_departure": departure, "distance_tolerance": DISTANCE_TOLERANCE_SD * distance_sd,
+              "distance_outside_told": bool(abs(departure) > DISTANCE_TOLERANCE_SD * distance_sd),
               "levels": [list(level) for level in levels],
               "pose_options": dict(pose_options or {}), "n_pose_candidates": len(candidates),
               "candidates": [{"energy": trial[2], "mi_metric": metric} for trial, metric in trials],

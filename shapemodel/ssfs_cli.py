@@ -25,6 +25,7 @@ from .render import ImageFileError, read_grayscale, render, write_png16
 from .ssfs import (
     DISTINCT_TURN_DEG,
     METHODS,
+    SILHOUETTE_DISTANCE_SD,
     ReconstructionInputError,
     ShapePrior,
     distance_from_silhouette,
@@ -216,11 +217,15 @@ def reconstruct_command(image_path, camera_path, prior_path, method, distance_mm
             raise ReconstructionInputError(f"method {method}: needs --prior")
         prior = ShapePrior.load(prior_path) if prior_path else None
         reflectance = _reflectance(default_reflectance(method).name, sigma, n_outside, n_inside)
-        if distance_mm is None:
+        distance_estimated = distance_mm is None
+        if distance_estimated:
             if prior is None:
                 raise ReconstructionInputError("method b without --prior: give --distance-mm")
             distance_mm = distance_from_silhouette(mask, camera, prior, reflectance)
         options = {} if method == "b" else {"n_modes": n_modes, "sd_limit": sd_limit, "prior_weight": prior_weight}
+        if method != "b" and distance_estimated:
+            # the silhouette's estimate errs short: it only starts the depth, which the coarse level moves
+            options.update(distance_sd=SILHOUETTE_DISTANCE_SD, hold_distance_levels=0)
         result = reconstruct(image, camera, prior, method, distance_mm, mask=mask, reflectance=reflectance,
                              source=str(image_path), **options)
         files = output_files(Path(out), image, result)
@@ -244,3 +249,9 @@ def reconstruct_command(image_path, camera_path, prior_path, method, distance_mm
         click.echo(f"warning: low-confidence pose: a solution turned by more than {DISTINCT_TURN_DEG:g} degrees "
                    f"explains the image within {100 * result.params['pose_margin']:.1f} % of the energy "
                    f"(see {Path(out).with_suffix('.json')}: params.finalists)", err=True)
+    if result.params.get("distance_outside_told"):
+        click.echo(f"warning: the result places the tooth at {result.params['solved_distance_mm']:.1f} mm, "
+                   f"{100 * result.params['distance_departure']:+.0f} % from the "
+                   f"{'estimated' if distance_estimated else 'told'} {distance_mm:.1f} mm (more than the "
+                   f"{100 * result.params['distance_tolerance']:.0f} % that may be off): the placement or that "
+                   "distance is wrong", err=True)

@@ -16,6 +16,7 @@ from shapemodel.sfs import sfs_without_prior
 from shapemodel.ssfs import (
     ReconstructionInputError,
     ShapePrior,
+    _levenberg_marquardt,
     estimate_pose,
     fit_prior,
     pose_margin,
@@ -112,18 +113,44 @@ def test_ssfs_recovers_known_coefficients(priors, model_type, reflectance):
     image = render(truth, CAMERA, pose, reflectance, supersample=2).image
     coefficients, found, albedo, params = fit_prior(image, CAMERA, prior, 1.06 * DISTANCE, reflectance,
                                                     prior_weight=0.01)
-    # measured, told a distance 6 % long: coefficients within 0.11 SD, heights within 0.023 mm, albedo
-    # within 0.8 %, reference point within 0.02 mm sideways and 0.14 mm in depth
+    # measured, told a distance 6 % long: coefficients within 0.10 SD, reference point within 0.02 mm
+    # sideways and 0.12 mm in depth (the image, not the told distance, settles it)
     assert np.max(np.abs(coefficients - true_coefficients)) < 0.15
     assert np.max(np.abs(prior.heights(coefficients) - truth.heights)) < 0.04
     assert albedo == pytest.approx(1000.0, rel=0.02)
     offset = found.apply(prior.reference_point) - pose.apply(prior.reference_point)
     assert np.max(np.abs(offset[:2])) < 0.05 and abs(offset[2]) < 0.3
+    # 6 % is within what a told distance may be off: no contradiction
+    assert params["distance_departure"] == pytest.approx(offset[2] / (1.06 * DISTANCE) - 0.06 / 1.06, abs=1e-9)
+    assert not params["distance_outside_told"]
     assert params["history"][-1]["level"] == 2 and params["prior_weight"] == 0.01
     assert len(params["robust_scale"]) == 3 and params["n_finalists"] == len(params["finalists"])
     assert not params["pose_ambiguous"]
     with pytest.raises(ValueError, match=r"robust_scale: one value or one per level \(3\), got 2"):
         fit_prior(image, CAMERA, prior, DISTANCE, reflectance, robust_scale=(2.0, 1.0))
+
+
+def test_a_result_contradicting_the_told_distance_is_flagged(priors):
+    prior = priors["2dpca"]
+    pose = occlusal_pose(DISTANCE, in_plane_deg=-35.0, shift_mm=(0.8, 0.5), target=prior.reference_point)
+    image = render(prior.height_map(np.array([1.2, -0.8, 0.6])), CAMERA, pose, OrenNayarWolff(albedo=1000.0),
+                   supersample=2).image
+    # told 20 % long: the image puts the tooth where it is (measured 0.11 mm off in depth), 17 % short
+    # of the told distance, beyond the 10 % it may be off
+    _, found, _, params = fit_prior(image, CAMERA, prior, 1.2 * DISTANCE, OrenNayarWolff())
+    assert abs(found.apply(prior.reference_point)[2] - DISTANCE) < 0.5
+    assert params["distance_departure"] < -0.1 and params["distance_outside_told"]
+
+
+def test_a_told_distance_is_a_prior_not_an_outlier():
+    # an "image" residual wanting x = 0 (saturated beyond 0.1 at robust scale 0.5) and a told x = 5: the
+    # plain prior moves x there; counted robustly, it pulls no harder than the image and x stays at 0
+    def residuals(x):
+        return np.array([4.0 * x[0], x[0] - 5.0])
+
+    args = (residuals, np.zeros(1), np.full(1, -10.0), np.full(1, 10.0), np.full(1, 1e-4), np.zeros(1), 0.5, 50)
+    assert _levenberg_marquardt(*args, n_plain=1)[0][0] == pytest.approx(5.0, abs=0.01)
+    assert abs(_levenberg_marquardt(*args)[0][0]) < 0.01
 
 
 def test_ssfs_rejects_a_specular_highlight(priors):
