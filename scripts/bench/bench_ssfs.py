@@ -43,8 +43,12 @@ the prior's frame a quarter turn off puts the second a quarter turn off. Time is
 tooth and method, pose estimation included. A second block gives the perturbed column's min /
 median / max over the held-out teeth and, for DD and AAA, how many poses were turned more than
 ``WRONG_TURN_DEG`` from the truth and how many results the solver flagged as ambiguous
-(``params["pose_ambiguous"]``, see :mod:`shapemodel.ssfs`). The JSON (``--json``) holds every row
-with the solver's parameters and the bench's.
+(``params["pose_ambiguous"]``, see :mod:`shapemodel.ssfs`). Each DD and AAA result is also placed
+against the truth where the solver put it, in the camera frame with nothing registered (printed per
+result: the RMS distance, that distance once the surface is moved along the lines of sight to the
+right depth, and the pose's errors), and a last block counts how many of the results misplaced in
+three senses the solver's flags (:data:`FLAGS`) caught and how many others they flagged. The JSON
+(``--json``) holds every row with the solver's parameters and the bench's.
 
 Run: ``.venv/bin/python scripts/bench/bench_ssfs.py --n-test 10 --jobs 1`` (the source's training
 counts; ``--n-train N`` for N per type); ``--priors pipeline`` for priors built by dentdb's commands,
@@ -85,6 +89,9 @@ FOCAL_SCALE = 1.01  # the focal lengths the solvers are told, over the true ones
 # a pose turned this far from the truth counts as a wrong turn in the report
 WRONG_TURN_DEG = 45.0
 SURFACE_OFF_MM = 0.2  # the RMS goal: a surface placed farther off than this by the solver's own pose
+DEPTH_OFF = 0.05  # a surface's depth off by more than this fraction of the distance: more than the told error
+# the solver's flags of a result that may be wrong (params); a result with any of them is flagged
+FLAGS = ("pose_ambiguous", "surface_ambiguous", "distance_outside_told")
 
 
 def camera():
@@ -230,11 +237,45 @@ def surface_error(placements, truth, min_height):
     return (found[best] if best else None), best, by_start
 
 
-def in_plane_error(found, true) -> float:
-    """|difference| (degrees, 0-180) of the turns about the optical axis of two occlusal poses."""
+def placement_error(mesh_camera, crown_points, truth_camera) -> dict:
+    """How far off the solver put a surface in the camera frame, nothing registered.
+
+    ``crown_points`` is a mask of the reconstructed surface's vertices, ``truth_camera`` a MeshQuery
+    of the true surface where it is in the camera frame. Returns ``placement_mm``, the RMS distance
+    from the crown points to the true surface (the shape's error included); ``depth_offset_mm``,
+    the median distance along the lines of sight from the true surface to the crown points (+
+    farther: the working-distance error, which the image fixes only through the prior's sizes);
+    and ``placement_at_depth_mm``, the RMS distance once each point is moved along its line of
+    sight by that offset (what is left: shift, tilt, turn and shape). All None without a crown point on
+    a line of sight to the true surface.
+    """
+    points = np.asarray(mesh_camera.vertices)[crown_points]
+    if not len(points):
+        return {"placement_mm": None, "depth_offset_mm": None, "placement_at_depth_mm": None}
+    reach = np.linalg.norm(points, axis=1)
+    hit, _ = truth_camera.cast_rays(np.zeros_like(points), points)
+    seen = np.isfinite(hit)
+    if not seen.any():
+        return {"placement_mm": None, "depth_offset_mm": None, "placement_at_depth_mm": None}
+    offset = float(np.median(reach[seen] - hit[seen]))
+    moved = points * ((reach - offset) / reach)[:, None]
+
+    def rms(values):
+        return float(np.sqrt(np.mean(truth_camera.distance(values) ** 2)))
+
+    return {"placement_mm": rms(points), "depth_offset_mm": offset, "placement_at_depth_mm": rms(moved)}
+
+
+def pose_error(found, true, reference_point) -> dict:
+    """A found pose against the true one at the prior's reference point (camera frame): depth error
+    (mm, along the optical axis, + farther), lateral shift (mm), tilt between the occlusal axes and
+    in-plane turn (degrees, 0-180)."""
     from shapemodel.camera import in_plane_deg, turn_between_deg
 
-    return turn_between_deg(in_plane_deg(found), in_plane_deg(true))
+    offset = found.apply(reference_point) - true.apply(reference_point)
+    tilt = np.rad2deg(np.arccos(np.clip(found.rotation[:, 2] @ true.rotation[:, 2], -1.0, 1.0)))
+    return {"depth_mm": float(offset[2]), "lateral_mm": float(np.hypot(offset[0], offset[1])),
+            "tilt_deg": float(tilt), "turn_deg": turn_between_deg(in_plane_deg(found), in_plane_deg(true))}
 
 
 def bench_type(label, tooth_type, n_train, n_test, seed, priors="direct", cache=None):
@@ -243,6 +284,7 @@ def bench_type(label, tooth_type, n_train, n_test, seed, priors="direct", cache=
     from dentdb.phantom.anatomy import PARAM_TABLE, sample_tooth_params, tooth_mesh
     from shapemodel.align import transform_mesh
     from shapemodel.camera import occlusal_pose
+    from shapemodel.distances import MeshQuery
     from shapemodel.reflectance import OrenNayarWolff
     from shapemodel.render import render
     from shapemodel.ssfs import ReconstructionInputError, reconstruct
@@ -286,6 +328,7 @@ def bench_type(label, tooth_type, n_train, n_test, seed, priors="direct", cache=
         back = np.linalg.inv(transform)
         pose = occlusal_pose(DISTANCE_MM, in_plane_deg=rng.uniform(0, 360), tilt_deg=rng.uniform(-5, 5, 2),
                              shift_mm=rng.uniform(-1.5, 1.5, 2), target=two_d_prior.reference_point)
+        truth_camera = MeshQuery(trimesh.Trimesh(pose.apply(seen.vertices), seen.faces, process=False))
         told_distance = DISTANCE_MM * (1 + rng.uniform(-0.05, 0.05))
         truth_image = render(seen, cam, pose, OrenNayarWolff(sigma=0.3, albedo=1000.0), supersample=2)
         tooth_pixels = np.argwhere(truth_image.mask)
@@ -317,16 +360,28 @@ def bench_type(label, tooth_type, n_train, n_test, seed, priors="direct", cache=
                        "registration_start": start, "rms_mm_by_start": by_start, "seconds": seconds}
                 if row["rms_mm"] is None:  # counted and reported like a refusal, not averaged
                     row["refused"] = "no reconstructed point at or above the crown level after ICP"
+                placed = ""
                 if method != "b":
-                    row.update(in_plane_error_deg=in_plane_error(result.pose, pose),
+                    # the crown points as the solver's own surface in the tooth's frame has them
+                    crown_points = placements["solver pose"].vertices[:, 2] >= min_height
+                    error = pose_error(result.pose, pose, prior.reference_point)
+                    row.update(**placement_error(result.mesh_camera, crown_points, truth_camera),
+                               pose_error=error, in_plane_error_deg=error["turn_deg"],
                                pose_margin=result.params["pose_margin"],
-                               pose_ambiguous=result.params["pose_ambiguous"],
-                               surface_ambiguous=result.params["surface_ambiguous"])
+                               **{flag: result.params[flag] for flag in FLAGS})
+                    placed = "; no crown point on a line of sight to the true surface" if row[
+                        "placement_mm"] is None else (
+                              f"; placed {row['placement_mm']:.3f} mm off, {row['placement_at_depth_mm']:.3f} mm at "
+                              f"the right depth (surface depth {row['depth_offset_mm']:+.2f} mm; pose at the "
+                              f"reference point: depth {error['depth_mm']:+.2f} mm, lateral {error['lateral_mm']:.2f} "
+                              f"mm, tilt {error['tilt_deg']:.1f} deg, turn {error['turn_deg']:.0f} deg); told "
+                              f"{told_distance / DISTANCE_MM - 1:+.1%}; flagged: "
+                              f"{', '.join(flag for flag in FLAGS if row[flag]) or 'none'}")
                 row["params"] = result.params
                 rows.append(row)
                 print(f"{label}: tooth {(len(rows) - 1) // 6 + 1}/{n_test} {condition} {method} "
-                      f"{row['rms_mm'] if row['rms_mm'] is None else round(row['rms_mm'], 3)} mm {seconds:.1f} s",
-                      file=sys.stderr, flush=True)
+                      f"{row['rms_mm'] if row['rms_mm'] is None else round(row['rms_mm'], 3)} mm {seconds:.1f} s"
+                      f"{placed}", file=sys.stderr, flush=True)
     return {"type": label, "rows": rows, "n_train": n_train, "n_test": n_test, "seed": seed, "priors": priors,
             "pipeline": pipeline,
             "modes": {"pca": int(pca_prior.model.n_components_), "2dpca": int(two_d_prior.model.n_components_)},
@@ -373,6 +428,32 @@ def print_spread_and_poses(results):
             error = np.std(differences, ddof=1) / np.sqrt(len(differences)) if len(differences) > 1 else np.nan
             cells.append(f"{condition} {np.mean(differences):+.3f} +- {error:.3f}")
         print(f"{result['type']:28s} " + "; ".join(cells))
+
+
+def print_flags(results):
+    """What the solver's flags (:data:`FLAGS`, each and any of them) caught over every AAA and DD
+    result, for three meanings of a misplaced surface (camera frame, nothing registered): more than
+    :data:`SURFACE_OFF_MM` off; more than that once moved to the right depth along the lines of
+    sight (turn, shift, tilt or shape wrong); its depth off by more than :data:`DEPTH_OFF` of the
+    working distance (what the told distance's error allows)."""
+    fitted = [r for result in results for r in result["rows"] if r["method"] in ("aaa", "dd") and "placement_mm" in r]
+    criteria = {
+        f"placed > {SURFACE_OFF_MM} mm off": [r["placement_mm"] is None or r["placement_mm"] > SURFACE_OFF_MM
+                                              for r in fitted],
+        f"> {SURFACE_OFF_MM} mm off at the right depth": [
+            r["placement_at_depth_mm"] is None or r["placement_at_depth_mm"] > SURFACE_OFF_MM for r in fitted],
+        f"depth > {DEPTH_OFF:.0%} off": [r["depth_offset_mm"] is None
+                                         or abs(r["depth_offset_mm"]) > DEPTH_OFF * DISTANCE_MM for r in fitted]}
+    flags = {flag: np.array([r[flag] for r in fitted], dtype=bool) for flag in FLAGS}
+    flags["any flag"] = np.any(list(flags.values()), axis=0)
+    print(f"\nflags over the {len(fitted)} AAA and DD results (camera frame, nothing registered): misplaced caught / "
+          "others flagged")
+    print(f"{'misplaced when':34s} {'how many':>8s} " + " ".join(f"{name:>20s}" for name in flags))
+    for name, off in criteria.items():
+        off = np.array(off, dtype=bool)
+        print(f"{name:34s} {off.sum():3d}/{len(off):<4d} " + " ".join(
+            f"{np.sum(flagged & off):>9d}/{off.sum():<3d}{np.sum(flagged & ~off):>4d}/{(~off).sum():<3d}"
+            for flagged in flags.values()))
 
 
 def print_pipeline(results):
@@ -432,6 +513,7 @@ def main():
                   f"(left out of the means): "
                   + "; ".join(f"{r['condition']} {r['method']}" for r in refused))
     print_spread_and_poses(results)
+    print_flags(results)
     if args.priors == "pipeline":
         print_pipeline(results)
     if args.json:
