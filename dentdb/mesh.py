@@ -13,6 +13,7 @@ volume-preserving filter, optionally decimated (open3d quadric), and checked.
 from __future__ import annotations
 
 import contextlib
+import functools
 import gc
 
 import numpy as np
@@ -154,6 +155,14 @@ def class_means_from_labels(labels: np.ndarray, array: np.ndarray) -> tuple[np.n
     return means, float(np.median(sigmas))
 
 
+#: Voxels equally near a band voxel are common on a grid, and which one is its partner decides the
+#: tissues of the mix. The k-d trees are queried from this far off each voxel (in voxels), so of
+#: equally near partners the one farthest along it wins (its components are rationally
+#: independent: no two integer offsets tie again; 1e-4 voxels never reorders offsets whose squared
+#: lengths, integers, differ): the rule is the offsets', not the tree's, so any block of the grid
+#: holding the partners finds the same ones.
+TIE_DIRECTION = 1e-4 * np.array([1.0, 2 ** -0.5, 3 ** -0.5])
+
 #: Band voxels handled at a time by :func:`_band_partners` and :func:`fraction_field` (their per
 #: voxel float64 temporaries, about ten, then stay near 10 MB whatever the surface).
 BAND_BLOCK_VOXELS = 1 << 17
@@ -188,8 +197,9 @@ def _band_partners(mask: np.ndarray, band_voxels: int):
 
     def nearest(points: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray]:
         """Nearest voxel of ``side`` (0 = mask, 1 = outside) within ``band_voxels``, and whether
-        there is one. The tree's threads split the points: the answer does not depend on them."""
-        _, index = trees[side].query(points, distance_upper_bound=band_voxels + 1e-6, workers=-1)
+        there is one; of equally near ones, the one farthest along :data:`TIE_DIRECTION`. The
+        tree's threads split the points: the answer does not depend on them."""
+        _, index = trees[side].query(points - TIE_DIRECTION, distance_upper_bound=band_voxels + 1e-3, workers=-1)
         found = index < len(sides[side])
         return sides[side][np.where(found, index, 0)], found
 
@@ -519,6 +529,70 @@ def decimate_mesh(mesh: trimesh.Trimesh, target_faces: int) -> trimesh.Trimesh:
     return trimesh.Trimesh(np.asarray(o3.vertices), np.asarray(o3.triangles), process=True)
 
 
+#: Voxels of the partial-volume field that :func:`_marching_cubes_by_slabs` holds at a time
+#: (128 MB as float32; a slab is at least one plane of the mask).
+FIELD_SLAB_VOXELS = 1 << 25
+
+
+def _marching_cubes_by_slabs(shape: tuple[int, int, int], field_on) -> tuple[np.ndarray, np.ndarray] | None:
+    """Marching cubes at level 0.5 of a field inside a zero frame (which closes surfaces cut by
+    the crop or volume border), slab by slab along the first axis.
+
+    ``field_on(lo, hi)`` gives the field of planes ``lo .. hi - 1`` of an array of ``shape``.
+    Slabs share their end planes, so every cube lies in exactly one slab and gets the triangles the
+    field gives it; a shared plane's field is computed once and its vertices come twice, at the same
+    positions (trimesh merges them). Returns vertices (index coordinates of the framed field: 1 less is the
+    array's) and faces, or None where the field never passes 0.5.
+    """
+    nk, nj, ni = shape
+    step = max(1, FIELD_SLAB_VOXELS // ((nj + 2) * (ni + 2)))
+    vertices, faces, n_vertices = [], [], 0
+    shared = None  # the previous slab's last plane: computed once, so both slabs cut it alike
+    for start in range(0, nk + 1, step):  # framed planes start .. stop of nk + 2
+        stop = min(start + step, nk + 1)
+        block = np.zeros((stop - start + 1, nj + 2, ni + 2), np.float32)
+        first = start
+        if shared is not None:
+            block[0] = shared
+            first += 1
+        lo, hi = max(0, first - 1), min(nk, stop)  # the mask's planes still to compute
+        if lo < hi:
+            block[lo + 1 - start:hi + 1 - start, 1:-1, 1:-1] = field_on(lo, hi)
+        shared = block[-1].copy()
+        if block.max() <= 0.5:
+            continue
+        slab_vertices, slab_faces, _, _ = marching_cubes(block, level=0.5, allow_degenerate=False)
+        del block
+        slab_vertices[:, 0] += start
+        vertices.append(slab_vertices)
+        faces.append(slab_faces + n_vertices)
+        n_vertices += len(slab_vertices)
+    if not vertices:
+        return None
+    return np.concatenate(vertices), np.concatenate(faces)
+
+
+def _field_planes(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, means: np.ndarray,
+                  noise_sigma: float, sigma_field: float, p: dict, lo: int, hi: int) -> np.ndarray:
+    """The field whose 0.5 level is the surface of ``mask`` (:func:`fraction_field` with
+    ``p["subvoxel"]``, else the mask; Gaussian-smoothed by ``sigma_field`` voxels), on planes
+    ``lo .. hi - 1`` of the mask, built from the planes within a halo of them that reaches every
+    voxel their values depend on (the voxel across the boundary lies within ``band_voxels``, its
+    own partner back as far again, and a dilation one further; the Gaussian reaches 4 sigma)."""
+    band = int(p["band_voxels"])
+    halo = (2 * band + 1 if p["subvoxel"] else 0) + (int(4 * sigma_field + 0.5) + 1 if sigma_field else 0)
+    a, b = max(0, lo - halo), min(len(mask), hi + halo)
+    block = np.empty((b - a,) + mask.shape[1:], np.float32)
+    if p["subvoxel"]:
+        fraction_field(mask[a:b], labels[a:b], array[a:b], means, noise_sigma, band,
+                       float(p["min_contrast_sigma"]), float(p["label_margin"]), out=block)
+    else:
+        block[...] = mask[a:b]
+    if sigma_field:
+        ndimage.gaussian_filter(block, sigma_field, output=block)
+    return block[lo - a:hi - a]
+
+
 def _surface(mask: np.ndarray, offset_kji: np.ndarray, crop_labels, crop_array, means, sigma,
              volume: Volume, p: dict) -> trimesh.Trimesh | None:
     """Mesh of one mask given on a crop whose voxel [0,0,0] is ``offset_kji`` of the volume."""
@@ -534,25 +608,15 @@ def _surface(mask: np.ndarray, offset_kji: np.ndarray, crop_labels, crop_array, 
         keep[0] = False
         mask = keep[pieces]
     del pieces
-    # the field is built inside a zero frame, which closes surfaces cut by the crop or volume
-    # border (padding it afterwards would hold two copies)
-    padded = np.zeros(tuple(n + 2 for n in mask.shape), np.float32)
-    field = padded[1:-1, 1:-1, 1:-1]
-    if p["subvoxel"]:
-        fraction_field(mask, crop_labels, crop_array, means, sigma, int(p["band_voxels"]),
-                       float(p["min_contrast_sigma"]), float(p["label_margin"]), out=field)
-    else:
-        field[...] = mask
     sigma_field = p["field_smoothing_voxels"]
     if sigma_field == "auto":
         sigma_field = 0.0 if p["subvoxel"] else 0.5
-    if sigma_field:
-        ndimage.gaussian_filter(field, float(sigma_field), output=field)
-    del field
-    if padded.max() <= 0.5:
+    field_on = functools.partial(_field_planes, mask, crop_labels, crop_array, means, sigma, float(sigma_field), p)
+    surface = _marching_cubes_by_slabs(mask.shape, field_on)
+    del field_on, mask  # a structure's is volume-sized: gone before the mesh is cleaned
+    if surface is None:
         return None
-    verts, faces, _, _ = marching_cubes(padded, level=0.5, allow_degenerate=False)
-    del padded, mask  # a structure's are volume-sized: gone before the mesh is cleaned
+    verts, faces = surface
     lps = volume.index_to_lps((verts - 1.0 + offset_kji)[:, ::-1])
     del verts
     mesh = trimesh.Trimesh(lps, faces, process=True)
