@@ -178,7 +178,6 @@ def _band_partners(mask: np.ndarray, band_voxels: int):
     k-d trees of the two sides' boundary voxels find them: memory grows with the surface, and the
     blocks are handed out as they are found (none of them is kept here).
     """
-    cube = ndimage.generate_binary_structure(3, 3)
     cross = ndimage.generate_binary_structure(3, 1)
 
     def side(block, own):
@@ -189,7 +188,8 @@ def _band_partners(mask: np.ndarray, band_voxels: int):
 
     def candidates(block, own):  # the side's voxels within band_voxels of the other along every axis
         own_side = side(block, own)
-        return own_side & ~ndimage.binary_erosion(own_side, cube, iterations=band_voxels, border_value=1)
+        # band_voxels erosions by the 3x3x3 cube are one by the (2 band + 1)^3 cube: separable
+        return own_side & ~ndimage.minimum_filter(own_side, size=2 * band_voxels + 1, mode="constant", cval=True)
 
     # slab by slab: the dilations and erosions of a volume-wide mask hold slab-sized temporaries
     sides = [_voxels(mask, 1, lambda block, own=own: boundary(block, own)) for own in (0, 1)]
@@ -483,9 +483,9 @@ def taubin_smooth(mesh: trimesh.Trimesh, lamb: float, nu: float, iterations: int
 
     Each step moves every vertex by ``lamb`` (even steps, shrinking) or ``-nu`` (odd steps,
     inflating) times the offset from it to the mean of its neighbours, the ends of the edges that
-    leave it in its faces (on a closed surface, every neighbour once). The neighbour sums are
-    ``np.bincount``s over the faces' int32 edge slots: trimesh's builds its Laplacian from the
-    int64 edge list and vertex adjacency it caches on the mesh, three times the memory.
+    leave it in its faces (on a closed surface, every neighbour once). The means are one sparse
+    matrix on the faces' int32 edge slots: trimesh's builds its Laplacian from the int64 edge list
+    and vertex adjacency it caches on the mesh, about twice the memory.
 
     Parameters
     ----------
@@ -505,17 +505,19 @@ def taubin_smooth(mesh: trimesh.Trimesh, lamb: float, nu: float, iterations: int
     ends = np.empty_like(starts)
     for c in range(3):
         ends[c::3] = faces[:, (c + 1) % 3]
+    n = len(mesh.vertices)
+    degree = np.bincount(starts, minlength=n).astype(np.float64)
+    # the mean of the neighbours as one int32-indexed sparse matrix (repeated edges add up, as
+    # in trimesh's); a vertex in no face is its own mean
+    lonely = np.flatnonzero(degree == 0).astype(np.int32)
+    weights = np.concatenate([1.0 / degree[starts], np.ones(len(lonely))])
+    mean = sparse.csr_matrix((weights, (np.concatenate([starts, lonely]), np.concatenate([ends, lonely]))),
+                             shape=(n, n))
+    del starts, ends, weights
     vertices = np.array(mesh.vertices, dtype=np.float64)
-    degree = np.bincount(starts, minlength=len(vertices)).astype(np.float64)
-    lonely = degree == 0
-    degree[lonely] = 1.0
-    offset = np.empty_like(vertices)
     for step in range(iterations):
-        for axis in range(3):
-            offset[:, axis] = np.bincount(starts, weights=vertices[ends, axis], minlength=len(vertices))
-        offset /= degree[:, None]
+        offset = mean @ vertices
         offset -= vertices
-        offset[lonely] = 0.0
         vertices += (lamb if step % 2 == 0 else -nu) * offset
     mesh.vertices = vertices
     return mesh

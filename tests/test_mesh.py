@@ -104,8 +104,8 @@ def test_a_vertex_where_two_surfaces_touch_is_no_manifold_vertex():
 
 
 def test_taubin_smoothing_is_trimeshs_filter():
-    """dentdb's Taubin smoothing (neighbour sums by bincount) moves every vertex as trimesh's
-    filter_taubin with its equal-weight Laplacian, to rounding."""
+    """dentdb's Taubin smoothing (an int32-indexed matrix of neighbour means) moves every vertex as
+    trimesh's filter_taubin with its equal-weight Laplacian, to rounding."""
     rng = np.random.default_rng(4)
     sphere = trimesh.creation.icosphere(subdivisions=3)
     sphere.vertices = sphere.vertices + rng.normal(0, 0.02, sphere.vertices.shape)
