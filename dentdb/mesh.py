@@ -540,7 +540,8 @@ def _marching_cubes_by_slabs(shape: tuple[int, int, int], field_on) -> tuple[np.
     """Marching cubes at level 0.5 of a field inside a zero frame (which closes surfaces cut by
     the crop or volume border), slab by slab along the first axis.
 
-    ``field_on(lo, hi)`` gives the field of planes ``lo .. hi - 1`` of an array of ``shape``.
+    ``field_on(lo, hi, out)`` writes the field of planes ``lo .. hi - 1`` of an array of ``shape``
+    into ``out``.
     Slabs share their end planes, so every cube lies in exactly one slab and gets the triangles the
     field gives it; a shared plane's field is computed once and its vertices come twice, at the same
     positions (trimesh merges them). Returns vertices (index coordinates of the framed field: 1 less is the
@@ -559,7 +560,7 @@ def _marching_cubes_by_slabs(shape: tuple[int, int, int], field_on) -> tuple[np.
             first += 1
         lo, hi = max(0, first - 1), min(nk, stop)  # the mask's planes still to compute
         if lo < hi:
-            block[lo + 1 - start:hi + 1 - start, 1:-1, 1:-1] = field_on(lo, hi)
+            field_on(lo, hi, block[lo + 1 - start:hi + 1 - start, 1:-1, 1:-1])
         shared = block[-1].copy()
         if block.max() <= 0.5:
             continue
@@ -575,16 +576,17 @@ def _marching_cubes_by_slabs(shape: tuple[int, int, int], field_on) -> tuple[np.
 
 
 def _field_planes(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, means: np.ndarray,
-                  noise_sigma: float, sigma_field: float, p: dict, lo: int, hi: int) -> np.ndarray:
+                  noise_sigma: float, sigma_field: float, p: dict, lo: int, hi: int, out: np.ndarray) -> None:
     """The field whose 0.5 level is the surface of ``mask`` (:func:`fraction_field` with
     ``p["subvoxel"]``, else the mask; Gaussian-smoothed by ``sigma_field`` voxels), on planes
-    ``lo .. hi - 1`` of the mask, built from the planes within a halo of them that reaches every
+    ``lo .. hi - 1`` of the mask, written into ``out``, built from the planes within a halo of them that reaches every
     voxel their values depend on (the voxel across the boundary lies within ``band_voxels``, its
     own partner back as far again, and a dilation one further; the Gaussian reaches 4 sigma)."""
     band = int(p["band_voxels"])
     halo = (2 * band + 1 if p["subvoxel"] else 0) + (int(4 * sigma_field + 0.5) + 1 if sigma_field else 0)
     a, b = max(0, lo - halo), min(len(mask), hi + halo)
-    block = np.empty((b - a,) + mask.shape[1:], np.float32)
+    # straight into ``out`` when no halo planes are needed (one slab holds the whole mask)
+    block = out if (a, b) == (lo, hi) else np.empty((b - a,) + mask.shape[1:], np.float32)
     if p["subvoxel"]:
         fraction_field(mask[a:b], labels[a:b], array[a:b], means, noise_sigma, band,
                        float(p["min_contrast_sigma"]), float(p["label_margin"]), out=block)
@@ -592,7 +594,8 @@ def _field_planes(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, means
         block[...] = mask[a:b]
     if sigma_field:
         ndimage.gaussian_filter(block, sigma_field, output=block)
-    return block[lo - a:hi - a]
+    if block is not out:
+        out[...] = block[lo - a:hi - a]
 
 
 def _surface(mask: np.ndarray, offset_kji: np.ndarray, crop_labels, crop_array, means, sigma,
