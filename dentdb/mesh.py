@@ -232,8 +232,8 @@ def fraction_field(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, mean
 
     The voxel across the boundary is the nearest voxel of the other side (Euclidean, in voxels),
     found with k-d trees of the two sides' boundary voxels, which hold every such nearest voxel:
-    memory grows with the surface, not the grid. Where two are exactly equally near, either is
-    an equally valid mix partner.
+    memory grows with the surface, not the grid. Of voxels exactly equally near, the one farthest
+    along :data:`TIE_DIRECTION` is the partner, whatever block of the grid is given.
     """
     if out is None:
         out = np.empty(mask.shape, np.float32)
@@ -331,9 +331,9 @@ def _link_roots(n_nodes: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     links ``a[i] -- b[i]``, as int32 node ids.
 
     Hooking and pointer jumping on one int32 array: every round links each link's larger root to
-    the smaller, then points every node straight at its root, so rounds grow with the logarithm
-    of the longest chain (a scipy graph of the links would hold float64 weights, an index copy
-    and its transpose: several times this).
+    the smaller, then points every node straight at its root; a vertex's corners make short
+    chains, so a few rounds do (a scipy graph of the links would hold float64 weights, an index
+    copy and its transpose: several times this).
     """
     root = np.arange(n_nodes, dtype=np.int32)
     while True:
