@@ -531,71 +531,67 @@ def decimate_mesh(mesh: trimesh.Trimesh, target_faces: int) -> trimesh.Trimesh:
     return trimesh.Trimesh(np.asarray(o3.vertices), np.asarray(o3.triangles), process=True)
 
 
-#: Voxels of the partial-volume field that :func:`_marching_cubes_by_slabs` holds at a time
-#: (128 MB as float32; a slab is at least one plane of the mask).
-FIELD_SLAB_VOXELS = 1 << 25
+#: Voxels of the partial-volume field that :func:`_marching_cubes_by_slabs` holds at a time, its
+#: halo planes included (64 MB as float32; a slab is at least one plane of the mask).
+FIELD_SLAB_VOXELS = 1 << 24
 
 
-def _marching_cubes_by_slabs(shape: tuple[int, int, int], field_on) -> tuple[np.ndarray, np.ndarray] | None:
+def _marching_cubes_by_slabs(shape: tuple[int, int, int], field_on, halo: int) -> tuple[np.ndarray, np.ndarray] | None:
     """Marching cubes at level 0.5 of a field inside a zero frame (which closes surfaces cut by
     the crop or volume border), slab by slab along the first axis.
 
     ``field_on(lo, hi, out)`` writes the field of planes ``lo .. hi - 1`` of an array of ``shape``
-    into ``out``.
-    Slabs share their end planes, so every cube lies in exactly one slab and gets the triangles the
-    field gives it; a shared plane's field is computed once and its vertices come twice, at the same
-    positions (trimesh merges them). Returns vertices (index coordinates of the framed field: 1 less is the
-    array's) and faces, or None where the field never passes 0.5.
+    into ``out``; a plane's value depends on the planes within ``halo`` of it only. Each slab's
+    field is built with ``halo`` planes more on either side, in one framed array whose middle
+    planes (contiguous) marching cubes reads. Slabs share their end planes, so every cube lies in
+    exactly one slab and gets the triangles the whole field gives it, and the shared planes'
+    vertices come twice, at the same positions (trimesh merges them). Returns vertices (index
+    coordinates of the framed field: 1 less is the array's) and faces, or None where the field
+    never passes 0.5.
     """
     nk, nj, ni = shape
-    step = max(1, FIELD_SLAB_VOXELS // ((nj + 2) * (ni + 2)))
+    step = max(1, FIELD_SLAB_VOXELS // ((nj + 2) * (ni + 2)) - 2 * halo)
     vertices, faces, n_vertices = [], [], 0
-    shared = None  # the previous slab's last plane: computed once, so both slabs cut it alike
-    for start in range(0, nk + 1, step):  # framed planes start .. stop of nk + 2
+    for start in range(0, nk + 1, step):  # the slab's framed planes start .. stop, of 0 .. nk + 1
         stop = min(start + step, nk + 1)
-        block = np.zeros((stop - start + 1, nj + 2, ni + 2), np.float32)
-        first = start
-        if shared is not None:
-            block[0] = shared
-            first += 1
-        lo, hi = max(0, first - 1), min(nk, stop)  # the mask's planes still to compute
-        if lo < hi:
-            field_on(lo, hi, block[lo + 1 - start:hi + 1 - start, 1:-1, 1:-1])
-        shared = block[-1].copy()
-        if block.max() <= 0.5:
-            continue
-        slab_vertices, slab_faces, _, _ = marching_cubes(block, level=0.5, allow_degenerate=False)
-        del block
-        slab_vertices[:, 0] += start
-        vertices.append(slab_vertices)
-        faces.append(slab_faces + n_vertices)
-        n_vertices += len(slab_vertices)
+        first, last = max(0, start - halo), min(nk + 1, stop + halo)  # with the halo
+        block = np.zeros((last - first + 1, nj + 2, ni + 2), np.float32)
+        lo, hi = max(0, first - 1), min(nk, last)  # the mask's planes among them
+        field_on(lo, hi, block[lo + 1 - first:hi + 1 - first, 1:-1, 1:-1])
+        slab = block[start - first:stop - first + 1]
+        if slab.max() > 0.5:
+            slab_vertices, slab_faces, _, _ = marching_cubes(slab, level=0.5, allow_degenerate=False)
+            slab_vertices[:, 0] += start
+            vertices.append(slab_vertices)
+            faces.append(slab_faces + n_vertices)
+            n_vertices += len(slab_vertices)
+        del block, slab
     if not vertices:
         return None
     return np.concatenate(vertices), np.concatenate(faces)
 
 
+def _field_halo(p: dict, sigma_field: float) -> int:
+    """Planes of the mask the field of a plane depends on, either side: the voxel across the
+    boundary lies within ``band_voxels``, its own partner back as far again and the dilation
+    finding boundary voxels one further; the Gaussian reaches 4 sigma."""
+    partners = 2 * int(p["band_voxels"]) + 1 if p["subvoxel"] else 0
+    return partners + (int(4 * sigma_field + 0.5) + 1 if sigma_field else 0)
+
+
 def _field_planes(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, means: np.ndarray,
                   noise_sigma: float, sigma_field: float, p: dict, lo: int, hi: int, out: np.ndarray) -> None:
     """The field whose 0.5 level is the surface of ``mask`` (:func:`fraction_field` with
-    ``p["subvoxel"]``, else the mask; Gaussian-smoothed by ``sigma_field`` voxels), on planes
-    ``lo .. hi - 1`` of the mask, written into ``out``, built from the planes within a halo of them that reaches every
-    voxel their values depend on (the voxel across the boundary lies within ``band_voxels``, its
-    own partner back as far again, and a dilation one further; the Gaussian reaches 4 sigma)."""
-    band = int(p["band_voxels"])
-    halo = (2 * band + 1 if p["subvoxel"] else 0) + (int(4 * sigma_field + 0.5) + 1 if sigma_field else 0)
-    a, b = max(0, lo - halo), min(len(mask), hi + halo)
-    # straight into ``out`` when no halo planes are needed (one slab holds the whole mask)
-    block = out if (a, b) == (lo, hi) else np.empty((b - a,) + mask.shape[1:], np.float32)
+    ``p["subvoxel"]``, else the mask; Gaussian-smoothed by ``sigma_field`` voxels) on planes
+    ``lo .. hi - 1`` of the mask, written into ``out``; right on the planes at least
+    :func:`_field_halo` from ``lo`` and ``hi`` (or from the mask's ends)."""
     if p["subvoxel"]:
-        fraction_field(mask[a:b], labels[a:b], array[a:b], means, noise_sigma, band,
-                       float(p["min_contrast_sigma"]), float(p["label_margin"]), out=block)
+        fraction_field(mask[lo:hi], labels[lo:hi], array[lo:hi], means, noise_sigma, int(p["band_voxels"]),
+                       float(p["min_contrast_sigma"]), float(p["label_margin"]), out=out)
     else:
-        block[...] = mask[a:b]
+        out[...] = mask[lo:hi]
     if sigma_field:
-        ndimage.gaussian_filter(block, sigma_field, output=block)
-    if block is not out:
-        out[...] = block[lo - a:hi - a]
+        ndimage.gaussian_filter(out, sigma_field, output=out)
 
 
 def _surface(mask: np.ndarray, offset_kji: np.ndarray, crop_labels, crop_array, means, sigma,
@@ -617,7 +613,7 @@ def _surface(mask: np.ndarray, offset_kji: np.ndarray, crop_labels, crop_array, 
     if sigma_field == "auto":
         sigma_field = 0.0 if p["subvoxel"] else 0.5
     field_on = functools.partial(_field_planes, mask, crop_labels, crop_array, means, sigma, float(sigma_field), p)
-    surface = _marching_cubes_by_slabs(mask.shape, field_on)
+    surface = _marching_cubes_by_slabs(mask.shape, field_on, _field_halo(p, float(sigma_field)))
     del field_on, mask  # a structure's is volume-sized: gone before the mesh is cleaned
     if surface is None:
         return None

@@ -297,16 +297,19 @@ def test_meshes_built_slab_by_slab_are_the_whole_fields_meshes(monkeypatch):
     that holds every partner voxel; ties between equally near partners decided by direction, not
     by the k-d tree): slabs of a few planes give the meshes of one slab, vertex for vertex."""
     sp = make_specimen("bone_block", seed=21, spacing=(0.5, 0.5, 0.5))
-    whole, whole_params = build_meshes(sp.labels, None, sp.volume, {"per_tooth": False})
     plane = int(np.prod(sp.labels.shape[1:]))
-    monkeypatch.setattr(mesh_module, "FIELD_SLAB_VOXELS", 3 * plane)
-    slabs, slab_params = build_meshes(sp.labels, None, sp.volume, {"per_tooth": False})
-    assert sorted(slabs) == sorted(whole) and len(whole) == 4
-    for name, mesh in whole.items():
-        assert len(slabs[name].vertices) == len(mesh.vertices) and len(slabs[name].faces) == len(mesh.faces)
-        np.testing.assert_allclose(np.sort(slabs[name].vertices, axis=0), np.sort(mesh.vertices, axis=0), atol=1e-5)
-        assert slab_params["reports"][name]["watertight"] and slab_params["reports"][name]["vertex_manifold"]
-        assert abs(slab_params["reports"][name]["volume"] - whole_params["reports"][name]["volume"]) < 1e-3
+    for params in ({"per_tooth": False}, {"per_tooth": False, "subvoxel": False}):  # binary: smoothed mask
+        whole, whole_params = build_meshes(sp.labels, None, sp.volume, params)
+        with monkeypatch.context() as patch:
+            patch.setattr(mesh_module, "FIELD_SLAB_VOXELS", 12 * plane)  # a few planes besides the halo
+            slabs, slab_params = build_meshes(sp.labels, None, sp.volume, params)
+        assert sorted(slabs) == sorted(whole) and len(whole) == 4
+        for name, mesh in whole.items():
+            assert len(slabs[name].vertices) == len(mesh.vertices) and len(slabs[name].faces) == len(mesh.faces)
+            np.testing.assert_allclose(np.sort(slabs[name].vertices, axis=0), np.sort(mesh.vertices, axis=0),
+                                       atol=1e-5)
+            assert slab_params["reports"][name]["watertight"] and slab_params["reports"][name]["vertex_manifold"]
+            assert abs(slab_params["reports"][name]["volume"] - whole_params["reports"][name]["volume"]) < 1e-3
 
 
 def test_a_structure_of_only_degenerate_slivers_is_left_out(tmp_path):
