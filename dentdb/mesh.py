@@ -694,7 +694,7 @@ def build_meshes(labels: np.ndarray, instances: np.ndarray, volume: Volume, para
         if s not in STRUCTURE_CODES:
             raise ValueError(f"params['structures']: unknown structure {s!r}; "
                              f"expected some of {sorted(STRUCTURE_CODES)}")
-    array = np.asarray(volume.array, np.float32)
+    array = volume.array  # float32, or int16 as stored: read block by block, as float where it matters
     means, sigma = class_means_from_labels(labels, array)
     margin = int(p["band_voxels"]) + 3
 

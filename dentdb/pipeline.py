@@ -582,16 +582,18 @@ def ingest_series(task: SeriesTask) -> SeriesOutcome:
         with _measured(costs, "read"):
             series = _read(task)
         meta, source, warnings = _describe(task, series)
+        # of the volume as read (analysis may hold its values in another type afterwards)
+        read_hash = input_hash(series.volume)
         analysis, failure = None, None
         if task.segment:
             try:
-                analysis = analyse_volume(series.volume, meta, task.params)
+                analysis = analyse_volume(series.volume, meta, task.params, compact_volume=True)
                 costs.update(analysis.costs)
                 meta.update(analysis.fields)
             except StageFailed as exc:
                 failure = exc
                 meta.update(qc="fail", qc_reasons=[f"fail: {exc}"])
-        content = _record_content(task, series, meta, source, analysis, failure, costs)
+        content = _record_content(task, series, meta, source, analysis, failure, costs, read_hash)
         if task.write_record:
             try:
                 _store.write_record_file(Path(task.record_path), content)
@@ -643,7 +645,7 @@ def _describe(task: SeriesTask, series) -> tuple[dict, dict, list[str]]:
     return meta, source, warnings
 
 
-def analyse_volume(volume, meta: dict, params: dict) -> Analysis:
+def analyse_volume(volume, meta: dict, params: dict, compact_volume: bool = False) -> Analysis:
     """Segmentation, tooth separation and meshes of one volume.
 
     Parameters
@@ -657,6 +659,11 @@ def analyse_volume(volume, meta: dict, params: dict) -> Analysis:
         ``specimen_kind_inferred``).
     params : dict
         Per-stage parameters ``{"segment": ..., "teeth": ..., "mesh": ...}``.
+    compact_volume : bool
+        Once segmented, hold ``volume.array`` as the record stores it (int16 when every value is
+        an integer in its range, :func:`dentdb.record.stored_volume_dtype`): the same values in
+        half the bytes through tooth separation, meshing and writing. ``volume.array`` is
+        replaced: for a caller that owns the volume (ingest does).
 
     Raises
     ------
@@ -677,6 +684,8 @@ def analyse_volume(volume, meta: dict, params: dict) -> Analysis:
         teeth_params.setdefault("tooth_types", list(meta["tooth_types"]))
     with _stage("segmentation"), _measured(costs, "segment"):
         seg = segment_volume(volume, seg_params)
+        if compact_volume:
+            volume.array = as_stored(volume.array)
     fields: dict = {}
     if seg.params.get("specimen_kind_inferred"):
         # catalogued as the kind; seg.params["specimen_kind_inferred"] says it was inferred, and why
@@ -699,14 +708,14 @@ def analyse_volume(volume, meta: dict, params: dict) -> Analysis:
 
 
 def _record_content(task: SeriesTask, series, meta: dict, source: dict,
-                    analysis: Analysis | None, failure: StageFailed | None, costs: dict):
+                    analysis: Analysis | None, failure: StageFailed | None, costs: dict, read_hash: str):
     from .deid import DEIDENTIFICATION
 
     volume = series.volume
     parameters = {"read": series.params, "store_volume": task.store_volume,
                   "segmented": analysis is not None,
                   **(analysis.params if analysis is not None else {})}
-    provenance = {"dentdb_version": __version__, "input_hash": input_hash(volume),
+    provenance = {"dentdb_version": __version__, "input_hash": read_hash,
                   "parameters": parameters, "time": _store.now(), "costs": costs,
                   "deidentification": DEIDENTIFICATION,
                   "series_uid_hash": task.record_id, "source": source}
@@ -825,15 +834,34 @@ def reanalyse_record(db, record_id: str, params: dict | None = None,
 
 
 def input_hash(volume) -> str:
-    """sha256 over the voxel values and the geometry: the same image gives the same hash whatever
-    its file names, file order or transfer syntax."""
+    """sha256 over the voxel values (as float32, C order) and the geometry: the same image gives
+    the same hash whatever its file names, file order, transfer syntax or the array's type."""
     h = hashlib.sha256()
-    array = np.ascontiguousarray(volume.array, dtype=np.float32)
+    array = volume.array
     h.update(json.dumps({"shape": list(array.shape), "spacing": list(volume.spacing),
                          "origin": list(volume.origin),
                          "direction": np.asarray(volume.direction).round(12).tolist()}).encode())
-    h.update(memoryview(array).cast("B"))
+    for k0 in range(0, len(array), _HASH_SLICES):  # float32 slab by slab: no volume-sized copy
+        h.update(memoryview(np.ascontiguousarray(array[k0:k0 + _HASH_SLICES], dtype=np.float32)).cast("B"))
     return h.hexdigest()
+
+
+#: Slices converted at a time by :func:`input_hash` and :func:`as_stored`.
+_HASH_SLICES = 16
+
+
+def as_stored(array: np.ndarray) -> np.ndarray:
+    """The gray values in the type a record stores them in (:func:`dentdb.record.stored_volume_dtype`),
+    converted slab by slab (the array itself when it has that type already)."""
+    from .record import stored_volume_dtype
+
+    dtype = stored_volume_dtype(array)
+    if dtype == array.dtype:
+        return array
+    stored = np.empty(array.shape, dtype)
+    for k0 in range(0, len(array), _HASH_SLICES):
+        stored[k0:k0 + _HASH_SLICES] = array[k0:k0 + _HASH_SLICES]
+    return stored
 
 
 def _series_meta(series, record_id: str) -> dict:

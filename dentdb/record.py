@@ -129,11 +129,11 @@ def _volume_chunks(shape: tuple) -> tuple:
     return (min(shape[0], 8), min(shape[1], 128), min(shape[2], 128))
 
 
-#: Slices of a grid checked at a time by :func:`_volume_dtype` (bounds its temporaries).
+#: Slices of a grid checked at a time by :func:`stored_volume_dtype` (bounds its temporaries).
 _CHECK_SLICES = 16
 
 
-def _volume_dtype(array: np.ndarray) -> np.dtype:
+def stored_volume_dtype(array: np.ndarray) -> np.dtype:
     """The gray values' type on disk: int16 when every value is an integer in its range (CT with
     slope 1: fewer bytes to compress, read back exactly as float32), else float32. Checked slab
     by slab, so no volume-sized int16 copy or comparison mask is ever made."""
@@ -230,7 +230,7 @@ def write_record_file(path: Path, content: RecordContent) -> Path:
             if tuple(array.shape) != shape:
                 raise ValueError(f"record {content.record_id}: {name} has shape {array.shape}, "
                                  f"the grid is {shape}")
-            dtype = (_volume_dtype(array) if name == "volume" else
+            dtype = (stored_volume_dtype(array) if name == "volume" else
                      np.dtype(np.uint8 if name == "labels" else np.uint16))
             _write_grid_dataset(f, name, array, dtype, level)
 

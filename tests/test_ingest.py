@@ -302,6 +302,32 @@ def test_segmented_ingest_stores_labels_meshes_and_parameters(tmp_path):
     np.testing.assert_allclose(ply.vertices, outer.vertices, atol=1e-5)
 
 
+def test_compacted_gray_values_give_the_same_analysis():
+    """Ingest holds the gray values as the record stores them (int16 when they are integers) once
+    segmentation is done: tooth separation, meshes and quality checks come out exactly as from the
+    float32 volume; fractional gray values stay float32."""
+    from dentdb.pipeline import analyse_volume
+
+    truth = tooth_specimen().volume
+    integral = Volume(np.round(truth.array).astype(np.float32) + 0.0, truth.spacing, truth.origin, truth.direction)
+    results = {}
+    for compact in (False, True):
+        volume = Volume(integral.array.copy(), integral.spacing, integral.origin, integral.direction)
+        results[compact] = analyse_volume(volume, {}, {}, compact_volume=compact)
+        assert volume.array.dtype == (np.int16 if compact else np.float32)
+    plain, compacted = results[False], results[True]
+    np.testing.assert_array_equal(plain.labels, compacted.labels)
+    np.testing.assert_array_equal(plain.instances, compacted.instances)
+    assert sorted(plain.meshes) == sorted(compacted.meshes) and plain.meshes
+    for name, mesh in plain.meshes.items():
+        np.testing.assert_array_equal(mesh.vertices, compacted.meshes[name].vertices)
+        np.testing.assert_array_equal(mesh.faces, compacted.meshes[name].faces)
+    assert plain.quality.verdict == compacted.quality.verdict
+    fractional = Volume(integral.array + 0.25, truth.spacing, truth.origin, truth.direction)
+    analyse_volume(fractional, {}, {"mesh": {"per_tooth": False}}, compact_volume=True)
+    assert fractional.array.dtype == np.float32
+
+
 def test_a_failed_analysis_stage_keeps_the_scan(tmp_path):
     """Meshing fails (an impossible structure list): the record is stored with its volume and
     metadata, the failed stage and reason are in it, it is catalogued as qc fail, and the batch
