@@ -1,13 +1,41 @@
 """Memory-lean helpers for volume-sized arrays (a clinical scan has 10^8-10^9 voxels)."""
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+
 import numpy as np
 import SimpleITK as sitk
+from scipy import ndimage
 
-__all__ = ["bincount", "bounding_box", "euclidean_distance", "h_maxima", "watershed"]
+__all__ = ["bincount", "bounding_box", "euclidean_distance", "h_maxima", "min_or_max_filter_in_place",
+           "release_free_memory", "watershed"]
 
 #: Voxels a slab of :func:`h_maxima` and :func:`_levels_by_rank` holds (8 MB per float64 temporary).
 _SLAB_VOXELS = 1 << 20
+
+
+def _malloc_trim():
+    """glibc's ``malloc_trim``, or None where the C library has none."""
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c")).malloc_trim
+    except (OSError, AttributeError, TypeError):
+        return None
+
+
+_MALLOC_TRIM = _malloc_trim()
+
+
+def release_free_memory() -> None:
+    """Hand the C heap's free pages back to the system (glibc ``malloc_trim``; elsewhere nothing).
+
+    glibc serves blocks below its mmap threshold from its heap (the threshold rises to 32 MB once a
+    block that large is freed, so the crops of a scan fall below it), ITK's many small queue blocks
+    too, and keeps the pages they free resident: tens of MB a jaw after a flood or a stage, which
+    the later steps would carry as resident memory of their own.
+    """
+    if _MALLOC_TRIM is not None:
+        _MALLOC_TRIM(0)
 
 
 def bincount(values: np.ndarray, minlength: int, chunk: int = 1 << 20) -> np.ndarray:
@@ -39,6 +67,34 @@ def bounding_box(mask: np.ndarray, margin: int = 0) -> tuple[slice, ...] | None:
         present = np.flatnonzero(mask.any(axis=tuple(a for a in range(mask.ndim) if a != axis)))
         box.append(slice(max(0, int(present[0]) - margin), min(mask.shape[axis], int(present[-1]) + 1 + margin)))
     return tuple(box)
+
+
+def min_or_max_filter_in_place(values: np.ndarray, size, minimum: bool = False) -> np.ndarray:
+    """``scipy.ndimage.maximum_filter(values, size)`` (or ``minimum_filter``) written into ``values``,
+    bit for bit, without the full-size copy scipy makes when the output is the input.
+
+    A flat box filter is scipy's one-dimensional filter along each axis in turn, the second pass
+    on already in place; only the first pass's output needs a new array, and that is the input.
+
+    Parameters
+    ----------
+    values : ndarray
+        Filtered in place.
+    size : int or sequence of int
+        Box width along each axis (1: that axis is left alone).
+    minimum : bool
+        The minimum filter (a grey erosion) instead of the maximum.
+
+    Returns
+    -------
+    ndarray
+        ``values``.
+    """
+    one_axis = ndimage.minimum_filter1d if minimum else ndimage.maximum_filter1d
+    for axis, width in enumerate(np.broadcast_to(size, (values.ndim,))):
+        if width > 1:
+            one_axis(values, int(width), axis, output=values)
+    return values
 
 
 def _slabs(shape: tuple[int, ...]):
@@ -197,5 +253,6 @@ def watershed(image: np.ndarray, markers: np.ndarray, mask: np.ndarray) -> np.nd
     del levels, seeds
     flood = sitk.GetArrayFromImage(flooded)
     del flooded
+    release_free_memory()  # ITK's queues: many small blocks
     flood[flood == outside_label] = 0
     return flood

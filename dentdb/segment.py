@@ -35,7 +35,7 @@ from scipy.spatial import cKDTree
 from scipy.stats import ncx2
 
 from dentdb import labels as L
-from dentdb.arrays import bincount, bounding_box, watershed
+from dentdb.arrays import bincount, bounding_box, min_or_max_filter_in_place, release_free_memory, watershed
 from dentdb.params import json_safe, stage_params
 from dentdb.volume import Volume
 
@@ -827,6 +827,7 @@ def _split_hard_tissue(
     # thin "trabecular" rims (partial volume in the PDL, around the pulp) are no bone markers
     # nor are pulp chambers labelled trabecular: keep only the big pieces of bone core
     core, n_core = ndimage.label(ndimage.binary_erosion(trabecular, iterations=2))
+    del trabecular
     if n_core:
         sizes = bincount(core, n_core + 1)[1:]
         big = np.zeros(n_core + 1, bool)  # a lookup table: np.isin would sort int64 copies
@@ -856,19 +857,22 @@ def _split_hard_tissue(
     facing_out = sub_hard & ndimage.binary_dilation(exterior, iterations=2)
     del exterior, sub_hard  # read again from the codes after the watershed's peak
     markers[_farther_than(enamel, facing_out & (markers == 0), spacing_kji, cortex_crown_mm)] = 2
-    del facing_out
+    del facing_out, enamel
     if not ((markers == 1).any() and (markers == 2).any()):
         return 0
+    release_free_memory()  # what the masks and the k-d tree freed, before the float32 elevation
     smooth = ndimage.gaussian_filter(np.asarray(y[box], np.float32), 0.5)
     width = np.maximum(3, 2 * np.round(0.5 * gap_mm / np.asarray(spacing_kji, float)).astype(int) + 1)
     # the elevation gap_weight * (closing - smooth) - smooth, built in one float32 array
-    elevation = ndimage.grey_closing(smooth, size=tuple(int(w) for w in width))
+    # the grey closing, its erosion in place (grey_closing holds the dilation and the closing)
+    elevation = min_or_max_filter_in_place(ndimage.grey_dilation(smooth, size=tuple(int(w) for w in width)),
+                                           width, minimum=True)
     elevation -= smooth
     elevation *= gap_weight
     elevation -= smooth
     # kept as bits through the watershed's peak (an eighth of a boolean mask)
     below_pdl_bits = None if pdl_level is None else np.packbits(smooth < pdl_level)
-    del smooth, enamel, trabecular
+    del smooth
     # handed over with no other reference: the watershed frees each once it has its own copy
     handed_over = [region, markers, elevation]
     del region, markers, elevation
@@ -946,10 +950,9 @@ def edge_blur_sigma(
 
 def _tooth_crop(codes: np.ndarray, y: np.ndarray, margin: int = 4):
     """Labels and gray values cut to the tooth (enamel, dentine, metal) plus ``margin`` voxels."""
-    idx = np.nonzero(np.isin(codes, (L.DENTINE, L.ENAMEL, L.METAL)))
-    if idx[0].size == 0:
+    box = bounding_box(np.isin(codes, (L.DENTINE, L.ENAMEL, L.METAL)), margin)
+    if box is None:
         return codes, y
-    box = tuple(slice(max(0, int(a.min()) - margin), int(a.max()) + margin + 1) for a in idx)
     return codes[box], y[box]
 
 
@@ -980,17 +983,13 @@ def _name_pulp(
     (:func:`_tube_edge_level`) whose axis value is the signal's maximum within ``ridge_voxels``:
     1/2 at the walls of the chamber, lower along thin canals.
     """
-    tooth = np.isin(codes, (L.DENTINE, L.ENAMEL, L.METAL))  # a filling is part of the crown
+    tooth_codes = (L.DENTINE, L.ENAMEL, L.METAL)  # a filling is part of the crown
     diag: dict = {}
-    if not tooth.any():
+    box = bounding_box(np.isin(codes, tooth_codes), margin=closing_voxels + 2)
+    if box is None:
         return 0, diag
-    idx = np.nonzero(tooth)
-    pad = closing_voxels + 2
-    lo = [max(0, int(a.min()) - pad) for a in idx]
-    hi = [min(s, int(a.max()) + pad + 1) for a, s in zip(idx, codes.shape)]
-    box = tuple(slice(a, b) for a, b in zip(lo, hi))
-    sub_tooth = tooth[box]
     sub_codes = codes[box]
+    sub_tooth = np.isin(sub_codes, tooth_codes)
     # pulp has the gray value of soft tissue; whatever class it fell into, nothing else lies inside
     # (air is not: crown concavities closed by the sealing would let the pulp leak out)
     dark = np.isin(sub_codes, (L.BASE, L.SOFT_TISSUE, L.TRABECULAR_BONE))
@@ -1008,6 +1007,7 @@ def _name_pulp(
     pulp = ndimage.binary_propagation(core, mask=inside & dark)
     del core, inside, sealed
     if sigma_mm is not None and sigma_mm > 0 and pulp.sum() >= 20:
+        release_free_memory()  # what the closing and hole filling freed, before the model's float32 crops
         refined = _refine_pulp(
             pulp,
             sub_codes,
@@ -1042,32 +1042,34 @@ def _refine_pulp(pulp, codes, y, dark, tooth, sigma_vox, ridge_voxels, diag, rou
     del lo, hi, interior, dentine
     background = codes.copy()
     background[pulp | dark] = L.DENTINE
-    predicted = table[background]  # the scan without pulp, blurred in place below
+    deficit = table[background]  # the scan without pulp, blurred in place below
     del background
-    ndimage.gaussian_filter(predicted, sigma_vox, output=predicted)
+    ndimage.gaussian_filter(deficit, sigma_vox, output=deficit)
+    deficit -= y  # how much darker the scan is than it would be without pulp
     # not within two voxels of the outside: the partial-volume skin of a root is dark too
-    outside = ~ndimage.binary_fill_holes(tooth | pulp)
-    allowed = ~ndimage.binary_dilation(outside, iterations=2) & (dark | (codes == L.DENTINE))
+    allowed = ~ndimage.binary_dilation(~ndimage.binary_fill_holes(tooth | pulp), iterations=2)
+    allowed &= dark | (codes == L.DENTINE)
     seed = pulp.copy()
     for _ in range(rounds):
         blurred = ndimage.gaussian_filter(pulp, sigma_vox, output=np.float32)  # no float copy of the mask
         deep = blurred >= 0.95
         if deep.sum() >= 20:
-            contrast = float(np.median((predicted[deep] - y[deep]) / blurred[deep]))
+            contrast = float(np.median(deficit[deep] / blurred[deep]))
         else:  # no unblurred pulp voxel: least squares over the whole pulp neighbourhood
             near = blurred > 0.05
-            contrast = float((blurred[near] * (predicted[near] - y[near])).sum() / (blurred[near] ** 2).sum())
-        del blurred
+            contrast = float((blurred[near] * deficit[near]).sum() / (blurred[near] ** 2).sum())
+            del near
+        del blurred, deep
         if not contrast > 0:
             break
-        signal = np.subtract(predicted, y, dtype=np.float32)
-        signal /= contrast
-        signal[~allowed] = 0.0
-        peak = ndimage.maximum_filter(signal, size=ridge_voxels)
+        # the pulp signal deficit / contrast, 0 where not allowed: its peak is the peak of the
+        # deficit over the contrast (dividing by a positive number keeps the order of floats)
+        peak = min_or_max_filter_in_place(np.where(allowed, deficit, np.float32(0)), ridge_voxels)
+        peak /= contrast
         # a ridge must stand clear of the noise to count as a canal; the tube level (float64, costly)
         # only where that holds
         candidate = allowed & (peak >= 4.0 * noise / contrast)
-        candidate[candidate] = signal[candidate] >= _tube_edge_level(peak[candidate])
+        candidate[candidate] = deficit[candidate] / contrast >= _tube_edge_level(peak[candidate])
         del peak
         grown = ndimage.binary_propagation(seed & candidate, mask=candidate)
         if not grown.any():
@@ -1123,13 +1125,13 @@ def labels_from_classes(
         dark = names.index("trabecular_bone") if "trabecular_bone" in names else 0
         _split_hard_tissue(codes, y, spacing_kji, pdl_level=0.5 * (means[names.index("dentine")] + means[dark]))
         # the PDL: the dark rim between a root and its socket falls in the trabecular class
-        rim = ndimage.binary_dilation(codes == L.DENTINE) & (codes == L.TRABECULAR_BONE)
-        codes[rim] = L.SOFT_TISSUE
+        codes[ndimage.binary_dilation(codes == L.DENTINE) & (codes == L.TRABECULAR_BONE)] = L.SOFT_TISSUE
     sigma = p["psf_sigma_mm"]
     if sigma == "auto":
         sigma = edge_blur_sigma(*_tooth_crop(codes, y), spacing_kji)
     elif sigma is not None:
         sigma = float(sigma)
+    release_free_memory()  # what the watershed and the edge measurement freed, before the pulp's crops
     n_pulp, diag = _name_pulp(codes, y, int(p["pulp_closing_voxels"]), sigma, spacing_kji, int(p["pulp_ridge_voxels"]))
     diag.update({"pulp_voxels": n_pulp, "psf_sigma_mm_used": sigma})
     return codes, class_codes, diag
@@ -1285,6 +1287,7 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
     del cls
     codes, class_codes, pulp_diag = labels_from_classes(handed_over.pop(), y, means, variances, names, p, spacing_kji)
     diag.update(pulp_diag)
+    release_free_memory()  # the next stage would carry what the naming freed as resident memory
 
     diag["pv_fraction"] = float(fit["pv_fraction"])
     p_out = dict(p)

@@ -1,6 +1,6 @@
 """dentdb.arrays.watershed, ITK's flood of the image as uint16 levels by rank with the mask as a
 marker of its own, labels as skimage's watershed does (the dentine/cortical-bone split and tooth
-separation depend on it); dentdb.arrays.bounding_box."""
+separation depend on it); dentdb.arrays.bounding_box and the in-place box filter."""
 import numpy as np
 import pytest
 from scipy import ndimage
@@ -108,3 +108,13 @@ def test_bounding_box_is_the_nonzero_extent():
                          for i, n in zip(index, mask.shape))
         assert arrays.bounding_box(mask, margin) == expected
     assert arrays.bounding_box(np.zeros((4, 5), bool)) is None
+
+
+@pytest.mark.parametrize("size", [3, (5, 1, 3), (2, 4, 7)])
+@pytest.mark.parametrize("minimum", [False, True])
+def test_min_or_max_filter_in_place_is_scipys(size, minimum):
+    values = np.random.default_rng(4).normal(size=(17, 20, 23)).astype(np.float32)
+    expected = (ndimage.minimum_filter if minimum else ndimage.maximum_filter)(values, size=size)
+    found = arrays.min_or_max_filter_in_place(values, size, minimum)
+    assert found is values
+    assert np.array_equal(found, expected)
