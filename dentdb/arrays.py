@@ -1,41 +1,17 @@
 """Memory-lean helpers for volume-sized arrays (a clinical scan has 10^8-10^9 voxels)."""
 from __future__ import annotations
 
-import ctypes
-import ctypes.util
-
 import numpy as np
 import SimpleITK as sitk
 from scipy import ndimage
 
+from dentdb.memory import release_freed_memory
+
 __all__ = ["bincount", "bounding_box", "euclidean_distance", "h_maxima", "min_or_max_filter_in_place",
-           "release_free_memory", "watershed"]
+           "watershed"]
 
 #: Voxels a slab of :func:`h_maxima` and :func:`_levels_by_rank` holds (8 MB per float64 temporary).
 _SLAB_VOXELS = 1 << 20
-
-
-def _malloc_trim():
-    """glibc's ``malloc_trim``, or None where the C library has none."""
-    try:
-        return ctypes.CDLL(ctypes.util.find_library("c")).malloc_trim
-    except (OSError, AttributeError, TypeError):
-        return None
-
-
-_MALLOC_TRIM = _malloc_trim()
-
-
-def release_free_memory() -> None:
-    """Hand the C heap's free pages back to the system (glibc ``malloc_trim``; elsewhere nothing).
-
-    glibc serves blocks below its mmap threshold from its heap (the threshold rises to 32 MB once a
-    block that large is freed, so the crops of a scan fall below it), ITK's many small queue blocks
-    too, and keeps the pages they free resident: tens of MB a jaw after a flood or a stage, which
-    the later steps would carry as resident memory of their own.
-    """
-    if _MALLOC_TRIM is not None:
-        _MALLOC_TRIM(0)
 
 
 def bincount(values: np.ndarray, minlength: int, chunk: int = 1 << 20) -> np.ndarray:
@@ -253,6 +229,6 @@ def watershed(image: np.ndarray, markers: np.ndarray, mask: np.ndarray) -> np.nd
     del levels, seeds
     flood = sitk.GetArrayFromImage(flooded)
     del flooded
-    release_free_memory()  # ITK's queues: many small blocks
+    release_freed_memory()  # ITK's queues: many small blocks
     flood[flood == outside_label] = 0
     return flood

@@ -30,9 +30,10 @@ def release_freed_memory() -> None:
     """Hand memory that the C heap holds freed back to the operating system (glibc only).
 
     numpy's arrays below glibc's mmap threshold, which grows up to 32 MB after a larger block is
-    freed, come from the heap, and glibc keeps freed heap pages resident: after a volume-wide
-    step, hundreds of MB of freed temporaries stay counted against the process until the next
-    step happens to reuse them, and add to that step's own peak.
+    freed (the crops of a jaw are below it), and ITK's many small queue blocks come from the heap,
+    and glibc keeps freed heap pages resident: after a volume-wide step, tens to hundreds of MB
+    of freed temporaries stay counted against the process until the next step happens to reuse
+    them, and add to that step's own peak.
     """
     trim = _malloc_trim()
     if trim is not None:

@@ -35,7 +35,8 @@ from scipy.spatial import cKDTree
 from scipy.stats import ncx2
 
 from dentdb import labels as L
-from dentdb.arrays import bincount, bounding_box, min_or_max_filter_in_place, release_free_memory, watershed
+from dentdb.arrays import bincount, bounding_box, min_or_max_filter_in_place, watershed
+from dentdb.memory import release_freed_memory
 from dentdb.params import json_safe, stage_params
 from dentdb.volume import Volume
 
@@ -860,7 +861,7 @@ def _split_hard_tissue(
     del facing_out, enamel
     if not ((markers == 1).any() and (markers == 2).any()):
         return 0
-    release_free_memory()  # what the masks and the k-d tree freed, before the float32 elevation
+    release_freed_memory()  # what the masks and the k-d tree freed, before the float32 elevation
     smooth = ndimage.gaussian_filter(np.asarray(y[box], np.float32), 0.5)
     width = np.maximum(3, 2 * np.round(0.5 * gap_mm / np.asarray(spacing_kji, float)).astype(int) + 1)
     # the elevation gap_weight * (closing - smooth) - smooth, built in one float32 array
@@ -1007,7 +1008,7 @@ def _name_pulp(
     pulp = ndimage.binary_propagation(core, mask=inside & dark)
     del core, inside, sealed
     if sigma_mm is not None and sigma_mm > 0 and pulp.sum() >= 20:
-        release_free_memory()  # what the closing and hole filling freed, before the model's float32 crops
+        release_freed_memory()  # what the closing and hole filling freed, before the model's float32 crops
         refined = _refine_pulp(
             pulp,
             sub_codes,
@@ -1131,7 +1132,7 @@ def labels_from_classes(
         sigma = edge_blur_sigma(*_tooth_crop(codes, y), spacing_kji)
     elif sigma is not None:
         sigma = float(sigma)
-    release_free_memory()  # what the watershed and the edge measurement freed, before the pulp's crops
+    release_freed_memory()  # what the watershed and the edge measurement freed, before the pulp's crops
     n_pulp, diag = _name_pulp(codes, y, int(p["pulp_closing_voxels"]), sigma, spacing_kji, int(p["pulp_ridge_voxels"]))
     diag.update({"pulp_voxels": n_pulp, "psf_sigma_mm_used": sigma})
     return codes, class_codes, diag
@@ -1287,7 +1288,7 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
     del cls
     codes, class_codes, pulp_diag = labels_from_classes(handed_over.pop(), y, means, variances, names, p, spacing_kji)
     diag.update(pulp_diag)
-    release_free_memory()  # the next stage would carry what the naming freed as resident memory
+    release_freed_memory()  # the next stage would carry what the naming freed as resident memory
 
     diag["pv_fraction"] = float(fit["pv_fraction"])
     p_out = dict(p)

@@ -18,7 +18,8 @@ import numpy as np
 from scipy import ndimage
 
 from dentdb import labels as L
-from dentdb.arrays import bincount, euclidean_distance, h_maxima, release_free_memory, watershed
+from dentdb.arrays import bincount, euclidean_distance, h_maxima, watershed
+from dentdb.memory import release_freed_memory
 from dentdb.params import stage_params
 from dentdb.volume import Volume
 
@@ -355,5 +356,5 @@ def split_teeth(labels: np.ndarray, volume: Volume, params: dict | None = None):
                       "tooth_type": types[new - 1] if types_match else None})
     for k0 in range(0, len(instances), _REMAP_SLICES):  # in place, slab by slab: no second map
         instances[k0:k0 + _REMAP_SLICES] = remap[instances[k0:k0 + _REMAP_SLICES]]
-    release_free_memory()  # the next stage would carry what the splitting freed as resident memory
+    release_freed_memory()  # the next stage would carry what the splitting freed as resident memory
     return instances, teeth, p_out
