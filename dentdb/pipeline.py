@@ -841,13 +841,13 @@ def input_hash(volume) -> str:
     h.update(json.dumps({"shape": list(array.shape), "spacing": list(volume.spacing),
                          "origin": list(volume.origin),
                          "direction": np.asarray(volume.direction).round(12).tolist()}).encode())
-    for k0 in range(0, len(array), _HASH_SLICES):  # float32 slab by slab: no volume-sized copy
-        h.update(memoryview(np.ascontiguousarray(array[k0:k0 + _HASH_SLICES], dtype=np.float32)).cast("B"))
+    for k0 in range(0, len(array), _CONVERT_SLICES):  # float32 slab by slab: no volume-sized copy
+        h.update(memoryview(np.ascontiguousarray(array[k0:k0 + _CONVERT_SLICES], dtype=np.float32)).cast("B"))
     return h.hexdigest()
 
 
 #: Slices converted at a time by :func:`input_hash` and :func:`as_stored`.
-_HASH_SLICES = 16
+_CONVERT_SLICES = 16
 
 
 def as_stored(array: np.ndarray) -> np.ndarray:
@@ -859,8 +859,8 @@ def as_stored(array: np.ndarray) -> np.ndarray:
     if dtype == array.dtype:
         return array
     stored = np.empty(array.shape, dtype)
-    for k0 in range(0, len(array), _HASH_SLICES):
-        stored[k0:k0 + _HASH_SLICES] = array[k0:k0 + _HASH_SLICES]
+    for k0 in range(0, len(array), _CONVERT_SLICES):
+        stored[k0:k0 + _CONVERT_SLICES] = array[k0:k0 + _CONVERT_SLICES]
     return stored
 
 

@@ -23,8 +23,9 @@ chamber check and split; 990000 and 1010000 (and upper jaws from 995000), on whi
 false positives were counted; 1040000, run once after them (jaws only) and its failures only
 reported; 1060000, run once with ``--calibrated`` after the head CT rule learnt that a head is big
 (every teeth-on-wax specimen in a calibrated CT had been inferred a head: wax is as dense as soft
-tissue), its failures only reported; 1070000-1070004 made specimens for an identity check of tooth
-separation (not scored).
+tissue), its failures only reported, and again uncalibrated (``--n 4``) before and after the
+watersheds moved to ITK, to check that the rows stay the same; 1070000-1070004 made specimens for
+an identity check of tooth separation (not scored).
 
 Scoring: Dice of enamel, dentine, pulp and bone (cortical + trabecular) against the truth at the
 voxel centres; voxels of a composite filling (truth ``metal``, gray value within the enamel
