@@ -8,7 +8,7 @@ from scipy import ndimage
 from dentdb.memory import release_freed_memory
 
 __all__ = ["bincount", "bounding_box", "euclidean_distance", "h_maxima", "min_or_max_filter_in_place",
-           "watershed"]
+           "slabs", "watershed"]
 
 #: Voxels a slab of :func:`h_maxima` and :func:`_levels_by_rank` holds (8 MB per float64 temporary).
 _SLAB_VOXELS = 1 << 20
@@ -73,10 +73,11 @@ def min_or_max_filter_in_place(values: np.ndarray, size, minimum: bool = False) 
     return values
 
 
-def _slabs(shape: tuple[int, ...]):
-    """Slices of the first axis, each about ``_SLAB_VOXELS`` voxels."""
+def slabs(shape: tuple[int, ...]):
+    """Slices of the first axis of an array of ``shape``, each about ``_SLAB_VOXELS`` voxels (4 MB
+    as float32): the unit in which volume-sized work is done a piece at a time."""
     step = max(1, _SLAB_VOXELS // max(1, int(np.prod(shape[1:]))))
-    return [slice(start, start + step) for start in range(0, shape[0], step)]
+    return [slice(start, min(shape[0], start + step)) for start in range(0, shape[0], step)]
 
 
 def euclidean_distance(mask: np.ndarray, sampling) -> np.ndarray:
@@ -149,7 +150,7 @@ def h_maxima(image: np.ndarray, h: float) -> np.ndarray:
     image = sitk.GetArrayViewFromImage(mask_image)
     allowance = 2 * np.finfo(image.dtype).resolution
     marker = np.empty_like(image)
-    for slab in _slabs(image.shape):
+    for slab in slabs(image.shape):
         marker[slab] = image[slab] - h - allowance * np.abs(image[slab])
     marker_image = sitk.GetImageFromArray(marker)
     del marker
@@ -157,7 +158,7 @@ def h_maxima(image: np.ndarray, h: float) -> np.ndarray:
                                                   useInternalCopy=False)
     del marker_image
     reconstructed_values = sitk.GetArrayViewFromImage(reconstructed)
-    for slab in _slabs(image.shape):
+    for slab in slabs(image.shape):
         maxima[slab] = (image[slab] - reconstructed_values[slab]) >= h
     return maxima
 
@@ -179,7 +180,7 @@ def _levels_by_rank(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
         edges = np.unique(values[(np.arange(1, _WATERSHED_TOP_LEVEL) * values.size) // _WATERSHED_TOP_LEVEL])
     del values, distinct
     levels = np.full(image.shape, _WATERSHED_TOP_LEVEL, np.uint16)
-    for slab in _slabs(image.shape):
+    for slab in slabs(image.shape):
         inside = mask[slab]
         levels[slab][inside] = np.searchsorted(edges, image[slab][inside], side="right")
     return levels

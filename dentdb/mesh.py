@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 from skimage.measure import marching_cubes
 
 from dentdb import labels as L
-from dentdb.arrays import bincount, bounding_box
+from dentdb.arrays import bincount, bounding_box, slabs
 from dentdb.memory import release_freed_memory
 from dentdb.params import stage_params
 from dentdb.volume import Volume
@@ -62,16 +62,6 @@ STRUCTURE_CODES = {
 #: with more interior voxels is sampled every n-th voxel (in array order), so the median's own
 #: standard error stays below 0.1 % of the noise sigma while a volume-wide class costs 8 MB.
 CLASS_SAMPLE_VOXELS = 1 << 21
-#: Voxels of a volume-sized array that one slab of :func:`_slabs` holds (4 MB as float32).
-_SLAB_VOXELS = 1 << 20
-
-
-def _slabs(shape: tuple[int, ...]):
-    """Slices of the first axis of an array of ``shape``, each about ``_SLAB_VOXELS`` voxels."""
-    step = max(1, _SLAB_VOXELS // max(1, int(np.prod(shape[1:]))))
-    return [slice(start, min(shape[0], start + step)) for start in range(0, shape[0], step)]
-
-
 def _slab_results(array: np.ndarray, halo: int, local):
     """(slab, ``local(block)`` on that slab) for slabs of the first axis, ``block`` being the slab
     with ``halo`` slices of its neighbours on either side (fewer at the array's ends).
@@ -81,7 +71,7 @@ def _slab_results(array: np.ndarray, halo: int, local):
     border handling does: the slab's result is then that of the whole array, while each
     temporary is one slab's.
     """
-    for slab in _slabs(array.shape):
+    for slab in slabs(array.shape):
         lo, hi = max(0, slab.start - halo), min(len(array), slab.stop + halo)
         yield slab, local(array[lo:hi])[slab.start - lo:slab.stop - lo]
 
@@ -108,7 +98,7 @@ def _class_samples(labels: np.ndarray, array: np.ndarray, interior_only: bool):
     all, every n-th voxel of a code with more than :data:`CLASS_SAMPLE_VOXELS`: two passes over
     slabs, counting then taking, so no volume-sized selection is ever made."""
     def pieces():  # the interiors are filtered again for the second pass rather than kept
-        return _slab_results(labels, 1, _interior) if interior_only else ((slab, None) for slab in _slabs(labels.shape))
+        return _slab_results(labels, 1, _interior) if interior_only else ((slab, None) for slab in slabs(labels.shape))
 
     counts = np.zeros(256, np.int64)
     for slab, interior in pieces():

@@ -836,31 +836,30 @@ def reanalyse_record(db, record_id: str, params: dict | None = None,
 def input_hash(volume) -> str:
     """sha256 over the voxel values (as float32, C order) and the geometry: the same image gives
     the same hash whatever its file names, file order, transfer syntax or the array's type."""
+    from .arrays import slabs
+
     h = hashlib.sha256()
     array = volume.array
     h.update(json.dumps({"shape": list(array.shape), "spacing": list(volume.spacing),
                          "origin": list(volume.origin),
                          "direction": np.asarray(volume.direction).round(12).tolist()}).encode())
-    for k0 in range(0, len(array), _CONVERT_SLICES):  # float32 slab by slab: no volume-sized copy
-        h.update(memoryview(np.ascontiguousarray(array[k0:k0 + _CONVERT_SLICES], dtype=np.float32)).cast("B"))
+    for slab in slabs(array.shape):  # float32 slab by slab: no volume-sized copy
+        h.update(memoryview(np.ascontiguousarray(array[slab], dtype=np.float32)).cast("B"))
     return h.hexdigest()
-
-
-#: Slices converted at a time by :func:`input_hash` and :func:`as_stored`.
-_CONVERT_SLICES = 16
 
 
 def as_stored(array: np.ndarray) -> np.ndarray:
     """The gray values in the type a record stores them in (:func:`dentdb.record.stored_volume_dtype`),
     converted slab by slab (the array itself when it has that type already)."""
+    from .arrays import slabs
     from .record import stored_volume_dtype
 
     dtype = stored_volume_dtype(array)
     if dtype == array.dtype:
         return array
     stored = np.empty(array.shape, dtype)
-    for k0 in range(0, len(array), _CONVERT_SLICES):
-        stored[k0:k0 + _CONVERT_SLICES] = array[k0:k0 + _CONVERT_SLICES]
+    for slab in slabs(array.shape):
+        stored[slab] = array[slab]
     return stored
 
 
