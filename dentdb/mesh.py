@@ -76,16 +76,20 @@ def _slab_results(array: np.ndarray, halo: int, local):
         yield slab, local(array[lo:hi])[slab.start - lo:slab.stop - lo]
 
 
+def _voxels_by_slabs(mask: np.ndarray, halo: int = 0, local=None):
+    """``np.argwhere(mask)`` (or of ``local(mask)``, as :func:`_voxels`) slab by slab: one int32
+    array of a slab's voxels at a time, in ``np.argwhere``'s order."""
+    for slab, selected in _slab_results(mask, halo, local or (lambda block: block)):
+        part = np.argwhere(selected).astype(np.int32)
+        part[:, 0] += slab.start
+        yield part
+
+
 def _voxels(mask: np.ndarray, halo: int = 0, local=None) -> np.ndarray:
     """``np.argwhere(mask)``, or ``np.argwhere(local(mask))`` for a neighbourhood operation
     ``local`` reaching ``halo`` voxels (:func:`_slab_results`), as int32 and slab by slab: no int64
     index array of all the voxels, no volume-sized temporaries of ``local``."""
-    parts = [np.zeros((0, mask.ndim), np.int32)]
-    for slab, selected in _slab_results(mask, halo, local or (lambda block: block)):
-        part = np.argwhere(selected).astype(np.int32)
-        part[:, 0] += slab.start
-        parts.append(part)
-    return np.concatenate(parts)
+    return np.concatenate([np.zeros((0, mask.ndim), np.int32), *_voxels_by_slabs(mask, halo, local)])
 
 
 def _interior(labels: np.ndarray) -> np.ndarray:
@@ -194,16 +198,17 @@ def _band_partners(mask: np.ndarray, band_voxels: int):
         return sides[side][np.where(found, index, 0)], found
 
     for own in (0, 1):
-        # a superset of the band, refined by the trees
-        near = _voxels(mask, band_voxels, lambda block, own=own: candidates(block, own))
-        for start in range(0, len(near), BAND_BLOCK_VOXELS):
-            points = near[start:start + BAND_BLOCK_VOXELS]
-            across, found = nearest(points, 1 - own)
-            # exact integer distances decide the band's edge (voxels at sqrt(5) > 2 are out)
-            keep = found & (((across - points) ** 2).sum(axis=1) <= band_voxels ** 2)
-            points, across = points[keep], across[keep]
-            # the way back is never longer than the way across: always found
-            yield tuple(points.T), tuple(across.T), tuple(nearest(across, own)[0].T)
+        # a superset of the band, refined by the trees; one slab's candidates at a time (a bone's
+        # all joined were more than its trees)
+        for near in _voxels_by_slabs(mask, band_voxels, lambda block, own=own: candidates(block, own)):
+            for start in range(0, len(near), BAND_BLOCK_VOXELS):
+                points = near[start:start + BAND_BLOCK_VOXELS]
+                across, found = nearest(points, 1 - own)
+                # exact integer distances decide the band's edge (voxels at sqrt(5) > 2 are out)
+                keep = found & (((across - points) ** 2).sum(axis=1) <= band_voxels ** 2)
+                points, across = points[keep], across[keep]
+                # the way back is never longer than the way across: always found
+                yield tuple(points.T), tuple(across.T), tuple(nearest(across, own)[0].T)
 
 
 def fraction_field(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, means: np.ndarray,
@@ -227,12 +232,33 @@ def fraction_field(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, mean
     """
     if out is None:
         out = np.empty(mask.shape, np.float32)
-    field = out
-    field[...] = mask
+    band = _band_fractions(mask, labels, array, means, noise_sigma, band_voxels, min_contrast_sigma, label_margin)
+    for slab in slabs(mask.shape):
+        out[slab] = mask[slab]
+        _write_band(out[slab], band, slab.start, slab.stop)
+    return out
+
+
+def _band_fractions(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, means: np.ndarray,
+                   noise_sigma: float, band_voxels: int = 2, min_contrast_sigma: float = 4.0,
+                   label_margin: float = 0.05) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The voxels where :func:`fraction_field` differs from the mask and their fractions, in
+    memory that grows with the surface: the field is the mask with these written in.
+
+    Parameters are those of :func:`fraction_field`.
+
+    Returns
+    -------
+    list of (ndarray, ndarray)
+        Runs of flat indices into ``mask`` (ascending within a run; int32 below 2^31 voxels,
+        else int64) with their fractions (float32); no voxel is in two runs.
+    """
+    index_type = np.int32 if mask.size < 2 ** 31 else np.int64
     if band_voxels < 1 or mask.all() or not mask.any():
-        return field
+        return []
     tol = 3.0 * noise_sigma
-    # each band voxel is in one block and written once, from the mask, labels and gray values only
+    indices, fractions = [], []
+    # each band voxel is in one block, from the mask, labels and gray values only
     for b, across, back in _band_partners(mask, band_voxels):
         # the two tissues of the mix: the voxel's own, and that across the nearest boundary. A voxel
         # is a two-tissue mix only if its own tissue is also the one that borders the mask there
@@ -251,8 +277,28 @@ def fraction_field(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, mean
         # keep the surface on the labels' side of every voxel centre: a canal thinner than the blur
         # never reaches half intensity, yet the segmentation found it
         frac = np.where(inside, np.clip(frac, 0.5 + label_margin, 1.0), np.clip(frac, 0.0, 0.5 - label_margin))
-        field[b] = np.where(usable, frac, field[b])
-    return field
+        # elsewhere the field keeps the mask's value: only the usable voxels are kept
+        indices.append(np.ravel_multi_index(tuple(axis[usable] for axis in b), mask.shape).astype(index_type))
+        fractions.append(frac[usable].astype(np.float32))
+    if not indices:
+        return []
+    flat = np.concatenate(indices)
+    del indices
+    values = np.concatenate(fractions)
+    del fractions
+    # the blocks come in np.argwhere's order side by side: split where the order starts again
+    cuts = np.concatenate([[0], np.flatnonzero(flat[1:] < flat[:-1]) + 1, [len(flat)]])
+    return [(flat[a:b], values[a:b]) for a, b in zip(cuts[:-1], cuts[1:])]
+
+
+def _write_band(out: np.ndarray, band: list, lo: int, hi: int) -> None:
+    """Write the fractions of :func:`_band_fractions` that fall on planes ``lo .. hi - 1`` of the
+    mask into ``out``, those planes' field (the mask there)."""
+    plane = int(np.prod(out.shape[1:]))
+    for flat, values in band:
+        first, last = np.searchsorted(flat, [lo * plane, hi * plane])
+        if last > first:
+            out[np.unravel_index(flat[first:last] - lo * plane, out.shape)] = values[first:last]
 
 
 def _edge_pairs(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -521,17 +567,13 @@ def decimate_mesh(mesh: trimesh.Trimesh, target_faces: int) -> trimesh.Trimesh:
     return trimesh.Trimesh(np.asarray(o3.vertices), np.asarray(o3.triangles), process=True)
 
 
-#: Voxels of the partial-volume field that :func:`_marching_cubes_by_slabs` holds at a time, its
-#: halo planes included (64 MB as float32; a slab is at least one plane of the mask).
-FIELD_SLAB_VOXELS = 1 << 24
-
-
 def _marching_cubes_by_slabs(shape: tuple[int, int, int], field_on, halo: int) -> tuple[np.ndarray, np.ndarray] | None:
     """Marching cubes at level 0.5 of a field inside a zero frame (which closes surfaces cut by
     the crop or volume border), slab by slab along the first axis.
 
     ``field_on(lo, hi, out)`` writes the field of planes ``lo .. hi - 1`` of an array of ``shape``
-    into ``out``; a plane's value depends on the planes within ``halo`` of it only. Each slab's
+    into ``out``; a plane's value depends on the planes within ``halo`` of it only. The cubes
+    between framed planes come in :func:`dentdb.arrays.slabs` (about 1 M voxels); each slab's
     field is built with ``halo`` planes more on either side, in one framed array whose middle
     planes (contiguous) marching cubes reads. Slabs share their end planes, so every cube lies in
     exactly one slab and gets the triangles the whole field gives it, and the shared planes'
@@ -540,10 +582,10 @@ def _marching_cubes_by_slabs(shape: tuple[int, int, int], field_on, halo: int) -
     never passes 0.5.
     """
     nk, nj, ni = shape
-    step = max(1, FIELD_SLAB_VOXELS // ((nj + 2) * (ni + 2)) - 2 * halo)
     vertices, faces, n_vertices = [], [], 0
-    for start in range(0, nk + 1, step):  # the slab's framed planes start .. stop, of 0 .. nk + 1
-        stop = min(start + step, nk + 1)
+    # cubes from framed plane c to c + 1, c in 0 .. nk: a slab's framed planes are start .. stop
+    for cubes in slabs((nk + 1, nj + 2, ni + 2)):
+        start, stop = cubes.start, cubes.stop
         first, last = max(0, start - halo), min(nk + 1, stop + halo)  # with the halo
         block = np.zeros((last - first + 1, nj + 2, ni + 2), np.float32)
         lo, hi = max(0, first - 1), min(nk, last)  # the mask's planes among them
@@ -561,32 +603,37 @@ def _marching_cubes_by_slabs(shape: tuple[int, int, int], field_on, halo: int) -
     return np.concatenate(vertices), np.concatenate(faces)
 
 
-def _field_halo(p: dict, sigma_field: float) -> int:
-    """Planes of the mask the field of a plane depends on, either side: the voxel across the
-    boundary lies within ``band_voxels``, its own partner back as far again and the dilation
-    finding boundary voxels one further; the Gaussian reaches 4 sigma."""
-    partners = 2 * int(p["band_voxels"]) + 1 if p["subvoxel"] else 0
-    return partners + (int(4 * sigma_field + 0.5) + 1 if sigma_field else 0)
+def _field_halo(sigma_field: float) -> int:
+    """Planes of the mask the field of a plane depends on, either side, besides the band's
+    fractions (found on the whole mask beforehand): the Gaussian's reach, 4 sigma."""
+    return int(4 * sigma_field + 0.5) + 1 if sigma_field else 0
 
 
-def _field_planes(mask: np.ndarray, labels: np.ndarray, array: np.ndarray, means: np.ndarray,
-                  noise_sigma: float, sigma_field: float, p: dict, lo: int, hi: int, out: np.ndarray) -> None:
-    """The field whose 0.5 level is the surface of ``mask`` (:func:`fraction_field` with
-    ``p["subvoxel"]``, else the mask; Gaussian-smoothed by ``sigma_field`` voxels) on planes
+def _field_planes(bits: np.ndarray, width: int, band: list, sigma_field: float, lo: int, hi: int,
+                  out: np.ndarray) -> None:
+    """The field whose 0.5 level is the surface of a mask (the mask with the fractions ``band`` of
+    :func:`_band_fractions` written in, Gaussian-smoothed by ``sigma_field`` voxels) on planes
     ``lo .. hi - 1`` of the mask, written into ``out``; right on the planes at least
-    :func:`_field_halo` from ``lo`` and ``hi`` (or from the mask's ends)."""
-    if p["subvoxel"]:
-        fraction_field(mask[lo:hi], labels[lo:hi], array[lo:hi], means, noise_sigma, int(p["band_voxels"]),
-                       float(p["min_contrast_sigma"]), float(p["label_margin"]), out=out)
-    else:
-        out[...] = mask[lo:hi]
+    :func:`_field_halo` from ``lo`` and ``hi`` (or from the mask's ends).
+
+    ``bits`` is the mask packed along its last axis (``np.packbits(mask, axis=-1)``), of
+    ``width`` voxels: an eighth of its bytes while the field's slabs are built.
+    """
+    out[...] = np.unpackbits(bits[lo:hi], axis=-1, count=width)
+    _write_band(out, band, lo, hi)
     if sigma_field:
         ndimage.gaussian_filter(out, sigma_field, output=out)
 
 
-def _surface(mask: np.ndarray, offset_kji: np.ndarray, crop_labels, crop_array, means, sigma,
+def _surface(masks: list, offset_kji: np.ndarray, crop_labels, crop_array, means, sigma,
              volume: Volume, p: dict) -> trimesh.Trimesh | None:
-    """Mesh of one mask given on a crop whose voxel [0,0,0] is ``offset_kji`` of the volume."""
+    """Mesh of one mask given on a crop whose voxel [0,0,0] is ``offset_kji`` of the volume.
+
+    ``masks`` holds the mask (bool, C-contiguous) and is emptied: handed over so that it is freed
+    here once its packed bits and the band's fractions are all the field needs. The mask is
+    changed in place meanwhile (debris cleared).
+    """
+    mask = masks.pop()
     # debris (single partial-volume voxels, noise specks) would become hundreds of tiny shells
     min_voxels = float(p["min_component_mm3"]) / volume.voxel_volume
     try:  # uint16 while the pieces fit: half of scipy's int32 map, the same numbering
@@ -597,14 +644,21 @@ def _surface(mask: np.ndarray, offset_kji: np.ndarray, crop_labels, crop_array, 
         sizes = bincount(pieces, n_pieces + 1)
         keep = sizes >= max(min_voxels, float(p["keep_fraction"]) * sizes[1:].max())
         keep[0] = False
-        mask = keep[pieces]
+        for slab in slabs(mask.shape):  # in place: no second mask beside the pieces
+            mask[slab] = keep[pieces[slab]]
     del pieces
     sigma_field = p["field_smoothing_voxels"]
     if sigma_field == "auto":
         sigma_field = 0.0 if p["subvoxel"] else 0.5
-    field_on = functools.partial(_field_planes, mask, crop_labels, crop_array, means, sigma, float(sigma_field), p)
-    surface = _marching_cubes_by_slabs(mask.shape, field_on, _field_halo(p, float(sigma_field)))
-    del field_on, mask  # a structure's is volume-sized: gone before the mesh is cleaned
+    band = []
+    if p["subvoxel"]:
+        band = _band_fractions(mask, crop_labels, crop_array, means, sigma, int(p["band_voxels"]),
+                               float(p["min_contrast_sigma"]), float(p["label_margin"]))
+    shape, bits = mask.shape, np.packbits(mask, axis=-1)
+    del mask
+    field_on = functools.partial(_field_planes, bits, shape[-1], band, float(sigma_field))
+    surface = _marching_cubes_by_slabs(shape, field_on, _field_halo(float(sigma_field)))
+    del field_on, bits, band  # gone before the mesh is cleaned
     if surface is None:
         return None
     verts, faces = surface
@@ -693,23 +747,28 @@ def build_meshes(labels: np.ndarray, instances: np.ndarray, volume: Volume, para
         box = bounding_box(mask, margin)
         if box is None:
             continue
+        # only the box is meshed: a structure's volume-wide mask is freed here, the box's copy
+        # handed over to _surface, which frees it in turn
+        held = [np.ascontiguousarray(mask[box])]
+        del mask
         lo = np.array([b.start for b in box]) + region_lo
         whole = tuple(slice(a, a + (s.stop - s.start)) for a, s in zip(lo, box))
         # a structure of a one-tooth specimen is that tooth's part: mesh each distinct mask once
-        key = (tuple(lo), hash(np.packbits(mask[box]).tobytes()))
+        key = (tuple(lo), hash(np.packbits(held[0]).tobytes()))
         if key in done:
             meshes[name] = meshes[done[key]].copy()
             reports[name] = dict(reports[done[key]])
             continue
-        mesh = _surface(mask[box], lo.astype(float), labels[whole], array[whole], means, sigma,
-                        volume, p)
+        mesh = _surface(held, lo.astype(float), labels[whole], array[whole], means, sigma, volume, p)
         # the intermediate meshes (marching cubes output, split parts, pre-decimation) hold
         # reference cycles through trimesh's caches: free those of a volume-wide structure now,
-        # not at some later collection (a full collection costs ~0.3 s: not after every tooth),
-        # and hand the freed temporaries back before the next structure adds its own
+        # not at some later collection (a full collection costs ~0.3 s: not after every tooth)
         if name.startswith("structure/"):
             gc.collect()
-            release_freed_memory()
+        # and hand the freed temporaries back before the next mesh adds its own: a tooth's are
+        # below glibc's mmap threshold, and without this those of the 56 tooth meshes of the
+        # 0.22 mm bench jaw stayed resident, 1.8x the volume's bytes at the end of meshing
+        release_freed_memory()
         if mesh is None or len(mesh.faces) == 0:
             continue
         reports[name] = mesh_report(mesh)  # which leaves only the vertices and faces cached

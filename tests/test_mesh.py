@@ -293,23 +293,60 @@ def test_fraction_field_partners_are_the_distance_transforms_nearest_voxels():
 
 
 def test_meshes_built_slab_by_slab_are_the_whole_fields_meshes(monkeypatch):
-    """The partial-volume field and marching cubes run slab by slab (a slab's field from a halo
-    that holds every partner voxel; ties between equally near partners decided by direction, not
-    by the k-d tree): slabs of a few planes give the meshes of one slab, vertex for vertex."""
+    """The band's fractions are found on the whole mask (its candidates slab by slab, partners by
+    k-d trees, ties decided by direction), the field and marching cubes run slab by slab from the
+    packed mask and those fractions: slabs of a few planes give the meshes of one slab, the same
+    faces and the same vertices in the same order (to float32 rounding of the slabs' offsets)."""
+    from dentdb import arrays
+
     sp = make_specimen("bone_block", seed=21, spacing=(0.5, 0.5, 0.5))
     plane = int(np.prod(sp.labels.shape[1:]))
     for params in ({"per_tooth": False}, {"per_tooth": False, "subvoxel": False}):  # binary: smoothed mask
-        whole, whole_params = build_meshes(sp.labels, None, sp.volume, params)
         with monkeypatch.context() as patch:
-            patch.setattr(mesh_module, "FIELD_SLAB_VOXELS", 12 * plane)  # a few planes besides the halo
-            slabs, slab_params = build_meshes(sp.labels, None, sp.volume, params)
-        assert sorted(slabs) == sorted(whole) and len(whole) == 4
-        for name, mesh in whole.items():
-            assert len(slabs[name].vertices) == len(mesh.vertices) and len(slabs[name].faces) == len(mesh.faces)
-            np.testing.assert_allclose(np.sort(slabs[name].vertices, axis=0), np.sort(mesh.vertices, axis=0),
-                                       atol=1e-5)
-            assert slab_params["reports"][name]["watertight"] and slab_params["reports"][name]["vertex_manifold"]
-            assert abs(slab_params["reports"][name]["volume"] - whole_params["reports"][name]["volume"]) < 1e-3
+            patch.setattr(arrays, "_SLAB_VOXELS", 10 ** 9)  # one slab: the whole field
+            whole, whole_params = build_meshes(sp.labels, None, sp.volume, params)
+        for planes in (5, 1):  # the binary field's Gaussian reaches 3 planes past a slab of one
+            with monkeypatch.context() as patch:
+                patch.setattr(arrays, "_SLAB_VOXELS", planes * plane)
+                slabs, slab_params = build_meshes(sp.labels, None, sp.volume, params)
+            assert sorted(slabs) == sorted(whole) and len(whole) == 4
+            for name, mesh in whole.items():
+                np.testing.assert_array_equal(slabs[name].faces, mesh.faces)
+                np.testing.assert_allclose(slabs[name].vertices, mesh.vertices, atol=1e-5)
+                assert slab_params["reports"][name] == pytest.approx(whole_params["reports"][name], rel=1e-7)
+                assert slab_params["reports"][name]["watertight"] and slab_params["reports"][name]["vertex_manifold"]
+
+
+def test_fraction_field_is_the_mask_with_the_bands_fractions_written_in():
+    """The band's fractions kept on their own (memory with the surface) and written into slabs of
+    the mask give fraction_field's field bit for bit, computed here as it was: every band voxel
+    whose mix is usable takes its fraction, every other voxel the mask's value."""
+    from dentdb.mesh import _band_fractions, _band_partners
+
+    sp = make_specimen("bone_block", seed=21, spacing=(0.5, 0.5, 0.5))
+    array = sp.volume.array.astype(np.float32)
+    means, sigma = class_means_from_labels(sp.labels, array)
+    for codes in (L.BONE_CLASSES, (L.ENAMEL,), (L.PULP,)):
+        mask = np.isin(sp.labels, codes)
+        expected = mask.astype(np.float32)
+        for b, across, back in _band_partners(mask, 2):
+            inside = mask[b]
+            consistent = sp.labels[b] == sp.labels[back]
+            mu_own, mu_across = means[sp.labels[b]], means[sp.labels[across]]
+            mu_in, mu_out = np.where(inside, mu_own, mu_across), np.where(inside, mu_across, mu_own)
+            y, contrast = array[b], mu_in - mu_out
+            usable = (consistent & np.isfinite(contrast) & (np.abs(contrast) > 4 * sigma)
+                      & (y >= np.minimum(mu_in, mu_out) - 3 * sigma) & (y <= np.maximum(mu_in, mu_out) + 3 * sigma))
+            frac = (y - mu_out) / np.where(usable, contrast, 1.0)
+            frac = np.where(inside, np.clip(frac, 0.55, 1.0), np.clip(frac, 0.0, 0.45))
+            expected[b] = np.where(usable, frac, expected[b])
+        field = fraction_field(mask, sp.labels, array, means, sigma, band_voxels=2)
+        np.testing.assert_array_equal(field, expected)
+        band = _band_fractions(mask, sp.labels, array, means, sigma, 2)
+        flat = np.concatenate([run[0] for run in band])
+        assert len(np.unique(flat)) == len(flat) and all(np.all(np.diff(run[0]) > 0) for run in band)
+        assert ((expected.reshape(-1) != mask.reshape(-1)).sum() <= len(flat)
+                and np.array_equal(expected.reshape(-1)[flat], np.concatenate([run[1] for run in band])))
 
 
 def test_a_structure_of_only_degenerate_slivers_is_left_out(tmp_path):
