@@ -537,18 +537,22 @@ def taubin_smooth(mesh: trimesh.Trimesh, lamb: float, nu: float, iterations: int
         ``mesh``, its vertices moved. A vertex in no face stays where it is.
     """
     faces = np.asarray(mesh.faces)
-    starts = faces.reshape(-1).astype(np.int32)
+    n, slots = len(mesh.vertices), 3 * len(faces)
+    # the mean of the neighbours as one int32-indexed sparse matrix (repeated edges add up, as
+    # in trimesh's); a vertex in no face is its own mean. Its entries are written into their
+    # arrays in place: each built and then joined was 24 more bytes a face at the bone's peak
+    degree = np.bincount(faces.reshape(-1), minlength=n).astype(np.float64)
+    lonely = np.flatnonzero(degree == 0).astype(np.int32)
+    starts = np.empty(slots + len(lonely), np.int32)
+    starts[:slots], starts[slots:] = faces.reshape(-1), lonely
     ends = np.empty_like(starts)
     for c in range(3):
-        ends[c::3] = faces[:, (c + 1) % 3]
-    n = len(mesh.vertices)
-    degree = np.bincount(starts, minlength=n).astype(np.float64)
-    # the mean of the neighbours as one int32-indexed sparse matrix (repeated edges add up, as
-    # in trimesh's); a vertex in no face is its own mean
-    lonely = np.flatnonzero(degree == 0).astype(np.int32)
-    weights = np.concatenate([1.0 / degree[starts], np.ones(len(lonely))])
-    mean = sparse.csr_matrix((weights, (np.concatenate([starts, lonely]), np.concatenate([ends, lonely]))),
-                             shape=(n, n))
+        ends[c:slots:3] = faces[:, (c + 1) % 3]
+    ends[slots:] = lonely
+    weights = np.ones(len(starts))
+    np.take(degree, starts[:slots], out=weights[:slots])
+    np.divide(1.0, weights[:slots], out=weights[:slots])
+    mean = sparse.csr_matrix((weights, (starts, ends)), shape=(n, n))
     del starts, ends, weights
     vertices = np.array(mesh.vertices, dtype=np.float64)
     for step in range(iterations):
@@ -687,9 +691,14 @@ def _of_codes(labels: np.ndarray, codes) -> np.ndarray:
 def _mesh_jobs(labels: np.ndarray, instances, p: dict, margin: int):
     """(mesh name, region origin kji, mask on the region), one at a time: a structure's mask
     covers the volume, a tooth's masks only its bounding box plus ``margin``, so no more than one
-    volume-sized mask is alive at once whatever the number of teeth."""
+    volume-sized mask is alive at once whatever the number of teeth.
+
+    The structures come largest first (most voxels): the temporaries of meshing one grow with its
+    surface, and the biggest's then meet none of the other meshes built so far.
+    """
     origin = np.zeros(3, int)
-    for s in p["structures"]:
+    counts = bincount(labels, 256)
+    for s in sorted(p["structures"], key=lambda s: -int(counts[list(STRUCTURE_CODES[s])].sum())):
         yield f"structure/{s}", origin, _of_codes(labels, STRUCTURE_CODES[s])
     if not p["per_tooth"] or instances is None:
         return
@@ -765,14 +774,18 @@ def build_meshes(labels: np.ndarray, instances: np.ndarray, volume: Volume, para
         # not at some later collection (a full collection costs ~0.3 s: not after every tooth)
         if name.startswith("structure/"):
             gc.collect()
+        if mesh is not None and len(mesh.faces) > 0:
+            reports[name] = mesh_report(mesh)  # which leaves only the vertices and faces cached
+            meshes[name] = mesh
+            done[key] = name
+        del mesh
         # and hand the freed temporaries back before the next mesh adds its own: a tooth's are
         # below glibc's mmap threshold, and without this those of the 56 tooth meshes of the
         # 0.22 mm bench jaw stayed resident, 1.8x the volume's bytes at the end of meshing
         release_freed_memory()
-        if mesh is None or len(mesh.faces) == 0:
-            continue
-        reports[name] = mesh_report(mesh)  # which leaves only the vertices and faces cached
-        meshes[name] = mesh
-        done[key] = name
+    # in the order of the structures asked for, then the teeth
+    order = [f"structure/{s}" for s in p["structures"]] + [n for n in meshes if not n.startswith("structure/")]
+    meshes = {n: meshes[n] for n in order if n in meshes}
+    reports = {n: reports[n] for n in order if n in reports}
     p_out = dict(p, structures=list(p["structures"]), reports=reports, noise_sigma=sigma)
     return meshes, p_out

@@ -349,6 +349,19 @@ def test_fraction_field_is_the_mask_with_the_bands_fractions_written_in():
                 and np.array_equal(expected.reshape(-1)[flat], np.concatenate([run[1] for run in band])))
 
 
+def test_structures_meshed_largest_first_come_back_in_the_order_asked_for():
+    """Structures are meshed largest first (the biggest one's temporaries then meet no other
+    mesh), yet come back in the order asked for, each the mesh it is when meshed on its own."""
+    sp = make_specimen("bone_block", seed=21, spacing=(0.5, 0.5, 0.5))
+    structures = ("pulp", "enamel", "bone", "dentine")
+    meshes, params = build_meshes(sp.labels, None, sp.volume, {"per_tooth": False, "structures": structures})
+    assert list(meshes) == list(params["reports"]) == [f"structure/{s}" for s in structures]
+    for s in structures:
+        alone, _ = build_meshes(sp.labels, None, sp.volume, {"per_tooth": False, "structures": (s,)})
+        np.testing.assert_array_equal(meshes[f"structure/{s}"].vertices, alone[f"structure/{s}"].vertices)
+        np.testing.assert_array_equal(meshes[f"structure/{s}"].faces, alone[f"structure/{s}"].faces)
+
+
 def test_a_structure_of_only_degenerate_slivers_is_left_out(tmp_path):
     """A teeth-on-wax specimen through DICOM whose segmentation leaves a pulp piece that marching
     cubes turns into degenerate faces only: that mesh is left out, the others are built (it used
