@@ -113,6 +113,10 @@ def main() -> None:
                 above = c["peak_memory_mb"] * MB - ingest["rss_before"]
                 print(f"    {stage:8s} {c['wall_s']:8.1f} s  CPU {c['cpu_s']:8.1f} s  peak above imports "
                       f"{above / MB:7.0f} MB = {above / volume_bytes:5.1f} x volume")
+        # the 15-minute goal in CPU time: on a shared machine the wall time also counts the others'
+        cpu = sum(c["cpu_s"] for c in costs.values())
+        print(f"    stages' CPU {cpu:.1f} s = {cpu / 60:.1f} min ({'within' if cpu <= 900 else 'over'} 15 min), "
+              f"wall {sum(c['wall_s'] for c in costs.values()) / 60:.1f} min", flush=True)
     if len(rows) >= 2:
         # CPU time as well as wall time: on a shared machine the wall time also measures the others
         voxels = [r["voxels"] for r in rows]
