@@ -9,8 +9,9 @@ fresh subprocesses (so each peak RSS is the work's own, see ``bench_ingest.py``)
 
 Printed per size: voxels, time and peak resident memory above the imports, as ratios to the
 volume's bytes as stored (int16, 2 bytes a voxel) and to the bare read; the record's own per-stage
-costs (read, segment, teeth, mesh, qc, write: wall time and peak); Dice of enamel, dentine, pulp and
-bone against the phantom's truth. Then the fitted exponent ``b`` of ``time ~ voxels^b`` (least
+costs (read, segment, teeth, mesh, qc, write: wall and CPU time, peak above the imports and above
+the stage's own start) and the stages' CPU time against the 15-minute goal; Dice of enamel, dentine,
+pulp and bone against the phantom's truth. Then the fitted exponent ``b`` of ``time ~ voxels^b`` (least
 squares on the logs), total and per stage. Goals (issue 15): peak RSS <= 4x the volume bytes,
 ``b <= 1.1``, a 200 M-voxel scan ingested within 15 minutes on 2 cores, Dice unchanged.
 
@@ -111,8 +112,11 @@ def main() -> None:
             if stage in costs:
                 c = costs[stage]
                 above = c["peak_memory_mb"] * MB - ingest["rss_before"]
+                # what the stage itself added: the rest it inherited from the stages before it
+                own = (f" ({(c['peak_memory_mb'] - c['start_memory_mb']) * MB / volume_bytes:4.1f} x above its start)"
+                       if "start_memory_mb" in c else "")
                 print(f"    {stage:8s} {c['wall_s']:8.1f} s  CPU {c['cpu_s']:8.1f} s  peak above imports "
-                      f"{above / MB:7.0f} MB = {above / volume_bytes:5.1f} x volume")
+                      f"{above / MB:7.0f} MB = {above / volume_bytes:5.1f} x volume{own}")
         # the 15-minute goal in CPU time: on a shared machine the wall time also counts the others'
         cpu = sum(c["cpu_s"] for c in costs.values())
         print(f"    stages' CPU {cpu:.1f} s = {cpu / 60:.1f} min ({'within' if cpu <= 900 else 'over'} 15 min), "
