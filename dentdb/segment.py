@@ -488,6 +488,17 @@ def _select_mixture(centres, counts, p: dict, air_level=None) -> tuple[dict, lis
             names = [n for n in names if n != "enamel"]
             tissue_fit, tissue_names = with_air_classes(names, used)
             diag["enamel_absent"] = True
+    if "cortical_bone" in names and {"dentine", "enamel"} <= set(tissue_names):
+        # root dentine can have the cortical bone's gray value; then a class to spare goes to the
+        # enamel (or a composite filling just above it) and "dentine" and "enamel" split one
+        # tissue (their levels above air closer than enamel and dentine ever are): the cortical
+        # class holds the dentine, which the context split names later
+        mu = tissue_fit["means"]
+        ratio = (mu[tissue_names.index("enamel")] - mu[0]) / max(mu[tissue_names.index("dentine")] - mu[0], 1e-9)
+        if ratio < p["enamel_dentine_ratio"][0]:
+            names = [n for n in names if n != "dentine"]
+            tissue_fit, tissue_names = with_air_classes(names, used)
+            diag["dentine_in_cortical_class"] = True
     diag["air_classes"] = int(sum(n == "background" for n in tissue_names))
     if found is None:
         return tissue_fit, tissue_names, diag
@@ -728,7 +739,11 @@ def _boundary_by_mixing(
     (brightest) is a partial-volume mix of those two: it takes ``hi`` when its intensity is past
     their mid-point, else ``lo``. This puts two-class boundaries at the half-intensity level of the
     blurred edge (not where unequal class variances would put them) and removes the rim of
-    intermediate classes on high-contrast edges (a "dentine" skin on enamel-air). ``cls`` holds
+    intermediate classes on high-contrast edges (a "dentine" skin on enamel-air). A voxel of an
+    intermediate class with a body of that class within two voxels (a voxel whose whole 3x3x3
+    neighbourhood is that class) is no such skin but a tissue meeting two others (dentine where
+    the enamel ends at the air, the PDL or the gingiva): it takes the nearest of the three by
+    mid-points, so root dentine is not read as a mix of enamel and air. ``cls`` holds
     class indices sorted by mean (index order is intensity order). With ``y_smooth``, the pairs
     marked in the boolean class-by-class table ``smooth_pairs`` (low contrast to the noise) read
     that denoised image instead. Returns the voxels changed.
@@ -744,16 +759,41 @@ def _boundary_by_mixing(
     for _ in range(passes):
         # lowest and highest class of the 3x3x3 neighbourhood (edge-replicated at the border),
         # uint8 filters of the whole array: far less memory than gathering 26 neighbours per voxel
-        lo = ndimage.minimum_filter(cls, size=3, mode="nearest").reshape(-1)[rim]
-        hi = ndimage.maximum_filter(cls, size=3, mode="nearest").reshape(-1)[rim]
+        lo_all = ndimage.minimum_filter(cls, size=3, mode="nearest")
+        hi_all = ndimage.maximum_filter(cls, size=3, mode="nearest")
+        lo, hi = lo_all.reshape(-1)[rim], hi_all.reshape(-1)[rim]
         y_read = y_rim if ys_rim is None else np.where(smooth_pairs[lo, hi], ys_rim, y_rim)
         new = np.where(y_read >= mid_table[lo, hi], hi, lo).astype(cls.dtype)
+        own = flat[rim]
+        between = np.flatnonzero((own > lo) & (own < hi))
+        bodied = between[_near_own_body(cls, lo_all == hi_all, rim[between], own[between])]
+        del lo_all, hi_all
+        if bodied.size:
+            c, lo_b, hi_b, y_b = own[bodied], lo[bodied], hi[bodied], y_read[bodied]
+            new[bodied] = np.where(
+                y_b >= mid_table[c, hi_b], hi_b, np.where(y_b < mid_table[lo_b, c], lo_b, c)
+            )
         changed = new != flat[rim]
         total += int(changed.sum())
         flat[rim] = new
         if not changed.any():
             break
     return total
+
+
+def _near_own_body(cls: np.ndarray, uniform: np.ndarray, index: np.ndarray, own: np.ndarray) -> np.ndarray:
+    """For voxels ``index`` (flat) of classes ``own``: is a voxel of the same class whose 3x3x3
+    neighbourhood is all that class (``uniform``) within their 5x5x5 neighbourhood?"""
+    out = np.zeros(index.size, bool)
+    for c in np.unique(own):
+        mine = own == c
+        at = np.unravel_index(index[mine], cls.shape)
+        # the body of class c is looked for only in the box of its voxels in question
+        box = tuple(slice(max(int(a.min()) - 2, 0), int(a.max()) + 3) for a in at)
+        body = uniform[box] & (cls[box] == c)
+        near = ndimage.maximum_filter(body.view(np.uint8), size=3, mode="constant")
+        out[mine] = near[tuple(a - b.start for a, b in zip(at, box))].astype(bool)
+    return out
 
 
 def _farther_than(mask: np.ndarray, query: np.ndarray, spacing_kji, distance_mm: float) -> np.ndarray:
@@ -1120,11 +1160,13 @@ def labels_from_classes(
     class_codes = np.array([L.CODES.get(n, L.SOFT_TISSUE) for n in names], np.uint8)
     codes = class_codes[classes]
     del classes  # a caller that hands over its only reference has it freed here
-    if "cortical_bone" in names and "dentine" in names:
+    if "cortical_bone" in names and ("dentine" in names or "enamel" in names):
         # context, not gray value, tells root from socket: their means can coincide, and then the
-        # fit spends the cortical class on partial-volume voxels (a narrow spurious class)
+        # fit spends the cortical class on partial-volume voxels (a narrow spurious class) or the
+        # cortical class holds both (no dentine class)
         dark = names.index("trabecular_bone") if "trabecular_bone" in names else 0
-        _split_hard_tissue(codes, y, spacing_kji, pdl_level=0.5 * (means[names.index("dentine")] + means[dark]))
+        root = names.index("dentine") if "dentine" in names else names.index("cortical_bone")
+        _split_hard_tissue(codes, y, spacing_kji, pdl_level=0.5 * (means[root] + means[dark]))
         # the PDL: the dark rim between a root and its socket falls in the trabecular class
         codes[ndimage.binary_dilation(codes == L.DENTINE) & (codes == L.TRABECULAR_BONE)] = L.SOFT_TISSUE
     sigma = p["psf_sigma_mm"]

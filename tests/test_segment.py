@@ -5,7 +5,14 @@ import numpy as np
 import pytest
 
 from dentdb import labels as L
-from dentdb.segment import dice, fit_histogram_mixture, segment_volume
+from dentdb.segment import (
+    DEFAULT_PARAMS,
+    _boundary_by_mixing,
+    _select_mixture,
+    dice,
+    fit_histogram_mixture,
+    segment_volume,
+)
 from dentdb.teeth import split_teeth
 from dentdb.volume import Volume
 
@@ -84,16 +91,63 @@ def crop_to_teeth(sp, margin: int = 8):
     return cut, sp.labels[box]
 
 
+def test_boundary_rule_keeps_a_tissue_where_three_meet_and_removes_a_skin():
+    # classes 0 air, 1 dentine, 2 enamel (means 0, 1000, 2000); left half: a dentine block under
+    # air with enamel beside it (where the enamel ends at the air, as at the neck of a tooth);
+    # right half: enamel under air with a one-voxel "dentine" skin between them (a blurred edge)
+    means = np.array([0.0, 1000.0, 2000.0], np.float32)
+    cls = np.zeros((16, 16, 16), np.uint8)
+    cls[:8, :, :4] = 1
+    cls[:8, :, 4:8] = 2
+    cls[:7, :, 10:] = 2
+    cls[7, :, 10:] = 1
+    y = means[cls]
+    y[7, :, 10:] = 1100.0  # the skin's gray value: past the air-enamel mid-point
+    junction = np.zeros(cls.shape, bool)
+    junction[7, :, 3] = True  # dentine touching both the air above and the enamel beside it
+    _boundary_by_mixing(cls, y, means, passes=2)
+    # a mix of air and enamel would take enamel (1000 >= their mid-point): it is dentine
+    assert (cls[junction] == 1).all()
+    assert (cls[:8, 1:-1, :3] == 1).all()
+    # the skin has no dentine body near it: the air-enamel edge's mix, decided as enamel
+    assert (cls[7, :, 11:] == 2).all()
+
+
+def test_dentine_as_dense_as_cortical_bone_is_not_named_from_the_enamel():
+    # a jaw's histogram where root dentine has the cortical bone's gray value (2090) and a small
+    # composite filling sits just above the enamel (2440 / 2586): the class to spare went to the
+    # enamel and "dentine" and "enamel" were its two halves (enamel 1.08 times as far above air)
+    components = [(1357, 43, 0.76), (1667, 45, 0.056), (1797, 62, 0.11), (2090, 45, 0.06), (2440, 48, 0.012),
+                  (2586, 40, 0.0006)]
+    width = 1800.0 / 2048
+    centres = 1100.0 + (np.arange(2048) + 0.5) * width
+    counts = np.round(sum(w * 3e6 * width * np.exp(-0.5 * ((centres - m) / s) ** 2) / (s * np.sqrt(2 * np.pi))
+                          for m, s, w in components))
+    fit, names, diag = _select_mixture(centres, counts, dict(DEFAULT_PARAMS, specimen_kind="jaw"), 1357.0)
+    assert diag.get("dentine_in_cortical_class") is True
+    assert names == ["background", "soft_tissue", "trabecular_bone", "cortical_bone", "enamel"]
+    assert abs(fit["means"][names.index("cortical_bone")] - 2090) < 20
+    assert abs(fit["means"][names.index("enamel")] - 2440) < 20
+
+
 def test_regularised_em_beats_plain_em_at_high_noise():
     vol, truth = crop_to_teeth(specimen(seed=0, noise_sigma=250.0))
-    got = {reg: scores(segment_volume(vol, {"specimen_kind": "teeth_on_wax", "regularization": reg}).labels,
-                       truth) for reg in ("none", "mrf")}
-    for name in ("enamel", "dentine", "base"):
+
+    def run(reg, **extra):
+        return scores(segment_volume(vol, {"specimen_kind": "teeth_on_wax", "regularization": reg, **extra}).labels,
+                      truth)
+
+    # the Potts prior's own gain, on the labels before the boundary rule re-decides the edges
+    # measured: plain EM enamel 0.851, dentine 0.899, base 0.915; HMRF-EM 0.877, 0.912, 0.967
+    raw = {reg: run(reg, partial_volume=False) for reg in ("none", "mrf")}
+    for name, gain in (("enamel", 0.015), ("dentine", 0.008), ("base", 0.03)):
+        assert raw["mrf"][name] - raw["none"][name] > gain, (name, raw)
+    # with the boundary rule, which re-decides most of plain EM's noisy edges, it still leads
+    # measured: plain EM enamel 0.972, dentine 0.972, pulp 0.886; HMRF-EM 0.973, 0.974, 0.894
+    got = {reg: run(reg) for reg in ("none", "mrf")}
+    for name in ("enamel", "dentine", "pulp", "base"):
         assert got["mrf"][name] > got["none"][name], (name, got)
-    # measured: plain EM enamel 0.964, dentine 0.962; HMRF-EM 0.973, 0.974
-    gain = np.mean([got["mrf"][n] - got["none"][n] for n in ("enamel", "dentine")])
-    assert gain > 0.008, got
-    assert got["mrf"]["enamel"] >= 0.97 and got["mrf"]["dentine"] >= 0.962, got
+    assert got["mrf"]["enamel"] >= 0.97 and got["mrf"]["dentine"] >= 0.97, got
 
 
 def test_metal_restoration_is_its_own_class():

@@ -156,3 +156,18 @@ def test_a_calibrated_header_does_not_make_a_specimen_a_head(kind, seed):
                                             header={"Modality": "CT", "RescaleType": "HU"}))
     assert calibrated.kind == plain.kind != "head_ct", calibrated.evidence
     assert calibrated.evidence["foreground_extent_mm"][1] < 100.0
+
+
+@pytest.mark.slow  # a 14-tooth jaw; test_segment's histogram test covers the rule in the default run
+def test_jaw_whose_dentine_is_as_dense_as_its_cortical_bone():
+    """Bench jaw 1042000 (composite filling, gain 0.31): once enamel 0.02, 2 teeth of 14."""
+    options = random_acquisition(np.random.default_rng(1042000), "jaw", (0.2, 0.4))
+    sp = make_specimen("jaw", seed=1042000, **options)
+    seg = segment_volume(sp.volume)
+    assert seg.params["diagnostics"]["dentine_in_cortical_class"]
+    got = scores(seg.labels, sp.labels)
+    # measured: enamel 0.950 (0.964 with the composite's voxels left out, as the bench scores it),
+    # dentine 0.958, pulp 0.920, bone 0.985
+    assert got["enamel"] >= 0.94 and got["dentine"] >= 0.94 and got["pulp"] >= 0.9 and got["bone"] >= 0.97, got
+    _, teeth, _ = split_teeth(seg.labels, sp.volume)
+    assert len(teeth) == 14

@@ -21,7 +21,9 @@ teeth, an amalgam jaw with one tooth) were examined to fix the tooth separation 
 970000, whose jaws 972001 and 972017 (two incisors as one instance) were examined to make the pulp
 chamber check and split; 990000 and 1010000 (and upper jaws from 995000), on which those checks'
 false positives were counted; 1040000, run once after them (jaws only) and its failures only
-reported; 1060000, run once with ``--calibrated`` after the head CT rule learnt that a head is big
+reported, until its two metal jaws (1042000, 1042010: dentine as dense as cortical bone, the
+enamel split in two classes) were examined to name such fits; 1060000, run once with
+``--calibrated`` after the head CT rule learnt that a head is big
 (every teeth-on-wax specimen in a calibrated CT had been inferred a head: wax is as dense as soft
 tissue), its failures only reported, and again uncalibrated (``--n 4``) before and after the
 watersheds moved to ITK, to check that the rows stay the same; 1070000-1070004 made specimens for
