@@ -207,6 +207,11 @@ class SeriesRef:
         return sum(f.n_frames for f in self.files)
 
     @property
+    def declared_voxels(self) -> int:
+        """Voxels the headers declare (rows x columns x frames over the files)."""
+        return sum(f.rows * f.columns * f.n_frames for f in self.files)
+
+    @property
     def label(self) -> str:
         """Short human name for messages: description, shortened UID and folder."""
         if self.series_uid is None:
@@ -874,7 +879,7 @@ def read_series(ref: SeriesRef, max_voxels: int = DEFAULT_MAX_VOXELS, *,
         raise SeriesRejected(ref, summarise_problems(ref.problems) or "no image files",
                              detail=ref.problems)
     rows, columns = ref.files[0].rows, ref.files[0].columns
-    declared = sum(f.rows * f.columns * f.n_frames for f in ref.files)
+    declared = ref.declared_voxels
     if declared > max_voxels:
         raise SeriesRejected(ref, f"too large: headers declare {declared:,} voxels "
                                   f"(limit {max_voxels:,})")

@@ -408,6 +408,9 @@ def _run_all(tasks: list[SeriesTask], execution, summary: IngestSummary, databas
 
     bar = tqdm(total=len(tasks), unit="series", desc="ingest", file=sys.stderr,
                disable=not progress or not tasks)
+    if execution.distributed or execution.jobs > 1:
+        # the largest series first: one started last would run alone while the other workers idle
+        tasks = sorted(tasks, key=lambda task: -task.ref.declared_voxels)
     last_refresh = time.monotonic()
     try:
         for task, result in run_tasks(ingest_series, tasks, execution,

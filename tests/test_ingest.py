@@ -97,6 +97,26 @@ def test_parallel_ingest_identical_to_serial(tmp_path):
     assert serial.catalog().drop(columns=drop).equals(parallel.catalog().drop(columns=drop))
 
 
+def test_parallel_ingest_starts_the_largest_series_first(tmp_path, monkeypatch):
+    import dentdb.execution as execution
+
+    for name, shape in (("a_small", (6, 8, 8)), ("b_large", (12, 16, 16)), ("c_middle", (8, 12, 12))):
+        write_ct_series(small_volume(shape=shape), tmp_path / "scans" / name, series_description=name)
+    handed = []
+    real = execution.run_tasks
+
+    def recording(function, items, execution_, announce=None):
+        handed.append([task.series for task in items])
+        yield from real(function, items, execution_, announce)
+
+    monkeypatch.setattr(execution, "run_tasks", recording)
+    ingest(tmp_path / "scans", tmp_path / "one", jobs=1, segment=False, progress=False)
+    ingest(tmp_path / "scans", tmp_path / "two", jobs=2, segment=False, progress=False)
+    # one process keeps the order found (the folders'); workers get the longest work first
+    assert [n.split("/")[0] for n in handed[0]] == ["a_small", "b_large", "c_middle"]
+    assert [n.split("/")[0] for n in handed[1]] == ["b_large", "c_middle", "a_small"]
+
+
 def test_rejections_are_reported_and_the_rest_is_stored(tmp_path):
     scans = tmp_path / "scans"
     truth = small_volume(seed=5)
