@@ -27,7 +27,9 @@ enamel split in two classes) were examined to name such fits; 1060000, run once 
 (every teeth-on-wax specimen in a calibrated CT had been inferred a head: wax is as dense as soft
 tissue), its failures only reported, and again uncalibrated (``--n 4``) before and after the
 watersheds moved to ITK, to check that the rows stay the same; 1070000-1070004 made specimens for
-an identity check of tooth separation (not scored).
+an identity check of tooth separation (not scored); 1050000 (specimens 0-9 of each kind), run once
+after the boundary rule learnt about tissues where three meet and the fit about dentine as dense as
+cortical bone, its results reported and its one wrongly passed jaw (1052004) examined.
 
 Scoring: Dice of enamel, dentine, pulp and bone (cortical + trabecular) against the truth at the
 voxel centres; voxels of a composite filling (truth ``metal``, gray value within the enamel
@@ -35,7 +37,7 @@ range) count for neither side of the enamel score. A truth tooth counts when at 
 lies in the field of view.
 
     .venv/bin/python scripts/bench/bench_segment_population.py [--n 30] [--spacing 0.2 0.4] [--jobs 2]
-        [--kinds jaw] [--seed-base 1050000] [--calibrated] [--json rows.json]
+        [--kinds jaw] [--seed-base 1080000] [--calibrated] [--json rows.json]
 """
 from __future__ import annotations
 
@@ -53,7 +55,7 @@ from dentdb.segment import dice, segment_volume
 from dentdb.teeth import split_teeth
 
 KINDS = ("teeth_on_wax", "bone_block", "jaw")
-BENCH_SEED_BASE = 1_050_000
+BENCH_SEED_BASE = 1_080_000
 CLASSES = {"enamel": (L.ENAMEL,), "dentine": (L.DENTINE,), "pulp": (L.PULP,), "bone": L.BONE_CLASSES}
 #: Goals of issue 11: median and minimum Dice per class.
 MEDIAN_GOAL = {"enamel": 0.97, "dentine": 0.97, "pulp": 0.92, "bone": 0.95}
