@@ -362,6 +362,27 @@ def test_structures_meshed_largest_first_come_back_in_the_order_asked_for():
         np.testing.assert_array_equal(meshes[f"structure/{s}"].faces, alone[f"structure/{s}"].faces)
 
 
+def test_debris_labelled_in_either_type_gives_the_same_meshes(monkeypatch):
+    """The debris filter labels a mask as uint16 while scipy's provisional labels (one per run of
+    voxels along the last axis at most) fit, else as int32 (scipy would label again into an int32
+    copy): the runs are counted right, and the int32 labelling gives the same meshes."""
+    rng = np.random.default_rng(0)
+    specks = rng.random((7, 9, 11)) > 0.5
+    runs = sum(1 for k in range(7) for j in range(9) for i in range(11)
+               if specks[k, j, i] and (i == 0 or not specks[k, j, i - 1]))
+    assert mesh_module._runs(specks) == runs
+    sp = make_specimen("bone_block", seed=21, spacing=(0.5, 0.5, 0.5))
+    params = {"per_tooth": False}
+    as_uint16, _ = build_meshes(sp.labels, None, sp.volume, params)
+    with monkeypatch.context() as patch:
+        patch.setattr(mesh_module, "_runs", lambda mask: 1 << 20)  # as if there were too many runs
+        as_int32, _ = build_meshes(sp.labels, None, sp.volume, params)
+    assert sorted(as_int32) == sorted(as_uint16) and len(as_uint16) == 4
+    for name, mesh in as_uint16.items():
+        np.testing.assert_array_equal(as_int32[name].vertices, mesh.vertices)
+        np.testing.assert_array_equal(as_int32[name].faces, mesh.faces)
+
+
 def test_a_structure_of_only_degenerate_slivers_is_left_out(tmp_path):
     """A teeth-on-wax specimen through DICOM whose segmentation leaves a pulp piece that marching
     cubes turns into degenerate faces only: that mesh is left out, the others are built (it used
