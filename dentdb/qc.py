@@ -58,6 +58,11 @@ ANY_TOOTH_MM3 = (80.0, 2500.0)
 MAX_PULP_SHARE = (0.15, 0.30)  # warn, fail: pulp volume over tooth volume
 MIN_PULP_IN_DENTINE = (0.7, 0.5)  # warn, fail: share of the pulp's boundary that touches dentine
 MIN_ENAMEL_AT_CROWN = 0.85  # share of a tooth's enamel in the crown half along its long axis
+#: A crown seen along its long axis is about as wide as it is deep: mesiodistal over buccolingual
+#: (or labiolingual) width is 0.8-1.3 from incisor to molar. Two crowns side by side in one
+#: instance (neighbours merged at their contact) make a footprint about twice as long as wide.
+#: The footprint's aspect is the ratio of its two standard deviations across the long axis.
+MAX_CROWN_ASPECT = 1.7
 MIN_BONE_SHARE = 0.01  # of the non-background volume, for kinds that have bone
 MIN_ROOT_IN_BONE = (0.6, 0.4)  # warn, fail: share of the shell around a root's half that is bone,
 SOCKET_SHELL_MM = (0.6, 1.5)  # for kinds that have bone; the shell lies beyond PDL and lamina dura
@@ -295,6 +300,9 @@ def _check_tooth(
                 "warn",
                 f"{name}: enamel is spread along the tooth ({100 * share:.0f} % at one end; a crown caps one end)",
             )
+        at_border = any(lo == 0 or hi >= n for (lo, hi), n in zip(tooth["bbox"], labels.shape))
+        if not at_border:  # a crown the field of view cuts can be any shape
+            _check_crown_footprint(report, name, measures, mine, axis_kji, spacing_kji, crown_cut, crown_up)
         _check_pulp_chambers(report, name, measures, pulp, geometry, axis_kji, spacing_kji, crown_cut,
                              crown_up=crown_up)
         if in_bone:
@@ -312,6 +320,27 @@ def _check_tooth(
                 crown_up=crown_up,
             )
     report.measures.setdefault("teeth", []).append({"index": tooth["index"], **measures})
+
+
+def _check_crown_footprint(report, name, measures, mine, axis_kji, spacing_kji, crown_cut, crown_up: bool) -> None:
+    """Warn when the crown half's footprint across the long axis is far longer than wide
+    (:data:`MAX_CROWN_ASPECT`): two crowns side by side, e.g. incisors merged at their contact
+    whose second pulp was too thin to be found (then the pulp-chamber check has nothing to see)."""
+    points = np.argwhere(mine) * spacing_kji
+    heights = points @ axis_kji
+    crown = points[heights >= crown_cut] if crown_up else points[heights <= crown_cut]
+    if len(crown) < 10:
+        return
+    across = crown - np.outer(crown @ axis_kji, axis_kji)
+    spread = np.linalg.eigvalsh(np.cov(across.T))[1:]  # the smallest is along the axis (zero)
+    aspect = float(np.sqrt(spread[1] / max(spread[0], 1e-12)))
+    measures["crown_aspect"] = round(aspect, 2)
+    if aspect > MAX_CROWN_ASPECT:
+        report.add(
+            "warn",
+            f"{name}: its crown is {aspect:.1f} times as long as it is wide across the long axis (a crown: "
+            f"up to {MAX_CROWN_ASPECT}): two teeth merged side by side?",
+        )
 
 
 def _check_pulp_chambers(

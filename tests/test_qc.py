@@ -166,6 +166,29 @@ def test_two_teeth_in_one_instance_warn_by_their_pulp_chambers():
     assert any("2 pulp chambers" in r and "two teeth merged" in r for r in report.reasons), report.reasons
 
 
+def test_two_crowns_in_one_instance_warn_by_their_footprint_when_one_pulp_is_lost():
+    """The failure of bench jaw 1052004: two incisors merged at their contact with one of their
+    pulps too thin to be found (labelled dentine), so the pulp-chamber check saw one chamber and
+    QC passed. Seen along the long axis their crowns make a footprint about twice as long as
+    wide; each crown alone is about as long as wide."""
+    sp = make_specimen("bone_block", tooth_types=("mandibular_incisor", "mandibular_incisor"), seed=22,
+                       spacing=(0.4, 0.4, 0.4), contact=True)
+    instances, teeth, _ = split_teeth(sp.labels, sp.volume)
+    apart = check_segmentation(sp.labels, instances, teeth, sp.volume, specimen_kind="bone_block")
+    assert all(t["crown_aspect"] < 1.4 for t in apart.measures["teeth"]), apart.measures["teeth"]
+
+    labels = sp.labels.copy()
+    labels[(instances == teeth[1]["index"]) & (labels == L.PULP)] = L.DENTINE
+    merged = (instances > 0).astype(np.uint16)
+    box = ndimage.find_objects(merged)[0]
+    one = dict(teeth[0], bbox=[[s.start, s.stop] for s in box], volume_mm3=sum(t["volume_mm3"] for t in teeth))
+    report = check_segmentation(labels, merged, [one], sp.volume, specimen_kind="bone_block")
+    assert report.measures["teeth"][0]["pulp_chambers"] == 1
+    assert report.measures["teeth"][0]["crown_aspect"] > 1.8
+    assert report.verdict == "warn"
+    assert any("crown is" in r and "two teeth merged side by side" in r for r in report.reasons), report.reasons
+
+
 def test_a_tooth_lost_from_the_row_leaves_a_space_that_warns():
     """A tooth lost in segmentation (named bone) leaves its neighbours a crown width apart; in the
     truth they stand 0.3-1.1 mm apart."""
