@@ -14,6 +14,7 @@ from shapemodel.reflectance import OrenNayar, OrenNayarWolff
 from shapemodel.render import read_grayscale, render, write_png16
 from shapemodel.sfs import sfs_without_prior
 from shapemodel.ssfs import (
+    SILHOUETTE_DISTANCE_SD,
     ReconstructionInputError,
     ShapePrior,
     _levenberg_marquardt,
@@ -225,8 +226,8 @@ def _camera_file(path, **change):
     return str(path)
 
 
-def test_cli_render_and_reconstruct(tmp_path, priors):
-    prior = priors["2dpca"]
+def _rendered_by_the_cli(tmp_path, prior):
+    """A tooth of the prior rendered by ``dentdb ssfs render``: (camera file, truth, its mesh)."""
     prior.model.save(tmp_path / "p.prior.h5", grid=prior.grid)
     camera = _camera_file(tmp_path / "cam.json")
     (tmp_path / "pose.json").write_text(json.dumps({"distance_mm": DISTANCE, "in_plane_deg": 20,
@@ -234,13 +235,18 @@ def test_cli_render_and_reconstruct(tmp_path, priors):
     truth = prior.height_map(np.array([0.8, -0.5]))
     mesh = trimesh.Trimesh(truth.points(), height_map_to_mesh(truth).faces)
     mesh.export(tmp_path / "tooth.stl")
-    runner = CliRunner()
-    rendered = runner.invoke(ssfs, ["render", str(tmp_path / "tooth.stl"), "--camera", camera, "--pose",
-                                    str(tmp_path / "pose.json"), "--out", str(tmp_path / "image.png")])
+    rendered = CliRunner().invoke(ssfs, ["render", str(tmp_path / "tooth.stl"), "--camera", camera, "--pose",
+                                         str(tmp_path / "pose.json"), "--out", str(tmp_path / "image.png")])
     assert rendered.exit_code == 0, rendered.output
+    return camera, truth, mesh
+
+
+def test_cli_render_and_reconstruct(tmp_path, priors):
+    camera, truth, mesh = _rendered_by_the_cli(tmp_path, priors["2dpca"])
     counts = read_grayscale(tmp_path / "image.png")
     assert counts.max() == 60000 and counts.shape == CAMERA.shape
 
+    runner = CliRunner()
     result = runner.invoke(ssfs, ["reconstruct", str(tmp_path / "image.png"), "--camera", camera, "--prior",
                                   str(tmp_path / "p.prior.h5"), "--method", "aaa", "--distance-mm", "36",
                                   "--out", str(tmp_path / "recon.stl")])
@@ -253,6 +259,21 @@ def test_cli_render_and_reconstruct(tmp_path, priors):
     assert summary["params"]["method"] == "aaa" and len(summary["coefficients_sd"]) == 6
     tooth = trimesh.load(tmp_path / "recon.tooth.stl")
     assert np.max(np.abs(tooth.bounds - mesh.bounds)) < 0.2
+
+
+def test_cli_reconstruct_without_a_distance_starts_from_the_silhouette(tmp_path, priors):
+    camera, truth, _ = _rendered_by_the_cli(tmp_path, priors["2dpca"])
+    result = CliRunner().invoke(ssfs, ["reconstruct", str(tmp_path / "image.png"), "--camera", camera, "--prior",
+                                       str(tmp_path / "p.prior.h5"), "--method", "aaa",
+                                       "--out", str(tmp_path / "recon.stl")])
+    assert result.exit_code == 0, result.output
+    params = json.loads((tmp_path / "recon.json").read_text())["params"]
+    # the silhouette's distance only starts the depth: a loose prior the coarse level may move
+    assert params["distance_sd"] == SILHOUETTE_DISTANCE_SD and params["hold_distance_levels"] == 0, params
+    # measured: started at 35.09 mm, solved 34.87 mm (truth 35), heights within 0.016 mm
+    assert abs(params["solved_distance_mm"] - DISTANCE) < 0.03 * DISTANCE, params
+    heights = np.load(tmp_path / "recon.npz")["heights"]
+    assert np.nanmax(np.abs(heights - truth.heights)) < 0.1
 
 
 def test_cli_bad_input_is_one_line_and_exit_2(tmp_path, priors):
