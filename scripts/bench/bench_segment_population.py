@@ -37,7 +37,7 @@ range) count for neither side of the enamel score. A truth tooth counts when at 
 lies in the field of view.
 
     .venv/bin/python scripts/bench/bench_segment_population.py [--n 30] [--spacing 0.2 0.4] [--jobs 2]
-        [--kinds jaw] [--seed-base 1080000] [--calibrated] [--json rows.json]
+        [--kinds jaw] [--seed-base 1080000] [--start 0] [--calibrated] [--json rows.json]
 """
 from __future__ import annotations
 
@@ -149,15 +149,17 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=1, help="specimens run at once (worker processes)")
     ap.add_argument("--seed-base", type=int, default=BENCH_SEED_BASE,
                     help="seed of specimen 0 of the first kind (a base nobody has looked at yet)")
+    ap.add_argument("--start", type=int, default=0,
+                    help="first specimen number k (to extend an earlier run of the same base)")
     ap.add_argument("--json", help="write the per-specimen rows to this file")
     ap.add_argument("--calibrated", action="store_true",
                     help="scanners calibrated to Hounsfield units (gain 1, offset 0, header RescaleType HU)")
     args = ap.parse_args()
-    print(f"{args.n} specimens per kind, seeds {args.seed_base} + 1000 * kind + k, voxels "
+    print(f"{args.n} specimens per kind, seeds {args.seed_base} + 1000 * kind + k (k from {args.start}), voxels "
           f"{args.spacing[0]}-{args.spacing[1]} mm, segmented with no specimen kind given"
           + (", scanners calibrated to HU" if args.calibrated else ""))
     items = [(kind, args.seed_base + 1000 * KINDS.index(kind) + k, tuple(args.spacing), args.calibrated)
-             for kind in args.kinds for k in range(args.n)]
+             for kind in args.kinds for k in range(args.start, args.start + args.n)]
     rows = []
     for _, row in run_tasks(run_item, items, Execution(jobs=args.jobs)):
         if isinstance(row, BaseException):
