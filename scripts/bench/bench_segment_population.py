@@ -27,7 +27,7 @@ enamel split in two classes) were examined to name such fits; 1060000, run once 
 (every teeth-on-wax specimen in a calibrated CT had been inferred a head: wax is as dense as soft
 tissue), its failures only reported, and again uncalibrated (``--n 4``) before and after the
 watersheds moved to ITK, to check that the rows stay the same; 1070000-1070004 made specimens for
-an identity check of tooth separation (not scored); 1050000 (specimens 0-9 of each kind), run once
+an identity check of tooth separation (not scored); 1050000 (specimens 0-19 of each kind), run once
 after the boundary rule learnt about tissues where three meet and the fit about dentine as dense as
 cortical bone, its results reported and its one wrongly passed jaw (1052004) examined.
 
