@@ -740,8 +740,8 @@ def _boundary_by_mixing(
     their mid-point, else ``lo``. This puts two-class boundaries at the half-intensity level of the
     blurred edge (not where unequal class variances would put them) and removes the rim of
     intermediate classes on high-contrast edges (a "dentine" skin on enamel-air). A voxel of an
-    intermediate class with a body of that class within two voxels (a voxel whose whole 3x3x3
-    neighbourhood is that class) is no such skin but a tissue meeting two others (dentine where
+    intermediate class next to a body of that class (a voxel in its 3x3x3 neighbourhood whose own
+    3x3x3 neighbourhood is all that class) is no such skin but a tissue meeting two others (dentine where
     the enamel ends at the air, the PDL or the gingiva): it takes the nearest of the three by
     mid-points, so root dentine is not read as a mix of enamel and air. ``cls`` holds
     class indices sorted by mean (index order is intensity order). With ``y_smooth``, the pairs
@@ -759,15 +759,19 @@ def _boundary_by_mixing(
     for _ in range(passes):
         # lowest and highest class of the 3x3x3 neighbourhood (edge-replicated at the border),
         # uint8 filters of the whole array: far less memory than gathering 26 neighbours per voxel
-        lo_all = ndimage.minimum_filter(cls, size=3, mode="nearest")
+        uniform = ndimage.minimum_filter(cls, size=3, mode="nearest")
+        lo = uniform.reshape(-1)[rim]
         hi_all = ndimage.maximum_filter(cls, size=3, mode="nearest")
-        lo, hi = lo_all.reshape(-1)[rim], hi_all.reshape(-1)[rim]
+        hi = hi_all.reshape(-1)[rim]
+        # voxels whose neighbourhood is all one class, written over the minimum's bytes
+        uniform = np.equal(uniform, hi_all, out=uniform.view(bool))
+        del hi_all
         y_read = y_rim if ys_rim is None else np.where(smooth_pairs[lo, hi], ys_rim, y_rim)
         new = np.where(y_read >= mid_table[lo, hi], hi, lo).astype(cls.dtype)
         own = flat[rim]
         between = np.flatnonzero((own > lo) & (own < hi))
-        bodied = between[_near_own_body(cls, lo_all == hi_all, rim[between], own[between])]
-        del lo_all, hi_all
+        bodied = between[_next_to_own_body(cls, uniform, rim[between], own[between])]
+        del uniform
         if bodied.size:
             c, lo_b, hi_b, y_b = own[bodied], lo[bodied], hi[bodied], y_read[bodied]
             new[bodied] = np.where(
@@ -781,18 +785,17 @@ def _boundary_by_mixing(
     return total
 
 
-def _near_own_body(cls: np.ndarray, uniform: np.ndarray, index: np.ndarray, own: np.ndarray) -> np.ndarray:
-    """For voxels ``index`` (flat) of classes ``own``: is a voxel of the same class whose 3x3x3
-    neighbourhood is all that class (``uniform``) within their 5x5x5 neighbourhood?"""
+def _next_to_own_body(cls: np.ndarray, uniform: np.ndarray, index: np.ndarray, own: np.ndarray) -> np.ndarray:
+    """For voxels ``index`` (flat) of classes ``own``: does their 3x3x3 neighbourhood hold a voxel
+    of the same class whose own neighbourhood is all that class (``uniform``)? Read at the 26
+    neighbours of those voxels only."""
+    at = np.unravel_index(index, cls.shape)
     out = np.zeros(index.size, bool)
-    for c in np.unique(own):
-        mine = own == c
-        at = np.unravel_index(index[mine], cls.shape)
-        # the body of class c is looked for only in the box of its voxels in question
-        box = tuple(slice(max(int(a.min()) - 2, 0), int(a.max()) + 3) for a in at)
-        body = uniform[box] & (cls[box] == c)
-        near = ndimage.maximum_filter(body.view(np.uint8), size=3, mode="constant")
-        out[mine] = near[tuple(a - b.start for a, b in zip(at, box))].astype(bool)
+    for offset in np.ndindex(3, 3, 3):
+        where = [a + d - 1 for a, d in zip(at, offset)]
+        inside = np.all([(w >= 0) & (w < n) for w, n in zip(where, cls.shape)], axis=0)
+        where = tuple(w[inside] for w in where)
+        out[inside] |= uniform[where] & (cls[where] == own[inside])
     return out
 
 
