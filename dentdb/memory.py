@@ -8,10 +8,11 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import functools
+import gc
 import resource
 import sys
 
-__all__ = ["release_freed_memory", "reset_peak_memory", "status_mb", "peak_memory_mb"]
+__all__ = ["freeze_long_lived_objects", "release_freed_memory", "reset_peak_memory", "status_mb", "peak_memory_mb"]
 
 
 @functools.lru_cache(maxsize=1)
@@ -38,6 +39,20 @@ def release_freed_memory() -> None:
     trim = _malloc_trim()
     if trim is not None:
         trim(0)
+
+
+@functools.lru_cache(maxsize=1)
+def freeze_long_lived_objects() -> None:
+    """Keep the objects alive now out of every later full garbage collection (once per process).
+
+    The imports of the analysis (SciPy, scikit-image, SimpleITK, trimesh, open3d) leave ~150,000
+    objects that each full collection traverses for 0.11 s, whether or not it frees anything:
+    the collections meshing asks for and those Python starts itself cost 4 % of a bone block's
+    ingest. Collected first, so no garbage is kept; frozen objects are still freed when their
+    last reference goes.
+    """
+    gc.collect()
+    gc.freeze()
 
 
 def reset_peak_memory() -> None:

@@ -37,7 +37,7 @@ import numpy as np
 from . import __version__
 from . import store as _store
 from .errors import first_line
-from .memory import peak_memory_mb, release_freed_memory, reset_peak_memory, status_mb
+from .memory import freeze_long_lived_objects, peak_memory_mb, release_freed_memory, reset_peak_memory, status_mb
 from .params import STAGES, json_safe
 
 __all__ = ["ingest", "ingest_series", "analyse_volume", "reanalyse_record", "check_params",
@@ -678,6 +678,7 @@ def analyse_volume(volume, meta: dict, params: dict, compact_volume: bool = Fals
     from .segment import segment_volume
     from .teeth import split_teeth
 
+    freeze_long_lived_objects()
     costs: dict = {}
     seg_params = dict(params.get("segment") or {})
     if meta.get("specimen_kind"):  # the manifest wins; without it the image decides
