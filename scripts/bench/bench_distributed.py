@@ -9,7 +9,9 @@ single-threaded worker processes, its start included in the time). Prints each w
 ratios; goal: LocalCluster(2) within 10 % of jobs=2, both at least 1.7x faster than jobs=1. It also
 prints each coordinating process's resident memory after its imports and its peak (sampled every
 20 ms): during the LocalCluster ingest the workers write the records, and the coordinator's growth
-should stay below the size of one volume (float32).
+should stay below the size of one volume (float32). With ``--rounds R`` the three run R times, the
+order turned each round (on a shared host the machine's speed drifts over minutes), and the
+ratios are the medians of the rounds'.
 
 Part 2 (``--records``, default 10,000): a catalogue of that many real record files (written by
 ``dentdb.record.write_record_file`` with geometry, metadata and provenance but no volume, the way
@@ -18,8 +20,8 @@ Prints the time of: the first catalogue build, ``dentdb query`` with a three-ter
 ``dentdb info`` and ``dentdb info RECORD`` (each a fresh CLI process: wall and CPU time), and
 opening one record. Goal: query, info and opening a record each under 1 s.
 
-Usage: python scripts/bench/bench_distributed.py [--specimens 8] [--kind teeth_on_wax] [--spacing 0.4] [--records 10000]
-       [--skip-ingest] [--skip-catalogue] [--keep-catalogue DIR]
+Usage: python scripts/bench/bench_distributed.py [--specimens 8] [--kind teeth_on_wax] [--spacing 0.4] [--rounds 1]
+       [--records 10000] [--skip-ingest] [--skip-catalogue] [--keep-catalogue DIR]
 """
 from __future__ import annotations
 
@@ -101,7 +103,7 @@ def child(mode: str, scans: Path, db: Path) -> None:
                       "line": summary.line()}))
 
 
-def bench_ingest(n: int, spacing: float, kind: str) -> None:
+def bench_ingest(n: int, spacing: float, kind: str, rounds: int = 1) -> None:
     import json
 
     import dentdb
@@ -110,31 +112,39 @@ def bench_ingest(n: int, spacing: float, kind: str) -> None:
         tmp = Path(tmp)
         max_voxels = write_population(tmp / "scans", n, spacing, kind)
         print(f"{n} {kind} specimens at {spacing} mm, the largest {max_voxels / 1e6:.1f} M voxels", flush=True)
-        first = dentdb.open(tmp / "db_jobs1")
-        times = {}
-        for name in MODES:
-            db = tmp / f"db_{name}"
-            if not db.exists():
+        salt = dentdb.open(tmp / "salt_source").root / "salt"
+        names = list(MODES)
+        times: dict = {name: [] for name in names}
+        for r in range(rounds):
+            # the order turns round by round: a machine that speeds up or slows down over the
+            # run (a shared host) then weighs on every mode alike
+            for name in names[r % len(names):] + names[:r % len(names)]:
+                db = tmp / f"db_{name}_{r}"
                 db.mkdir()
-                shutil.copy(first.root / "salt", db / "salt")
-            # each mode in a fresh process: what one ingest leaves in its process does not count
-            # towards the next one's memory
-            done = subprocess.run([sys.executable, __file__, "--child", name, str(tmp / "scans"), str(db)],
-                                  capture_output=True, text=True)
-            if done.returncode:
-                raise RuntimeError(f"{name} failed:\n{done.stderr[-3000:]}")
-            result = json.loads(done.stdout.strip().splitlines()[-1])
-            assert result["stored"] == n, result["line"]
-            times[name] = result["seconds"]
-            print(f"{name:16s} {times[name]:7.1f} s   {result['line']}   coordinator RSS after imports "
-                  f"{result['before'] / 2**20:5.0f} MB, peak {result['peak'] / 2**20:5.0f} MB (+"
-                  f"{(result['peak'] - result['before']) / 2**20:.0f} MB)", flush=True)
+                shutil.copy(salt, db / "salt")
+                # each mode in a fresh process: what one ingest leaves in its process does not
+                # count towards the next one's memory
+                done = subprocess.run([sys.executable, __file__, "--child", name, str(tmp / "scans"), str(db)],
+                                      capture_output=True, text=True)
+                if done.returncode:
+                    raise RuntimeError(f"{name} failed:\n{done.stderr[-3000:]}")
+                result = json.loads(done.stdout.strip().splitlines()[-1])
+                assert result["stored"] == n, result["line"]
+                times[name].append(result["seconds"])
+                print(f"round {r + 1} {name:16s} {result['seconds']:7.1f} s   {result['line']}   coordinator "
+                      f"RSS after imports {result['before'] / 2**20:5.0f} MB, peak {result['peak'] / 2**20:5.0f} MB "
+                      f"(+{(result['peak'] - result['before']) / 2**20:.0f} MB)", flush=True)
+                shutil.rmtree(db)
+        ratios = {key: [a / b for a, b in zip(times[x], times[y])] for key, x, y in (
+            ("LocalCluster(2) / jobs=2", "LocalCluster(2)", "jobs=2"), ("jobs=1 / jobs=2", "jobs=1", "jobs=2"),
+            ("jobs=1 / LocalCluster(2)", "jobs=1", "LocalCluster(2)"))}
+        for key, values in ratios.items():
+            print(f"{key} = {float(np.median(values)):.2f} (median of {len(values)} rounds: "
+                  f"{', '.join(f'{v:.2f}' for v in values)})")
         volume_mb = max_voxels * 4 / 2**20
-        print(f"LocalCluster(2) / jobs=2 = {times['LocalCluster(2)'] / times['jobs=2']:.2f} "
-              f"(goal <= 1.10);  jobs=1 / jobs=2 = {times['jobs=1'] / times['jobs=2']:.2f}, "
-              f"jobs=1 / LocalCluster(2) = {times['jobs=1'] / times['LocalCluster(2)']:.2f} "
-              f"(goal >= 1.7);  one volume = {volume_mb:.1f} MB float32 (goal: the LocalCluster "
-              "coordinator's growth above its imports below that)")
+        print(f"goals: LocalCluster(2) / jobs=2 <= 1.10; jobs=1 / jobs=2 and jobs=1 / LocalCluster(2) >= 1.7; "
+              f"the LocalCluster coordinator's growth above its imports below one volume = {volume_mb:.1f} MB "
+              "float32")
 
 
 def write_catalogue(db, n: int, seed: int = 0) -> None:
@@ -223,6 +233,8 @@ def main() -> None:
     parser.add_argument("--spacing", type=float, default=0.4, help="voxel size of the specimens (mm)")
     parser.add_argument("--kind", default="teeth_on_wax", help="phantom specimen kind")
     parser.add_argument("--records", type=int, default=10_000)
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="rounds of the three ingests (order turned each round); median ratios")
     parser.add_argument("--skip-ingest", action="store_true")
     parser.add_argument("--skip-catalogue", action="store_true")
     parser.add_argument("--child", nargs=3, metavar=("MODE", "SCANS", "DB"), help=argparse.SUPPRESS)
@@ -234,7 +246,7 @@ def main() -> None:
         child(args.child[0], Path(args.child[1]), Path(args.child[2]))
         return
     if not args.skip_ingest:
-        bench_ingest(args.specimens, args.spacing, args.kind)
+        bench_ingest(args.specimens, args.spacing, args.kind, args.rounds)
     if not args.skip_catalogue:
         bench_catalogue(args.records, args.keep_catalogue)
 
