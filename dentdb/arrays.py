@@ -7,24 +7,24 @@ from scipy import ndimage
 
 from dentdb.memory import release_freed_memory
 
-__all__ = ["bincount", "bounding_box", "euclidean_distance", "h_maxima", "min_or_max_filter_in_place",
-           "slabs", "watershed"]
+__all__ = ["bincount", "bounding_box", "euclidean_distance", "h_maxima", "label", "min_or_max_filter_in_place",
+           "slabs", "slabs_with_halo", "watershed"]
 
 #: Voxels a slab of :func:`h_maxima` and :func:`_levels_by_rank` holds (8 MB per float64 temporary).
 _SLAB_VOXELS = 1 << 20
 
 
-def bincount(values: np.ndarray, minlength: int, chunk: int = 1 << 20) -> np.ndarray:
-    """``np.bincount(values.ravel(), minlength=minlength)[:minlength]`` in chunks.
+def bincount(values: np.ndarray, minlength: int) -> np.ndarray:
+    """``np.bincount(values.ravel(), minlength=minlength)[:minlength]`` slab by slab (:func:`slabs`).
 
     ``np.bincount`` first converts its input to int64: 8 bytes a voxel for a uint8 or int32
-    volume. Chunks keep that copy small; values at or above ``minlength`` are not counted.
+    volume, and ``ravel`` copies a view that is not contiguous (a crop, the inside of a padded
+    array). Slabs keep both copies small; values at or above ``minlength`` are not counted.
     """
-    flat = values.reshape(-1)
+    values = np.asarray(values)
     counts = np.zeros(minlength, np.int64)
-    for start in range(0, flat.size, chunk):
-        part = np.bincount(flat[start : start + chunk], minlength=minlength)
-        counts += part[:minlength]
+    for slab in slabs(values.shape):
+        counts += np.bincount(values[slab].reshape(-1), minlength=minlength)[:minlength]
     return counts
 
 
@@ -43,6 +43,43 @@ def bounding_box(mask: np.ndarray, margin: int = 0) -> tuple[slice, ...] | None:
         present = np.flatnonzero(mask.any(axis=tuple(a for a in range(mask.ndim) if a != axis)))
         box.append(slice(max(0, int(present[0]) - margin), min(mask.shape[axis], int(present[-1]) + 1 + margin)))
     return tuple(box)
+
+
+def label(mask: np.ndarray, structure=None, compact: bool = False) -> tuple[np.ndarray, int]:
+    """``scipy.ndimage.label(mask, structure)``, the same numbering, as uint16 when the pieces are sure
+    to fit (half the bytes of scipy's int32 map), else int32.
+
+    scipy gives a provisional label to each run of set voxels along the last axis at most; when
+    those could pass the output type's range it labels again into an int32 copy beside the
+    narrow map and compares the two (7 bytes a voxel at once). With no more runs than uint16
+    holds there can be no more pieces, so the narrow map is asked for only then.
+
+    Parameters
+    ----------
+    mask : ndarray
+    structure : ndarray, optional
+        Connectivity, as scipy's (default: face neighbours).
+    compact : bool
+        For a map kept a while: an int32 map of at most 65535 pieces is copied to uint16 slab by
+        slab (6 bytes a voxel while copying, 2 after it).
+
+    Returns
+    -------
+    labels : ndarray of uint16 or int32
+    n : int
+    """
+    mask = np.asarray(mask, bool)
+    runs = 0
+    for slab in slabs(mask.shape):
+        block = mask[slab]
+        runs += int(np.count_nonzero(block[..., :1])) + int(np.count_nonzero(block[..., 1:] & ~block[..., :-1]))
+    narrow = np.uint16
+    pieces, n = ndimage.label(mask, structure=structure, output=narrow if runs <= np.iinfo(narrow).max else np.int32)
+    if compact and pieces.dtype != narrow and n <= np.iinfo(narrow).max:
+        wide, pieces = pieces, np.empty(pieces.shape, narrow)
+        for slab in slabs(pieces.shape):
+            pieces[slab] = wide[slab]
+    return pieces, n
 
 
 def min_or_max_filter_in_place(values: np.ndarray, size, minimum: bool = False) -> np.ndarray:
@@ -78,6 +115,16 @@ def slabs(shape: tuple[int, ...]):
     as float32): the unit in which volume-sized work is done a piece at a time."""
     step = max(1, _SLAB_VOXELS // max(1, int(np.prod(shape[1:]))))
     return [slice(start, min(shape[0], start + step)) for start in range(0, shape[0], step)]
+
+
+def slabs_with_halo(shape: tuple[int, ...], halo: int):
+    """For each slab of :func:`slabs`: ``(slab, reach, own)``, ``reach`` the slab extended by ``halo``
+    planes on each side (within the array), ``own`` the slab's planes within ``reach``. A filter
+    that reads at most ``halo`` planes along the first axis, run on ``array[reach]``, gives at
+    ``[own]`` the values it gives the whole array there."""
+    for slab in slabs(shape):
+        start = max(0, slab.start - halo)
+        yield slab, slice(start, min(shape[0], slab.stop + halo)), slice(slab.start - start, slab.stop - start)
 
 
 def euclidean_distance(mask: np.ndarray, sampling) -> np.ndarray:
@@ -172,13 +219,14 @@ def _levels_by_rank(image: np.ndarray, mask: np.ndarray) -> np.ndarray:
     mask its own level when there are at most ``_WATERSHED_TOP_LEVEL`` of them, else bins of about
     equal voxel counts (a bright outlier, metal, does not squeeze the tissue into a few levels);
     ``_WATERSHED_TOP_LEVEL`` outside the mask."""
-    values = np.sort(image[mask])
-    distinct = values[np.concatenate(([True], values[1:] != values[:-1]))]
-    if distinct.size <= _WATERSHED_TOP_LEVEL:
-        edges = distinct[1:]
+    values = image[mask]
+    values.sort()  # in place: the selection is a copy already
+    rises = values[1:] != values[:-1]  # the distinct values are the first and those after a rise
+    if np.count_nonzero(rises) < _WATERSHED_TOP_LEVEL:
+        edges = values[1:][rises]
     else:
         edges = np.unique(values[(np.arange(1, _WATERSHED_TOP_LEVEL) * values.size) // _WATERSHED_TOP_LEVEL])
-    del values, distinct
+    del values, rises
     levels = np.full(image.shape, _WATERSHED_TOP_LEVEL, np.uint16)
     for slab in slabs(image.shape):
         inside = mask[slab]
@@ -222,8 +270,9 @@ def watershed(image: np.ndarray, markers: np.ndarray, mask: np.ndarray) -> np.nd
     outside_label = np.iinfo(markers.dtype).max
     if markers.max(initial=0) == outside_label:
         raise ValueError(f"watershed: marker label {outside_label} is taken by the outside of the mask")
-    levels = sitk.GetImageFromArray(_levels_by_rank(image, mask))
+    levels = _levels_by_rank(image, mask)
     del image  # a caller that passes its only references has the arrays freed as they are used
+    levels = sitk.GetImageFromArray(levels)  # ITK's copy, the image gone (as the levels after it)
     seeds = sitk.GetImageFromArray(np.where(mask, markers, outside_label).astype(markers.dtype, copy=False))
     del mask, markers
     flooded = sitk.MorphologicalWatershedFromMarkers(levels, seeds, markWatershedLine=False, fullyConnected=False)

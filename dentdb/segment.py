@@ -35,7 +35,7 @@ from scipy.spatial import cKDTree
 from scipy.stats import ncx2
 
 from dentdb import labels as L
-from dentdb.arrays import bincount, bounding_box, min_or_max_filter_in_place, watershed
+from dentdb.arrays import bincount, bounding_box, label, min_or_max_filter_in_place, slabs, slabs_with_halo, watershed
 from dentdb.memory import release_freed_memory
 from dentdb.params import json_safe, stage_params
 from dentdb.volume import Volume
@@ -707,13 +707,8 @@ def _interior_mixture(label_pad: np.ndarray, bin_pad: np.ndarray, n_classes: int
 # Partial volume and topology
 
 
-def _face_boundary(cls: np.ndarray) -> np.ndarray:
-    """Flat indices of voxels with a face neighbour of another class (cheaper than 3x3x3 filters)."""
-    return np.flatnonzero(_face_boundary_mask(cls))
-
-
 def _face_boundary_mask(cls: np.ndarray) -> np.ndarray:
-    """Voxels with a face neighbour of another class, as a boolean array."""
+    """Voxels with a face neighbour of another class, as a boolean array (cheaper than 3x3x3 filters)."""
     edge = np.zeros(cls.shape, bool)
     for axis in range(3):
         head = [slice(None)] * 3
@@ -730,7 +725,7 @@ def _boundary_by_mixing(
     y: np.ndarray,
     means: np.ndarray,
     passes: int,
-    y_smooth: np.ndarray | None = None,
+    smoothing: float = 0.0,
     smooth_pairs: np.ndarray | None = None,
 ) -> int:
     """Re-decide every voxel on a class boundary by its mixing fraction, in place.
@@ -744,16 +739,18 @@ def _boundary_by_mixing(
     3x3x3 neighbourhood is all that class) is no such skin but a tissue meeting two others (dentine where
     the enamel ends at the air, the PDL or the gingiva): it takes the nearest of the three by
     mid-points, so root dentine is not read as a mix of enamel and air. ``cls`` holds
-    class indices sorted by mean (index order is intensity order). With ``y_smooth``, the pairs
-    marked in the boolean class-by-class table ``smooth_pairs`` (low contrast to the noise) read
-    that denoised image instead. Returns the voxels changed.
+    class indices sorted by mean (index order is intensity order). With ``smoothing`` (> 0), the
+    pairs marked in the boolean class-by-class table ``smooth_pairs`` (low contrast to the noise)
+    read the image denoised by a Gaussian of that sigma (voxels) instead. Returns the voxels changed.
     """
     if not cls.flags.c_contiguous:
         raise ValueError("_boundary_by_mixing: cls must be C-contiguous (it is changed in place)")
     flat = cls.reshape(-1)
-    rim = _face_boundary(cls)
-    y_rim = y.reshape(-1)[rim]
-    ys_rim = None if y_smooth is None else y_smooth.reshape(-1)[rim]
+    on_rim = _face_boundary_mask(cls)
+    rim = np.flatnonzero(on_rim)
+    y_rim = _gray(y.reshape(-1)[rim])
+    ys_rim = _gaussian_at(y, on_rim, smoothing) if smoothing else None
+    del on_rim
     mid_table = 0.5 * (means[:, None] + means[None, :])
     total = 0
     for _ in range(passes):
@@ -783,6 +780,20 @@ def _boundary_by_mixing(
         if not changed.any():
             break
     return total
+
+
+def _gaussian_at(y: np.ndarray, mask: np.ndarray, sigma, order=0) -> np.ndarray:
+    """``ndimage.gaussian_filter(_gray(y), sigma, order=order)[mask]`` bit for bit, without a float32
+    volume: slab by slab, each slab filtered with the planes the kernel reaches around it
+    (:func:`dentdb.arrays.slabs_with_halo`). scipy filters along the first axis first, so a slab's
+    own planes get the values the whole volume gives them; the later axes stay within a plane."""
+    radius = int(4.0 * float(np.broadcast_to(sigma, (y.ndim,))[0]) + 0.5)  # scipy's, at truncate 4
+    parts = []
+    for slab, reach, own in slabs_with_halo(y.shape, radius):
+        inside = mask[slab]
+        if inside.any():
+            parts.append(ndimage.gaussian_filter(_gray(y[reach]), sigma, order=order, truncate=4.0)[own][inside])
+    return np.concatenate(parts) if parts else np.zeros(0, np.float32)
 
 
 def _next_to_own_body(cls: np.ndarray, uniform: np.ndarray, index: np.ndarray, own: np.ndarray) -> np.ndarray:
@@ -870,7 +881,7 @@ def _split_hard_tissue(
     markers[ndimage.binary_erosion(enamel)] = 1
     # thin "trabecular" rims (partial volume in the PDL, around the pulp) are no bone markers
     # nor are pulp chambers labelled trabecular: keep only the big pieces of bone core
-    core, n_core = ndimage.label(ndimage.binary_erosion(trabecular, iterations=2))
+    core, n_core = label(ndimage.binary_erosion(trabecular, iterations=2))
     del trabecular
     if n_core:
         sizes = bincount(core, n_core + 1)[1:]
@@ -882,7 +893,7 @@ def _split_hard_tissue(
     # the bone's own flood reaches the cortex as early as the crown's (one weak spot of the PDL no
     # longer hands the whole cortex to the tooth)
     outside = ~region
-    exterior_labels, n_exterior = ndimage.label(outside)
+    exterior_labels, n_exterior = label(outside)
     del outside
     border_ids = np.unique(
         np.concatenate(
@@ -905,32 +916,41 @@ def _split_hard_tissue(
     if not ((markers == 1).any() and (markers == 2).any()):
         return 0
     release_freed_memory()  # what the masks and the k-d tree freed, before the float32 elevation
-    smooth = ndimage.gaussian_filter(np.asarray(y[box], np.float32), 0.5)
     width = np.maximum(3, 2 * np.round(0.5 * gap_mm / np.asarray(spacing_kji, float)).astype(int) + 1)
-    # the elevation gap_weight * (closing - smooth) - smooth, built in one float32 array
-    # the grey closing, its erosion in place (grey_closing holds the dilation and the closing)
-    elevation = min_or_max_filter_in_place(ndimage.grey_dilation(smooth, size=tuple(int(w) for w in width)),
-                                           width, minimum=True)
-    elevation -= smooth
-    elevation *= gap_weight
-    elevation -= smooth
-    # kept as bits through the watershed's peak (an eighth of a boolean mask)
-    below_pdl_bits = None if pdl_level is None else np.packbits(smooth < pdl_level)
-    del smooth
+    # the elevation gap_weight * (closing - smooth) - smooth in one float32 array, slab by slab:
+    # the smoothing, and the closing's dilation and erosion after it, each reach a few planes
+    elevation = np.empty(sub_codes.shape, np.float32)
+    below_pdl_bits = []  # kept as bits through the watershed's peak, row by row and slab by slab
+    for slab, reach, own in slabs_with_halo(sub_codes.shape, int(4.0 * 0.5 + 0.5) + 2 * (int(width[0]) // 2)):
+        smooth = ndimage.gaussian_filter(_gray(y[box][reach]), 0.5, truncate=4.0)
+        # the grey closing, its erosion in place (grey_closing holds the dilation and the closing)
+        part = min_or_max_filter_in_place(ndimage.grey_dilation(smooth, size=tuple(int(w) for w in width)),
+                                          width, minimum=True)[own]
+        smooth = smooth[own]
+        part -= smooth
+        part *= gap_weight
+        part -= smooth
+        elevation[slab] = part
+        below_pdl_bits.append(None if pdl_level is None else np.packbits(smooth < pdl_level, axis=-1))
+    del smooth, part
     # handed over with no other reference: the watershed frees each once it has its own copy
     handed_over = [region, markers, elevation]
     del region, markers, elevation
     flood = watershed(handed_over.pop(), handed_over.pop(), handed_over.pop())
-    new = np.where(flood == 1, L.DENTINE, np.where(flood == 2, L.CORTICAL_BONE, sub_codes))
-    if below_pdl_bits is not None:
-        # the crown's flood also takes the blurred PDL next to the root where the fit spent the
-        # cortical class on it (it is brighter than the marrow): there the root surface is where
-        # the image crosses half-way to the dark side (dentine-class voxels were decided so)
-        below_pdl = np.unpackbits(below_pdl_bits, count=flood.size).reshape(flood.shape).view(bool)
-        new[(flood == 1) & (sub_codes == L.CORTICAL_BONE) & below_pdl] = L.SOFT_TISSUE
-    changed = np.isin(sub_codes, (L.DENTINE, L.CORTICAL_BONE)) & (new != sub_codes)
-    sub_codes[changed] = new[changed]
-    return int(changed.sum())
+    changed = 0
+    for slab, bits in zip(slabs(flood.shape), below_pdl_bits):  # no box-sized temporaries
+        flood_part, codes_part = flood[slab], sub_codes[slab]
+        new = np.where(flood_part == 1, L.DENTINE, np.where(flood_part == 2, L.CORTICAL_BONE, codes_part))
+        if bits is not None:
+            # the crown's flood also takes the blurred PDL next to the root where the fit spent the
+            # cortical class on it (it is brighter than the marrow): there the root surface is where
+            # the image crosses half-way to the dark side (dentine-class voxels were decided so)
+            below_pdl = np.unpackbits(bits, axis=-1, count=codes_part.shape[-1]).view(bool)
+            new[(flood_part == 1) & (codes_part == L.CORTICAL_BONE) & below_pdl] = L.SOFT_TISSUE
+        here = np.isin(codes_part, (L.DENTINE, L.CORTICAL_BONE)) & (new != codes_part)
+        codes_part[here] = new[here]
+        changed += int(here.sum())
+    return changed
 
 
 def _ball(radius: int) -> np.ndarray:
@@ -951,26 +971,26 @@ def edge_blur_sigma(
     distance ``d`` to the edge. The median over the voxels of the highest-contrast two-tissue edge
     (at least ``min_voxels`` with ``0.3 < f < 0.7``) gives ``sigma`` (point-spread function and
     voxel partial volume together). ``codes`` are labels on the grid of ``y``; ``derivative_mm``
-    defaults to the largest voxel size. Returns None when no edge qualifies.
+    defaults to the largest voxel size. Returns None when no edge qualifies. Computed in float32,
+    the filtered image only at the edge voxels and slab by slab (no float volumes).
     """
     spacing_kji = np.asarray(spacing_kji, float)
     s_d = float(spacing_kji.max() if derivative_mm is None else derivative_mm)
     lo = ndimage.minimum_filter(codes, size=3)
     hi = ndimage.maximum_filter(codes, size=3)
     interior = lo == hi
-    means = {int(c): float(np.median(y[interior & (codes == c)])) for c in np.unique(codes[interior])}
-    y = y.astype(np.float32, copy=False)
+    means = {int(c): float(np.median(_gray(y[interior & (codes == c)]))) for c in np.unique(codes[interior])}
     sig = s_d / spacing_kji
     # edge voxels between two tissues only, as far as the 5x5x5 neighbourhood reaches (its lowest
     # and highest codes are those of the 3x3x3 one)
     edge = (lo != hi) & (ndimage.minimum_filter(codes, size=5) == lo) & (ndimage.maximum_filter(codes, size=5) == hi)
     lo_edge, hi_edge = lo[edge], hi[edge]
     del lo, hi
-    # the filtered image and its gradient magnitude only at the edge voxels (no float64 volumes)
-    smooth_edge = ndimage.gaussian_filter(y, sig)[edge]
+    # the filtered image and its gradient magnitude only at the edge voxels
+    smooth_edge = _gaussian_at(y, edge, sig)
     grad_edge = np.zeros(smooth_edge.size)
     for order, h in zip(((1, 0, 0), (0, 1, 0), (0, 0, 1)), spacing_kji):
-        grad_edge += (ndimage.gaussian_filter(y, sig, order=order)[edge] / h) ** 2
+        grad_edge += (_gaussian_at(y, edge, sig, order) / h) ** 2
     grad_edge = np.sqrt(grad_edge)
     best = None
     for a, b in sorted({(int(u), int(v)) for u, v in zip(lo_edge, hi_edge)}):
@@ -1055,7 +1075,7 @@ def _name_pulp(
         refined = _refine_pulp(
             pulp,
             sub_codes,
-            np.asarray(y[box], np.float32),
+            y[box],
             dark,
             sub_tooth,
             sigma_mm / np.asarray(spacing_kji, float),
@@ -1071,50 +1091,63 @@ def _name_pulp(
 
 
 def _refine_pulp(pulp, codes, y, dark, tooth, sigma_vox, ridge_voxels, diag, rounds: int = 2):
-    """Pulp from the blurred-image model of :func:`_name_pulp` (crop arrays; returns the mask)."""
+    """Pulp from the blurred-image model of :func:`_name_pulp` (crop arrays, ``y`` the gray values in
+    any type; returns the mask). The blurred pulp and the ridge filter are made slab by slab
+    (:func:`dentdb.arrays.slabs_with_halo`): one float32 crop, the deficit, is held whole."""
     lo = ndimage.minimum_filter(codes, size=3)
     hi = ndimage.maximum_filter(codes, size=3)
     interior = lo == hi
     table = np.zeros(256, np.float32)
     for c in np.unique(codes):
         m = interior & (codes == c)
-        table[c] = np.median(y[m]) if m.any() else np.median(y[codes == c])
+        table[c] = np.median(_gray(y[m])) if m.any() else np.median(_gray(y[codes == c]))
     dentine = interior & (codes == L.DENTINE)
     if not dentine.any():
         return pulp
-    noise = 1.4826 * float(np.median(np.abs(y[dentine] - table[L.DENTINE])))
+    noise = 1.4826 * float(np.median(np.abs(_gray(y[dentine]) - table[L.DENTINE])))
     del lo, hi, interior, dentine
     background = codes.copy()
     background[pulp | dark] = L.DENTINE
     deficit = table[background]  # the scan without pulp, blurred in place below
     del background
     ndimage.gaussian_filter(deficit, sigma_vox, output=deficit)
-    deficit -= y  # how much darker the scan is than it would be without pulp
+    for slab in slabs(deficit.shape):
+        deficit[slab] -= _gray(y[slab])  # how much darker the scan is than it would be without pulp
     # not within two voxels of the outside: the partial-volume skin of a root is dark too
     allowed = ~ndimage.binary_dilation(~ndimage.binary_fill_holes(tooth | pulp), iterations=2)
     allowed &= dark | (codes == L.DENTINE)
     seed = pulp.copy()
+    blur_reach = int(4.0 * float(np.broadcast_to(sigma_vox, (3,))[0]) + 0.5)  # scipy's radius, truncate 4
+
+    def blurred(mask):
+        """(slab, the mask Gaussian-blurred there, float32) slab by slab."""
+        for slab, reach, own in slabs_with_halo(mask.shape, blur_reach):
+            yield slab, ndimage.gaussian_filter(mask[reach], sigma_vox, output=np.float32, truncate=4.0)[own]
+
     for _ in range(rounds):
-        blurred = ndimage.gaussian_filter(pulp, sigma_vox, output=np.float32)  # no float copy of the mask
-        deep = blurred >= 0.95
-        if deep.sum() >= 20:
-            contrast = float(np.median(deficit[deep] / blurred[deep]))
+        ratios = [deficit[slab][b >= 0.95] / b[b >= 0.95] for slab, b in blurred(pulp)]
+        if sum(r.size for r in ratios) >= 20:
+            contrast = float(np.median(np.concatenate(ratios)))
         else:  # no unblurred pulp voxel: least squares over the whole pulp neighbourhood
-            near = blurred > 0.05
-            contrast = float((blurred[near] * deficit[near]).sum() / (blurred[near] ** 2).sum())
-            del near
-        del blurred, deep
+            near = [(b[b > 0.05], deficit[slab][b > 0.05]) for slab, b in blurred(pulp)]
+            b_near, d_near = (np.concatenate(values) for values in zip(*near))
+            contrast = float((b_near * d_near).sum() / (b_near**2).sum())
+            del near, b_near, d_near
+        del ratios
         if not contrast > 0:
             break
         # the pulp signal deficit / contrast, 0 where not allowed: its peak is the peak of the
         # deficit over the contrast (dividing by a positive number keeps the order of floats)
-        peak = min_or_max_filter_in_place(np.where(allowed, deficit, np.float32(0)), ridge_voxels)
-        peak /= contrast
-        # a ridge must stand clear of the noise to count as a canal; the tube level (float64, costly)
-        # only where that holds
-        candidate = allowed & (peak >= 4.0 * noise / contrast)
-        candidate[candidate] = deficit[candidate] / contrast >= _tube_edge_level(peak[candidate])
-        del peak
+        candidate = np.empty(pulp.shape, bool)
+        for slab, reach, own in slabs_with_halo(pulp.shape, int(ridge_voxels) // 2):
+            peak = min_or_max_filter_in_place(np.where(allowed[reach], deficit[reach], np.float32(0)), ridge_voxels)
+            peak = peak[own] / contrast
+            # a ridge must stand clear of the noise to count as a canal; the tube level (float64,
+            # costly) only where that holds
+            here = allowed[slab] & (peak >= 4.0 * noise / contrast)
+            here[here] = deficit[slab][here] / contrast >= _tube_edge_level(peak[here])
+            candidate[slab] = here
+        del peak, here
         grown = ndimage.binary_propagation(seed & candidate, mask=candidate)
         if not grown.any():
             break
@@ -1183,27 +1216,31 @@ def labels_from_classes(
     return codes, class_codes, diag
 
 
-def _bin_index(y: np.ndarray, lo: float, width: float, n_bins: int, slab_voxels: int = 1 << 22) -> np.ndarray:
-    """Histogram bin (uint16) of every voxel, computed slab by slab (no float copies of the volume)."""
-    out = np.empty(y.shape, np.uint16)
-    step = max(1, slab_voxels // max(1, y[0].size))
-    for k in range(0, y.shape[0], step):
-        out[k : k + step] = np.minimum(((y[k : k + step] - lo) / width).astype(np.int32), n_bins - 1)
+def _bin_index(y: np.ndarray, lo: float, width: float, n_bins: int) -> np.ndarray:
+    """Histogram bin (uint16) of every voxel, padded by one voxel of bin 0 on every side (the MRF
+    reads neighbours across the border: no padded copy), computed slab by slab (no float copies
+    of the volume)."""
+    out = np.zeros(tuple(n + 2 for n in y.shape), np.uint16)
+    inner = out[1:-1, 1:-1, 1:-1]
+    for slab in slabs(y.shape):
+        inner[slab] = np.minimum(((_gray(y[slab]) - lo) / width).astype(np.int32), n_bins - 1)
     return out
 
 
-def _potts_labels(bin_idx: np.ndarray, mixture, centres, width: float, p: dict, diag: dict):
+def _potts_labels(bin_pad: np.ndarray, mixture, centres, width: float, p: dict, diag: dict):
     """HMRF-EM: ICM labels under the Potts prior alternated with re-estimation of the mixture.
 
-    Returns the labels (uint8, class indices) and the final (means, variances, weights).
+    ``bin_pad`` is :func:`_bin_index`'s padded map. Returns the labels (uint8, class indices, not
+    padded) and the final (means, variances, weights).
     """
     means, variances, weights = mixture
     n_classes = len(means)
     cost = _cost_table(centres, means, variances, weights)
     beta = float(p["beta"])
-    label_pad = np.pad(np.argmin(cost, axis=0).astype(np.uint8)[bin_idx], 1, constant_values=255)
-    bin_pad = np.pad(bin_idx, 1)
     inner = (slice(1, -1),) * 3
+    inner_bins = bin_pad[inner]
+    label_pad = np.full(bin_pad.shape, 255, np.uint8)
+    inner_labels = label_pad[inner]
     offs, wts = _neighbour_offsets(label_pad.shape, int(p["neighbourhood"]))
     # int32 flat indices where they fit: the candidate lists are the MRF's largest arrays
     index_dtype = np.int32 if label_pad.size < np.iinfo(np.int32).max else np.int64
@@ -1216,12 +1253,13 @@ def _potts_labels(bin_idx: np.ndarray, mixture, centres, width: float, p: dict, 
         free = free_bin[bin_pad]
         free[0], free[-1], free[:, 0], free[:, -1], free[:, :, 0], free[:, :, -1] = (False,) * 6
         candidates = np.flatnonzero(free).astype(index_dtype)
-        # fixed voxels take their maximum-likelihood class; candidates start from the last ICM
+        # fixed voxels take their maximum-likelihood class; candidates start from the last ICM (in
+        # the first round from their maximum-likelihood class too)
         ml_class = np.argmin(cost, axis=0).astype(np.uint8)
-        fixed = ~free[inner]
-        del free
-        np.copyto(label_pad[inner], ml_class[bin_idx], where=fixed)
-        del fixed
+        inner_free = free[inner]
+        for slab in slabs(inner_bins.shape):  # no volume-sized temporary
+            np.copyto(inner_labels[slab], ml_class[inner_bins[slab]], where=~inner_free[slab] if em_round else True)
+        del free, inner_free
         sweeps_done.append(
             _icm(
                 label_pad,
@@ -1264,21 +1302,29 @@ def _partial_volume_boundaries(cls: np.ndarray, y: np.ndarray, means, variances,
         noise = float(np.sqrt(np.min(variances)))
         smooth_pairs = np.abs(mu[:, None] - mu[None, :]) <= 8.0 * noise
         sigma = 0.7 if smooth_pairs[~np.eye(len(mu), dtype=bool)].any() else 0.0
-    y_smooth = ndimage.gaussian_filter(y, float(sigma)) if sigma else None
     diag["partial_volume_smoothing_used"] = float(sigma)
     diag["partial_volume_smoothed_pairs"] = int(np.triu(smooth_pairs, 1).sum()) if sigma else 0
     diag["partial_volume_changed"] = _boundary_by_mixing(
-        cls, y, np.asarray(means, np.float32), int(p["partial_volume_passes"]), y_smooth, smooth_pairs
+        cls, y, np.asarray(means, np.float32), int(p["partial_volume_passes"]), float(sigma), smooth_pairs
     )
 
 
 def _volume_array(volume) -> np.ndarray:
+    """The gray values in their own type (an int16 scan is not copied as float32: every step reads
+    them through :func:`_gray`)."""
     arr = volume.array if isinstance(volume, Volume) else np.asarray(volume)
     if arr.ndim != 3:
         raise ValueError(f"segment_volume: volume must be 3-D, got shape {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if arr.dtype.kind == "f" and not all(np.isfinite(arr[slab]).all() for slab in slabs(arr.shape)):
         raise ValueError("segment_volume: volume contains NaN or infinite values")
     return arr
+
+
+def _gray(values: np.ndarray) -> np.ndarray:
+    """Gray values as float32, the type segmentation computes in (no copy when they are float32):
+    applied to a slab or crop of the volume as it is read, which gives the values a float32 copy
+    of the whole volume would."""
+    return np.asarray(values, np.float32)
 
 
 def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
@@ -1299,15 +1345,16 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
     p = stage_params(DEFAULT_PARAMS, params, "segment_volume")
     if p["regularization"] not in ("mrf", "none"):
         raise ValueError(f"params['regularization']={p['regularization']!r}: expected 'mrf' or 'none'")
-    y = _volume_array(volume).astype(np.float32, copy=False)
+    y = _volume_array(volume)
 
     # histogram of the whole scan; bin index per voxel is reused by every later step
     n_bins = int(p["n_bins"])
-    lo, hi = float(y.min()), float(y.max())
+    lo, hi = (float(_gray(v)) for v in (y.min(), y.max()))  # rounding to float32 keeps the order
     if hi <= lo:
         raise ValueError("segment_volume: the volume is constant, nothing to segment")
     width = (hi - lo) / n_bins
-    bin_idx = _bin_index(y, lo, width, n_bins)
+    bin_pad = _bin_index(y, lo, width, n_bins)
+    bin_idx = bin_pad[1:-1, 1:-1, 1:-1]
     counts = bincount(bin_idx, n_bins).astype(float)
     centres = lo + (np.arange(n_bins) + 0.5) * width
 
@@ -1321,10 +1368,10 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
     fit, names, diag = _select_mixture(centres, counts, p, _air_level(y))
     means, variances, weights = fit["means"], fit["variances"], fit["weights"]
     if p["regularization"] == "mrf":
-        cls, (means, variances, weights) = _potts_labels(bin_idx, (means, variances, weights), centres, width, p, diag)
+        cls, (means, variances, weights) = _potts_labels(bin_pad, (means, variances, weights), centres, width, p, diag)
     else:
         cls = np.argmin(_cost_table(centres, means, variances, weights), axis=0).astype(np.uint8)[bin_idx]
-    del bin_idx
+    del bin_pad, bin_idx
     if p["partial_volume"]:
         _partial_volume_boundaries(cls, y, means, variances, p, diag)
 
@@ -1395,21 +1442,25 @@ KIND_RULES = {
 
 def _coarse(volume) -> tuple[np.ndarray, np.ndarray]:
     """Gray values on a grid of about ``inference_voxel_mm`` (block means) and its spacing (k, j, i)."""
-    y = _volume_array(volume).astype(np.float32, copy=False)
+    y = _volume_array(volume)
     spacing = np.asarray(volume.spacing[::-1] if isinstance(volume, Volume) else (1.0, 1.0, 1.0), float)
     step = np.maximum(1, np.round(KIND_RULES["inference_voxel_mm"] / spacing)).astype(int)
     shape = np.asarray(y.shape) // step
     if np.all(step == 1) or np.any(shape < 4):
-        return y, spacing
-    cut = y[: shape[0] * step[0], : shape[1] * step[1], : shape[2] * step[2]]
-    blocks = cut.reshape(shape[0], step[0], shape[1], step[1], shape[2], step[2])
-    return blocks.mean(axis=(1, 3, 5)), spacing * step
+        return _gray(y), spacing
+    coarse = np.empty(tuple(shape), np.float32)
+    # a slab of whole blocks at a time (each block mean is its own: the same as on the whole cut)
+    for rows in slabs((int(shape[0]), int(np.prod(step * [1, shape[1], shape[2]])))):
+        cut = _gray(y[rows.start * step[0] : rows.stop * step[0], : shape[1] * step[1], : shape[2] * step[2]])
+        blocks = cut.reshape(rows.stop - rows.start, step[0], shape[1], step[1], shape[2], step[2])
+        coarse[rows] = blocks.mean(axis=(1, 3, 5))
+    return coarse, spacing * step
 
 
 def _air_level(y: np.ndarray) -> float:
     """Gray value of air: the median of the field-of-view border."""
     border = np.concatenate([y[[0, -1]].ravel(), y[:, [0, -1]].ravel(), y[:, :, [0, -1]].ravel()])
-    return float(np.median(border))
+    return float(np.median(_gray(border)))
 
 
 def _bright_level(centres: np.ndarray, counts: np.ndarray, air: float) -> float:

@@ -18,7 +18,7 @@ import numpy as np
 from scipy import ndimage
 
 from dentdb import labels as L
-from dentdb.arrays import bincount, euclidean_distance, h_maxima, watershed
+from dentdb.arrays import bincount, bounding_box, euclidean_distance, h_maxima, label, watershed
 from dentdb.memory import release_freed_memory
 from dentdb.params import stage_params
 from dentdb.volume import Volume
@@ -73,11 +73,12 @@ def _split_component(mask: np.ndarray, tissue: np.ndarray | None, spacing_kji: n
         core = np.isin(tissue, (L.DENTINE, L.PULP)) & mask
         pulp = tissue == L.PULP
     del tissue
+    # the core's maxima first: its distance map is gone before the whole tooth's is made, and the
+    # cores' map is not made yet at its peak
+    core_peaks = _core_maxima(core, spacing_kji, CORE_H_SHARE * h_mm, sigma) if core.any() else None
     cores, n_cores = _label26(core)
-    sizes = bincount(cores, n_cores + 1)[1:]
-    # the core's maxima first: its distance map is gone before the whole tooth's is made
-    core_peaks = _core_maxima(core, spacing_kji, CORE_H_SHARE * h_mm, sigma) if n_cores else None
     del core
+    sizes = bincount(cores, n_cores + 1)[1:]
     dist = _smoothed_distance(mask, spacing_kji, sigma)
     shallow = None
     # uint16 like the instance map, whose ids bound the teeth of a scan
@@ -253,12 +254,8 @@ _REMAP_SLICES = 16
 
 def _label26(mask: np.ndarray) -> tuple[np.ndarray, int]:
     """26-connected components of the mask and their count, as uint16 while the count fits (half
-    the bytes of scipy's int32 map; the numbering is the same either way)."""
-    structure = np.ones((3, 3, 3))
-    try:
-        return ndimage.label(mask, structure=structure, output=np.uint16)
-    except RuntimeError:  # more than 65535 components (noise specks): scipy's int32 map
-        return ndimage.label(mask, structure=structure)
+    the bytes of scipy's int32 map, :func:`dentdb.arrays.label`; the numbering is scipy's either way)."""
+    return label(mask, np.ones((3, 3, 3)), compact=True)
 
 
 def _long_axis(points_lps: np.ndarray, crown_lps: np.ndarray | None) -> np.ndarray:
@@ -304,7 +301,13 @@ def split_teeth(labels: np.ndarray, volume: Volume, params: dict | None = None):
     _check_inputs(labels, volume)
     spacing_kji = np.asarray(volume.spacing[::-1])
     vox_mm3 = volume.voxel_volume
-    comp = _label26(np.isin(labels, L.TOOTH_CLASSES + (L.METAL,)))[0]  # a filling or bracket belongs to its tooth
+    tooth = np.isin(labels, L.TOOTH_CLASSES + (L.METAL,))  # a filling or bracket belongs to its tooth
+    # components, splits and pulp chambers on the box of the tooth tissue: no volume-wide map
+    # beside the instances (the same numbering: the box keeps the voxels' order)
+    box = bounding_box(tooth) or (slice(0, 0),) * labels.ndim
+    comp = _label26(tooth[box])[0]
+    del tooth
+    box_labels = labels[box]
     components = [(ci, sl) for ci, sl in enumerate(ndimage.find_objects(comp), start=1)
                   if sl is not None and np.sum(comp[sl] == ci) * vox_mm3 >= p["min_tooth_mm3"]]
     # with the manifest's tooth count, lower the saddle depth until broad contacts split too
@@ -312,17 +315,21 @@ def split_teeth(labels: np.ndarray, volume: Volume, params: dict | None = None):
     expected = len(p["tooth_types"]) if p["tooth_types"] is not None else None
     use_cores = True
     while True:
-        instances, next_id = _instances(comp, labels, components, spacing_kji, h_tried[-1],
-                                        float(p["smooth_distance_voxels"]), vox_mm3,
-                                        float(p["min_tooth_mm3"]), use_cores)
+        box_instances, next_id = _instances(comp, box_labels, components, spacing_kji, h_tried[-1],
+                                            float(p["smooth_distance_voxels"]), vox_mm3,
+                                            float(p["min_tooth_mm3"]), use_cores)
         if expected is None or next_id - 1 >= expected or h_tried[-1] < 0.25:
             break
         use_cores = False  # the dentine cores did not tell the teeth apart: saddles only
         h_tried.append(h_tried[-1] * 0.7)
+    del comp
     split_at_chambers = 0
     if p["split_at_pulp_chambers"]:
-        next_id, split_at_chambers = _split_at_chambers(instances, next_id, labels, spacing_kji, vox_mm3,
+        next_id, split_at_chambers = _split_at_chambers(box_instances, next_id, box_labels, spacing_kji, vox_mm3,
                                                         float(p["min_tooth_mm3"]))
+    instances = np.zeros(labels.shape, np.uint16)
+    instances[box] = box_instances
+    del box_instances
 
     # describe, then order the instances along the arch (largest centroid spread) for stable ids
     info = []
