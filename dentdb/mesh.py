@@ -100,9 +100,19 @@ def _interior(labels: np.ndarray) -> np.ndarray:
 def _class_samples(labels: np.ndarray, array: np.ndarray, interior_only: bool):
     """(code, gray values as float32) of each label code present, of its interior voxels or of
     all, every n-th voxel of a code with more than :data:`CLASS_SAMPLE_VOXELS`: two passes over
-    slabs, counting then taking, so no volume-sized selection is ever made."""
-    def pieces():  # the interiors are filtered again for the second pass rather than kept
-        return _slab_results(labels, 1, _interior) if interior_only else ((slab, None) for slab in slabs(labels.shape))
+    slabs, counting then taking, so no volume-sized selection is ever made (the interior is one
+    bit a voxel between them)."""
+    # the interiors are filtered once and kept as bits (1/8 of a byte a voxel) for both passes
+    interiors = ([(slab, np.packbits(inner)) for slab, inner in _slab_results(labels, 1, _interior)]
+                 if interior_only else [(slab, None) for slab in slabs(labels.shape)])
+
+    def pieces():
+        for slab, bits in interiors:
+            if bits is None:
+                yield slab, None
+                continue
+            shape = labels[slab].shape
+            yield slab, np.unpackbits(bits, count=int(np.prod(shape))).reshape(shape).view(bool)
 
     counts = np.zeros(256, np.int64)
     for slab, interior in pieces():
