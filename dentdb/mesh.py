@@ -738,7 +738,8 @@ def _mesh_jobs(labels: np.ndarray, instances, p: dict, margin: int):
             yield f"tooth/{k}/{part}", region_lo, mine & _of_codes(labels[grown], STRUCTURE_CODES[part])
 
 
-def build_meshes(labels: np.ndarray, instances: np.ndarray, volume: Volume, params: dict | None = None):
+def build_meshes(labels: np.ndarray, instances: np.ndarray, volume: Volume, params: dict | None = None,
+                 as_stored: bool = False):
     """Surface meshes of every structure and every tooth.
 
     Parameters
@@ -751,10 +752,15 @@ def build_meshes(labels: np.ndarray, instances: np.ndarray, volume: Volume, para
         Gray values (for sub-voxel surfaces) and geometry (meshes are in its LPS mm).
     params : dict, optional
         Overrides of :data:`DEFAULT_PARAMS`.
+    as_stored : bool
+        Hold each mesh as a record stores it, ``(vertices float32, faces int32)``, from the moment
+        it is made: half of trimesh's float64 / int64 arrays through the rest of the stage (the
+        meshes of a jaw are 2.4x its int16 volume as trimesh holds them). Meshes that are one and
+        the same (a one-tooth specimen's structure and tooth part) share their arrays.
 
     Returns
     -------
-    meshes : dict of str to trimesh.Trimesh
+    meshes : dict of str to trimesh.Trimesh, or to (vertices, faces) with ``as_stored``
         ``"structure/<enamel|dentine|pulp|bone>"`` and ``"tooth/<k>/<outer|enamel|dentine|pulp>"``
         for the structures present.
     params : dict
@@ -789,18 +795,20 @@ def build_meshes(labels: np.ndarray, instances: np.ndarray, volume: Volume, para
         # a structure of a one-tooth specimen is that tooth's part: mesh each distinct mask once
         key = (tuple(lo), hash(np.packbits(held[0]).tobytes()))
         if key in done:
-            meshes[name] = meshes[done[key]].copy()
+            meshes[name] = meshes[done[key]] if as_stored else meshes[done[key]].copy()
             reports[name] = dict(reports[done[key]])
             continue
         mesh = _surface(held, lo.astype(float), labels[whole], array[whole], means, sigma, volume, p)
         # the intermediate meshes (marching cubes output, split parts, pre-decimation) hold
         # reference cycles through trimesh's caches: free those of a volume-wide structure now,
-        # not at some later collection (a full collection costs ~0.3 s: not after every tooth)
+        # not at some later collection (not after every tooth: a full collection traverses every
+        # object made since the imports)
         if name.startswith("structure/"):
             gc.collect()
         if mesh is not None and len(mesh.faces) > 0:
             reports[name] = mesh_report(mesh)  # which leaves only the vertices and faces cached
-            meshes[name] = mesh
+            meshes[name] = ((np.asarray(mesh.vertices, np.float32), np.asarray(mesh.faces, np.int32))
+                            if as_stored else mesh)
             done[key] = name
         del mesh
         # and hand the freed temporaries back before the next mesh adds its own: a tooth's are

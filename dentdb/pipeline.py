@@ -549,7 +549,7 @@ class Analysis:
     teeth : list of dict
         Per tooth facts (``split_teeth``).
     meshes : dict
-        name -> trimesh.Trimesh (LPS mm).
+        name -> trimesh.Trimesh (LPS mm), or ``(vertices float32, faces int32)`` when compacted.
     params : dict
         ``{"segment": ..., "teeth": ..., "mesh": ...}``: every parameter used, defaults included.
     quality : dentdb.qc.QualityReport
@@ -590,7 +590,8 @@ def ingest_series(task: SeriesTask) -> SeriesOutcome:
         analysis, failure = None, None
         if task.segment:
             try:
-                analysis = analyse_volume(series.volume, meta, task.params, compact_volume=True)
+                analysis = analyse_volume(series.volume, meta, task.params, compact_volume=True,
+                                          compact_meshes=True)
                 costs.update(analysis.costs)
                 meta.update(analysis.fields)
             except StageFailed as exc:
@@ -648,7 +649,8 @@ def _describe(task: SeriesTask, series) -> tuple[dict, dict, list[str]]:
     return meta, source, warnings
 
 
-def analyse_volume(volume, meta: dict, params: dict, compact_volume: bool = False) -> Analysis:
+def analyse_volume(volume, meta: dict, params: dict, compact_volume: bool = False,
+                   compact_meshes: bool = False) -> Analysis:
     """Segmentation, tooth separation and meshes of one volume.
 
     Parameters
@@ -667,6 +669,10 @@ def analyse_volume(volume, meta: dict, params: dict, compact_volume: bool = Fals
         an integer in its range, :func:`dentdb.record.stored_volume_dtype`): the same values in
         half the bytes through tooth separation, meshing and writing. ``volume.array`` is
         replaced: for a caller that owns the volume (ingest does).
+    compact_meshes : bool
+        Hold the meshes as the record stores them, ``(vertices float32, faces int32)`` instead of
+        trimesh meshes, from the moment each is made (:func:`dentdb.mesh.build_meshes`
+        ``as_stored``): half the bytes through meshing, the quality checks and writing.
 
     Raises
     ------
@@ -697,7 +703,7 @@ def analyse_volume(volume, meta: dict, params: dict, compact_volume: bool = Fals
     with _stage("tooth separation"), _measured(costs, "teeth"):
         instances, teeth, teeth_used = split_teeth(seg.labels, volume, teeth_params)
     with _stage("meshing"), _measured(costs, "mesh"):
-        meshes, mesh_used = build_meshes(seg.labels, instances, volume, params.get("mesh"))
+        meshes, mesh_used = build_meshes(seg.labels, instances, volume, params.get("mesh"), as_stored=compact_meshes)
     with _stage("quality checks"), _measured(costs, "qc"):
         quality = check_segmentation(seg.labels, instances, teeth, volume,
                                      segmentation=seg.to_record(),
@@ -799,7 +805,7 @@ def reanalyse_record(db, record_id: str, params: dict | None = None,
     costs = {k: v for k, v in (record.provenance.get("costs") or {}).items() if k == "read"}
     volume = record.volume()
     try:
-        analysis, failure = analyse_volume(volume, meta, params), None
+        analysis, failure = analyse_volume(volume, meta, params, compact_meshes=True), None
         costs.update(analysis.costs)
         meta.update(analysis.fields)
     except StageFailed as exc:

@@ -348,6 +348,21 @@ def test_compacted_gray_values_give_the_same_analysis():
     assert fractional.array.dtype == np.float32
 
 
+def test_compacted_meshes_are_the_meshes_as_stored():
+    """Ingest holds each mesh as the record stores it (float32 vertices, int32 faces) once made."""
+    from dentdb.pipeline import analyse_volume
+
+    truth = tooth_specimen().volume
+    plain = analyse_volume(truth, {}, {}).meshes
+    compacted = analyse_volume(truth, {}, {}, compact_meshes=True).meshes
+    assert list(plain) == list(compacted) and len(plain) > 4
+    for name, mesh in plain.items():
+        vertices, faces = compacted[name]
+        assert vertices.dtype == np.float32 and faces.dtype == np.int32
+        np.testing.assert_array_equal(vertices, np.asarray(mesh.vertices, np.float32))
+        np.testing.assert_array_equal(faces, mesh.faces)
+
+
 def test_a_failed_analysis_stage_keeps_the_scan(tmp_path):
     """Meshing fails (an impossible structure list): the record is stored with its volume and
     metadata, the failed stage and reason are in it, it is catalogued as qc fail, and the batch
