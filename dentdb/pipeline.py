@@ -665,10 +665,10 @@ def analyse_volume(volume, meta: dict, params: dict, compact_volume: bool = Fals
     params : dict
         Per-stage parameters ``{"segment": ..., "teeth": ..., "mesh": ...}``.
     compact_volume : bool
-        Once segmented, hold ``volume.array`` as the record stores it (int16 when every value is
-        an integer in its range, :func:`dentdb.record.stored_volume_dtype`): the same values in
-        half the bytes through tooth separation, meshing and writing. ``volume.array`` is
-        replaced: for a caller that owns the volume (ingest does).
+        Hold ``volume.array`` as the record stores it (int16 when every value is an integer in
+        its range, :func:`dentdb.record.stored_volume_dtype`) from the start: the same values in
+        half the bytes through segmentation, tooth separation, meshing and writing.
+        ``volume.array`` is replaced: for a caller that owns the volume (ingest does).
     compact_meshes : bool
         Hold the meshes as the record stores them, ``(vertices float32, faces int32)`` instead of
         trimesh meshes, from the moment each is made (:func:`dentdb.mesh.build_meshes`
@@ -693,9 +693,9 @@ def analyse_volume(volume, meta: dict, params: dict, compact_volume: bool = Fals
     if meta.get("tooth_types"):  # names the instances when the count matches
         teeth_params.setdefault("tooth_types", list(meta["tooth_types"]))
     with _stage("segmentation"), _measured(costs, "segment"):
-        seg = segment_volume(volume, seg_params)
-        if compact_volume:
+        if compact_volume:  # segmentation reads int16 as it is: no float32 volume beside it
             volume.array = as_stored(volume.array)
+        seg = segment_volume(volume, seg_params)
     fields: dict = {}
     if seg.params.get("specimen_kind_inferred"):
         # catalogued as the kind; seg.params["specimen_kind_inferred"] says it was inferred, and why
