@@ -153,6 +153,7 @@ def euclidean_distance(mask: np.ndarray, sampling) -> np.ndarray:
     """
     zeros = sitk.GetImageFromArray(np.logical_not(mask).view(np.uint8))
     zeros.SetSpacing([float(s) for s in np.asarray(sampling, float)[::-1]])  # ITK's axes: x first
+    release_freed_memory()  # the caller's freed temporaries, before ITK's float32 images
     signed = sitk.SignedMaurerDistanceMap(zeros, insideIsPositive=False, squaredDistance=False,
                                           useImageSpacing=True, backgroundValue=0)
     del zeros
@@ -201,6 +202,7 @@ def h_maxima(image: np.ndarray, h: float) -> np.ndarray:
         marker[slab] = image[slab] - h - allowance * np.abs(image[slab])
     marker_image = sitk.GetImageFromArray(marker)
     del marker
+    release_freed_memory()  # the marker's and the caller's freed temporaries, before ITK's peak
     reconstructed = sitk.ReconstructionByDilation(marker_image, mask_image, fullyConnected=True,
                                                   useInternalCopy=False)
     del marker_image
@@ -275,6 +277,7 @@ def watershed(image: np.ndarray, markers: np.ndarray, mask: np.ndarray) -> np.nd
     levels = sitk.GetImageFromArray(levels)  # ITK's copy, the image gone (as the levels after it)
     seeds = sitk.GetImageFromArray(np.where(mask, markers, outside_label).astype(markers.dtype, copy=False))
     del mask, markers
+    release_freed_memory()  # the caller's and the levels' freed temporaries, before the flood's peak
     flooded = sitk.MorphologicalWatershedFromMarkers(levels, seeds, markWatershedLine=False, fullyConnected=False)
     del levels, seeds
     flood = sitk.GetArrayFromImage(flooded)

@@ -680,13 +680,10 @@ def _interior_mixture(label_pad: np.ndarray, bin_pad: np.ndarray, n_classes: int
     interior = ~_face_boundary_mask(inner)
     n_bins = len(centres)
     hist = np.zeros(n_classes * n_bins, np.int64)
-    step = max(1, (1 << 22) // max(1, inner[0].size))
-    for k in range(0, inner.shape[0], step):  # slabs: no int64 copy of the whole volume
-        sel = interior[k : k + step]
-        hist += np.bincount(
-            inner[k : k + step][sel].astype(np.int64) * n_bins + inner_bins[k : k + step][sel],
-            minlength=n_classes * n_bins,
-        )
+    for slab in slabs(inner.shape):  # no int64 copy of the whole volume
+        sel = interior[slab]
+        hist += np.bincount(inner[slab][sel].astype(np.int64) * n_bins + inner_bins[slab][sel],
+                            minlength=n_classes * n_bins)
     hist = hist.reshape(n_classes, n_bins).astype(float)
     # median and MAD: unresolved thin structures (a canal labelled dentine) must not widen a class
     cdf = np.cumsum(hist, axis=1)
@@ -892,22 +889,9 @@ def _split_hard_tissue(
     # and the cortex where it faces the outside far from any crown: a root never does, and then
     # the bone's own flood reaches the cortex as early as the crown's (one weak spot of the PDL no
     # longer hands the whole cortex to the tooth)
-    outside = ~region
-    exterior_labels, n_exterior = label(outside)
-    del outside
-    border_ids = np.unique(
-        np.concatenate(
-            [
-                exterior_labels[[0, -1]].ravel(),
-                exterior_labels[:, [0, -1]].ravel(),
-                exterior_labels[:, :, [0, -1]].ravel(),
-            ]
-        )
-    )
-    on_border = np.zeros(n_exterior + 1, bool)
-    on_border[border_ids[border_ids > 0]] = True
-    exterior = on_border[exterior_labels]
-    del exterior_labels
+    # the outside's pieces (face neighbours) that reach the box's border: what filling the
+    # region's holes leaves out (no int32 map of the pieces)
+    exterior = ~ndimage.binary_fill_holes(region)
     exterior = ndimage.binary_opening(exterior, iterations=2)  # not the thin PDL opening at the crest
     facing_out = sub_hard & ndimage.binary_dilation(exterior, iterations=2)
     del exterior, sub_hard  # read again from the codes after the watershed's peak
@@ -1116,7 +1100,7 @@ def _refine_pulp(pulp, codes, y, dark, tooth, sigma_vox, ridge_voxels, diag, rou
     # not within two voxels of the outside: the partial-volume skin of a root is dark too
     allowed = ~ndimage.binary_dilation(~ndimage.binary_fill_holes(tooth | pulp), iterations=2)
     allowed &= dark | (codes == L.DENTINE)
-    seed = pulp.copy()
+    seed = pulp  # the pulp found by topology (never changed in place: each round makes a new mask)
     blur_reach = int(4.0 * float(np.broadcast_to(sigma_vox, (3,))[0]) + 0.5)  # scipy's radius, truncate 4
 
     def blurred(mask):
@@ -1125,6 +1109,7 @@ def _refine_pulp(pulp, codes, y, dark, tooth, sigma_vox, ridge_voxels, diag, rou
             yield slab, ndimage.gaussian_filter(mask[reach], sigma_vox, output=np.float32, truncate=4.0)[own]
 
     for _ in range(rounds):
+        release_freed_memory()  # the last round's masks and propagation, before this one's
         ratios = [deficit[slab][b >= 0.95] / b[b >= 0.95] for slab, b in blurred(pulp)]
         if sum(r.size for r in ratios) >= 20:
             contrast = float(np.median(np.concatenate(ratios)))
@@ -1295,6 +1280,7 @@ def _partial_volume_boundaries(cls: np.ndarray, y: np.ndarray, means, variances,
     "auto" only between such classes (dentine / cortical bone), since smoothing moves the mid-level
     of a sharp edge (bone / air) by the blur of the curved profile.
     """
+    release_freed_memory()  # the MRF's freed temporaries, before the boundary rule's filters
     sigma = p["partial_volume_smoothing"]
     mu = np.asarray(means, float)
     smooth_pairs = np.ones((len(mu), len(mu)), bool)
