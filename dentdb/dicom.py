@@ -790,8 +790,10 @@ def _decoder_problem(ref: SeriesRef) -> str | None:
     return None
 
 
-def _fill_frames(ref: SeriesRef, file_index: int, array: np.ndarray, slot: dict) -> None:
-    """Decode one file frame by frame (one frame in memory) into its slots of ``array``."""
+def _fill_frames(ref: SeriesRef, file_index: int, array: np.ndarray, slot: dict) -> np.ndarray:
+    """Decode one file frame by frame (one frame in memory) into its slots of ``array``; returns
+    the array, which an int16 one becomes float32 for (the frames so far converted) at the first
+    rescaled frame that is no integers in int16's range."""
     info = ref.files[file_index]
     n_decoded = 0
     try:
@@ -804,7 +806,16 @@ def _fill_frames(ref: SeriesRef, file_index: int, array: np.ndarray, slot: dict)
                 raise ValueError(f"pixel data do not match the {info.rows}x{info.columns}x"
                                  f"{len(info.frames)} header read while discovering")
             geometry = info.frames[frame_index]
-            out = array[slot[(file_index, frame_index)]]
+            where = slot[(file_index, frame_index)]
+            if array.dtype == np.int16:
+                values = pixels * geometry.slope + geometry.intercept  # one frame in float64
+                if (values.min() >= INT16.min and values.max() <= INT16.max
+                        and np.array_equal(np.rint(values), values)):
+                    array[where] = values
+                    n_decoded += 1
+                    continue
+                array = _int16_to_float32(array)
+            out = array[where]
             np.multiply(pixels, geometry.slope, out=out, casting="unsafe")
             out += geometry.intercept
             n_decoded += 1
@@ -814,6 +825,17 @@ def _fill_frames(ref: SeriesRef, file_index: int, array: np.ndarray, slot: dict)
     if n_decoded != len(info.frames):
         raise SeriesRejected(ref, f"truncated or unreadable file {info.path.name} ({n_decoded} of "
                                   f"{len(info.frames)} frames decoded)")
+    return array
+
+
+INT16 = np.iinfo(np.int16)
+
+
+def _int16_to_float32(array: np.ndarray) -> np.ndarray:
+    converted = np.empty(array.shape, np.float32)
+    for k0 in range(0, len(array), 16):  # a few slices at a time: no float64 temporaries
+        converted[k0:k0 + 16] = array[k0:k0 + 16]
+    return converted
 
 
 @dataclass
@@ -846,8 +868,9 @@ class SeriesRead:
 
 
 def read_series(ref: SeriesRef, max_voxels: int = DEFAULT_MAX_VOXELS, *,
-                spacing_tolerance: float = DEFAULT_SPACING_TOLERANCE) -> SeriesRead:
-    """Read one discovered series into a volume of gray values (float32, rescaled).
+                spacing_tolerance: float = DEFAULT_SPACING_TOLERANCE, as_stored: bool = False) -> SeriesRead:
+    """Read one discovered series into a volume of gray values (rescaled; float32, or int16 with
+    ``as_stored``).
 
     Parameters
     ----------
@@ -857,6 +880,10 @@ def read_series(ref: SeriesRef, max_voxels: int = DEFAULT_MAX_VOXELS, *,
         Largest accepted volume; checked from the headers before any pixel data is read.
     spacing_tolerance : float
         Largest accepted relative deviation of a slice step from the median step.
+    as_stored : bool
+        Hold the gray values as a record stores them: int16 while every rescaled value is an
+        integer in int16's range (a CT with an integer slope and intercept: half the bytes of
+        float32, the same values), else float32 (the frames read until one is not converted).
 
     Returns
     -------
@@ -895,9 +922,9 @@ def read_series(ref: SeriesRef, max_voxels: int = DEFAULT_MAX_VOXELS, *,
     order, origin, spacing, direction, details = _stack_geometry(
         ref, [g for _, _, g in frames], spacing_tolerance)
     slot = {(frames[n][0], frames[n][1]): k for k, n in enumerate(order)}
-    array = np.empty((len(frames), rows, columns), dtype=np.float32)
+    array = np.empty((len(frames), rows, columns), dtype=np.int16 if as_stored else np.float32)
     for file_index in dict.fromkeys(frames[n][0] for n in order):
-        _fill_frames(ref, file_index, array, slot)
+        array = _fill_frames(ref, file_index, array, slot)
     first_file = ref.files[frames[order[0]][0]].path
     try:
         header, subject = _header_facts(pydicom.dcmread(first_file, stop_before_pixels=True, force=True))

@@ -618,7 +618,8 @@ def _read(task: SeriesTask):
     from .dicom import SeriesRejected, read_series
 
     try:
-        return read_series(task.ref, **task.params.get("read", {}))
+        # as the record stores it (int16 for CT): no float32 volume through the analysis
+        return read_series(task.ref, **{"as_stored": True, **task.params.get("read", {})})
     except SeriesRejected as exc:
         raise StageFailed("read", exc.reason, detail=exc.detail) from None
     except MemoryError:

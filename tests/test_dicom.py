@@ -141,6 +141,22 @@ def test_values_beyond_int16_are_stored_unsigned(tmp_path, syntax):
     np.testing.assert_array_equal(read_series(only_series(tmp_path)).volume.array, gray)
 
 
+def test_read_as_stored_is_int16_while_the_values_allow_and_the_same_values_always(tmp_path):
+    integral = make_volume(seed=7)  # integers in the CT range, slope 1
+    write_ct_series(integral, tmp_path / "integral")
+    fractional = make_volume(seed=8).with_array(make_volume(seed=8).array + 0.5)
+    write_ct_series(fractional, tmp_path / "fractional", rescale=(0.5, -1024.0))
+    # integers until slice 6, whose values pass int16's range (unsigned storage, slope 1)
+    late = make_volume(seed=9).array + 1000.0
+    late[6:] += 40000.0
+    write_ct_series(make_volume(seed=9).with_array(late), tmp_path / "late", rescale=(1.0, 0.0))
+    for name, dtype in (("integral", np.int16), ("fractional", np.float32), ("late", np.float32)):
+        ref = only_series(tmp_path / name)
+        plain, stored = read_series(ref).volume.array, read_series(ref, as_stored=True).volume.array
+        assert plain.dtype == np.float32 and stored.dtype == dtype, name
+        np.testing.assert_array_equal(stored, plain)
+
+
 def test_spacing_comes_from_positions_not_slice_thickness(tmp_path):
     truth = make_volume(seed=4)
     write_ct_series(truth, tmp_path, study={"SliceThickness": "2.5", "SpacingBetweenSlices": "2.5"})
