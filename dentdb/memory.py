@@ -11,8 +11,10 @@ import functools
 import gc
 import resource
 import sys
+import time
 
-__all__ = ["freeze_long_lived_objects", "release_freed_memory", "reset_peak_memory", "status_mb", "peak_memory_mb"]
+__all__ = ["freeze_long_lived_objects", "measured", "release_freed_memory", "reset_peak_memory", "status_mb",
+           "peak_memory_mb"]
 
 
 @functools.lru_cache(maxsize=1)
@@ -85,3 +87,33 @@ def peak_memory_mb() -> float:
     # elsewhere: the peak since the process started (kB on Linux, bytes on macOS)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return round(peak / (1024.0 ** 2 if sys.platform == "darwin" else 1024.0), 1)
+
+
+class measured:
+    """``with measured(costs, "segment"):`` adds the block's wall time, CPU time and peak resident
+    memory (MB; the process's high-water mark, reset at the start where Linux allows it) to
+    ``costs["segment"]``, with the resident memory at its start (``start_memory_mb``, where Linux
+    tells it): the difference is what the stage itself added."""
+
+    def __init__(self, costs: dict, name: str):
+        self.costs, self.name = costs, name
+
+    def __enter__(self):
+        # what earlier stages freed is handed back first: it would count as this stage's
+        release_freed_memory()
+        reset_peak_memory()
+        self.start_mb = status_mb("VmRSS")
+        self.wall, self.cpu = time.perf_counter(), time.process_time()
+        return self
+
+    def __exit__(self, kind, exc, tb):
+        self.costs[self.name] = {"wall_s": round(time.perf_counter() - self.wall, 3),
+                                 "cpu_s": round(time.process_time() - self.cpu, 3),
+                                 "peak_memory_mb": peak_memory_mb()}
+        if self.start_mb is not None:
+            # Linux sums per-thread RSS counters lazily: a stage that frees memory can read a
+            # high-water mark a few pages below the resident memory its start read.
+            self.costs[self.name]["peak_memory_mb"] = max(self.costs[self.name]["peak_memory_mb"],
+                                                          self.start_mb)
+            self.costs[self.name]["start_memory_mb"] = self.start_mb
+        return False

@@ -37,7 +37,7 @@ import numpy as np
 from . import __version__
 from . import store as _store
 from .errors import first_line
-from .memory import freeze_long_lived_objects, peak_memory_mb, release_freed_memory, reset_peak_memory, status_mb
+from .memory import freeze_long_lived_objects, measured
 from .params import STAGES, json_safe
 
 __all__ = ["ingest", "ingest_series", "analyse_volume", "reanalyse_record", "check_params",
@@ -558,7 +558,7 @@ class Analysis:
         The catalogued fields the analysis produced (n_teeth, qc, qc_reasons, and an inferred
         specimen_kind with its source), for the record's metadata.
     costs : dict
-        Per stage wall time, CPU time and peak memory (:func:`_measured`).
+        Per stage wall time, CPU time and peak memory (:class:`dentdb.memory.measured`).
     """
 
     labels: np.ndarray
@@ -582,7 +582,7 @@ def ingest_series(task: SeriesTask) -> SeriesOutcome:
     warnings: list[str] = []
     try:
         costs: dict = {}
-        with _measured(costs, "read"):
+        with measured(costs, "read"):
             series = _read(task)
         meta, source, warnings = _describe(task, series)
         # of the volume as read (analysis may hold its values in another type afterwards)
@@ -693,7 +693,7 @@ def analyse_volume(volume, meta: dict, params: dict, compact_volume: bool = Fals
     teeth_params = dict(params.get("teeth") or {})
     if meta.get("tooth_types"):  # names the instances when the count matches
         teeth_params.setdefault("tooth_types", list(meta["tooth_types"]))
-    with _stage("segmentation"), _measured(costs, "segment"):
+    with _stage("segmentation"), measured(costs, "segment"):
         if compact_volume:  # segmentation reads int16 as it is: no float32 volume beside it
             volume.array = as_stored(volume.array)
         seg = segment_volume(volume, seg_params)
@@ -701,11 +701,11 @@ def analyse_volume(volume, meta: dict, params: dict, compact_volume: bool = Fals
     if seg.params.get("specimen_kind_inferred"):
         # catalogued as the kind; seg.params["specimen_kind_inferred"] says it was inferred, and why
         fields.update(specimen_kind=seg.params["specimen_kind"], specimen_kind_source="image")
-    with _stage("tooth separation"), _measured(costs, "teeth"):
+    with _stage("tooth separation"), measured(costs, "teeth"):
         instances, teeth, teeth_used = split_teeth(seg.labels, volume, teeth_params)
-    with _stage("meshing"), _measured(costs, "mesh"):
+    with _stage("meshing"), measured(costs, "mesh"):
         meshes, mesh_used = build_meshes(seg.labels, instances, volume, params.get("mesh"), as_stored=compact_meshes)
-    with _stage("quality checks"), _measured(costs, "qc"):
+    with _stage("quality checks"), measured(costs, "qc"):
         quality = check_segmentation(seg.labels, instances, teeth, volume,
                                      segmentation=seg.to_record(),
                                      specimen_kind=seg.params.get("specimen_kind"),
@@ -902,35 +902,5 @@ class _stage:
             return False
         reason = "out of memory" if isinstance(exc, MemoryError) else first_line(exc)
         raise StageFailed(self.name, reason) from None
-
-
-class _measured:
-    """``with _measured(costs, "segment"):`` adds the block's wall time, CPU time and peak resident
-    memory (MB; the process's high-water mark, reset at the start where Linux allows it) to
-    ``costs["segment"]``, with the resident memory at its start (``start_memory_mb``, where Linux
-    tells it): the difference is what the stage itself added."""
-
-    def __init__(self, costs: dict, name: str):
-        self.costs, self.name = costs, name
-
-    def __enter__(self):
-        # what earlier stages freed is handed back first: it would count as this stage's
-        release_freed_memory()
-        reset_peak_memory()
-        self.start_mb = status_mb("VmRSS")
-        self.wall, self.cpu = time.perf_counter(), time.process_time()
-        return self
-
-    def __exit__(self, kind, exc, tb):
-        self.costs[self.name] = {"wall_s": round(time.perf_counter() - self.wall, 3),
-                                 "cpu_s": round(time.process_time() - self.cpu, 3),
-                                 "peak_memory_mb": peak_memory_mb()}
-        if self.start_mb is not None:
-            # Linux sums per-thread RSS counters lazily: a stage that frees memory can read a
-            # high-water mark a few pages below the resident memory its start read.
-            self.costs[self.name]["peak_memory_mb"] = max(self.costs[self.name]["peak_memory_mb"],
-                                                          self.start_mb)
-            self.costs[self.name]["start_memory_mb"] = self.start_mb
-        return False
 
 

@@ -19,6 +19,7 @@ import h5py
 import numpy as np
 
 from .atomic import atomic_path
+from .memory import measured
 from .params import json_default
 from .volume import Volume
 
@@ -213,50 +214,58 @@ def write_record_file(path: Path, content: RecordContent) -> Path:
             if value is not None:
                 meta.attrs[key] = to_attr(value)
 
+        provenance = dict(content.provenance)
+        # a record that holds its stages' costs holds its writing's too: all of it but the
+        # provenance's own attributes (written after), the layout check and the fsync
+        costs = dict(provenance["costs"]) if isinstance(provenance.get("costs"), dict) else None
+        writing = measured(costs, "write") if costs is not None else contextlib.nullcontext()
+        with writing:
+            for name, array, level in (
+                ("volume", content.volume, 1),
+                ("labels", content.labels, 4),
+                ("instances", content.instances, 4),
+            ):
+                if array is None:
+                    continue
+                if tuple(array.shape) != shape:
+                    raise ValueError(f"record {content.record_id}: {name} has shape {array.shape}, "
+                                     f"the grid is {shape}")
+                dtype = (stored_volume_dtype(array) if name == "volume" else
+                         np.dtype(np.uint8 if name == "labels" else np.uint16))
+                _write_grid_dataset(f, name, array, dtype, level)
+
+            if content.segmentation is not None:
+                seg = f.create_group("segmentation")
+                for key, value in sorted(content.segmentation.items()):
+                    if key == "params":
+                        seg.attrs["params"] = dumps(value)
+                    elif value is not None:
+                        seg.attrs[key] = np.asarray(value) if isinstance(value, (list, tuple)) else value
+
+            meshes = f.create_group("meshes")
+            for name, mesh in sorted(content.meshes.items()):
+                vertices, faces = (mesh.vertices, mesh.faces) if hasattr(mesh, "vertices") else mesh
+                g = meshes.create_group(name)
+                g.create_dataset("vertices", data=np.asarray(vertices, dtype=np.float32),
+                                 compression="gzip", compression_opts=4, shuffle=True)
+                g.create_dataset("faces", data=np.asarray(faces, dtype=np.int32),
+                                 compression="gzip", compression_opts=4, shuffle=True)
+
+            teeth = f.create_group("teeth")
+            teeth.attrs["json"] = dumps(list(content.teeth))
+
+            lm = f.create_group("landmarks")
+            for name, xyz in sorted(content.landmarks.items()):
+                lm.attrs[name] = np.asarray(xyz, dtype=float).reshape(3)
+        if costs is not None:
+            provenance["costs"] = costs
+
         prov = f.create_group("provenance")
-        for key, value in sorted(content.provenance.items()):
+        for key, value in sorted(provenance.items()):
             if isinstance(value, (dict, list, tuple)):
                 prov.attrs[key] = dumps(value)
             elif value is not None:
                 prov.attrs[key] = value
-
-        for name, array, level in (
-            ("volume", content.volume, 1),
-            ("labels", content.labels, 4),
-            ("instances", content.instances, 4),
-        ):
-            if array is None:
-                continue
-            if tuple(array.shape) != shape:
-                raise ValueError(f"record {content.record_id}: {name} has shape {array.shape}, "
-                                 f"the grid is {shape}")
-            dtype = (stored_volume_dtype(array) if name == "volume" else
-                     np.dtype(np.uint8 if name == "labels" else np.uint16))
-            _write_grid_dataset(f, name, array, dtype, level)
-
-        if content.segmentation is not None:
-            seg = f.create_group("segmentation")
-            for key, value in sorted(content.segmentation.items()):
-                if key == "params":
-                    seg.attrs["params"] = dumps(value)
-                elif value is not None:
-                    seg.attrs[key] = np.asarray(value) if isinstance(value, (list, tuple)) else value
-
-        meshes = f.create_group("meshes")
-        for name, mesh in sorted(content.meshes.items()):
-            vertices, faces = (mesh.vertices, mesh.faces) if hasattr(mesh, "vertices") else mesh
-            g = meshes.create_group(name)
-            g.create_dataset("vertices", data=np.asarray(vertices, dtype=np.float32),
-                             compression="gzip", compression_opts=4, shuffle=True)
-            g.create_dataset("faces", data=np.asarray(faces, dtype=np.int32),
-                             compression="gzip", compression_opts=4, shuffle=True)
-
-        teeth = f.create_group("teeth")
-        teeth.attrs["json"] = dumps(list(content.teeth))
-
-        lm = f.create_group("landmarks")
-        for name, xyz in sorted(content.landmarks.items()):
-            lm.attrs[name] = np.asarray(xyz, dtype=float).reshape(3)
     return path
 
 

@@ -302,7 +302,7 @@ def test_segmented_ingest_stores_labels_meshes_and_parameters(tmp_path):
     assert rec.meta["qc"] == "pass", rec.meta.get("qc_reasons")
     assert len(rec.provenance["qc"]["teeth"]) == 2
     assert db.query('qc == "pass"')["record_id"].tolist() == [rec.record_id]
-    assert set(rec.provenance["costs"]) == {"read", "segment", "teeth", "mesh", "qc"}
+    assert set(rec.provenance["costs"]) == {"read", "segment", "teeth", "mesh", "qc", "write"}
     assert all(c["wall_s"] >= 0 and c["peak_memory_mb"] >= c["start_memory_mb"] > 0
                for c in rec.provenance["costs"].values())
 
