@@ -78,25 +78,12 @@ def _split_component(mask: np.ndarray, tissue: np.ndarray | None, spacing_kji: n
     core_peaks = _core_maxima(core, spacing_kji, CORE_H_SHARE * h_mm, sigma) if core.any() else None
     cores, n_cores = _label26(core)
     del core
-    sizes = bincount(cores, n_cores + 1)[1:]
-    dist = _smoothed_distance(mask, spacing_kji, sigma)
-    shallow = None
-    # uint16 like the instance map, whose ids bound the teeth of a scan
-    markers = np.zeros(mask.shape, np.uint16)
-    n = 0
-    for c in np.nonzero(sizes >= min_core_voxels)[0] + 1:
-        inside = cores == c
-        # the core's maxima as their labels, not one box-sized mask each; pulp chambers as masks
-        parts = list(np.unique(core_peaks[inside & (core_peaks > 0)]))
-        chambers = _pulp_chambers(pulp & inside, min_core_voxels)
-        if len(chambers) > max(1, len(parts)):
-            shallow = h_maxima(dist, 0.5 * h_mm) if shallow is None else shallow
-            if ndimage.label(shallow & inside)[1] >= len(chambers):
-                parts = chambers
-        for part in parts if len(parts) > 1 else [inside]:
-            n += 1
-            markers[part if isinstance(part, np.ndarray) else core_peaks == part] = n
-    del cores, core_peaks, shallow, pulp
+    # handed over: freed once the markers are made (the last core's masks with them)
+    handed_over = [cores, core_peaks, pulp]
+    del cores, core_peaks, pulp
+    markers, n, dist = _core_markers(handed_over, n_cores, mask, spacing_kji, sigma, h_mm, min_core_voxels)
+    if dist is None:  # made after the cores' masks are gone
+        dist = _smoothed_distance(mask, spacing_kji, sigma)
     if n <= 1:
         markers, n = _label26(h_maxima(dist, h_mm))
     if n <= 1:
@@ -106,6 +93,37 @@ def _split_component(mask: np.ndarray, tissue: np.ndarray | None, spacing_kji: n
     handed_over = [markers, dist]
     del markers, dist
     return watershed(handed_over.pop(), handed_over.pop(), mask), n
+
+
+def _core_markers(handed_over: list, n_cores: int, mask: np.ndarray, spacing_kji: np.ndarray, sigma: float,
+                  h_mm: float, min_core_voxels: float):
+    """Markers (uint16), their count and the tooth's smoothed distance map if it was needed, from the
+    dentine cores (:func:`_split_component`): each core of at least ``min_core_voxels`` one
+    marker, or one per maximum of its own distance map, or per pulp chamber. ``handed_over`` holds
+    the cores' map, the core maxima's map and the pulp mask, and is emptied (they are freed here).
+    The distance map is made only for a chamber test (else None: it is not held beside the cores'
+    masks)."""
+    pulp, core_peaks, cores = handed_over.pop(), handed_over.pop(), handed_over.pop()
+    sizes = bincount(cores, n_cores + 1)[1:]
+    dist = shallow = None
+    # uint16 like the instance map, whose ids bound the teeth of a scan
+    markers = np.zeros(cores.shape, np.uint16)
+    n = 0
+    for c in np.nonzero(sizes >= min_core_voxels)[0] + 1:
+        inside = cores == c
+        # the core's maxima as their labels, not one box-sized mask each; pulp chambers as masks
+        parts = list(np.unique(core_peaks[inside & (core_peaks > 0)]))
+        chambers = _pulp_chambers(pulp & inside, min_core_voxels)
+        if len(chambers) > max(1, len(parts)):
+            if shallow is None:
+                dist = _smoothed_distance(mask, spacing_kji, sigma)
+                shallow = h_maxima(dist, 0.5 * h_mm)
+            if ndimage.label(shallow & inside)[1] >= len(chambers):
+                parts = chambers
+        for part in parts if len(parts) > 1 else [inside]:
+            n += 1
+            markers[part if isinstance(part, np.ndarray) else core_peaks == part] = n
+    return markers, n, dist
 
 
 def _core_maxima(core: np.ndarray, spacing_kji: np.ndarray, h_mm: float, sigma: float) -> np.ndarray:
