@@ -791,9 +791,10 @@ def _decoder_problem(ref: SeriesRef) -> str | None:
 
 
 def _fill_frames(ref: SeriesRef, file_index: int, array: np.ndarray, slot: dict) -> np.ndarray:
-    """Decode one file frame by frame (one frame in memory) into its slots of ``array``; returns
-    the array, which an int16 one becomes float32 for (the frames so far converted) at the first
-    rescaled frame that is no integers in int16's range."""
+    """Decode one file frame by frame (one frame in memory) into its slots of ``array``.
+
+    Returns the array filled: an int16 one is replaced by a float32 copy (the frames so far
+    converted) at the first rescaled frame whose values are not all integers in int16's range."""
     info = ref.files[file_index]
     n_decoded = 0
     try:
@@ -809,7 +810,7 @@ def _fill_frames(ref: SeriesRef, file_index: int, array: np.ndarray, slot: dict)
             where = slot[(file_index, frame_index)]
             if array.dtype == np.int16:
                 values = pixels * geometry.slope + geometry.intercept  # one frame in float64
-                if (values.min() >= INT16.min and values.max() <= INT16.max
+                if (values.min() >= _INT16.min and values.max() <= _INT16.max
                         and np.array_equal(np.rint(values), values)):
                     array[where] = values
                     n_decoded += 1
@@ -828,7 +829,7 @@ def _fill_frames(ref: SeriesRef, file_index: int, array: np.ndarray, slot: dict)
     return array
 
 
-INT16 = np.iinfo(np.int16)
+_INT16 = np.iinfo(np.int16)
 
 
 def _int16_to_float32(array: np.ndarray) -> np.ndarray:

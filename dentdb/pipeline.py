@@ -902,5 +902,3 @@ class _stage:
             return False
         reason = "out of memory" if isinstance(exc, MemoryError) else first_line(exc)
         raise StageFailed(self.name, reason) from None
-
-
