@@ -1076,8 +1076,8 @@ def _name_pulp(
 
 def _refine_pulp(pulp, codes, y, dark, tooth, sigma_vox, ridge_voxels, diag, rounds: int = 2):
     """Pulp from the blurred-image model of :func:`_name_pulp` (crop arrays, ``y`` the gray values in
-    any type; returns the mask). The blurred pulp and the ridge filter are made slab by slab
-    (:func:`dentdb.arrays.slabs_with_halo`): one float32 crop, the deficit, is held whole."""
+    any type; returns the mask). The deficit, the blurred pulp and the ridge filter are made slab by
+    slab where they are read (:func:`dentdb.arrays.slabs_with_halo`): no float32 crop is held."""
     lo = ndimage.minimum_filter(codes, size=3)
     hi = ndimage.maximum_filter(codes, size=3)
     interior = lo == hi
@@ -1091,17 +1091,22 @@ def _refine_pulp(pulp, codes, y, dark, tooth, sigma_vox, ridge_voxels, diag, rou
     noise = 1.4826 * float(np.median(np.abs(_gray(y[dentine]) - table[L.DENTINE])))
     del lo, hi, interior, dentine
     background = codes.copy()
-    background[pulp | dark] = L.DENTINE
-    deficit = table[background]  # the scan without pulp, blurred in place below
-    del background
-    ndimage.gaussian_filter(deficit, sigma_vox, output=deficit)
-    for slab in slabs(deficit.shape):
-        deficit[slab] -= _gray(y[slab])  # how much darker the scan is than it would be without pulp
+    background[pulp | dark] = L.DENTINE  # the scan without pulp: tissue means, the pulp as dentine
+    blur_reach = int(4.0 * float(np.broadcast_to(sigma_vox, (3,))[0]) + 0.5)  # scipy's radius, truncate 4
+
+    def deficit(start, stop):
+        """How much darker the scan is than it would be without pulp (the background's means blurred,
+        less the scan) on the planes ``start:stop``, float32."""
+        first, last = max(0, start - blur_reach), min(background.shape[0], stop + blur_reach)
+        part = ndimage.gaussian_filter(table[background[first:last]], sigma_vox, truncate=4.0)
+        part = part[start - first : stop - first]
+        part -= _gray(y[start:stop])
+        return part
+
     # not within two voxels of the outside: the partial-volume skin of a root is dark too
     allowed = ~ndimage.binary_dilation(~ndimage.binary_fill_holes(tooth | pulp), iterations=2)
     allowed &= dark | (codes == L.DENTINE)
     seed = pulp  # the pulp found by topology (never changed in place: each round makes a new mask)
-    blur_reach = int(4.0 * float(np.broadcast_to(sigma_vox, (3,))[0]) + 0.5)  # scipy's radius, truncate 4
 
     def blurred(mask):
         """(slab, the mask Gaussian-blurred there, float32) slab by slab."""
@@ -1110,11 +1115,12 @@ def _refine_pulp(pulp, codes, y, dark, tooth, sigma_vox, ridge_voxels, diag, rou
 
     for _ in range(rounds):
         release_freed_memory()  # the last round's masks and propagation, before this one's
-        ratios = [deficit[slab][b >= 0.95] / b[b >= 0.95] for slab, b in blurred(pulp)]
+        ratios = [deficit(slab.start, slab.stop)[b >= 0.95] / b[b >= 0.95] for slab, b in blurred(pulp)
+                  if (b >= 0.95).any()]
         if sum(r.size for r in ratios) >= 20:
             contrast = float(np.median(np.concatenate(ratios)))
         else:  # no unblurred pulp voxel: least squares over the whole pulp neighbourhood
-            near = [(b[b > 0.05], deficit[slab][b > 0.05]) for slab, b in blurred(pulp)]
+            near = [(b[b > 0.05], deficit(slab.start, slab.stop)[b > 0.05]) for slab, b in blurred(pulp)]
             b_near, d_near = (np.concatenate(values) for values in zip(*near))
             contrast = float((b_near * d_near).sum() / (b_near**2).sum())
             del near, b_near, d_near
@@ -1125,14 +1131,15 @@ def _refine_pulp(pulp, codes, y, dark, tooth, sigma_vox, ridge_voxels, diag, rou
         # deficit over the contrast (dividing by a positive number keeps the order of floats)
         candidate = np.empty(pulp.shape, bool)
         for slab, reach, own in slabs_with_halo(pulp.shape, int(ridge_voxels) // 2):
-            peak = min_or_max_filter_in_place(np.where(allowed[reach], deficit[reach], np.float32(0)), ridge_voxels)
+            around = deficit(reach.start, reach.stop)
+            peak = min_or_max_filter_in_place(np.where(allowed[reach], around, np.float32(0)), ridge_voxels)
             peak = peak[own] / contrast
             # a ridge must stand clear of the noise to count as a canal; the tube level (float64,
             # costly) only where that holds
             here = allowed[slab] & (peak >= 4.0 * noise / contrast)
-            here[here] = deficit[slab][here] / contrast >= _tube_edge_level(peak[here])
+            here[here] = around[own][here] / contrast >= _tube_edge_level(peak[here])
             candidate[slab] = here
-        del peak, here
+        del around, peak, here
         grown = ndimage.binary_propagation(seed & candidate, mask=candidate)
         if not grown.any():
             break
