@@ -193,6 +193,7 @@ def h_maxima(image: np.ndarray, h: float) -> np.ndarray:
     maxima = np.zeros(image.shape, np.uint8)
     if h > np.ptp(image):
         return maxima
+    release_freed_memory()  # the caller's freed temporaries (a distance map's ITK images), before three float32 images
     mask_image = sitk.GetImageFromArray(image)
     del image
     image = sitk.GetArrayViewFromImage(mask_image)
