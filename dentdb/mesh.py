@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 from skimage.measure import marching_cubes
 
 from dentdb import labels as L
-from dentdb.arrays import bincount, bounding_box, slabs
+from dentdb.arrays import bincount, bounding_box, label, slabs
 from dentdb.memory import release_freed_memory
 from dentdb.params import stage_params
 from dentdb.volume import Volume
@@ -639,15 +639,6 @@ def _field_planes(bits: np.ndarray, width: int, band: list, sigma_field: float, 
         ndimage.gaussian_filter(out, sigma_field, output=out)
 
 
-def _runs(mask: np.ndarray) -> int:
-    """Number of runs of set voxels along the last axis of ``mask``, slab by slab."""
-    total = 0
-    for slab in slabs(mask.shape):
-        block = mask[slab]
-        total += int(np.count_nonzero(block[..., :1])) + int(np.count_nonzero(block[..., 1:] & ~block[..., :-1]))
-    return total
-
-
 def _surface(masks: list, offset_kji: np.ndarray, crop_labels, crop_array, means, sigma,
              volume: Volume, p: dict) -> trimesh.Trimesh | None:
     """Mesh of one mask given on a crop whose voxel [0,0,0] is ``offset_kji`` of the volume.
@@ -659,15 +650,9 @@ def _surface(masks: list, offset_kji: np.ndarray, crop_labels, crop_array, means
     mask = masks.pop()
     # debris (single partial-volume voxels, noise specks) would become hundreds of tiny shells
     min_voxels = float(p["min_component_mm3"]) / volume.voxel_volume
-    # uint16 while the pieces fit: half of scipy's int32 map, the same numbering. scipy gives a
-    # provisional label to each run of voxels along the last axis at most, and when those pass
-    # the type's range it labels again into an int32 copy beside the uint16 map (and compares
-    # the two): 8 bytes a voxel of the box, the bone's peak at 0.095 mm. Int32 from the start then
-    dtype = np.uint16 if _runs(mask) <= np.iinfo(np.uint16).max else np.int32
-    try:
-        pieces, n_pieces = ndimage.label(mask, output=dtype)
-    except RuntimeError:  # more than 65535 pieces
-        pieces, n_pieces = ndimage.label(mask)
+    # uint16 while the pieces fit, int32 from the start when they might not (scipy would label
+    # again into an int32 copy beside the uint16 map: the bone's peak at 0.095 mm)
+    pieces, n_pieces = label(mask)
     if n_pieces > 1:
         sizes = bincount(pieces, n_pieces + 1)
         keep = sizes >= max(min_voxels, float(p["keep_fraction"]) * sizes[1:].max())

@@ -363,19 +363,15 @@ def test_structures_meshed_largest_first_come_back_in_the_order_asked_for():
 
 
 def test_debris_labelled_in_either_type_gives_the_same_meshes(monkeypatch):
-    """The debris filter labels a mask as uint16 while scipy's provisional labels (one per run of
-    voxels along the last axis at most) fit, else as int32 (scipy would label again into an int32
-    copy): the runs are counted right, and the int32 labelling gives the same meshes."""
-    rng = np.random.default_rng(0)
-    specks = rng.random((7, 9, 11)) > 0.5
-    runs = sum(1 for k in range(7) for j in range(9) for i in range(11)
-               if specks[k, j, i] and (i == 0 or not specks[k, j, i - 1]))
-    assert mesh_module._runs(specks) == runs
+    """The debris filter labels a mask as uint16 while the pieces are sure to fit
+    (``dentdb.arrays.label``), else as int32: the int32 labelling gives the same meshes."""
+    from scipy import ndimage
+
     sp = make_specimen("bone_block", seed=21, spacing=(0.5, 0.5, 0.5))
     params = {"per_tooth": False}
     as_uint16, _ = build_meshes(sp.labels, None, sp.volume, params)
     with monkeypatch.context() as patch:
-        patch.setattr(mesh_module, "_runs", lambda mask: 1 << 20)  # as if there were too many runs
+        patch.setattr(mesh_module, "label", lambda mask: ndimage.label(mask))  # scipy's int32
         as_int32, _ = build_meshes(sp.labels, None, sp.volume, params)
     assert sorted(as_int32) == sorted(as_uint16) and len(as_uint16) == 4
     for name, mesh in as_uint16.items():
