@@ -117,14 +117,24 @@ def slabs(shape: tuple[int, ...]):
     return [slice(start, min(shape[0], start + step)) for start in range(0, shape[0], step)]
 
 
-def slabs_with_halo(shape: tuple[int, ...], halo: int):
-    """For each slab of :func:`slabs`: ``(slab, reach, own)``, ``reach`` the slab extended by ``halo``
-    planes on each side (within the array), ``own`` the slab's planes within ``reach``. A filter
-    that reads at most ``halo`` planes along the first axis, run on ``array[reach]``, gives at
-    ``[own]`` the values it gives the whole array there."""
-    for slab in slabs(shape):
-        start = max(0, slab.start - halo)
-        yield slab, slice(start, min(shape[0], slab.stop + halo)), slice(slab.start - start, slab.stop - start)
+def slabs_with_halo(shape: tuple[int, ...], halo: int, min_planes: int | None = None):
+    """``(slab, reach, own)`` for slabs of the first axis of an array of ``shape``: ``reach`` the slab
+    extended by ``halo`` planes on each side (within the array), ``own`` the slab's planes within
+    ``reach``. A filter that reads at most ``halo`` planes along the first axis, run on
+    ``array[reach]``, gives at ``[own]`` the values it gives the whole array there.
+
+    The slabs are those of :func:`slabs`, but at least ``min_planes`` planes thick (default
+    ``8 * halo``): the halo is filtered twice, once for each slab it borders, and thin slabs of a
+    wide volume (4 planes of a 0.15 mm jaw) would filter each plane several times over. At 8
+    halos a slab, the filter costs at most 25 % more than on the whole array; its temporaries
+    stay a fixed share of the volume (the halo, in voxels, grows with the planes' size).
+    """
+    step = slabs(shape)[0].stop if shape[0] else 1
+    step = max(step, 8 * halo if min_planes is None else min_planes, 1)
+    for start in range(0, shape[0], step):
+        slab = slice(start, min(shape[0], start + step))
+        first = max(0, start - halo)
+        yield slab, slice(first, min(shape[0], slab.stop + halo)), slice(start - first, slab.stop - first)
 
 
 def euclidean_distance(mask: np.ndarray, sampling) -> np.ndarray:

@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 from skimage.measure import marching_cubes
 
 from dentdb import labels as L
-from dentdb.arrays import bincount, bounding_box, label, slabs
+from dentdb.arrays import bincount, bounding_box, label, slabs, slabs_with_halo
 from dentdb.memory import release_freed_memory
 from dentdb.params import stage_params
 from dentdb.volume import Volume
@@ -63,17 +63,17 @@ STRUCTURE_CODES = {
 #: standard error stays below 0.1 % of the noise sigma while a volume-wide class costs 8 MB.
 CLASS_SAMPLE_VOXELS = 1 << 21
 def _slab_results(array: np.ndarray, halo: int, local):
-    """(slab, ``local(block)`` on that slab) for slabs of the first axis, ``block`` being the slab
-    with ``halo`` slices of its neighbours on either side (fewer at the array's ends).
+    """(slab, ``local(block)`` on that slab) for the slabs of :func:`dentdb.arrays.slabs_with_halo`,
+    ``block`` being the slab with ``halo`` slices of its neighbours on either side (fewer at the
+    array's ends).
 
     ``local`` must be a neighbourhood operation reaching at most ``halo`` voxels (a 3x3x3 filter:
     1; ``n`` iterations of a 3x3x3 erosion: ``n``) that treats the array's ends as its own
     border handling does: the slab's result is then that of the whole array, while each
     temporary is one slab's.
     """
-    for slab in slabs(array.shape):
-        lo, hi = max(0, slab.start - halo), min(len(array), slab.stop + halo)
-        yield slab, local(array[lo:hi])[slab.start - lo:slab.stop - lo]
+    for slab, reach, own in slabs_with_halo(array.shape, halo):
+        yield slab, local(array[reach])[own]
 
 
 def _voxels_by_slabs(mask: np.ndarray, halo: int = 0, local=None):

@@ -915,14 +915,14 @@ def _split_hard_tissue(
         part *= gap_weight
         part -= smooth
         elevation[slab] = part
-        below_pdl_bits.append(None if pdl_level is None else np.packbits(smooth < pdl_level, axis=-1))
+        below_pdl_bits.append((slab, None if pdl_level is None else np.packbits(smooth < pdl_level, axis=-1)))
     del smooth, part
     # handed over with no other reference: the watershed frees each once it has its own copy
     handed_over = [region, markers, elevation]
     del region, markers, elevation
     flood = watershed(handed_over.pop(), handed_over.pop(), handed_over.pop())
     changed = 0
-    for slab, bits in zip(slabs(flood.shape), below_pdl_bits):  # no box-sized temporaries
+    for slab, bits in below_pdl_bits:  # no box-sized temporaries
         flood_part, codes_part = flood[slab], sub_codes[slab]
         new = np.where(flood_part == 1, L.DENTINE, np.where(flood_part == 2, L.CORTICAL_BONE, codes_part))
         if bits is not None:
@@ -1130,7 +1130,9 @@ def _refine_pulp(pulp, codes, y, dark, tooth, sigma_vox, ridge_voxels, diag, rou
         # the pulp signal deficit / contrast, 0 where not allowed: its peak is the peak of the
         # deficit over the contrast (dividing by a positive number keeps the order of floats)
         candidate = np.empty(pulp.shape, bool)
-        for slab, reach, own in slabs_with_halo(pulp.shape, int(ridge_voxels) // 2):
+        # the deficit reaches the blur's planes beyond the ridge filter's: slabs sized for both
+        for slab, reach, own in slabs_with_halo(pulp.shape, int(ridge_voxels) // 2,
+                                                8 * (int(ridge_voxels) // 2 + blur_reach)):
             around = deficit(reach.start, reach.stop)
             peak = min_or_max_filter_in_place(np.where(allowed[reach], around, np.float32(0)), ridge_voxels)
             peak = peak[own] / contrast
