@@ -124,13 +124,13 @@ def slabs_with_halo(shape: tuple[int, ...], halo: int, min_planes: int | None = 
     ``array[reach]``, gives at ``[own]`` the values it gives the whole array there.
 
     The slabs are those of :func:`slabs`, but at least ``min_planes`` planes thick (default
-    ``8 * halo``): the halo is filtered twice, once for each slab it borders, and thin slabs of a
-    wide volume (4 planes of a 0.15 mm jaw) would filter each plane several times over. At 8
-    halos a slab, the filter costs at most 25 % more than on the whole array; its temporaries
+    ``4 * halo``): the halo is filtered twice, once for each slab it borders, and thin slabs of a
+    wide volume (4 planes of a 0.15 mm jaw) would filter each plane several times over. At 4
+    halos a slab, the filter costs at most 50 % more than on the whole array; its temporaries
     stay a fixed share of the volume (the halo, in voxels, grows with the planes' size).
     """
     step = slabs(shape)[0].stop if shape[0] else 1
-    step = max(step, 8 * halo if min_planes is None else min_planes, 1)
+    step = max(step, 4 * halo if min_planes is None else min_planes, 1)
     for start in range(0, shape[0], step):
         slab = slice(start, min(shape[0], start + step))
         first = max(0, start - halo)

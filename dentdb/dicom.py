@@ -815,7 +815,7 @@ def _fill_frames(ref: SeriesRef, file_index: int, array: np.ndarray, slot: dict)
                     array[where] = values
                     n_decoded += 1
                     continue
-                array = _int16_to_float32(array)
+                array = array.astype(np.float32)  # cast element by element: no float64 temporary
             out = array[where]
             np.multiply(pixels, geometry.slope, out=out, casting="unsafe")
             out += geometry.intercept
@@ -830,13 +830,6 @@ def _fill_frames(ref: SeriesRef, file_index: int, array: np.ndarray, slot: dict)
 
 
 _INT16 = np.iinfo(np.int16)
-
-
-def _int16_to_float32(array: np.ndarray) -> np.ndarray:
-    converted = np.empty(array.shape, np.float32)
-    for k0 in range(0, len(array), 16):  # a few slices at a time: no float64 temporaries
-        converted[k0:k0 + 16] = array[k0:k0 + 16]
-    return converted
 
 
 @dataclass

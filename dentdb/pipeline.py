@@ -860,18 +860,12 @@ def input_hash(volume) -> str:
 
 
 def as_stored(array: np.ndarray) -> np.ndarray:
-    """The gray values in the type a record stores them in (:func:`dentdb.record.stored_volume_dtype`),
-    converted slab by slab (the array itself when it has that type already)."""
-    from .arrays import slabs
+    """The gray values in the type a record stores them in (:func:`dentdb.record.stored_volume_dtype`):
+    the array itself when it has that type already (numpy casts element by element: the copy is
+    the only new array)."""
     from .record import stored_volume_dtype
 
-    dtype = stored_volume_dtype(array)
-    if dtype == array.dtype:
-        return array
-    stored = np.empty(array.shape, dtype)
-    for slab in slabs(array.shape):
-        stored[slab] = array[slab]
-    return stored
+    return array.astype(stored_volume_dtype(array), copy=False)
 
 
 def _series_meta(series, record_id: str) -> dict:

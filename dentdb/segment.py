@@ -1132,7 +1132,7 @@ def _refine_pulp(pulp, codes, y, dark, tooth, sigma_vox, ridge_voxels, diag, rou
         candidate = np.empty(pulp.shape, bool)
         # the deficit reaches the blur's planes beyond the ridge filter's: slabs sized for both
         for slab, reach, own in slabs_with_halo(pulp.shape, int(ridge_voxels) // 2,
-                                                8 * (int(ridge_voxels) // 2 + blur_reach)):
+                                                4 * (int(ridge_voxels) // 2 + blur_reach)):
             around = deficit(reach.start, reach.stop)
             peak = min_or_max_filter_in_place(np.where(allowed[reach], around, np.float32(0)), ridge_voxels)
             peak = peak[own] / contrast

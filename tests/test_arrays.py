@@ -122,7 +122,7 @@ def test_min_or_max_filter_in_place_is_scipys(size, minimum):
 
 @pytest.mark.parametrize("halo, min_planes", [(0, None), (1, None), (3, None), (2, 30), (5, 1)])
 def test_slabs_with_halo_tile_the_array_and_filters_give_the_whole_arrays_values(monkeypatch, halo, min_planes):
-    """Slabs cover the first axis once, in order, at least ``min_planes`` (default 8 halos) thick
+    """Slabs cover the first axis once, in order, at least ``min_planes`` (default 4 halos) thick
     but the last; a Gaussian reaching ``halo`` planes gives on each slab's own planes the whole
     array's values, bit for bit."""
     monkeypatch.setattr(arrays, "_SLAB_VOXELS", 2 * 12 * 11)  # 2 planes a slab by voxel count
@@ -131,7 +131,7 @@ def test_slabs_with_halo_tile_the_array_and_filters_give_the_whole_arrays_values
     pieces = list(arrays.slabs_with_halo(values.shape, halo, min_planes))
     starts = [slab.start for slab, _, _ in pieces]
     assert starts[0] == 0 and [s.stop for s, _, _ in pieces][:-1] == starts[1:] and pieces[-1][0].stop == 97
-    thickness = max(2, 8 * halo if min_planes is None else min_planes)
+    thickness = max(2, 4 * halo if min_planes is None else min_planes)
     assert all(s.stop - s.start == thickness for s, _, _ in pieces[:-1])
     for slab, reach, own in pieces:
         assert reach.start == max(0, slab.start - halo) and reach.stop == min(97, slab.stop + halo)
