@@ -69,6 +69,9 @@ CLASS_SETS = {
 
 #: A mixture class with fewer voxels than this share is no tissue (e.g. the blurred edge of metal).
 EDGE_CLASS_SHARE = 5e-4
+#: A dentine class with fewer voxels than this share of the cortical class's is partial-volume
+#: voxels between root and enamel, not the roots (jaw 1052000: 0.6 %; real roots hold far more).
+SPURIOUS_ROOT_CLASS_SHARE = 0.05
 
 #: Specimen kinds whose scan is mostly teeth (and their bone): enamel is one of the big classes.
 DENTAL_KINDS = ("teeth_on_wax", "bone_block", "jaw")
@@ -1154,6 +1157,18 @@ def _refine_pulp(pulp, codes, y, dark, tooth, sigma_vox, ridge_voxels, diag, rou
 # --------------------------------------------------------------------------------------------------
 
 
+def _root_class(names: list[str], counts) -> int:
+    """Index of the mixture class that holds the roots (its mean is their gray level): the dentine
+    class, unless there is none or it holds fewer than :data:`SPURIOUS_ROOT_CLASS_SHARE` of the
+    cortical class's voxels (a narrow class of partial-volume voxels between the roots' and the
+    enamel's gray values, the roots in the cortical class); then the cortical class."""
+    cortical = names.index("cortical_bone")
+    if "dentine" not in names:
+        return cortical
+    dentine = names.index("dentine")
+    return cortical if counts[dentine] < SPURIOUS_ROOT_CLASS_SHARE * counts[cortical] else dentine
+
+
 def labels_from_classes(
     classes: np.ndarray,
     y: np.ndarray,
@@ -1183,19 +1198,23 @@ def labels_from_classes(
 
     Returns
     -------
-    codes (uint8, same shape), class_codes (uint8 per class), and diagnostics (``pulp_voxels``,
+    codes (uint8, same shape), class_codes (uint8 per class), and diagnostics (``root_class``,
+    the class whose mean set the PDL level (:func:`_root_class`), ``pulp_voxels``,
     ``psf_sigma_mm_used``, the pulp contrast and noise).
     """
     p = dict(DEFAULT_PARAMS, **(params or {}))
     class_codes = np.array([L.CODES.get(n, L.SOFT_TISSUE) for n in names], np.uint8)
     codes = class_codes[classes]
+    counts = bincount(classes, len(names))
     del classes  # a caller that hands over its only reference has it freed here
+    diag = {}
     if "cortical_bone" in names and ("dentine" in names or "enamel" in names):
         # context, not gray value, tells root from socket: their means can coincide, and then the
         # fit spends the cortical class on partial-volume voxels (a narrow spurious class) or the
         # cortical class holds both (no dentine class)
         dark = names.index("trabecular_bone") if "trabecular_bone" in names else 0
-        root = names.index("dentine") if "dentine" in names else names.index("cortical_bone")
+        root = _root_class(names, counts)
+        diag["root_class"] = names[root]
         _split_hard_tissue(codes, y, spacing_kji, pdl_level=0.5 * (means[root] + means[dark]))
         # the PDL: the dark rim between a root and its socket falls in the trabecular class
         codes[ndimage.binary_dilation(codes == L.DENTINE) & (codes == L.TRABECULAR_BONE)] = L.SOFT_TISSUE
@@ -1205,8 +1224,9 @@ def labels_from_classes(
     elif sigma is not None:
         sigma = float(sigma)
     release_freed_memory()  # what the watershed and the edge measurement freed, before the pulp's crops
-    n_pulp, diag = _name_pulp(codes, y, int(p["pulp_closing_voxels"]), sigma, spacing_kji, int(p["pulp_ridge_voxels"]))
-    diag.update({"pulp_voxels": n_pulp, "psf_sigma_mm_used": sigma})
+    n_pulp, pulp_diag = _name_pulp(codes, y, int(p["pulp_closing_voxels"]), sigma, spacing_kji,
+                                   int(p["pulp_ridge_voxels"]))
+    diag.update(pulp_diag, pulp_voxels=n_pulp, psf_sigma_mm_used=sigma)
     return codes, class_codes, diag
 
 

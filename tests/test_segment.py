@@ -210,3 +210,22 @@ def test_dental_stone_cast():
     assert [L.NAMES[c] for c in seg.class_codes] == ["background", "stone"]  # no metal search
     stone = dice(seg.labels == L.STONE, sp.labels == L.STONE)
     assert stone >= 0.995, stone  # measured 0.998
+
+
+def test_root_class_is_the_cortical_class_when_the_dentine_class_is_a_sliver():
+    """The PDL level is half-way from the roots' gray level to the marrow's: taken from the class
+    holding the roots. A "dentine" class of partial-volume voxels (0.6 % of the cortical class in a
+    randomised jaw whose roots fell in the cortical class) would put it 480 gray values too high
+    and half the root surface would become PDL."""
+    from dentdb.segment import SPURIOUS_ROOT_CLASS_SHARE, _root_class
+
+    names = ["background", "soft_tissue", "trabecular_bone", "cortical_bone", "dentine", "enamel"]
+    cortical, dentine = names.index("cortical_bone"), names.index("dentine")
+    counts = np.array([745, 53, 113, 1000, 0, 13])
+    counts[dentine] = 6  # the jaw's sliver
+    assert _root_class(names, counts) == cortical
+    counts[dentine] = int(SPURIOUS_ROOT_CLASS_SHARE * 1000) + 1
+    assert _root_class(names, counts) == dentine
+    counts[dentine] = 2600  # a bone block: the roots hold more voxels than the socket walls
+    assert _root_class(names, counts) == dentine
+    assert _root_class([n for n in names if n != "dentine"], np.delete(counts, dentine)) == cortical
