@@ -72,6 +72,11 @@ EDGE_CLASS_SHARE = 5e-4
 #: A dentine class with fewer voxels than this share of the cortical class's is partial-volume
 #: voxels between root and enamel, not the roots (jaw 1052000: 0.6 %; real roots hold far more).
 SPURIOUS_ROOT_CLASS_SHARE = 0.05
+#: Voxels above a metal candidate's threshold that enclose darker voxels amounting to this share of
+#: their own are a tooth round its pulp (pulps are 2-10 % of a tooth), not metal: a filling, crown
+#: or post is solid and sits on or in a tooth. A small bright tooth on wax passes the histogram's
+#: outlier test as metal would.
+METAL_MAX_ENCLOSED_SHARE = 0.005
 
 #: Specimen kinds whose scan is mostly teeth (and their bone): enamel is one of the big classes.
 DENTAL_KINDS = ("teeth_on_wax", "bone_block", "jaw")
@@ -390,13 +395,16 @@ def _checked_kind(kind: str) -> str:
     return kind
 
 
-def _select_mixture(centres, counts, p: dict, air_level=None) -> tuple[dict, list[str], dict]:
+def _select_mixture(centres, counts, p: dict, air_level=None, enclosed_share=None) -> tuple[dict, list[str], dict]:
     """Fit the mixture with the class set implied by ``p``; returns (fit, names, diagnostics).
 
     With ``air_level`` (gray value of the field-of-view border) and a specimen kind, a fit that
     spends a second class on air (cupping, an uneven air level) is refitted with one more class, up
     to ``extra_air_classes`` times, and the classes at air level are all named background: naming
-    by rank alone would shift every tissue name by one.
+    by rank alone would shift every tissue name by one. ``enclosed_share(level)`` (the scan's
+    darker voxels enclosed by those above ``level``, as a share of the latter) lets a metal
+    candidate of a dental specimen that holds a pulp be told for the tooth it is
+    (:data:`METAL_MAX_ENCLOSED_SHARE`).
     """
     diag: dict = {}
     # a handful of extreme voxels (saturated detector pixels, streak peaks) would take a class of
@@ -467,6 +475,16 @@ def _select_mixture(centres, counts, p: dict, air_level=None) -> tuple[dict, lis
     # with fewer than three tissues there is no gap pattern to call an outlier against
     metal = p["metal"] is True or (p["metal"] == "auto" and len(names) >= 3)
     found = _found_metal(fitted(len(names), counts), fitted(len(names) + 1, counts), p, diag) if metal else None
+    if (found is not None and p["metal"] == "auto" and p["specimen_kind"] in DENTAL_KINDS
+            and enclosed_share is not None):
+        diag["metal_enclosed_share"] = share = float(enclosed_share(found))
+        if share >= METAL_MAX_ENCLOSED_SHARE:
+            # the "metal" holds a pulp: it is the tooth, brighter than the wax by more than the
+            # tissues below it differ (no tooth tissue was left under the threshold)
+            found = None
+            diag.update(metal_found=False, metal_rejected="encloses darker voxels: a tooth round its pulp")
+            for key in ("metal_source", "metal_threshold"):
+                diag.pop(key, None)
     used = counts if found is None else np.where(centres < found, counts, 0.0)
     tissue_fit, tissue_names = with_air_classes(names, used)
     for _ in range(3 if found is not None else 0):
@@ -1380,7 +1398,7 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
         p["specimen_kind"] = None if inferred is None else inferred.kind
         # how the kind was chosen shapes every label: recorded with the evidence
         p["specimen_kind_inferred"] = None if inferred is None else {"kind": inferred.kind, **inferred.evidence}
-    fit, names, diag = _select_mixture(centres, counts, p, _air_level(y))
+    fit, names, diag = _select_mixture(centres, counts, p, _air_level(y), lambda level: _enclosed_share(y, level))
     means, variances, weights = fit["means"], fit["variances"], fit["weights"]
     if p["regularization"] == "mrf":
         cls, (means, variances, weights) = _potts_labels(bin_pad, (means, variances, weights), centres, width, p, diag)
@@ -1470,6 +1488,20 @@ def _coarse(volume) -> tuple[np.ndarray, np.ndarray]:
         blocks = cut.reshape(rows.stop - rows.start, step[0], shape[1], step[1], shape[2], step[2])
         coarse[rows] = blocks.mean(axis=(1, 3, 5))
     return coarse, spacing * step
+
+
+def _enclosed_share(y: np.ndarray, level: float) -> float:
+    """Voxels at or below ``level`` enclosed by those above it (face neighbours: what filling the
+    holes of the bright mask adds), as a share of the bright voxels; on the bright voxels' box."""
+    bright = np.zeros(y.shape, bool)
+    for slab in slabs(y.shape):
+        bright[slab] = _gray(y[slab]) > level
+    box = bounding_box(bright)
+    if box is None:
+        return 0.0
+    bright = bright[box]
+    n_bright = int(np.count_nonzero(bright))
+    return (int(np.count_nonzero(ndimage.binary_fill_holes(bright))) - n_bright) / n_bright
 
 
 def _air_level(y: np.ndarray) -> float:

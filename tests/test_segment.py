@@ -229,3 +229,21 @@ def test_root_class_is_the_cortical_class_when_the_dentine_class_is_a_sliver():
     counts[dentine] = 2600  # a bone block: the roots hold more voxels than the socket walls
     assert _root_class(names, counts) == dentine
     assert _root_class([n for n in names if n != "dentine"], np.delete(counts, dentine)) == cortical
+
+
+def test_enclosed_share_counts_what_bright_voxels_enclose():
+    """A bright shell round a dark core encloses the core; a solid ball and a cup open to the
+    outside enclose nothing (a filling, a crown open at its margin)."""
+    from dentdb.segment import _enclosed_share
+
+    k, j, i = np.mgrid[:30, :30, :30] - 14.5
+    r = np.sqrt(k**2 + j**2 + i**2)
+    shell = np.where(r < 10, 100, 0).astype(np.int16)
+    shell[r < 5] = 20  # the pulp
+    share = _enclosed_share(shell, 50.0)
+    assert share == pytest.approx(np.count_nonzero(r < 5) / np.count_nonzero((r < 10) & (r >= 5)))
+    assert _enclosed_share(np.where(r < 10, 100, 0).astype(np.float32), 50.0) == 0.0
+    cup = shell.copy()
+    cup[15:, 12:18, 12:18] = 20  # the core opened to the outside on one side
+    assert _enclosed_share(cup, 50.0) == 0.0
+    assert _enclosed_share(shell, 500.0) == 0.0  # nothing above the level

@@ -171,3 +171,21 @@ def test_jaw_whose_dentine_is_as_dense_as_its_cortical_bone():
     assert got["enamel"] >= 0.94 and got["dentine"] >= 0.94 and got["pulp"] >= 0.9 and got["bone"] >= 0.97, got
     _, teeth, _ = split_teeth(seg.labels, sp.volume)
     assert len(teeth) == 14
+
+
+def test_small_bright_tooth_on_wax_is_no_metal():
+    """A premolar over wax whose dentine and enamel stand 1.9 noise SDs apart, the tooth 3 % of the
+    voxels (the population bench's seed 1080009): the tooth passed the histogram's metal test (a
+    step 3 times any other) and was labelled metal, the wax "dentine" and "enamel" (Dice 0.000).
+    Its bright voxels enclose the pulp, which no filling or crown does."""
+    options = dict(gain=0.49256, offset=-467.2, gray_dtype="int16", noise_sigma=129.8, cupping=0.1059,
+                   spacing=(0.2874, 0.2874, 0.3900), metal=False, fov_cut=0.0,
+                   tooth_types=("mandibular_premolar",))
+    sp = make_specimen("teeth_on_wax", seed=1080009, **options)
+    seg = segment_volume(sp.volume)
+    diag = seg.params["diagnostics"]
+    assert diag["metal_rejected"] and diag["metal_enclosed_share"] >= 0.005 and not diag["metal_found"]
+    assert not (seg.labels == L.METAL).any()
+    got = scores(seg.labels, sp.labels)
+    # measured: enamel 0.968, dentine 0.974, pulp 0.929
+    assert got["enamel"] >= 0.95 and got["dentine"] >= 0.95 and got["pulp"] >= 0.90, got
