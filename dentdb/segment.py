@@ -75,7 +75,7 @@ SPURIOUS_ROOT_CLASS_SHARE = 0.05
 #: Voxels above a metal candidate's threshold that enclose darker voxels amounting to this share of
 #: their own are a tooth round its pulp (pulps are 2-10 % of a tooth), not metal: a filling, crown
 #: or post is solid and sits on or in a tooth. A small bright tooth on wax passes the histogram's
-#: outlier test as metal would.
+#: outlier test as metal would (teeth on wax only).
 METAL_MAX_ENCLOSED_SHARE = 0.005
 
 #: Specimen kinds whose scan is mostly teeth (and their bone): enamel is one of the big classes.
@@ -403,7 +403,7 @@ def _select_mixture(centres, counts, p: dict, air_level=None, enclosed_share=Non
     to ``extra_air_classes`` times, and the classes at air level are all named background: naming
     by rank alone would shift every tissue name by one. ``enclosed_share(level)`` (the scan's
     darker voxels enclosed by those above ``level``, as a share of the latter) lets a metal
-    candidate of a dental specimen that holds a pulp be told for the tooth it is
+    candidate of teeth on wax that holds a pulp be told for the tooth it is
     (:data:`METAL_MAX_ENCLOSED_SHARE`).
     """
     diag: dict = {}
@@ -475,8 +475,9 @@ def _select_mixture(centres, counts, p: dict, air_level=None, enclosed_share=Non
     # with fewer than three tissues there is no gap pattern to call an outlier against
     metal = p["metal"] is True or (p["metal"] == "auto" and len(names) >= 3)
     found = _found_metal(fitted(len(names), counts), fitted(len(names) + 1, counts), p, diag) if metal else None
-    if (found is not None and p["metal"] == "auto" and p["specimen_kind"] in DENTAL_KINDS
-            and enclosed_share is not None):
+    # only on wax: with bone or gingiva round the teeth, a threshold that took the enamel with a
+    # crown's metal encloses the dentine too (a gold-crowned jaw: 4 %)
+    if found is not None and p["metal"] == "auto" and p["specimen_kind"] == "teeth_on_wax" and enclosed_share:
         diag["metal_enclosed_share"] = share = float(enclosed_share(found))
         if share >= METAL_MAX_ENCLOSED_SHARE:
             # the "metal" holds a pulp: it is the tooth, brighter than the wax by more than the
