@@ -37,7 +37,7 @@ range) count for neither side of the enamel score. A truth tooth counts when at 
 lies in the field of view.
 
     .venv/bin/python scripts/bench/bench_segment_population.py [--n 30] [--spacing 0.2 0.4] [--jobs 2]
-        [--kinds jaw] [--seed-base 1080000] [--start 0] [--calibrated] [--json rows.json]
+        [--kinds jaw] [--seed-base 1100000] [--start 0] [--calibrated] [--json rows.json]
 """
 from __future__ import annotations
 
@@ -55,7 +55,7 @@ from dentdb.segment import dice, segment_volume
 from dentdb.teeth import split_teeth
 
 KINDS = ("teeth_on_wax", "bone_block", "jaw")
-BENCH_SEED_BASE = 1_080_000
+BENCH_SEED_BASE = 1_100_000
 CLASSES = {"enamel": (L.ENAMEL,), "dentine": (L.DENTINE,), "pulp": (L.PULP,), "bone": L.BONE_CLASSES}
 #: Goals of issue 11: median and minimum Dice per class.
 MEDIAN_GOAL = {"enamel": 0.97, "dentine": 0.97, "pulp": 0.92, "bone": 0.95}
