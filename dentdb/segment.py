@@ -1224,10 +1224,11 @@ def labels_from_classes(
     p = dict(DEFAULT_PARAMS, **(params or {}))
     class_codes = np.array([L.CODES.get(n, L.SOFT_TISSUE) for n in names], np.uint8)
     codes = class_codes[classes]
-    counts = bincount(classes, len(names))
+    split_by_context = "cortical_bone" in names and ("dentine" in names or "enamel" in names)
+    counts = bincount(classes, len(names)) if split_by_context else None
     del classes  # a caller that hands over its only reference has it freed here
     diag = {}
-    if "cortical_bone" in names and ("dentine" in names or "enamel" in names):
+    if split_by_context:
         # context, not gray value, tells root from socket: their means can coincide, and then the
         # fit spends the cortical class on partial-volume voxels (a narrow spurious class) or the
         # cortical class holds both (no dentine class)
