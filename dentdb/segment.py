@@ -594,6 +594,7 @@ def _with_metal_class(tissue_fit: dict, centres, counts, below) -> dict:
         "weights": np.append(tissue_fit["weights"] * (1.0 - share), share),
         "log_likelihood": float(ll),
         "bic": -2.0 * ll + n_free * np.log(n_tissue + n_metal),
+        "floors": np.append(np.full(k - 1, -np.inf), centres[~below].min()),
     }
 
 
@@ -625,9 +626,17 @@ def _parity_colour(flat_index: np.ndarray, shape) -> np.ndarray:
     return ((k & 1) * 4 + (j & 1) * 2 + (i & 1)).astype(np.uint8)
 
 
-def _cost_table(centres, means, variances, weights) -> np.ndarray:
-    """Data cost ``-log(w_c N(y; mu_c, var_c))`` per class and histogram bin, float32."""
-    return (-_log_gauss(centres, means, variances, weights)).astype(np.float32)
+def _cost_table(centres, means, variances, weights, floors=None) -> np.ndarray:
+    """Data cost ``-log(w_c N(y; mu_c, var_c))`` per class and histogram bin, float32.
+
+    ``floors`` (per class, optional): gray value below which a class cannot hold a voxel (cost
+    infinite). The metal class is the voxels above its threshold: its broad Gaussian would
+    otherwise take the partial-volume skin of enamel, many of the narrow tissue classes' SDs from
+    either side."""
+    cost = (-_log_gauss(centres, means, variances, weights)).astype(np.float32)
+    if floors is not None:
+        cost[np.asarray(centres)[None, :] < np.asarray(floors, float)[:, None]] = np.inf
+    return cost
 
 
 def _weighted_class_counts(
@@ -1261,15 +1270,15 @@ def _bin_index(y: np.ndarray, lo: float, width: float, n_bins: int) -> np.ndarra
     return out
 
 
-def _potts_labels(bin_pad: np.ndarray, mixture, centres, width: float, p: dict, diag: dict):
+def _potts_labels(bin_pad: np.ndarray, mixture, centres, width: float, p: dict, diag: dict, floors=None):
     """HMRF-EM: ICM labels under the Potts prior alternated with re-estimation of the mixture.
 
-    ``bin_pad`` is :func:`_bin_index`'s padded map. Returns the labels (uint8, class indices, not
-    padded) and the final (means, variances, weights).
+    ``bin_pad`` is :func:`_bin_index`'s padded map; ``floors`` as in :func:`_cost_table`. Returns
+    the labels (uint8, class indices, not padded) and the final (means, variances, weights).
     """
     means, variances, weights = mixture
     n_classes = len(means)
-    cost = _cost_table(centres, means, variances, weights)
+    cost = _cost_table(centres, means, variances, weights, floors)
     beta = float(p["beta"])
     inner = (slice(1, -1),) * 3
     inner_bins = bin_pad[inner]
@@ -1316,7 +1325,7 @@ def _potts_labels(bin_pad: np.ndarray, mixture, centres, width: float, p: dict, 
             diag["hmrf_em_stopped"] = "class order changed"
             break
         means, variances, weights = new_means, new_variances, new_weights
-        cost = _cost_table(centres, means, variances, weights)
+        cost = _cost_table(centres, means, variances, weights, floors)
     diag["icm_sweeps"] = sweeps_done
     diag["mrf_candidates_last"] = int(candidates.size)
     return np.ascontiguousarray(label_pad[inner]), (means, variances, weights)
@@ -1403,9 +1412,11 @@ def segment_volume(volume: Volume, params: dict | None = None) -> Segmentation:
     fit, names, diag = _select_mixture(centres, counts, p, _air_level(y), lambda level: _enclosed_share(y, level))
     means, variances, weights = fit["means"], fit["variances"], fit["weights"]
     if p["regularization"] == "mrf":
-        cls, (means, variances, weights) = _potts_labels(bin_pad, (means, variances, weights), centres, width, p, diag)
+        cls, (means, variances, weights) = _potts_labels(bin_pad, (means, variances, weights), centres, width, p, diag,
+                                                         fit.get("floors"))
     else:
-        cls = np.argmin(_cost_table(centres, means, variances, weights), axis=0).astype(np.uint8)[bin_idx]
+        cost = _cost_table(centres, means, variances, weights, fit.get("floors"))
+        cls = np.argmin(cost, axis=0).astype(np.uint8)[bin_idx]
     del bin_pad, bin_idx
     if p["partial_volume"]:
         _partial_volume_boundaries(cls, y, means, variances, p, diag)

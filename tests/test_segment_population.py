@@ -189,3 +189,25 @@ def test_small_bright_tooth_on_wax_is_no_metal():
     got = scores(seg.labels, sp.labels)
     # measured: enamel 0.968, dentine 0.974, pulp 0.929
     assert got["enamel"] >= 0.95 and got["dentine"] >= 0.95 and got["pulp"] >= 0.90, got
+
+
+def test_titanium_post_does_not_take_the_enamel_skin():
+    """A canine over wax with a titanium post (the population bench's seed 1090004): the metal
+    class's Gaussian, broad with the post's streaks, was cheaper than either narrow tissue class
+    for the enamel's partial-volume skin against the wax, and the boundary rule carried that skin
+    on: 5,820 enamel voxels 3-7 mm from the post labelled metal (enamel Dice 0.715, QC passed). The
+    metal class holds only voxels above its threshold."""
+    options = dict(gain=0.32151, offset=-1426.04, gray_dtype="int16", noise_sigma=24.66, cupping=0.0361,
+                   spacing=(0.21357, 0.21357, 0.29001), metal="titanium_post", fov_cut=0.1448,
+                   tooth_types=("maxillary_canine",))
+    sp = make_specimen("teeth_on_wax", seed=1090004, **options)
+    seg = segment_volume(sp.volume)
+    diag = seg.params["diagnostics"]
+    assert diag["metal_found"]
+    metal = seg.labels == L.METAL
+    assert not (metal & (sp.labels == L.ENAMEL)).any()
+    # measured: 557 voxels labelled metal for 586 true, 39 of them outside the post (Dice 0.906)
+    assert dice(metal, sp.labels == L.METAL) >= 0.85
+    got = scores(seg.labels, sp.labels)
+    # measured: enamel 0.988, dentine 0.986, pulp 0.970 (before: 0.715, 0.935, 0.791)
+    assert got["enamel"] >= 0.97 and got["dentine"] >= 0.97 and got["pulp"] >= 0.93, got
