@@ -20,9 +20,11 @@ The energy ``sum_j rho((I_j - R_j) / noise_level) + prior_weight / 2 |w|^2 + 1/2
 (distance_sd D))^2`` (Gaussian priors on the coefficients and on the depth Z of the reference point
 about the told distance D; rho the Geman-McClure loss, which stops counting residuals far beyond
 its scale: specular highlights and fillings are outliers) is minimised by Levenberg-Marquardt with
-iteratively reweighted residuals and finite-difference Jacobians over the few
-parameters, coarse to fine (blurred image and strided grid with the leading modes first, the depth
-held at D on the coarsest level).
+iteratively reweighted residuals, coarse to fine (blurred image and strided grid with the leading modes first, the depth
+held at D on the coarsest level). A grid point's residual depends on the coefficients only
+through its height and slopes, which are linear in them: three pointwise differences and the chain
+rule give all the coefficients' Jacobian columns (the pose's and albedo's by forward differences),
+so the cost hardly grows with the number of modes.
 
 Before that, the pose: the prior's mean is rendered under the same camera at the working distance,
 and the image is registered to it by a 2D rigid transform maximising Mattes mutual information
@@ -65,8 +67,11 @@ PRIOR_TYPES = {"aaa": ("2dpca", "2d2pca"), "dd": ("pca",)}
 # Coarse-to-fine levels: (Gaussian blur of the image in pixels, grid stride, modes used or None = all,
 # Levenberg-Marquardt iterations).
 DEFAULT_LEVELS = ((2.0, 3, 4, 15), (1.0, 2, None, 12), (0.5, 1, None, 8))
-# Finite-difference steps: coefficients (SD), rotation (rad), translation (mm), log albedo.
-STEP_COEFFICIENT, STEP_ROTATION, STEP_TRANSLATION, STEP_GAIN = 1e-3, 1e-4, 1e-3, 1e-4
+# Finite-difference steps: rotation (rad), translation (mm), log albedo.
+STEP_ROTATION, STEP_TRANSLATION, STEP_GAIN = 1e-4, 1e-3, 1e-4
+# Pointwise steps of a grid point's height (mm) and slopes du, dv, from which the coefficients'
+# Jacobian columns follow by the chain rule (heights and slopes are linear in the coefficients).
+POINTWISE_STEPS = (1e-3, 1e-4, 1e-4)
 # The projected grid must span at least this many pixels for a distance to be in the prior's range.
 MIN_FOOTPRINT_PX = 24
 # Standard deviation (a fraction) of the working distance :func:`distance_from_silhouette` estimates:
@@ -368,24 +373,54 @@ class _GridImageModel:
         rows, cols = np.divmod(self.valid_index, self.prior.grid.heights.shape[1])
         self.points_index = np.flatnonzero((rows % stride == 0) & (cols % stride == 0))
 
-    def geometry(self, coefficients, pose: Pose):
-        """Camera-frame points and unit normals of the selected grid points."""
+    def geometry(self, coefficients, pose: Pose, offsets=(0.0, 0.0, 0.0)):
+        """Camera-frame points and unit normals of the selected grid points; ``offsets`` are added to
+        every point's (height, du, dv), as the Jacobian's pointwise differences need."""
         index = self.points_index
         weights = np.concatenate([[1.0], coefficients, np.zeros(self.n_modes - len(coefficients))])
-        heights = weights @ self.height_basis[:, index]
-        du, dv = weights @ self.du_basis[:, index], weights @ self.dv_basis[:, index]
+        heights = weights @ self.height_basis[:, index] + offsets[0]
+        du = weights @ self.du_basis[:, index] + offsets[1]
+        dv = weights @ self.dv_basis[:, index] + offsets[2]
         local = np.column_stack([self.uv[index], heights]) @ self.frame.T
         normals = np.column_stack([-du, -dv, np.ones_like(du)]) @ self.frame.T
         normals /= np.linalg.norm(normals, axis=1, keepdims=True)
         return pose.apply(local), normals @ pose.rotation.T
 
-    def predict(self, coefficients, pose: Pose, gain: float):
+    def predict(self, coefficients, pose: Pose, gain: float, offsets=(0.0, 0.0, 0.0)):
         """(predicted brightness, pixel coordinates) of the selected grid points."""
-        points, normals = self.geometry(coefficients, pose)
+        points, normals = self.geometry(coefficients, pose, offsets)
         distance = np.linalg.norm(points, axis=1)
         cos_theta = -np.einsum("ij,ij->i", normals, points) / distance
         return gain * self.reflectance.shading(np.clip(cos_theta, 0.0, 1.0)) / distance**2 * (cos_theta > 0), \
             self.camera.project(points)
+
+    def observed_predicted(self, coefficients, pose: Pose, gain: float, image, offsets=(0.0, 0.0, 0.0)):
+        """(observed, predicted) brightness of the selected grid points, the image sampled
+        (bilinearly, 0 outside) where each point projects."""
+        predicted, pixels = self.predict(coefficients, pose, gain, offsets)
+        return ndimage.map_coordinates(image, [pixels[:, 1], pixels[:, 0]], order=1, cval=0.0), predicted
+
+    def differences(self, coefficients, pose: Pose, gain: float, image, offsets=(0.0, 0.0, 0.0)):
+        """Observed minus predicted brightness of the selected grid points."""
+        observed, predicted = self.observed_predicted(coefficients, pose, gain, image, offsets)
+        return observed - predicted
+
+    def coefficient_jacobian(self, coefficients, pose: Pose, gain: float, image, active: int, base=None):
+        """d :meth:`differences` / d coefficients of the first ``active`` modes, (points, active).
+
+        A point's difference depends on the coefficients only through its own height and slopes,
+        which are linear in them: three pointwise forward differences (:data:`POINTWISE_STEPS`) and
+        the chain rule give every column at the cost of three evaluations. ``base``: the
+        differences at these parameters, if known."""
+        index = self.points_index
+        if base is None:
+            base = self.differences(coefficients, pose, gain, image)
+        columns = np.zeros((len(index), active))
+        for step, basis, offsets in zip(POINTWISE_STEPS, (self.height_basis, self.du_basis, self.dv_basis),
+                                        np.diag(POINTWISE_STEPS)):
+            slope = (self.differences(coefficients, pose, gain, image, offsets) - base) / step
+            columns += slope[:, None] * basis[1:active + 1, index].T
+        return columns
 
 
 def pose_margin(chosen: dict, finalists: list) -> float | None:
@@ -423,12 +458,13 @@ def turned_alternatives(chosen: dict, finalists: list) -> list[dict]:
 
 
 def _levenberg_marquardt(residuals, x0, lower, upper, steps, prior_weights, robust_scale, max_iterations,
-                         tolerance=1e-5, n_plain=0):
+                         tolerance=1e-5, n_plain=0, jacobian=None):
     """Minimise ``sum rho(r(x)) + 1/2 sum prior_weights x^2`` within bounds, rho the Geman-McClure loss
     ``c^2 / 2 r^2 / (c^2 + r^2)`` (IRLS weights ``1 / (1 + r^2 / c^2)^2``; a redescending loss: a
-    highlight's pull fades instead of staying, as Cauchy's does), forward-difference Jacobian with
-    ``steps``. The last ``n_plain`` residuals are no measurements that can be outliers but priors
-    (a told distance): they count plainly, ``r^2 / 2``. Returns (x, energy, iterations)."""
+    highlight's pull fades instead of staying, as Cauchy's does). The Jacobian is
+    ``jacobian(x, r)`` when given, else forward differences with ``steps``. The last ``n_plain``
+    residuals are no measurements that can be outliers but priors (a told distance): they count
+    plainly, ``r^2 / 2``. Returns (x, energy, iterations)."""
     c2 = robust_scale**2
 
     def energy(r, x):
@@ -442,15 +478,11 @@ def _levenberg_marquardt(residuals, x0, lower, upper, steps, prior_weights, robu
     damping = 1e-3
     iterations = 0
     for iterations in range(1, max_iterations + 1):
-        jacobian = np.empty((len(r), len(x)))
-        for i, step in enumerate(steps):
-            moved = x.copy()
-            moved[i] += step if moved[i] + step <= upper[i] else -step
-            jacobian[:, i] = (residuals(moved) - r) / (moved[i] - x[i])
+        matrix = _forward_differences(residuals, x, r, steps, upper) if jacobian is None else jacobian(x, r)
         weights = 1.0 / (1.0 + r * r / c2) ** 2
         weights[len(r) - n_plain:] = 1.0
-        normal = jacobian.T @ (weights[:, None] * jacobian) + np.diag(prior_weights)
-        gradient = jacobian.T @ (weights * r) + prior_weights * x
+        normal = matrix.T @ (weights[:, None] * matrix) + np.diag(prior_weights)
+        gradient = matrix.T @ (weights * r) + prior_weights * x
         improved = False
         for _ in range(10):
             step = np.linalg.solve(normal + damping * np.diag(np.diag(normal) + 1e-12), -gradient)
@@ -469,6 +501,18 @@ def _levenberg_marquardt(residuals, x0, lower, upper, steps, prior_weights, robu
         if gain < tolerance * current:
             break
     return x, float(current), iterations
+
+
+def _forward_differences(residuals, x, r, steps, upper, columns=None):
+    """Forward-difference Jacobian of ``residuals`` at ``x`` (``r = residuals(x)``) for ``columns``
+    (default all), stepping back where a step would cross ``upper``."""
+    columns = range(len(x)) if columns is None else columns
+    matrix = np.empty((len(r), len(columns)))
+    for j, i in enumerate(columns):
+        moved = x.copy()
+        moved[i] += steps[i] if moved[i] + steps[i] <= upper[i] else -steps[i]
+        matrix[:, j] = (residuals(moved) - r) / (moved[i] - x[i])
+    return matrix
 
 
 def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, reflectance: Reflectance,
@@ -529,7 +573,8 @@ def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, refl
     lower = np.concatenate([np.full(n_modes, -sd_limit), [-0.6] * 3, [-0.25 * distance_mm] * 3, [-3.0]])
     upper = -lower
     gain_reference = None
-    steps = np.concatenate([np.full(n_modes, STEP_COEFFICIENT), [STEP_ROTATION] * 3, [STEP_TRANSLATION] * 3,
+    # no steps for the coefficients: their columns come from the chain rule (POINTWISE_STEPS)
+    steps = np.concatenate([np.full(n_modes, np.nan), [STEP_ROTATION] * 3, [STEP_TRANSLATION] * 3,
                             [STEP_GAIN]])
     prior_weights = np.concatenate([np.full(n_modes, float(prior_weight)), np.zeros(n_pose)])
 
@@ -548,32 +593,39 @@ def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, refl
             pose = base_pose.perturbed(x[n_modes:n_modes + 3], x[n_modes + 3:n_modes + 6], pivot=pivot)
             return x[:n_modes], pose, gain_reference * np.exp(x[-1])
 
-        def predicted_observed(x):
-            coefficients, pose, gain = unpack(x)
-            predicted, pixels = model.predict(coefficients, pose, gain)
-            observed = ndimage.map_coordinates(observed_image, [pixels[:, 1], pixels[:, 0]], order=1, cval=0.0)
-            return predicted, observed, pose
-
         if x0 is None:
             x0 = np.zeros(n_modes + n_pose)
         nonlocal gain_reference
         if gain_reference is None:  # albedo from the mean shape: the median ratio is robust to highlights
             gain_reference = 1.0
-            predicted, observed, _ = predicted_observed(x0)
+            observed, predicted = model.observed_predicted(*unpack(x0), observed_image)
             lit = predicted > 0
             gain_reference = float(np.median(observed[lit] / predicted[lit]))
 
         def residuals(x_free):
             x = x0.copy()
             x[free] = x_free
-            predicted, observed, pose = predicted_observed(x)
+            coefficients, pose, gain = unpack(x)
             depth = pose.apply(pivot_tooth)[2]
-            return np.append((observed - predicted) / noise_level,
+            return np.append(model.differences(coefficients, pose, gain, observed_image) / noise_level,
                              (depth - distance_mm) / (distance_sd * distance_mm))
+
+        def jacobian(x_free, r):
+            # the coefficients' columns by the chain rule, the pose's and albedo's by differences;
+            # the told distance's residual (last) does not depend on the shape
+            x = x0.copy()
+            x[free] = x_free
+            coefficients, pose, gain = unpack(x)
+            shape = np.zeros((len(r), active))
+            shape[:-1] = model.coefficient_jacobian(coefficients, pose, gain, observed_image, active,
+                                                    base=r[:-1] * noise_level) / noise_level
+            others = _forward_differences(residuals, x_free, r, steps[free], upper[free],
+                                          columns=range(active, len(free)))
+            return np.hstack([shape, others])
 
         x_free, level_energy, level_iterations = _levenberg_marquardt(
             residuals, x0[free], lower[free], upper[free], steps[free], prior_weights[free],
-            scales[index], iterations, n_plain=1)
+            scales[index], iterations, n_plain=1, jacobian=jacobian)
         x = x0.copy()
         x[free] = x_free
         coefficients, pose, gain = unpack(x)
@@ -620,7 +672,8 @@ def fit_prior(image, camera: Camera, prior: ShapePrior, distance_mm: float, refl
               "surface_ambiguous": any(a["surface_disagreement_mm"] > SURFACE_DISAGREEMENT_MM
                                        for a in alternatives),
               "history": history, "brightness_scale": brightness_scale,
-              "fd_steps": {"coefficient_sd": STEP_COEFFICIENT, "rotation_rad": STEP_ROTATION,
+              "fd_steps": {"point_height_mm": POINTWISE_STEPS[0], "point_slope": POINTWISE_STEPS[1],
+                           "rotation_rad": STEP_ROTATION,
                            "translation_mm": STEP_TRANSLATION, "log_albedo": STEP_GAIN},
               "pose_seconds": pose_seconds, "seconds": time.perf_counter() - started}
     return coefficients, pose, float(gain_reference * np.exp(x[-1]) * brightness_scale), params

@@ -17,6 +17,7 @@ from shapemodel.ssfs import (
     SILHOUETTE_DISTANCE_SD,
     ReconstructionInputError,
     ShapePrior,
+    _GridImageModel,
     _levenberg_marquardt,
     estimate_pose,
     fit_prior,
@@ -129,6 +130,31 @@ def test_ssfs_recovers_known_coefficients(priors, model_type, reflectance):
     assert not params["pose_ambiguous"]
     with pytest.raises(ValueError, match=r"robust_scale: one value or one per level \(3\), got 2"):
         fit_prior(image, CAMERA, prior, DISTANCE, reflectance, robust_scale=(2.0, 1.0))
+
+
+@pytest.mark.parametrize("model_type", ["pca", "2dpca"])
+def test_coefficient_jacobian_by_the_chain_rule_equals_differences(priors, model_type):
+    """The coefficients' Jacobian columns from three pointwise differences and the chain rule are
+    those of differencing each coefficient, on a tilted, shifted tooth and a blurred image."""
+    prior = priors[model_type]
+    truth = prior.height_map(np.array([0.9, -0.5, 0.4]))
+    pose = occlusal_pose(DISTANCE, in_plane_deg=20.0, tilt_deg=(4.0, -3.0), shift_mm=(0.5, -0.4),
+                         target=prior.reference_point)
+    image = render(truth, CAMERA, pose, OrenNayar(sigma=0.3), supersample=2).image
+    image = np.asarray(image / image.max(), dtype=np.float64)
+    model = _GridImageModel(prior, CAMERA, OrenNayar(sigma=0.3), prior.model.n_components_)
+    coefficients = np.array([0.5, -0.2, 0.1, 0.3, 0.0, -0.4])
+    gain = 1200.0
+    chain = model.coefficient_jacobian(coefficients, pose, gain, image, 6)
+    step = 1e-5
+    base = model.differences(coefficients, pose, gain, image)
+    direct = np.column_stack([(model.differences(coefficients + step * np.eye(6)[j], pose, gain, image) - base) / step
+                              for j in range(6)])
+    # measured: RMS 3e-4 of the columns' RMS, at most 2.6e-3 of their largest entry (a height step
+    # that crosses a pixel's edge of the bilinear sampling)
+    error, scale = np.sqrt(np.mean((chain - direct) ** 2)), np.sqrt(np.mean(direct**2))
+    assert scale > 0 and error < 1e-3 * scale
+    assert np.abs(chain - direct).max() < 1e-2 * np.abs(direct).max()
 
 
 def test_a_result_contradicting_the_told_distance_is_flagged(priors):
