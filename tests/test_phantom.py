@@ -144,6 +144,29 @@ def test_named_parameters_are_the_measured_geometry():
         assert np.abs(d).max() < 0.02
 
 
+def test_surface_detail_moves_only_the_upper_crown_by_its_sd():
+    """Individual surface detail is drawn only when asked (the named parameters' stream is the
+    same), moves the surface only above the occlusal table's fade, by about its SD, and the tooth
+    stays watertight with its enamel and dentine layers."""
+    plain = sample_tooth_params("mandibular_molar", np.random.default_rng(8))
+    detailed = sample_tooth_params("mandibular_molar", np.random.default_rng(8), surface_detail_mm=0.1)
+    assert {k: detailed[k] for k in PARAM_NAMES} == plain
+    assert tooth_shape("mandibular_molar", plain).detail is None
+    smooth = tooth_mesh("mandibular_molar", plain, voxel_mm=0.2)
+    rough = tooth_mesh("mandibular_molar", detailed, voxel_mm=0.2)
+    assert rough.is_watertight and tooth_mesh("mandibular_molar", detailed, "enamel", voxel_mm=0.2).is_watertight
+    moved = np.abs(tooth_signed_distance("mandibular_molar", plain, "tooth", rough.vertices, method="implicit"))
+    fade_start = plain["crown_height"] - plain["cusp_height"] - 1.0
+    below = rough.vertices[:, 2] < fade_start - 0.2
+    assert moved[below].max() < 0.03  # measured 0.017 mm: the 0.2 mm marching-cubes grid's own error
+    upper = rough.vertices[:, 2] > fade_start + 1.0
+    # 24 bumps of SD 0.1 mm over the crown: measured RMS 0.080 mm
+    assert 0.03 < np.sqrt(np.mean(moved[upper] ** 2)) < 0.12
+    assert abs(rough.volume - smooth.volume) < 0.01 * smooth.volume
+    with pytest.raises(ValueError, match="surface_detail_mm"):
+        tooth_shape("mandibular_molar", {**plain, "surface_detail_mm": 0.8})
+
+
 def test_mesh_distance_is_euclidean_where_the_implicit_is_exact():
     params = sample_tooth_params("mandibular_molar", np.random.default_rng(3), spread=0.0)
     tip = tooth_landmarks("mandibular_molar", params)["cusp_mesiolingual"]

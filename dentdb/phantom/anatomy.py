@@ -28,6 +28,12 @@ anatomy tables), so a population has known modes of variation:
 ``pulp_scale``
     Size factor of the pulp chamber and canals (1 = typical adult).
 
+Optionally (:data:`DETAIL_NAMES`, drawn only when asked, so populations without them are
+unchanged), a crown carries individual surface detail that no named parameter describes, as real
+crowns do (accessory ridges, grooves, wear): ``surface_detail_mm`` is the SD of the heights of
+:data:`N_DETAIL_BUMPS` Gaussian bumps of random width on the upper crown, placed by
+``surface_detail_seed``. A shape model of such crowns has no few modes that span every tooth.
+
 Structures: ``"tooth"`` (outer surface), ``"dentine_core"`` (dentine + pulp, bounded by the
 dentine-enamel junction and the root surface), ``"pulp"`` (inside the core: horn tips past the junction are enamel), and the label regions ``"enamel"`` =
 tooth minus core and ``"dentine"`` = core minus pulp.
@@ -61,7 +67,7 @@ from .grid import sample_grid
 from .sdf import MeshDistance, redistance, round_cone, rounded_box, smooth_min, sphere
 
 __all__ = [
-    "TOOTH_TYPES", "PARAM_NAMES", "PARAM_TABLE", "STRUCTURES", "sample_tooth_params",
+    "TOOTH_TYPES", "PARAM_NAMES", "DETAIL_NAMES", "PARAM_TABLE", "STRUCTURES", "sample_tooth_params",
     "tooth_signed_distance", "tooth_mesh", "tooth_landmarks", "tooth_shape", "ToothShape",
 ]
 
@@ -86,6 +92,11 @@ PARAM_TABLE: dict[str, dict[str, tuple[float, float]]] = {
     }.items()
 }
 TOOTH_TYPES = tuple(PARAM_TABLE)
+#: Optional parameters: the SD (mm) of the surface detail's bump heights and the seed that places them.
+DETAIL_NAMES = ("surface_detail_mm", "surface_detail_seed")
+N_DETAIL_BUMPS = 24
+DETAIL_SIGMA_MM = (0.6, 1.5)  # range of the bumps' widths (Gaussian SD)
+DETAIL_FADE_MM = 1.0  # the detail fades in over this height from 1 mm below the occlusal table
 STRUCTURES = ("tooth", "dentine_core", "pulp", "enamel", "dentine")
 
 _FAMILY = {
@@ -106,7 +117,8 @@ def _check_type(tooth_type: str) -> None:
         raise ValueError(f"tooth_type {tooth_type!r} is not one of {', '.join(TOOTH_TYPES)}")
 
 
-def sample_tooth_params(tooth_type: str, rng: np.random.Generator, spread: float = 1.0) -> dict:
+def sample_tooth_params(tooth_type: str, rng: np.random.Generator, spread: float = 1.0,
+                        surface_detail_mm: float = 0.0) -> dict:
     """Draw the named shape parameters of one tooth.
 
     Parameters
@@ -117,18 +129,26 @@ def sample_tooth_params(tooth_type: str, rng: np.random.Generator, spread: float
         Source of randomness (seeded by the caller).
     spread : float
         Multiplies every standard deviation (0 gives the mean tooth).
+    surface_detail_mm : float
+        With a value > 0, the tooth also gets individual surface detail of this SD (see the module
+        docstring), placed by a seed drawn after the named parameters.
 
     Returns
     -------
     dict
         Parameter name -> value; each is ``mean + spread * sd * N(0, 1)``, independent, with
-        (mean, sd) from :data:`PARAM_TABLE`.
+        (mean, sd) from :data:`PARAM_TABLE` (and :data:`DETAIL_NAMES` with detail).
     """
     _check_type(tooth_type)
     if spread < 0:
         raise ValueError(f"spread must be >= 0, got {spread}")
+    if surface_detail_mm < 0:
+        raise ValueError(f"surface_detail_mm must be >= 0, got {surface_detail_mm}")
     z = rng.standard_normal(len(PARAM_NAMES))
-    return {name: float(m + spread * s * zi) for (name, (m, s)), zi in zip(PARAM_TABLE[tooth_type].items(), z)}
+    params = {name: float(m + spread * s * zi) for (name, (m, s)), zi in zip(PARAM_TABLE[tooth_type].items(), z)}
+    if surface_detail_mm > 0:
+        params.update(surface_detail_mm=float(surface_detail_mm), surface_detail_seed=float(rng.integers(2**31)))
+    return params
 
 
 @dataclass
@@ -156,13 +176,23 @@ class ToothShape:
     chamber: tuple = ()
     horns: list = field(default_factory=list)
     canals: list = field(default_factory=list)
+    detail: tuple | None = None  # surface detail: bump centres (N, 2), widths, heights, fade start z
     _fields: dict = field(default_factory=dict, repr=False, compare=False)
 
     # ---- implicit functions (points (N, 3) in the tooth frame) ----
     def outer(self, p: np.ndarray) -> np.ndarray:
         """Implicit outer surface (negative inside)."""
-        f = rounded_box(p, *self.body)
-        return _union_culled(f, p, self._outer_parts)
+        f = _union_culled(rounded_box(p, *self.body), p, self._outer_parts)
+        return f if self.detail is None else f - self._detail_height(p)
+
+    def _detail_height(self, p: np.ndarray) -> np.ndarray:
+        """Outward offset (mm) of the surface detail at points ``p``: bumps over (x, y), faded in with z."""
+        centres, widths, heights, z_start = self.detail
+        offset = np.zeros(len(p))
+        for centre, width, height in zip(centres, widths, heights):  # one bump at a time: no (N, bumps) array
+            offset += height * np.exp(-((p[:, 0] - centre[0]) ** 2 + (p[:, 1] - centre[1]) ** 2) / (2 * width**2))
+        fade = np.clip((p[:, 2] - z_start) / DETAIL_FADE_MM, 0.0, 1.0)
+        return offset * fade * fade * (3.0 - 2.0 * fade)  # smoothstep: no kink where the detail starts
 
     @property
     def _outer_parts(self) -> list:
@@ -473,17 +503,27 @@ def _tooth_shape_cached(tooth_type: str, items: tuple) -> ToothShape:
         canal_end = root.apex + axis * (root.r_apex - 0.8)
         canal_start = np.array([root.start[0], root.start[1], s.chamber[0][2]])
         s.canals.append((canal_start, canal_end, 0.55 * ps, 0.15 * ps))
+    if p.get("surface_detail_mm", 0.0) > 0:
+        rng = np.random.default_rng(int(p["surface_detail_seed"]))
+        centres = rng.uniform(-0.5, 0.5, (N_DETAIL_BUMPS, 2)) * np.array([w, d])
+        widths = rng.uniform(*DETAIL_SIGMA_MM, N_DETAIL_BUMPS)
+        s.detail = (centres, widths, rng.normal(0.0, p["surface_detail_mm"], N_DETAIL_BUMPS), table_top - 1.0)
     return s
 
 
 def tooth_shape(tooth_type: str, params: dict) -> ToothShape:
     """The implicit layered solid for ``params`` (cached; missing parameters take their means)."""
     _check_type(tooth_type)
-    unknown = set(params) - set(PARAM_NAMES)
+    unknown = set(params) - set(PARAM_NAMES) - set(DETAIL_NAMES)
     if unknown:
-        raise ValueError(f"unknown tooth parameter(s) {sorted(unknown)}; expected {', '.join(PARAM_NAMES)}")
+        raise ValueError(f"unknown tooth parameter(s) {sorted(unknown)}; expected {', '.join(PARAM_NAMES + DETAIL_NAMES)}")
     full = {k: float(params.get(k, m)) for k, (m, _) in PARAM_TABLE[tooth_type].items()}
-    bad = [k for k, v in full.items() if v <= 0 and k != "root_divergence"]
+    detail = float(params.get("surface_detail_mm", 0.0))
+    if not 0.0 <= detail <= 0.5:
+        raise ValueError(f"surface_detail_mm of {tooth_type} must be within 0-0.5 mm, got {detail}")
+    if detail > 0:  # without detail the key stays out: the same shape (and cache entry) as before
+        full.update(surface_detail_mm=detail, surface_detail_seed=float(params.get("surface_detail_seed", 0.0)))
+    bad = [k for k in PARAM_NAMES if full[k] <= 0 and k != "root_divergence"]
     if bad:
         raise ValueError(f"tooth parameter(s) {bad} of {tooth_type} must be positive: {full}")
     if full["enamel_thickness"] >= full["crown_height"] - full["cusp_height"]:
