@@ -51,8 +51,10 @@ three senses the solver's flags (:data:`FLAGS`) caught and how many others they 
 (``--json``) holds every row with the solver's parameters and the bench's.
 
 Run: ``.venv/bin/python scripts/bench/bench_ssfs.py --n-test 10 --jobs 1`` (the source's training
-counts; ``--n-train N`` for N per type); ``--priors pipeline`` for priors built by dentdb's commands,
-``--cache DIR`` to keep their specimens and ingested databases for the next run.
+counts; ``--n-train N`` for N per type; ``--surface-detail 0.1`` gives every tooth individual
+surface detail that no prior spans, see :mod:`dentdb.phantom.anatomy`); ``--priors pipeline`` for
+priors built by dentdb's commands, ``--cache DIR`` to keep their specimens and ingested databases
+for the next run.
 """
 from __future__ import annotations
 
@@ -237,6 +239,27 @@ def surface_error(placements, truth, min_height):
     return (found[best] if best else None), best, by_start
 
 
+def prior_floor(prior, seen, back, truth, min_height):
+    """The error (as :func:`surface_error`) of the prior's own best account of a held-out tooth: its
+    height map on the prior's grid projected onto the modes (what no image can improve on), and of
+    that height map itself (the grid's floor); ``seen`` is the tooth in the prior's frame, ``back``
+    the transform to the tooth's own frame."""
+    from shapemodel.align import transform_mesh
+    from shapemodel.monge import height_map, height_map_to_mesh
+
+    grid = prior.grid
+    # no crown level here (the pipeline's frame has its own): the grid's mask bounds the map, and the
+    # error counts only points at or above the tooth frame's crown level
+    observed = height_map(seen, axis=grid.frame[:, 2], shape=grid.heights.shape, pixel_size=grid.pixel_size,
+                          origin=grid.origin, u_hint=grid.frame[:, 0])
+    valid = observed.mask & grid.mask
+    coefficients = prior.model.transform(np.where(valid, observed.heights, np.nan)[None], masks=valid[None])[0]
+    projected = transform_mesh(height_map_to_mesh(prior.height_map(coefficients)), back)
+    return {"projection_mm": surface_error({"prior": projected}, truth, min_height)[0],
+            "height_map_mm": surface_error({"map": transform_mesh(height_map_to_mesh(observed), back)}, truth,
+                                           min_height)[0]}
+
+
 def placement_error(mesh_camera, crown_points, truth_camera) -> dict:
     """How far off the solver put a surface in the camera frame, nothing registered.
 
@@ -278,7 +301,7 @@ def pose_error(found, true, reference_point) -> dict:
             "tilt_deg": float(tilt), "turn_deg": turn_between_deg(in_plane_deg(found), in_plane_deg(true))}
 
 
-def bench_type(label, tooth_type, n_train, n_test, seed, priors="direct", cache=None):
+def bench_type(label, tooth_type, n_train, n_test, seed, priors="direct", cache=None, surface_detail_mm=0.0):
     import trimesh
 
     from dentdb.phantom.anatomy import PARAM_TABLE, sample_tooth_params, tooth_mesh
@@ -293,8 +316,8 @@ def bench_type(label, tooth_type, n_train, n_test, seed, priors="direct", cache=
     min_height = CROWN_FRACTION * PARAM_TABLE[tooth_type]["crown_height"][0]
     pipeline = None
     if priors == "direct":
-        meshes = [tooth_mesh(tooth_type, sample_tooth_params(tooth_type, rng), voxel_mm=VOXEL_MM)
-                  for _ in range(n_train + n_test)]
+        meshes = [tooth_mesh(tooth_type, sample_tooth_params(tooth_type, rng, surface_detail_mm=surface_detail_mm),
+                             voxel_mm=VOXEL_MM) for _ in range(n_train + n_test)]
         tests = meshes[n_train:]
         pca_prior, two_d_prior = build_priors(meshes[:n_train], min_height)
         to_prior = [np.eye(4)] * n_test
@@ -322,10 +345,12 @@ def bench_type(label, tooth_type, n_train, n_test, seed, priors="direct", cache=
               f"frame; held-out teeth registered within {np.max(pipeline['test_registration_mm']):.3f} mm (max mean "
               f"distance)", file=sys.stderr, flush=True)
     cam = camera()
-    rows = []
+    rows, floors = [], []
     for truth, transform in zip(tests, to_prior):
         seen = transform_mesh(truth, transform)  # the tooth in the prior's frame
         back = np.linalg.inv(transform)
+        floors.append({method: prior_floor(prior, seen, back, truth, min_height)
+                       for method, prior in (("aaa", two_d_prior), ("dd", pca_prior))})
         pose = occlusal_pose(DISTANCE_MM, in_plane_deg=rng.uniform(0, 360), tilt_deg=rng.uniform(-5, 5, 2),
                              shift_mm=rng.uniform(-1.5, 1.5, 2), target=two_d_prior.reference_point)
         truth_camera = MeshQuery(trimesh.Trimesh(pose.apply(seen.vertices), seen.faces, process=False))
@@ -382,8 +407,8 @@ def bench_type(label, tooth_type, n_train, n_test, seed, priors="direct", cache=
                 print(f"{label}: tooth {(len(rows) - 1) // 6 + 1}/{n_test} {condition} {method} "
                       f"{row['rms_mm'] if row['rms_mm'] is None else round(row['rms_mm'], 3)} mm {seconds:.1f} s"
                       f"{placed}", file=sys.stderr, flush=True)
-    return {"type": label, "rows": rows, "n_train": n_train, "n_test": n_test, "seed": seed, "priors": priors,
-            "pipeline": pipeline,
+    return {"type": label, "rows": rows, "floors": floors, "n_train": n_train, "n_test": n_test, "seed": seed,
+            "priors": priors, "pipeline": pipeline,
             "modes": {"pca": int(pca_prior.model.n_components_), "2dpca": int(two_d_prior.model.n_components_)},
             "bench_params": {"crown_fraction": CROWN_FRACTION, "min_height_mm": min_height, "grid": list(GRID),
                              "n_components": N_COMPONENTS, "two_d_k": TWO_D_K, "distance_mm": DISTANCE_MM,
@@ -428,6 +453,22 @@ def print_spread_and_poses(results):
             error = np.std(differences, ddof=1) / np.sqrt(len(differences)) if len(differences) > 1 else np.nan
             cells.append(f"{condition} {np.mean(differences):+.3f} +- {error:.3f}")
         print(f"{result['type']:28s} " + "; ".join(cells))
+
+
+def print_floors(results):
+    """Per type, the mean error of each prior's own best account of the held-out teeth (their height
+    maps projected onto the modes) beside the solver's, and of the height maps themselves."""
+    print("\nwhat the priors allow: held-out height maps projected onto the modes (AAA's 2D-PCA / DD's PCA) and the "
+          "height maps themselves, mean RMS (mm); the solvers' clean and perturbed means for comparison")
+    for result in results:
+        floors = result["floors"]
+        cells = [f"{method.upper()} {np.mean([f[method]['projection_mm'] for f in floors]):.3f}"
+                 for method in ("aaa", "dd")]
+        solved = [f"{method.upper()} " + " / ".join(
+            f"{np.mean([r['rms_mm'] for r in result['rows'] if r['method'] == method and r['condition'] == c and r['rms_mm'] is not None]):.3f}"  # noqa: E501
+            for c in ("clean", "perturbed")) for method in ("aaa", "dd")]
+        print(f"{result['type']:28s} projection {', '.join(cells)}; height map "
+              f"{np.mean([f['dd']['height_map_mm'] for f in floors]):.3f} | solved {', '.join(solved)}")
 
 
 def print_flags(results):
@@ -482,17 +523,23 @@ def main():
     parser.add_argument("--cache", default=None,
                         help="with --priors pipeline: keep each type's phantom specimens and ingested database in "
                              "CACHE/<tooth type>/ and reuse them on the next run (align and what follows re-run)")
+    parser.add_argument("--surface-detail", type=float, default=0.0, metavar="MM",
+                        help="with --priors direct: every tooth (training and held out) gets individual surface "
+                             "detail of this SD (dentdb.phantom.anatomy, e.g. 0.1), which no prior's modes span")
     parser.add_argument("--json", help="also write the rows to this file")
     args = parser.parse_args()
+    if args.surface_detail and args.priors != "direct":
+        parser.error("--surface-detail: only with --priors direct (dentdb phantom generate draws no detail)")
     limit = PIPELINE_MAX_TRAINING if args.priors == "pipeline" else None
     n_train = [args.n_train or min(SEED_TRAINING[t], limit or SEED_TRAINING[t]) for t in args.types]
     with ProcessPoolExecutor(args.jobs) as pool:
         results = list(pool.map(bench_type, args.types, [TOOTH_TYPES[t] for t in args.types], n_train,
                                 # a type's seed is its place in TOOTH_TYPES: a --types subset draws the same teeth
                                 [args.n_test] * len(args.types), [list(TOOTH_TYPES).index(t) for t in args.types],
-                                [args.priors] * len(args.types), [args.cache] * len(args.types)))
+                                [args.priors] * len(args.types), [args.cache] * len(args.types),
+                                [args.surface_detail] * len(args.types)))
     print(f"RMS surface error (mm) after rigid registration, mean over held-out teeth; time per tooth (s); "
-          f"priors: {args.priors}")
+          f"priors: {args.priors}" + (f"; surface detail SD {args.surface_detail} mm" if args.surface_detail else ""))
     print(f"{'tooth type':28s} {'N':>7s} | {'AAA':>6s} {'DD':>6s} {'B':>6s} (clean) | {'AAA':>6s} {'DD':>6s} "
           f"{'B':>6s} (perturbed) | {'t AAA':>6s} {'t DD':>6s} {'t B':>6s}")
     for result in results:
@@ -513,6 +560,7 @@ def main():
                   f"(left out of the means): "
                   + "; ".join(f"{r['condition']} {r['method']}" for r in refused))
     print_spread_and_poses(results)
+    print_floors(results)
     print_flags(results)
     if args.priors == "pipeline":
         print_pipeline(results)
