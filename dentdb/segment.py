@@ -500,24 +500,33 @@ def _select_mixture(centres, counts, p: dict, air_level=None, enclosed_share=Non
         # a gold crown replaces the enamel: with no enamel left the fit splits another tissue and
         # the names above it shift. Enamel stands 1.2-1.7 times as far above air as dentine does;
         # a "pair" outside the ratio range is one tissue split, or dentine over a split wax:
-        # fit without enamel
-        mu = tissue_fit["means"]
-        air = mu[0]
-        ratio = (mu[tissue_names.index("enamel")] - air) / max(mu[tissue_names.index("dentine")] - air, 1e-9)
-        diag["enamel_dentine_ratio"] = float(ratio)
+        # fit without enamel, unless the split tissue is the enamel itself (below)
+        ratio = _level_ratio(tissue_fit["means"], tissue_names, "enamel", "dentine")
+        diag["enamel_dentine_ratio"] = ratio
         low, high = p["enamel_dentine_ratio"]
         if not low <= ratio <= high:
-            names = [n for n in names if n != "enamel"]
-            tissue_fit, tissue_names = with_air_classes(names, used)
-            diag["enamel_absent"] = True
+            without_dentine = [n for n in names if n != "dentine"]
+            refit = None
+            if ratio < low and "cortical_bone" in names:
+                # or the two are halves of the enamel, the root dentine as dense as the cortical
+                # bone (an amalgam block): then without a dentine class the enamel stands as far
+                # above the cortical class, which holds the dentine, as enamel does above dentine
+                refit = with_air_classes(without_dentine, used)
+                diag["enamel_cortical_ratio"] = _level_ratio(refit[0]["means"], refit[1], "enamel", "cortical_bone")
+                refit = refit if low <= diag["enamel_cortical_ratio"] <= high else None
+            if refit is not None:
+                names, (tissue_fit, tissue_names) = without_dentine, refit
+                diag["dentine_in_cortical_class"] = True
+            else:
+                names = [n for n in names if n != "enamel"]
+                tissue_fit, tissue_names = with_air_classes(names, used)
+                diag["enamel_absent"] = True
     if "cortical_bone" in names and {"dentine", "enamel"} <= set(tissue_names):
         # root dentine can have the cortical bone's gray value; then a class to spare goes to the
         # enamel (or a composite filling just above it) and "dentine" and "enamel" split one
         # tissue (their levels above air closer than enamel and dentine ever are): the cortical
         # class holds the dentine, which the context split names later
-        mu = tissue_fit["means"]
-        ratio = (mu[tissue_names.index("enamel")] - mu[0]) / max(mu[tissue_names.index("dentine")] - mu[0], 1e-9)
-        if ratio < p["enamel_dentine_ratio"][0]:
+        if _level_ratio(tissue_fit["means"], tissue_names, "enamel", "dentine") < p["enamel_dentine_ratio"][0]:
             names = [n for n in names if n != "dentine"]
             tissue_fit, tissue_names = with_air_classes(names, used)
             diag["dentine_in_cortical_class"] = True
@@ -525,6 +534,12 @@ def _select_mixture(centres, counts, p: dict, air_level=None, enclosed_share=Non
     if found is None:
         return tissue_fit, tissue_names, diag
     return _with_metal_class(tissue_fit, centres, counts, centres < found), tissue_names + ["metal"], diag
+
+
+def _level_ratio(means, names: list[str], upper: str, lower: str) -> float:
+    """How many times as far above air (the first class) class ``upper`` stands as ``lower``."""
+    air = means[0]
+    return float((means[names.index(upper)] - air) / max(means[names.index(lower)] - air, 1e-9))
 
 
 def _found_metal(tissue_fit: dict, extra_fit: dict, p: dict, diag: dict) -> float | None:

@@ -211,3 +211,22 @@ def test_titanium_post_does_not_take_the_enamel_skin():
     got = scores(seg.labels, sp.labels)
     # measured: enamel 0.988, dentine 0.986, pulp 0.970 (before: 0.715, 0.935, 0.791)
     assert got["enamel"] >= 0.97 and got["dentine"] >= 0.97 and got["pulp"] >= 0.93, got
+
+
+def test_amalgam_block_whose_enamel_the_fit_split_in_two():
+    """A molar block with an amalgam filling, its root dentine as dense as the cortical bone (the
+    population bench's seed 1091002): the fit's "dentine" and "enamel" were the two halves of the
+    enamel (levels above air 1.03 apart), which the gold-crown rule read as a crown with no enamel
+    left: the enamel was named dentine (enamel Dice 0.000, dentine 0.078, pulp 0.000). Without a
+    dentine class the enamel stands 1.65 times as far above air as the cortical class, as enamel
+    does above dentine: the cortical class holds the dentine, as in metal-free blocks."""
+    options = dict(gain=1.16186, offset=2537.5, gray_dtype="uint16", noise_sigma=133.8, cupping=0.0865,
+                   spacing=(0.21240, 0.21240, 0.27842), metal="amalgam", fov_cut=0.1369,
+                   tooth_types=("mandibular_molar",), contact=False)
+    sp = make_specimen("bone_block", seed=1091002, **options)
+    seg = segment_volume(sp.volume)
+    diag = seg.params["diagnostics"]
+    assert diag["metal_found"] and diag["dentine_in_cortical_class"] and "enamel_absent" not in diag
+    got = scores(seg.labels, sp.labels)
+    # measured: enamel 0.971, dentine 0.964, pulp 0.949, bone 0.976
+    assert got["enamel"] >= 0.95 and got["dentine"] >= 0.95 and got["pulp"] >= 0.92 and got["bone"] >= 0.96, got
