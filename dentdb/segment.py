@@ -1497,8 +1497,23 @@ KIND_RULES = {
     "texture_mm": 0.6,  # Gaussian averaging of the gray values the bone test reads
     "bone_mid_step": 0.06,  # ... at least this far above the low material (10th percentile)
     "bone_enclosed_ratio": 0.3,  # or: non-dense tissue enclosed by a dense shell, per dense voxel
+    # ... the shell read at the dense level and at this lower one too: a jaw's cortex can stand
+    # little more than half-way from air to enamel (0.53, below the dense level, in two jaws)
+    "cortex_level": 0.45,
     "arch_solidity": 0.75,  # projected on its main plane, an arch fills little of its convex hull
 }
+
+
+def _enclosed_per_shell(dense: np.ndarray) -> float:
+    """Voxels outside ``dense`` that its (closed) shells enclose, per ``dense`` voxel."""
+    shell = ndimage.binary_closing(dense, iterations=1)
+    # enclosed within a section along any axis: a field of view that cuts the bone opens its
+    # shell to the border in 3-D, not in the sections across the cut
+    enclosed = np.zeros(shell.shape, bool)
+    for axis in range(3):
+        enclosed |= np.stack([ndimage.binary_fill_holes(sec) for sec in np.moveaxis(shell, axis, 0)], axis)
+    enclosed &= ~dense
+    return float(enclosed.sum()) / max(int(dense.sum()), 1)
 
 
 def _coarse(volume) -> tuple[np.ndarray, np.ndarray]:
@@ -1617,8 +1632,9 @@ def infer_specimen_kind(volume: Volume) -> KindInference:
     * ``mold``: nearly all of the foreground is one dense material with no enamel/dentine contrast
       (a narrow spread of the dense gray values);
     * bone (``bone_block`` or ``jaw``): a substantial share of the non-dense tissue lies clearly
-      above the mode of the low material (wax, soft tissue), or dense shells enclose non-dense
-      tissue (a cortex around marrow) far beyond what pulp chambers give; otherwise
+      above the mode of the low material (wax, soft tissue), or dense shells (read at the dense
+      level and at the lower ``cortex_level``) enclose non-dense tissue (a cortex around marrow)
+      far beyond what pulp chambers give; otherwise
       ``teeth_on_wax``;
     * ``jaw`` against ``bone_block``: the dense tissue projected on its main plane is an arch
       (it fills little of its convex hull); a block is compact.
@@ -1699,19 +1715,14 @@ def infer_specimen_kind(volume: Volume) -> KindInference:
     low_level = float(np.percentile(z_mean[inner], 10)) if inner.any() else 0.0
     mid = inner & (z_mean > low_level + r["bone_mid_step"])
     mid_share = float(mid.sum()) / max(int((fg & ~dense).sum()), 1)
-    shell = ndimage.binary_closing(dense, iterations=1)
-    # enclosed within a section along any axis: a field of view that cuts the bone opens its
-    # shell to the border in 3-D, not in the sections across the cut
-    enclosed = np.zeros(shell.shape, bool)
-    for axis in range(3):
-        enclosed |= np.stack([ndimage.binary_fill_holes(sec) for sec in np.moveaxis(shell, axis, 0)], axis)
-    enclosed &= ~dense
-    enclosed_ratio = float(enclosed.sum()) / max(int(dense.sum()), 1)
+    enclosed_at = {level: _enclosed_per_shell(z > level) for level in (r["dense_level"], r["cortex_level"])}
+    enclosed_ratio = max(enclosed_at.values())
     evidence.update(
         {
             "low_material_level": round(low_level, 4),
             "mid_share": round(mid_share, 4),
-            "enclosed_per_dense": round(enclosed_ratio, 4),
+            "enclosed_per_dense": round(enclosed_at[r["dense_level"]], 4),
+            "enclosed_per_cortex": round(enclosed_at[r["cortex_level"]], 4),
         }
     )
     has_bone = mid_share > r["bone_mid_share"] or enclosed_ratio > r["bone_enclosed_ratio"]

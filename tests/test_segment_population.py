@@ -230,3 +230,18 @@ def test_amalgam_block_whose_enamel_the_fit_split_in_two():
     got = scores(seg.labels, sp.labels)
     # measured: enamel 0.971, dentine 0.964, pulp 0.949, bone 0.976
     assert got["enamel"] >= 0.95 and got["dentine"] >= 0.95 and got["pulp"] >= 0.92 and got["bone"] >= 0.96, got
+
+
+def test_jaw_whose_cortex_is_less_dense_than_the_dense_level_is_a_jaw():
+    """A jaw whose cortical bone stands 0.53 of the way from air to enamel (the population bench's
+    seed 1102023, no metal): the cortex fell below the dense level (0.55), so no dense shell
+    enclosed the marrow and the jaw was inferred teeth on wax (bone Dice 0.000, 22 "teeth"). The
+    shells are read at the lower cortex level too."""
+    options = random_acquisition(np.random.default_rng(1102023), "jaw", (0.2, 0.4))
+    sp = make_specimen("jaw", seed=1102023, **options)
+    inferred = infer_specimen_kind(sp.volume)
+    evidence = inferred.evidence
+    # measured: 0.117 at the dense level, 1.089 at the cortex level
+    assert evidence["enclosed_per_dense"] < 0.3 < evidence["enclosed_per_cortex"]
+    assert inferred.kind == "jaw", evidence
+
