@@ -78,6 +78,10 @@ SPURIOUS_ROOT_CLASS_SHARE = 0.05
 #: outlier test as metal would (teeth on wax only).
 METAL_MAX_ENCLOSED_SHARE = 0.005
 
+#: A class between air and the wax is their partial volume (named background) while it holds less
+#: than this share of the wax's voxels.
+WAX_EDGE_CLASS_SHARE = 0.25
+
 #: Specimen kinds whose scan is mostly teeth (and their bone): enamel is one of the big classes.
 DENTAL_KINDS = ("teeth_on_wax", "bone_block", "jaw")
 
@@ -440,6 +444,8 @@ def _select_mixture(centres, counts, p: dict, air_level=None, enclosed_share=Non
         for _ in range(int(p["extra_air_classes"]) if absorb_air else 0):
             level = (fit["means"] - air_level) / max(bright - air_level, 1e-9)
             at_air = max(1, int(np.sum(level < KIND_RULES["foreground_level"])))
+            if p["specimen_kind"] == "teeth_on_wax":
+                at_air = max(at_air, _below_the_wax(fit["weights"], level))
             if at_air <= n_air:
                 break
             n_air = at_air
@@ -478,7 +484,10 @@ def _select_mixture(centres, counts, p: dict, air_level=None, enclosed_share=Non
     # only on wax: with bone or gingiva round the teeth, a threshold that took the enamel with a
     # crown's metal encloses the dentine too (a gold-crowned jaw: 4 %)
     if found is not None and p["metal"] == "auto" and p["specimen_kind"] == "teeth_on_wax" and enclosed_share:
-        diag["metal_enclosed_share"] = share = float(enclosed_share(found))
+        above = centres >= found
+        candidate_mean = float(centres[above] @ counts[above] / max(counts[above].sum(), 1.0))
+        share = max(float(enclosed_share(level)) for level in (found, 0.5 * (found + candidate_mean)))
+        diag["metal_enclosed_share"] = share
         if share >= METAL_MAX_ENCLOSED_SHARE:
             # the "metal" holds a pulp: it is the tooth, brighter than the wax by more than the
             # tissues below it differ (no tooth tissue was left under the threshold)
@@ -534,6 +543,19 @@ def _select_mixture(centres, counts, p: dict, air_level=None, enclosed_share=Non
     if found is None:
         return tissue_fit, tissue_names, diag
     return _with_metal_class(tissue_fit, centres, counts, centres < found), tissue_names + ["metal"], diag
+
+
+def _below_the_wax(weights, level) -> int:
+    """Classes of a teeth-on-wax fit below its wax, the heaviest class above air (classes sorted by
+    mean, ``level`` their place from air 0 to the brightest tissue 1): between air and wax lies
+    only their partial volume, which coarse voxels can make a class of its own. Counted only while
+    each is small against the wax (a few teeth on little wax could outweigh it)."""
+    above_air = np.flatnonzero(np.asarray(level) >= KIND_RULES["foreground_level"])
+    if not above_air.size:
+        return 0
+    wax = int(above_air[np.argmax(np.asarray(weights)[above_air])])
+    below = np.arange(1, wax)
+    return wax if np.all(np.asarray(weights)[below] < WAX_EDGE_CLASS_SHARE * weights[wax]) else 0
 
 
 def _level_ratio(means, names: list[str], upper: str, lower: str) -> float:

@@ -245,3 +245,23 @@ def test_jaw_whose_cortex_is_less_dense_than_the_dense_level_is_a_jaw():
     assert evidence["enclosed_per_dense"] < 0.3 < evidence["enclosed_per_cortex"]
     assert inferred.kind == "jaw", evidence
 
+
+def test_coarse_wax_specimen_whose_tooth_passed_for_metal():
+    """A molar over wax at 0.37-0.40 mm voxels, the tooth 3 % of the voxels (the population bench's
+    seed 1100028): the tooth passed the metal test as 1080009's had, but its pulp, blurred above the
+    metal threshold, left the enclosure test nothing at that level; and with no metal the four-class
+    fit spent a class on the air/wax partial volume and named the wax dentine (Dice 0.000 for every
+    tissue). The enclosure is read half-way up the candidate's gray values too, and classes between
+    air and the wax count with the air."""
+    options = dict(gain=0.86466, offset=-507.11, gray_dtype="int16", noise_sigma=21.957, cupping=0.02196,
+                   spacing=(0.37188, 0.37188, 0.4), metal=False, fov_cut=0.0, tooth_types=("mandibular_molar",))
+    sp = make_specimen("teeth_on_wax", seed=1100028, **options)
+    seg = segment_volume(sp.volume)
+    diag = seg.params["diagnostics"]
+    assert diag["metal_rejected"] and diag["metal_enclosed_share"] >= 0.005
+    assert seg.params["class_names"][:2] == ["background", "background"]
+    got = scores(seg.labels, sp.labels)
+    # measured: enamel 0.984, dentine 0.983, pulp 0.930
+    assert got["enamel"] >= 0.96 and got["dentine"] >= 0.96 and got["pulp"] >= 0.88, got
+    _, teeth, _ = split_teeth(seg.labels, sp.volume)
+    assert len(teeth) == 1
