@@ -29,7 +29,11 @@ tissue), its failures only reported, and again uncalibrated (``--n 4``) before a
 watersheds moved to ITK, to check that the rows stay the same; 1070000-1070004 made specimens for
 an identity check of tooth separation (not scored); 1050000 (specimens 0-19 of each kind), run once
 after the boundary rule learnt about tissues where three meet and the fit about dentine as dense as
-cortical bone, its results reported and its one wrongly passed jaw (1052004) examined.
+cortical bone, its results reported and its one wrongly passed jaw (1052004) examined; 1080000,
+1090000 and 1100000, each run once and reported, then their failures examined (a tooth on wax
+taken for metal, the metal class taking the enamel's skin, an enamel split in two, jaws whose
+cortex lies under the kind test's dense level, a coarse wax specimen) and all their metal and wax
+specimens re-run to check the fixes; 1110000, run once after those fixes.
 
 Scoring: Dice of enamel, dentine, pulp and bone (cortical + trabecular) against the truth at the
 voxel centres; voxels of a composite filling (truth ``metal``, gray value within the enamel
@@ -37,7 +41,7 @@ range) count for neither side of the enamel score. A truth tooth counts when at 
 lies in the field of view.
 
     .venv/bin/python scripts/bench/bench_segment_population.py [--n 30] [--spacing 0.2 0.4] [--jobs 2]
-        [--kinds jaw] [--seed-base 1100000] [--start 0] [--calibrated] [--json rows.json]
+        [--kinds jaw] [--seed-base 1120000] [--start 0] [--calibrated] [--json rows.json]
 """
 from __future__ import annotations
 
@@ -55,7 +59,7 @@ from dentdb.segment import dice, segment_volume
 from dentdb.teeth import split_teeth
 
 KINDS = ("teeth_on_wax", "bone_block", "jaw")
-BENCH_SEED_BASE = 1_100_000
+BENCH_SEED_BASE = 1_120_000
 CLASSES = {"enamel": (L.ENAMEL,), "dentine": (L.DENTINE,), "pulp": (L.PULP,), "bone": L.BONE_CLASSES}
 #: Goals of issue 11: median and minimum Dice per class.
 MEDIAN_GOAL = {"enamel": 0.97, "dentine": 0.97, "pulp": 0.92, "bone": 0.95}
