@@ -20,8 +20,8 @@ The energy ``sum_j rho((I_j - R_j) / noise_level) + prior_weight / 2 |w|^2 + 1/2
 (distance_sd D))^2`` (Gaussian priors on the coefficients and on the depth Z of the reference point
 about the told distance D; rho the Geman-McClure loss, which stops counting residuals far beyond
 its scale: specular highlights and fillings are outliers) is minimised by Levenberg-Marquardt with
-iteratively reweighted residuals, coarse to fine (blurred image and strided grid with the leading modes first, the depth
-held at D on the coarsest level). A grid point's residual depends on the coefficients only
+iteratively reweighted residuals, coarse to fine (blurred image and strided grid with the leading
+modes first, the depth held at D on the coarsest level). A grid point's residual depends on the coefficients only
 through its height and slopes, which are linear in them: three pointwise differences and the chain
 rule give all the coefficients' Jacobian columns (the pose's and albedo's by forward differences),
 so the cost hardly grows with the number of modes.
