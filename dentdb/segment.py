@@ -519,7 +519,10 @@ def _select_mixture(centres, counts, p: dict, air_level=None, enclosed_share=Non
             if ratio < low and "cortical_bone" in names:
                 # or the two are halves of the enamel, the root dentine as dense as the cortical
                 # bone (an amalgam block): then without a dentine class the enamel stands as far
-                # above the cortical class, which holds the dentine, as enamel does above dentine
+                # above the cortical class, which holds the dentine, as enamel does above dentine.
+                # A gold crown whose dentine the fit split would pass too where the dentine stands
+                # that far above the cortical bone (in 14 gold-crowned blocks and jaws the ratio
+                # was always within range: this branch never ran on them)
                 refit = with_air_classes(without_dentine, used)
                 diag["enamel_cortical_ratio"] = _level_ratio(refit[0]["means"], refit[1], "enamel", "cortical_bone")
                 refit = refit if low <= diag["enamel_cortical_ratio"] <= high else None
@@ -550,12 +553,14 @@ def _below_the_wax(weights, level) -> int:
     mean, ``level`` their place from air 0 to the brightest tissue 1): between air and wax lies
     only their partial volume, which coarse voxels can make a class of its own. Counted only while
     each is small against the wax (a few teeth on little wax could outweigh it)."""
+    weights = np.asarray(weights)
     above_air = np.flatnonzero(np.asarray(level) >= KIND_RULES["foreground_level"])
     if not above_air.size:
         return 0
-    wax = int(above_air[np.argmax(np.asarray(weights)[above_air])])
-    below = np.arange(1, wax)
-    return wax if np.all(np.asarray(weights)[below] < WAX_EDGE_CLASS_SHARE * weights[wax]) else 0
+    wax = int(above_air[np.argmax(weights[above_air])])
+    # the classes at air level (cupping can split the air) count with the air anyway
+    between = above_air[above_air < wax]
+    return wax if np.all(weights[between] < WAX_EDGE_CLASS_SHARE * weights[wax]) else 0
 
 
 def _level_ratio(means, names: list[str], upper: str, lower: str) -> float:

@@ -135,7 +135,7 @@ def test_ssfs_recovers_known_coefficients(priors, model_type, reflectance):
 @pytest.mark.parametrize("model_type", ["pca", "2dpca"])
 def test_coefficient_jacobian_by_the_chain_rule_equals_differences(priors, model_type):
     """The coefficients' Jacobian columns from three pointwise differences and the chain rule are
-    those of differencing each coefficient, on a tilted, shifted tooth and a blurred image."""
+    those of differencing each coefficient, on a tilted, shifted tooth."""
     prior = priors[model_type]
     truth = prior.height_map(np.array([0.9, -0.5, 0.4]))
     pose = occlusal_pose(DISTANCE, in_plane_deg=20.0, tilt_deg=(4.0, -3.0), shift_mm=(0.5, -0.4),

@@ -32,7 +32,7 @@ Optionally (:data:`DETAIL_NAMES`, drawn only when asked, so populations without 
 unchanged), a crown carries individual surface detail that no named parameter describes, as real
 crowns do (accessory ridges, grooves, wear): ``surface_detail_mm`` is the SD of the heights of
 :data:`N_DETAIL_BUMPS` Gaussian bumps of random width on the upper crown, placed by
-``surface_detail_seed``. A shape model of such crowns has no few modes that span every tooth.
+``surface_detail_seed`` (0 when not given: one seed, the same bumps). A shape model of such crowns has no few modes that span every tooth.
 
 Structures: ``"tooth"`` (outer surface), ``"dentine_core"`` (dentine + pulp, bounded by the
 dentine-enamel junction and the root surface), ``"pulp"`` (inside the core: horn tips past the junction are enamel), and the label regions ``"enamel"`` =

@@ -460,15 +460,19 @@ def print_floors(results):
     maps projected onto the modes) beside the solver's, and of the height maps themselves."""
     print("\nwhat the priors allow: held-out height maps projected onto the modes (AAA's 2D-PCA / DD's PCA) and the "
           "height maps themselves, mean RMS (mm); the solvers' clean and perturbed means for comparison")
+    def mean(values):  # a surface ICP moved wholly below the crown level has no error (None)
+        values = [v for v in values if v is not None]
+        return np.mean(values) if values else np.nan
+
     for result in results:
         floors = result["floors"]
-        cells = [f"{method.upper()} {np.mean([f[method]['projection_mm'] for f in floors]):.3f}"
+        cells = [f"{method.upper()} {mean([f[method]['projection_mm'] for f in floors]):.3f}"
                  for method in ("aaa", "dd")]
         solved = [f"{method.upper()} " + " / ".join(
-            f"{np.mean([r['rms_mm'] for r in result['rows'] if r['method'] == method and r['condition'] == c and r['rms_mm'] is not None]):.3f}"  # noqa: E501
+            f"{mean([r['rms_mm'] for r in result['rows'] if r['method'] == method and r['condition'] == c]):.3f}"
             for c in ("clean", "perturbed")) for method in ("aaa", "dd")]
         print(f"{result['type']:28s} projection {', '.join(cells)}; height map "
-              f"{np.mean([f['dd']['height_map_mm'] for f in floors]):.3f} | solved {', '.join(solved)}")
+              f"{mean([f['dd']['height_map_mm'] for f in floors]):.3f} | solved {', '.join(solved)}")
 
 
 def print_flags(results):
